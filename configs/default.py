@@ -1,0 +1,85 @@
+"""The CPU default: simulated fabrics, a small TacMAE, sized for a 2-core machine.
+
+    tacmae pretrain --config configs/default.py --workdir runs/default
+"""
+
+import ml_collections
+
+
+def get_config() -> ml_collections.ConfigDict:
+    c = ml_collections.ConfigDict()
+    c.name = "default"
+
+    c.model = m = ml_collections.ConfigDict()
+    m.variant = "tacmae"  # tacmae (rec + ce) | mae (rec only) | vit (ce only, all patches)
+    m.patch_size = 8  # 64x64 images -> 8x8 = 64 patches
+    m.enc_dim = 128  # encoder width
+    m.enc_depth = 4  # encoder blocks
+    m.enc_heads = 4  # encoder attention heads
+    m.dec_dim = 96  # decoder width
+    m.dec_depth = 2  # decoder blocks
+    m.dec_heads = 4  # decoder attention heads
+    m.mlp_ratio = 4.0  # MLP hidden width / model width
+    m.head_hidden = 128  # width of the classification head's hidden layer
+    m.head_final_relu = True  # the paper's "each layer followed by a ReLU" (logits too)
+    m.mask_ratio = 0.7  # share of patches hidden from the encoder
+    m.norm_pix_loss = False  # per-patch normalised targets (reference MAE option)
+    m.lambda_rec = 1.0  # weight of the masked reconstruction loss
+    m.lambda_ce = 0.01  # weight of the head's cross-entropy
+    m.compute_dtype = "float32"  # float32 | bfloat16 matmuls (params stay float32)
+
+    c.data = d = ml_collections.ConfigDict()
+    d.dir = ""  # prepared data set; empty: simulate with taxim into <workdir>/data
+    d.image_size = (64, 64)  # (H, W) model input
+    d.channels = 3  # RGB tactile frames
+    d.normalize = "raw"  # raw RGB in [0, 1] | diff: clip(frame - reference + 0.5, 0, 1)
+    d.augment = True  # flips and small crops during pretraining
+    d.prefetch = 2  # batches prepared ahead in a background thread
+    d.synth = s = ml_collections.ConfigDict()
+    s.num_classes = 20  # fabric texture classes
+    s.events_per_class = 12  # press sequences per class, over flat/fold/random placements
+    s.partial_event_fraction = 0.25  # presses where only part of the field is reachable
+    s.frames_per_event = 12  # frames per press, deeper each frame
+    s.render_hw = (120, 160)  # taxim render size (H, W) before resizing to image_size
+    s.calibration = "gelsight"  # gelsight (domed gel) | gelsight_mini (flat gel)
+    s.max_depth_mm = 1.5  # deepest press
+    s.markers = True  # draw the gel's marker dots
+    s.noise = True  # sensor noise (1/f, fixed pattern, gain, offset)
+    s.seed = 0  # simulation seed
+    d.contact = ct = ml_collections.ConfigDict()
+    ct.blur = 15  # box blur of |frame - reference|
+    ct.threshold = 0.008  # contact threshold on the 0-1 scale
+    ct.open_kernel = 5  # morphological opening size
+    ct.min_area_fraction = 0.002  # drop contours smaller than this share of the field
+    d.select = sel = ml_collections.ConfigDict()
+    sel.adequate_min = 0.5  # adequate contact: fraction > this
+    sel.partial_min = 0.1  # partial contact: fraction in [partial_min, partial_max]
+    sel.partial_max = 0.4
+    sel.partial_per_event = 3  # partial frames drawn per press
+    sel.split = (0.7, 0.2, 0.1)  # train/val/test by press, stratified by class
+    sel.seed = 0  # selection and split seed
+
+    c.opt = o = ml_collections.ConfigDict()
+    o.base_lr = 1.5e-4  # lr = base_lr * batch_size / 256
+    o.min_lr = 1e-6  # floor of the cosine schedule
+    o.warmup_steps = 100  # linear warmup, per step
+    o.weight_decay = 0.05  # AdamW decay, not on biases, norms, tokens, position embeddings
+    o.b1 = 0.9
+    o.b2 = 0.95
+    o.clip_norm = 0.0  # global-norm gradient clipping; 0 disables
+
+    c.train = t = ml_collections.ConfigDict()
+    t.batch_size = 64
+    t.steps = 1000  # optimizer steps
+    t.seed = 0  # init, masking and data-order seed
+    t.log_every = 20  # steps between metric lines
+    t.ckpt_every = 200  # steps between checkpoints
+    t.keep_checkpoints = 3  # checkpoints kept
+
+    c.eval = e = ml_collections.ConfigDict()
+    e.batch_size = 256  # feature-extraction batch
+    e.probe_epochs = 100  # linear-probe epochs
+    e.probe_lr = 0.1  # linear-probe learning rate
+    e.probe_weight_decay = 0.0
+    e.seeds = 3  # seeds per variant in experiments
+    return c

@@ -1,0 +1,38 @@
+"""Toy size for tests and smoke runs: seconds on a laptop CPU.
+
+    tacmae pretrain --config configs/tiny.py --workdir runs/tiny
+"""
+
+import pathlib
+import runpy
+
+_default = runpy.run_path(str(pathlib.Path(__file__).with_name("default.py")))["get_config"]
+
+
+def get_config():
+    c = _default()
+    c.name = "tiny"
+    c.model.patch_size = 8  # 32x32 -> 16 patches
+    c.model.enc_dim = 32
+    c.model.enc_depth = 2
+    c.model.enc_heads = 2
+    c.model.dec_dim = 32
+    c.model.dec_depth = 1
+    c.model.dec_heads = 2
+    c.model.head_hidden = 32
+    c.data.image_size = (32, 32)
+    c.data.prefetch = 1
+    c.data.synth.num_classes = 4
+    c.data.synth.events_per_class = 6
+    c.data.synth.frames_per_event = 8
+    c.data.synth.render_hw = (48, 64)
+    c.opt.base_lr = 1e-3
+    c.opt.warmup_steps = 5
+    c.train.batch_size = 16
+    c.train.steps = 30
+    c.train.log_every = 5
+    c.train.ckpt_every = 10
+    c.eval.batch_size = 64
+    c.eval.probe_epochs = 30
+    c.eval.seeds = 2
+    return c

@@ -1,0 +1,90 @@
+"""The `tacmae` command line: parses arguments, calls the library, turns user errors into exit 2.
+
+All logic lives in importable modules; every subcommand here is a few lines of wiring.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from collections.abc import Callable
+
+from tacmae_jax.errors import TacMAEError
+
+Command = Callable[[argparse.Namespace], int | None]
+
+
+def _add_config_args(p: argparse.ArgumentParser, required: bool = True) -> None:
+    p.add_argument("--config", required=required, help="configs/<name>.py")
+    p.add_argument(
+        "--set",
+        dest="overrides",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="dotted config override, e.g. --set train.steps=100 (repeatable)",
+    )
+
+
+# --- training -----------------------------------------------------------------------------
+
+
+def _cmd_pretrain(args: argparse.Namespace) -> int:
+    from tacmae_jax import config as config_lib
+    from tacmae_jax.train import loop
+
+    cfg = config_lib.load_config(args.config, args.overrides + list(args.extra))
+    loop.pretrain(cfg, args.workdir, data_dir=args.data, resume=not args.fresh,
+                  progress=not args.quiet)
+    return 0
+
+
+def _add_pretrain(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("pretrain", help="pretrain TacMAE / MAE / ViT on adequate-contact data")
+    _add_config_args(p)
+    p.add_argument("--workdir", required=True, help="run folder (checkpoints, metrics, plots)")
+    p.add_argument("--data", default=None, help="prepared data-set folder (default: config's)")
+    p.add_argument("--resume", action="store_true",
+                   help="continue from the latest checkpoint (the default in an existing workdir)")
+    p.add_argument("--fresh", action="store_true",
+                   help="refuse to resume: the workdir must hold no checkpoint")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    p.add_argument("extra", nargs="*", help="further KEY=VALUE overrides")
+    p.set_defaults(func=_cmd_pretrain)
+
+
+# --- data commands (tacmae_jax.data) ----------------------------------------------------
+
+
+# --- entry point ----------------------------------------------------------------------
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="tacmae", description="Tactile masked autoencoders (TacMAE) in JAX."
+    )
+    sub = parser.add_subparsers(dest="command", required=True)
+    for add in _SUBCOMMANDS:
+        add(sub)
+    return parser
+
+
+_SUBCOMMANDS: list[Callable[[argparse._SubParsersAction], None]] = [_add_pretrain]
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    try:
+        code = args.func(args)
+    except TacMAEError as e:
+        print(f"tacmae {args.command}: error: {e}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print(f"tacmae {args.command}: interrupted", file=sys.stderr)
+        return 130
+    return int(code or 0)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

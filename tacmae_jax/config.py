@@ -1,0 +1,321 @@
+"""Typed configuration: the one boundary between `ml_collections.ConfigDict` and the library.
+
+`configs/*.py` return a ConfigDict with the groups `model`, `data`, `opt`, `train`, `eval`.
+`from_configdict` turns it into the frozen dataclasses below, checking every key and type;
+modules only ever see the dataclasses. `load_config(path, overrides)` reads a config file
+and applies dotted command-line overrides such as `train.steps=100`.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import importlib.util
+import json
+import types
+import typing
+from pathlib import Path
+from typing import Any
+
+import ml_collections
+
+from tacmae_jax.errors import TacMAEError
+
+VARIANTS = ("tacmae", "mae", "vit")
+
+
+@dataclasses.dataclass(frozen=True)
+class ModelConfig:
+    """ViT encoder/decoder sizes, the head and the loss weights."""
+
+    variant: str = "tacmae"  # tacmae (rec + ce) | mae (rec only) | vit (ce only, no masking)
+    patch_size: int = 8
+    enc_dim: int = 192
+    enc_depth: int = 6
+    enc_heads: int = 3
+    dec_dim: int = 128
+    dec_depth: int = 2
+    dec_heads: int = 4
+    mlp_ratio: float = 4.0
+    head_hidden: int = 256  # width of the head's first Dense layer
+    head_final_relu: bool = True  # the paper's ReLU after the logits
+    mask_ratio: float = 0.7
+    norm_pix_loss: bool = False
+    lambda_rec: float = 1.0
+    lambda_ce: float = 0.01
+    compute_dtype: str = "float32"  # float32 | bfloat16 (params stay float32)
+
+    @property
+    def effective_mask_ratio(self) -> float:
+        return 0.0 if self.variant == "vit" else self.mask_ratio
+
+    @property
+    def has_decoder(self) -> bool:
+        return self.variant != "vit"
+
+    @property
+    def has_head(self) -> bool:
+        return self.variant != "mae"
+
+
+@dataclasses.dataclass(frozen=True)
+class SynthConfig:
+    """The taxim fabric simulation used when no data folder is given."""
+
+    num_classes: int = 20
+    events_per_class: int = 12  # press sequences per class (split over the placements)
+    partial_event_fraction: float = 0.25  # events where only part of the field is reachable
+    frames_per_event: int = 12
+    render_hw: tuple[int, int] = (120, 160)  # taxim render size before resizing
+    calibration: str = "gelsight"  # gelsight | gelsight_mini
+    max_depth_mm: float = 1.5
+    markers: bool = True
+    noise: bool = True
+    seed: int = 0
+
+
+@dataclasses.dataclass(frozen=True)
+class ContactConfig:
+    """Contact-area detection against the no-contact reference (calibrated on simulation)."""
+
+    blur: int = 15  # box-blur size of the mean absolute difference
+    threshold: float = 0.008  # on the 0-1 scale
+    open_kernel: int = 5  # morphological opening
+    min_area_fraction: float = 0.002  # contours smaller than this share of the field are dropped
+
+
+@dataclasses.dataclass(frozen=True)
+class SelectConfig:
+    """The paper's adequate/partial selection and the 7:2:1 split."""
+
+    adequate_min: float = 0.5
+    partial_min: float = 0.1
+    partial_max: float = 0.4
+    partial_per_event: int = 3
+    split: tuple[float, float, float] = (0.7, 0.2, 0.1)
+    seed: int = 0
+
+
+@dataclasses.dataclass(frozen=True)
+class DataConfig:
+    """Where images come from and how they become model inputs."""
+
+    dir: str = ""  # prepared data-set folder; empty: synthesize into <workdir>/data
+    image_size: tuple[int, int] = (64, 64)  # (H, W) fed to the model
+    channels: int = 3
+    normalize: str = "raw"  # raw (RGB in [0, 1]) | diff (clip((frame - ref) + 0.5, 0, 1))
+    augment: bool = True  # flips and small crops, pretraining only
+    prefetch: int = 2
+    synth: SynthConfig = SynthConfig()
+    contact: ContactConfig = ContactConfig()
+    select: SelectConfig = SelectConfig()
+
+
+@dataclasses.dataclass(frozen=True)
+class OptConfig:
+    """AdamW with warmup + cosine, as in the reference MAE recipe."""
+
+    base_lr: float = 1.5e-4  # lr = base_lr * batch / 256
+    min_lr: float = 1e-6
+    warmup_steps: int = 100
+    weight_decay: float = 0.05
+    b1: float = 0.9
+    b2: float = 0.95
+    clip_norm: float = 0.0  # global-norm clipping; 0 disables
+
+
+@dataclasses.dataclass(frozen=True)
+class TrainConfig:
+    """The pretraining loop."""
+
+    batch_size: int = 64
+    steps: int = 1000
+    seed: int = 0
+    log_every: int = 20
+    ckpt_every: int = 200
+    keep_checkpoints: int = 3
+
+
+@dataclasses.dataclass(frozen=True)
+class EvalConfig:
+    """Frozen-feature evaluation (zero-shot and linear probe)."""
+
+    batch_size: int = 256
+    probe_epochs: int = 100
+    probe_lr: float = 0.1
+    probe_weight_decay: float = 0.0
+    seeds: int = 3
+
+
+@dataclasses.dataclass(frozen=True)
+class Config:
+    model: ModelConfig = ModelConfig()
+    data: DataConfig = DataConfig()
+    opt: OptConfig = OptConfig()
+    train: TrainConfig = TrainConfig()
+    eval: EvalConfig = EvalConfig()
+    name: str = "default"
+
+    def to_dict(self) -> dict[str, Any]:
+        return _jsonable(dataclasses.asdict(self))
+
+    def to_json(self) -> str:
+        return json.dumps(self.to_dict(), indent=2, sort_keys=True)
+
+
+def _jsonable(obj: Any) -> Any:
+    if isinstance(obj, dict):
+        return {k: _jsonable(v) for k, v in obj.items()}
+    if isinstance(obj, (tuple, list)):
+        return [_jsonable(v) for v in obj]
+    return obj
+
+
+def _coerce(value: Any, tp: Any, where: str) -> Any:
+    """Convert a ConfigDict/JSON value to the annotated type, or raise a one-line error."""
+    origin = typing.get_origin(tp)
+    if dataclasses.is_dataclass(tp):
+        return _build(tp, value, where)
+    if origin is tuple:
+        args = typing.get_args(tp)
+        if not isinstance(value, (tuple, list)) or len(value) != len(args):
+            raise TacMAEError(f"config {where}: expected {len(args)} values, got {value!r}")
+        return tuple(_coerce(v, a, f"{where}[{i}]") for i, (v, a) in enumerate(zip(value, args)))
+    if tp is float and isinstance(value, (int, float)) and not isinstance(value, bool):
+        return float(value)
+    if tp in (int, str, bool) and type(value) is tp:
+        return value
+    if isinstance(tp, types.UnionType) or origin is typing.Union:
+        return value
+    raise TacMAEError(f"config {where}: expected {getattr(tp, '__name__', tp)}, got {value!r}")
+
+
+def _build(cls: type, values: Any, where: str) -> Any:
+    if isinstance(values, cls):
+        return values
+    if isinstance(values, ml_collections.ConfigDict):
+        values = values.to_dict()
+    if not isinstance(values, dict):
+        raise TacMAEError(f"config {where}: expected a group, got {values!r}")
+    hints = typing.get_type_hints(cls)
+    names = {f.name for f in dataclasses.fields(cls)}
+    unknown = sorted(set(values) - names)
+    if unknown:
+        prefix = f"{where}." if where else ""
+        raise TacMAEError(
+            f"unknown config key '{prefix}{unknown[0]}' (known: {', '.join(sorted(names))})"
+        )
+    kwargs = {
+        k: _coerce(v, hints[k], f"{where}.{k}" if where else k) for k, v in values.items()
+    }
+    return cls(**kwargs)
+
+
+def validate(cfg: Config) -> Config:
+    """Check cross-field constraints; raise `TacMAEError` naming the option."""
+    m, d = cfg.model, cfg.data
+    if m.variant not in VARIANTS:
+        raise TacMAEError(f"model.variant: unknown variant '{m.variant}' (one of {VARIANTS})")
+    if not 0.0 <= m.mask_ratio < 1.0:
+        raise TacMAEError(f"model.mask_ratio: {m.mask_ratio} is outside [0, 1)")
+    h, w = d.image_size
+    if h % m.patch_size or w % m.patch_size:
+        raise TacMAEError(
+            f"data.image_size: {h}x{w} is not divisible by model.patch_size {m.patch_size}"
+        )
+    n = (h // m.patch_size) * (w // m.patch_size)
+    if int(n * (1 - m.effective_mask_ratio)) < 1:
+        raise TacMAEError(f"model.mask_ratio: {m.mask_ratio} keeps no patch of {n}")
+    for name, dim, heads in (("enc", m.enc_dim, m.enc_heads), ("dec", m.dec_dim, m.dec_heads)):
+        if dim % heads:
+            raise TacMAEError(f"model.{name}_dim {dim} is not divisible by {name}_heads {heads}")
+    if m.compute_dtype not in ("float32", "bfloat16"):
+        raise TacMAEError(f"model.compute_dtype: '{m.compute_dtype}' is not float32 or bfloat16")
+    if d.normalize not in ("raw", "diff"):
+        raise TacMAEError(f"data.normalize: '{d.normalize}' is not raw or diff")
+    if d.synth.calibration not in ("gelsight", "gelsight_mini"):
+        raise TacMAEError(f"data.synth.calibration: unknown '{d.synth.calibration}'")
+    if cfg.train.batch_size < 1 or cfg.train.steps < 1:
+        raise TacMAEError("train.batch_size and train.steps must be positive")
+    s = d.select
+    if abs(sum(s.split) - 1.0) > 1e-6 or min(s.split) < 0:
+        raise TacMAEError(f"data.select.split: {s.split} must be non-negative and sum to 1")
+    return cfg
+
+
+def from_configdict(cd: ml_collections.ConfigDict | dict) -> Config:
+    """The one factory: ConfigDict (or plain dict) -> validated frozen `Config`."""
+    return validate(_build(Config, cd, ""))
+
+
+def from_json(text: str) -> Config:
+    return from_configdict(json.loads(text))
+
+
+def _parse_value(text: str) -> Any:
+    try:
+        return json.loads(text)
+    except json.JSONDecodeError:
+        low = text.lower()
+        if low in ("true", "false"):
+            return low == "true"
+        return text
+
+
+def apply_overrides(cd: ml_collections.ConfigDict, overrides: list[str]) -> None:
+    """Apply `a.b.c=value` overrides in place; values parse as JSON where they can."""
+    for item in overrides:
+        if "=" not in item:
+            raise TacMAEError(f"override '{item}' is not of the form key=value")
+        key, text = item.split("=", 1)
+        node = cd
+        parts = key.strip().split(".")
+        for p in parts[:-1]:
+            if p not in node or not isinstance(node[p], ml_collections.ConfigDict):
+                raise TacMAEError(f"unknown config key '{key}'")
+            node = node[p]
+        if parts[-1] not in node:
+            raise TacMAEError(f"unknown config key '{key}'")
+        value = _parse_value(text)
+        old = node[parts[-1]]
+        if isinstance(old, tuple) and isinstance(value, list):
+            value = tuple(value)
+        with node.ignore_type():
+            node[parts[-1]] = value
+
+
+def load_configdict(path: str | Path) -> ml_collections.ConfigDict:
+    path = Path(path)
+    if not path.is_file():
+        raise TacMAEError(f"config file {path} does not exist")
+    spec = importlib.util.spec_from_file_location(f"_tacmae_cfg_{path.stem}", path)
+    module = importlib.util.module_from_spec(spec)
+    try:
+        spec.loader.exec_module(module)
+    except Exception as e:  # noqa: BLE001 - a broken config file is user input
+        raise TacMAEError(f"config file {path} failed to load: {e}") from e
+    if not hasattr(module, "get_config"):
+        raise TacMAEError(f"config file {path} defines no get_config()")
+    return module.get_config()
+
+
+def load_config(path: str | Path, overrides: list[str] | None = None) -> Config:
+    """Read `configs/<x>.py`, apply dotted overrides, return the typed `Config`."""
+    cd = load_configdict(path)
+    apply_overrides(cd, overrides or [])
+    return from_configdict(cd)
+
+
+def replace(cfg: Config, **groups: dict[str, Any]) -> Config:
+    """`replace(cfg, model={"mask_ratio": 0.5})`: a validated copy with fields changed."""
+    new = cfg
+    for group, changes in groups.items():
+        if group == "name":
+            new = dataclasses.replace(new, name=changes)
+            continue
+        new = dataclasses.replace(new, **{group: dataclasses.replace(getattr(new, group), **changes)})
+    return validate(new)
+
+
+def default_configdict() -> ml_collections.ConfigDict:
+    """A ConfigDict holding every field at its dataclass default (configs start from it)."""
+    return ml_collections.ConfigDict(Config().to_dict())
