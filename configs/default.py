@@ -33,20 +33,26 @@ def get_config() -> ml_collections.ConfigDict:
     d.image_size = (64, 64)  # (H, W) model input
     d.channels = 3  # RGB tactile frames
     d.normalize = "raw"  # raw RGB in [0, 1] | diff: clip(frame - reference + 0.5, 0, 1)
+    d.fit = "crop"  # crop frames to the aspect of image_size, then resize | stretch
     d.augment = True  # flips and small crops during pretraining
     d.prefetch = 2  # batches prepared ahead in a background thread
     d.synth = s = ml_collections.ConfigDict()
     s.num_classes = 20  # fabric texture classes
-    s.events_per_class = 12  # press sequences per class, over flat/fold/random placements
+    s.events_per_class = 16  # press sequences per class, over flat/fold/random placements
     s.partial_event_fraction = 0.25  # presses where only part of the field is reachable
     s.frames_per_event = 12  # frames per press, deeper each frame
     s.render_hw = (120, 160)  # taxim render size (H, W) before resizing to image_size
     s.calibration = "gelsight"  # gelsight (domed gel) | gelsight_mini (flat gel)
-    s.max_depth_mm = 1.5  # deepest press
+    s.max_depth_mm = 2.5  # deepest press, mm past the first touch
+    s.contact_scale = 0.05  # taxim contact_scale (its default 0.4 shrinks the rendered contact)
+    s.shadow = False  # taxim shadows (about 3x slower)
     s.markers = True  # draw the gel's marker dots
     s.noise = True  # sensor noise (1/f, fixed pattern, gain, offset)
+    s.jitter = 1.0  # per-sample texture jitter (pitch, angle, relief); 0 = identical samples
+    s.render_batch = 16  # frames per taxim call
     s.seed = 0  # simulation seed
     d.contact = ct = ml_collections.ConfigDict()
+    ct.work_width = 128  # frames resized to this width for detection; sizes below at it
     ct.blur = 15  # box blur of |frame - reference|
     ct.threshold = 0.008  # contact threshold on the 0-1 scale
     ct.open_kernel = 5  # morphological opening size

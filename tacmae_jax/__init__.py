@@ -1,8 +1,39 @@
-"""tacmae_jax: tactile representation learning with masked autoencoders, in JAX/Flax."""
+"""tacmae_jax: tactile representation learning with masked autoencoders, in JAX/Flax.
+
+    import tacmae_jax as tm
+    cfg = tm.load_config("configs/tiny.py")
+    model = tm.TacMAE.from_config(cfg.model, image_shape=(32, 32, 3), num_classes=4)
+    params = model.init(jax.random.key(0))
+    feats = tm.encode_features(model, params["encoder"], images)   # [B, dim]
+"""
 
 from tacmae_jax.config import Config, load_config
 from tacmae_jax.errors import TacMAEError
+from tacmae_jax.models.tacmae import TacMAE, encode_features, predict_logits, reconstruct
+from tacmae_jax.patches import (
+    Mask,
+    batch_masking,
+    patchify,
+    random_masking,
+    sincos_pos_embed_2d,
+    unpatchify,
+)
 
 __version__ = "0.1.0"
 
-__all__ = ["Config", "TacMAEError", "load_config", "__version__"]
+__all__ = [
+    "Config",
+    "Mask",
+    "TacMAE",
+    "TacMAEError",
+    "__version__",
+    "batch_masking",
+    "encode_features",
+    "load_config",
+    "patchify",
+    "predict_logits",
+    "random_masking",
+    "reconstruct",
+    "sincos_pos_embed_2d",
+    "unpatchify",
+]

@@ -62,14 +62,18 @@ class SynthConfig:
     """The taxim fabric simulation used when no data folder is given."""
 
     num_classes: int = 20
-    events_per_class: int = 12  # press sequences per class (split over the placements)
+    events_per_class: int = 16  # press sequences per class (split over the placements)
     partial_event_fraction: float = 0.25  # events where only part of the field is reachable
     frames_per_event: int = 12
     render_hw: tuple[int, int] = (120, 160)  # taxim render size before resizing
     calibration: str = "gelsight"  # gelsight | gelsight_mini
-    max_depth_mm: float = 1.5
+    max_depth_mm: float = 2.5  # deepest press, mm past the first touch
+    contact_scale: float = 0.05  # taxim's contact_scale (its 0.4 renders a shrunken contact)
+    shadow: bool = False  # taxim shadows (about 3x slower)
     markers: bool = True
     noise: bool = True
+    jitter: float = 1.0  # scale of the per-sample texture jitter (pitch, angle, relief)
+    render_batch: int = 16  # frames per taxim call
     seed: int = 0
 
 
@@ -77,6 +81,7 @@ class SynthConfig:
 class ContactConfig:
     """Contact-area detection against the no-contact reference (calibrated on simulation)."""
 
+    work_width: int = 128  # frames are resized to this width; pixel sizes below are at it
     blur: int = 15  # box-blur size of the mean absolute difference
     threshold: float = 0.008  # on the 0-1 scale
     open_kernel: int = 5  # morphological opening
@@ -103,6 +108,7 @@ class DataConfig:
     image_size: tuple[int, int] = (64, 64)  # (H, W) fed to the model
     channels: int = 3
     normalize: str = "raw"  # raw (RGB in [0, 1]) | diff (clip((frame - ref) + 0.5, 0, 1))
+    fit: str = "crop"  # crop (centre-crop to the aspect of image_size, then resize) | stretch
     augment: bool = True  # flips and small crops, pretraining only
     prefetch: int = 2
     synth: SynthConfig = SynthConfig()
@@ -210,6 +216,37 @@ def _build(cls: type, values: Any, where: str) -> Any:
     return cls(**kwargs)
 
 
+def build_group(cls: type, values: Any, where: str) -> Any:
+    """One config group (e.g. `ModelConfig`) from a dict, with the same key and type checks."""
+    return _build(cls, values, where)
+
+
+def _validate_data(d: DataConfig) -> None:
+    """The data group's own constraints (sizes, synthesis, contact, selection)."""
+    if min(d.image_size) < 1 or d.channels not in (1, 3):
+        raise TacMAEError(f"data.image_size {d.image_size} / data.channels {d.channels} invalid")
+    if d.fit not in ("crop", "stretch"):
+        raise TacMAEError(f"data.fit: '{d.fit}' is not crop or stretch")
+    s = d.synth
+    if s.num_classes < 1 or s.events_per_class < 1 or s.frames_per_event < 2:
+        raise TacMAEError("data.synth: num_classes, events_per_class >= 1, frames_per_event >= 2")
+    if min(s.render_hw) < 16 or s.render_batch < 1 or s.max_depth_mm <= 0:
+        raise TacMAEError("data.synth: render_hw >= 16, render_batch >= 1, max_depth_mm > 0")
+    if not 0.0 <= s.partial_event_fraction <= 1.0 or not 0.0 <= s.contact_scale < 1.0:
+        raise TacMAEError("data.synth: partial_event_fraction in [0, 1], contact_scale in [0, 1)")
+    c = d.contact
+    if c.work_width < 16 or c.blur < 1 or c.threshold <= 0 or c.open_kernel < 0:
+        raise TacMAEError("data.contact: work_width >= 16, blur >= 1, threshold > 0, open >= 0")
+    sel = d.select
+    if not 0.0 <= sel.partial_min < sel.partial_max <= sel.adequate_min < 1.0:
+        raise TacMAEError(
+            "data.select: need 0 <= partial_min < partial_max <= adequate_min < 1, got "
+            f"{sel.partial_min}, {sel.partial_max}, {sel.adequate_min}"
+        )
+    if sel.partial_per_event < 1:
+        raise TacMAEError("data.select.partial_per_event must be >= 1")
+
+
 def validate(cfg: Config) -> Config:
     """Check cross-field constraints; raise `TacMAEError` naming the option."""
     m, d = cfg.model, cfg.data
@@ -239,6 +276,7 @@ def validate(cfg: Config) -> Config:
     s = d.select
     if abs(sum(s.split) - 1.0) > 1e-6 or min(s.split) < 0:
         raise TacMAEError(f"data.select.split: {s.split} must be non-negative and sum to 1")
+    _validate_data(d)
     return cfg
 
 

@@ -1,0 +1,170 @@
+"""The TacMAE model and its variants over one params pytree.
+
+`params = {"encoder": ..., "decoder": ..., "head": ...}` (the MAE variant has no head, the
+ViT variant no decoder). Each part is its own Flax module with its own subtree, so the
+encoder alone can be exported, restored and used downstream on all patches.
+
+    model = TacMAE.from_config(cfg.model, image_shape=(64, 64, 3), num_classes=20)
+    params = model.init(jax.random.key(0))
+    latents = model.encode(params["encoder"], images)           # [B, N, dim], no masking
+    logits = model.classify(params["head"], latents)             # [B, num_classes]
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+
+from tacmae_jax.config import ModelConfig
+from tacmae_jax.models.vit import Decoder, Encoder, Head
+from tacmae_jax.errors import TacMAEError
+from tacmae_jax.patches import batch_masking, grid_shape, patchify, unpatchify
+
+Params = dict[str, Any]
+
+
+@dataclasses.dataclass(frozen=True)
+class TacMAE:
+    """Static description of a model (hashable: usable as a jit static argument)."""
+
+    cfg: ModelConfig
+    image_shape: tuple[int, int, int]  # (H, W, C)
+    num_classes: int
+
+    @classmethod
+    def from_config(
+        cls, cfg: ModelConfig, image_shape: tuple[int, int, int], num_classes: int
+    ) -> TacMAE:
+        grid_shape(image_shape[:2], cfg.patch_size)  # fail early on a bad size
+        return cls(cfg, tuple(int(s) for s in image_shape), int(num_classes))
+
+    # -- geometry ---------------------------------------------------------------------------
+    @property
+    def grid_hw(self) -> tuple[int, int]:
+        return grid_shape(self.image_shape[:2], self.cfg.patch_size)
+
+    @property
+    def num_patches(self) -> int:
+        gh, gw = self.grid_hw
+        return gh * gw
+
+    @property
+    def patch_dim(self) -> int:
+        return self.cfg.patch_size**2 * self.image_shape[2]
+
+    @property
+    def dtype(self) -> jnp.dtype:
+        return jnp.dtype(self.cfg.compute_dtype)
+
+    # -- modules ----------------------------------------------------------------------------
+    @functools.cached_property
+    def encoder(self) -> Encoder:
+        c = self.cfg
+        return Encoder(self.grid_hw, c.enc_dim, c.enc_depth, c.enc_heads, c.mlp_ratio, self.dtype)
+
+    @functools.cached_property
+    def decoder(self) -> Decoder:
+        c = self.cfg
+        return Decoder(
+            self.grid_hw, c.dec_dim, c.dec_depth, c.dec_heads, self.patch_dim, c.mlp_ratio,
+            self.dtype,
+        )
+
+    @functools.cached_property
+    def head(self) -> Head:
+        c = self.cfg
+        return Head(c.head_hidden, self.num_classes, c.head_final_relu, self.dtype)
+
+    def init(self, key: jax.Array) -> Params:
+        """Fresh float32 params for every part of this variant (jitted: no eager flax init)."""
+        return _init(self, key)
+
+    # -- apply functions (pure in params; jit them or call under jit) -----------------------
+    def patchify(self, images: jax.Array) -> jax.Array:
+        """[..., H, W, C] -> [..., N, P*P*C] (works with or without a batch axis)."""
+        lead = images.shape[:-3]
+        flat = images.reshape(-1, *images.shape[-3:])
+        p = patchify(flat, self.cfg.patch_size)
+        return p.reshape(*lead, *p.shape[1:])
+
+    def unpatchify(self, patches: jax.Array) -> jax.Array:
+        lead = patches.shape[:-2]
+        flat = patches.reshape(-1, *patches.shape[-2:])
+        img = unpatchify(flat, self.cfg.patch_size, self.image_shape)
+        return img.reshape(*lead, *img.shape[1:])
+
+    def encode(
+        self, enc_params: Params, images: jax.Array, ids_keep: jax.Array | None = None
+    ) -> jax.Array:
+        """Images [..., H, W, C] (visible patches `ids_keep` [..., K], or all) -> [..., K, dim]."""
+        self._check_images(images)
+        return self.encoder.apply({"params": enc_params}, self.patchify(images), ids_keep)
+
+    def decode(self, dec_params: Params, latents: jax.Array, ids_restore: jax.Array) -> jax.Array:
+        """Latents [..., K, dim] + `ids_restore` [..., N] -> predicted patches [..., N, P*P*C]."""
+        return self.decoder.apply({"params": dec_params}, latents, ids_restore)
+
+    def classify(self, head_params: Params, latents: jax.Array) -> jax.Array:
+        """Latents [..., K, dim] -> logits [..., num_classes] (mean pool, two Dense layers)."""
+        return self.head.apply({"params": head_params}, latents)
+
+    def features(self, enc_params: Params, images: jax.Array) -> jax.Array:
+        """Pooled encoder features on all patches: [..., H, W, C] -> [..., dim] (float32)."""
+        return jnp.mean(self.encode(enc_params, images).astype(jnp.float32), axis=-2)
+
+    def _check_images(self, images: jax.Array) -> None:
+        if images.ndim < 3 or tuple(images.shape[-3:]) != self.image_shape:
+            raise TacMAEError(
+                f"images of shape {tuple(images.shape)} do not match the model's image shape "
+                f"{self.image_shape} (H, W, C)"
+            )
+
+
+@functools.partial(jax.jit, static_argnums=0)
+def _init(model: TacMAE, key: jax.Array) -> Params:
+    k_enc, k_dec, k_head = jax.random.split(key, 3)
+    n, k = model.num_patches, model.num_patches
+    patches = jnp.zeros((1, n, model.patch_dim), jnp.float32)
+    latents = jnp.zeros((1, k, model.cfg.enc_dim), model.dtype)
+    params = {"encoder": model.encoder.init(k_enc, patches)["params"]}
+    if model.cfg.has_decoder:
+        ids = jnp.arange(n)[None]
+        params["decoder"] = model.decoder.init(k_dec, latents, ids)["params"]
+    if model.cfg.has_head:
+        params["head"] = model.head.init(k_head, latents)["params"]
+    return params
+
+
+@functools.partial(jax.jit, static_argnums=0)
+def encode_features(model: TacMAE, enc_params: Params, images: jax.Array) -> jax.Array:
+    """Jitted pooled features on all patches: [B, H, W, C] -> [B, enc_dim]."""
+    return model.features(enc_params, images)
+
+
+@functools.partial(jax.jit, static_argnums=0)
+def predict_logits(model: TacMAE, params: Params, images: jax.Array) -> jax.Array:
+    """Jitted head logits on all patches (zero-shot use): [B, H, W, C] -> [B, classes]."""
+    return model.classify(params["head"], model.encode(params["encoder"], images))
+
+
+@functools.partial(jax.jit, static_argnums=(0, 4))
+def reconstruct(
+    model: TacMAE, params: Params, images: jax.Array, key: jax.Array, mask_ratio: float
+) -> tuple[jax.Array, jax.Array]:
+    """Masked reconstruction for pictures: returns (pred images [B,H,W,C], mask [B,N]).
+
+    Predictions are in target space (per-patch normalised when `norm_pix_loss` is on; see
+    `losses.unnormalize_pred` to map them back to pixels)."""
+    keys = jax.random.split(key, images.shape[0])
+    m = batch_masking(keys, model.num_patches, mask_ratio)
+    latents = model.encode(params["encoder"], images, m.ids_keep)
+    pred = model.decode(params["decoder"], latents, m.ids_restore)
+    return pred, m.mask
+
+
+def count_params(params: Params) -> int:
+    return int(sum(x.size for x in jax.tree_util.tree_leaves(params)))

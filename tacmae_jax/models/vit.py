@@ -1,0 +1,171 @@
+"""ViT building blocks: the pre-norm transformer block, the encoder over visible patches and
+the decoder with mask tokens. Shapes: `[..., tokens, dim]`; any leading axes (none under
+`jax.vmap` of a per-example loss, a batch axis elsewhere).
+
+Precision: parameters are float32; `dtype` is the compute dtype of matmuls and activations.
+LayerNorm statistics and the softmax run in float32 whatever `dtype` is.
+"""
+
+from __future__ import annotations
+
+import flax.linen as nn
+import jax
+import jax.numpy as jnp
+
+from tacmae_jax.patches import sincos_pos_embed_2d
+
+Dtype = jnp.dtype
+
+xavier = nn.initializers.xavier_uniform()
+LN_EPS = 1e-6
+
+
+def dense(features: int, dtype: Dtype, name: str | None = None) -> nn.Dense:
+    """A Dense layer with the reference MAE init: xavier-uniform weights, zero bias."""
+    return nn.Dense(features, dtype=dtype, kernel_init=xavier, name=name)
+
+
+class LayerNorm(nn.Module):
+    """LayerNorm (eps 1e-6) computed in float32, returned in the compute dtype."""
+
+    dtype: Dtype = jnp.float32
+
+    @nn.compact
+    def __call__(self, x: jax.Array) -> jax.Array:
+        y = nn.LayerNorm(epsilon=LN_EPS, dtype=jnp.float32, name="ln")(x.astype(jnp.float32))
+        return y.astype(self.dtype)
+
+
+class Attention(nn.Module):
+    """Multi-head self-attention with one fused qkv projection."""
+
+    dim: int
+    heads: int
+    dtype: Dtype = jnp.float32
+
+    @nn.compact
+    def __call__(self, x: jax.Array) -> jax.Array:
+        head_dim = self.dim // self.heads
+        qkv = dense(3 * self.dim, self.dtype, "qkv")(x)
+        qkv = qkv.reshape(*x.shape[:-1], 3, self.heads, head_dim)
+        q, k, v = qkv[..., 0, :, :], qkv[..., 1, :, :], qkv[..., 2, :, :]
+        q = q * jnp.asarray(head_dim**-0.5, self.dtype)
+        logits = jnp.einsum("...qhd,...khd->...hqk", q, k, preferred_element_type=jnp.float32)
+        weights = jax.nn.softmax(logits, axis=-1).astype(self.dtype)
+        out = jnp.einsum("...hqk,...khd->...qhd", weights, v)
+        out = out.reshape(*x.shape[:-1], self.dim)
+        return dense(self.dim, self.dtype, "proj")(out)
+
+
+class Mlp(nn.Module):
+    """Dense -> GELU (exact erf, as timm) -> Dense."""
+
+    dim: int
+    hidden: int
+    dtype: Dtype = jnp.float32
+
+    @nn.compact
+    def __call__(self, x: jax.Array) -> jax.Array:
+        h = dense(self.hidden, self.dtype, "fc1")(x)
+        h = nn.gelu(h, approximate=False)
+        return dense(self.dim, self.dtype, "fc2")(h)
+
+
+class Block(nn.Module):
+    """Pre-norm transformer block: x + attn(ln(x)), then x + mlp(ln(x))."""
+
+    dim: int
+    heads: int
+    mlp_ratio: float = 4.0
+    dtype: Dtype = jnp.float32
+
+    @nn.compact
+    def __call__(self, x: jax.Array) -> jax.Array:
+        x = x + Attention(self.dim, self.heads, self.dtype, name="attn")(
+            LayerNorm(self.dtype, name="norm1")(x)
+        )
+        hidden = int(self.dim * self.mlp_ratio)
+        return x + Mlp(self.dim, hidden, self.dtype, name="mlp")(
+            LayerNorm(self.dtype, name="norm2")(x)
+        )
+
+
+def gather_tokens(x_NxD: jax.Array, ids_K: jax.Array) -> jax.Array:
+    """x[..., ids, :] along the token axis: [..., N, D], [..., K] -> [..., K, D]."""
+    return jnp.take_along_axis(x_NxD, ids_K[..., None], axis=-2)
+
+
+class Encoder(nn.Module):
+    """ViT encoder that sees the visible patches only.
+
+    `__call__(patches [..., N, P*P*C], ids_keep [..., K] or None) -> latents [..., K, dim]`.
+    With `ids_keep=None` every patch is visible (downstream use, the ViT variant).
+    """
+
+    grid_hw: tuple[int, int]
+    dim: int
+    depth: int
+    heads: int
+    mlp_ratio: float = 4.0
+    dtype: Dtype = jnp.float32
+
+    @nn.compact
+    def __call__(self, patches: jax.Array, ids_keep: jax.Array | None = None) -> jax.Array:
+        x = dense(self.dim, self.dtype, "patch_embed")(patches.astype(self.dtype))
+        pos = jnp.asarray(sincos_pos_embed_2d(self.dim, self.grid_hw), self.dtype)
+        x = x + pos
+        if ids_keep is not None:
+            x = gather_tokens(x, ids_keep)
+        for i in range(self.depth):
+            x = Block(self.dim, self.heads, self.mlp_ratio, self.dtype, name=f"block{i}")(x)
+        return LayerNorm(self.dtype, name="norm")(x)
+
+
+class Decoder(nn.Module):
+    """MAE decoder: project latents, append mask tokens, unshuffle, add fixed positions,
+    transformer blocks, predict every patch's pixels.
+
+    `__call__(latents [..., K, enc_dim], ids_restore [..., N]) -> pred [..., N, patch_dim]`
+    (float32). Latents are in the encoder's (shuffled) order; `ids_restore` undoes it.
+    """
+
+    grid_hw: tuple[int, int]
+    dim: int
+    depth: int
+    heads: int
+    patch_dim: int
+    mlp_ratio: float = 4.0
+    dtype: Dtype = jnp.float32
+
+    @nn.compact
+    def __call__(self, latents: jax.Array, ids_restore: jax.Array) -> jax.Array:
+        x = dense(self.dim, self.dtype, "embed")(latents)
+        n = ids_restore.shape[-1]
+        mask_token = self.param("mask_token", nn.initializers.normal(0.02), (self.dim,))
+        fill = jnp.broadcast_to(mask_token.astype(self.dtype), (*x.shape[:-2], n - x.shape[-2], self.dim))
+        x = gather_tokens(jnp.concatenate([x, fill], axis=-2), ids_restore)
+        x = x + jnp.asarray(sincos_pos_embed_2d(self.dim, self.grid_hw), self.dtype)
+        for i in range(self.depth):
+            x = Block(self.dim, self.heads, self.mlp_ratio, self.dtype, name=f"block{i}")(x)
+        x = LayerNorm(self.dtype, name="norm")(x)
+        return dense(self.patch_dim, self.dtype, "pred")(x).astype(jnp.float32)
+
+
+class Head(nn.Module):
+    """The TacMAE head: mean pool over the visible latents, Dense -> ReLU -> Dense (-> ReLU).
+
+    `__call__(latents [..., K, dim]) -> logits [..., num_classes]` (float32). The paper says
+    each fully connected layer is followed by a ReLU; `final_relu=False` drops the last one.
+    """
+
+    hidden: int
+    num_classes: int
+    final_relu: bool = True
+    dtype: Dtype = jnp.float32
+
+    @nn.compact
+    def __call__(self, latents: jax.Array) -> jax.Array:
+        pooled = jnp.mean(latents.astype(jnp.float32), axis=-2).astype(self.dtype)
+        h = nn.relu(dense(self.hidden, self.dtype, "fc1")(pooled))
+        logits = dense(self.num_classes, self.dtype, "fc2")(h).astype(jnp.float32)
+        return nn.relu(logits) if self.final_relu else logits

@@ -1,0 +1,118 @@
+"""Pure functions on patches: patchify/unpatchify, per-sample random masking, 2-D sin-cos tables.
+
+Shapes are written in names: `images_BxHxWxC`, `patches_BxNxD` with `D = P * P * C` and
+patches in row-major order (left to right, then top to bottom), as the reference MAE.
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from tacmae_jax.errors import TacMAEError
+
+
+def grid_shape(image_hw: tuple[int, int], patch_size: int) -> tuple[int, int]:
+    """(H // P, W // P), or a `TacMAEError` if H or W is not divisible by P."""
+    h, w = image_hw
+    if patch_size < 1 or h % patch_size or w % patch_size:
+        raise TacMAEError(f"image size {h}x{w} is not divisible by the patch size {patch_size}")
+    return h // patch_size, w // patch_size
+
+
+def patchify(images_BxHxWxC: jax.Array, patch_size: int) -> jax.Array:
+    """[B, H, W, C] -> [B, N, P*P*C], N = (H/P) * (W/P); within a patch (row, col, channel)."""
+    if images_BxHxWxC.ndim != 4:
+        raise TacMAEError(f"patchify expects [B, H, W, C] images, got shape {images_BxHxWxC.shape}")
+    b, h, w, c = images_BxHxWxC.shape
+    gh, gw = grid_shape((h, w), patch_size)
+    p = patch_size
+    x = images_BxHxWxC.reshape(b, gh, p, gw, p, c)
+    x = x.transpose(0, 1, 3, 2, 4, 5)
+    return x.reshape(b, gh * gw, p * p * c)
+
+
+def unpatchify(
+    patches_BxNxD: jax.Array, patch_size: int, image_shape: tuple[int, int, int]
+) -> jax.Array:
+    """Exact inverse of `patchify`: [B, N, P*P*C] -> [B, H, W, C] for `image_shape` (H, W, C)."""
+    h, w, c = image_shape
+    gh, gw = grid_shape((h, w), patch_size)
+    b, n, d = patches_BxNxD.shape
+    p = patch_size
+    if n != gh * gw or d != p * p * c:
+        raise TacMAEError(
+            f"patches of shape {patches_BxNxD.shape} do not tile an image of shape {image_shape} "
+            f"with patch size {p}"
+        )
+    x = patches_BxNxD.reshape(b, gh, gw, p, p, c)
+    x = x.transpose(0, 1, 3, 2, 4, 5)
+    return x.reshape(b, h, w, c)
+
+
+class Mask(NamedTuple):
+    """One sample's mask. `ids_keep` [K] visible patch indices (in shuffled order),
+    `mask` [N] 1.0 where masked, `ids_restore` [N] the inverse permutation."""
+
+    ids_keep: jax.Array
+    mask: jax.Array
+    ids_restore: jax.Array
+
+
+def num_kept(num_patches: int, mask_ratio: float) -> int:
+    """K = int(N * (1 - ratio)) (the reference floors the kept count); errors if K < 1."""
+    if not 0.0 <= float(mask_ratio) < 1.0:
+        raise TacMAEError(f"mask ratio {mask_ratio} is outside [0, 1)")
+    keep = int(num_patches * (1.0 - float(mask_ratio)))
+    if keep < 1:
+        raise TacMAEError(f"mask ratio {mask_ratio} keeps no patch out of {num_patches}")
+    return keep
+
+
+def random_masking(key: jax.Array, num_patches: int, mask_ratio: float) -> Mask:
+    """One sample's random mask from a `jax.random` permutation (vmap over keys for a batch).
+
+    `num_patches` and `mask_ratio` are static Python numbers; a ratio outside [0, 1) or one
+    that keeps no patch raises `TacMAEError` (a `ValueError`).
+    """
+    keep = num_kept(num_patches, mask_ratio)
+    ids_shuffle = jax.random.permutation(key, num_patches)
+    ids_restore = jnp.argsort(ids_shuffle)
+    mask = (ids_restore >= keep).astype(jnp.float32)
+    return Mask(ids_keep=ids_shuffle[:keep], mask=mask, ids_restore=ids_restore)
+
+
+def batch_masking(keys_B: jax.Array, num_patches: int, mask_ratio: float) -> Mask:
+    """`random_masking` vmapped over one key per sample: fields gain a leading batch axis."""
+    return jax.vmap(lambda k: random_masking(k, num_patches, mask_ratio))(keys_B)
+
+
+def full_mask(num_patches: int) -> Mask:
+    """The no-masking case (all patches visible, in order), for evaluation and the ViT variant."""
+    ids = jnp.arange(num_patches)
+    return Mask(ids_keep=ids, mask=jnp.zeros((num_patches,), jnp.float32), ids_restore=ids)
+
+
+def _sincos_1d(dim: int, pos: np.ndarray) -> np.ndarray:
+    """[M] positions -> [M, dim]: sin on the first half, cos on the second (reference MAE)."""
+    omega = np.arange(dim // 2, dtype=np.float64) / (dim / 2.0)
+    omega = 1.0 / 10000**omega
+    out = np.einsum("m,d->md", pos.reshape(-1).astype(np.float64), omega)
+    return np.concatenate([np.sin(out), np.cos(out)], axis=1)
+
+
+def sincos_pos_embed_2d(dim: int, grid_hw: tuple[int, int]) -> np.ndarray:
+    """Fixed 2-D sin-cos position table [gh * gw, dim] (float32), row-major like `patchify`.
+
+    The first half of the channels encodes the column (x), the second half the row (y),
+    which reproduces the reference MAE's `get_2d_sincos_pos_embed` on square grids.
+    """
+    if dim % 4:
+        raise TacMAEError(f"sin-cos position embeddings need a width divisible by 4, got {dim}")
+    gh, gw = grid_hw
+    rows, cols = np.meshgrid(np.arange(gh), np.arange(gw), indexing="ij")
+    emb = np.concatenate([_sincos_1d(dim // 2, cols), _sincos_1d(dim // 2, rows)], axis=1)
+    return emb.astype(np.float32)

@@ -1,0 +1,240 @@
+"""The pretraining loop: batches in, jitted steps, metrics as JSON lines, checkpoints, export.
+
+`fit` runs on any loader with `iterate(start_step, num_steps) -> (step, batch)` pairs that
+are a pure function of the step; `pretrain` wires it to a prepared data set on disk.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+import time
+from collections.abc import Iterator
+from pathlib import Path
+from typing import Any, Protocol
+
+import jax
+import numpy as np
+
+from tacmae_jax.config import Config
+from tacmae_jax.errors import TacMAEError
+from tacmae_jax.models.tacmae import TacMAE
+from tacmae_jax.train import checkpoint
+from tacmae_jax.train.state import abstract_state, create_state, lr_schedule, make_optimizer
+from tacmae_jax.train.step import make_train_step
+
+METRICS_FILE = "metrics.jsonl"
+LOSS_PLOT = "loss.png"
+
+
+class Loader(Protocol):
+    def iterate(
+        self, start_step: int = 0, num_steps: int | None = None
+    ) -> Iterator[tuple[int, dict[str, np.ndarray]]]: ...
+
+
+@dataclasses.dataclass
+class FitResult:
+    workdir: Path
+    model: TacMAE
+    state: Any
+    steps: int
+    resumed_from: int | None
+    train_seconds: float
+    images_per_s: float
+    last_metrics: dict[str, float]
+
+
+def _fetch(metrics: dict[str, jax.Array]) -> dict[str, float]:
+    return {k: float(v) for k, v in jax.device_get(metrics).items()}
+
+
+def _check_finite(metrics: dict[str, float], step: int) -> None:
+    if not math.isfinite(metrics["loss"]):
+        raise TacMAEError(
+            f"training stopped: the loss became {metrics['loss']} at step {step} "
+            "(no checkpoint was written for it; lower opt.base_lr or set opt.clip_norm)"
+        )
+
+
+def _truncate_metrics(path: Path, last_step: int) -> None:
+    """Keep only the metric lines up to the resumed step (a killed run may have written more)."""
+    if not path.exists():
+        return
+    lines = [ln for ln in path.read_text().splitlines() if ln.strip()]
+    kept = [ln for ln in lines if json.loads(ln).get("step", 0) <= last_step]
+    path.write_text("".join(ln + "\n" for ln in kept))
+
+
+class _MetricsLog:
+    """Metrics fetched one step late (keeps dispatch asynchronous), logged every N steps."""
+
+    def __init__(self, path: Path, log_every: int, batch_size: int, last_step: int, bar: Any):
+        self.path, self.log_every, self.batch_size, self.bar = path, log_every, batch_size, bar
+        self.last_step = last_step
+        self.pending: tuple[int, dict[str, jax.Array]] | None = None
+        self.last: dict[str, float] = {}
+        self.t_last, self.n_last = time.perf_counter(), 0
+
+    def push(self, step: int, metrics: dict[str, jax.Array]) -> None:
+        """Record step `step`'s metrics and handle the previous step's (now likely ready)."""
+        prev, self.pending = self.pending, (step, metrics)
+        if prev is not None:
+            self._handle(*prev)
+
+    def flush(self) -> None:
+        if self.pending is not None:
+            self._handle(*self.pending)
+            self.pending = None
+
+    def _handle(self, step: int, metrics: dict[str, jax.Array]) -> None:
+        values = _fetch(metrics)  # the step after it is already queued, so this rarely waits
+        _check_finite(values, step)
+        if step % self.log_every and step not in (1, self.last_step):
+            return
+        now = time.perf_counter()
+        done = step - self.n_last
+        ips = done * self.batch_size / max(now - self.t_last, 1e-9) if self.n_last else None
+        self.t_last, self.n_last = now, step
+        values = {"step": step, **values, "images_per_s": ips}
+        self.last = values
+        with self.path.open("a") as f:
+            f.write(json.dumps(values) + "\n")
+        if self.bar is not None:
+            self.bar.set_postfix(loss=f"{values['loss']:.4f}", lr=f"{values['lr']:.2e}",
+                                 img_s="-" if ips is None else f"{ips:.0f}")
+
+
+def fit(
+    cfg: Config,
+    workdir: str | Path,
+    loader: Loader,
+    *,
+    image_shape: tuple[int, int, int],
+    num_classes: int,
+    resume: bool = True,
+    progress: bool = True,
+    extra_export: dict | None = None,
+) -> FitResult:
+    """Pretrain `cfg.model` for `cfg.train.steps` steps, resuming from the latest checkpoint."""
+    workdir = Path(workdir)
+    checkpoint.write_config(workdir, cfg)
+    model = TacMAE.from_config(cfg.model, image_shape, num_classes)
+    tx, schedule = make_optimizer(cfg.opt, cfg.train), lr_schedule(cfg.opt, cfg.train)
+    mngr = checkpoint.manager(workdir, cfg.train.keep_checkpoints)
+    start, resumed_from = 0, None
+    if mngr.latest_step() is not None:
+        if not resume:
+            raise TacMAEError(f"{workdir} already holds checkpoints; drop --fresh to resume")
+        state, meta = checkpoint.restore(mngr, abstract_state(model, tx))
+        start = resumed_from = int(meta["step"])
+        _truncate_metrics(workdir / METRICS_FILE, start)
+    else:
+        state = create_state(model, tx, jax.random.key(cfg.train.seed))
+        (workdir / METRICS_FILE).unlink(missing_ok=True)
+    state, seconds = _run(cfg, workdir, model, tx, schedule, mngr, state, loader, start, progress)
+    done = cfg.train.steps - start
+    ips = done * cfg.train.batch_size / seconds if done and seconds > 0 else float("nan")
+    checkpoint.export_model(workdir, model, state.params, extra_export)
+    plot_losses(workdir / METRICS_FILE, workdir / LOSS_PLOT)
+    last = _last_metrics(workdir / METRICS_FILE)
+    return FitResult(workdir, model, state, cfg.train.steps, resumed_from, seconds, ips, last)
+
+
+def _run(cfg, workdir, model, tx, schedule, mngr, state, loader, start, progress):
+    """The step loop proper; returns (final state, wall seconds of the steps)."""
+    from tqdm.auto import tqdm
+
+    t = cfg.train
+    step_fn = make_train_step(model, tx, schedule)
+    mask_key = jax.random.fold_in(jax.random.key(t.seed), 1)  # purpose 1: masking
+    bar = tqdm(total=t.steps, initial=start, disable=not progress, desc="pretrain",
+               unit="step", dynamic_ncols=True)
+    log = _MetricsLog(workdir / METRICS_FILE, t.log_every, t.batch_size, t.steps, bar)
+    t0 = time.perf_counter()
+    for step, batch in loader.iterate(start, t.steps - start):
+        state, metrics = step_fn(state, batch, mask_key)
+        log.push(step + 1, metrics)
+        bar.update(1)
+        if (step + 1) % t.ckpt_every == 0 or step + 1 == t.steps:
+            log.flush()  # never save a state whose loss has not been checked
+            checkpoint.save(mngr, state, {"step": step + 1, "seed": t.seed})
+    log.flush()
+    jax.block_until_ready(state)
+    bar.close()
+    return state, time.perf_counter() - t0
+
+
+def _last_metrics(path: Path) -> dict[str, float]:
+    if not path.exists():
+        return {}
+    lines = [ln for ln in path.read_text().splitlines() if ln.strip()]
+    return json.loads(lines[-1]) if lines else {}
+
+
+def read_metrics(path: str | Path) -> list[dict[str, float]]:
+    path = Path(path)
+    if path.is_dir():
+        path = path / METRICS_FILE
+    return [json.loads(ln) for ln in path.read_text().splitlines() if ln.strip()]
+
+
+def plot_losses(metrics_path: Path, out_png: Path) -> Path | None:
+    """Loss curves (total, reconstruction, cross-entropy) against the step, as a PNG."""
+    if not metrics_path.exists():
+        return None
+    rows = read_metrics(metrics_path)
+    if not rows:
+        return None
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    steps = [r["step"] for r in rows]
+    fig, ax = plt.subplots(figsize=(5, 3.2), dpi=100)
+    for key in ("loss", "rec", "ce"):
+        vals = [r[key] for r in rows]
+        if any(vals):
+            ax.plot(steps, vals, label=key)
+    ax.set_xlabel("step")
+    ax.set_yscale("log")
+    ax.legend()
+    ax.set_title(out_png.parent.name)
+    fig.tight_layout()
+    fig.savefig(out_png)
+    plt.close(fig)
+    return out_png
+
+
+def pretrain(
+    cfg: Config,
+    workdir: str | Path,
+    *,
+    data_dir: str | None = None,
+    resume: bool = True,
+    progress: bool = True,
+) -> FitResult:
+    """Pretrain on the adequate-contact train split of a prepared (or simulated) data set."""
+    from tacmae_jax import data
+
+    workdir = Path(workdir)
+    path = data.ensure_dataset(cfg, workdir, data_dir, progress=progress)
+    ds = data.load_dataset(path)
+    train = ds.select(role="adequate", split="train")
+    if len(train) == 0:
+        raise TacMAEError(f"{path} has no adequate-contact training frames")
+    if tuple(ds.image_shape) != (*cfg.data.image_size, cfg.data.channels):
+        raise TacMAEError(
+            f"{path} holds images of shape {tuple(ds.image_shape)}, but the config asks for "
+            f"{(*cfg.data.image_size, cfg.data.channels)} (data.image_size, data.channels)"
+        )
+    loader = data.TrainLoader(
+        train, cfg.train.batch_size, seed=cfg.train.seed, normalize=cfg.data.normalize,
+        augment=cfg.data.augment, prefetch=cfg.data.prefetch,
+    )
+    extra = {"data_dir": str(Path(path).absolute()), "normalize": cfg.data.normalize,
+             "class_names": list(ds.class_names)}
+    return fit(cfg, workdir, loader, image_shape=tuple(ds.image_shape),
+               num_classes=ds.num_classes, resume=resume, progress=progress, extra_export=extra)

@@ -1,0 +1,112 @@
+"""The per-example loss and the vmapped, jitted train step.
+
+`example_loss` is written for one image; `batch_loss` vmaps it over the batch with one mask
+key per example (`fold_in(fold_in(key, step), example_index)`), so masks differ per sample
+and depend only on the seed, the step and the example's place in the global batch.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import optax
+
+from tacmae_jax import losses
+from tacmae_jax.models.tacmae import Params, TacMAE
+from tacmae_jax.patches import full_mask, random_masking
+from tacmae_jax.train.state import TrainState
+
+Batch = dict[str, jax.Array]  # {"image": [B, H, W, C] float32, "label": [B] int32}
+Metrics = dict[str, jax.Array]
+
+
+def example_loss(
+    model: TacMAE, params: Params, image: jax.Array, label: jax.Array, key: jax.Array
+) -> tuple[jax.Array, dict[str, jax.Array]]:
+    """Loss of one example [H, W, C] under the model's variant; returns (loss, aux scalars)."""
+    cfg = model.cfg
+    ratio = cfg.effective_mask_ratio
+    m = random_masking(key, model.num_patches, ratio) if ratio > 0 else full_mask(model.num_patches)
+    latents = model.encode(params["encoder"], image, m.ids_keep)
+    zero = jnp.zeros((), jnp.float32)
+    rec = ce = correct = zero
+    if cfg.has_decoder:
+        pred = model.decode(params["decoder"], latents, m.ids_restore)
+        rec = losses.masked_mse(pred, model.patchify(image), m.mask, cfg.norm_pix_loss)
+    if cfg.has_head:
+        logits = model.classify(params["head"], latents)
+        ce = losses.cross_entropy(logits, label)
+        correct = (jnp.argmax(logits) == label).astype(jnp.float32)
+    lam_rec = cfg.lambda_rec if cfg.has_decoder else 0.0
+    lam_ce = cfg.lambda_ce if cfg.has_head else 0.0
+    if cfg.variant == "vit":
+        lam_ce = 1.0  # supervised only: the cross-entropy is the whole objective
+    loss = losses.total_loss(rec, ce, lam_rec, lam_ce)
+    return loss, {"rec": rec, "ce": ce, "acc": correct}
+
+
+def example_keys(key: jax.Array, step: jax.Array, batch_size: int, offset: int = 0) -> jax.Array:
+    """One key per example: fold in the step, then the example's global index."""
+    step_key = jax.random.fold_in(key, step)
+    idx = jnp.arange(batch_size) + offset
+    return jax.vmap(lambda i: jax.random.fold_in(step_key, i))(idx)
+
+
+def batch_loss(
+    model: TacMAE, params: Params, batch: Batch, keys: jax.Array
+) -> tuple[jax.Array, dict[str, jax.Array]]:
+    """Mean of the vmapped per-example losses (every example masks the same count)."""
+    per_loss, aux = jax.vmap(example_loss, in_axes=(None, None, 0, 0, 0))(
+        model, params, batch["image"], batch["label"], keys
+    )
+    return jnp.mean(per_loss), jax.tree_util.tree_map(jnp.mean, aux)
+
+
+def train_step(
+    model: TacMAE,
+    tx: optax.GradientTransformation,
+    schedule: optax.Schedule,
+    state: TrainState,
+    batch: Batch,
+    key: jax.Array,
+) -> tuple[TrainState, Metrics]:
+    """One AdamW step on `batch`; `key` is the run's mask key (the step is folded in here)."""
+    keys = example_keys(key, state.step, batch["image"].shape[0])
+
+    def loss_fn(params: Params) -> tuple[jax.Array, dict[str, jax.Array]]:
+        return batch_loss(model, params, batch, keys)
+
+    (loss, aux), grads = jax.value_and_grad(loss_fn, has_aux=True)(state.params)
+    updates, opt_state = tx.update(grads, state.opt_state, state.params)
+    params = optax.apply_updates(state.params, updates)
+    metrics = {
+        "loss": loss,
+        **aux,
+        "lr": schedule(state.step),
+        "grad_norm": optax.tree.norm(grads),
+    }
+    return TrainState(step=state.step + 1, params=params, opt_state=opt_state), metrics
+
+
+def make_train_step(
+    model: TacMAE, tx: optax.GradientTransformation, schedule: optax.Schedule
+) -> Any:
+    """`train_step` with the model and optimizer closed over, jitted once, state donated."""
+
+    def step(state: TrainState, batch: Batch, key: jax.Array) -> tuple[TrainState, Metrics]:
+        return train_step(model, tx, schedule, state, batch, key)
+
+    return jax.jit(step, donate_argnums=0)
+
+
+def make_eval_step(model: TacMAE) -> Any:
+    """Jitted loss on a batch without updating (validation curves)."""
+
+    def step(params: Params, batch: Batch, key: jax.Array, step: jax.Array) -> Metrics:
+        keys = example_keys(key, step, batch["image"].shape[0])
+        loss, aux = batch_loss(model, params, batch, keys)
+        return {"loss": loss, **aux}
+
+    return jax.jit(step)

@@ -1,0 +1,21 @@
+"""Shared fixtures: tiny configs and models (dims 16-32, 1-2 layers, small images)."""
+
+import sys
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(Path(__file__).parent))  # tests/arrays.py
+
+
+@pytest.fixture(scope="session")
+def tiny_cfg():
+    from tacmae_jax import config
+
+    return config.load_config(ROOT / "configs" / "tiny.py")
+
+
+@pytest.fixture(scope="session")
+def configs_dir():
+    return ROOT / "configs"

@@ -1,0 +1,128 @@
+"""Model invariants: the encoder sees visible patches only; the head pools visible latents."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import tacmae_jax
+from tacmae_jax import config
+from tacmae_jax.models.tacmae import TacMAE, count_params
+from tacmae_jax.patches import random_masking
+
+
+@pytest.fixture(scope="module")
+def model_and_params(tiny_cfg):
+    model = TacMAE.from_config(tiny_cfg.model, (32, 32, 3), 4)
+    return model, model.init(jax.random.key(0))
+
+
+def _masked_pixels(model, mask_N):
+    """[H, W, 1] array that is 1 on the pixels of masked patches."""
+    ones = jnp.broadcast_to(mask_N[:, None], (model.num_patches, model.patch_dim))
+    return model.unpatchify(ones[None])[0]
+
+
+def test_shapes(model_and_params):
+    model, params = model_and_params
+    x = jnp.zeros((5, 32, 32, 3))
+    m = random_masking(jax.random.key(1), model.num_patches, 0.75)
+    ids = jnp.broadcast_to(m.ids_keep, (5, 4))
+    lat = model.encode(params["encoder"], x, ids)
+    assert lat.shape == (5, 4, 32)
+    pred = model.decode(params["decoder"], lat, jnp.broadcast_to(m.ids_restore, (5, 16)))
+    assert pred.shape == (5, 16, 8 * 8 * 3)
+    assert model.classify(params["head"], lat).shape == (5, 4)
+    assert tacmae_jax.encode_features(model, params["encoder"], x).shape == (5, 32)
+    assert set(params) == {"encoder", "decoder", "head"}
+
+
+def test_encoder_and_head_ignore_masked_patches(model_and_params):
+    model, params = model_and_params
+    rng = np.random.default_rng(0)
+    x = jnp.asarray(rng.random((32, 32, 3), dtype=np.float32))
+    m = random_masking(jax.random.key(2), model.num_patches, 0.7)
+    hidden = _masked_pixels(model, m.mask)
+    y = x + hidden * jnp.asarray(rng.standard_normal((32, 32, 3)), jnp.float32) * 5.0
+    assert not np.allclose(x, y)
+    lat_x = model.encode(params["encoder"], x, m.ids_keep)
+    lat_y = model.encode(params["encoder"], y, m.ids_keep)
+    np.testing.assert_array_equal(np.asarray(lat_x), np.asarray(lat_y))
+    np.testing.assert_array_equal(
+        np.asarray(model.classify(params["head"], lat_x)),
+        np.asarray(model.classify(params["head"], lat_y)),
+    )
+
+    # gradients w.r.t. masked pixels are exactly zero, w.r.t. visible ones not
+    def f(img):
+        lat = model.encode(params["encoder"], img, m.ids_keep)
+        return jnp.sum(model.classify(params["head"], lat)) + jnp.sum(lat**2)
+
+    g = np.asarray(jax.grad(f)(x))
+    assert np.all(g[np.asarray(hidden) == 1] == 0)
+    assert np.any(g[np.asarray(hidden) == 0] != 0)
+
+
+def test_decoder_unshuffles_to_patch_order(model_and_params):
+    """A latent moved to another shuffle slot comes back at the same patch position."""
+    model, params = model_and_params
+    n = model.num_patches
+    lat = jax.random.normal(jax.random.key(0), (n, 32))
+    ids = jnp.arange(n)
+    perm = jax.random.permutation(jax.random.key(1), n)
+    out_plain = model.decode(params["decoder"], lat, ids)
+    # the latent for patch i sits in slot argsort(perm)[i]... i.e. shuffled order perm
+    out_perm = model.decode(params["decoder"], lat[perm], jnp.argsort(perm))
+    np.testing.assert_allclose(np.asarray(out_plain), np.asarray(out_perm), atol=1e-5)
+
+
+def test_blocks_are_initialised_independently(model_and_params):
+    _, params = model_and_params
+    enc = params["encoder"]
+    a = enc["block0"]["attn"]["qkv"]["kernel"]
+    b = enc["block1"]["attn"]["qkv"]["kernel"]
+    assert not np.allclose(a, b)
+    # xavier-uniform bound sqrt(6 / (fan_in + fan_out)), zero biases, N(0, .02) mask token
+    bound = np.sqrt(6 / (32 + 96))
+    assert np.abs(a).max() <= bound and np.abs(a).max() > 0.8 * bound
+    assert np.all(enc["block0"]["attn"]["qkv"]["bias"] == 0)
+    assert 0.005 < float(jnp.std(params["decoder"]["mask_token"])) < 0.05
+
+
+def test_variants_have_their_parts(tiny_cfg):
+    for variant, parts in [("mae", {"encoder", "decoder"}), ("vit", {"encoder", "head"})]:
+        cfg = config.replace(tiny_cfg, model={"variant": variant})
+        model = TacMAE.from_config(cfg.model, (32, 32, 3), 4)
+        params = model.init(jax.random.key(0))
+        assert set(params) == parts
+        assert count_params(params) > 0
+
+
+def test_head_final_relu_switch(tiny_cfg):
+    cfg = config.replace(tiny_cfg, model={"head_final_relu": False})
+    model = TacMAE.from_config(cfg.model, (32, 32, 3), 4)
+    params = model.init(jax.random.key(0))
+    lat = jax.random.normal(jax.random.key(1), (64, 16, 32))
+    logits = model.classify(params["head"], lat)
+    assert float(logits.min()) < 0  # no ReLU after the logits
+    relu_model = TacMAE.from_config(tiny_cfg.model, (32, 32, 3), 4)
+    assert float(relu_model.classify(params["head"], lat).min()) >= 0
+
+
+def test_wrong_image_shape_is_a_clear_error(model_and_params):
+    model, params = model_and_params
+    with pytest.raises(ValueError, match=r"do not match the model's image shape \(32, 32, 3\)"):
+        model.encode(params["encoder"], jnp.zeros((2, 32, 32, 1)))
+
+
+def test_bfloat16_forward_close_to_float32(tiny_cfg):
+    f32 = TacMAE.from_config(tiny_cfg.model, (32, 32, 3), 4)
+    bf16 = TacMAE.from_config(config.replace(tiny_cfg, model={"compute_dtype": "bfloat16"}).model,
+                              (32, 32, 3), 4)
+    params = f32.init(jax.random.key(0))
+    x = jax.random.uniform(jax.random.key(1), (4, 32, 32, 3))
+    a = tacmae_jax.encode_features(f32, params["encoder"], x)
+    b = tacmae_jax.encode_features(bf16, params["encoder"], x)
+    assert b.dtype == jnp.float32
+    rel = float(jnp.linalg.norm(a - b) / jnp.linalg.norm(a))
+    assert rel < 0.03, rel
