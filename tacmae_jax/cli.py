@@ -34,8 +34,9 @@ def _cmd_pretrain(args: argparse.Namespace) -> int:
     from tacmae_jax.train import loop
 
     cfg = config_lib.load_config(args.config, args.overrides + list(args.extra))
-    loop.pretrain(cfg, args.workdir, data_dir=args.data, resume=not args.fresh,
-                  progress=not args.quiet)
+    loop.pretrain(
+        cfg, args.workdir, data_dir=args.data, resume=not args.fresh, progress=not args.quiet
+    )
     return 0
 
 
@@ -44,10 +45,14 @@ def _add_pretrain(sub: argparse._SubParsersAction) -> None:
     _add_config_args(p)
     p.add_argument("--workdir", required=True, help="run folder (checkpoints, metrics, plots)")
     p.add_argument("--data", default=None, help="prepared data-set folder (default: config's)")
-    p.add_argument("--resume", action="store_true",
-                   help="continue from the latest checkpoint (the default in an existing workdir)")
-    p.add_argument("--fresh", action="store_true",
-                   help="refuse to resume: the workdir must hold no checkpoint")
+    p.add_argument(
+        "--resume",
+        action="store_true",
+        help="continue from the latest checkpoint (the default in an existing workdir)",
+    )
+    p.add_argument(
+        "--fresh", action="store_true", help="refuse to resume: the workdir must hold no checkpoint"
+    )
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.add_argument("extra", nargs="*", help="further KEY=VALUE overrides")
     p.set_defaults(func=_cmd_pretrain)

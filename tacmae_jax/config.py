@@ -350,7 +350,8 @@ def replace(cfg: Config, **groups: dict[str, Any]) -> Config:
         if group == "name":
             new = dataclasses.replace(new, name=changes)
             continue
-        new = dataclasses.replace(new, **{group: dataclasses.replace(getattr(new, group), **changes)})
+        part = dataclasses.replace(getattr(new, group), **changes)
+        new = dataclasses.replace(new, **{group: part})
     return validate(new)
 
 

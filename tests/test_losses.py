@@ -23,8 +23,9 @@ def test_masked_mse_matches_numpy(norm_pix):
     pred = rng.standard_normal((16, 12)).astype(np.float32)
     target = rng.random((16, 12)).astype(np.float32)
     mask = (rng.random(16) < 0.7).astype(np.float32)
-    got = float(losses.masked_mse(jnp.asarray(pred), jnp.asarray(target), jnp.asarray(mask),
-                                  norm_pix))
+    got = float(
+        losses.masked_mse(jnp.asarray(pred), jnp.asarray(target), jnp.asarray(mask), norm_pix)
+    )
     np.testing.assert_allclose(got, np_masked_mse(pred, target, mask, norm_pix), rtol=1e-5)
 
 
@@ -35,8 +36,9 @@ def test_golden_value():
     assert float(losses.masked_mse(pred, target, jnp.array([1.0, 0.0]))) == 1.0
     # norm_pix on target [0, 2]: mean 1, unbiased var 2 -> [-1, 1] / sqrt(2 + 1e-6)
     t = jnp.array([[0.0, 2.0]])
-    np.testing.assert_allclose(losses.normalize_targets(t), [[-1 / np.sqrt(2 + 1e-6),
-                                                              1 / np.sqrt(2 + 1e-6)]], rtol=1e-6)
+    np.testing.assert_allclose(
+        losses.normalize_targets(t), [[-1 / np.sqrt(2 + 1e-6), 1 / np.sqrt(2 + 1e-6)]], rtol=1e-6
+    )
 
 
 def test_reconstruction_ignores_visible_patches():
@@ -64,7 +66,9 @@ def test_cross_entropy_and_total_match_numpy():
     labels = np.array([0, 1])
     logp = logits - np.log(np.exp(logits).sum(-1, keepdims=True))
     expected = -logp[np.arange(2), labels]
-    np.testing.assert_allclose(losses.cross_entropy(jnp.asarray(logits), jnp.asarray(labels)),
-                               expected, rtol=1e-6)
-    assert float(losses.total_loss(jnp.float32(0.3), jnp.float32(2.0), 1.0, 0.01)) == \
-        pytest.approx(0.32)
+    np.testing.assert_allclose(
+        losses.cross_entropy(jnp.asarray(logits), jnp.asarray(labels)), expected, rtol=1e-6
+    )
+    assert float(losses.total_loss(jnp.float32(0.3), jnp.float32(2.0), 1.0, 0.01)) == pytest.approx(
+        0.32
+    )

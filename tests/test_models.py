@@ -117,8 +117,9 @@ def test_wrong_image_shape_is_a_clear_error(model_and_params):
 
 def test_bfloat16_forward_close_to_float32(tiny_cfg):
     f32 = TacMAE.from_config(tiny_cfg.model, (32, 32, 3), 4)
-    bf16 = TacMAE.from_config(config.replace(tiny_cfg, model={"compute_dtype": "bfloat16"}).model,
-                              (32, 32, 3), 4)
+    bf16 = TacMAE.from_config(
+        config.replace(tiny_cfg, model={"compute_dtype": "bfloat16"}).model, (32, 32, 3), 4
+    )
     params = f32.init(jax.random.key(0))
     x = jax.random.uniform(jax.random.key(1), (4, 32, 32, 3))
     a = tacmae_jax.encode_features(f32, params["encoder"], x)

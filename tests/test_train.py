@@ -8,7 +8,9 @@ from arrays import ArrayLoader, toy_images
 
 from tacmae_jax import config
 from tacmae_jax.models.tacmae import TacMAE
-from tacmae_jax.train import loop, state as state_lib, step as step_lib
+from tacmae_jax.train import loop
+from tacmae_jax.train import state as state_lib
+from tacmae_jax.train import step as step_lib
 
 
 def _setup(cfg, num_classes=4):
@@ -29,16 +31,18 @@ def test_batch_loss_is_mean_of_per_example_losses(tiny_cfg, batch):
     params = model.init(jax.random.key(0))
     keys = step_lib.example_keys(jax.random.key(1), jnp.int32(3), 16)
     loss, aux = step_lib.batch_loss(model, params, batch, keys)
-    singles = [step_lib.example_loss(model, params, batch["image"][i], batch["label"][i], keys[i])
-               for i in range(16)]
+    singles = [
+        step_lib.example_loss(model, params, batch["image"][i], batch["label"][i], keys[i])
+        for i in range(16)
+    ]
     np.testing.assert_allclose(float(loss), np.mean([float(s[0]) for s in singles]), rtol=1e-5)
-    np.testing.assert_allclose(float(aux["rec"]), np.mean([float(s[1]["rec"]) for s in singles]),
-                               rtol=1e-5)
+    np.testing.assert_allclose(
+        float(aux["rec"]), np.mean([float(s[1]["rec"]) for s in singles]), rtol=1e-5
+    )
 
 
 def test_train_step_lowers_loss_without_retracing(tiny_cfg, batch, monkeypatch):
-    cfg = config.replace(tiny_cfg, opt={"warmup_steps": 0, "base_lr": 0.02},
-                         train={"steps": 200})
+    cfg = config.replace(tiny_cfg, opt={"warmup_steps": 0, "base_lr": 0.02}, train={"steps": 200})
     model, tx, sched = _setup(cfg)
     traces = []
     original = step_lib.train_step
@@ -62,8 +66,9 @@ def test_train_step_lowers_loss_without_retracing(tiny_cfg, batch, monkeypatch):
 
 @pytest.mark.parametrize("variant", ["mae", "vit"])
 def test_variants_train(tiny_cfg, batch, variant):
-    cfg = config.replace(tiny_cfg, model={"variant": variant}, opt={"warmup_steps": 0,
-                                                                     "base_lr": 0.02})
+    cfg = config.replace(
+        tiny_cfg, model={"variant": variant}, opt={"warmup_steps": 0, "base_lr": 0.02}
+    )
     model, tx, sched = _setup(cfg)
     step = step_lib.make_train_step(model, tx, sched)
     state = state_lib.create_state(model, tx, jax.random.key(0))
@@ -138,8 +143,10 @@ def test_fit_resume_in_process_is_bit_identical(tiny_cfg, tmp_path):
     assert not (part / "export").exists()
     resumed = loop.fit(cfg, part, ArrayLoader(x, y, 16), **kwargs)
     assert resumed.resumed_from == 8
-    for a, b in zip(jax.tree_util.tree_leaves(full.state.params),
-                    jax.tree_util.tree_leaves(resumed.state.params)):
+    for a, b in zip(
+        jax.tree_util.tree_leaves(full.state.params),
+        jax.tree_util.tree_leaves(resumed.state.params),
+    ):
         np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
     steps = [r["step"] for r in loop.read_metrics(part)]
     assert steps == sorted(set(steps)) and steps[-1] == 12
@@ -152,8 +159,14 @@ def test_non_finite_loss_stops_without_checkpoint(tiny_cfg, tmp_path):
     x, y = toy_images(32, seed=3)
     x[:] = np.nan
     with pytest.raises(ValueError, match="at step 1"):
-        loop.fit(cfg, tmp_path / "nan", ArrayLoader(x, y, 16), image_shape=(32, 32, 3),
-                 num_classes=4, progress=False)
+        loop.fit(
+            cfg,
+            tmp_path / "nan",
+            ArrayLoader(x, y, 16),
+            image_shape=(32, 32, 3),
+            num_classes=4,
+            progress=False,
+        )
     ckpts = tmp_path / "nan" / "checkpoints"
     assert not ckpts.exists() or not any(p.name.isdigit() for p in ckpts.iterdir())
     assert not (tmp_path / "nan" / "export").exists()

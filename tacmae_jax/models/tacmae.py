@@ -20,8 +20,8 @@ import jax
 import jax.numpy as jnp
 
 from tacmae_jax.config import ModelConfig
-from tacmae_jax.models.vit import Decoder, Encoder, Head
 from tacmae_jax.errors import TacMAEError
+from tacmae_jax.models.vit import Decoder, Encoder, Head
 from tacmae_jax.patches import batch_masking, grid_shape, patchify, unpatchify
 
 Params = dict[str, Any]
@@ -70,7 +70,12 @@ class TacMAE:
     def decoder(self) -> Decoder:
         c = self.cfg
         return Decoder(
-            self.grid_hw, c.dec_dim, c.dec_depth, c.dec_heads, self.patch_dim, c.mlp_ratio,
+            self.grid_hw,
+            c.dec_dim,
+            c.dec_depth,
+            c.dec_heads,
+            self.patch_dim,
+            c.mlp_ratio,
             self.dtype,
         )
 

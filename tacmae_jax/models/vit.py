@@ -142,7 +142,9 @@ class Decoder(nn.Module):
         x = dense(self.dim, self.dtype, "embed")(latents)
         n = ids_restore.shape[-1]
         mask_token = self.param("mask_token", nn.initializers.normal(0.02), (self.dim,))
-        fill = jnp.broadcast_to(mask_token.astype(self.dtype), (*x.shape[:-2], n - x.shape[-2], self.dim))
+        fill = jnp.broadcast_to(
+            mask_token.astype(self.dtype), (*x.shape[:-2], n - x.shape[-2], self.dim)
+        )
         x = gather_tokens(jnp.concatenate([x, fill], axis=-2), ids_restore)
         x = x + jnp.asarray(sincos_pos_embed_2d(self.dim, self.grid_hw), self.dtype)
         for i in range(self.depth):

@@ -33,7 +33,9 @@ MODEL_FILE = "model.json"
 
 def manager(workdir: str | Path, keep: int = 3) -> ocp.CheckpointManager:
     options = ocp.CheckpointManagerOptions(
-        max_to_keep=keep, create=True, enable_async_checkpointing=False,
+        max_to_keep=keep,
+        create=True,
+        enable_async_checkpointing=False,
         cleanup_tmp_directories=True,
     )
     return ocp.CheckpointManager(
@@ -106,7 +108,9 @@ def read_config(workdir: str | Path) -> Config:
 # -- the exported model (encoder for probes, head for zero-shot) ---------------------------
 
 
-def export_model(workdir: str | Path, model: TacMAE, params: Params, extra: dict | None = None) -> Path:
+def export_model(
+    workdir: str | Path, model: TacMAE, params: Params, extra: dict | None = None
+) -> Path:
     """Write `export/`: encoder (and head, when the variant has one) + `model.json`.
 
     Written into a temporary folder and renamed, so a half-written export never loads."""
@@ -136,20 +140,26 @@ def _model_dict(cfg: ModelConfig) -> dict:
     return Config(model=cfg).to_dict()["model"]
 
 
-def load_export(path: str | Path, parts: tuple[str, ...] = ("encoder",)) -> tuple[TacMAE, Params, dict]:
+def load_export(
+    path: str | Path, parts: tuple[str, ...] = ("encoder",)
+) -> tuple[TacMAE, Params, dict]:
     """Restore an export (a run folder or its `export/`): (model, {part: params}, meta)."""
     path = Path(path).absolute()
     if (path / EXPORT_DIR / MODEL_FILE).is_file():
         path = path / EXPORT_DIR
     meta_file = path / MODEL_FILE
     if not meta_file.is_file():
-        raise TacMAEError(f"{path} holds no exported model (no {MODEL_FILE}); has training finished?")
+        raise TacMAEError(
+            f"{path} holds no exported model (no {MODEL_FILE}); has training finished?"
+        )
     meta = json.loads(meta_file.read_text())
     cfg = build_group(ModelConfig, meta["model"], "model")
     model = TacMAE.from_config(cfg, tuple(meta["image_shape"]), meta["num_classes"])
     missing = [p for p in parts if p not in meta["parts"]]
     if missing:
-        raise TacMAEError(f"{path} has no '{missing[0]}' (the {cfg.variant} variant has {meta['parts']})")
+        raise TacMAEError(
+            f"{path} has no '{missing[0]}' (the {cfg.variant} variant has {meta['parts']})"
+        )
     abstract = jax.eval_shape(model.init, jax.random.key(0))
     ckptr = ocp.StandardCheckpointer()
     params = {p: ckptr.restore(path / p, abstract[p]) for p in parts}

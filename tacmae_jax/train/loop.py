@@ -102,8 +102,11 @@ class _MetricsLog:
         with self.path.open("a") as f:
             f.write(json.dumps(values) + "\n")
         if self.bar is not None:
-            self.bar.set_postfix(loss=f"{values['loss']:.4f}", lr=f"{values['lr']:.2e}",
-                                 img_s="-" if ips is None else f"{ips:.0f}")
+            self.bar.set_postfix(
+                loss=f"{values['loss']:.4f}",
+                lr=f"{values['lr']:.2e}",
+                img_s="-" if ips is None else f"{ips:.0f}",
+            )
 
 
 def fit(
@@ -149,8 +152,14 @@ def _run(cfg, workdir, model, tx, schedule, mngr, state, loader, start, progress
     t = cfg.train
     step_fn = make_train_step(model, tx, schedule)
     mask_key = jax.random.fold_in(jax.random.key(t.seed), 1)  # purpose 1: masking
-    bar = tqdm(total=t.steps, initial=start, disable=not progress, desc="pretrain",
-               unit="step", dynamic_ncols=True)
+    bar = tqdm(
+        total=t.steps,
+        initial=start,
+        disable=not progress,
+        desc="pretrain",
+        unit="step",
+        dynamic_ncols=True,
+    )
     log = _MetricsLog(workdir / METRICS_FILE, t.log_every, t.batch_size, t.steps, bar)
     t0 = time.perf_counter()
     for step, batch in loader.iterate(start, t.steps - start):
@@ -220,6 +229,7 @@ def pretrain(
     from tacmae_jax import data
 
     workdir = Path(workdir)
+    checkpoint.write_config(workdir, cfg)  # refuse a workdir of another run before any work
     path = data.ensure_dataset(cfg, workdir, data_dir, progress=progress)
     ds = data.load_dataset(path)
     train = ds.select(role="adequate", split="train")
@@ -231,10 +241,25 @@ def pretrain(
             f"{(*cfg.data.image_size, cfg.data.channels)} (data.image_size, data.channels)"
         )
     loader = data.TrainLoader(
-        train, cfg.train.batch_size, seed=cfg.train.seed, normalize=cfg.data.normalize,
-        augment=cfg.data.augment, prefetch=cfg.data.prefetch,
+        train,
+        cfg.train.batch_size,
+        seed=cfg.train.seed,
+        normalize=cfg.data.normalize,
+        augment=cfg.data.augment,
+        prefetch=cfg.data.prefetch,
     )
-    extra = {"data_dir": str(Path(path).absolute()), "normalize": cfg.data.normalize,
-             "class_names": list(ds.class_names)}
-    return fit(cfg, workdir, loader, image_shape=tuple(ds.image_shape),
-               num_classes=ds.num_classes, resume=resume, progress=progress, extra_export=extra)
+    extra = {
+        "data_dir": str(Path(path).absolute()),
+        "normalize": cfg.data.normalize,
+        "class_names": list(ds.class_names),
+    }
+    return fit(
+        cfg,
+        workdir,
+        loader,
+        image_shape=tuple(ds.image_shape),
+        num_classes=ds.num_classes,
+        resume=resume,
+        progress=progress,
+        extra_export=extra,
+    )

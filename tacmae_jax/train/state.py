@@ -57,7 +57,10 @@ def decay_mask(params: Params) -> Params:
 def make_optimizer(opt: OptConfig, train: TrainConfig) -> optax.GradientTransformation:
     """AdamW (betas b1/b2, decay masked off biases/norms/tokens), optional global-norm clip."""
     adamw = optax.adamw(
-        lr_schedule(opt, train), b1=opt.b1, b2=opt.b2, weight_decay=opt.weight_decay,
+        lr_schedule(opt, train),
+        b1=opt.b1,
+        b2=opt.b2,
+        weight_decay=opt.weight_decay,
         mask=decay_mask,
     )
     if opt.clip_norm > 0:
