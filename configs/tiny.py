@@ -34,5 +34,8 @@ def get_config():
     c.train.ckpt_every = 10
     c.eval.batch_size = 64
     c.eval.probe_epochs = 30
-    c.eval.seeds = 2
+    c.baseline.widths = (8, 16)
+    c.baseline.hidden = 32
+    c.experiment.seeds = 2
+    c.experiment.sweep_ratios = (0.25, 0.75)
     return c

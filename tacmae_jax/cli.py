@@ -58,6 +58,49 @@ def _add_pretrain(sub: argparse._SubParsersAction) -> None:
     p.set_defaults(func=_cmd_pretrain)
 
 
+def _cmd_probe(args: argparse.Namespace) -> int:
+    from tacmae_jax.evaluation.protocol import probe_run
+
+    r = probe_run(args.workdir, args.data)
+    print(f"zero-shot transfer to partial contact: {100 * r['zero_shot']:.1f}% "
+          f"({r['zero_shot_by']})")
+    print(f"linear probe on partial contact: {100 * r['finetune']:.1f}% test "
+          f"({100 * r['finetune_val']:.1f}% val, epoch {r['finetune_best_epoch']})")
+    print(f"written to {args.workdir}/probe.json")
+    return 0
+
+
+def _add_probe(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("probe", help="zero-shot + linear probe of a finished run's encoder")
+    p.add_argument("--workdir", required=True, help="a finished pretrain run folder")
+    p.add_argument("--data", default=None, help="data set (default: the one it trained on)")
+    p.set_defaults(func=_cmd_probe)
+
+
+def _cmd_experiment(args: argparse.Namespace) -> int:
+    from tacmae_jax import config as config_lib
+    from tacmae_jax.experiments.experiment import run_experiment
+
+    cfg = config_lib.load_config(args.config, args.overrides)
+    res = run_experiment(cfg, args.workdir, data_dir=args.data, progress=not args.quiet,
+                         only=tuple(args.only or ()))
+    print(f"report: {args.workdir}/report.md ({res['seconds'] / 60:.1f} min)")
+    for c in res["checks"]:
+        print(f"  {'ok ' if c['holds'] else 'NOT'} {c['claim']}")
+    return 0
+
+
+def _add_experiment(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("experiment", help="the paper's whole protocol: tables, sweep, figures")
+    _add_config_args(p)
+    p.add_argument("--workdir", required=True, help="experiment folder (resumable)")
+    p.add_argument("--data", default=None, help="prepared data set (default: simulate)")
+    p.add_argument("--only", action="append", metavar="JOB",
+                   help="run only these jobs or kinds (variant, baseline, sweep); repeatable")
+    p.add_argument("--quiet", action="store_true", help="no progress bars")
+    p.set_defaults(func=_cmd_experiment)
+
+
 # --- data commands (tacmae_jax.data) ----------------------------------------------------
 
 
@@ -74,7 +117,11 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
-_SUBCOMMANDS: list[Callable[[argparse._SubParsersAction], None]] = [_add_pretrain]
+_SUBCOMMANDS: list[Callable[[argparse._SubParsersAction], None]] = [
+    _add_pretrain,
+    _add_probe,
+    _add_experiment,
+]
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -3,7 +3,8 @@
 Layout of a workdir:
     config.json            the run's full config (a resumed run must match it)
     checkpoints/<step>/    orbax CheckpointManager: {"state": TrainState, "meta": JSON}
-    export/                written when training ends: encoder (+ head) params and model.json
+    export/                written when training ends: model.json and the encoder, head and
+                           decoder params as separate orbax items (restore only what you use)
 
 Orbax writes each checkpoint to a temporary folder and renames it when complete, so a run
 killed mid-save leaves no checkpoint that restores as valid. The data position and the PRNG
@@ -111,7 +112,7 @@ def read_config(workdir: str | Path) -> Config:
 def export_model(
     workdir: str | Path, model: TacMAE, params: Params, extra: dict | None = None
 ) -> Path:
-    """Write `export/`: encoder (and head, when the variant has one) + `model.json`.
+    """Write `export/`: encoder, head and decoder (those the variant has) + `model.json`.
 
     Written into a temporary folder and renamed, so a half-written export never loads."""
     out = Path(workdir).absolute() / EXPORT_DIR
@@ -119,7 +120,7 @@ def export_model(
     shutil.rmtree(tmp, ignore_errors=True)
     tmp.mkdir(parents=True)
     ckptr = ocp.StandardCheckpointer()
-    parts = {k: params[k] for k in ("encoder", "head") if k in params}
+    parts = {k: params[k] for k in ("encoder", "head", "decoder") if k in params}
     for name, tree in parts.items():
         ckptr.save(tmp / name, tree)
     ckptr.wait_until_finished()

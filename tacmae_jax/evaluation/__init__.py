@@ -1,0 +1,6 @@
+"""Frozen-feature evaluation: batched feature extraction, the linear probe, zero-shot."""
+
+from tacmae_jax.evaluation.features import extract_batched
+from tacmae_jax.evaluation.linear import LinearProbe, accuracy, confusion_matrix, fit_linear_probe
+
+__all__ = ["LinearProbe", "accuracy", "confusion_matrix", "extract_batched", "fit_linear_probe"]

@@ -1,0 +1,200 @@
+"""`tacmae experiment`: the paper's whole protocol as one resumable run.
+
+    RUN/data/                     the simulated data set (when no data folder is given)
+    RUN/runs/<job>/seed<i>/       one folder per trained model (config, metrics, export)
+    RUN/runs/<job>/result.json    written when the job (training + evaluation) is complete
+    RUN/results.json, RUN/report.md, RUN/*.png
+
+Jobs: each variant of `experiment.variants` (Table I), each CNN of `experiment.baselines`
+(Table II), TacMAE at each ratio of `experiment.sweep_ratios` (the ratio figure). A killed
+experiment keeps every job whose `result.json` exists and redoes only the others.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+import json
+import time
+from pathlib import Path
+
+import jax
+import numpy as np
+
+from tacmae_jax import config as config_lib
+from tacmae_jax.config import Config
+from tacmae_jax.errors import TacMAEError
+from tacmae_jax.evaluation import protocol
+from tacmae_jax.experiments import groups, report
+from tacmae_jax.models.cnn import Baseline
+
+RESULT_FILE = "result.json"
+
+
+@dataclasses.dataclass(frozen=True)
+class Job:
+    name: str  # folder under runs/
+    kind: str  # variant | baseline | sweep
+    cfg: Config
+    seeds: tuple[int, ...]
+    label: str  # what the report calls it
+
+
+def plan(cfg: Config) -> list[Job]:
+    ex, base_seed = cfg.experiment, cfg.train.seed
+    seeds = tuple(base_seed + i for i in range(ex.seeds))
+    jobs = [
+        Job(v, "variant", config_lib.replace(cfg, model={"variant": v}), seeds, v)
+        for v in ex.variants
+    ]
+    jobs += [Job(b, "baseline", cfg, seeds, b) for b in ex.baselines]
+    sweep_seeds = tuple(base_seed + i for i in range(ex.sweep_seeds))
+    for r in ex.sweep_ratios:
+        rcfg = config_lib.replace(cfg, model={"variant": "tacmae", "mask_ratio": r})
+        jobs.append(Job(f"sweep_{r:.2f}", "sweep", rcfg, sweep_seeds, f"tacmae@{r:.2f}"))
+    return jobs
+
+
+def _reusable(job: Job, done: dict[str, dict]) -> dict | None:
+    """A sweep point at the main TacMAE ratio reuses the TacMAE job's first seeds."""
+    main = done.get("tacmae")
+    if job.kind != "sweep" or main is None:
+        return None
+    if main["mask_ratio"] != job.cfg.model.mask_ratio or len(main["seeds"]) < len(job.seeds):
+        return None
+    return {**main, "seeds": main["seeds"][: len(job.seeds)], "reused_from": "tacmae"}
+
+
+def _evaluate_baseline(name: str, cfg: Config, ds, params: dict, data, seed: int) -> dict:
+    model = Baseline(name, cfg.baseline, tuple(ds.image_shape), ds.num_classes)
+
+    @jax.jit
+    def feats(x):
+        return model.apply(params, x)[1]
+
+    @jax.jit
+    def logits(x):
+        return model.apply(params, x)[0]
+
+    return protocol.evaluate(feats, logits, data, cfg.eval, seed)
+
+
+def run_job(job: Job, ds, data, out: Path, *, vmap: bool, progress: bool, data_dir: str) -> dict:
+    t0 = time.perf_counter()
+    kw = dict(vmap=vmap, progress=progress, desc=job.label)
+    if job.kind == "baseline":
+        g = groups.train_baseline_group(job.name, job.cfg, ds, out, list(job.seeds), **kw)
+        evals = [
+            _evaluate_baseline(job.name, job.cfg, ds, p, data, s) for p, s in zip(g.params, g.seeds)
+        ]
+    else:
+        g = groups.train_tacmae_group(job.cfg, ds, out, list(job.seeds), data_dir=data_dir, **kw)
+        # the protocol restores the encoder (and head) from each run's orbax export on disk
+        evals = [protocol.evaluate_export(d, data, job.cfg.eval) for d in g.run_dirs]
+    for e, s, d in zip(evals, g.seeds, g.run_dirs):
+        e.update(seed=s, run_dir=str(d))
+        (d / "eval.json").write_text(json.dumps(e, indent=2))
+    result = {
+        "job": job.name,
+        "kind": job.kind,
+        "label": job.label,
+        "mask_ratio": job.cfg.model.mask_ratio if job.kind != "baseline" else None,
+        "seeds": evals,
+        "train_seconds": g.train_seconds,
+        "images_per_s": g.images_per_s,
+        "wall_seconds": time.perf_counter() - t0,
+        "vmap_seeds": vmap,
+    }
+    tmp = out / (RESULT_FILE + ".tmp")
+    tmp.write_text(json.dumps(result, indent=2))
+    tmp.replace(out / RESULT_FILE)
+    return result
+
+
+def run_experiment(
+    cfg: Config,
+    workdir: str | Path,
+    *,
+    data_dir: str | None = None,
+    progress: bool = True,
+    only: tuple[str, ...] = (),
+) -> dict:
+    """Run (or resume) every job of `plan(cfg)`, then write results.json, report.md, figures."""
+    from tqdm.auto import tqdm
+
+    from tacmae_jax import data
+
+    workdir = Path(workdir)
+    t_start = time.perf_counter()
+    _check_experiment_workdir(workdir, cfg)
+    path = data.ensure_dataset(cfg, workdir, data_dir, progress=progress)
+    ds = data.load_dataset(path)
+    evdata = protocol.load_eval_data(ds, cfg.data.normalize, source=path)
+    if tuple(ds.image_shape) != (*cfg.data.image_size, cfg.data.channels):
+        raise TacMAEError(
+            f"{path} holds images of shape {tuple(ds.image_shape)}, but the config asks for "
+            f"{(*cfg.data.image_size, cfg.data.channels)}"
+        )
+    jobs = [j for j in plan(cfg) if not only or j.name in only or j.kind in only]
+    done: dict[str, dict] = {}
+    timeline_file = workdir / "timing.json"
+    timing = json.loads(timeline_file.read_text()) if timeline_file.exists() else {}
+    bar = tqdm(jobs, desc="experiment", unit="job", disable=not progress, dynamic_ncols=True)
+    for job in bar:
+        bar.set_postfix(job=job.label)
+        out = workdir / "runs" / job.name
+        if (out / RESULT_FILE).is_file():
+            done[job.name] = json.loads((out / RESULT_FILE).read_text())
+            continue
+        reused = _reusable(job, done)
+        if reused is not None:
+            done[job.name] = {**reused, "job": job.name, "kind": "sweep", "label": job.label}
+            continue
+        done[job.name] = run_job(
+            job,
+            ds,
+            evdata,
+            out,
+            vmap=cfg.experiment.vmap_seeds,
+            progress=progress,
+            data_dir=str(Path(path).absolute()),
+        )
+        timing[job.name] = done[job.name]["wall_seconds"]
+        timeline_file.write_text(json.dumps(timing, indent=2))
+    bar.close()
+    figures = report.make_figures(cfg, workdir, done, ds, evdata)
+    results = report.summarize(cfg, done, ds, path, timing, time.perf_counter() - t_start)
+    results["figures"] = figures
+    (workdir / "results.json").write_text(json.dumps(results, indent=2))
+    (workdir / "report.md").write_text(report.markdown(results))
+    return results
+
+
+def _check_experiment_workdir(workdir: Path, cfg: Config) -> None:
+    """An experiment folder holds one config; resuming with another would mix results."""
+    from tacmae_jax.train.checkpoint import write_config
+
+    write_config(workdir, cfg)
+
+
+@functools.cache
+def paper_numbers() -> dict:
+    """The paper's reported figures (Tables I-III and the ratio figure's quoted points)."""
+    return {
+        "table1": {
+            "mae": (31.9, 0.4, 61.7, 1.6),
+            "vit": (56.2, 2.1, 77.6, 1.8),
+            "tacmae": (71.4, 1.5, 85.8, 1.7),
+        },
+        "table2": {
+            "yuan": (26.4, 2.8, 60.6, 1.6),
+            "cao": (34.1, 0.9, 74.5, 1.8),
+            "tacmae": (71.4, 1.5, 85.8, 1.7),
+        },
+        "ratio": {0.7: (71.4, 85.8), 0.9: (55.6, 71.7)},
+    }
+
+
+def mean_std(values: list[float]) -> tuple[float, float]:
+    arr = np.asarray(values, np.float64) * 100
+    return float(arr.mean()), float(arr.std(ddof=0))

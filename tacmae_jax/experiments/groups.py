@@ -1,0 +1,175 @@
+"""Train one group of seeds (a TacMAE variant or a CNN baseline) into run folders.
+
+Each seed gets a folder like the one `tacmae pretrain` writes: `config.json`, `metrics.jsonl`,
+`loss.png` and `export/` (TacMAE variants) or `params/` (baselines), so that
+`tacmae probe --workdir` and the evaluators restore them the same way.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import shutil
+from pathlib import Path
+
+import jax
+import orbax.checkpoint as ocp
+
+from tacmae_jax import config as config_lib
+from tacmae_jax.config import Config
+from tacmae_jax.models.cnn import Baseline
+from tacmae_jax.models.tacmae import TacMAE
+from tacmae_jax.train import checkpoint, loop, replicas, supervised
+from tacmae_jax.train import state as state_lib
+from tacmae_jax.train import step as step_lib
+
+
+@dataclasses.dataclass
+class GroupRun:
+    seeds: list[int]
+    run_dirs: list[Path]
+    params: list[dict]  # per seed
+    train_seconds: float
+    images_per_s: float
+
+
+def _loaders(cfg: Config, train_sub, seeds, batch_size: int):
+    from tacmae_jax import data
+
+    return [
+        data.TrainLoader(
+            train_sub,
+            batch_size,
+            seed=s,
+            normalize=cfg.data.normalize,
+            augment=cfg.data.augment,
+            prefetch=cfg.data.prefetch,
+        )
+        for s in seeds
+    ]
+
+
+def _train(init, step, cfg: Config, train_sub, seeds, steps, vmap: bool, progress: bool, desc: str):
+    """Stacked (vmap) or one-by-one training; returns (per-seed params, histories, seconds)."""
+    loaders = _loaders(cfg, train_sub, seeds, cfg.train.batch_size)
+    groups = [list(range(len(seeds)))] if vmap else [[i] for i in range(len(seeds))]
+    params, hist, seconds = [None] * len(seeds), [None] * len(seeds), 0.0
+    for idx in groups:
+        state, h, sec = replicas.run_replicas(
+            init,
+            step,
+            [seeds[i] for i in idx],
+            [loaders[i] for i in idx],
+            steps,
+            log_every=cfg.train.log_every,
+            progress=progress,
+            desc=desc,
+        )
+        seconds += sec
+        for j, i in enumerate(idx):
+            params[i] = jax.device_get(replicas.unstack(state.params, j))
+            hist[i] = h[j]
+    return params, hist, seconds
+
+
+def _write_run(run_dir: Path, cfg: Config, history: list[dict]) -> None:
+    shutil.rmtree(run_dir, ignore_errors=True)
+    run_dir.mkdir(parents=True)
+    checkpoint.write_config(run_dir, cfg)
+    with (run_dir / loop.METRICS_FILE).open("w") as f:
+        for row in history:
+            f.write(json.dumps(row) + "\n")
+    loop.plot_losses(run_dir / loop.METRICS_FILE, run_dir / loop.LOSS_PLOT)
+
+
+def train_tacmae_group(
+    cfg: Config,
+    ds,
+    out: Path,
+    seeds: list[int],
+    *,
+    vmap: bool,
+    progress: bool,
+    desc: str,
+    data_dir: str,
+) -> GroupRun:
+    """Pretrain `cfg.model` on adequate-contact train for each seed; export every encoder."""
+    train_sub = ds.select(role="adequate", split="train")
+    model = TacMAE.from_config(cfg.model, tuple(ds.image_shape), ds.num_classes)
+    tx = state_lib.make_optimizer(cfg.opt, cfg.train)
+    schedule = state_lib.lr_schedule(cfg.opt, cfg.train)
+
+    def init(key):
+        return state_lib.create_state(model, tx, key)
+
+    def step(state, batch, key):
+        return step_lib.train_step(model, tx, schedule, state, batch, key)
+
+    params, hist, sec = _train(
+        init, step, cfg, train_sub, seeds, cfg.train.steps, vmap, progress, desc
+    )
+    dirs = []
+    extra = {
+        "data_dir": data_dir,
+        "normalize": cfg.data.normalize,
+        "class_names": list(ds.class_names),
+    }
+    for seed, p, h in zip(seeds, params, hist):
+        run_dir = out / f"seed{seed}"
+        _write_run(run_dir, config_lib.replace(cfg, train={"seed": seed}), h)
+        checkpoint.export_model(run_dir, model, p, extra)
+        dirs.append(run_dir)
+    ips = len(seeds) * cfg.train.steps * cfg.train.batch_size / max(sec, 1e-9)
+    return GroupRun(list(seeds), dirs, params, sec, ips)
+
+
+def baseline_steps(cfg: Config) -> int:
+    return cfg.baseline.steps or cfg.train.steps
+
+
+def train_baseline_group(
+    name: str,
+    cfg: Config,
+    ds,
+    out: Path,
+    seeds: list[int],
+    *,
+    vmap: bool,
+    progress: bool,
+    desc: str,
+) -> GroupRun:
+    """Supervised training of a CNN baseline on adequate-contact train, for each seed."""
+    train_sub = ds.select(role="adequate", split="train")
+    model = Baseline(name, cfg.baseline, tuple(ds.image_shape), ds.num_classes)
+    steps = baseline_steps(cfg)
+    tx = supervised.baseline_optimizer(cfg.baseline, steps)
+
+    def init(key):
+        return supervised.init_state(model, tx, key)
+
+    def step(state, batch, key):
+        return supervised.train_step(model, tx, state, batch, key)
+
+    params, hist, sec = _train(init, step, cfg, train_sub, seeds, steps, vmap, progress, desc)
+    dirs = []
+    ckptr = ocp.StandardCheckpointer()
+    for seed, p, h in zip(seeds, params, hist):
+        run_dir = out / f"seed{seed}"
+        _write_run(run_dir, config_lib.replace(cfg, train={"seed": seed}), h)
+        ckptr.save(run_dir.absolute() / "params", p)
+        ckptr.wait_until_finished()
+        (run_dir / "baseline.json").write_text(
+            json.dumps(
+                {
+                    "name": name,
+                    "image_shape": list(ds.image_shape),
+                    "num_classes": ds.num_classes,
+                    "class_names": list(ds.class_names),
+                    "normalize": cfg.data.normalize,
+                },
+                indent=2,
+            )
+        )
+        dirs.append(run_dir)
+    ips = len(seeds) * steps * cfg.train.batch_size / max(sec, 1e-9)
+    return GroupRun(list(seeds), dirs, params, sec, ips)

@@ -1,0 +1,113 @@
+"""The linear probe, the CNN baselines and vmapped seed replicas (no data files needed)."""
+
+import jax
+import numpy as np
+import pytest
+from arrays import ArrayLoader, toy_images
+
+from tacmae_jax import config
+from tacmae_jax.evaluation import accuracy, confusion_matrix, extract_batched, fit_linear_probe
+from tacmae_jax.models.cnn import Baseline
+from tacmae_jax.models.tacmae import TacMAE
+from tacmae_jax.train import loop, replicas, supervised
+from tacmae_jax.train import state as state_lib
+from tacmae_jax.train import step as step_lib
+
+
+def _blobs(n, k=5, f=12, seed=0, spread=1.0):
+    rng = np.random.default_rng(seed)
+    centers = np.random.default_rng(99).normal(size=(k, f)) * 3
+    y = rng.integers(0, k, n)
+    return (centers[y] + spread * rng.normal(size=(n, f))).astype(np.float32), y
+
+
+def test_probe_learns_separable_features_and_normalises_like_numpy():
+    tx, ty = _blobs(400)
+    vx, vy = _blobs(100, seed=1)
+    sx, sy = _blobs(200, seed=2)
+    tx = tx * 50 + 7  # badly scaled features: the non-affine normalisation must fix this
+    probe = fit_linear_probe(tx, ty, vx * 50 + 7, vy, 5, epochs=30, lr=0.1)
+    np.testing.assert_allclose(probe.mean, tx.mean(0), rtol=1e-5)
+    np.testing.assert_allclose(probe.var, tx.var(0), rtol=1e-4)
+    assert accuracy(probe.predict(sx * 50 + 7), sy) > 0.9
+    assert 1 <= probe.best_epoch <= 30
+
+
+def test_probe_selects_on_validation():
+    tx, ty = _blobs(300, spread=4.0)
+    vx, vy = _blobs(200, seed=5, spread=4.0)
+    probe = fit_linear_probe(tx, ty, vx, vy, 5, epochs=20, lr=0.5)
+    # the kept weights give exactly the recorded (best) validation accuracy
+    assert accuracy(probe.predict(vx), vy) == pytest.approx(probe.val_accuracy, abs=1e-6)
+
+
+def test_confusion_and_batched_extraction():
+    cm = confusion_matrix(np.array([0, 1, 1, 2]), np.array([0, 1, 2, 2]), 3)
+    np.testing.assert_array_equal(cm, [[1, 0, 0], [0, 1, 0], [0, 1, 1]])
+    calls = []
+
+    @jax.jit
+    def f(x):
+        calls.append(x.shape)
+        return x.sum(axis=(1, 2))
+
+    x = np.arange(7 * 2 * 2, dtype=np.float32).reshape(7, 2, 2)
+    np.testing.assert_allclose(extract_batched(f, x, 3), x.sum(axis=(1, 2)))
+    assert calls == [(3, 2, 2)]  # one shape, one trace, padding included
+
+
+@pytest.mark.parametrize("name", ["yuan", "cao"])
+def test_baselines_shapes_and_training(name, tiny_cfg):
+    model = Baseline(name, tiny_cfg.baseline, (32, 32, 3), 4)
+    params = model.init(jax.random.key(0))
+    logits, feats = model.apply(params, np.zeros((3, 32, 32, 3), np.float32))
+    assert logits.shape == (3, 4) and feats.shape == (3, tiny_cfg.baseline.hidden)
+    tx = supervised.baseline_optimizer(config.replace(tiny_cfg, baseline={"lr": 3e-3}).baseline, 40)
+    x, y = toy_images(32, seed=0)
+    batch = {"image": x, "label": y}
+    step = jax.jit(lambda s, b: supervised.train_step(model, tx, s, b, None))
+    state = supervised.init_state(model, tx, jax.random.key(0))
+    first = None
+    for _ in range(25):
+        state, m = step(state, batch)
+        first = first if first is not None else float(m["loss"])
+    assert float(m["loss"]) < first
+
+
+def test_vmapped_replicas_match_sequential_and_fit(tiny_cfg, tmp_path):
+    cfg = config.replace(tiny_cfg, train={"steps": 6})
+    model = TacMAE.from_config(cfg.model, (32, 32, 3), 4)
+    tx = state_lib.make_optimizer(cfg.opt, cfg.train)
+    sched = state_lib.lr_schedule(cfg.opt, cfg.train)
+
+    def init(k):
+        return state_lib.create_state(model, tx, k)
+
+    def step(s, b, k):
+        return step_lib.train_step(model, tx, sched, s, b, k)
+
+    x, y = toy_images(64, seed=6)
+    loaders = [ArrayLoader(x, y, 16, seed=s) for s in (0, 1)]
+    both, hist, _ = replicas.run_replicas(init, step, [0, 1], loaders, 6, progress=False)
+    one, _, _ = replicas.run_replicas(init, step, [1], loaders[1:], 6, progress=False)
+    for a, b in zip(
+        jax.tree_util.tree_leaves(replicas.unstack(both.params, 1)),
+        jax.tree_util.tree_leaves(replicas.unstack(one.params, 0)),
+    ):
+        np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-4, atol=1e-5)
+    assert len(hist) == 2 and hist[0][-1]["step"] == 6
+    assert hist[0][-1]["loss"] != hist[1][-1]["loss"]
+    # replica 0 is the run `tacmae pretrain` would make with train.seed=0
+    fitted = loop.fit(
+        cfg,
+        tmp_path / "w",
+        ArrayLoader(x, y, 16, seed=0),
+        image_shape=(32, 32, 3),
+        num_classes=4,
+        progress=False,
+    )
+    for a, b in zip(
+        jax.tree_util.tree_leaves(replicas.unstack(both.params, 0)),
+        jax.tree_util.tree_leaves(fitted.state.params),
+    ):
+        np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-4, atol=1e-5)
