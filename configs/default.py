@@ -86,6 +86,21 @@ def get_config() -> ml_collections.ConfigDict:
     e.batch_size = 256  # feature-extraction batch
     e.probe_epochs = 100  # linear-probe epochs
     e.probe_lr = 0.1  # linear-probe learning rate
-    e.probe_weight_decay = 0.0
-    e.seeds = 3  # seeds per variant in experiments
+    e.probe_weight_decay = 0.0  # linear-probe weight decay
+
+    c.baseline = b = ml_collections.ConfigDict()
+    b.widths = (32, 64, 128)  # channels of the VGG-style conv blocks
+    b.hidden = 128  # feature width before the classifier
+    b.lr = 1e-3  # AdamW learning rate
+    b.weight_decay = 1e-4
+    b.steps = 0  # 0: as many steps as train.steps
+
+    c.experiment = x = ml_collections.ConfigDict()
+    x.variants = ("tacmae", "mae", "vit")  # Table I: TacMAE and its two ablations
+    x.baselines = ("yuan", "cao")  # Table II: the CNN baselines
+    x.seeds = 3  # replicates per variant (mean +- std)
+    x.vmap_seeds = True  # replicates in one compiled program (vmapped train step)
+    x.sweep_ratios = (0.1, 0.3, 0.5, 0.7, 0.9)  # TacMAE mask-ratio sweep
+    x.sweep_seeds = 1  # replicates per sweep point
+    x.recon_ratios = (0.1, 0.7, 0.9)  # reconstruction figure
     return c

@@ -21,6 +21,7 @@ import ml_collections
 from tacmae_jax.errors import TacMAEError
 
 VARIANTS = ("tacmae", "mae", "vit")
+BASELINES = ("yuan", "cao")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -149,7 +150,30 @@ class EvalConfig:
     probe_epochs: int = 100
     probe_lr: float = 0.1
     probe_weight_decay: float = 0.0
-    seeds: int = 3
+
+
+@dataclasses.dataclass(frozen=True)
+class BaselineConfig:
+    """The CNN baselines (Yuan et al. 2018; Cao et al. 2020 with spatial attention only)."""
+
+    widths: tuple[int, ...] = (32, 64, 128)  # channels of the VGG-style conv blocks
+    hidden: int = 128  # feature width before the classifier
+    lr: float = 1e-3  # AdamW learning rate (constant after warmup)
+    weight_decay: float = 1e-4
+    steps: int = 0  # training steps; 0: the same as train.steps
+
+
+@dataclasses.dataclass(frozen=True)
+class ExperimentConfig:
+    """What `tacmae experiment` runs: variants x seeds, baselines, the mask-ratio sweep."""
+
+    variants: tuple[str, ...] = ("tacmae", "mae", "vit")
+    baselines: tuple[str, ...] = ("yuan", "cao")
+    seeds: int = 3  # replicates per variant, reported as mean +- std
+    vmap_seeds: bool = True  # train the replicates in one compiled program where possible
+    sweep_ratios: tuple[float, ...] = (0.1, 0.3, 0.5, 0.7, 0.9)  # TacMAE mask-ratio sweep
+    sweep_seeds: int = 1  # replicates per sweep point
+    recon_ratios: tuple[float, ...] = (0.1, 0.7, 0.9)  # reconstruction figure
 
 
 @dataclasses.dataclass(frozen=True)
@@ -159,6 +183,8 @@ class Config:
     opt: OptConfig = OptConfig()
     train: TrainConfig = TrainConfig()
     eval: EvalConfig = EvalConfig()
+    baseline: BaselineConfig = BaselineConfig()
+    experiment: ExperimentConfig = ExperimentConfig()
     name: str = "default"
 
     def to_dict(self) -> dict[str, Any]:
@@ -181,6 +207,11 @@ def _coerce(value: Any, tp: Any, where: str) -> Any:
     origin = typing.get_origin(tp)
     if dataclasses.is_dataclass(tp):
         return _build(tp, value, where)
+    if origin is tuple and typing.get_args(tp)[-1] is Ellipsis:
+        if not isinstance(value, (tuple, list)):
+            raise TacMAEError(f"config {where}: expected a list, got {value!r}")
+        item = typing.get_args(tp)[0]
+        return tuple(_coerce(v, item, f"{where}[{i}]") for i, v in enumerate(value))
     if origin is tuple:
         args = typing.get_args(tp)
         if not isinstance(value, (tuple, list)) or len(value) != len(args):
@@ -273,6 +304,18 @@ def validate(cfg: Config) -> Config:
         raise TacMAEError(f"data.synth.calibration: unknown '{d.synth.calibration}'")
     if cfg.train.batch_size < 1 or cfg.train.steps < 1:
         raise TacMAEError("train.batch_size and train.steps must be positive")
+    ex = cfg.experiment
+    for v in ex.variants:
+        if v not in VARIANTS:
+            raise TacMAEError(f"experiment.variants: unknown variant '{v}' (one of {VARIANTS})")
+    for b in ex.baselines:
+        if b not in BASELINES:
+            raise TacMAEError(f"experiment.baselines: unknown baseline '{b}' (one of {BASELINES})")
+    for r in (*ex.sweep_ratios, *ex.recon_ratios):
+        if int(n * (1 - r)) < 1 or not 0.0 <= r < 1.0:
+            raise TacMAEError(f"experiment: mask ratio {r} is outside [0, 1) or keeps no patch")
+    if ex.seeds < 1 or ex.sweep_seeds < 1:
+        raise TacMAEError("experiment.seeds and experiment.sweep_seeds must be at least 1")
     s = d.select
     if abs(sum(s.split) - 1.0) > 1e-6 or min(s.split) < 0:
         raise TacMAEError(f"data.select.split: {s.split} must be non-negative and sum to 1")
