@@ -103,4 +103,13 @@ def get_config() -> ml_collections.ConfigDict:
     x.sweep_ratios = (0.1, 0.3, 0.5, 0.7, 0.9)  # TacMAE mask-ratio sweep
     x.sweep_seeds = 1  # replicates per sweep point
     x.recon_ratios = (0.1, 0.7, 0.9)  # reconstruction figure
+
+    c.parallel = par = ml_collections.ConfigDict()
+    par.data_devices = -1  # devices on the data axis; -1: all (one CPU device by default)
+    par.fsdp = False  # shard params/optimizer state FSDP-style instead of replicating
+    par.distributed = False  # several processes: jax.distributed.initialize
+    par.coordinator = ""  # host:port of process 0 (or $TACMAE_COORDINATOR / SLURM)
+    par.num_processes = 0  # 0: from the environment
+    par.process_id = -1  # -1: from the environment
+    par.cpu_collectives = True  # gloo collectives for CPU processes
     return c

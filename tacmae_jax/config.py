@@ -83,9 +83,14 @@ class ContactConfig:
     """Contact-area detection against the no-contact reference (calibrated on simulation)."""
 
     work_width: int = 128  # frames are resized to this width; pixel sizes below are at it
-    blur: int = 15  # box-blur size of the mean absolute difference
-    threshold: float = 0.008  # on the 0-1 scale
+    marker_contrast: float = 0.3  # darker than (1 - this) x surround: a marker, ignored (0: off)
+    saturation: float = 0.03  # |difference| is clipped here, so strong imprints spread no more
+    highpass: float = 4.0  # Gaussian sigma removed from the difference (0 disables)
+    blur: int = 7  # box-blur size of the mean absolute difference
+    threshold: float = 0.006  # on the 0-1 scale
+    seed_factor: float = 2.5  # a region must reach seed_factor * threshold somewhere
     open_kernel: int = 5  # morphological opening
+    erode: int = 3  # erosion radius after opening (undoes the blur's spread)
     min_area_fraction: float = 0.002  # contours smaller than this share of the field are dropped
 
 
@@ -177,6 +182,19 @@ class ExperimentConfig:
 
 
 @dataclasses.dataclass(frozen=True)
+class ParallelConfig:
+    """Data parallelism over devices and processes (see `tacmae_jax.distributed`)."""
+
+    data_devices: int = -1  # devices on the `data` mesh axis; -1: every device of every process
+    fsdp: bool = False  # shard params and optimizer state along their largest axis
+    distributed: bool = False  # call jax.distributed.initialize (several processes / hosts)
+    coordinator: str = ""  # host:port of process 0 (else $TACMAE_COORDINATOR or auto-detect)
+    num_processes: int = 0  # 0: $TACMAE_NUM_PROCESSES or auto-detect
+    process_id: int = -1  # -1: $TACMAE_PROCESS_ID or auto-detect
+    cpu_collectives: bool = True  # gloo collectives between CPU processes
+
+
+@dataclasses.dataclass(frozen=True)
 class Config:
     model: ModelConfig = ModelConfig()
     data: DataConfig = DataConfig()
@@ -185,6 +203,7 @@ class Config:
     eval: EvalConfig = EvalConfig()
     baseline: BaselineConfig = BaselineConfig()
     experiment: ExperimentConfig = ExperimentConfig()
+    parallel: ParallelConfig = ParallelConfig()
     name: str = "default"
 
     def to_dict(self) -> dict[str, Any]:

@@ -15,7 +15,6 @@ step in `meta` is all a resumed run needs.
 from __future__ import annotations
 
 import json
-import shutil
 from pathlib import Path
 from typing import Any
 
@@ -45,7 +44,7 @@ def manager(workdir: str | Path, keep: int = 3) -> ocp.CheckpointManager:
 
 
 def save(mngr: ocp.CheckpointManager, state: TrainState, meta: dict[str, Any]) -> None:
-    step = int(jax.device_get(state.step))
+    step = int(meta["step"])
     mngr.save(
         step,
         args=ocp.args.Composite(state=ocp.args.StandardSave(state), meta=ocp.args.JsonSave(meta)),
@@ -116,14 +115,17 @@ def export_model(
 
     Written into a temporary folder and renamed, so a half-written export never loads."""
     out = Path(workdir).absolute() / EXPORT_DIR
-    tmp = out.with_name(out.name + ".tmp")
-    shutil.rmtree(tmp, ignore_errors=True)
-    tmp.mkdir(parents=True)
+    main = jax.process_index() == 0
+    if main:  # model.json marks a complete export: remove it first, write it last
+        (out / MODEL_FILE).unlink(missing_ok=True)
+        out.mkdir(parents=True, exist_ok=True)
+    _barrier("tacmae_export_start")
     ckptr = ocp.StandardCheckpointer()
     parts = {k: params[k] for k in ("encoder", "head", "decoder") if k in params}
     for name, tree in parts.items():
-        ckptr.save(tmp / name, tree)
+        ckptr.save(out / name, tree, force=True)  # orbax: temporary folder, then rename
     ckptr.wait_until_finished()
+    _barrier("tacmae_export_saved")
     meta = {
         "model": _model_dict(model.cfg),
         "image_shape": list(model.image_shape),
@@ -131,10 +133,19 @@ def export_model(
         "parts": sorted(parts),
         **(extra or {}),
     }
-    (tmp / MODEL_FILE).write_text(json.dumps(meta, indent=2, sort_keys=True))
-    shutil.rmtree(out, ignore_errors=True)
-    tmp.rename(out)
+    if main:
+        tmp = out / (MODEL_FILE + ".tmp")
+        tmp.write_text(json.dumps(meta, indent=2, sort_keys=True))
+        tmp.replace(out / MODEL_FILE)
+    _barrier("tacmae_export_done")
     return out
+
+
+def _barrier(name: str) -> None:
+    if jax.process_count() > 1:
+        from jax.experimental import multihost_utils
+
+        multihost_utils.sync_global_devices(name)
 
 
 def _model_dict(cfg: ModelConfig) -> dict:

@@ -7,6 +7,7 @@ are a pure function of the step; `pretrain` wires it to a prepared data set on d
 from __future__ import annotations
 
 import dataclasses
+import functools
 import json
 import math
 import time
@@ -17,12 +18,13 @@ from typing import Any, Protocol
 import jax
 import numpy as np
 
+from tacmae_jax import distributed
 from tacmae_jax.config import Config
 from tacmae_jax.errors import TacMAEError
 from tacmae_jax.models.tacmae import TacMAE
 from tacmae_jax.train import checkpoint
 from tacmae_jax.train.state import abstract_state, create_state, lr_schedule, make_optimizer
-from tacmae_jax.train.step import make_train_step
+from tacmae_jax.train.step import make_train_step, train_step
 
 METRICS_FILE = "metrics.jsonl"
 LOSS_PLOT = "loss.png"
@@ -47,7 +49,11 @@ class FitResult:
 
 
 def _fetch(metrics: dict[str, jax.Array]) -> dict[str, float]:
-    return {k: float(v) for k, v in jax.device_get(metrics).items()}
+    """Scalars to floats; replicated arrays of a multi-process run are read locally."""
+    local = {
+        k: v.addressable_data(0) if isinstance(v, jax.Array) else v for k, v in metrics.items()
+    }
+    return {k: float(v) for k, v in jax.device_get(local).items()}
 
 
 def _check_finite(metrics: dict[str, float], step: int) -> None:
@@ -99,6 +105,8 @@ class _MetricsLog:
         self.t_last, self.n_last = now, step
         values = {"step": step, **values, "images_per_s": ips}
         self.last = values
+        if self.path is None:  # not the main process
+            return
         with self.path.open("a") as f:
             f.write(json.dumps(values) + "\n")
         if self.bar is not None:
@@ -122,35 +130,69 @@ def fit(
 ) -> FitResult:
     """Pretrain `cfg.model` for `cfg.train.steps` steps, resuming from the latest checkpoint."""
     workdir = Path(workdir)
-    checkpoint.write_config(workdir, cfg)
+    distributed.initialize(cfg.parallel)
+    main = jax.process_index() == 0
+    if main:
+        checkpoint.write_config(workdir, cfg)
     model = TacMAE.from_config(cfg.model, image_shape, num_classes)
     tx, schedule = make_optimizer(cfg.opt, cfg.train), lr_schedule(cfg.opt, cfg.train)
+    par = _parallel(cfg, model, tx)
     mngr = checkpoint.manager(workdir, cfg.train.keep_checkpoints)
     start, resumed_from = 0, None
     if mngr.latest_step() is not None:
         if not resume:
             raise TacMAEError(f"{workdir} already holds checkpoints; drop --fresh to resume")
-        state, meta = checkpoint.restore(mngr, abstract_state(model, tx))
+        abstract = abstract_state(model, tx)
+        if par is not None:
+            abstract = jax.tree_util.tree_map(
+                lambda x, sh: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=sh), abstract, par[1]
+            )
+        state, meta = checkpoint.restore(mngr, abstract)
         start = resumed_from = int(meta["step"])
-        _truncate_metrics(workdir / METRICS_FILE, start)
+        if main:
+            _truncate_metrics(workdir / METRICS_FILE, start)
     else:
         state = create_state(model, tx, jax.random.key(cfg.train.seed))
-        (workdir / METRICS_FILE).unlink(missing_ok=True)
-    state, seconds = _run(cfg, workdir, model, tx, schedule, mngr, state, loader, start, progress)
+        if par is not None:
+            state = distributed.put_state(state, par[1])
+        if main:
+            (workdir / METRICS_FILE).unlink(missing_ok=True)
+    if par is not None:
+        loader = distributed.ShardedLoader(loader, cfg.train.batch_size, par[0])
+    state, seconds = _run(
+        cfg, workdir, model, tx, schedule, mngr, state, loader, start, progress and main, par
+    )
     done = cfg.train.steps - start
     ips = done * cfg.train.batch_size / seconds if done and seconds > 0 else float("nan")
     checkpoint.export_model(workdir, model, state.params, extra_export)
-    plot_losses(workdir / METRICS_FILE, workdir / LOSS_PLOT)
+    if main:
+        plot_losses(workdir / METRICS_FILE, workdir / LOSS_PLOT)
     last = _last_metrics(workdir / METRICS_FILE)
     return FitResult(workdir, model, state, cfg.train.steps, resumed_from, seconds, ips, last)
 
 
-def _run(cfg, workdir, model, tx, schedule, mngr, state, loader, start, progress):
+def _parallel(cfg: Config, model: TacMAE, tx) -> tuple | None:
+    """(mesh, state shardings) when training spans several devices or processes, else None."""
+    p = cfg.parallel
+    n = len(jax.devices()) if p.data_devices < 0 else p.data_devices
+    if n == 1 and jax.process_count() == 1:
+        return None
+    mesh = distributed.make_mesh(p)
+    distributed.check_batch(cfg.train.batch_size, mesh)
+    return mesh, distributed.state_sharding(mesh, abstract_state(model, tx), p.fsdp)
+
+
+def _run(cfg, workdir, model, tx, schedule, mngr, state, loader, start, progress, par=None):
     """The step loop proper; returns (final state, wall seconds of the steps)."""
     from tqdm.auto import tqdm
 
     t = cfg.train
-    step_fn = make_train_step(model, tx, schedule)
+    if par is None:
+        step_fn = make_train_step(model, tx, schedule)
+    else:
+        step_fn = distributed.make_parallel_train_step(
+            functools.partial(train_step, model, tx, schedule), par[1], par[0]
+        )
     mask_key = jax.random.fold_in(jax.random.key(t.seed), 1)  # purpose 1: masking
     bar = tqdm(
         total=t.steps,
@@ -160,7 +202,8 @@ def _run(cfg, workdir, model, tx, schedule, mngr, state, loader, start, progress
         unit="step",
         dynamic_ncols=True,
     )
-    log = _MetricsLog(workdir / METRICS_FILE, t.log_every, t.batch_size, t.steps, bar)
+    path = workdir / METRICS_FILE if jax.process_index() == 0 else None
+    log = _MetricsLog(path, t.log_every, t.batch_size, t.steps, bar)
     t0 = time.perf_counter()
     for step, batch in loader.iterate(start, t.steps - start):
         state, metrics = step_fn(state, batch, mask_key)
