@@ -33,7 +33,10 @@ def _cmd_pretrain(args: argparse.Namespace) -> int:
     from tacmae_jax import config as config_lib
     from tacmae_jax.train import loop
 
-    cfg = config_lib.load_config(args.config, args.overrides + list(args.extra))
+    overrides = args.overrides + list(args.extra)
+    if args.distributed:
+        overrides.append("parallel.distributed=true")
+    cfg = config_lib.load_config(args.config, overrides)
     loop.pretrain(
         cfg, args.workdir, data_dir=args.data, resume=not args.fresh, progress=not args.quiet
     )
@@ -54,6 +57,12 @@ def _add_pretrain(sub: argparse._SubParsersAction) -> None:
         "--fresh", action="store_true", help="refuse to resume: the workdir must hold no checkpoint"
     )
     p.add_argument("--quiet", action="store_true", help="no progress bar")
+    p.add_argument(
+        "--distributed",
+        action="store_true",
+        help="several processes: jax.distributed.initialize from parallel.* or the environment "
+        "(TACMAE_COORDINATOR, TACMAE_NUM_PROCESSES, TACMAE_PROCESS_ID, or SLURM)",
+    )
     p.add_argument("extra", nargs="*", help="further KEY=VALUE overrides")
     p.set_defaults(func=_cmd_pretrain)
 

@@ -119,13 +119,13 @@ def export_model(
     if main:  # model.json marks a complete export: remove it first, write it last
         (out / MODEL_FILE).unlink(missing_ok=True)
         out.mkdir(parents=True, exist_ok=True)
-    _barrier("tacmae_export_start")
+    barrier("tacmae_export_start")
     ckptr = ocp.StandardCheckpointer()
     parts = {k: params[k] for k in ("encoder", "head", "decoder") if k in params}
     for name, tree in parts.items():
         ckptr.save(out / name, tree, force=True)  # orbax: temporary folder, then rename
     ckptr.wait_until_finished()
-    _barrier("tacmae_export_saved")
+    barrier("tacmae_export_saved")
     meta = {
         "model": _model_dict(model.cfg),
         "image_shape": list(model.image_shape),
@@ -137,11 +137,11 @@ def export_model(
         tmp = out / (MODEL_FILE + ".tmp")
         tmp.write_text(json.dumps(meta, indent=2, sort_keys=True))
         tmp.replace(out / MODEL_FILE)
-    _barrier("tacmae_export_done")
+    barrier("tacmae_export_done")
     return out
 
 
-def _barrier(name: str) -> None:
+def barrier(name: str) -> None:
     if jax.process_count() > 1:
         from jax.experimental import multihost_utils
 

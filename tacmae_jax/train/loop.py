@@ -272,8 +272,14 @@ def pretrain(
     from tacmae_jax import data
 
     workdir = Path(workdir)
-    checkpoint.write_config(workdir, cfg)  # refuse a workdir of another run before any work
-    path = data.ensure_dataset(cfg, workdir, data_dir, progress=progress)
+    distributed.initialize(cfg.parallel)  # before anything touches the JAX backend
+    main = jax.process_index() == 0
+    if main:
+        checkpoint.write_config(workdir, cfg)  # refuse a workdir of another run before any work
+        path = data.ensure_dataset(cfg, workdir, data_dir, progress=progress)
+    checkpoint.barrier("tacmae_data_ready")  # other processes then find the finished data set
+    if not main:
+        path = data.ensure_dataset(cfg, workdir, data_dir, progress=False)
     ds = data.load_dataset(path)
     train = ds.select(role="adequate", split="train")
     if len(train) == 0:
