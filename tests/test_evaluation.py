@@ -111,3 +111,56 @@ def test_vmapped_replicas_match_sequential_and_fit(tiny_cfg, tmp_path):
         jax.tree_util.tree_leaves(fitted.state.params),
     ):
         np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-4, atol=1e-5)
+
+
+def _toy_evdata(n=96, seed=0, hw=(32, 32)):
+    from tacmae_jax.evaluation.protocol import SPLITS, EvalData
+
+    splits = {}
+    for i, name in enumerate(SPLITS):
+        x, y = toy_images(n, hw=hw, seed=seed + i)
+        splits[name] = (x, y)
+    return EvalData(splits, 4, ["a", "b", "c", "d"], (*hw, 3))
+
+
+def test_protocol_well_above_chance_on_easy_data(tiny_cfg, tmp_path):
+    from tacmae_jax.evaluation import protocol
+
+    # a strong head signal: this checks the evaluator, not the 0.01 weighting of the method
+    cfg = config.replace(
+        tiny_cfg,
+        train={"steps": 100},
+        opt={"base_lr": 0.01},
+        model={"lambda_ce": 1.0, "head_final_relu": False, "mask_ratio": 0.5},
+    )
+    x, y = toy_images(256, seed=11)
+    run = loop.fit(
+        cfg,
+        tmp_path / "run",
+        ArrayLoader(x, y, 16),
+        image_shape=(32, 32, 3),
+        num_classes=4,
+        progress=False,
+    )
+    res = protocol.evaluate_export(run.workdir, _toy_evdata(), cfg.eval)
+    assert res["finetune"] > 0.6, res  # chance is 0.25
+    assert res["zero_shot"] > 0.4, res
+    assert res["zero_shot_by"] == "head"
+    assert sum(map(sum, res["zero_shot_confusion"])) == 96
+
+
+def test_protocol_refuses_mismatched_data(tiny_cfg, tmp_path):
+    from tacmae_jax.evaluation import protocol
+
+    x, y = toy_images(32, seed=1)
+    cfg = config.replace(tiny_cfg, train={"steps": 2})
+    run = loop.fit(
+        cfg,
+        tmp_path / "r",
+        ArrayLoader(x, y, 16),
+        image_shape=(32, 32, 3),
+        num_classes=4,
+        progress=False,
+    )
+    with pytest.raises(ValueError, match=r"trained on images of shape \(32, 32, 3\)"):
+        protocol.evaluate_export(run.workdir, _toy_evdata(n=8, hw=(16, 16)), cfg.eval)

@@ -1,0 +1,98 @@
+"""End to end through the CLI on simulated data: pretrain + probe, and the tiny experiment."""
+
+import json
+
+import pytest
+
+from tacmae_jax import cli
+
+
+@pytest.fixture(scope="module")
+def tiny_data(tmp_path_factory, configs_dir):
+    out = tmp_path_factory.mktemp("data") / "fabrics"
+    assert cli.main(["synth", "--config", str(configs_dir / "tiny.py"), "--out", str(out)]) == 0
+    return out
+
+
+@pytest.mark.slow
+def test_pretrain_then_probe(tmp_path, configs_dir, tiny_data, capsys):
+    run = tmp_path / "run"
+    argv = [
+        "pretrain",
+        "--config",
+        str(configs_dir / "tiny.py"),
+        "--workdir",
+        str(run),
+        "--data",
+        str(tiny_data),
+        "--quiet",
+    ]
+    assert cli.main(argv) == 0
+    assert (run / "export" / "model.json").is_file() and (run / "loss.png").is_file()
+    rows = [json.loads(ln) for ln in (run / "metrics.jsonl").read_text().splitlines()]
+    assert rows[-1]["step"] == 30 and rows[-1]["loss"] < rows[0]["loss"]
+    # running again in the finished workdir resumes at the end and changes nothing
+    before = (run / "export" / "model.json").read_text()
+    assert cli.main(argv) == 0
+    assert (run / "export" / "model.json").read_text() == before
+    capsys.readouterr()
+    assert cli.main(["probe", "--workdir", str(run)]) == 0
+    out = capsys.readouterr().out
+    assert "linear probe on partial contact" in out
+    res = json.loads((run / "probe.json").read_text())
+    assert 0.0 <= res["zero_shot"] <= 1.0 and 0.0 <= res["finetune"] <= 1.0
+
+
+def test_probe_without_finished_run_is_exit_2(tmp_path, capsys):
+    (tmp_path / "empty").mkdir()
+    assert cli.main(["probe", "--workdir", str(tmp_path / "empty")]) == 2
+    err = capsys.readouterr().err
+    assert "holds no exported model" in err and len(err.strip().splitlines()) == 1
+
+
+def test_experiment_rejects_unknown_variant(tmp_path, configs_dir, capsys):
+    code = cli.main(
+        [
+            "experiment",
+            "--config",
+            str(configs_dir / "tiny.py"),
+            "--workdir",
+            str(tmp_path / "x"),
+            "--set",
+            'experiment.variants=["tacmae","bert"]',
+        ]
+    )
+    assert code == 2
+    assert "unknown variant 'bert'" in capsys.readouterr().err
+
+
+@pytest.mark.slow
+def test_tiny_experiment_end_to_end_and_resume(tmp_path, configs_dir, tiny_data, capsys):
+    work = tmp_path / "exp"
+    argv = [
+        "experiment",
+        "--config",
+        str(configs_dir / "tiny.py"),
+        "--workdir",
+        str(work),
+        "--data",
+        str(tiny_data),
+        "--quiet",
+    ]
+    assert cli.main(argv) == 0
+    res = json.loads((work / "results.json").read_text())
+    assert set(res["rows"]) >= {"tacmae", "mae", "vit", "yuan", "cao", "sweep_0.25", "sweep_0.75"}
+    for row in res["rows"].values():
+        assert 0 <= row["zero_shot"][0] <= 100 and 0 <= row["finetune"][0] <= 100
+    report = (work / "report.md").read_text()
+    assert "Table I" in report and "Table II" in report and "Mask-ratio sweep" in report
+    for fig in ("ratio", "reconstructions", "training", "confusion"):
+        assert (work / f"{fig}.png").stat().st_size > 2000, fig
+    # the probe restores each run's encoder from its orbax export
+    assert (work / "runs" / "tacmae" / "seed0" / "export" / "encoder").is_dir()
+    # resume: a finished job is kept, a removed one is redone
+    keep = (work / "runs" / "tacmae" / "result.json").read_text()
+    (work / "runs" / "cao" / "result.json").unlink()
+    assert cli.main(argv + ["--only", "cao"]) == 0
+    assert (work / "runs" / "tacmae" / "result.json").read_text() == keep
+    assert (work / "runs" / "cao" / "result.json").is_file()
