@@ -84,9 +84,8 @@ class ContactConfig:
 
     work_width: int = 128  # frames are resized to this width; pixel sizes below are at it
     marker_contrast: float = 0.3  # darker than (1 - this) x surround: a marker, ignored (0: off)
-    saturation: float = 0.03  # |difference| is clipped here, so strong imprints spread no more
-    highpass: float = 4.0  # Gaussian sigma removed from the difference (0 disables)
-    blur: int = 7  # box-blur size of the mean absolute difference
+    highpass: float = 3.0  # Gaussian sigma removed from the difference (0 disables)
+    blur: int = 9  # box-blur size of the mean absolute difference
     threshold: float = 0.006  # on the 0-1 scale
     seed_factor: float = 2.5  # a region must reach seed_factor * threshold somewhere
     open_kernel: int = 5  # morphological opening
