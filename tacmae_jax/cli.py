@@ -113,6 +113,66 @@ def _add_experiment(sub: argparse._SubParsersAction) -> None:
 # --- data commands (tacmae_jax.data) ----------------------------------------------------
 
 
+def _data_config(args: argparse.Namespace):
+    """The config file's, or the built-in defaults (equal to configs/default.py's data)."""
+    from tacmae_jax import config as config_lib
+
+    if args.config:
+        return config_lib.load_config(args.config, args.overrides)
+    cd = config_lib.default_configdict()
+    config_lib.apply_overrides(cd, args.overrides)
+    return config_lib.from_configdict(cd)
+
+
+def _cmd_synth(args: argparse.Namespace) -> int:
+    from tacmae_jax import data
+
+    cfg = _data_config(args)
+    out = data.synthesize(cfg, args.out, progress=not args.quiet, overwrite=args.overwrite)
+    if args.preview:
+        data.write_preview(out, args.preview, cfg.data.contact)
+    print(data.describe(out))
+    return 0
+
+
+def _add_synth(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("synth", help="simulate fabric presses with taxim into a data set")
+    _add_config_args(p, required=False)
+    p.add_argument("--out", required=True, help="data-set folder to write")
+    p.add_argument("--preview", default=None, metavar="PNG",
+                   help="also draw sample frames with their contact contours")
+    p.add_argument("--overwrite", action="store_true", help="replace an existing folder")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    p.set_defaults(func=_cmd_synth)
+
+
+def _cmd_prepare(args: argparse.Namespace) -> int:
+    from tacmae_jax import data
+
+    cfg = _data_config(args)
+    out = data.prepare(cfg, args.src, args.out, progress=not args.quiet,
+                       skip_bad=args.skip_bad, layout=args.layout, overwrite=args.overwrite)
+    if args.preview:
+        data.write_preview(out, args.preview, cfg.data.contact)
+    print(data.describe(out))
+    return 0
+
+
+def _add_prepare(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("prepare", help="turn real tactile recordings into a data set")
+    _add_config_args(p, required=False)
+    p.add_argument("--src", required=True, help="SRC/<class>/<event>/ frames, "
+                   "SRC/<class>/<event>.mp4, or GelFabric F<n>_<type>_<frame>_<date>.jpg")
+    p.add_argument("--out", required=True, help="data-set folder to write")
+    p.add_argument("--layout", default="auto", choices=("auto", "folders", "gelfabric"))
+    p.add_argument("--skip-bad", action="store_true",
+                   help="skip unreadable events (counted and reported) instead of failing")
+    p.add_argument("--preview", default=None, metavar="PNG", help="also draw sample frames")
+    p.add_argument("--overwrite", action="store_true", help="replace an existing folder")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    p.set_defaults(func=_cmd_prepare)
+
+
 # --- entry point ----------------------------------------------------------------------
 
 
@@ -130,6 +190,8 @@ _SUBCOMMANDS: list[Callable[[argparse._SubParsersAction], None]] = [
     _add_pretrain,
     _add_probe,
     _add_experiment,
+    _add_synth,
+    _add_prepare,
 ]
 
 

@@ -1,0 +1,354 @@
+"""The on-disk data-set format (shared by simulated and real data) and the batch loader.
+
+A data set is a folder::
+
+    dataset.json            summary: format, class names, image size, counts, settings
+    manifest.csv            one row per image (columns `COLUMNS`), human-readable
+    images/<event>/<frame>.png      lossless frames at the configured size
+    references/<event>.png          the event's no-contact reference frame
+    masks/<event>/<frame>.png       true contact masks (simulated data only)
+
+`dataset.json` is written last into a temporary folder that is then renamed, so a folder
+that loads is complete. `load_dataset` validates the manifest; `TrainLoader` delivers
+batches that are a pure function of `(seed, step)`.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import queue
+import threading
+from collections.abc import Iterator
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from tacmae_jax.errors import TacMAEError
+
+FORMAT = "tacmae-dataset"
+VERSION = 1
+COLUMNS = (
+    "path", "reference", "mask", "label", "class_name", "event_id", "frame_index",
+    "placement", "contact_fraction", "true_fraction", "role", "split",
+)
+ROLES = ("adequate", "partial")
+SPLITS = ("train", "val", "test")
+NORMALIZE = ("raw", "diff")
+
+
+def read_png(path: Path, shape: tuple[int, int, int]) -> np.ndarray:
+    """A stored image as uint8 `[H, W, C]` (RGB or gray), checked against `shape`."""
+    flag = cv2.IMREAD_GRAYSCALE if shape[2] == 1 else cv2.IMREAD_COLOR
+    img = cv2.imread(str(path), flag)
+    if img is None:
+        raise TacMAEError(f"{path}: cannot be read as an image")
+    img = img[..., None] if img.ndim == 2 else cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
+    if img.shape != tuple(shape):
+        raise TacMAEError(f"{path}: image is {img.shape}, the data set says {tuple(shape)}")
+    return img
+
+
+def normalize_images(frames: np.ndarray, refs: np.ndarray, normalize: str) -> np.ndarray:
+    """uint8 frames and their references `[n, H, W, C]` -> float32 in [0, 1].
+
+    `raw`: RGB / 255. `diff`: clip((frame - reference) / 255 + 0.5, 0, 1), as Sparsh.
+    """
+    if normalize == "raw":
+        return frames.astype(np.float32) * (1.0 / 255.0)
+    if normalize == "diff":
+        d = (frames.astype(np.float32) - refs.astype(np.float32)) * (1.0 / 255.0) + 0.5
+        return np.clip(d, 0.0, 1.0)
+    raise TacMAEError(f"normalize: '{normalize}' is not one of {NORMALIZE}")
+
+
+class _Store:
+    """Pixels of a whole data set, decoded once on first use and shared by all views."""
+
+    def __init__(self, root: Path, paths: list[str], ref_paths: list[str], shape):
+        self.root, self.paths, self.shape = root, paths, tuple(shape)
+        self.ref_names = sorted(set(ref_paths))
+        index = {p: i for i, p in enumerate(self.ref_names)}
+        self.ref_index = np.array([index[p] for p in ref_paths], np.int64)
+        self._frames = self._refs = None
+        self._lock = threading.Lock()
+
+    def frames(self) -> np.ndarray:
+        with self._lock:
+            if self._frames is None:
+                self._frames = self._decode(self.paths)
+            return self._frames
+
+    def refs(self) -> np.ndarray:
+        with self._lock:
+            if self._refs is None:
+                self._refs = self._decode(self.ref_names)
+            return self._refs
+
+    def _decode(self, names: list[str]) -> np.ndarray:
+        out = np.empty((len(names),) + self.shape, np.uint8)
+        for i, name in enumerate(names):
+            out[i] = read_png(self.root / name, self.shape)
+        return out
+
+
+class Dataset:
+    """A data set or a view of it (`select`). Rows follow the manifest order."""
+
+    def __init__(self, root: Path, info: dict, rows: dict[str, np.ndarray], store: _Store,
+                 index: np.ndarray):
+        self.root, self.info, self._rows, self._store, self._index = root, info, rows, store, index
+        self.class_names: list[str] = list(info["class_names"])
+        self.num_classes = len(self.class_names)
+        h, w = info["image_size"]
+        self.image_shape: tuple[int, int, int] = (int(h), int(w), int(info["channels"]))
+
+    def __len__(self) -> int:
+        return len(self._index)
+
+    def __repr__(self) -> str:
+        return f"Dataset({self.root}, {len(self)} images, {self.num_classes} classes)"
+
+    def column(self, name: str) -> np.ndarray:
+        """One manifest column for the rows of this view."""
+        return self._rows[name][self._index]
+
+    @property
+    def labels(self) -> np.ndarray:
+        """`[n]` int32 class indices."""
+        return self.column("label").astype(np.int32)
+
+    @property
+    def placements(self) -> list[str]:
+        """'flat' | 'fold' | 'random', or '' for real data without that information."""
+        return [str(p) for p in self.column("placement")]
+
+    @property
+    def event_ids(self) -> list[str]:
+        return [str(e) for e in self.column("event_id")]
+
+    @property
+    def contact_fractions(self) -> np.ndarray:
+        return self.column("contact_fraction").astype(np.float32)
+
+    def select(self, role: str | None = None, split: str | None = None,
+               placement: str | None = None) -> Dataset:
+        """A view with the rows of one role / split / placement (`None`: any); may be empty."""
+        keep = np.ones(len(self._index), bool)
+        for name, value, allowed in (("role", role, ROLES), ("split", split, SPLITS)):
+            if value is not None:
+                if value not in allowed:
+                    raise TacMAEError(f"select: {name} '{value}' is not one of {allowed}")
+                keep &= self.column(name) == value
+        if placement is not None:
+            keep &= self.column("placement") == placement
+        return Dataset(self.root, self.info, self._rows, self._store, self._index[keep])
+
+    def images(self) -> np.ndarray:
+        """uint8 frames `[n, H, W, C]`."""
+        return self._store.frames()[self._index]
+
+    def references(self) -> np.ndarray:
+        """uint8 no-contact reference of each row's event `[n, H, W, C]`."""
+        return self._store.refs()[self._store.ref_index[self._index]]
+
+    def arrays(self, normalize: str = "raw") -> np.ndarray:
+        """The whole view as float32 `[n, H, W, C]` in [0, 1] (for evaluation)."""
+        if len(self) == 0:
+            return np.zeros((0,) + self.image_shape, np.float32)
+        return normalize_images(self.images(), self.references(), normalize)
+
+    def _source(self):
+        """Frames, reference table and reference index of this view (for the loader)."""
+        return self._store.frames(), self._store.refs(), self._index, self._store.ref_index
+
+
+# --- reading ------------------------------------------------------------------------------
+
+
+def read_info(root: Path) -> dict:
+    """`dataset.json` of a complete data set, or a `TacMAEError` saying what is wrong."""
+    path = root / "dataset.json"
+    if not root.is_dir():
+        raise TacMAEError(f"{root}: no such data-set folder")
+    if not path.is_file():
+        raise TacMAEError(f"{root}: not a complete data set (no dataset.json)")
+    try:
+        info = json.loads(path.read_text())
+    except (OSError, json.JSONDecodeError) as e:
+        raise TacMAEError(f"{path}: unreadable ({e})") from e
+    if info.get("format") != FORMAT or not info.get("complete"):
+        raise TacMAEError(f"{path}: not a complete {FORMAT} summary")
+    if info.get("version") != VERSION:
+        raise TacMAEError(f"{path}: format version {info.get('version')}, expected {VERSION}")
+    return info
+
+
+def _parse_row(row: dict, line: int, path: Path, num_classes: int) -> dict:
+    where = f"{path} line {line}"
+    try:
+        label = int(row["label"])
+        frac = float(row["contact_fraction"])
+        frame = int(row["frame_index"])
+    except (TypeError, ValueError) as e:
+        raise TacMAEError(f"{where}: bad number ({e})") from e
+    if not 0 <= label < num_classes:
+        raise TacMAEError(f"{where}: label {label} is out of range 0..{num_classes - 1}")
+    if row["role"] not in ROLES or row["split"] not in SPLITS:
+        raise TacMAEError(f"{where}: role '{row['role']}' / split '{row['split']}' unknown")
+    true = row.get("true_fraction") or ""
+    return {**row, "label": label, "contact_fraction": frac, "frame_index": frame,
+            "true_fraction": float(true) if true else np.nan}
+
+
+def read_manifest(root: Path, num_classes: int) -> dict[str, np.ndarray]:
+    """`manifest.csv` as column arrays; every file it names must exist."""
+    path = root / "manifest.csv"
+    if not path.is_file():
+        raise TacMAEError(f"{root}: no manifest.csv")
+    with path.open(newline="") as f:
+        reader = csv.DictReader(f)
+        missing = [c for c in COLUMNS if c not in (reader.fieldnames or [])]
+        if missing:
+            raise TacMAEError(f"{path}: missing column(s) {', '.join(missing)}")
+        rows = [_parse_row(r, i + 2, path, num_classes) for i, r in enumerate(reader)]
+    for r in rows:
+        for key in ("path", "reference"):
+            if not (root / r[key]).is_file():
+                raise TacMAEError(f"{path}: names missing file {root / r[key]}")
+    cols = {c: np.array([r[c] for r in rows]) for c in COLUMNS}
+    cols["label"] = cols["label"].astype(np.int32).reshape(-1)
+    cols["contact_fraction"] = cols["contact_fraction"].astype(np.float32).reshape(-1)
+    cols["true_fraction"] = cols["true_fraction"].astype(np.float32).reshape(-1)
+    return cols
+
+
+def load_dataset(path: str | Path) -> Dataset:
+    """Open a data-set folder, validating its summary and manifest (pixels load lazily)."""
+    root = Path(path)
+    info = read_info(root)
+    rows = read_manifest(root, len(info["class_names"]))
+    h, w = info["image_size"]
+    shape = (int(h), int(w), int(info["channels"]))
+    store = _Store(root, [str(p) for p in rows["path"]], [str(p) for p in rows["reference"]],
+                   shape)
+    return Dataset(root, info, rows, store, np.arange(len(rows["path"])))
+
+
+# --- the loader ---------------------------------------------------------------------------
+
+
+def _augment(images: np.ndarray, rng: np.random.Generator, max_crop: float = 0.15) -> np.ndarray:
+    """Random flips and small crops (resized back), per image: `[B, H, W, C]` float32."""
+    b, h, w, c = images.shape
+    flips = rng.random((b, 2)) < 0.5
+    scales = 1.0 - max_crop * rng.random(b)
+    offsets = rng.random((b, 2))
+    out = np.empty_like(images)
+    for i in range(b):
+        img = images[i]
+        ch, cw = max(1, round(h * scales[i])), max(1, round(w * scales[i]))
+        y0, x0 = int(offsets[i, 0] * (h - ch + 1)), int(offsets[i, 1] * (w - cw + 1))
+        img = img[y0 : y0 + ch, x0 : x0 + cw]
+        if (ch, cw) != (h, w):
+            img = cv2.resize(img, (w, h), interpolation=cv2.INTER_LINEAR).reshape(h, w, c)
+        if flips[i, 0]:
+            img = img[:, ::-1]
+        if flips[i, 1]:
+            img = img[::-1]
+        out[i] = img
+    return out
+
+
+_END = object()
+
+
+class TrainLoader:
+    """Shuffled batches `{"image": float32 [B, H, W, C], "label": int32 [B]}` of a view.
+
+    The batch at step `s` is a pure function of `(seed, s)`: epoch `s // steps_per_epoch`
+    uses the permutation `default_rng([seed, epoch])`, augmentation uses
+    `default_rng([seed, epoch, s])`. Drops the remainder of each epoch. A background thread
+    keeps `prefetch` batches ready (0: none).
+    """
+
+    def __init__(self, ds: Dataset, batch_size: int, *, seed: int = 0, normalize: str = "raw",
+                 augment: bool = False, prefetch: int = 2):
+        if normalize not in NORMALIZE:
+            raise TacMAEError(f"normalize: '{normalize}' is not one of {NORMALIZE}")
+        if batch_size < 1 or len(ds) < batch_size:
+            raise TacMAEError(
+                f"the data subset has {len(ds)} images, fewer than the batch size {batch_size}"
+            )
+        self.batch_size, self.seed, self.normalize = batch_size, seed, normalize
+        self.augment, self.prefetch = augment, prefetch
+        self._frames, self._refs, self._index, self._ref_index = ds._source()
+        self._labels = ds.labels
+        self.steps_per_epoch = len(ds) // batch_size
+
+    def indices(self, step: int) -> np.ndarray:
+        """Row positions (into the view) of the batch at `step`."""
+        epoch, k = divmod(step, self.steps_per_epoch)
+        perm = np.random.default_rng([self.seed, epoch]).permutation(len(self._index))
+        return perm[k * self.batch_size : (k + 1) * self.batch_size]
+
+    def batch(self, step: int) -> dict[str, np.ndarray]:
+        """The batch at `step`, computed directly."""
+        pos = self.indices(step)
+        rows = self._index[pos]
+        refs = self._refs[self._ref_index[rows]] if self.normalize == "diff" else None
+        images = normalize_images(self._frames[rows], refs, self.normalize)
+        if self.augment:
+            epoch = step // self.steps_per_epoch
+            images = _augment(images, np.random.default_rng([self.seed, epoch, step]))
+        return {"image": images, "label": self._labels[pos]}
+
+    def iterate(
+        self, start_step: int = 0, num_steps: int | None = None
+    ) -> Iterator[tuple[int, dict[str, np.ndarray]]]:
+        """`(step, batch)` from `start_step`, for `num_steps` steps (None: forever)."""
+        end = None if num_steps is None else start_step + num_steps
+        if self.prefetch <= 0:
+            step = start_step
+            while end is None or step < end:
+                yield step, self.batch(step)
+                step += 1
+            return
+        yield from self._prefetched(start_step, end)
+
+    def _prefetched(self, start: int, end: int | None):
+        q: queue.Queue = queue.Queue(maxsize=self.prefetch)
+        stop = threading.Event()
+
+        def put(item) -> bool:
+            while not stop.is_set():
+                try:
+                    q.put(item, timeout=0.05)
+                    return True
+                except queue.Full:
+                    continue
+            return False
+
+        def work():
+            step = start
+            try:
+                while (end is None or step < end) and put((step, self.batch(step))):
+                    step += 1
+                put(_END)
+            except BaseException as e:  # noqa: BLE001 - handed to the consumer
+                put(e)
+
+        thread = threading.Thread(target=work, name="tacmae-prefetch", daemon=True)
+        thread.start()
+        try:
+            while True:
+                item = q.get()
+                if item is _END:
+                    return
+                if isinstance(item, BaseException):
+                    raise item
+                yield item
+        finally:
+            stop.set()
+            thread.join(timeout=5)

@@ -1,0 +1,290 @@
+"""Real tactile recordings -> the data-set format (`tacmae prepare --src DIR --out DIR`).
+
+Three layouts, detected automatically (`layout="auto"`):
+
+* folders: `SRC/<class>/<event>/<frame>.png|jpg`, frames in natural name order; the event's
+  `reference.png|jpg` is its no-contact frame, else the first frame is;
+* videos: `SRC/<class>/<event>.mp4|avi|mov|mkv`, read with OpenCV; the first frame is the
+  reference (folders and videos may be mixed within a class);
+* gelfabric: the paper's fabric data set, files `F<fabric>_<flat|fold|rand2>_<frame>_<date>.jpg`
+  anywhere under SRC; one event per (fabric, date), frames by number, the first as reference.
+
+Frames are cropped to the configured aspect, measured for contact against the reference,
+selected (adequate/partial) and stored at the configured size. Bad input raises a
+`TacMAEError` naming the file, or with `skip_bad` skips that event and records why.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import re
+from collections import defaultdict
+from collections.abc import Callable
+from pathlib import Path
+
+import cv2
+import numpy as np
+from tqdm import tqdm
+
+from tacmae_jax.config import Config
+from tacmae_jax.data.contact import contact_fraction
+from tacmae_jax.data.prepare import DatasetWriter, field_window
+from tacmae_jax.errors import TacMAEError
+
+IMAGE_EXT = (".png", ".jpg", ".jpeg", ".bmp")
+VIDEO_EXT = (".mp4", ".avi", ".mov", ".mkv")
+LAYOUTS = ("auto", "folders", "gelfabric")
+GELFABRIC = re.compile(
+    r"^F(?P<fabric>\d+)_(?P<kind>flat|fold|rand2)_(?P<frame>\d+)_(?P<date>.+)\.jpe?g$", re.I
+)
+_PLACEMENT = {"flat": "flat", "fold": "fold", "rand2": "random"}
+_PNG_END = b"\x00\x00\x00\x00IEND\xaeB`\x82"
+
+
+@dataclasses.dataclass
+class RawEvent:
+    """One recorded press, read on demand: `load() -> (reference, frames, frame_indices)`."""
+
+    class_name: str
+    name: str
+    placement: str
+    source: Path
+    load: Callable[[], tuple[np.ndarray, list[np.ndarray], list[int]]]
+
+
+def natural_key(name: str) -> list:
+    """Sort key with digit runs compared as numbers: frame2 < frame10."""
+    return [int(t) if t.isdigit() else t.lower() for t in re.split(r"(\d+)", name)]
+
+
+# --- reading files ------------------------------------------------------------------------
+
+
+def read_image(path: Path) -> np.ndarray:
+    """An image file as RGB uint8 `[H, W, 3]`; unreadable or truncated files raise."""
+    try:
+        data = path.read_bytes()
+    except OSError as e:
+        raise TacMAEError(f"{path}: cannot be read ({e.strerror})") from e
+    ext = path.suffix.lower()
+    if ext in (".jpg", ".jpeg") and (data[:2] != b"\xff\xd8" or b"\xff\xd9" not in data[-64:]):
+        raise TacMAEError(f"{path}: truncated or not a JPEG file")
+    if ext == ".png" and (data[:8] != b"\x89PNG\r\n\x1a\n" or not data.endswith(_PNG_END)):
+        raise TacMAEError(f"{path}: truncated or not a PNG file")
+    img = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR)
+    if img is None:
+        raise TacMAEError(f"{path}: cannot be decoded as an image")
+    return cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
+
+
+def read_video(path: Path) -> list[np.ndarray]:
+    """All frames of a video as RGB uint8; unreadable, empty or truncated videos raise."""
+    cap = cv2.VideoCapture(str(path))
+    try:
+        if not cap.isOpened():
+            raise TacMAEError(f"{path}: cannot be opened as a video")
+        expected = int(cap.get(cv2.CAP_PROP_FRAME_COUNT))
+        frames = []
+        while True:
+            ok, img = cap.read()
+            if not ok:
+                break
+            frames.append(cv2.cvtColor(img, cv2.COLOR_BGR2RGB))
+    finally:
+        cap.release()
+    if not frames:
+        raise TacMAEError(f"{path}: contains no readable frames")
+    if expected > 0 and len(frames) < expected:
+        raise TacMAEError(f"{path}: truncated video ({len(frames)} of {expected} frames read)")
+    return frames
+
+
+def _same_size(images: list[np.ndarray], names: list, where: Path) -> None:
+    first = images[0].shape[:2]
+    for img, name in zip(images, names, strict=True):
+        if img.shape[:2] != first:
+            raise TacMAEError(
+                f"{where}: frames differ in size ({name} is {img.shape[1]}x{img.shape[0]}, "
+                f"{names[0]} is {first[1]}x{first[0]})"
+            )
+
+
+# --- layouts ------------------------------------------------------------------------------
+
+
+def _images_in(folder: Path) -> list[Path]:
+    files = [p for p in folder.iterdir() if p.is_file() and p.suffix.lower() in IMAGE_EXT]
+    return sorted(files, key=lambda p: natural_key(p.name))
+
+
+def _folder_loader(folder: Path):
+    def load():
+        files = _images_in(folder)
+        refs = [p for p in files if p.stem.lower() == "reference"]
+        frames = [p for p in files if p.stem.lower() != "reference"]
+        if refs:
+            ref_path, indices = refs[0], list(range(len(frames)))
+        elif len(frames) >= 2:
+            ref_path, frames, indices = frames[0], frames[1:], list(range(1, len(frames)))
+        else:
+            raise TacMAEError(f"{folder}: event has no usable reference (needs reference.png "
+                              "or at least two frames)")
+        if not frames:
+            raise TacMAEError(f"{folder}: event has a reference but no frames")
+        ref = read_image(ref_path)
+        images = [read_image(p) for p in frames]
+        _same_size([ref, *images], [ref_path.name, *[p.name for p in frames]], folder)
+        return ref, images, indices
+    return load
+
+
+def _video_loader(path: Path):
+    def load():
+        frames = read_video(path)
+        if len(frames) < 2:
+            raise TacMAEError(f"{path}: event has no usable reference (a single frame)")
+        _same_size(frames, [f"frame {i}" for i in range(len(frames))], path)
+        return frames[0], frames[1:], list(range(1, len(frames)))
+    return load
+
+
+def scan_folders(src: Path, skipped: list | None = None) -> list[RawEvent]:
+    """Events of the folder/video layout, class folders in natural order."""
+    classes = sorted((p for p in src.iterdir() if p.is_dir() and not p.name.startswith(".")),
+                     key=lambda p: natural_key(p.name))
+    if not classes:
+        raise TacMAEError(f"{src}: empty source (no class folders and no GelFabric frames)")
+    events = []
+    for cdir in classes:
+        found = []
+        for entry in sorted(cdir.iterdir(), key=lambda p: natural_key(p.name)):
+            if entry.name.startswith("."):
+                continue
+            if entry.is_dir():
+                found.append(RawEvent(cdir.name, entry.name, "", entry, _folder_loader(entry)))
+            elif entry.suffix.lower() in VIDEO_EXT:
+                found.append(RawEvent(cdir.name, entry.stem, "", entry, _video_loader(entry)))
+        if not found:
+            _bad(f"{cdir}: class folder contains no events (sub-folders of frames or videos)",
+                 cdir, skipped)
+        events += found
+    return events
+
+
+def _gelfabric_loader(items: list[tuple[int, Path]], where: Path):
+    def load():
+        items.sort()
+        numbers = [n for n, _ in items]
+        if len(set(numbers)) != len(numbers):
+            raise TacMAEError(f"{where}: event repeats a frame number")
+        if len(items) < 2:
+            raise TacMAEError(f"{where}: event has no usable reference (a single frame)")
+        images = [read_image(p) for _, p in items]
+        _same_size(images, [p.name for _, p in items], where)
+        return images[0], images[1:], numbers[1:]
+    return load
+
+
+def scan_gelfabric(src: Path, skipped: list | None = None) -> list[RawEvent]:
+    """Events of the GelFabric naming, one per (fabric, date)."""
+    groups: dict[tuple[int, str], list[tuple[int, Path, str]]] = defaultdict(list)
+    for p in src.rglob("*"):
+        m = GELFABRIC.match(p.name)
+        if m and p.is_file():
+            key = (int(m["fabric"]), m["date"])
+            groups[key].append((int(m["frame"]), p, _PLACEMENT[m["kind"].lower()]))
+    if not groups:
+        raise TacMAEError(f"{src}: no files named F<fabric>_<flat|fold|rand2>_<frame>_<date>.jpg")
+    events = []
+    for (fabric, date), items in sorted(groups.items()):
+        where = items[0][1].parent / f"F{fabric}_*_{date}"
+        kinds = sorted({k for _, _, k in items})
+        if len(kinds) > 1:
+            _bad(f"{where}: one event (fabric {fabric}, date {date}) mixes placements {kinds}",
+                 where, skipped)
+            continue
+        pairs = [(n, p) for n, p, _ in items]
+        events.append(RawEvent(f"F{fabric}", f"F{fabric}_{date}", kinds[0], where,
+                               _gelfabric_loader(pairs, where)))
+    return events
+
+
+def _bad(message: str, where: Path, skipped: list | None) -> None:
+    if skipped is None:
+        raise TacMAEError(message)
+    skipped.append({"source": str(where), "reason": message})
+
+
+def detect_layout(src: Path) -> str:
+    """'gelfabric' if any file under SRC follows that naming, else 'folders'."""
+    return "gelfabric" if any(GELFABRIC.match(p.name) for p in src.rglob("*.[jJ]*")) else "folders"
+
+
+def scan(src: str | Path, layout: str = "auto", skipped: list | None = None) -> list[RawEvent]:
+    """All events under `src` (not yet read). `skipped`: collect instead of raising."""
+    src = Path(src)
+    if not src.is_dir():
+        raise TacMAEError(f"{src}: source folder does not exist")
+    if layout not in LAYOUTS:
+        raise TacMAEError(f"layout '{layout}' is not one of {LAYOUTS}")
+    if layout == "auto":
+        layout = detect_layout(src)
+    return scan_gelfabric(src, skipped) if layout == "gelfabric" else scan_folders(src, skipped)
+
+
+# --- prepare ------------------------------------------------------------------------------
+
+
+def _safe(name: str) -> str:
+    return re.sub(r"[^A-Za-z0-9._-]+", "_", name).strip("._") or "event"
+
+
+def _event_ids(events: list[RawEvent], layout_gelfabric: bool) -> list[str]:
+    ids, seen = [], set()
+    for ev in events:
+        base = _safe(ev.name if layout_gelfabric else f"{ev.class_name}__{ev.name}")
+        eid, k = base, 1
+        while eid in seen:
+            k += 1
+            eid = f"{base}_{k}"
+        seen.add(eid)
+        ids.append(eid)
+    return ids
+
+
+def _store_event(w: DatasetWriter, cfg: Config, eid: str, label: int, ev: RawEvent) -> int:
+    ref, frames, indices = ev.load()
+    window = field_window(ref.shape[:2], cfg.data.image_size, cfg.data.fit)
+    ref = ref[window]
+    frames = [f[window] for f in frames]
+    fractions = [contact_fraction(f, ref, cfg.data.contact) for f in frames]
+    return w.add_event(eid, label, ev.placement, ref, frames, fractions, frame_indices=indices)
+
+
+def prepare(cfg: Config, src: str | Path, out_dir: str | Path, *, progress: bool = True,
+            skip_bad: bool = False, layout: str = "auto", overwrite: bool = False) -> Path:
+    """Ingest real recordings under `src` into a data set at `out_dir` (written atomically)."""
+    skipped: list | None = [] if skip_bad else None
+    events = scan(src, layout, skipped)
+    classes = sorted({ev.class_name for ev in events}, key=natural_key)
+    if not events:
+        raise TacMAEError(f"{src}: no usable events")
+    label = {c: i for i, c in enumerate(classes)}
+    ids = _event_ids(events, all(ev.placement for ev in events))
+    extra = {"src": str(Path(src).resolve())}
+    with DatasetWriter(out_dir, cfg, source="prepare", class_names=classes,
+                       overwrite=overwrite, extra=extra) as w:
+        stored = 0
+        for eid, ev in tqdm(list(zip(ids, events, strict=True)), desc="prepare", unit="event",
+                            disable=not progress):
+            try:
+                _store_event(w, cfg, eid, label[ev.class_name], ev)
+                stored += 1
+            except TacMAEError as e:
+                if skipped is None:
+                    raise
+                skipped.append({"source": str(ev.source), "reason": str(e)})
+        if stored == 0:
+            raise TacMAEError(f"{src}: no usable events (all {len(events)} were bad)")
+        w.extra["skipped"] = skipped or []
+        return w.commit()

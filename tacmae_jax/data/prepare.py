@@ -1,0 +1,306 @@
+"""Adequate/partial selection, splits by contact event, and the atomic data-set writer.
+
+Selection as in the paper: a frame is *adequate* contact when its contact fraction is above
+`adequate_min` (50%); from each event `partial_per_event` (3) frames are drawn at random
+among those in `[partial_min, partial_max]` (10%-40%) as *partial* contact; other frames are
+dropped. Events (never single frames) go to train/val/test in the ratio `split` (7:2:1),
+stratified by class (and, for simulated data, by full/partial reach), reproducible by seed.
+"""
+
+from __future__ import annotations
+
+import csv
+import dataclasses
+import io
+import json
+import math
+import os
+import shutil
+import zlib
+from collections import Counter, defaultdict
+from collections.abc import Sequence
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from tacmae_jax.config import Config, SelectConfig
+from tacmae_jax.data.dataset import COLUMNS, FORMAT, ROLES, SPLITS, VERSION
+from tacmae_jax.errors import TacMAEError
+
+# --- selection and splits -----------------------------------------------------------------
+
+
+def select_frames(fractions: Sequence[float], cfg: SelectConfig, key: str) -> list[str]:
+    """Role of each frame of one event: 'adequate', 'partial' or '' (dropped).
+
+    The partial draw uses `default_rng([cfg.seed, crc32(key)])`, so it depends on the event
+    only, not on the order events are processed in.
+    """
+    roles = ["adequate" if f > cfg.adequate_min else "" for f in fractions]
+    pool = [i for i, f in enumerate(fractions) if cfg.partial_min <= f <= cfg.partial_max]
+    if pool:
+        rng = np.random.default_rng([cfg.seed, zlib.crc32(key.encode())])
+        for i in rng.choice(pool, size=min(len(pool), cfg.partial_per_event), replace=False):
+            roles[int(i)] = "partial"
+    return roles
+
+
+def split_counts(n: int, ratios: Sequence[float]) -> list[int]:
+    """Largest-remainder rounding of `n * ratios` (ties to the earlier split)."""
+    exact = [n * r for r in ratios]
+    counts = [math.floor(x) for x in exact]
+    order = sorted(range(len(ratios)), key=lambda s: (-(exact[s] - counts[s]), s))
+    for s in order[: n - sum(counts)]:
+        counts[s] += 1
+    return counts
+
+
+def _group_counts(sizes: dict, ratios: Sequence[float], rng: np.random.Generator) -> dict:
+    """Per-group split counts: each within rounding of its own ratio, totals matching the
+    rounded global ratio where the groups allow (controlled rounding)."""
+    target = split_counts(sum(sizes.values()), ratios)
+    floors = {g: [math.floor(n * r) for r in ratios] for g, n in sizes.items()}
+    deficit = [target[s] - sum(f[s] for f in floors.values()) for s in range(len(ratios))]
+    names = sorted(sizes)
+    out = {}
+    for i in rng.permutation(len(names)):
+        g = names[i]
+        c = list(floors[g])
+        frac = [sizes[g] * r - c[s] for s, r in enumerate(ratios)]
+        open_ = [s for s in range(len(ratios)) if ratios[s] > 0]
+        for s in sorted(open_, key=lambda s: (-deficit[s], -frac[s], s))[: sizes[g] - sum(c)]:
+            c[s] += 1
+            deficit[s] -= 1
+        out[g] = c
+    return out
+
+
+def assign_splits(
+    events: Sequence[tuple[str, str, str]], ratios: Sequence[float], seed: int
+) -> dict[str, str]:
+    """`{event_id: split}` for `(event_id, class, stratum)` triples, reproducible by seed.
+
+    Within a stratum (e.g. full vs partial reach) each class gets its events split within
+    rounding of `ratios`, and the stratum's totals match the rounded ratio.
+    """
+    rng = np.random.default_rng([seed, 7])
+    strata: dict[str, dict[str, list[str]]] = defaultdict(lambda: defaultdict(list))
+    for eid, cls, stratum in events:
+        strata[stratum][cls].append(eid)
+    out = {}
+    for stratum in sorted(strata):
+        groups = strata[stratum]
+        counts = _group_counts({g: len(v) for g, v in groups.items()}, ratios, rng)
+        for g in sorted(groups):
+            ids = sorted(groups[g])
+            ids = [ids[i] for i in rng.permutation(len(ids))]
+            start = 0
+            for split, c in zip(SPLITS, counts[g], strict=True):
+                out.update({eid: split for eid in ids[start : start + c]})
+                start += c
+    return out
+
+
+# --- image geometry -----------------------------------------------------------------------
+
+
+def field_window(hw: tuple[int, int], target_hw: tuple[int, int], fit: str) -> tuple[slice, slice]:
+    """The window of a `hw` frame that becomes the stored field: the centred crop to the
+    aspect of `target_hw` (`fit="crop"`), or all of it (`fit="stretch"`)."""
+    h, w = hw
+    if fit == "stretch":
+        return slice(0, h), slice(0, w)
+    th, tw = target_hw
+    if h * tw > w * th:  # too tall
+        ch = max(1, round(w * th / tw))
+        top = (h - ch) // 2
+        return slice(top, top + ch), slice(0, w)
+    cw = max(1, round(h * tw / th))
+    left = (w - cw) // 2
+    return slice(0, h), slice(left, left + cw)
+
+
+def to_stored(img: np.ndarray, hw: tuple[int, int], channels: int) -> np.ndarray:
+    """A cropped RGB uint8 frame `[h, w, 3]` -> stored size `[H, W, channels]` (INTER_AREA)."""
+    if img.shape[:2] != tuple(hw):
+        interp = cv2.INTER_AREA if img.shape[0] >= hw[0] else cv2.INTER_LINEAR
+        img = cv2.resize(img, (hw[1], hw[0]), interpolation=interp)
+    if channels == 1:
+        img = cv2.cvtColor(img, cv2.COLOR_RGB2GRAY)[..., None]
+    return img
+
+
+def mask_to_stored(mask: np.ndarray, hw: tuple[int, int]) -> np.ndarray:
+    """A bool mask -> stored size (area share >= 0.5), uint8 0/255 `[H, W]`."""
+    m = cv2.resize(mask.astype(np.float32), (hw[1], hw[0]), interpolation=cv2.INTER_AREA)
+    return np.where(m >= 0.5, 255, 0).astype(np.uint8)
+
+
+def _write_png(path: Path, img: np.ndarray) -> None:
+    if img.ndim == 3 and img.shape[2] == 3:
+        img = cv2.cvtColor(img, cv2.COLOR_RGB2BGR)
+    if not cv2.imwrite(str(path), img):
+        raise TacMAEError(f"{path}: could not be written")
+
+
+# --- the writer ---------------------------------------------------------------------------
+
+
+def data_settings(cfg: Config, source: str) -> dict:
+    """What a data set depends on; `ensure_dataset` reuses a folder only if these match."""
+    d = cfg.data
+    out = {
+        "source": source, "image_size": list(d.image_size), "channels": d.channels,
+        "fit": d.fit, "contact": dataclasses.asdict(d.contact),
+        "select": {k: list(v) if isinstance(v, tuple) else v
+                   for k, v in dataclasses.asdict(d.select).items()},
+    }
+    if source == "synth":
+        out["synth"] = {k: list(v) if isinstance(v, tuple) else v
+                        for k, v in dataclasses.asdict(d.synth).items()}
+    return out
+
+
+def _pid_alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        return True
+    return True
+
+
+def remove_stale_partials(out: Path) -> None:
+    """Delete temporary folders of interrupted runs for `out` (their process is gone)."""
+    leftovers = [*out.parent.glob(f".{out.name}.partial-*"), *out.parent.glob(f".{out.name}.old-*")]
+    for p in leftovers:
+        pid = p.name.rsplit("-", 1)[-1]
+        if not pid.isdigit() or not _pid_alive(int(pid)) or int(pid) == os.getpid():
+            shutil.rmtree(p, ignore_errors=True)
+
+
+def check_output(out: Path, overwrite: bool) -> None:
+    """Refuse to replace an existing non-empty folder unless `overwrite`."""
+    if out.exists() and not out.is_dir():
+        raise TacMAEError(f"{out}: exists and is not a folder")
+    if out.is_dir() and any(out.iterdir()) and not overwrite:
+        raise TacMAEError(f"{out}: already exists and is not empty (use --overwrite)")
+
+
+class DatasetWriter:
+    """Writes a data set into `.<name>.partial-<pid>` next to `out`; `commit` renames it.
+
+    Use as a context manager: leaving the block without `commit()` (an error, Ctrl-C)
+    removes the temporary folder, so nothing that loads as a data set is left behind.
+    """
+
+    def __init__(self, out: str | Path, cfg: Config, *, source: str, class_names: list[str],
+                 overwrite: bool = False, extra: dict | None = None):
+        self.out = Path(out)
+        self.cfg, self.source, self.class_names = cfg, source, list(class_names)
+        self.overwrite, self.extra = overwrite, dict(extra or {})
+        check_output(self.out, overwrite)
+        self.out.parent.mkdir(parents=True, exist_ok=True)
+        remove_stale_partials(self.out)
+        self.tmp = self.out.parent / f".{self.out.name}.partial-{os.getpid()}"
+        self.tmp.mkdir()
+        self.rows: list[dict] = []
+        self.groups: dict[str, tuple[str, str]] = {}  # event id -> (class, stratum)
+        self.committed = False
+
+    def __enter__(self) -> DatasetWriter:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        if not self.committed:
+            shutil.rmtree(self.tmp, ignore_errors=True)
+
+    def add_event(
+        self, event_id: str, label: int, placement: str, reference: np.ndarray,
+        frames: Sequence[np.ndarray], fractions: Sequence[float], *,
+        frame_indices: Sequence[int] | None = None, true_fractions: Sequence[float] | None = None,
+        true_masks: Sequence[np.ndarray] | None = None, group: str = "",
+    ) -> int:
+        """Select frames of one event and write them; frames are cropped RGB uint8 at any size.
+
+        Returns the number of frames kept. The reference is written even if none is kept.
+        """
+        if event_id in self.groups:
+            raise TacMAEError(f"event id '{event_id}' occurs twice")
+        d = self.cfg.data
+        hw, ch = tuple(d.image_size), d.channels
+        roles = select_frames(fractions, d.select, event_id)
+        self.groups[event_id] = (str(label), group)
+        ref_rel = f"references/{event_id}.png"
+        (self.tmp / "references").mkdir(exist_ok=True)
+        _write_png(self.tmp / ref_rel, to_stored(reference, hw, ch))
+        indices = list(range(len(frames))) if frame_indices is None else list(frame_indices)
+        kept = 0
+        for i, role in enumerate(roles):
+            if not role:
+                continue
+            rel = f"images/{event_id}/{indices[i]:04d}.png"
+            (self.tmp / rel).parent.mkdir(parents=True, exist_ok=True)
+            _write_png(self.tmp / rel, to_stored(frames[i], hw, ch))
+            mask_rel = ""
+            if true_masks is not None:
+                mask_rel = f"masks/{event_id}/{indices[i]:04d}.png"
+                (self.tmp / mask_rel).parent.mkdir(parents=True, exist_ok=True)
+                _write_png(self.tmp / mask_rel, mask_to_stored(true_masks[i], hw))
+            self.rows.append({
+                "path": rel, "reference": ref_rel, "mask": mask_rel, "label": label,
+                "class_name": self.class_names[label], "event_id": event_id,
+                "frame_index": indices[i], "placement": placement,
+                "contact_fraction": f"{fractions[i]:.4f}",
+                "true_fraction": "" if true_fractions is None else f"{true_fractions[i]:.4f}",
+                "role": role, "split": "",
+            })
+            kept += 1
+        return kept
+
+    def summary(self) -> dict:
+        """`dataset.json` content for the rows so far (splits assigned)."""
+        by_rs = {r: dict.fromkeys(SPLITS, 0) for r in ROLES}
+        by_class = {c: {r: dict.fromkeys(SPLITS, 0) for r in ROLES} for c in self.class_names}
+        for row in self.rows:
+            by_rs[row["role"]][row["split"]] += 1
+            by_class[row["class_name"]][row["role"]][row["split"]] += 1
+        placements = Counter(r["placement"] or "unknown" for r in self.rows)
+        return {
+            "format": FORMAT, "version": VERSION, "complete": True, "source": self.source,
+            "class_names": self.class_names, "image_size": list(self.cfg.data.image_size),
+            "channels": self.cfg.data.channels,
+            "counts": {"images": len(self.rows), "events": len(self.groups),
+                       "by_role_split": by_rs, "by_placement": dict(sorted(placements.items())),
+                       "by_class": by_class},
+            "settings": data_settings(self.cfg, self.source), **self.extra,
+        }
+
+    def commit(self) -> Path:
+        """Assign splits, write manifest and summary, rename into place; returns `out`."""
+        s = self.cfg.data.select
+        events = [(eid, cls, stratum) for eid, (cls, stratum) in sorted(self.groups.items())]
+        splits = assign_splits(events, s.split, s.seed)
+        for row in self.rows:
+            row["split"] = splits[row["event_id"]]
+        buf = io.StringIO()
+        writer = csv.DictWriter(buf, fieldnames=COLUMNS, lineterminator="\n")
+        writer.writeheader()
+        writer.writerows(self.rows)
+        (self.tmp / "manifest.csv").write_text(buf.getvalue())
+        (self.tmp / "dataset.json").write_text(json.dumps(self.summary(), indent=1) + "\n")
+        self._swap_in()
+        self.committed = True
+        return self.out
+
+    def _swap_in(self) -> None:
+        old = None
+        if self.out.exists():
+            check_output(self.out, self.overwrite)
+            old = self.out.parent / f".{self.out.name}.old-{os.getpid()}"
+            os.replace(self.out, old)
+        os.replace(self.tmp, self.out)
+        if old is not None:
+            shutil.rmtree(old, ignore_errors=True)
