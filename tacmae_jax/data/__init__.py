@@ -19,8 +19,8 @@ from tacmae_jax.data.dataset import (
 )
 from tacmae_jax.data.ingest import prepare
 from tacmae_jax.data.pipeline import describe, ensure_dataset, synthesize
-from tacmae_jax.data.prepare import assign_splits, select_frames
 from tacmae_jax.data.preview import write_preview
+from tacmae_jax.data.select import assign_splits, select_frames
 
 __all__ = [
     "COLUMNS",

@@ -17,6 +17,7 @@ selected (adequate/partial) and stored at the configured size. Bad input raises 
 from __future__ import annotations
 
 import dataclasses
+import os
 import re
 from collections import defaultdict
 from collections.abc import Callable
@@ -28,7 +29,7 @@ from tqdm import tqdm
 
 from tacmae_jax.config import Config
 from tacmae_jax.data.contact import contact_fraction
-from tacmae_jax.data.prepare import DatasetWriter, field_window
+from tacmae_jax.data.writer import DatasetWriter, field_window
 from tacmae_jax.errors import TacMAEError
 
 IMAGE_EXT = (".png", ".jpg", ".jpeg", ".bmp")
@@ -79,6 +80,7 @@ def read_image(path: Path) -> np.ndarray:
 
 def read_video(path: Path) -> list[np.ndarray]:
     """All frames of a video as RGB uint8; unreadable, empty or truncated videos raise."""
+    os.environ.setdefault("OPENCV_FFMPEG_LOGLEVEL", "-8")  # errors are ours to report
     cap = cv2.VideoCapture(str(path))
     try:
         if not cap.isOpened():

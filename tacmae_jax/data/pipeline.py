@@ -11,7 +11,7 @@ from tacmae_jax.config import Config
 from tacmae_jax.data import synth, textures
 from tacmae_jax.data.contact import contact_fraction
 from tacmae_jax.data.dataset import load_dataset, read_info
-from tacmae_jax.data.prepare import DatasetWriter, data_settings, field_window
+from tacmae_jax.data.writer import DatasetWriter, data_settings, field_window
 from tacmae_jax.errors import TacMAEError
 
 
