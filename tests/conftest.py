@@ -19,3 +19,14 @@ def tiny_cfg():
 @pytest.fixture(scope="session")
 def configs_dir():
     return ROOT / "configs"
+
+
+# --- data (test_synth, test_prepare, test_loader) -----------------------------------------
+
+
+@pytest.fixture(scope="session")
+def tiny_data_dir(tmp_path_factory, tiny_cfg):
+    """The tiny config's simulated data set, synthesized once per session (about 10 s)."""
+    from tacmae_jax import data
+
+    return data.synthesize(tiny_cfg, tmp_path_factory.mktemp("tinydata") / "ds", progress=False)

@@ -10,7 +10,7 @@ import pytest
 from tacmae_jax import config as config_lib
 from tacmae_jax.config import ContactConfig
 from tacmae_jax.data import contact, synth
-from tacmae_jax.data.prepare import field_window
+from tacmae_jax.data.writer import field_window
 
 
 def _background(h, w, seed=0):

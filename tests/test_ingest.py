@@ -1,0 +1,216 @@
+"""Real-data ingest: the three layouts on small files written here, and every kind of bad
+input as a one-line error with exit code 2 and no output folder left behind."""
+
+import csv
+import json
+
+import cv2
+import numpy as np
+import pytest
+
+from tacmae_jax import data
+from tacmae_jax.cli import main
+from tacmae_jax.data import ingest
+from tacmae_jax.errors import TacMAEError
+
+HW = (96, 128)
+
+
+def _press(n=8, seed=0):
+    """A fake GelSight press: reference + `n` frames whose textured square grows to the field."""
+    h, w = HW
+    yy, xx = np.mgrid[0:h, 0:w].astype(np.float32)
+    ref = np.stack([110 + 40 * xx / w, 120 + 20 * yy / h, 150 - 30 * xx / w], -1)
+    ref[((xx % 10 - 5) ** 2 + (yy % 10 - 5) ** 2) < 4] *= 0.3
+    rng = np.random.default_rng(seed)
+    tex = cv2.resize(rng.uniform(-40, 40, (h // 3, w // 3, 3)), (w, h),
+                     interpolation=cv2.INTER_NEAREST)
+    frames = []
+    for k in range(1, n + 1):
+        side = np.sqrt(k / n)
+        m = (np.abs(yy - h / 2) < side * h / 2) & (np.abs(xx - w / 2) < side * w / 2)
+        f = ref.copy()
+        f[m] += tex[m]
+        frames.append(np.clip(f, 0, 255).astype(np.uint8))
+    return np.clip(ref, 0, 255).astype(np.uint8), frames
+
+
+def _imwrite(path, rgb):
+    path.parent.mkdir(parents=True, exist_ok=True)
+    assert cv2.imwrite(str(path), cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR))
+
+
+def _video(path, frames, fourcc):
+    path.parent.mkdir(parents=True, exist_ok=True)
+    w = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*fourcc), 10, (HW[1], HW[0]))
+    for f in frames:
+        w.write(cv2.cvtColor(f, cv2.COLOR_RGB2BGR))
+    w.release()
+
+
+def _folders(src, classes=("cotton", "denim"), events=3):
+    for c, cls in enumerate(classes):
+        for e in range(events):
+            ref, frames = _press(seed=10 * c + e)
+            ev = src / cls / f"press{e}"
+            if e == 0:  # explicit reference, frames named out of lexical order
+                _imwrite(ev / "reference.png", ref)
+                for k, f in enumerate(frames):
+                    _imwrite(ev / f"frame{k + 1}.jpg", f)
+            else:  # the first frame in name order is the reference
+                for k, f in enumerate([ref, *frames]):
+                    _imwrite(ev / f"{k:03d}.png", f)
+    return src
+
+
+def _prepare(src, out, *extra):
+    return main(["prepare", "--src", str(src), "--out", str(out), "--quiet",
+                 "--set", "data.image_size=[32,32]", *extra])
+
+
+def test_folder_layout(tmp_path, tiny_cfg):
+    src = _folders(tmp_path / "src")
+    out = data.prepare(tiny_cfg, src, tmp_path / "ds", progress=False)
+    ds = data.load_dataset(out)
+    assert ds.class_names == ["cotton", "denim"] and ds.image_shape == (32, 32, 3)
+    assert set(ds.placements) == {""}
+    assert len(ds.select(role="adequate")) > 0 and len(ds.select(role="partial")) > 0
+    events = set(ds.event_ids)
+    assert len(events) == 6 and "cotton__press0" in events
+    info = json.loads((out / "dataset.json").read_text())
+    assert info["source"] == "prepare" and info["skipped"] == []
+    # contact grows with the square: fractions follow frame order within an event
+    rows = [r for r in csv.DictReader((out / "manifest.csv").open())
+            if r["event_id"] == "denim__press1"]
+    fr = [float(r["contact_fraction"]) for r in sorted(rows, key=lambda r: int(r["frame_index"]))]
+    assert fr == sorted(fr) and rows[0]["true_fraction"] == ""
+
+
+def test_natural_frame_order_and_explicit_reference(tmp_path, tiny_cfg):
+    ref, frames = _press()
+    ev = tmp_path / "src" / "a" / "e"
+    _imwrite(ev / "reference.png", ref)
+    for k, f in enumerate(frames):  # frame10 must come after frame9
+        _imwrite(ev / f"frame{k + 3}.png", f)
+    events = ingest.scan(tmp_path / "src")
+    loaded_ref, loaded, idx = events[0].load()
+    assert np.array_equal(loaded_ref, ref) and len(loaded) == len(frames) and idx == list(range(8))
+    assert all(np.array_equal(a, b) for a, b in zip(loaded, frames, strict=True))
+
+
+def test_video_layout(tmp_path):
+    src = tmp_path / "src"
+    for c, cls in enumerate(("silk", "wool")):
+        for e, (ext, cc) in enumerate((("avi", "MJPG"), ("mp4", "mp4v"))):
+            ref, frames = _press(seed=c * 2 + e)
+            _video(src / cls / f"take{e}.{ext}", [ref, *frames], cc)
+    assert _prepare(src, tmp_path / "ds") == 0
+    ds = data.load_dataset(tmp_path / "ds")
+    assert ds.class_names == ["silk", "wool"] and len(set(ds.event_ids)) == 4
+    assert len(ds.select(role="adequate")) > 0
+
+
+def test_gelfabric_layout(tmp_path):
+    src = tmp_path / "src" / "nested"
+    kinds = ["flat", "fold", "rand2"]
+    for fabric in (2, 10):
+        for d, kind in enumerate(kinds):
+            ref, frames = _press(seed=fabric + d)
+            for k, f in enumerate([ref, *frames]):
+                _imwrite(src / f"F{fabric}_{kind}_{k}_2017-0{d + 1}-01.jpg", f)
+    (src / "notes.jpg").write_bytes(b"not part of the data set")  # other names are ignored
+    assert _prepare(tmp_path / "src", tmp_path / "ds") == 0
+    ds = data.load_dataset(tmp_path / "ds")
+    assert ds.class_names == ["F2", "F10"]  # natural order
+    assert sorted(set(ds.placements)) == ["flat", "fold", "random"]
+    assert len(set(ds.event_ids)) == 6 and "F10_2017-03-01" in ds.event_ids
+
+
+# --- bad input ----------------------------------------------------------------------------
+
+
+def _assert_failed(tmp_path, capsys, rc, name):
+    err = capsys.readouterr().err.strip()
+    assert rc == 2
+    assert len(err.splitlines()) == 1 and name in err, err
+    assert not (tmp_path / "ds").exists() and not list(tmp_path.glob(".ds.*"))
+    return err
+
+
+def _truncate(path, keep=0.5):
+    b = path.read_bytes()
+    path.write_bytes(b[: int(len(b) * keep)])
+
+
+@pytest.mark.parametrize("case", ["truncated_jpg", "truncated_png", "garbage_png",
+                                  "truncated_video", "sizes", "no_reference", "empty_class"])
+def test_bad_input_is_a_one_line_error(tmp_path, capsys, case):
+    src = _folders(tmp_path / "src", events=2)
+    bad = {
+        "truncated_jpg": src / "cotton" / "press0" / "frame3.jpg",
+        "truncated_png": src / "denim" / "press1" / "004.png",
+        "garbage_png": src / "denim" / "press1" / "002.png",
+    }
+    if case in ("truncated_jpg", "truncated_png"):
+        _truncate(bad[case])
+        name = bad[case].name
+    elif case == "garbage_png":
+        bad[case].write_bytes(b"\x89PNG\r\n\x1a\n" + bytes(range(256)) * 4)
+        name = bad[case].name
+    elif case == "truncated_video":
+        ref, frames = _press()
+        _video(src / "denim" / "take.avi", [ref, *frames], "MJPG")
+        _truncate(src / "denim" / "take.avi")
+        name = "take.avi"
+    elif case == "sizes":
+        img = cv2.imread(str(src / "denim" / "press1" / "003.png"))
+        cv2.imwrite(str(src / "denim" / "press1" / "003.png"), cv2.resize(img, (64, 48)))
+        name = "003.png"
+    elif case == "no_reference":
+        ev = src / "cotton" / "lonely"
+        _imwrite(ev / "0.png", _press()[0])
+        name = "lonely"
+    else:
+        (src / "silk").mkdir()
+        name = "silk"
+    err = _assert_failed(tmp_path, capsys, _prepare(src, tmp_path / "ds"), name)
+    assert err.startswith("tacmae prepare: error:")
+
+
+def test_empty_or_missing_source(tmp_path, capsys):
+    (tmp_path / "src").mkdir()
+    _assert_failed(tmp_path, capsys, _prepare(tmp_path / "src", tmp_path / "ds"), "src")
+    _assert_failed(tmp_path, capsys, _prepare(tmp_path / "nope", tmp_path / "ds"), "nope")
+
+
+def test_skip_bad_counts_and_reports(tmp_path, capsys):
+    src = _folders(tmp_path / "src", events=2)
+    _truncate(src / "denim" / "press1" / "004.png")
+    (src / "silk").mkdir()  # a class folder without events
+    assert _prepare(src, tmp_path / "ds", "--skip-bad") == 0
+    assert "skipped 2 bad inputs" in capsys.readouterr().out
+    info = json.loads((tmp_path / "ds" / "dataset.json").read_text())
+    reasons = " ".join(s["reason"] for s in info["skipped"])
+    assert "004.png" in reasons and "silk" in reasons
+    ds = data.load_dataset(tmp_path / "ds")
+    assert "denim__press1" not in ds.event_ids and ds.class_names == ["cotton", "denim"]
+
+
+def test_broken_manifest_is_reported_by_file(tmp_path, tiny_cfg, capsys):
+    src = _folders(tmp_path / "src", events=2)
+    out = data.prepare(tiny_cfg, src, tmp_path / "good", progress=False)
+    rows = list(csv.DictReader((out / "manifest.csv").open()))
+    (out / rows[0]["path"]).unlink()
+    with pytest.raises(TacMAEError, match=rows[0]["path"].split("/")[-1]):
+        data.load_dataset(out)
+    rc = main(["pretrain", "--config", "configs/tiny.py", "--workdir", str(tmp_path / "run"),
+               "--data", str(out), "--quiet"])
+    err = capsys.readouterr().err
+    assert rc == 2 and "missing file" in err and len(err.strip().splitlines()) == 1
+    out2 = data.prepare(tiny_cfg, src, tmp_path / "good2", progress=False)
+    text = (out2 / "manifest.csv").read_text().splitlines()
+    header, first = text[0], text[1].split(",")
+    first[header.split(",").index("label")] = "7"
+    (out2 / "manifest.csv").write_text("\n".join([header, ",".join(first), *text[2:]]) + "\n")
+    with pytest.raises(TacMAEError, match=r"manifest.csv line 2: label 7 is out of range 0..1"):
+        data.load_dataset(out2)
