@@ -86,8 +86,9 @@ def test_small_blobs_are_dropped_and_contours_are_in_frame_coordinates():
 def _heldout(calibration: str):
     """Frames, references and true masks of presses never used for calibration."""
     base = config_lib.Config()
-    s = dataclasses.replace(base.data.synth, calibration=calibration, seed=2024,
-                            num_classes=10, events_per_class=2)
+    s = dataclasses.replace(
+        base.data.synth, calibration=calibration, seed=2024, num_classes=10, events_per_class=2
+    )
     cfg = config_lib.replace(base, data={"synth": s})
     win = field_window(s.render_hw, cfg.data.image_size, cfg.data.fit)
     frames, refs, truth = [], [], []
@@ -101,10 +102,13 @@ def _heldout(calibration: str):
 # Measured on 20 held-out events per calibration (markers and noise on); the larger run in
 # bench/data_throughput.py --contact gives gelsight 0.86 / 0.028, gelsight_mini 0.81 / 0.048.
 @pytest.mark.slow
-@pytest.mark.parametrize("calibration,min_iou,max_mae", [
-    ("gelsight", 0.85, 0.04),
-    ("gelsight_mini", 0.80, 0.06),  # below the 0.85 target: see the module docstring of synth
-])
+@pytest.mark.parametrize(
+    "calibration,min_iou,max_mae",
+    [
+        ("gelsight", 0.85, 0.04),
+        ("gelsight_mini", 0.80, 0.06),  # below the 0.85 target: see the module docstring of synth
+    ],
+)
 def test_agrees_with_taxim_ground_truth(calibration, min_iou, max_mae):
     frames, refs, truth = _heldout(calibration)
     r = contact.evaluate(frames, refs, truth, ContactConfig())

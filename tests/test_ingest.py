@@ -23,8 +23,9 @@ def _press(n=8, seed=0):
     ref = np.stack([110 + 40 * xx / w, 120 + 20 * yy / h, 150 - 30 * xx / w], -1)
     ref[((xx % 10 - 5) ** 2 + (yy % 10 - 5) ** 2) < 4] *= 0.3
     rng = np.random.default_rng(seed)
-    tex = cv2.resize(rng.uniform(-40, 40, (h // 3, w // 3, 3)), (w, h),
-                     interpolation=cv2.INTER_NEAREST)
+    tex = cv2.resize(
+        rng.uniform(-40, 40, (h // 3, w // 3, 3)), (w, h), interpolation=cv2.INTER_NEAREST
+    )
     frames = []
     for k in range(1, n + 1):
         side = np.sqrt(k / n)
@@ -64,8 +65,19 @@ def _folders(src, classes=("cotton", "denim"), events=3):
 
 
 def _prepare(src, out, *extra):
-    return main(["prepare", "--src", str(src), "--out", str(out), "--quiet",
-                 "--set", "data.image_size=[32,32]", *extra])
+    return main(
+        [
+            "prepare",
+            "--src",
+            str(src),
+            "--out",
+            str(out),
+            "--quiet",
+            "--set",
+            "data.image_size=[32,32]",
+            *extra,
+        ]
+    )
 
 
 def test_folder_layout(tmp_path, tiny_cfg):
@@ -80,8 +92,9 @@ def test_folder_layout(tmp_path, tiny_cfg):
     info = json.loads((out / "dataset.json").read_text())
     assert info["source"] == "prepare" and info["skipped"] == []
     # contact grows with the square: fractions follow frame order within an event
-    rows = [r for r in csv.DictReader((out / "manifest.csv").open())
-            if r["event_id"] == "denim__press1"]
+    rows = [
+        r for r in csv.DictReader((out / "manifest.csv").open()) if r["event_id"] == "denim__press1"
+    ]
     fr = [float(r["contact_fraction"]) for r in sorted(rows, key=lambda r: int(r["frame_index"]))]
     assert fr == sorted(fr) and rows[0]["true_fraction"] == ""
 
@@ -142,8 +155,18 @@ def _truncate(path, keep=0.5):
     path.write_bytes(b[: int(len(b) * keep)])
 
 
-@pytest.mark.parametrize("case", ["truncated_jpg", "truncated_png", "garbage_png",
-                                  "truncated_video", "sizes", "no_reference", "empty_class"])
+@pytest.mark.parametrize(
+    "case",
+    [
+        "truncated_jpg",
+        "truncated_png",
+        "garbage_png",
+        "truncated_video",
+        "sizes",
+        "no_reference",
+        "empty_class",
+    ],
+)
 def test_bad_input_is_a_one_line_error(tmp_path, capsys, case):
     src = _folders(tmp_path / "src", events=2)
     bad = {
@@ -203,8 +226,18 @@ def test_broken_manifest_is_reported_by_file(tmp_path, tiny_cfg, capsys):
     (out / rows[0]["path"]).unlink()
     with pytest.raises(TacMAEError, match=rows[0]["path"].split("/")[-1]):
         data.load_dataset(out)
-    rc = main(["pretrain", "--config", "configs/tiny.py", "--workdir", str(tmp_path / "run"),
-               "--data", str(out), "--quiet"])
+    rc = main(
+        [
+            "pretrain",
+            "--config",
+            "configs/tiny.py",
+            "--workdir",
+            str(tmp_path / "run"),
+            "--data",
+            str(out),
+            "--quiet",
+        ]
+    )
     err = capsys.readouterr().err
     assert rc == 2 and "missing file" in err and len(err.strip().splitlines()) == 1
     out2 = data.prepare(tiny_cfg, src, tmp_path / "good2", progress=False)

@@ -56,8 +56,12 @@ def test_each_epoch_is_a_permutation_without_remainder(ds):
     sub = ds.select(role="partial")
     loader = data.TrainLoader(sub, 5, seed=0, prefetch=0)
     for epoch in range(2):
-        idx = np.concatenate([loader.indices(epoch * loader.steps_per_epoch + k)
-                              for k in range(loader.steps_per_epoch)])
+        idx = np.concatenate(
+            [
+                loader.indices(epoch * loader.steps_per_epoch + k)
+                for k in range(loader.steps_per_epoch)
+            ]
+        )
         assert len(set(idx)) == len(idx) == loader.steps_per_epoch * 5
     first = loader.indices(0)
     assert not np.array_equal(first, loader.indices(loader.steps_per_epoch))  # reshuffled
@@ -70,8 +74,9 @@ def test_augmentation_only_when_asked(ds):
     plain = data.TrainLoader(sub, 8, seed=1, augment=False, prefetch=0).batch(2)
     aug = data.TrainLoader(sub, 8, seed=1, augment=True, prefetch=0).batch(2)
     np.testing.assert_array_equal(plain["label"], aug["label"])
-    np.testing.assert_array_equal(plain["image"], sub.arrays("raw")[
-        data.TrainLoader(sub, 8, seed=1, prefetch=0).indices(2)])
+    np.testing.assert_array_equal(
+        plain["image"], sub.arrays("raw")[data.TrainLoader(sub, 8, seed=1, prefetch=0).indices(2)]
+    )
     assert not np.array_equal(plain["image"], aug["image"])
     assert 0.0 <= aug["image"].min() and aug["image"].max() <= 1.0
 

@@ -26,8 +26,9 @@ def test_select_frames_follows_the_paper():
     assert len(partial) == 3 and all(0.1 <= fr[i] <= 0.4 for i in partial)
     assert roles[0] == roles[1] == roles[6] == ""  # neither range: dropped
     assert select.select_frames(fr, cfg, "e1") == roles  # reproducible
-    draws = {tuple(select.select_frames(fr, dataclasses.replace(cfg, seed=s), "e1"))
-             for s in range(10)}
+    draws = {
+        tuple(select.select_frames(fr, dataclasses.replace(cfg, seed=s), "e1")) for s in range(10)
+    }
     assert len(draws) > 1  # random among the 4 candidates
     few = select.select_frames([0.2, 0.6], cfg, "e2")
     assert few == ["partial", "adequate"]  # fewer candidates than 3: all of them
@@ -46,8 +47,12 @@ def test_split_counts_largest_remainder():
 
 
 def _events(classes=5, per_class=12, strata=("full",)):
-    return [(f"c{c}_{s}_{i}", f"c{c}", s) for c in range(classes) for s in strata
-            for i in range(per_class)]
+    return [
+        (f"c{c}_{s}_{i}", f"c{c}", s)
+        for c in range(classes)
+        for s in strata
+        for i in range(per_class)
+    ]
 
 
 @pytest.mark.parametrize("per_class", [3, 4, 10, 12, 40])
@@ -150,14 +155,15 @@ def test_ensure_dataset_reuses_given_and_synthesized(tiny_cfg, tiny_data_dir, tm
     wrong = config_lib.replace(tiny_cfg, data={"image_size": (64, 64)}, model={"patch_size": 8})
     with pytest.raises(TacMAEError, match="images are 32x32"):
         data.ensure_dataset(wrong, tmp_path, str(tiny_data_dir))
-    small = config_lib.replace(tiny_cfg, data={"synth": dataclasses.replace(
-        tiny_cfg.data.synth, num_classes=2, events_per_class=3)})
+    small = config_lib.replace(
+        tiny_cfg,
+        data={"synth": dataclasses.replace(tiny_cfg.data.synth, num_classes=2, events_per_class=3)},
+    )
     path = data.ensure_dataset(small, tmp_path / "run", progress=False)
     assert path == tmp_path / "run" / "data" and data.load_dataset(path).num_classes == 2
     stamp = os.stat(path / "dataset.json").st_mtime_ns
     assert data.ensure_dataset(small, tmp_path / "run", progress=False) == path
     assert os.stat(path / "dataset.json").st_mtime_ns == stamp  # reused, not rewritten
-    other = config_lib.replace(small, data={"synth": dataclasses.replace(
-        small.data.synth, seed=5)})
+    other = config_lib.replace(small, data={"synth": dataclasses.replace(small.data.synth, seed=5)})
     data.ensure_dataset(other, tmp_path / "run", progress=False)
     assert os.stat(path / "dataset.json").st_mtime_ns != stamp  # settings changed: remade

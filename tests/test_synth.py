@@ -37,8 +37,16 @@ def _sample(c, seed):
 def test_classes_are_distinct_families_with_jittered_samples():
     classes = textures.fabric_classes(20)
     assert len({c.name for c in classes}) == 20
-    assert {c.family for c in classes} >= {"plain", "twill", "satin", "rib", "knit", "mesh",
-                                           "terry", "denim"}
+    assert {c.family for c in classes} >= {
+        "plain",
+        "twill",
+        "satin",
+        "rib",
+        "knit",
+        "mesh",
+        "terry",
+        "denim",
+    }
     first = [_sample(c, 0) for c in classes]
     for z in first:
         assert z.shape == HW and np.isfinite(z).all()
@@ -121,14 +129,21 @@ def test_marker_grid_and_shift():
 
 @pytest.fixture(scope="module")
 def tiny_cfg_small(tiny_cfg):
-    s = dataclasses.replace(tiny_cfg.data.synth, num_classes=2, events_per_class=4,
-                            partial_event_fraction=0.5)
+    s = dataclasses.replace(
+        tiny_cfg.data.synth, num_classes=2, events_per_class=4, partial_event_fraction=0.5
+    )
     return config_lib.replace(tiny_cfg, data={"synth": s})
 
 
 def test_presses_grow_and_partial_reach_stays_low(tiny_cfg_small):
-    cfg = config_lib.replace(tiny_cfg_small, data={"synth": dataclasses.replace(
-        tiny_cfg_small.data.synth, render_hw=(60, 80), frames_per_event=10)})
+    cfg = config_lib.replace(
+        tiny_cfg_small,
+        data={
+            "synth": dataclasses.replace(
+                tiny_cfg_small.data.synth, render_hw=(60, 80), frames_per_event=10
+            )
+        },
+    )
     events = list(synth.simulate(cfg))
     assert len(events) == 8
     for ev in events:
@@ -174,12 +189,50 @@ def test_synthesize_tiny_is_complete_and_byte_identical(tiny_cfg, tiny_data_dir,
 
 def test_cli_synth_writes_preview(tmp_path, configs_dir):
     out, png = tmp_path / "ds", tmp_path / "preview.png"
-    rc = main(["synth", "--config", str(configs_dir / "tiny.py"), "--out", str(out),
-               "--preview", str(png), "--quiet", "--set", "data.synth.num_classes=2"])
+    rc = main(
+        [
+            "synth",
+            "--config",
+            str(configs_dir / "tiny.py"),
+            "--out",
+            str(out),
+            "--preview",
+            str(png),
+            "--quiet",
+            "--set",
+            "data.synth.num_classes=2",
+        ]
+    )
     assert rc == 0 and (out / "dataset.json").is_file()
     assert png.is_file() and png.stat().st_size < 300_000
     # unchanged settings: kept as is; another existing folder needs --overwrite
-    assert main(["synth", "--config", str(configs_dir / "tiny.py"), "--out", str(out),
-                 "--quiet", "--set", "data.synth.num_classes=2"]) == 0
-    assert main(["synth", "--config", str(configs_dir / "tiny.py"), "--out", str(out),
-                 "--quiet", "--set", "data.synth.num_classes=3"]) == 2
+    assert (
+        main(
+            [
+                "synth",
+                "--config",
+                str(configs_dir / "tiny.py"),
+                "--out",
+                str(out),
+                "--quiet",
+                "--set",
+                "data.synth.num_classes=2",
+            ]
+        )
+        == 0
+    )
+    assert (
+        main(
+            [
+                "synth",
+                "--config",
+                str(configs_dir / "tiny.py"),
+                "--out",
+                str(out),
+                "--quiet",
+                "--set",
+                "data.synth.num_classes=3",
+            ]
+        )
+        == 2
+    )

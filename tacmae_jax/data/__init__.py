@@ -1,10 +1,10 @@
 """Tactile data: taxim-simulated fabric presses, contact area, selection, splits, loaders.
 
-    from tacmae_jax import data
-    path = data.ensure_dataset(cfg, workdir)          # synthesize once, or a given folder
-    ds = data.load_dataset(path)
-    train = ds.select(role="adequate", split="train")
-    loader = data.TrainLoader(train, 64, seed=0, normalize="raw", augment=True, prefetch=2)
+from tacmae_jax import data
+path = data.ensure_dataset(cfg, workdir)          # synthesize once, or a given folder
+ds = data.load_dataset(path)
+train = ds.select(role="adequate", split="train")
+loader = data.TrainLoader(train, 64, seed=0, normalize="raw", augment=True, prefetch=2)
 """
 
 from tacmae_jax.data.contact import contact_contours, contact_fraction, contact_mask, mask_iou

@@ -72,9 +72,7 @@ def difference_map(
     if cfg.marker_contrast <= 0:
         return cv2.blur(a, k, borderType=cv2.BORDER_REFLECT)
     markers = marker_mask(f, cfg.marker_contrast) | marker_mask(r, cfg.marker_contrast)
-    keep = 1.0 - cv2.dilate(markers.astype(np.uint8), np.ones((3, 3), np.uint8)).astype(
-        np.float32
-    )
+    keep = 1.0 - cv2.dilate(markers.astype(np.uint8), np.ones((3, 3), np.uint8)).astype(np.float32)
     num = cv2.blur(a * keep, k, borderType=cv2.BORDER_REFLECT)
     den = cv2.blur(keep, k, borderType=cv2.BORDER_REFLECT)
     return num / np.maximum(den, 0.05)

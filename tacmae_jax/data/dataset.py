@@ -30,8 +30,18 @@ from tacmae_jax.errors import TacMAEError
 FORMAT = "tacmae-dataset"
 VERSION = 1
 COLUMNS = (
-    "path", "reference", "mask", "label", "class_name", "event_id", "frame_index",
-    "placement", "contact_fraction", "true_fraction", "role", "split",
+    "path",
+    "reference",
+    "mask",
+    "label",
+    "class_name",
+    "event_id",
+    "frame_index",
+    "placement",
+    "contact_fraction",
+    "true_fraction",
+    "role",
+    "split",
 )
 ROLES = ("adequate", "partial")
 SPLITS = ("train", "val", "test")
@@ -96,8 +106,9 @@ class _Store:
 class Dataset:
     """A data set or a view of it (`select`). Rows follow the manifest order."""
 
-    def __init__(self, root: Path, info: dict, rows: dict[str, np.ndarray], store: _Store,
-                 index: np.ndarray):
+    def __init__(
+        self, root: Path, info: dict, rows: dict[str, np.ndarray], store: _Store, index: np.ndarray
+    ):
         self.root, self.info, self._rows, self._store, self._index = root, info, rows, store, index
         self.class_names: list[str] = list(info["class_names"])
         self.num_classes = len(self.class_names)
@@ -132,8 +143,9 @@ class Dataset:
     def contact_fractions(self) -> np.ndarray:
         return self.column("contact_fraction").astype(np.float32)
 
-    def select(self, role: str | None = None, split: str | None = None,
-               placement: str | None = None) -> Dataset:
+    def select(
+        self, role: str | None = None, split: str | None = None, placement: str | None = None
+    ) -> Dataset:
         """A view with the rows of one role / split / placement (`None`: any); may be empty."""
         keep = np.ones(len(self._index), bool)
         for name, value, allowed in (("role", role, ROLES), ("split", split, SPLITS)):
@@ -198,8 +210,13 @@ def _parse_row(row: dict, line: int, path: Path, num_classes: int) -> dict:
     if row["role"] not in ROLES or row["split"] not in SPLITS:
         raise TacMAEError(f"{where}: role '{row['role']}' / split '{row['split']}' unknown")
     true = row.get("true_fraction") or ""
-    return {**row, "label": label, "contact_fraction": frac, "frame_index": frame,
-            "true_fraction": float(true) if true else np.nan}
+    return {
+        **row,
+        "label": label,
+        "contact_fraction": frac,
+        "frame_index": frame,
+        "true_fraction": float(true) if true else np.nan,
+    }
 
 
 def read_manifest(root: Path, num_classes: int) -> dict[str, np.ndarray]:
@@ -231,8 +248,7 @@ def load_dataset(path: str | Path) -> Dataset:
     rows = read_manifest(root, len(info["class_names"]))
     h, w = info["image_size"]
     shape = (int(h), int(w), int(info["channels"]))
-    store = _Store(root, [str(p) for p in rows["path"]], [str(p) for p in rows["reference"]],
-                   shape)
+    store = _Store(root, [str(p) for p in rows["path"]], [str(p) for p in rows["reference"]], shape)
     return Dataset(root, info, rows, store, np.arange(len(rows["path"])))
 
 
@@ -273,8 +289,16 @@ class TrainLoader:
     keeps `prefetch` batches ready (0: none).
     """
 
-    def __init__(self, ds: Dataset, batch_size: int, *, seed: int = 0, normalize: str = "raw",
-                 augment: bool = False, prefetch: int = 2):
+    def __init__(
+        self,
+        ds: Dataset,
+        batch_size: int,
+        *,
+        seed: int = 0,
+        normalize: str = "raw",
+        augment: bool = False,
+        prefetch: int = 2,
+    ):
         if normalize not in NORMALIZE:
             raise TacMAEError(f"normalize: '{normalize}' is not one of {NORMALIZE}")
         if batch_size < 1 or len(ds) < batch_size:

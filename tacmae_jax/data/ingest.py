@@ -129,14 +129,17 @@ def _folder_loader(folder: Path):
         elif len(frames) >= 2:
             ref_path, frames, indices = frames[0], frames[1:], list(range(1, len(frames)))
         else:
-            raise TacMAEError(f"{folder}: event has no usable reference (needs reference.png "
-                              "or at least two frames)")
+            raise TacMAEError(
+                f"{folder}: event has no usable reference (needs reference.png "
+                "or at least two frames)"
+            )
         if not frames:
             raise TacMAEError(f"{folder}: event has a reference but no frames")
         ref = read_image(ref_path)
         images = [read_image(p) for p in frames]
         _same_size([ref, *images], [ref_path.name, *[p.name for p in frames]], folder)
         return ref, images, indices
+
     return load
 
 
@@ -147,13 +150,16 @@ def _video_loader(path: Path):
             raise TacMAEError(f"{path}: event has no usable reference (a single frame)")
         _same_size(frames, [f"frame {i}" for i in range(len(frames))], path)
         return frames[0], frames[1:], list(range(1, len(frames)))
+
     return load
 
 
 def scan_folders(src: Path, skipped: list | None = None) -> list[RawEvent]:
     """Events of the folder/video layout, class folders in natural order."""
-    classes = sorted((p for p in src.iterdir() if p.is_dir() and not p.name.startswith(".")),
-                     key=lambda p: natural_key(p.name))
+    classes = sorted(
+        (p for p in src.iterdir() if p.is_dir() and not p.name.startswith(".")),
+        key=lambda p: natural_key(p.name),
+    )
     if not classes:
         raise TacMAEError(f"{src}: empty source (no class folders and no GelFabric frames)")
     events = []
@@ -167,8 +173,11 @@ def scan_folders(src: Path, skipped: list | None = None) -> list[RawEvent]:
             elif entry.suffix.lower() in VIDEO_EXT:
                 found.append(RawEvent(cdir.name, entry.stem, "", entry, _video_loader(entry)))
         if not found:
-            _bad(f"{cdir}: class folder contains no events (sub-folders of frames or videos)",
-                 cdir, skipped)
+            _bad(
+                f"{cdir}: class folder contains no events (sub-folders of frames or videos)",
+                cdir,
+                skipped,
+            )
         events += found
     return events
 
@@ -184,6 +193,7 @@ def _gelfabric_loader(items: list[tuple[int, Path]], where: Path):
         images = [read_image(p) for _, p in items]
         _same_size(images, [p.name for _, p in items], where)
         return images[0], images[1:], numbers[1:]
+
     return load
 
 
@@ -202,12 +212,18 @@ def scan_gelfabric(src: Path, skipped: list | None = None) -> list[RawEvent]:
         where = items[0][1].parent / f"F{fabric}_*_{date}"
         kinds = sorted({k for _, _, k in items})
         if len(kinds) > 1:
-            _bad(f"{where}: one event (fabric {fabric}, date {date}) mixes placements {kinds}",
-                 where, skipped)
+            _bad(
+                f"{where}: one event (fabric {fabric}, date {date}) mixes placements {kinds}",
+                where,
+                skipped,
+            )
             continue
         pairs = [(n, p) for n, p, _ in items]
-        events.append(RawEvent(f"F{fabric}", f"F{fabric}_{date}", kinds[0], where,
-                               _gelfabric_loader(pairs, where)))
+        events.append(
+            RawEvent(
+                f"F{fabric}", f"F{fabric}_{date}", kinds[0], where, _gelfabric_loader(pairs, where)
+            )
+        )
     return events
 
 
@@ -263,8 +279,16 @@ def _store_event(w: DatasetWriter, cfg: Config, eid: str, label: int, ev: RawEve
     return w.add_event(eid, label, ev.placement, ref, frames, fractions, frame_indices=indices)
 
 
-def prepare(cfg: Config, src: str | Path, out_dir: str | Path, *, progress: bool = True,
-            skip_bad: bool = False, layout: str = "auto", overwrite: bool = False) -> Path:
+def prepare(
+    cfg: Config,
+    src: str | Path,
+    out_dir: str | Path,
+    *,
+    progress: bool = True,
+    skip_bad: bool = False,
+    layout: str = "auto",
+    overwrite: bool = False,
+) -> Path:
     """Ingest real recordings under `src` into a data set at `out_dir` (written atomically)."""
     skipped: list | None = [] if skip_bad else None
     events = scan(src, layout, skipped)
@@ -274,11 +298,13 @@ def prepare(cfg: Config, src: str | Path, out_dir: str | Path, *, progress: bool
     label = {c: i for i, c in enumerate(classes)}
     ids = _event_ids(events, all(ev.placement for ev in events))
     extra = {"src": str(Path(src).resolve())}
-    with DatasetWriter(out_dir, cfg, source="prepare", class_names=classes,
-                       overwrite=overwrite, extra=extra) as w:
+    with DatasetWriter(
+        out_dir, cfg, source="prepare", class_names=classes, overwrite=overwrite, extra=extra
+    ) as w:
         stored = 0
-        for eid, ev in tqdm(list(zip(ids, events, strict=True)), desc="prepare", unit="event",
-                            disable=not progress):
+        for eid, ev in tqdm(
+            list(zip(ids, events, strict=True)), desc="prepare", unit="event", disable=not progress
+        ):
             try:
                 _store_event(w, cfg, eid, label[ev.class_name], ev)
                 stored += 1

@@ -22,14 +22,26 @@ def _write_event(w: DatasetWriter, ev: synth.SimEvent, cfg: Config, window) -> i
     ref = ev.reference[window]
     fractions = [contact_fraction(f, ref, cfg.data.contact) for f in frames]
     return w.add_event(
-        ev.spec.name, ev.spec.label, ev.spec.placement, ref, frames, fractions,
-        true_fractions=masks.mean(axis=(1, 2)).tolist(), true_masks=masks,
+        ev.spec.name,
+        ev.spec.label,
+        ev.spec.placement,
+        ref,
+        frames,
+        fractions,
+        true_fractions=masks.mean(axis=(1, 2)).tolist(),
+        true_masks=masks,
         group="full" if ev.spec.reach == "full" else "partial",
     )
 
 
-def synthesize(cfg: Config, out_dir: str | Path, *, progress: bool = True, workers: int = 1,
-               overwrite: bool = False) -> Path:
+def synthesize(
+    cfg: Config,
+    out_dir: str | Path,
+    *,
+    progress: bool = True,
+    workers: int = 1,
+    overwrite: bool = False,
+) -> Path:
     """Simulate `cfg.data.synth` with taxim and write the data set atomically to `out_dir`.
 
     If `out_dir` already holds a complete data set made with the same settings it is kept
@@ -47,8 +59,9 @@ def synthesize(cfg: Config, out_dir: str | Path, *, progress: bool = True, worke
     renderer = synth.Renderer(s)
     window = field_window(renderer.hw, cfg.data.image_size, cfg.data.fit)
     extra = {"calibration": s.calibration, "px_mm": renderer.px_mm}
-    with DatasetWriter(out, cfg, source="synth", class_names=names, overwrite=overwrite,
-                       extra=extra) as w:
+    with DatasetWriter(
+        out, cfg, source="synth", class_names=names, overwrite=overwrite, extra=extra
+    ) as w:
         bar = tqdm(total=len(specs), desc="synth", unit="event", disable=not progress)
         for ev in synth.simulate(cfg, specs, renderer):
             _write_event(w, ev, cfg, window)
@@ -79,8 +92,9 @@ def check_compatible(path: Path, cfg: Config) -> None:
         )
 
 
-def ensure_dataset(cfg: Config, workdir: str | Path, data_dir: str | None = None,
-                   progress: bool = True) -> Path:
+def ensure_dataset(
+    cfg: Config, workdir: str | Path, data_dir: str | None = None, progress: bool = True
+) -> Path:
     """The data set to train on: `data_dir` or `cfg.data.dir` if given (must be complete and
     match the configured image size), else `<workdir>/data`, synthesized once and reused
     while the synth settings are unchanged (re-synthesized when they change)."""
@@ -104,7 +118,8 @@ def describe(path: str | Path) -> str:
         f"{role} " + "/".join(str(c["by_role_split"][role][s]) for s in ("train", "val", "test"))
         for role in ("adequate", "partial")
     ]
-    return (f"{path}: {c['images']} images from {c['events']} events, "
-            f"{len(info['class_names'])} classes; train/val/test {', '.join(parts)}"
-            + (f"; skipped {len(info['skipped'])} bad inputs" if info.get("skipped") else ""))
-
+    return (
+        f"{path}: {c['images']} images from {c['events']} events, "
+        f"{len(info['class_names'])} classes; train/val/test {', '.join(parts)}"
+        + (f"; skipped {len(info['skipped'])} bad inputs" if info.get("skipped") else "")
+    )

@@ -25,8 +25,9 @@ def _tile(img: np.ndarray, ref: np.ndarray, role: str, text: str, cfg: ContactCo
     if big.ndim == 2 or big.shape[2] == 1:
         big = cv2.cvtColor(big.reshape(big.shape[:2]), cv2.COLOR_GRAY2RGB)
     big = np.ascontiguousarray(big)
-    contours = [np.round((c + 0.5) * scale - 0.5).astype(np.int32)
-                for c in contact_contours(img, ref, cfg)]
+    contours = [
+        np.round((c + 0.5) * scale - 0.5).astype(np.int32) for c in contact_contours(img, ref, cfg)
+    ]
     cv2.drawContours(big, contours, -1, _COLORS[role], thickness=2, lineType=cv2.LINE_AA)
     tile = np.full((_TILE + _LABEL_H, _TILE, 3), 255, np.uint8)
     tile[_LABEL_H : _LABEL_H + big.shape[0], : big.shape[1]] = big
@@ -34,8 +35,9 @@ def _tile(img: np.ndarray, ref: np.ndarray, role: str, text: str, cfg: ContactCo
     return tile
 
 
-def write_preview(dataset: str | Path | Dataset, png: str | Path,
-                  cfg: ContactConfig | None = None, seed: int = 0) -> Path:
+def write_preview(
+    dataset: str | Path | Dataset, png: str | Path, cfg: ContactConfig | None = None, seed: int = 0
+) -> Path:
     """Write a 2 x 3 sheet (adequate / partial x flat / fold / random) to `png`.
 
     Real data without placements fills the three columns with random frames instead.
@@ -62,6 +64,5 @@ def write_preview(dataset: str | Path | Dataset, png: str | Path,
     sheet = np.concatenate(rows, axis=0)
     png = Path(png)
     png.parent.mkdir(parents=True, exist_ok=True)
-    cv2.imwrite(str(png), cv2.cvtColor(sheet, cv2.COLOR_RGB2BGR),
-                [cv2.IMWRITE_PNG_COMPRESSION, 9])
+    cv2.imwrite(str(png), cv2.cvtColor(sheet, cv2.COLOR_RGB2BGR), [cv2.IMWRITE_PNG_COMPRESSION, 9])
     return png

@@ -276,16 +276,24 @@ def _finish_event(p: _Pending, rendered: np.ndarray, r: Renderer, names: list[st
     frames, ref = rendered, r.reference().copy()
     if r.cfg.markers:
         ref = ref * (1.0 - MARKER_DARKNESS * _marker_darkness(r.hw, r.px_mm, None))[..., None]
-        frames = np.stack([
-            f * (1.0 - MARKER_DARKNESS * _marker_darkness(
-                r.hw, r.px_mm, marker_shift(pen, r.px_mm)))[..., None]
-            for f, pen in zip(frames, penetration, strict=True)
-        ])
+        frames = np.stack(
+            [
+                f
+                * (
+                    1.0
+                    - MARKER_DARKNESS * _marker_darkness(r.hw, r.px_mm, marker_shift(pen, r.px_mm))
+                )[..., None]
+                for f, pen in zip(frames, penetration, strict=True)
+            ]
+        )
     if r.cfg.noise:
         frames, ref = add_sensor_noise(frames, ref, p.rng)
     return SimEvent(
-        spec=p.spec, class_name=names[p.spec.label], frames=_to_uint8(frames),
-        reference=_to_uint8(ref), true_masks=true_contact(penetration, r.px_mm),
+        spec=p.spec,
+        class_name=names[p.spec.label],
+        frames=_to_uint8(frames),
+        reference=_to_uint8(ref),
+        true_masks=true_contact(penetration, r.px_mm),
         penetration=penetration,
         depths=p.depths,
     )

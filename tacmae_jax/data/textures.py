@@ -61,11 +61,19 @@ def fabric_classes(num_classes: int) -> list[FabricClass]:
         v = c // len(_FAMILIES)
         scale, turn, relief = _VARIANTS[v % len(_VARIANTS)]
         scale *= 1.0 + 0.12 * (v // len(_VARIANTS))
-        out.append(FabricClass(
-            name=f"{fam}_{chr(ord('a') + v)}" if v < 26 else f"{fam}_{v}",
-            family=fam, pitch=pitch * scale, aspect=aspect, angle=angle + turn,
-            thickness=thick * relief, depth=depth * relief, width=width, irregular=irr,
-        ))
+        out.append(
+            FabricClass(
+                name=f"{fam}_{chr(ord('a') + v)}" if v < 26 else f"{fam}_{v}",
+                family=fam,
+                pitch=pitch * scale,
+                aspect=aspect,
+                angle=angle + turn,
+                thickness=thick * relief,
+                depth=depth * relief,
+                width=width,
+                irregular=irr,
+            )
+        )
     return out
 
 
@@ -268,17 +276,13 @@ def placement(
         height = rng.uniform(0.5, 1.2)
         ridge = height / np.cosh(d / width) ** 2
         layer = rng.uniform(0.1, 0.25) * (d > 0)  # the folded-over side has two layers
-        return (ridge + cv2.GaussianBlur(layer.astype(np.float32), (0, 0), 2.0)).astype(
-            np.float32
-        )
+        return (ridge + cv2.GaussianBlur(layer.astype(np.float32), (0, 0), 2.0)).astype(np.float32)
     if kind == "random":
         sig = rng.uniform(2.0, 4.0) / px_mm
         n1 = smooth_noise(rng, shape, sig)
         n2 = smooth_noise(rng, shape, 0.6 * sig)
         wrinkles = (1.0 - np.abs(n2)) ** 2  # sharp-topped ridges where n2 crosses zero
-        return (rng.uniform(0.25, 0.6) * n1 + rng.uniform(0.3, 0.7) * wrinkles).astype(
-            np.float32
-        )
+        return (rng.uniform(0.25, 0.6) * n1 + rng.uniform(0.3, 0.7) * wrinkles).astype(np.float32)
     raise ValueError(f"unknown placement {kind}")
 
 

@@ -74,14 +74,21 @@ def data_settings(cfg: Config, source: str) -> dict:
     """What a data set depends on; `ensure_dataset` reuses a folder only if these match."""
     d = cfg.data
     out = {
-        "source": source, "image_size": list(d.image_size), "channels": d.channels,
-        "fit": d.fit, "contact": dataclasses.asdict(d.contact),
-        "select": {k: list(v) if isinstance(v, tuple) else v
-                   for k, v in dataclasses.asdict(d.select).items()},
+        "source": source,
+        "image_size": list(d.image_size),
+        "channels": d.channels,
+        "fit": d.fit,
+        "contact": dataclasses.asdict(d.contact),
+        "select": {
+            k: list(v) if isinstance(v, tuple) else v
+            for k, v in dataclasses.asdict(d.select).items()
+        },
     }
     if source == "synth":
-        out["synth"] = {k: list(v) if isinstance(v, tuple) else v
-                        for k, v in dataclasses.asdict(d.synth).items()}
+        out["synth"] = {
+            k: list(v) if isinstance(v, tuple) else v
+            for k, v in dataclasses.asdict(d.synth).items()
+        }
     return out
 
 
@@ -119,8 +126,16 @@ class DatasetWriter:
     removes the temporary folder, so nothing that loads as a data set is left behind.
     """
 
-    def __init__(self, out: str | Path, cfg: Config, *, source: str, class_names: list[str],
-                 overwrite: bool = False, extra: dict | None = None):
+    def __init__(
+        self,
+        out: str | Path,
+        cfg: Config,
+        *,
+        source: str,
+        class_names: list[str],
+        overwrite: bool = False,
+        extra: dict | None = None,
+    ):
         self.out = Path(out)
         self.cfg, self.source, self.class_names = cfg, source, list(class_names)
         self.overwrite, self.extra = overwrite, dict(extra or {})
@@ -141,10 +156,18 @@ class DatasetWriter:
             shutil.rmtree(self.tmp, ignore_errors=True)
 
     def add_event(
-        self, event_id: str, label: int, placement: str, reference: np.ndarray,
-        frames: Sequence[np.ndarray], fractions: Sequence[float], *,
-        frame_indices: Sequence[int] | None = None, true_fractions: Sequence[float] | None = None,
-        true_masks: Sequence[np.ndarray] | None = None, group: str = "",
+        self,
+        event_id: str,
+        label: int,
+        placement: str,
+        reference: np.ndarray,
+        frames: Sequence[np.ndarray],
+        fractions: Sequence[float],
+        *,
+        frame_indices: Sequence[int] | None = None,
+        true_fractions: Sequence[float] | None = None,
+        true_masks: Sequence[np.ndarray] | None = None,
+        group: str = "",
     ) -> int:
         """Select frames of one event and write them; frames are cropped RGB uint8 at any size.
 
@@ -172,14 +195,22 @@ class DatasetWriter:
                 mask_rel = f"masks/{event_id}/{indices[i]:04d}.png"
                 (self.tmp / mask_rel).parent.mkdir(parents=True, exist_ok=True)
                 _write_png(self.tmp / mask_rel, mask_to_stored(true_masks[i], hw))
-            self.rows.append({
-                "path": rel, "reference": ref_rel, "mask": mask_rel, "label": label,
-                "class_name": self.class_names[label], "event_id": event_id,
-                "frame_index": indices[i], "placement": placement,
-                "contact_fraction": f"{fractions[i]:.4f}",
-                "true_fraction": "" if true_fractions is None else f"{true_fractions[i]:.4f}",
-                "role": role, "split": "",
-            })
+            self.rows.append(
+                {
+                    "path": rel,
+                    "reference": ref_rel,
+                    "mask": mask_rel,
+                    "label": label,
+                    "class_name": self.class_names[label],
+                    "event_id": event_id,
+                    "frame_index": indices[i],
+                    "placement": placement,
+                    "contact_fraction": f"{fractions[i]:.4f}",
+                    "true_fraction": "" if true_fractions is None else f"{true_fractions[i]:.4f}",
+                    "role": role,
+                    "split": "",
+                }
+            )
             kept += 1
         return kept
 
@@ -192,13 +223,22 @@ class DatasetWriter:
             by_class[row["class_name"]][row["role"]][row["split"]] += 1
         placements = Counter(r["placement"] or "unknown" for r in self.rows)
         return {
-            "format": FORMAT, "version": VERSION, "complete": True, "source": self.source,
-            "class_names": self.class_names, "image_size": list(self.cfg.data.image_size),
+            "format": FORMAT,
+            "version": VERSION,
+            "complete": True,
+            "source": self.source,
+            "class_names": self.class_names,
+            "image_size": list(self.cfg.data.image_size),
             "channels": self.cfg.data.channels,
-            "counts": {"images": len(self.rows), "events": len(self.groups),
-                       "by_role_split": by_rs, "by_placement": dict(sorted(placements.items())),
-                       "by_class": by_class},
-            "settings": data_settings(self.cfg, self.source), **self.extra,
+            "counts": {
+                "images": len(self.rows),
+                "events": len(self.groups),
+                "by_role_split": by_rs,
+                "by_placement": dict(sorted(placements.items())),
+                "by_class": by_class,
+            },
+            "settings": data_settings(self.cfg, self.source),
+            **self.extra,
         }
 
     def commit(self) -> Path:
