@@ -173,6 +173,25 @@ def _add_prepare(sub: argparse._SubParsersAction) -> None:
     p.set_defaults(func=_cmd_prepare)
 
 
+# --- benchmark (tacmae_jax.benchmark) ---------------------------------------------------
+
+
+def _cmd_bench(args: argparse.Namespace) -> int:
+    from tacmae_jax import benchmark
+
+    args.record_command = args.record_command or " ".join(["tacmae", *sys.argv[1:]])
+    benchmark.run(args)
+    return 0
+
+
+def _add_bench(sub: argparse._SubParsersAction) -> None:
+    from tacmae_jax.benchmark import add_arguments
+
+    p = sub.add_parser("bench", help="CPU throughput benchmark over mask ratios and dtypes")
+    add_arguments(p)
+    p.set_defaults(func=_cmd_bench)
+
+
 # --- entry point ----------------------------------------------------------------------
 
 
@@ -192,6 +211,7 @@ _SUBCOMMANDS: list[Callable[[argparse._SubParsersAction], None]] = [
     _add_experiment,
     _add_synth,
     _add_prepare,
+    _add_bench,
 ]
 
 

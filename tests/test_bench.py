@@ -1,0 +1,82 @@
+"""The throughput benchmark runs at a tiny size and writes its JSON, markdown and PNG.
+
+Numbers are never checked here (benchmarks are not unit tests), only that they are there.
+"""
+
+import json
+
+from tacmae_jax import benchmark, cli
+
+REQUIRED = (
+    "variant",
+    "mask_ratio",
+    "compute_dtype",
+    "train_images_per_s",
+    "encode_images_per_s",
+    "compile_s",
+    "init_s",
+    "peak_rss_mb",
+    "flops_per_step",
+    "matmul_peak_share",
+    "float32_peak_share",
+    "bfloat16_peak_share",
+)
+TINY = ["--steps", "1", "--windows", "1", "--warmup", "1", "--max-windows", "2"]
+TINY += ["--peak-n", "128", "--no-data", "--quiet"]
+
+
+def _check_outputs(out, rows_expected):
+    (json_path,) = out.glob("*.json")
+    result = json.loads(json_path.read_text())
+    rows = result["rows"]
+    assert [(r["variant"], r["mask_ratio"], r["compute_dtype"]) for r in rows] == rows_expected
+    for row in rows:
+        missing = [k for k in REQUIRED if k not in row]
+        assert not missing, missing
+        assert row["train_images_per_s"] > 0 and row["flops_per_step"] > 0
+    assert set(result["matmul_peak_gflops"]) == {"float32", "bfloat16"}
+    assert result["machine"]["cores"] >= 1
+    table = json_path.with_suffix(".md").read_text()
+    assert table.count("\n| ") == len(rows)  # a line per row below the header
+    assert json_path.with_suffix(".png").stat().st_size > 1000
+
+
+def test_benchmark_in_process_writes_table_plot_and_results_md(configs_dir, tmp_path):
+    results_md = tmp_path / "RESULTS.md"
+    results_md.write_text("# Results\n\nhand-written notes\n")
+    args = ["--config", str(configs_dir / "tiny.py"), "--ratios", "0.5", "--dtypes", "float32"]
+    args += ["--memory-size", "0", "--in-process", "--out", str(tmp_path / "out")]
+    args += ["--results-md", str(results_md), *TINY]
+    assert benchmark.main(args) == 0
+    _check_outputs(tmp_path / "out", [("tacmae", 0.5, "float32"), ("vit", 0.0, "float32")])
+    text = results_md.read_text()
+    assert "hand-written notes" in text and text.count(benchmark.RESULTS_BEGIN) == 1
+    assert "| vit | 32 | 0.0 | float32 |" in text
+
+
+def test_results_md_keeps_notes_and_replaces_the_generated_block(tmp_path):
+    path = tmp_path / "RESULTS.md"
+    path.write_text("# Results\n\nnotes before\n")
+    machine = {"cpu": "cpu", "cores": 2, "isa": [], "memory_gb": 1, "jax": "x", "load_avg_1m": 0}
+    benchmark.update_results_md(path, "table one\n", "cmd", machine)
+    path.write_text(path.read_text() + "\nnotes after\n")
+    benchmark.update_results_md(path, "table two\n", "cmd", machine)
+    text = path.read_text()
+    assert "table two" in text and "table one" not in text
+    assert text.index("notes before") < text.index("table two") < text.index("notes after")
+
+
+def test_cli_bench_measures_a_row_in_a_fresh_process(configs_dir, tmp_path):
+    args = ["bench", "--config", str(configs_dir / "tiny.py"), "--ratios", "--no-vit"]
+    args += ["--dtypes", "bfloat16", "--memory-size", "48"]
+    args += ["--out", str(tmp_path), "--results-md", "", *TINY]
+    assert cli.main(args) == 0
+    _check_outputs(tmp_path, [("tacmae", 0.7, "bfloat16")])
+    rows = json.loads(next(tmp_path.glob("*.json")).read_text())["rows"]
+    assert rows[0]["image_size"] == 48 and rows[0]["num_patches"] == 36
+
+
+def test_timed_windows_reports_every_window():
+    timing = benchmark.Timing(steps=1, windows=2, max_windows=3, max_other_load=1.0)
+    res = benchmark.timed_windows(lambda: 10, timing)
+    assert len(res["windows"]) == 2 and res["clean_windows"] == 2 and res["median"] > 0
