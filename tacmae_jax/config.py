@@ -286,6 +286,8 @@ def _validate_data(d: DataConfig) -> None:
     c = d.contact
     if c.work_width < 16 or c.blur < 1 or c.threshold <= 0 or c.open_kernel < 0:
         raise TacMAEError("data.contact: work_width >= 16, blur >= 1, threshold > 0, open >= 0")
+    if c.erode < 0 or c.highpass < 0 or c.seed_factor < 0 or not 0 <= c.marker_contrast < 1:
+        raise TacMAEError("data.contact: erode, highpass, seed_factor >= 0, marker_contrast < 1")
     sel = d.select
     if not 0.0 <= sel.partial_min < sel.partial_max <= sel.adequate_min < 1.0:
         raise TacMAEError(

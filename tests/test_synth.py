@@ -236,3 +236,8 @@ def test_cli_synth_writes_preview(tmp_path, configs_dir):
         )
         == 2
     )
+
+
+def test_builtin_data_defaults_equal_configs_default(configs_dir):
+    # `tacmae synth --out DIR` without --config must make what configs/default.py trains on
+    assert config_lib.load_config(configs_dir / "default.py").data == config_lib.Config().data
