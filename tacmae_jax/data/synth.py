@@ -6,6 +6,15 @@ gap between fabric and gel, so the true contact grows from a touch to (nearly) t
 field; partial-reach events (object edge, tilt) stay low for the whole press. Every event is a
 pure function of `np.random.default_rng([seed, event_id])`; frames of several events are
 rendered in fixed-size taxim batches.
+
+Ground truth: a pixel is in contact where the fabric presses into the gel *surface* (for the
+domed `gelsight` gel, height <= gel height, not <= 0, or a flat press would touch everywhere
+at once) by at least `TRUE_CONTACT_MM`, with gaps between touching threads narrower than
+2 x `TRUE_CLOSE_MM` bridged (the apparent contact area that `findContours` measures).
+taxim's `contact_scale` is lowered to 0.05 so the gel takes the fabric's shape over that
+whole area. Detection agrees with it to IoU 0.86 / fraction MAE 0.03 on the domed gel; on
+the flat `gelsight_mini` gel to IoU 0.81 / MAE 0.05, since there light touches barely show
+and taxim's smooth deformation around thin contact bands reads as contact.
 """
 
 from __future__ import annotations
