@@ -215,9 +215,23 @@ _SUBCOMMANDS: list[Callable[[argparse._SubParsersAction], None]] = [
 ]
 
 
+def _enable_compilation_cache() -> None:
+    """Reuse compiled XLA programs across runs (resumed runs, repeated experiments)."""
+    import os
+
+    if "JAX_COMPILATION_CACHE_DIR" in os.environ:
+        return
+    import jax
+
+    path = os.path.join(os.path.expanduser("~"), ".cache", "tacmae_jax", "xla")
+    jax.config.update("jax_compilation_cache_dir", path)
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
+    _enable_compilation_cache()
     try:
         code = args.func(args)
     except TacMAEError as e:

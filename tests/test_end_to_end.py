@@ -8,10 +8,8 @@ from tacmae_jax import cli
 
 
 @pytest.fixture(scope="module")
-def tiny_data(tmp_path_factory, configs_dir):
-    out = tmp_path_factory.mktemp("data") / "fabrics"
-    assert cli.main(["synth", "--config", str(configs_dir / "tiny.py"), "--out", str(out)]) == 0
-    return out
+def tiny_data(tiny_data_dir):
+    return tiny_data_dir  # conftest: the tiny config's data set, synthesized once per session
 
 
 @pytest.mark.slow

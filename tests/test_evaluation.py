@@ -53,6 +53,7 @@ def test_confusion_and_batched_extraction():
 
     x = np.arange(7 * 2 * 2, dtype=np.float32).reshape(7, 2, 2)
     np.testing.assert_allclose(extract_batched(f, x, 3), x.sum(axis=(1, 2)))
+    np.testing.assert_allclose(extract_batched(f, x[:2], 3), x[:2].sum(axis=(1, 2)))
     assert calls == [(3, 2, 2)]  # one shape, one trace, padding included
 
 

@@ -13,12 +13,13 @@ def extract_batched(
 ) -> np.ndarray:
     """Apply a jitted `fn` ([B, ...] -> [B, ...]) over `images` in fixed-size batches.
 
-    The last batch is padded to `batch_size`, so `fn` compiles once whatever the array size.
+    Every call uses `batch_size` rows (the last batch, or a small array, is padded by
+    repeating its last row), so `fn` compiles once whatever the array sizes.
     """
     n = len(images)
     if n == 0:
         raise ValueError("extract_batched got no images")
-    b = min(batch_size, n)
+    b = batch_size
     outs = []
     for start in range(0, n, b):
         chunk = images[start : start + b]

@@ -247,7 +247,7 @@ def plot_losses(metrics_path: Path, out_png: Path) -> Path | None:
     steps = [r["step"] for r in rows]
     fig, ax = plt.subplots(figsize=(5, 3.2), dpi=100)
     for key in ("loss", "rec", "ce"):
-        vals = [r[key] for r in rows]
+        vals = [r.get(key, 0.0) for r in rows]
         if any(vals):
             ax.plot(steps, vals, label=key)
     ax.set_xlabel("step")
