@@ -1,9 +1,16 @@
 """Shared fixtures: tiny configs and models (dims 16-32, 1-2 layers, small images)."""
 
+import os
 import sys
+import tempfile
 from pathlib import Path
 
 import pytest
+
+# One persistent XLA cache for the whole session, inherited by the subprocess tests: the same
+# tiny programs compile once instead of once per test.
+os.environ.setdefault("JAX_COMPILATION_CACHE_DIR", tempfile.mkdtemp(prefix="tacmae-xla-"))
+os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0.5")
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(Path(__file__).parent))  # tests/arrays.py
