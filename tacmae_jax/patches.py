@@ -79,7 +79,8 @@ def random_masking(key: jax.Array, num_patches: int, mask_ratio: float) -> Mask:
     that keeps no patch raises `TacMAEError` (a `ValueError`).
     """
     keep = num_kept(num_patches, mask_ratio)
-    ids_shuffle = jax.random.permutation(key, num_patches)
+    noise = jax.random.bits(key, (num_patches,), jnp.uint32)  # as the reference: argsort(noise)
+    ids_shuffle = jnp.argsort(noise)
     ids_restore = jnp.argsort(ids_shuffle)
     mask = (ids_restore >= keep).astype(jnp.float32)
     return Mask(ids_keep=ids_shuffle[:keep], mask=mask, ids_restore=ids_restore)

@@ -8,6 +8,8 @@ LayerNorm statistics and the softmax run in float32 whatever `dtype` is.
 
 from __future__ import annotations
 
+import math
+
 import flax.linen as nn
 import jax
 import jax.numpy as jnp
@@ -47,14 +49,20 @@ class Attention(nn.Module):
     def __call__(self, x: jax.Array) -> jax.Array:
         head_dim = self.dim // self.heads
         qkv = dense(3 * self.dim, self.dtype, "qkv")(x)
-        qkv = qkv.reshape(*x.shape[:-1], 3, self.heads, head_dim)
-        q, k, v = qkv[..., 0, :, :], qkv[..., 1, :, :], qkv[..., 2, :, :]
+        # split (its gradient is one concatenate), not index (three pads and a sum)
+        split = jnp.split(qkv, 3, axis=-1)
+        q, k, v = (t.reshape(*x.shape[:-1], self.heads, head_dim) for t in split)
         q = q * jnp.asarray(head_dim**-0.5, self.dtype)
         logits = jnp.einsum("...qhd,...khd->...hqk", q, k, preferred_element_type=jnp.float32)
         weights = jax.nn.softmax(logits, axis=-1).astype(self.dtype)
         out = jnp.einsum("...hqk,...khd->...qhd", weights, v)
         out = out.reshape(*x.shape[:-1], self.dim)
         return dense(self.dim, self.dtype, "proj")(out)
+
+
+def gelu(x: jax.Array) -> jax.Array:
+    """Exact GELU, `x * Phi(x)`, written with erf (`jax.nn.gelu` uses erfc, slower on CPUs)."""
+    return x * (0.5 + 0.5 * jax.lax.erf(x * jnp.asarray(1 / math.sqrt(2), x.dtype)))
 
 
 class Mlp(nn.Module):
@@ -67,7 +75,7 @@ class Mlp(nn.Module):
     @nn.compact
     def __call__(self, x: jax.Array) -> jax.Array:
         h = dense(self.hidden, self.dtype, "fc1")(x)
-        h = nn.gelu(h, approximate=False)
+        h = gelu(h)
         return dense(self.dim, self.dtype, "fc2")(h)
 
 
@@ -111,11 +119,11 @@ class Encoder(nn.Module):
 
     @nn.compact
     def __call__(self, patches: jax.Array, ids_keep: jax.Array | None = None) -> jax.Array:
-        x = dense(self.dim, self.dtype, "patch_embed")(patches.astype(self.dtype))
         pos = jnp.asarray(sincos_pos_embed_2d(self.dim, self.grid_hw), self.dtype)
-        x = x + pos
-        if ids_keep is not None:
-            x = gather_tokens(x, ids_keep)
+        pos = jnp.broadcast_to(pos, (*patches.shape[:-1], self.dim))
+        if ids_keep is not None:  # mask the inputs first: embed only the visible patches
+            patches, pos = gather_tokens(patches, ids_keep), gather_tokens(pos, ids_keep)
+        x = dense(self.dim, self.dtype, "patch_embed")(patches.astype(self.dtype)) + pos
         for i in range(self.depth):
             x = Block(self.dim, self.heads, self.mlp_ratio, self.dtype, name=f"block{i}")(x)
         return LayerNorm(self.dtype, name="norm")(x)
