@@ -5,8 +5,9 @@ fresh process so that compile, init and peak memory are cold and independent:
 
 - `train_images_per_s`: median over timed windows of the jitted train step (after warm-up);
 - `encode_images_per_s`: the encoder alone on full (unmasked) images, jitted;
-- `compile_s` (trace + XLA compile of the train step), `init_s` (`create_state`, compile
-  included), `peak_rss_mb` (the process's peak resident memory, compile included);
+- `compile_s` (trace + XLA compile of the train step, with JAX's persistent compilation
+  cache off), `init_s` (`create_state`, compile included), `peak_rss_mb` (the process's peak
+  resident memory, compile included);
 - `flops_per_step` from XLA's cost analysis, hence the achieved GFLOP/s and its share of the
   float32 / bfloat16 matmul peaks measured by the same run (`matmul_peak_share` is the share
   of the row's own dtype).
@@ -32,6 +33,7 @@ import socket
 import statistics
 import subprocess
 import sys
+import tempfile
 import time
 from pathlib import Path
 from typing import Any
@@ -262,14 +264,17 @@ def _row_in_subprocess(config: str, overrides: list[str], spec: RowSpec, timing:
             "timing": dataclasses.asdict(timing),
         }
     )
+    env = {k: v for k, v in os.environ.items() if not k.startswith("JAX_COMPILATION_CACHE")}
+    env["JAX_ENABLE_COMPILATION_CACHE"] = "false"  # compile times are cold, never cached
     proc = subprocess.run(
         [sys.executable, "-m", "tacmae_jax.benchmark", "--row", payload],
         capture_output=True,
         text=True,
+        env=env,
     )
     if proc.returncode != 0:
         raise TacMAEError(f"benchmark row {spec} failed:\n{proc.stderr[-2000:]}")
-    return json.loads(proc.stdout.strip().splitlines()[-1])
+    return {**json.loads(proc.stdout.strip().splitlines()[-1]), "cold_compile": True}
 
 
 def _row_main(payload: str) -> None:
@@ -369,6 +374,24 @@ def _fmt_load(x: float | None) -> str:
     return "-" if x is None else f"{100 * x:.0f}%"
 
 
+def data_markdown(data: dict | None) -> str:
+    """The data side in two lines (taxim rendering, TrainLoader), when it was measured."""
+    if not data or "taxim" not in data:
+        return "" if not data else f"\nData side: failed ({data.get('error', '')[-200:]}).\n"
+    t = data["taxim"][0]
+    text = (
+        f"\nData side (`bench/data_throughput.py`): taxim {t['frames_per_s']:.1f} frames/s at "
+        f"{t['render_hw'][0]}x{t['render_hw'][1]}, batch {t['batch']}"
+    )
+    if data.get("synth"):
+        text += f"; whole synthesis {data['synth'][0]['events_per_s']:.2f} events/s"
+    loader = ", ".join(
+        f"{r['normalize']}{'+aug' if r['augment'] else ''} {r['batches_per_s']:.0f}"
+        for r in data.get("loader", [])
+    )
+    return text + f"; TrainLoader batches/s (batch {data['loader'][0]['batch']}): {loader}.\n"
+
+
 def plot_ratios(rows: list[dict], out_png: Path) -> Path:
     """Train images/s against mask ratio, one line per dtype (ViT as a marker at 0)."""
     import matplotlib
@@ -418,18 +441,21 @@ def update_results_md(path: Path, table: str, command: str, machine: dict) -> No
     path.write_text(text)
 
 
-def data_throughput(script: Path) -> dict | None:
-    """Numbers of the data side (taxim frames/s, loader batches/s) from the data engineer's
-    `bench/data_throughput.py`, run as is; its last JSON line is kept, or its output tail."""
+def data_throughput(script: Path, config: str) -> dict | None:
+    """The data side (taxim frames/s, synthesis events/s, loader batches/s) from the data
+    engineer's `bench/data_throughput.py`, run as is with `--out` into a temporary file."""
     if not script.is_file():
         return None
-    proc = subprocess.run([sys.executable, str(script)], capture_output=True, text=True)
-    for line in reversed(proc.stdout.strip().splitlines()):
-        try:
-            return json.loads(line)
-        except json.JSONDecodeError:
-            continue
-    return {"returncode": proc.returncode, "output": proc.stdout[-2000:] + proc.stderr[-1000:]}
+    with tempfile.TemporaryDirectory() as tmp:
+        out = Path(tmp) / "data.json"
+        proc = subprocess.run(
+            [sys.executable, str(script), "--config", config, "--out", str(out)],
+            capture_output=True,
+            text=True,
+        )
+        if proc.returncode != 0 or not out.is_file():
+            return {"returncode": proc.returncode, "error": proc.stderr[-2000:]}
+        return json.loads(out.read_text())
 
 
 def run(args: argparse.Namespace) -> dict[str, Any]:
@@ -459,7 +485,7 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
         if args.in_process:
             row_cd = config_lib.load_configdict(args.config)
             config_lib.apply_overrides(row_cd, args.overrides)
-            row = measure_row(row_cd, spec, timing)
+            row = {**measure_row(row_cd, spec, timing), "cold_compile": False}
         else:
             row = _row_in_subprocess(args.config, args.overrides, spec, timing)
         rows.append(row)
@@ -475,7 +501,7 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
     end_peaks = {d: matmul_peak(d, args.peak_n)["gflops"] for d in DTYPES}
     peaks = {d: max(peaks[d], end_peaks[d]) for d in DTYPES}
     add_peak_shares(rows, peaks)
-    data = None if args.no_data else data_throughput(Path(args.data_script))
+    data = None if args.no_data else data_throughput(Path(args.data_script), args.config)
     return _write(args, rows, peaks, machine, data, timing)
 
 
@@ -484,7 +510,7 @@ def _write(args, rows, peaks, machine, data, timing) -> dict[str, Any]:
     out.mkdir(parents=True, exist_ok=True)
     stem = f"{datetime.date.today().isoformat()}-{machine['host']}"
     command = args.record_command or " ".join(["python bench/throughput.py", *sys.argv[1:]])
-    table = markdown_table(rows, peaks, args.peak_n)
+    table = markdown_table(rows, peaks, args.peak_n) + data_markdown(data)
     result = {
         "command": command,
         "machine": machine,
