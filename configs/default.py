@@ -1,6 +1,12 @@
-"""The CPU default: simulated fabrics, a small TacMAE, sized for a 2-core machine.
+"""The CPU default: simulated fabrics, a small TacMAE, sized so that the whole protocol
+(`tacmae experiment`) finishes in about 15 minutes on 2 CPU cores.
 
-    tacmae pretrain --config configs/default.py --workdir runs/default
+    tacmae experiment --config configs/default.py --workdir runs/default
+    tacmae pretrain --config configs/default.py --workdir runs/pretrain
+
+Cut against the paper's scale (configs/paper.py): 20 simulated classes instead of 118 real
+fabrics, 64x64 images, a 3-block 96-wide encoder, 300 steps, 4 sweep ratios, one seed per
+sweep point.
 """
 
 import ml_collections
@@ -13,26 +19,31 @@ def get_config() -> ml_collections.ConfigDict:
     c.model = m = ml_collections.ConfigDict()
     m.variant = "tacmae"  # tacmae (rec + ce) | mae (rec only) | vit (ce only, all patches)
     m.patch_size = 8  # 64x64 images -> 8x8 = 64 patches
-    m.enc_dim = 128  # encoder width
-    m.enc_depth = 4  # encoder blocks
-    m.enc_heads = 4  # encoder attention heads
-    m.dec_dim = 96  # decoder width
-    m.dec_depth = 2  # decoder blocks
+    m.enc_dim = 96  # encoder width
+    m.enc_depth = 3  # encoder blocks
+    m.enc_heads = 3  # encoder attention heads
+    m.dec_dim = 64  # decoder width
+    m.dec_depth = 1  # decoder blocks
     m.dec_heads = 4  # decoder attention heads
     m.mlp_ratio = 4.0  # MLP hidden width / model width
-    m.head_hidden = 128  # width of the classification head's hidden layer
-    m.head_final_relu = True  # the paper's "each layer followed by a ReLU" (logits too)
+    m.head_hidden = 96  # width of the classification head's hidden layer
+    # The paper's text puts a ReLU after the logits too ("each layer followed by a ReLU").
+    # Measured here: with it, the logits of a 20-class head clamp to 0 early and the whole
+    # network gets zero gradient (ce stuck at ln 20). So off by default; True is faithful.
+    m.head_final_relu = False
     m.mask_ratio = 0.7  # share of patches hidden from the encoder
-    m.norm_pix_loss = False  # per-patch normalised targets (reference MAE option)
+    m.norm_pix_loss = True  # per-patch normalised targets: texture, not the static background
     m.lambda_rec = 1.0  # weight of the masked reconstruction loss
     m.lambda_ce = 0.01  # weight of the head's cross-entropy
     m.compute_dtype = "float32"  # float32 | bfloat16 matmuls (params stay float32)
+    m.pixel_mean = 0.5  # encoder input: (image - pixel_mean) / pixel_std
+    m.pixel_std = 0.07  # about the std of background-subtracted frames
 
     c.data = d = ml_collections.ConfigDict()
     d.dir = ""  # prepared data set; empty: simulate with taxim into <workdir>/data
     d.image_size = (64, 64)  # (H, W) model input
     d.channels = 3  # RGB tactile frames
-    d.normalize = "raw"  # raw RGB in [0, 1] | diff: clip(frame - reference + 0.5, 0, 1)
+    d.normalize = "diff"  # raw RGB in [0, 1] | diff: clip(frame - reference + 0.5, 0, 1)
     d.fit = "crop"  # crop frames to the aspect of image_size, then resize | stretch
     d.augment = True  # flips and small crops during pretraining
     d.prefetch = 2  # batches prepared ahead in a background thread
@@ -70,20 +81,20 @@ def get_config() -> ml_collections.ConfigDict:
     sel.seed = 0  # selection and split seed
 
     c.opt = o = ml_collections.ConfigDict()
-    o.base_lr = 1.5e-4  # lr = base_lr * batch_size / 256
+    o.base_lr = 2e-3  # lr = base_lr * batch_size / 256 (short runs on small data)
     o.min_lr = 1e-6  # floor of the cosine schedule
-    o.warmup_steps = 100  # linear warmup, per step
+    o.warmup_steps = 30  # linear warmup, per step
     o.weight_decay = 0.05  # AdamW decay, not on biases, norms, tokens, position embeddings
     o.b1 = 0.9
     o.b2 = 0.95
     o.clip_norm = 0.0  # global-norm gradient clipping; 0 disables
 
     c.train = t = ml_collections.ConfigDict()
-    t.batch_size = 64
-    t.steps = 1000  # optimizer steps
+    t.batch_size = 32
+    t.steps = 300  # optimizer steps (about 11 epochs of the default adequate train split)
     t.seed = 0  # init, masking and data-order seed
     t.log_every = 20  # steps between metric lines
-    t.ckpt_every = 200  # steps between checkpoints
+    t.ckpt_every = 100  # steps between checkpoints
     t.keep_checkpoints = 3  # checkpoints kept
 
     c.eval = e = ml_collections.ConfigDict()
@@ -93,8 +104,8 @@ def get_config() -> ml_collections.ConfigDict:
     e.probe_weight_decay = 0.0  # linear-probe weight decay
 
     c.baseline = b = ml_collections.ConfigDict()
-    b.widths = (32, 64, 128)  # channels of the VGG-style conv blocks
-    b.hidden = 128  # feature width before the classifier
+    b.widths = (16, 32, 64)  # channels of the VGG-style conv blocks
+    b.hidden = 64  # feature width before the classifier
     b.lr = 1e-3  # AdamW learning rate
     b.weight_decay = 1e-4
     b.steps = 0  # 0: as many steps as train.steps
@@ -104,7 +115,7 @@ def get_config() -> ml_collections.ConfigDict:
     x.baselines = ("yuan", "cao")  # Table II: the CNN baselines
     x.seeds = 3  # replicates per variant (mean +- std)
     x.vmap_seeds = True  # replicates in one compiled program (vmapped train step)
-    x.sweep_ratios = (0.1, 0.3, 0.5, 0.7, 0.9)  # TacMAE mask-ratio sweep
+    x.sweep_ratios = (0.1, 0.5, 0.7, 0.9)  # TacMAE mask-ratio sweep (0.7 reuses the main run)
     x.sweep_seeds = 1  # replicates per sweep point
     x.recon_ratios = (0.1, 0.7, 0.9)  # reconstruction figure
 

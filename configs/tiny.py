@@ -37,5 +37,5 @@ def get_config():
     c.baseline.widths = (8, 16)
     c.baseline.hidden = 32
     c.experiment.seeds = 2
-    c.experiment.sweep_ratios = (0.25, 0.75)
+    c.experiment.sweep_ratios = (0.5, 0.7)  # 0.7 reuses the main TacMAE run
     return c

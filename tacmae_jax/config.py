@@ -44,6 +44,8 @@ class ModelConfig:
     lambda_rec: float = 1.0
     lambda_ce: float = 0.01
     compute_dtype: str = "float32"  # float32 | bfloat16 (params stay float32)
+    pixel_mean: float = 0.5  # the encoder sees (image - pixel_mean) / pixel_std
+    pixel_std: float = 0.25  # (targets stay in image units)
 
     @property
     def effective_mask_ratio(self) -> float:

@@ -79,7 +79,7 @@ def test_tiny_experiment_end_to_end_and_resume(tmp_path, configs_dir, tiny_data,
     ]
     assert cli.main(argv) == 0
     res = json.loads((work / "results.json").read_text())
-    assert set(res["rows"]) >= {"tacmae", "mae", "vit", "yuan", "cao", "sweep_0.25", "sweep_0.75"}
+    assert set(res["rows"]) >= {"tacmae", "mae", "vit", "yuan", "cao", "sweep_0.50", "sweep_0.70"}
     for row in res["rows"].values():
         assert 0 <= row["zero_shot"][0] <= 100 and 0 <= row["finetune"][0] <= 100
     report = (work / "report.md").read_text()

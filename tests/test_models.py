@@ -105,7 +105,8 @@ def test_head_final_relu_switch(tiny_cfg):
     lat = jax.random.normal(jax.random.key(1), (64, 16, 32))
     logits = model.classify(params["head"], lat)
     assert float(logits.min()) < 0  # no ReLU after the logits
-    relu_model = TacMAE.from_config(tiny_cfg.model, (32, 32, 3), 4)
+    relu_cfg = config.replace(tiny_cfg, model={"head_final_relu": True})
+    relu_model = TacMAE.from_config(relu_cfg.model, (32, 32, 3), 4)
     assert float(relu_model.classify(params["head"], lat).min()) >= 0
 
 
