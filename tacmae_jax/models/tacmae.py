@@ -107,7 +107,8 @@ class TacMAE:
     ) -> jax.Array:
         """Images [..., H, W, C] (visible patches `ids_keep` [..., K], or all) -> [..., K, dim]."""
         self._check_images(images)
-        return self.encoder.apply({"params": enc_params}, self.patchify(images), ids_keep)
+        x = (images - self.cfg.pixel_mean) / self.cfg.pixel_std  # standardised encoder input
+        return self.encoder.apply({"params": enc_params}, self.patchify(x), ids_keep)
 
     def decode(self, dec_params: Params, latents: jax.Array, ids_restore: jax.Array) -> jax.Array:
         """Latents [..., K, dim] + `ids_restore` [..., N] -> predicted patches [..., N, P*P*C]."""
