@@ -90,6 +90,12 @@ def train_step(
     return TrainState(step=state.step + 1, params=params, opt_state=opt_state), metrics
 
 
+def compiler_options() -> dict[str, Any] | None:
+    """XLA options for the train step: on CPUs, LLVM -O1 for its few hundred small kernels
+    (compile of config B 12.6 s -> 10.9 s, images/s unchanged; see bench/RESULTS.md)."""
+    return {"xla_backend_optimization_level": 1} if jax.default_backend() == "cpu" else None
+
+
 def make_train_step(
     model: TacMAE, tx: optax.GradientTransformation, schedule: optax.Schedule
 ) -> Any:
@@ -98,7 +104,7 @@ def make_train_step(
     def step(state: TrainState, batch: Batch, key: jax.Array) -> tuple[TrainState, Metrics]:
         return train_step(model, tx, schedule, state, batch, key)
 
-    return jax.jit(step, donate_argnums=0)
+    return jax.jit(step, donate_argnums=0, compiler_options=compiler_options())
 
 
 def make_eval_step(model: TacMAE) -> Any:
