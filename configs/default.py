@@ -5,8 +5,8 @@
     tacmae pretrain --config configs/default.py --workdir runs/pretrain
 
 Cut against the paper's scale (configs/paper.py): 20 simulated classes instead of 118 real
-fabrics, 64x64 images, a 3-block 96-wide encoder, 300 steps, 4 sweep ratios, one seed per
-sweep point.
+fabrics, 64x64 images, a 3-block 96-wide encoder, 300 steps of batch 32, 2 seeds per
+variant, 4 sweep ratios with one seed each, lighter CNN baselines (one conv per block).
 """
 
 import ml_collections
@@ -81,7 +81,7 @@ def get_config() -> ml_collections.ConfigDict:
     sel.seed = 0  # selection and split seed
 
     c.opt = o = ml_collections.ConfigDict()
-    o.base_lr = 2e-3  # lr = base_lr * batch_size / 256 (short runs on small data)
+    o.base_lr = 4e-3  # lr = base_lr * batch_size / 256 = 5e-4 (short runs on small data)
     o.min_lr = 1e-6  # floor of the cosine schedule
     o.warmup_steps = 30  # linear warmup, per step
     o.weight_decay = 0.05  # AdamW decay, not on biases, norms, tokens, position embeddings
@@ -113,7 +113,7 @@ def get_config() -> ml_collections.ConfigDict:
     c.experiment = x = ml_collections.ConfigDict()
     x.variants = ("tacmae", "mae", "vit")  # Table I: TacMAE and its two ablations
     x.baselines = ("yuan", "cao")  # Table II: the CNN baselines
-    x.seeds = 3  # replicates per variant (mean +- std)
+    x.seeds = 2  # replicates per variant (mean +- std; the paper used 3)
     x.vmap_seeds = True  # replicates in one compiled program (vmapped train step)
     x.sweep_ratios = (0.1, 0.5, 0.7, 0.9)  # TacMAE mask-ratio sweep (0.7 reuses the main run)
     x.sweep_seeds = 1  # replicates per sweep point

@@ -13,19 +13,12 @@ def tiny_data(tiny_data_dir):
 
 
 @pytest.mark.slow
-def test_pretrain_then_probe(tmp_path, configs_dir, tiny_data, capsys):
+def test_pretrain_standalone_then_probe(tmp_path, configs_dir, capsys):
+    """No --data: the tiny config simulates its own data set into the workdir."""
     run = tmp_path / "run"
-    argv = [
-        "pretrain",
-        "--config",
-        str(configs_dir / "tiny.py"),
-        "--workdir",
-        str(run),
-        "--data",
-        str(tiny_data),
-        "--quiet",
-    ]
+    argv = ["pretrain", "--config", str(configs_dir / "tiny.py"), "--workdir", str(run), "--quiet"]
     assert cli.main(argv) == 0
+    assert (run / "data" / "manifest.csv").is_file()
     assert (run / "export" / "model.json").is_file() and (run / "loss.png").is_file()
     rows = [json.loads(ln) for ln in (run / "metrics.jsonl").read_text().splitlines()]
     assert rows[-1]["step"] == 30 and rows[-1]["loss"] < rows[0]["loss"]

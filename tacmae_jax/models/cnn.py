@@ -21,13 +21,14 @@ xavier = nn.initializers.xavier_uniform()
 
 
 class ConvBlock(nn.Module):
-    """Two 3x3 conv + ReLU layers, then 2x2 max pooling (VGG style)."""
+    """`convs` 3x3 conv + ReLU layers, then 2x2 max pooling (VGG style)."""
 
     features: int
+    convs: int = 1
 
     @nn.compact
     def __call__(self, x: jax.Array) -> jax.Array:
-        for i in range(2):
+        for i in range(self.convs):
             x = nn.relu(nn.Conv(self.features, (3, 3), kernel_init=conv_init, name=f"conv{i}")(x))
         return nn.max_pool(x, (2, 2), strides=(2, 2))
 
@@ -37,7 +38,8 @@ class YuanCNN(nn.Module):
     learning"), changed to single-label classification as the paper did.
 
     Their tactile branch is a VGG-style convolutional network on single GelSight frames. Here:
-    `widths` VGG blocks (two 3x3 conv + ReLU, 2x2 max pool each), global average pooling, a
+    `widths` VGG blocks (a 3x3 conv + ReLU and a 2x2 max pool each; one conv per block keeps
+    CPU training affordable), global average pooling, a
     `hidden`-wide Dense + ReLU (the features), a Dense classifier. No pretrained weights
     (none can be downloaded here); trained from scratch on adequate-contact frames.
     """
