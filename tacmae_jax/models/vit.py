@@ -8,12 +8,11 @@ LayerNorm statistics and the softmax run in float32 whatever `dtype` is.
 
 from __future__ import annotations
 
-import math
-
 import flax.linen as nn
 import jax
 import jax.numpy as jnp
 
+from tacmae_jax.models.ops import gelu, layer_norm, softmax
 from tacmae_jax.patches import sincos_pos_embed_2d
 
 Dtype = jnp.dtype
@@ -27,6 +26,16 @@ def dense(features: int, dtype: Dtype, name: str | None = None) -> nn.Dense:
     return nn.Dense(features, dtype=dtype, kernel_init=xavier, name=name)
 
 
+class _Affine(nn.Module):
+    """The scale and bias of a LayerNorm, under the names `nn.LayerNorm` gives them."""
+
+    @nn.compact
+    def __call__(self, x: jax.Array) -> jax.Array:
+        scale = self.param("scale", nn.initializers.ones, (x.shape[-1],))
+        bias = self.param("bias", nn.initializers.zeros, (x.shape[-1],))
+        return layer_norm(x, scale, bias, LN_EPS)
+
+
 class LayerNorm(nn.Module):
     """LayerNorm (eps 1e-6) computed in float32, returned in the compute dtype."""
 
@@ -34,8 +43,7 @@ class LayerNorm(nn.Module):
 
     @nn.compact
     def __call__(self, x: jax.Array) -> jax.Array:
-        y = nn.LayerNorm(epsilon=LN_EPS, dtype=jnp.float32, name="ln")(x.astype(jnp.float32))
-        return y.astype(self.dtype)
+        return _Affine(name="ln")(x.astype(jnp.float32)).astype(self.dtype)
 
 
 class Attention(nn.Module):
@@ -54,15 +62,10 @@ class Attention(nn.Module):
         q, k, v = (t.reshape(*x.shape[:-1], self.heads, head_dim) for t in split)
         q = q * jnp.asarray(head_dim**-0.5, self.dtype)
         logits = jnp.einsum("...qhd,...khd->...hqk", q, k, preferred_element_type=jnp.float32)
-        weights = jax.nn.softmax(logits, axis=-1).astype(self.dtype)
+        weights = softmax(logits).astype(self.dtype)
         out = jnp.einsum("...hqk,...khd->...qhd", weights, v)
         out = out.reshape(*x.shape[:-1], self.dim)
         return dense(self.dim, self.dtype, "proj")(out)
-
-
-def gelu(x: jax.Array) -> jax.Array:
-    """Exact GELU, `x * Phi(x)`, written with erf (`jax.nn.gelu` uses erfc, slower on CPUs)."""
-    return x * (0.5 + 0.5 * jax.lax.erf(x * jnp.asarray(1 / math.sqrt(2), x.dtype)))
 
 
 class Mlp(nn.Module):

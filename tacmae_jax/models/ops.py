@@ -1,0 +1,83 @@
+"""GELU, softmax and LayerNorm with hand-written gradients that keep one residual each.
+
+Autodiff of the plain formulas saves every intermediate for the backward pass: the erf GELU
+keeps four arrays of the MLP's hidden size, the softmax two of the attention's, flax's
+LayerNorm four of the model's width. Each function here saves only what its gradient needs
+(the input, the output, or the normalised input and the inverse std) and recomputes the
+rest, which is cheap elementwise work. Values are the same formulas; see bench/RESULTS.md
+for the memory and speed this buys.
+"""
+
+from __future__ import annotations
+
+import functools
+import math
+
+import jax
+import jax.numpy as jnp
+
+SQRT_HALF = 1 / math.sqrt(2)
+INV_SQRT_2PI = 1 / math.sqrt(2 * math.pi)
+
+
+@jax.custom_vjp
+def gelu(x: jax.Array) -> jax.Array:
+    """Exact GELU `x * Phi(x)` with erf (`jax.nn.gelu` uses erfc, slower on CPUs)."""
+    return x * (0.5 + 0.5 * jax.lax.erf(x * jnp.asarray(SQRT_HALF, x.dtype)))
+
+
+def _gelu_fwd(x: jax.Array) -> tuple[jax.Array, jax.Array]:
+    return gelu(x), x
+
+
+def _gelu_bwd(x: jax.Array, g: jax.Array) -> tuple[jax.Array]:
+    cdf = 0.5 + 0.5 * jax.lax.erf(x * jnp.asarray(SQRT_HALF, x.dtype))
+    pdf = jnp.exp(-0.5 * x * x) * jnp.asarray(INV_SQRT_2PI, x.dtype)
+    return (g * (cdf + x * pdf),)
+
+
+gelu.defvjp(_gelu_fwd, _gelu_bwd)
+
+
+@jax.custom_vjp
+def softmax(x: jax.Array) -> jax.Array:
+    """Softmax over the last axis (saves only its output for the gradient)."""
+    return jax.nn.softmax(x, axis=-1)
+
+
+def _softmax_fwd(x: jax.Array) -> tuple[jax.Array, jax.Array]:
+    y = softmax(x)
+    return y, y
+
+
+def _softmax_bwd(y: jax.Array, g: jax.Array) -> tuple[jax.Array]:
+    return (y * (g - jnp.sum(g * y, axis=-1, keepdims=True)),)
+
+
+softmax.defvjp(_softmax_fwd, _softmax_bwd)
+
+
+@functools.partial(jax.custom_vjp, nondiff_argnums=(3,))
+def layer_norm(x: jax.Array, scale: jax.Array, bias: jax.Array, eps: float) -> jax.Array:
+    """LayerNorm over the last axis of a float32 `x` (centred variance): `xhat * scale + bias`."""
+    return _layer_norm_fwd(x, scale, bias, eps)[0]
+
+
+def _layer_norm_fwd(x, scale, bias, eps):
+    centred = x - jnp.mean(x, axis=-1, keepdims=True)
+    rstd = jax.lax.rsqrt(jnp.mean(centred * centred, axis=-1, keepdims=True) + eps)
+    xhat = centred * rstd
+    return xhat * scale + bias, (xhat, rstd, scale)
+
+
+def _layer_norm_bwd(eps, res, g):
+    xhat, rstd, scale = res
+    lead = tuple(range(g.ndim - 1))
+    d_scale, d_bias = jnp.sum(g * xhat, axis=lead), jnp.sum(g, axis=lead)
+    gx = g * scale
+    mean_gx = jnp.mean(gx, axis=-1, keepdims=True)
+    mean_gx_xhat = jnp.mean(gx * xhat, axis=-1, keepdims=True)
+    return rstd * (gx - mean_gx - xhat * mean_gx_xhat), d_scale, d_bias
+
+
+layer_norm.defvjp(_layer_norm_fwd, _layer_norm_bwd)
