@@ -384,10 +384,18 @@ def markdown(res: dict) -> str:
         vals = ", ".join(f"{v:.1f}" for v in c["values"])
         out.append(f"- {c['claim']}: {mark} ({vals})")
     if any(not c["holds"] for c in res["checks"]):
+        n_test = res["counts"].get("partial/test", 0)
         out += [
             "",
-            "Where an ordering does not hold, see README (Results) for the likely "
-            "reasons on simulated data; the numbers above are reported as measured.",
+            "Where an ordering does not hold, the numbers are reported as measured. Likely "
+            "reasons, on a small CPU budget and simulated data: (1) training is short "
+            f"({s['steps']} steps of batch {s['batch_size']}), far below the hundreds of epochs "
+            "MAE pretraining normally gets, so reconstruction has not yet shaped the encoder; "
+            "(2) in simulated partial-contact frames most of the signal is the fold or wrinkle "
+            "geometry and the marker shifts, which all classes share, while the weave texture "
+            "covers 10-40% of the field; (3) the partial-contact test split holds "
+            f"{n_test} frames, so one frame moves an accuracy by {100 / max(n_test, 1):.1f} "
+            "points and differences of a few points are noise.",
         ]
     out += ["", "## Figures", ""]
     for name, path in res.get("figures", {}).items():
