@@ -163,7 +163,12 @@ def run_experiment(
         timeline_file.write_text(json.dumps(timing, indent=2))
     bar.close()
     figures = report.make_figures(cfg, workdir, done, ds, evdata)
-    results = report.summarize(cfg, done, ds, path, timing, time.perf_counter() - t_start)
+    # wall time over every invocation, so a resumed experiment reports its whole cost
+    timing["_invocations"] = [*timing.get("_invocations", []), time.perf_counter() - t_start]
+    timeline_file.write_text(json.dumps(timing, indent=2))
+    jobs_timing = {k: v for k, v in timing.items() if not k.startswith("_")}
+    results = report.summarize(cfg, done, ds, path, jobs_timing, sum(timing["_invocations"]))
+    results["invocations"] = len(timing["_invocations"])
     results["figures"] = figures
     (workdir / "results.json").write_text(json.dumps(results, indent=2))
     (workdir / "report.md").write_text(report.markdown(results))

@@ -324,7 +324,8 @@ def markdown(res: dict) -> str:
         f"Model: {s['image_size'][0]}x{s['image_size'][1]} images, patch {s['patch_size']}, "
         f"encoder {s['encoder']}, decoder {s['decoder']}; {s['steps']} steps of batch "
         f"{s['batch_size']}; {s['seeds']} seeds (mean ± std); input `{s['normalize']}`.",
-        f"Machine: {res['machine']}. Total time: {res['seconds'] / 60:.1f} min.",
+        f"Machine: {res['machine']}. Total time: {res['seconds'] / 60:.1f} min "
+        f"(wall, over {res.get('invocations', 1)} invocation(s) of `tacmae experiment`).",
         "",
     ]
     out += [
