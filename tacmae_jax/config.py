@@ -114,7 +114,7 @@ class DataConfig:
     dir: str = ""  # prepared data-set folder; empty: synthesize into <workdir>/data
     image_size: tuple[int, int] = (64, 64)  # (H, W) fed to the model
     channels: int = 3
-    normalize: str = "raw"  # raw (RGB in [0, 1]) | diff (clip((frame - ref) + 0.5, 0, 1))
+    normalize: str = "diff"  # raw (RGB in [0, 1]) | diff (clip((frame - ref) + 0.5, 0, 1))
     fit: str = "crop"  # crop (centre-crop to the aspect of image_size, then resize) | stretch
     augment: bool = True  # flips and small crops, pretraining only
     prefetch: int = 2

@@ -91,7 +91,8 @@ def training_curves(done: dict, out: Path) -> Path | None:
     for ax in axes:
         ax.set_xlabel("step")
         ax.set_yscale("log")
-        ax.legend(fontsize=7)
+        if ax.lines:
+            ax.legend(fontsize=7)
     fig.tight_layout()
     fig.savefig(out)
     plt.close(fig)
