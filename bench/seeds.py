@@ -2,7 +2,8 @@
 
     python bench/seeds.py --config configs/default.py --seeds 2 --steps 40
 
-Prints images/s (all replicas together, after one warm-up pass that compiles) of
+Prints images/s (all replicas together; a first pass compiles into a persistent cache, the
+second pass is timed) of
 `run_replicas` with every seed stacked and with one seed at a time, for a TacMAE variant and
 a CNN baseline, on in-memory random images of the configured size.
 """
@@ -50,6 +51,11 @@ def _time(init, step, seeds, shape, batch, steps, classes, vmap):
 
 
 def main() -> None:
+    import tempfile
+
+    # pass 2 must not pay for compilation: reuse pass 1's executables from a persistent cache
+    jax.config.update("jax_compilation_cache_dir", tempfile.mkdtemp(prefix="seeds-bench-"))
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
     ap = argparse.ArgumentParser()
     ap.add_argument("--config", default="configs/default.py")
     ap.add_argument("--seeds", type=int, default=2)

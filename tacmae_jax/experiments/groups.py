@@ -150,9 +150,9 @@ def train_baseline_group(
     def step(state, batch, key):
         return supervised.train_step(model, tx, state, batch, key)
 
-    # Convolutions vmapped over seeds lower to grouped convolutions, which XLA:CPU runs ~7x
-    # slower than the seeds one after another (measured: 8.1 s vs 3 x 0.4 s a step), so the
-    # baselines always train their seeds sequentially.
+    # Convolutions vmapped over seeds lower to grouped convolutions, which XLA:CPU runs 3-7x
+    # slower than the seeds one after another (bench/RESULTS.md, "Seeds"), so the baselines
+    # always train their seeds sequentially.
     params, hist, sec = _train(init, step, cfg, train_sub, seeds, steps, False, progress, desc)
     del vmap
     dirs = []
