@@ -180,6 +180,44 @@ class ExperimentConfig:
     sweep_ratios: tuple[float, ...] = (0.1, 0.3, 0.5, 0.7, 0.9)  # TacMAE mask-ratio sweep
     sweep_seeds: int = 1  # replicates per sweep point
     recon_ratios: tuple[float, ...] = (0.1, 0.7, 0.9)  # reconstruction figure
+    transfer: bool = False  # also run the object-transfer study (the `transfer` group)
+
+
+OBJECTS = (
+    "abrasive_sponge",
+    "tomato_soup_can",
+    "tuna_fish_can",
+    "baseball",
+    "spatula",
+    "metal_plate",
+)
+
+
+@dataclasses.dataclass(frozen=True)
+class TransferConfig:
+    """The object-transfer study (the paper's YCB table) on simulated objects.
+
+    Whole-model fine-tuning on full-contact presses of each object, then `attempts` partial
+    touches per object reaching about `attempt_fraction` of the field at shifted locations.
+    """
+
+    objects: tuple[str, ...] = OBJECTS  # from tacmae_jax.config.OBJECTS
+    events_per_object: int = 12  # full-contact presses per object (split 7:2:1 by event)
+    frames_per_event: int = 8
+    attempts: int = 12  # partial-contact test touches per object
+    attempt_fraction: float = 0.115  # mean share of the field an attempt reaches (paper 11.5%)
+    attempt_spread: float = 0.04  # attempts reach attempt_fraction +- this (uniform)
+    shift_mm: float = 3.0  # contact location moves by up to this much between attempts
+    seed: int = 1  # object simulation seed (the fabrics use data.synth.seed)
+    steps: int = 200  # fine-tuning steps per model
+    batch_size: int = 32
+    lr: float = 5e-4  # peak AdamW lr (warmup, then cosine to 1% of it)
+    warmup_steps: int = 20
+    weight_decay: float = 0.05
+    layer_decay: float = 0.75  # ViT layer-wise lr decay (reference MAE fine-tuning); 1: off
+    mask_ratio: float = 0.0  # random masking while fine-tuning TacMAE (0: all patches)
+    seeds: int = 3  # fine-tuning replicates (encoder seed i when the run has several)
+    baselines: tuple[str, ...] = ("yuan", "cao")  # CNNs fine-tuned from fabric pretraining
 
 
 @dataclasses.dataclass(frozen=True)
@@ -204,6 +242,7 @@ class Config:
     eval: EvalConfig = EvalConfig()
     baseline: BaselineConfig = BaselineConfig()
     experiment: ExperimentConfig = ExperimentConfig()
+    transfer: TransferConfig = TransferConfig()
     parallel: ParallelConfig = ParallelConfig()
     name: str = "default"
 
@@ -300,6 +339,30 @@ def _validate_data(d: DataConfig) -> None:
         raise TacMAEError("data.select.partial_per_event must be >= 1")
 
 
+def _validate_transfer(t: TransferConfig) -> None:
+    for o in t.objects:
+        if o not in OBJECTS:
+            raise TacMAEError(f"transfer.objects: unknown object '{o}' (one of {OBJECTS})")
+    if len(t.objects) < 2 or len(set(t.objects)) != len(t.objects):
+        raise TacMAEError("transfer.objects: need at least two different objects")
+    for b in t.baselines:
+        if b not in BASELINES:
+            raise TacMAEError(f"transfer.baselines: unknown baseline '{b}' (one of {BASELINES})")
+    if t.events_per_object < 3 or t.frames_per_event < 2 or t.attempts < 1:
+        raise TacMAEError(
+            "transfer: events_per_object >= 3, frames_per_event >= 2 and attempts >= 1"
+        )
+    if not 0.0 < t.attempt_fraction - t.attempt_spread <= t.attempt_fraction + t.attempt_spread < 1:
+        raise TacMAEError(
+            f"transfer.attempt_fraction +- attempt_spread must stay inside (0, 1), got "
+            f"{t.attempt_fraction} +- {t.attempt_spread}"
+        )
+    if t.steps < 1 or t.batch_size < 1 or t.seeds < 1 or t.lr <= 0 or t.shift_mm < 0:
+        raise TacMAEError("transfer: steps, batch_size, seeds, lr must be positive, shift_mm >= 0")
+    if not 0.0 < t.layer_decay <= 1.0 or not 0.0 <= t.mask_ratio < 1.0:
+        raise TacMAEError("transfer: layer_decay in (0, 1], mask_ratio in [0, 1)")
+
+
 def validate(cfg: Config) -> Config:
     """Check cross-field constraints; raise `TacMAEError` naming the option."""
     m, d = cfg.model, cfg.data
@@ -338,6 +401,7 @@ def validate(cfg: Config) -> Config:
             raise TacMAEError(f"experiment: mask ratio {r} is outside [0, 1) or keeps no patch")
     if ex.seeds < 1 or ex.sweep_seeds < 1:
         raise TacMAEError("experiment.seeds and experiment.sweep_seeds must be at least 1")
+    _validate_transfer(cfg.transfer)
     s = d.select
     if abs(sum(s.split) - 1.0) > 1e-6 or min(s.split) < 0:
         raise TacMAEError(f"data.select.split: {s.split} must be non-negative and sum to 1")
