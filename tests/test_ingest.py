@@ -97,6 +97,8 @@ def test_folder_layout(tmp_path, tiny_cfg):
     ]
     fr = [float(r["contact_fraction"]) for r in sorted(rows, key=lambda r: int(r["frame_index"]))]
     assert fr == sorted(fr) and rows[0]["true_fraction"] == ""
+    with pytest.raises(TacMAEError, match="no true contact masks"):
+        ds.true_masks()
 
 
 def test_natural_frame_order_and_explicit_reference(tmp_path, tiny_cfg):

@@ -34,6 +34,15 @@ def test_views_and_arrays(ds):
         ds.select(split="holdout")
 
 
+def test_true_masks_match_the_true_fractions(ds):
+    sub = ds.select(role="partial")
+    masks = sub.true_masks()
+    assert masks.shape == (len(sub), 32, 32) and masks.dtype == bool
+    true = sub.column("true_fraction")
+    np.testing.assert_allclose(masks.mean(axis=(1, 2)), true, atol=0.08)
+    assert ds.select(placement="nowhere").true_masks().shape == (0, 32, 32)
+
+
 def test_loader_is_a_pure_function_of_seed_and_step(ds):
     sub = ds.select(role="adequate")
     loader = data.TrainLoader(sub, 8, seed=3, normalize="diff", augment=True, prefetch=2)

@@ -165,6 +165,16 @@ class Dataset:
         """uint8 no-contact reference of each row's event `[n, H, W, C]`."""
         return self._store.refs()[self._store.ref_index[self._index]]
 
+    def true_masks(self) -> np.ndarray:
+        """True contact masks of the rows, bool `[n, H, W]` (simulated data sets only)."""
+        names = [str(m) for m in self.column("mask")]
+        if any(not m for m in names):
+            raise TacMAEError(f"{self.root}: has no true contact masks (simulated data only)")
+        out = np.empty((len(names), *self.image_shape[:2]), bool)
+        for i, name in enumerate(names):
+            out[i] = read_png(self.root / name, (*self.image_shape[:2], 1))[..., 0] > 127
+        return out
+
     def arrays(self, normalize: str = "raw") -> np.ndarray:
         """The whole view as float32 `[n, H, W, C]` in [0, 1] (for evaluation)."""
         if len(self) == 0:
