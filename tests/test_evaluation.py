@@ -6,9 +6,15 @@ import pytest
 from arrays import ArrayLoader, toy_images
 
 from tacmae_jax import config
-from tacmae_jax.evaluation import accuracy, confusion_matrix, extract_batched, fit_linear_probe
+from tacmae_jax.evaluation import (
+    accuracy,
+    confusion_matrix,
+    extract_batched,
+    fit_linear_probe,
+    reconstruct_images,
+)
 from tacmae_jax.models.cnn import Baseline
-from tacmae_jax.models.tacmae import TacMAE
+from tacmae_jax.models.tacmae import TacMAE, reconstruct
 from tacmae_jax.train import loop, replicas, supervised
 from tacmae_jax.train import state as state_lib
 from tacmae_jax.train import step as step_lib
@@ -55,6 +61,26 @@ def test_confusion_and_batched_extraction():
     np.testing.assert_allclose(extract_batched(f, x, 3), x.sum(axis=(1, 2)))
     np.testing.assert_allclose(extract_batched(f, x[:2], 3), x[:2].sum(axis=(1, 2)))
     assert calls == [(3, 2, 2)]  # one shape, one trace, padding included
+
+
+def test_reconstruct_images_pastes_visible_patches_and_unnormalises(tiny_cfg):
+    model = TacMAE.from_config(tiny_cfg.model, (32, 32, 3), 4)  # norm_pix_loss on
+    params = model.init(jax.random.key(0))
+    images = np.random.default_rng(0).random((3, 32, 32, 3), dtype=np.float32)
+    key = jax.random.key(1)
+    masked, recon, mask = reconstruct_images(model, params, images, key, 0.75, fill=0.25)
+    assert masked.shape == recon.shape == images.shape and mask.shape == (3, 16)
+    assert (mask.sum(1) == 12).all()
+    p_img = np.asarray(model.patchify(images))
+    p_masked, p_recon = np.asarray(model.patchify(masked)), np.asarray(model.patchify(recon))
+    vis, hid = mask == 0, mask == 1
+    np.testing.assert_allclose(p_masked[vis], p_img[vis])
+    np.testing.assert_allclose(p_recon[vis], p_img[vis])
+    assert (p_masked[hid] == 0.25).all()
+    pred = np.asarray(reconstruct(model, params, images, key, 0.75)[0])  # the same masks
+    mean = p_img.mean(-1, keepdims=True)
+    std = np.sqrt(p_img.var(-1, ddof=1, keepdims=True) + 1e-6)
+    np.testing.assert_allclose(p_recon[hid], (pred * std + mean)[hid], rtol=1e-4, atol=1e-5)
 
 
 @pytest.mark.parametrize("name", ["yuan", "cao"])

@@ -1,6 +1,15 @@
-"""Frozen-feature evaluation: batched feature extraction, the linear probe, zero-shot."""
+"""Frozen-feature evaluation: batched feature extraction, the linear probe, zero-shot,
+masked reconstructions in pixel space."""
 
 from tacmae_jax.evaluation.features import extract_batched
 from tacmae_jax.evaluation.linear import LinearProbe, accuracy, confusion_matrix, fit_linear_probe
+from tacmae_jax.evaluation.reconstruction import reconstruct_images
 
-__all__ = ["LinearProbe", "accuracy", "confusion_matrix", "extract_batched", "fit_linear_probe"]
+__all__ = [
+    "LinearProbe",
+    "accuracy",
+    "confusion_matrix",
+    "extract_batched",
+    "fit_linear_probe",
+    "reconstruct_images",
+]

@@ -142,8 +142,7 @@ def _recon_model(done: dict, ratio: float):
 def reconstruction_figure(cfg: Config, done: dict, ds, out: Path) -> Path | None:
     """Rows: a flat, a fold and a random adequate-contact test frame. Columns: the frame,
     then for each ratio the masked input and the reconstruction (visible patches pasted)."""
-    from tacmae_jax.losses import unnormalize_pred
-    from tacmae_jax.models.tacmae import reconstruct
+    from tacmae_jax.evaluation.reconstruction import reconstruct_images
 
     sub = ds.select(role="adequate", split="test")
     if len(sub) == 0:
@@ -171,16 +170,10 @@ def reconstruction_figure(cfg: Config, done: dict, ds, out: Path) -> Path | None
         if model is None:
             plt.close(fig)
             return None
-        pred, mask = reconstruct(model, params, imgs, jax.random.key(c), ratio)
-        target = model.patchify(imgs)
-        if model.cfg.norm_pix_loss:
-            pred = unnormalize_pred(pred, target)
-        m = np.asarray(mask)[..., None]
-        masked = model.unpatchify(target * (1 - m) + 0.5 * m)
-        pasted = model.unpatchify(target * (1 - m) + np.asarray(pred) * m)
+        masked, pasted, _ = reconstruct_images(model, params, imgs, jax.random.key(c), ratio)
         for r in range(len(rows)):
-            axes[r, 1 + 2 * c].imshow(np.clip(np.asarray(masked[r]), 0, 1))
-            axes[r, 2 + 2 * c].imshow(np.clip(np.asarray(pasted[r]), 0, 1))
+            axes[r, 1 + 2 * c].imshow(np.clip(masked[r], 0, 1))
+            axes[r, 2 + 2 * c].imshow(np.clip(pasted[r], 0, 1))
         axes[0, 1 + 2 * c].set_title(f"masked {ratio:.0%}", fontsize=7)
         axes[0, 2 + 2 * c].set_title(f"recon. {ratio:.0%}", fontsize=7)
     for r, (name, _) in enumerate(rows):
