@@ -118,6 +118,35 @@ def get_config() -> ml_collections.ConfigDict:
     x.sweep_ratios = (0.1, 0.5, 0.7, 0.9)  # TacMAE mask-ratio sweep (0.7 reuses the main run)
     x.sweep_seeds = 1  # replicates per sweep point
     x.recon_ratios = (0.1, 0.7, 0.9)  # reconstruction figure
+    x.transfer = False  # also run the object-transfer study below (tacmae transfer)
+
+    # The object-transfer study (the paper's YCB table): six simulated objects, whole-model
+    # fine-tuning on their full-contact presses, 12 partial touches per object to recognise.
+    c.transfer = tr = ml_collections.ConfigDict()
+    tr.objects = (  # any of tacmae_jax.config.OBJECTS
+        "abrasive_sponge",
+        "tomato_soup_can",
+        "tuna_fish_can",
+        "baseball",
+        "spatula",
+        "metal_plate",
+    )
+    tr.events_per_object = 12  # full-contact presses per object (split 7:2:1 by event)
+    tr.frames_per_event = 8  # frames per press
+    tr.attempts = 12  # partial touches per object (the paper: 12)
+    tr.attempt_fraction = 0.115  # mean share of the field a touch reaches (the paper: 11.5%)
+    tr.attempt_spread = 0.04  # touches reach attempt_fraction +- this
+    tr.shift_mm = 3.0  # the touch location moves by up to this between attempts (paper: ~3 mm)
+    tr.seed = 1  # object simulation seed
+    tr.steps = 200  # fine-tuning steps per model
+    tr.batch_size = 32
+    tr.lr = 5e-4  # peak AdamW lr: warmup, then cosine to 1% of it
+    tr.warmup_steps = 20
+    tr.weight_decay = 0.05
+    tr.layer_decay = 0.75  # ViT layer-wise lr decay as in the reference MAE fine-tuning; 1: off
+    tr.mask_ratio = 0.0  # random masking while fine-tuning TacMAE (0: all patches)
+    tr.seeds = 2  # fine-tuning replicates (encoder seed i when the run has several)
+    tr.baselines = ("yuan", "cao")  # CNNs pretrained on the fabrics, then fine-tuned
 
     c.parallel = par = ml_collections.ConfigDict()
     par.data_devices = -1  # devices on the data axis; -1: all (one CPU device by default)

@@ -38,4 +38,10 @@ def get_config():
     c.baseline.hidden = 32
     c.experiment.seeds = 2
     c.experiment.sweep_ratios = (0.5, 0.7)  # 0.7 reuses the main TacMAE run
+    c.transfer.events_per_object = 4
+    c.transfer.frames_per_event = 6
+    c.transfer.attempts = 3
+    c.transfer.steps = 20
+    c.transfer.batch_size = 16
+    c.transfer.warmup_steps = 5
     return c

@@ -5,10 +5,13 @@
     model = tm.TacMAE.from_config(cfg.model, image_shape=(32, 32, 3), num_classes=4)
     params = model.init(jax.random.key(0))
     feats = tm.encode_features(model, params["encoder"], images)   # [B, dim]
+    clf = tm.Classifier.load("runs/transfer/models/tacmae/seed0")  # on a robot:
+    pred = clf.predict(frame, reference)                         # .label .name .probs
 """
 
 from tacmae_jax.config import Config, load_config
 from tacmae_jax.errors import TacMAEError
+from tacmae_jax.inference import Classifier, Prediction, save_classifier
 from tacmae_jax.models.tacmae import TacMAE, encode_features, predict_logits, reconstruct
 from tacmae_jax.patches import (
     Mask,
@@ -22,8 +25,10 @@ from tacmae_jax.patches import (
 __version__ = "0.1.0"
 
 __all__ = [
+    "Classifier",
     "Config",
     "Mask",
+    "Prediction",
     "TacMAE",
     "TacMAEError",
     "__version__",
@@ -34,6 +39,7 @@ __all__ = [
     "predict_logits",
     "random_masking",
     "reconstruct",
+    "save_classifier",
     "sincos_pos_embed_2d",
     "unpatchify",
 ]

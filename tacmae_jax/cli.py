@@ -110,6 +110,32 @@ def _add_experiment(sub: argparse._SubParsersAction) -> None:
     p.set_defaults(func=_cmd_experiment)
 
 
+def _cmd_transfer(args: argparse.Namespace) -> int:
+    from tacmae_jax import config as config_lib
+    from tacmae_jax.experiments.transfer import LABELS, run_transfer
+
+    cfg = config_lib.load_config(args.config, args.overrides) if args.config else None
+    res = run_transfer(args.encoder, args.workdir, cfg, progress=not args.quiet)
+    print(f"report: {args.workdir}/report.md (attempts reach "
+          f"{100 * res['contact_detected_mean']:.1f}% of the field on average)")
+    for name, m in res["models"].items():
+        print(f"  {LABELS[name]:12s} average success {m['success_rate_mean']:.1f} "
+              f"+- {m['success_rate_std']:.1f}%")
+    return 0
+
+
+def _add_transfer(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser(
+        "transfer", help="object-transfer study: fine-tune on six objects, classify partial touches"
+    )
+    p.add_argument("--encoder", required=True,
+                   help="a pretraining run (its export/) or an experiment folder (its seeds, CNNs)")
+    _add_config_args(p, required=False)
+    p.add_argument("--workdir", required=True, help="study folder (resumable)")
+    p.add_argument("--quiet", action="store_true", help="no progress bars")
+    p.set_defaults(func=_cmd_transfer)
+
+
 # --- data commands (tacmae_jax.data) ----------------------------------------------------
 
 
@@ -127,8 +153,12 @@ def _data_config(args: argparse.Namespace):
 def _cmd_synth(args: argparse.Namespace) -> int:
     from tacmae_jax import data
 
+    if args.workers < 1:
+        raise TacMAEError(f"--workers must be at least 1, got {args.workers}")
     cfg = _data_config(args)
-    out = data.synthesize(cfg, args.out, progress=not args.quiet, overwrite=args.overwrite)
+    out = data.synthesize(
+        cfg, args.out, progress=not args.quiet, workers=args.workers, overwrite=args.overwrite
+    )
     if args.preview:
         data.write_preview(out, args.preview, cfg.data.contact)
     print(data.describe(out))
@@ -142,6 +172,8 @@ def _add_synth(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--preview", default=None, metavar="PNG",
                    help="also draw sample frames with their contact contours")
     p.add_argument("--overwrite", action="store_true", help="replace an existing folder")
+    p.add_argument("--workers", type=int, default=1, metavar="N",
+                   help="render in N processes (same data set whatever N is)")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=_cmd_synth)
 
@@ -209,6 +241,7 @@ _SUBCOMMANDS: list[Callable[[argparse._SubParsersAction], None]] = [
     _add_pretrain,
     _add_probe,
     _add_experiment,
+    _add_transfer,
     _add_synth,
     _add_prepare,
     _add_bench,

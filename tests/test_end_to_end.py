@@ -69,14 +69,26 @@ def test_tiny_experiment_end_to_end_and_resume(tmp_path, configs_dir, tiny_data,
         "--data",
         str(tiny_data),
         "--quiet",
+        # the object-transfer study from the experiment's own encoders and CNNs
+        "--set",
+        "experiment.transfer=true",
+        "--set",
+        "transfer.seeds=1",
+        "--set",
+        "transfer.steps=12",
     ]
     assert cli.main(argv) == 0
     res = json.loads((work / "results.json").read_text())
+    assert set(res["transfer"]["average_success"]) == {"tacmae", "yuan", "cao"}
+    study = json.loads((work / "transfer" / "results.json").read_text())
+    assert study["encoder_kind"] == "experiment"
+    assert study["encoders"][0].endswith("runs/tacmae/seed0")
     assert set(res["rows"]) >= {"tacmae", "mae", "vit", "yuan", "cao", "sweep_0.50", "sweep_0.70"}
     for row in res["rows"].values():
         assert 0 <= row["zero_shot"][0] <= 100 and 0 <= row["finetune"][0] <= 100
     report = (work / "report.md").read_text()
     assert "Table I" in report and "Table II" in report and "Mask-ratio sweep" in report
+    assert "## Object transfer" in report and "| metal_plate |" in report
     for fig in ("ratio", "reconstructions", "training", "confusion"):
         assert (work / f"{fig}.png").stat().st_size > 2000, fig
     # the probe restores each run's encoder from its orbax export

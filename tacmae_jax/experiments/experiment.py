@@ -6,7 +6,8 @@
     RUN/results.json, RUN/report.md, RUN/*.png
 
 Jobs: each variant of `experiment.variants` (Table I), each CNN of `experiment.baselines`
-(Table II), TacMAE at each ratio of `experiment.sweep_ratios` (the ratio figure). A killed
+(Table II), TacMAE at each ratio of `experiment.sweep_ratios` (the ratio figure), and with
+`experiment.transfer` the object-transfer study in RUN/transfer/ (`experiments.transfer`). A killed
 experiment keeps every job whose `result.json` exists and redoes only the others.
 """
 
@@ -162,6 +163,11 @@ def run_experiment(
         timing[job.name] = done[job.name]["wall_seconds"]
         timeline_file.write_text(json.dumps(timing, indent=2))
     bar.close()
+    transfer_res = None
+    if cfg.experiment.transfer:  # the object study, from this experiment's encoders and CNNs
+        from tacmae_jax.experiments import transfer
+
+        transfer_res = transfer.run_transfer(workdir, workdir / "transfer", progress=progress)
     figures = report.make_figures(cfg, workdir, done, ds, evdata)
     # wall time over every invocation, so a resumed experiment reports its whole cost
     timing["_invocations"] = [*timing.get("_invocations", []), time.perf_counter() - t_start]
@@ -170,8 +176,18 @@ def run_experiment(
     results = report.summarize(cfg, done, ds, path, jobs_timing, sum(timing["_invocations"]))
     results["invocations"] = len(timing["_invocations"])
     results["figures"] = figures
+    text = report.markdown(results)
+    if transfer_res is not None:
+        results["transfer"] = {
+            "report": str(workdir / "transfer" / "report.md"),
+            "average_success": {
+                k: [v["success_rate_mean"], v["success_rate_std"]]
+                for k, v in transfer_res["models"].items()
+            },
+        }
+        text += "\n" + transfer.markdown(transfer_res).replace("# ", "## ", 1)
     (workdir / "results.json").write_text(json.dumps(results, indent=2))
-    (workdir / "report.md").write_text(report.markdown(results))
+    (workdir / "report.md").write_text(text)
     return results
 
 

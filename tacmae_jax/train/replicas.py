@@ -37,19 +37,21 @@ def run_replicas(
     log_every: int = 20,
     progress: bool = True,
     desc: str = "train",
+    states: Any = None,
 ) -> tuple[Any, list[list[dict[str, float]]], float]:
     """Train `len(seeds)` replicas for `steps` steps.
 
     Returns (stacked final state, per-replica metric rows every `log_every` steps and at the
     end, wall seconds of the step loop). The init key of replica i is `key(seeds[i])`, its mask
-    key `fold_in(key(seeds[i]), 1)`, its data comes from `loaders[i]`.
+    key `fold_in(key(seeds[i]), 1)`, its data comes from `loaders[i]`. `states`, if given, is
+    the stacked initial state (e.g. fine-tuning from pretrained params) instead of `init`'s.
     """
     from tqdm.auto import tqdm
 
     keys = jnp.stack([jax.random.key_data(jax.random.key(s)) for s in seeds])
     keys = jax.random.wrap_key_data(keys)
     mask_keys = jax.vmap(lambda k: jax.random.fold_in(k, 1))(keys)
-    state = jax.jit(jax.vmap(init))(keys)
+    state = jax.jit(jax.vmap(init))(keys) if states is None else states
     vstep = jax.jit(jax.vmap(step), donate_argnums=0)
     history: list[list[dict[str, float]]] = [[] for _ in seeds]
     iters = [ld.iterate(0, steps) for ld in loaders]

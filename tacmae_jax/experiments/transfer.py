@@ -1,0 +1,441 @@
+"""The object-transfer study (the paper's YCB table) on simulated objects.
+
+    tacmae transfer --encoder RUN --config configs/transfer.py --workdir OUT
+
+`RUN` is a pretraining run (`tacmae pretrain`: its `export/` encoder) or an experiment
+(`tacmae experiment`: its TacMAE seeds and its CNN baselines). The CNN baselines start from
+their fabric pretraining: the experiment's own runs, or (for a pretraining run) CNNs trained
+here on the run's fabric data with the run's `baseline` settings.
+
+    OUT/objects/{finetune,attempts}/   the simulated object data sets (reused while unchanged)
+    OUT/pretrained/<cnn>/seed<i>/      CNNs pretrained on the fabrics (pretraining runs only)
+    OUT/models/<model>/seed<i>/        fine-tuned classifiers (`tacmae_jax.Classifier.load`)
+    OUT/models/<model>/result.json     per-seed successes (a finished model is not redone)
+    OUT/results.json, OUT/report.md    the per-object table in the paper's form
+
+The objects are rendered with the encoder run's sensor and image settings (`data`), so the
+fine-tuned model sees what its pretraining saw; the `transfer` group comes from `--config`.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import time
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from tacmae_jax import config as config_lib
+from tacmae_jax.config import Config
+from tacmae_jax.errors import TacMAEError
+from tacmae_jax.evaluation.features import extract_batched
+from tacmae_jax.models.cnn import Baseline
+from tacmae_jax.train import finetune, replicas
+
+RESULT_FILE = "result.json"
+# The paper's Table III (successes out of 12 per object).
+PAPER = {
+    "abrasive_sponge": {"yuan": 12, "cao": 12, "tacmae": 12},
+    "tomato_soup_can": {"yuan": 4, "cao": 5, "tacmae": 12},
+    "tuna_fish_can": {"yuan": 9, "cao": 10, "tacmae": 10},
+    "baseball": {"yuan": 11, "cao": 12, "tacmae": 12},
+    "spatula": {"yuan": 3, "cao": 4, "tacmae": 9},
+    "metal_plate": {"yuan": 1, "cao": 3, "tacmae": 5},
+}
+PAPER_AVERAGE = {"yuan": 55.6, "cao": 63.9, "tacmae": 83.3}
+LABELS = {"tacmae": "TacMAE", "yuan": "Yuan et al.", "cao": "Cao et al."}
+
+
+@dataclasses.dataclass
+class Sources:
+    """What a run folder offers: TacMAE encoder exports, CNN runs, its config and data."""
+
+    run_cfg: Config
+    encoders: list[Path]
+    cnns: dict[str, list[Path]]
+    data_dir: str
+    kind: str  # pretrain | experiment
+
+
+def find_sources(run: str | Path) -> Sources:
+    from tacmae_jax.train.checkpoint import EXPORT_DIR, MODEL_FILE, read_config
+
+    run = Path(run)
+    if (run / EXPORT_DIR / MODEL_FILE).is_file():
+        encoders, cnns, kind = [run], {}, "pretrain"
+    elif (run / "runs" / "tacmae").is_dir():
+        tac = run / "runs" / "tacmae"
+        encoders = sorted(
+            (d for d in tac.glob("seed*") if (d / EXPORT_DIR / MODEL_FILE).is_file()),
+            key=lambda d: int(d.name[4:]),
+        )
+        cnns = {}
+        for name in config_lib.BASELINES:
+            dirs = sorted((run / "runs" / name).glob("seed*/baseline.json"))
+            if dirs:
+                cnns[name] = sorted((d.parent for d in dirs), key=lambda d: int(d.name[4:]))
+        kind = "experiment"
+    else:
+        raise TacMAEError(
+            f"--encoder {run}: neither a pretraining run (no {EXPORT_DIR}/{MODEL_FILE}) nor an "
+            "experiment (no runs/tacmae)"
+        )
+    if not encoders:
+        raise TacMAEError(f"--encoder {run}: no finished TacMAE encoder export in it")
+    meta = json.loads((encoders[0] / EXPORT_DIR / MODEL_FILE).read_text())
+    if meta["model"]["variant"] not in ("tacmae", "mae", "vit"):
+        raise TacMAEError(f"--encoder {run}: unknown variant {meta['model']['variant']}")
+    data_dir = meta.get("data_dir", "")
+    cfg = read_config(run if kind == "experiment" else encoders[0])
+    return Sources(cfg, encoders, cnns, data_dir, kind)
+
+
+def transfer_config(src: Sources, transfer_cfg: Config | None) -> Config:
+    """The run's config with the `transfer` group of `--config` (if given)."""
+    if transfer_cfg is None:
+        return src.run_cfg
+    return config_lib.validate(dataclasses.replace(src.run_cfg, transfer=transfer_cfg.transfer))
+
+
+# -- training ------------------------------------------------------------------------------
+
+
+def _loaders(cfg: Config, train, seeds, normalize: str):
+    from tacmae_jax import data
+
+    b = min(cfg.transfer.batch_size, len(train))
+    return [
+        data.TrainLoader(
+            train,
+            b,
+            seed=s,
+            normalize=normalize,
+            augment=cfg.data.augment,
+            prefetch=cfg.data.prefetch,
+        )
+        for s in seeds
+    ]
+
+
+def _stack(states: list) -> object:
+    return jax.tree_util.tree_map(lambda *xs: jnp.stack(xs), *states)
+
+
+def _fit(net, tx, init_params: list, cfg: Config, train, seeds, normalize, vmap, desc, progress):
+    """Fine-tune one replica per seed (vmapped or one by one); returns params and histories."""
+
+    def step(state, batch, key):
+        return finetune.train_step(net, tx, state, batch, key)
+
+    loaders = _loaders(cfg, train, seeds, normalize)
+    groups = [list(range(len(seeds)))] if vmap else [[i] for i in range(len(seeds))]
+    params, hist, seconds = [None] * len(seeds), [None] * len(seeds), 0.0
+    for idx in groups:
+        states = _stack([finetune.init_state(net, tx, init_params[i]) for i in idx])
+        state, h, sec = replicas.run_replicas(
+            None,
+            step,
+            [seeds[i] for i in idx],
+            [loaders[i] for i in idx],
+            cfg.transfer.steps,
+            log_every=cfg.train.log_every,
+            progress=progress,
+            desc=desc,
+            states=states,
+        )
+        seconds += sec
+        for j, i in enumerate(idx):
+            params[i] = jax.device_get(replicas.unstack(state.params, j))
+            hist[i] = h[j]
+    return params, hist, seconds
+
+
+def _evaluate(net, params, images: np.ndarray, labels: np.ndarray, batch: int) -> np.ndarray:
+    fn = finetune.predict_fn(net, params)
+    return np.argmax(extract_batched(fn, images, batch), axis=-1), labels
+
+
+def _successes(pred: np.ndarray, labels: np.ndarray, num: int) -> list[int]:
+    return [int(np.sum((pred == labels) & (labels == c))) for c in range(num)]
+
+
+def _pretrained_cnns(src: Sources, name: str, out: Path, seeds: int, progress: bool) -> list[Path]:
+    """The experiment's CNN runs, or CNNs pretrained here on the run's fabric data."""
+    if name in src.cnns:
+        return src.cnns[name]
+    from tacmae_jax import data
+    from tacmae_jax.experiments import groups
+
+    dirs = [out / f"seed{src.run_cfg.train.seed + i}" for i in range(seeds)]
+    if all((d / "baseline.json").is_file() for d in dirs):
+        return dirs
+    if not src.data_dir:
+        raise TacMAEError(f"{src.encoders[0]} does not say which fabric data it was trained on")
+    ds = data.load_dataset(src.data_dir)
+    g = groups.train_baseline_group(
+        name,
+        src.run_cfg,
+        ds,
+        out,
+        [src.run_cfg.train.seed + i for i in range(seeds)],
+        vmap=False,
+        progress=progress,
+        desc=f"{name} (fabrics)",
+    )
+    return g.run_dirs
+
+
+def _restore_cnn(run_dir: Path) -> tuple[Baseline, dict]:
+    import orbax.checkpoint as ocp
+
+    from tacmae_jax.train.checkpoint import read_config
+
+    info = json.loads((run_dir / "baseline.json").read_text())
+    base = Baseline(
+        info["name"], read_config(run_dir).baseline, tuple(info["image_shape"]), info["num_classes"]
+    )
+    abstract = jax.eval_shape(base.init, jax.random.key(0))
+    params = ocp.StandardCheckpointer().restore((run_dir / "params").absolute(), abstract)
+    return base, params
+
+
+def _train_model(name: str, src: Sources, cfg: Config, sets: dict, out: Path, progress: bool):
+    from tacmae_jax.inference import save_classifier
+    from tacmae_jax.train.checkpoint import load_export
+
+    t = cfg.transfer
+    seeds = [cfg.train.seed + i for i in range(t.seeds)]
+    num = len(t.objects)
+    t0 = time.perf_counter()
+    if name == "tacmae":
+        loaded = [load_export(d, parts=("encoder",)) for d in src.encoders]
+        model, _, meta = loaded[0]
+        net = finetune.ViTClassifier.from_encoder(model, num, t.mask_ratio)
+        inits = [
+            net.init(jax.random.key(s), loaded[i % len(loaded)][1]["encoder"])
+            for i, s in enumerate(seeds)
+        ]
+        scales = net.lr_scales(inits[0], t.layer_decay) if t.layer_decay < 1 else None
+        sources = [str(src.encoders[i % len(loaded)]) for i in range(len(seeds))]
+        normalize, vmap = meta.get("normalize", cfg.data.normalize), cfg.experiment.vmap_seeds
+    else:
+        runs = _pretrained_cnns(
+            src, name, out.parent.parent / "pretrained" / name, t.seeds, progress
+        )
+        restored = [_restore_cnn(d) for d in runs]
+        net = finetune.CNNClassifier.from_baseline(restored[0][0], num)
+        inits = [
+            net.init(jax.random.key(s), restored[i % len(restored)][1]) for i, s in enumerate(seeds)
+        ]
+        scales, vmap = None, False  # grouped convolutions are slow on XLA:CPU (bench/RESULTS.md)
+        sources = [str(runs[i % len(runs)]) for i in range(len(seeds))]
+        normalize = json.loads((runs[0] / "baseline.json").read_text()).get(
+            "normalize", cfg.data.normalize
+        )
+    tx = finetune.optimizer(t, scales)
+    train = sets["finetune"].select(role="adequate", split="train")
+    params, hist, sec = _fit(
+        net, tx, inits, cfg, train, seeds, normalize, vmap, LABELS[name], progress
+    )
+    val = sets["finetune"].select(role="adequate", split="val")
+    test = sets["finetune"].select(role="adequate", split="test")
+    att = sets["attempts"].select(role="partial", split="test")
+    rows = []
+    for s, p, h, source in zip(seeds, params, hist, sources, strict=True):
+        run_dir = out / f"seed{s}"
+        save_classifier(
+            run_dir,
+            net,
+            p,
+            class_names=list(t.objects),
+            normalize=normalize,
+            fit=cfg.data.fit,
+            extra={"finetuned_from": source, "study": "transfer"},
+        )
+        (run_dir / "metrics.jsonl").write_text("".join(json.dumps(r) + "\n" for r in h))
+        pred, labels = _evaluate(net, p, att.arrays(normalize), att.labels, cfg.eval.batch_size)
+        per_object = _successes(pred, labels, num)
+        accs = {}
+        for split, sub in (("val", val), ("test", test)):
+            if len(sub):
+                pv, lv = _evaluate(net, p, sub.arrays(normalize), sub.labels, cfg.eval.batch_size)
+                accs[f"full_contact_{split}"] = float(np.mean(pv == lv))
+        rows.append(
+            {
+                "seed": s,
+                "finetuned_from": source,
+                "successes": per_object,
+                "attempts": [int(np.sum(labels == c)) for c in range(num)],
+                "success_rate": float(np.mean(pred == labels)),
+                "predictions": pred.tolist(),
+                "final_loss": h[-1]["loss"],
+                "run_dir": str(run_dir),
+                **accs,
+            }
+        )
+    result = {
+        "model": name,
+        "seeds": rows,
+        "train_seconds": sec,
+        "wall_seconds": time.perf_counter() - t0,
+        "vmap_seeds": vmap,
+        "layer_decay": t.layer_decay if name == "tacmae" else None,
+    }
+    tmp = out / (RESULT_FILE + ".tmp")
+    tmp.write_text(json.dumps(result, indent=2))
+    tmp.replace(out / RESULT_FILE)
+    return result
+
+
+# -- the study -----------------------------------------------------------------------------
+
+
+def run_transfer(
+    encoder_run: str | Path,
+    workdir: str | Path,
+    transfer_cfg: Config | None = None,
+    *,
+    progress: bool = True,
+) -> dict:
+    """Simulate the objects, fine-tune TacMAE and the CNNs, write results.json + report.md."""
+    from tacmae_jax import data
+    from tacmae_jax.data import objects
+    from tacmae_jax.train.checkpoint import write_config
+
+    t_start = time.perf_counter()
+    workdir = Path(workdir)
+    src = find_sources(encoder_run)
+    cfg = transfer_config(src, transfer_cfg)
+    write_config(workdir, cfg)  # one study per folder: another config is refused
+    paths = objects.ensure_objects(cfg, workdir / "objects", progress=progress)
+    sets = {
+        "finetune": data.load_dataset(paths.finetune),
+        "attempts": data.load_dataset(paths.attempts),
+    }
+    train = sets["finetune"].select(role="adequate", split="train")
+    if len(train) == 0 or len(sets["attempts"]) == 0:
+        raise TacMAEError(f"{paths.finetune}: no adequate-contact training frames of the objects")
+    done = {}
+    for name in ("tacmae", *cfg.transfer.baselines):
+        out = workdir / "models" / name
+        if (out / RESULT_FILE).is_file():
+            done[name] = json.loads((out / RESULT_FILE).read_text())
+            continue
+        out.mkdir(parents=True, exist_ok=True)
+        done[name] = _train_model(name, src, cfg, sets, out, progress)
+    att = sets["attempts"]
+    results = summarize(cfg, done, att, src)
+    results["wall_seconds_last_invocation"] = time.perf_counter() - t_start
+    results["encoder_run"] = str(encoder_run)
+    results["data"] = {k: str(v) for k, v in dataclasses.asdict(paths).items()}
+    results["finetune_frames"] = {
+        split: len(sets["finetune"].select(role="adequate", split=split))
+        for split in ("train", "val", "test")
+    }
+    (workdir / "results.json").write_text(json.dumps(results, indent=2))
+    (workdir / "report.md").write_text(markdown(results))
+    return results
+
+
+def summarize(cfg: Config, done: dict, attempts, src: Sources) -> dict:
+    t = cfg.transfer
+    fr = attempts.contact_fractions
+    true = np.array([float(x) if x != "" else np.nan for x in attempts.column("true_fraction")])
+    models = {}
+    for name, res in done.items():
+        succ = np.array([r["successes"] for r in res["seeds"]], np.float64)  # [seeds, objects]
+        rates = np.array([r["success_rate"] for r in res["seeds"]]) * 100
+        models[name] = {
+            "per_object_mean": succ.mean(axis=0).tolist(),
+            "per_object_std": succ.std(axis=0).tolist(),
+            "per_object_seeds": succ.astype(int).tolist(),
+            "success_rate_mean": float(rates.mean()),
+            "success_rate_std": float(rates.std()),
+            "full_contact_test": [r.get("full_contact_test") for r in res["seeds"]],
+            "train_seconds": res["train_seconds"],
+        }
+    return {
+        "objects": list(t.objects),
+        "attempts_per_object": t.attempts,
+        "seeds": t.seeds,
+        "contact_detected_mean": float(np.mean(fr)),
+        "contact_true_mean": float(np.nanmean(true)) if np.isfinite(true).any() else None,
+        "encoder_kind": src.kind,
+        "encoders": [str(e) for e in src.encoders],
+        "steps": t.steps,
+        "layer_decay": t.layer_decay,
+        "models": models,
+        "paper": {"per_object": PAPER, "average": PAPER_AVERAGE},
+    }
+
+
+def _cell(mean: float, std: float, n: int) -> str:
+    return f"{mean:.1f} ± {std:.1f} /{n}" if std > 0 else f"{mean:.1f}/{n}"
+
+
+def markdown(res: dict) -> str:
+    names = [n for n in ("yuan", "cao", "tacmae") if n in res["models"]]
+    n = res["attempts_per_object"]
+    head = "| object | " + " | ".join(f"{LABELS[m]} (ours)" for m in names)
+    head += " | " + " | ".join(f"{LABELS[m]} (paper)" for m in names) + " |"
+    lines = [
+        "# Object transfer (the paper's YCB table, simulated objects)",
+        "",
+        f"Successes out of {n} partial-contact attempts per object, mean ± std over "
+        f"{res['seeds']} fine-tuning seeds ({res['steps']} steps each; TacMAE layer-wise lr "
+        f"decay {res['layer_decay']}). Attempts reach {100 * res['contact_detected_mean']:.1f}% "
+        "of the field on average by the contact detector"
+        + (
+            f" ({100 * res['contact_true_mean']:.1f}% true contact)"
+            if res.get("contact_true_mean") is not None
+            else ""
+        )
+        + "; the paper's touches covered about 11.5%. The paper used real YCB objects and a "
+        "real GelSight; ours are simulated, so compare the ordering, not the numbers.",
+        "",
+        head,
+        "|---|" + "---|" * (2 * len(names)),
+    ]
+    for i, obj in enumerate(res["objects"]):
+        ours = [
+            _cell(res["models"][m]["per_object_mean"][i], res["models"][m]["per_object_std"][i], n)
+            for m in names
+        ]
+        paper = [f"{PAPER[obj][m]}/12" if obj in PAPER else "" for m in names]
+        lines.append(f"| {obj} | " + " | ".join(ours) + " | " + " | ".join(paper) + " |")
+    avg = []
+    for m in names:
+        r = res["models"][m]
+        avg.append(f"**{r['success_rate_mean']:.1f} ± {r['success_rate_std']:.1f}%**")
+    lines.append(
+        "| average success rate | "
+        + " | ".join(avg)
+        + " | "
+        + " | ".join(f"{PAPER_AVERAGE[m]}%" for m in names)
+        + " |"
+    )
+    lines += [
+        "",
+        "Full-contact test accuracy of the fine-tuned models (sanity check): "
+        + ", ".join(
+            f"{LABELS[m]} "
+            + "/".join(
+                f"{100 * a:.0f}%" for a in res["models"][m]["full_contact_test"] if a is not None
+            )
+            for m in names
+        )
+        + ".",
+    ]
+    rates = {m: res["models"][m]["success_rate_mean"] for m in names}
+    if "tacmae" in rates and len(rates) > 1:
+        best_cnn = max(v for k, v in rates.items() if k != "tacmae")
+        verdict = "holds" if rates["tacmae"] > best_cnn else "does not hold"
+        lines += [
+            "",
+            f"The paper's ordering (TacMAE above both CNNs) {verdict} here: TacMAE "
+            f"{rates['tacmae']:.1f}% against the best CNN's {best_cnn:.1f}%.",
+        ]
+    return "\n".join(lines) + "\n"

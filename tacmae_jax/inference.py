@@ -1,0 +1,265 @@
+"""Classify tactile frames with a trained model, e.g. on a robot:
+
+    clf = tacmae_jax.Classifier.load("runs/transfer/models/tacmae/seed0")
+    pred = clf.predict(frame, reference)        # uint8 RGB [H, W, 3] (or a batch [B, H, W, 3])
+    pred.label, pred.name, pred.probs           # int, str, [classes] float32
+
+`Classifier.load` takes a fine-tuned classifier folder (written by `tacmae transfer`, or by
+`save_classifier`), a pretraining run or its `export/` with a head (zero-shot on the
+pretraining classes), or a CNN baseline run (`params/` + `baseline.json`).
+
+Preprocessing is the data pipeline's, step for step: the frame and its no-contact reference
+are cropped to the field (`data.fit`), resized to the model's size exactly as the data-set
+writer stores images (OpenCV INTER_AREA / INTER_LINEAR), converted to grey if the model has
+one channel, and normalised as in training (`raw` or `diff`). A frame already at the model's
+size is used as is, so frames of a prepared data set give the evaluator's inputs exactly.
+The model runs jitted: one program for single frames, one for padded batches.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import shutil
+from pathlib import Path
+from typing import Any
+
+import jax
+import numpy as np
+
+from tacmae_jax.config import BaselineConfig, ModelConfig, build_group
+from tacmae_jax.errors import TacMAEError
+from tacmae_jax.models.cnn import Baseline
+from tacmae_jax.models.tacmae import TacMAE
+from tacmae_jax.train.finetune import Classifier as _Net
+from tacmae_jax.train.finetune import CNNClassifier, ViTClassifier
+
+CLASSIFIER_FILE = "classifier.json"
+PARAMS_DIR = "params"
+
+
+@dataclasses.dataclass
+class Prediction:
+    """`label` (int, or `[B]` int array), `name` (str or list), `probs` (`[C]` or `[B, C]`)."""
+
+    label: int | np.ndarray
+    name: str | list[str]
+    probs: np.ndarray
+
+
+def _model_meta(net: _Net) -> dict:
+    if isinstance(net, ViTClassifier):
+        m = net.model
+        return {
+            "kind": "vit",
+            "model": dataclasses.asdict(m.cfg),
+            "image_shape": list(m.image_shape),
+            "num_classes": m.num_classes,
+        }
+    b = net.model
+    return {
+        "kind": "cnn",
+        "baseline": b.name,
+        "baseline_cfg": {
+            k: list(v) if isinstance(v, tuple) else v for k, v in dataclasses.asdict(b.cfg).items()
+        },
+        "image_shape": list(b.image_shape),
+        "num_classes": b.num_classes,
+    }
+
+
+def _net_from_meta(meta: dict, where: Path) -> _Net:
+    try:
+        shape = tuple(int(s) for s in meta["image_shape"])
+        if meta["kind"] == "vit":
+            cfg = build_group(ModelConfig, meta["model"], "model")
+            return ViTClassifier(TacMAE.from_config(cfg, shape, int(meta["num_classes"])))
+        if meta["kind"] == "cnn":
+            bcfg = build_group(BaselineConfig, meta["baseline_cfg"], "baseline")
+            return CNNClassifier(Baseline(meta["baseline"], bcfg, shape, int(meta["num_classes"])))
+    except (KeyError, TypeError, ValueError) as e:
+        raise TacMAEError(f"{where / CLASSIFIER_FILE}: malformed ({e})") from e
+    raise TacMAEError(f"{where / CLASSIFIER_FILE}: unknown kind '{meta.get('kind')}'")
+
+
+def _abstract_params(net: _Net) -> Any:
+    if isinstance(net, ViTClassifier):
+        shapes = jax.eval_shape(net.model.init, jax.random.key(0))
+        return {"encoder": shapes["encoder"], "head": shapes["head"]}
+    return jax.eval_shape(net.model.init, jax.random.key(0))
+
+
+def save_classifier(
+    out: str | Path,
+    net: _Net,
+    params: Any,
+    *,
+    class_names: list[str],
+    normalize: str,
+    fit: str,
+    extra: dict | None = None,
+) -> Path:
+    """Write `out/params` (orbax) and `out/classifier.json` (written last: it marks the folder
+    complete; a half-written folder never loads)."""
+    import orbax.checkpoint as ocp
+
+    out = Path(out).absolute()
+    (out / CLASSIFIER_FILE).unlink(missing_ok=True)
+    out.mkdir(parents=True, exist_ok=True)
+    if (out / PARAMS_DIR).exists():
+        shutil.rmtree(out / PARAMS_DIR)
+    ckptr = ocp.StandardCheckpointer()
+    ckptr.save(out / PARAMS_DIR, jax.device_get(params))
+    ckptr.wait_until_finished()
+    meta = {
+        **_model_meta(net),
+        "class_names": list(class_names),
+        "normalize": normalize,
+        "fit": fit,
+        **(extra or {}),
+    }
+    tmp = out / (CLASSIFIER_FILE + ".tmp")
+    tmp.write_text(json.dumps(meta, indent=2, sort_keys=True))
+    tmp.replace(out / CLASSIFIER_FILE)
+    return out
+
+
+def _run_fit(run_dir: Path) -> str:
+    cfg_file = run_dir / "config.json"
+    if cfg_file.is_file():
+        try:
+            return json.loads(cfg_file.read_text())["data"]["fit"]
+        except (KeyError, ValueError):
+            pass
+    return "crop"
+
+
+class Classifier:
+    """A trained classifier with the training preprocessing; see the module docstring."""
+
+    def __init__(self, net: _Net, params: Any, meta: dict, batch_size: int = 32):
+        self.net, self.params, self.meta = net, params, dict(meta)
+        self.class_names = list(meta["class_names"])
+        self.normalize = meta.get("normalize", "raw")
+        self.fit = meta.get("fit", "crop")
+        self.image_shape = tuple(int(s) for s in meta["image_shape"])
+        self.batch_size = int(batch_size)
+        self._logits = jax.jit(lambda p, x: jax.vmap(lambda im: net.logits(p, im))(x))
+
+    # -- loading ------------------------------------------------------------------------------
+    @classmethod
+    def load(cls, path: str | Path, batch_size: int = 32) -> Classifier:
+        import orbax.checkpoint as ocp
+
+        path = Path(path)
+        if (path / CLASSIFIER_FILE).is_file():
+            meta = json.loads((path / CLASSIFIER_FILE).read_text())
+            net = _net_from_meta(meta, path)
+            params = ocp.StandardCheckpointer().restore(
+                (path / PARAMS_DIR).absolute(), _abstract_params(net)
+            )
+            return cls(net, params, meta, batch_size)
+        if (path / "baseline.json").is_file():
+            return cls._load_baseline(path, batch_size)
+        from tacmae_jax.train.checkpoint import EXPORT_DIR, MODEL_FILE, load_export
+
+        if (path / MODEL_FILE).is_file() or (path / EXPORT_DIR / MODEL_FILE).is_file():
+            model, params, meta = load_export(path, parts=("encoder", "head"))
+            run_dir = path if (path / EXPORT_DIR).is_dir() else path.parent
+            names = meta.get("class_names") or [str(i) for i in range(model.num_classes)]
+            meta = {
+                **_model_meta(ViTClassifier(model)),
+                "class_names": names,
+                "normalize": meta.get("normalize", "raw"),
+                "fit": _run_fit(run_dir),
+            }
+            return cls(ViTClassifier(model), params, meta, batch_size)
+        raise TacMAEError(
+            f"{path}: not a classifier ({CLASSIFIER_FILE}), a run with an exported head, "
+            "or a baseline run"
+        )
+
+    @classmethod
+    def _load_baseline(cls, path: Path, batch_size: int) -> Classifier:
+        import orbax.checkpoint as ocp
+
+        from tacmae_jax.train.checkpoint import read_config
+
+        info = json.loads((path / "baseline.json").read_text())
+        bcfg = read_config(path).baseline
+        net = CNNClassifier(
+            Baseline(info["name"], bcfg, tuple(info["image_shape"]), info["num_classes"])
+        )
+        params = ocp.StandardCheckpointer().restore(
+            (path / PARAMS_DIR).absolute(), _abstract_params(net)
+        )
+        meta = {
+            **_model_meta(net),
+            "class_names": info["class_names"],
+            "normalize": info.get("normalize", "raw"),
+            "fit": _run_fit(path),
+        }
+        return cls(net, params, meta, batch_size)
+
+    # -- preprocessing ------------------------------------------------------------------------
+    def _to_model_size(self, img: np.ndarray, what: str) -> np.ndarray:
+        from tacmae_jax.data.writer import field_window, to_stored
+
+        h, w, c = self.image_shape
+        if img.shape == (h, w, c):
+            return img
+        if img.ndim != 3 or img.shape[-1] != 3:
+            raise TacMAEError(
+                f"{what} of shape {img.shape}: expected an RGB frame [H, W, 3] or the model's "
+                f"size {self.image_shape}"
+            )
+        win = field_window(img.shape[:2], (h, w), self.fit)
+        return to_stored(np.ascontiguousarray(img[win]), (h, w), c)
+
+    def preprocess(self, frames: np.ndarray, references: np.ndarray) -> np.ndarray:
+        """uint8 frames `[B, h, w, 3]` + references (`[B, ...]` or one) -> model input float32."""
+        from tacmae_jax.data.dataset import normalize_images
+
+        frames, references = np.asarray(frames), np.asarray(references)
+        for what, a in (("frame", frames), ("reference", references)):
+            if a.dtype != np.uint8:
+                raise TacMAEError(f"{what}: expected uint8 pixels, got {a.dtype}")
+        if references.ndim == frames.ndim - 1:
+            references = np.broadcast_to(references, frames.shape)
+        if references.shape != frames.shape:
+            raise TacMAEError(
+                f"reference of shape {references.shape} does not match frame {frames.shape}"
+            )
+        x = np.stack([self._to_model_size(f, "frame") for f in frames])
+        r = np.stack([self._to_model_size(f, "reference") for f in references])
+        return normalize_images(x, r, self.normalize)
+
+    # -- prediction ---------------------------------------------------------------------------
+    def logits(self, images: np.ndarray) -> np.ndarray:
+        """Preprocessed images `[B, H, W, C]` -> logits `[B, classes]` (fixed-size batches)."""
+        n = len(images)
+        if n == 1:
+            return np.asarray(self._logits(self.params, images))
+        b, outs = self.batch_size, []
+        for start in range(0, n, b):
+            chunk = images[start : start + b]
+            pad = b - len(chunk)
+            if pad:
+                chunk = np.concatenate([chunk, np.repeat(chunk[-1:], pad, axis=0)])
+            outs.append(np.asarray(self._logits(self.params, chunk))[: b - pad])
+        return np.concatenate(outs)
+
+    def predict(self, frame: np.ndarray, reference: np.ndarray) -> Prediction:
+        """Label and probabilities of one uint8 frame `[H, W, 3]` (or a batch `[B, H, W, 3]`)."""
+        frame = np.asarray(frame)
+        single = frame.ndim == 3
+        frames = frame[None] if single else frame
+        ref = np.asarray(reference)
+        refs = ref[None] if single and ref.ndim == 3 else ref
+        logits = self.logits(self.preprocess(frames, refs))
+        z = logits - logits.max(axis=-1, keepdims=True)
+        probs = np.exp(z) / np.exp(z).sum(axis=-1, keepdims=True)
+        labels = probs.argmax(axis=-1)
+        if single:
+            return Prediction(int(labels[0]), self.class_names[int(labels[0])], probs[0])
+        return Prediction(labels, [self.class_names[int(i)] for i in labels], probs)

@@ -1,0 +1,177 @@
+"""Whole-model fine-tuning of a classifier: a pretrained TacMAE encoder with a new head, or a
+pretrained CNN baseline with a new classifier layer.
+
+The optimizer is AdamW with a linear warmup and a cosine decay; for the ViT encoder the
+reference MAE fine-tuning's layer-wise lr decay is an option: parameters of block `i` (of
+`depth`) get `lr * decay ** (depth + 1 - (i + 1))`, the patch embedding `lr * decay **
+(depth + 1)`, the final norm and the head the full `lr` (`param_groups_lrd` of
+facebookresearch/mae, with its `num_layers = depth + 1`).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+import re
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import optax
+
+from tacmae_jax import losses
+from tacmae_jax.config import TransferConfig
+from tacmae_jax.models.cnn import Baseline
+from tacmae_jax.models.tacmae import Params, TacMAE
+from tacmae_jax.patches import random_masking
+from tacmae_jax.train.state import TrainState, decay_mask
+
+_BLOCK = re.compile(r"block(\d+)$")
+
+
+def layer_ids(params: Params, depth: int) -> Params:
+    """Layer index of every leaf of `{"encoder", "head"}`: 0 for the patch embedding,
+    `i + 1` for encoder block `i`, `depth + 1` for the final norm and the head."""
+
+    def lid(path: tuple, leaf) -> int:
+        names = [str(getattr(p, "key", p)) for p in path]
+        if names[0] != "encoder":
+            return depth + 1
+        for n in names[1:]:
+            m = _BLOCK.match(n)
+            if m:
+                return int(m.group(1)) + 1
+            if n == "norm":
+                return depth + 1
+        return 0
+
+    return jax.tree_util.tree_map_with_path(lid, params)
+
+
+def layer_decay_scales(params: Params, depth: int, decay: float) -> Params:
+    """Per-leaf lr multipliers `decay ** (depth + 1 - layer_id)` (all 1.0 when decay is 1)."""
+    return jax.tree_util.tree_map(
+        lambda i: float(decay ** (depth + 1 - i)), layer_ids(params, depth)
+    )
+
+
+def scale_by_tree(scales: Params) -> optax.GradientTransformation:
+    """Multiply each update leaf by its constant in `scales` (a layer-wise lr)."""
+
+    def update(updates, state, params=None):
+        del params
+        return jax.tree_util.tree_map(
+            lambda u, s: u * jnp.asarray(s, u.dtype), updates, scales
+        ), state
+
+    return optax.GradientTransformation(lambda _: optax.EmptyState(), update)
+
+
+def optimizer(t: TransferConfig, scales: Params | None = None) -> optax.GradientTransformation:
+    """AdamW (0.9, 0.999; decay masked off biases, norms, tokens), warmup + cosine to 1%."""
+    schedule = optax.warmup_cosine_decay_schedule(
+        0.0,
+        t.lr,
+        warmup_steps=min(t.warmup_steps, max(t.steps - 1, 0)),
+        decay_steps=max(t.steps, t.warmup_steps + 1),
+        end_value=t.lr * 0.01,
+    )
+    tx = optax.adamw(schedule, b1=0.9, b2=0.999, weight_decay=t.weight_decay, mask=decay_mask)
+    return tx if scales is None else optax.chain(tx, scale_by_tree(scales))
+
+
+@dataclasses.dataclass(frozen=True)
+class ViTClassifier:
+    """A TacMAE encoder + head for `num_classes` (stored as the `vit` variant: no decoder)."""
+
+    model: TacMAE
+    mask_ratio: float = 0.0  # random masking while training (never at prediction)
+
+    @classmethod
+    def from_encoder(cls, encoder: TacMAE, num_classes: int, mask_ratio: float = 0.0):
+        cfg = dataclasses.replace(encoder.cfg, variant="vit", head_final_relu=False)
+        return cls(TacMAE.from_config(cfg, encoder.image_shape, num_classes), mask_ratio)
+
+    def init(self, key: jax.Array, encoder_params: Params) -> Params:
+        """The pretrained encoder and a freshly initialised head."""
+        head = self.model.init(key)["head"]
+        return {"encoder": encoder_params, "head": head}
+
+    def logits(self, params: Params, image: jax.Array, key: jax.Array | None = None) -> jax.Array:
+        ids = None  # every patch visible
+        if key is not None and self.mask_ratio > 0:
+            ids = random_masking(key, self.model.num_patches, self.mask_ratio).ids_keep
+        latents = self.model.encode(params["encoder"], image, ids)
+        return self.model.classify(params["head"], latents)
+
+    def lr_scales(self, params: Params, decay: float) -> Params:
+        return layer_decay_scales(params, self.model.cfg.enc_depth, decay)
+
+
+@dataclasses.dataclass(frozen=True)
+class CNNClassifier:
+    """A pretrained CNN baseline with a new final `cls` layer for `num_classes`."""
+
+    model: Baseline
+
+    @classmethod
+    def from_baseline(cls, base: Baseline, num_classes: int):
+        return cls(Baseline(base.name, base.cfg, base.image_shape, num_classes))
+
+    def init(self, key: jax.Array, pretrained: Params) -> Params:
+        fresh = self.model.init(key)
+        return {**pretrained, "cls": fresh["cls"]}
+
+    def logits(self, params: Params, image: jax.Array, key: jax.Array | None = None) -> jax.Array:
+        del key
+        return self.model.apply(params, image)[0]
+
+    def lr_scales(self, params: Params, decay: float) -> None:
+        del params, decay
+        return None
+
+
+Classifier = ViTClassifier | CNNClassifier
+
+
+def init_state(net: Classifier, tx: optax.GradientTransformation, params: Params) -> TrainState:
+    return TrainState(step=jnp.zeros((), jnp.int32), params=params, opt_state=tx.init(params))
+
+
+def train_step(
+    net: Classifier,
+    tx: optax.GradientTransformation,
+    state: TrainState,
+    batch: dict,
+    key: jax.Array,
+) -> tuple[TrainState, dict]:
+    """One step of cross-entropy on the batch, vmapped per example (one key each)."""
+    n = batch["image"].shape[0]
+    step_key = jax.random.fold_in(key, state.step)
+    keys = jax.vmap(lambda i: jax.random.fold_in(step_key, i))(jnp.arange(n))
+
+    def loss_fn(params):
+        def one(image, label, k):
+            logits = net.logits(params, image, k)
+            return losses.cross_entropy(logits, label), (jnp.argmax(logits) == label)
+
+        ce, correct = jax.vmap(one)(batch["image"], batch["label"], keys)
+        return jnp.mean(ce), jnp.mean(correct.astype(jnp.float32))
+
+    (loss, acc), grads = jax.value_and_grad(loss_fn, has_aux=True)(state.params)
+    updates, opt_state = tx.update(grads, state.opt_state, state.params)
+    params = optax.apply_updates(state.params, updates)
+    new = TrainState(step=state.step + 1, params=params, opt_state=opt_state)
+    return new, {"loss": loss, "ce": loss, "acc": acc}
+
+
+@functools.partial(jax.jit, static_argnums=0)
+def predict_logits(net: Classifier, params: Any, images: jax.Array) -> jax.Array:
+    """Jitted `images [B, H, W, C] -> logits [B, classes]` on all patches (one program per
+    net and batch shape, whatever the params)."""
+    return jax.vmap(lambda x: net.logits(params, x))(images)
+
+
+def predict_fn(net: Classifier, params: Any):
+    """`images -> logits` for `extract_batched`, sharing `predict_logits`' compiled program."""
+    return functools.partial(predict_logits, net, params)

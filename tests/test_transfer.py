@@ -1,0 +1,244 @@
+"""The object-transfer study: layer-wise lr decay, simulated objects, the tiny study end to end,
+and the `Classifier` inference API (round trip, same predictions as the batch evaluator)."""
+
+import json
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import tacmae_jax as tm
+from tacmae_jax import cli, config, data
+from tacmae_jax.data import objects
+from tacmae_jax.train import finetune
+
+# --- layer-wise lr decay --------------------------------------------------------------------
+
+
+def _vit_params(depth: int):
+    leaf = jnp.ones((2, 2))
+    enc = {"patch_embed": {"kernel": leaf, "bias": jnp.ones(2)}, "norm": {"ln": {"scale": leaf}}}
+    for i in range(depth):
+        enc[f"block{i}"] = {"attn": {"qkv": {"kernel": leaf}}, "mlp": {"fc1": {"bias": leaf}}}
+    return {"encoder": enc, "head": {"fc1": {"kernel": leaf}, "fc2": {"kernel": leaf}}}
+
+
+def test_layer_decay_matches_reference_param_groups():
+    """facebookresearch/mae `param_groups_lrd`: num_layers = depth + 1, scale = d^(L - id)."""
+    depth, d = 3, 0.75
+    scales = finetune.layer_decay_scales(_vit_params(depth), depth, d)
+    L = depth + 1
+    assert scales["encoder"]["patch_embed"]["kernel"] == pytest.approx(d**L)
+    for i in range(depth):
+        assert scales["encoder"][f"block{i}"]["attn"]["qkv"]["kernel"] == pytest.approx(
+            d ** (L - (i + 1))
+        )
+    assert scales["encoder"]["norm"]["ln"]["scale"] == 1.0
+    assert scales["head"]["fc2"]["kernel"] == 1.0
+    ones = finetune.layer_decay_scales(_vit_params(depth), depth, 1.0)
+    assert set(jax.tree_util.tree_leaves(ones)) == {1.0}
+
+
+def test_layer_decay_scales_the_adamw_update():
+    params = _vit_params(2)
+    grads = jax.tree_util.tree_map(lambda x: 0.3 * x, params)
+    t = config.TransferConfig(steps=10, warmup_steps=0, lr=1e-2)
+    scales = finetune.layer_decay_scales(params, 2, 0.5)
+    plain, decayed = finetune.optimizer(t), finetune.optimizer(t, scales)
+    u0, _ = plain.update(grads, plain.init(params), params)
+    u1, _ = decayed.update(grads, decayed.init(params), params)
+    for a, b, s in zip(*(jax.tree_util.tree_leaves(x) for x in (u0, u1, scales)), strict=True):
+        np.testing.assert_allclose(np.asarray(b), np.asarray(a) * s, rtol=1e-6)
+        assert np.all(np.asarray(a) != 0)
+
+
+# --- simulated objects ----------------------------------------------------------------------
+
+
+def test_object_surfaces_are_seeded_and_distinct():
+    hw, px = (48, 64), 0.3
+    maps = {}
+    for name in config.OBJECTS:
+        a = objects.object_surface(name, hw, px, np.random.default_rng(3))
+        b = objects.object_surface(name, hw, px, np.random.default_rng(3))
+        np.testing.assert_array_equal(a, b)
+        assert a.shape == hw and np.isfinite(a).all() and a.std() > 0
+        maps[name] = a - a.mean()
+    names = list(maps)
+    for i, x in enumerate(names):
+        for y in names[i + 1 :]:
+            assert not np.allclose(maps[x], maps[y], atol=1e-3), (x, y)
+    with pytest.raises(tm.TacMAEError, match="unknown object 'teapot'"):
+        objects.object_surface("teapot", hw, px, np.random.default_rng(0))
+
+
+def test_reachable_patch_covers_the_asked_fraction():
+    hw = (120, 160)
+    win = (slice(0, 120), slice(20, 140))
+    for frac in (0.08, 0.115, 0.15):
+        patch = objects.reachable_patch(hw, win, 0.118, frac, (0.0, 0.0), np.random.default_rng(1))
+        share = (patch == 0)[win].mean()
+        assert share == pytest.approx(frac, rel=0.1)
+
+
+def test_bad_transfer_config_is_one_line(tmp_path, configs_dir, capsys):
+    code = cli.main(
+        [
+            "transfer",
+            "--encoder",
+            str(tmp_path),
+            "--config",
+            str(configs_dir / "tiny.py"),
+            "--workdir",
+            str(tmp_path / "out"),
+            "--set",
+            'transfer.objects=["baseball","teapot"]',
+        ]
+    )
+    assert code == 2
+    err = capsys.readouterr().err.strip()
+    assert "unknown object 'teapot'" in err and len(err.splitlines()) == 1
+    assert (
+        cli.main(
+            ["transfer", "--encoder", str(tmp_path / "none"), "--workdir", str(tmp_path / "out")]
+        )
+        == 2
+    )
+    err = capsys.readouterr().err.strip()
+    assert "neither a pretraining run" in err and len(err.splitlines()) == 1
+    assert not (tmp_path / "out").exists()
+
+
+# --- the tiny study end to end --------------------------------------------------------------
+
+
+@pytest.fixture(scope="module")
+def tiny_run(tmp_path_factory, tiny_data_dir, configs_dir):
+    run = tmp_path_factory.mktemp("transfer") / "pretrain"
+    argv = [
+        "pretrain",
+        "--config",
+        str(configs_dir / "tiny.py"),
+        "--workdir",
+        str(run),
+        "--data",
+        str(tiny_data_dir),
+        "--quiet",
+    ]
+    assert cli.main(argv) == 0
+    return run
+
+
+@pytest.fixture(scope="module")
+def tiny_study(tiny_run, configs_dir):
+    out = tiny_run.parent / "study"
+    argv = [
+        "transfer",
+        "--encoder",
+        str(tiny_run),
+        "--config",
+        str(configs_dir / "tiny.py"),
+        "--workdir",
+        str(out),
+        "--quiet",
+        "--set",
+        "transfer.steps=12",
+        "--set",
+        "transfer.seeds=1",
+        "--set",
+        'transfer.baselines=["yuan"]',
+    ]
+    assert cli.main(argv) == 0
+    return out, argv
+
+
+@pytest.mark.slow
+def test_transfer_study_writes_the_table(tiny_study):
+    out, _ = tiny_study
+    res = json.loads((out / "results.json").read_text())
+    assert set(res["models"]) == {"tacmae", "yuan"}
+    n_obj, n_att = len(res["objects"]), res["attempts_per_object"]
+    for m in res["models"].values():
+        seeds = np.array(m["per_object_seeds"])
+        assert seeds.shape == (1, n_obj) and seeds.min() >= 0 and seeds.max() <= n_att
+        assert m["success_rate_mean"] == pytest.approx(100 * seeds.sum(1).mean() / (n_obj * n_att))
+    # attempts reach about the configured share of the field (tiny renders: loose)
+    assert 0.05 < res["contact_true_mean"] < 0.2
+    text = (out / "report.md").read_text()
+    for obj in res["objects"]:
+        assert f"| {obj} |" in text
+    assert "average success rate" in text and "/3" in text
+    # the CNN was pretrained on the fabrics first, then fine-tuned
+    assert (out / "pretrained" / "yuan" / "seed0" / "baseline.json").is_file()
+    att = data.load_dataset(out / "objects" / "attempts")
+    assert len(att) == n_obj * n_att and set(att.column("split")) == {"test"}
+
+
+@pytest.mark.slow
+def test_transfer_resumes_without_retraining(tiny_study, capsys):
+    out, argv = tiny_study
+    before = {p: p.stat().st_mtime_ns for p in (out / "models").glob("*/result.json")}
+    assert cli.main(argv) == 0
+    after = {p: p.stat().st_mtime_ns for p in (out / "models").glob("*/result.json")}
+    assert before == after and len(before) == 2
+    capsys.readouterr()
+    assert cli.main([*argv, "--set", "transfer.steps=13"]) == 2  # another config: refused
+    assert "holds a different config" in capsys.readouterr().err
+
+
+@pytest.mark.slow
+def test_classifier_round_trip_matches_the_evaluator(tiny_study):
+    out, _ = tiny_study
+    res = {
+        m: json.loads((out / "models" / m / "result.json").read_text()) for m in ("tacmae", "yuan")
+    }
+    att = data.load_dataset(out / "objects" / "attempts")
+    frames, refs = att.images(), att.references()
+    for r in res.values():
+        seed = r["seeds"][-1]
+        clf = tm.Classifier.load(seed["run_dir"])
+        pred = clf.predict(frames, refs)  # the batch path (padded fixed-size batches)
+        np.testing.assert_array_equal(pred.label, seed["predictions"])
+        assert pred.probs.shape == (len(att), 6)
+        np.testing.assert_allclose(pred.probs.sum(-1), 1.0, rtol=1e-5)
+        one = clf.predict(frames[4], refs[4])  # the single-frame path
+        assert one.label == seed["predictions"][4] and one.name == clf.class_names[one.label]
+        np.testing.assert_allclose(one.probs, pred.probs[4], rtol=1e-4, atol=1e-6)
+
+
+@pytest.mark.slow
+def test_classifier_preprocesses_raw_sensor_frames(tiny_study, tiny_run):
+    """A raw render-size frame gives what the data-set writer would have stored and fed."""
+    from tacmae_jax.data import synth
+    from tacmae_jax.data.writer import field_window, to_stored
+
+    out, _ = tiny_study
+    cfg = config.from_json((out / "config.json").read_text())
+    r = synth.Renderer(cfg.data.synth)
+    win = field_window(r.hw, cfg.data.image_size, cfg.data.fit)
+    ev = next(objects.finetune_events(cfg, r, win))
+    frame, ref = ev.frames[-1], ev.reference  # uint8 at the render size (48 x 64)
+    clf = tm.Classifier.load(out / "models" / "tacmae" / "seed0")
+    stored = (
+        to_stored(frame[win], cfg.data.image_size, 3),
+        to_stored(ref[win], cfg.data.image_size, 3),
+    )
+    a, b = clf.predict(frame, ref), clf.predict(*stored)
+    assert a.label == b.label
+    np.testing.assert_allclose(a.probs, b.probs, rtol=1e-5, atol=1e-7)
+    with pytest.raises(tm.TacMAEError, match="expected uint8"):
+        clf.predict(frame.astype(np.float32), ref)
+    with pytest.raises(tm.TacMAEError, match="does not match"):
+        clf.predict(frame, ref[:-2])
+    # a pretraining run with a head classifies its own (fabric) classes zero-shot
+    zs = tm.Classifier.load(tiny_run)
+    ds = data.load_dataset(json.loads((tiny_run / "export" / "model.json").read_text())["data_dir"])
+    test = ds.select(role="partial", split="test")
+    from tacmae_jax.train.checkpoint import load_export
+
+    model, params, meta = load_export(tiny_run, parts=("encoder", "head"))
+    want = np.argmax(
+        np.asarray(tm.predict_logits(model, params, test.arrays(meta["normalize"]))), -1
+    )
+    np.testing.assert_array_equal(zs.predict(test.images(), test.references()).label, want)
