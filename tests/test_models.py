@@ -1,5 +1,6 @@
 """Model invariants: the encoder sees visible patches only; the head pools visible latents."""
 
+import chex
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -7,6 +8,7 @@ import pytest
 
 import tacmae_jax
 from tacmae_jax import config
+from tacmae_jax.models import tacmae as tacmae_mod
 from tacmae_jax.models.tacmae import TacMAE, count_params
 from tacmae_jax.patches import random_masking
 
@@ -87,6 +89,17 @@ def test_blocks_are_initialised_independently(model_and_params):
     assert np.abs(a).max() <= bound and np.abs(a).max() > 0.8 * bound
     assert np.all(enc["block0"]["attn"]["qkv"]["bias"] == 0)
     assert 0.005 < float(jnp.std(params["decoder"]["mask_token"])) < 0.05
+
+
+def test_init_draws_flax_init_values(tiny_cfg):
+    """`TacMAE.init` reproduces flax's `Module.init` bit for bit, with and without `rows`."""
+    for variant in ("tacmae", "vit"):
+        cfg = config.replace(tiny_cfg, model={"variant": variant})
+        model = TacMAE.from_config(cfg.model, (32, 32, 3), 4)
+        key = jax.random.key(3)
+        ref = jax.jit(tacmae_mod.flax_init, static_argnums=0)(model, key)
+        chex.assert_trees_all_equal(model.init(key), ref)
+        chex.assert_trees_all_equal(model.init(key, tacmae_mod.init_rows(model)), ref)
 
 
 def test_variants_have_their_parts(tiny_cfg):

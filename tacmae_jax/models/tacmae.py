@@ -14,14 +14,17 @@ from __future__ import annotations
 
 import dataclasses
 import functools
-from typing import Any
+import hashlib
+from typing import Any, NamedTuple
 
+import flax
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from tacmae_jax.config import ModelConfig
 from tacmae_jax.errors import TacMAEError
-from tacmae_jax.models.vit import Decoder, Encoder, Head
+from tacmae_jax.models.vit import MASK_TOKEN_INIT, Decoder, Encoder, Head
 from tacmae_jax.patches import batch_masking, grid_shape, patchify, unpatchify
 
 Params = dict[str, Any]
@@ -84,9 +87,11 @@ class TacMAE:
         c = self.cfg
         return Head(c.head_hidden, self.num_classes, c.head_final_relu, self.dtype)
 
-    def init(self, key: jax.Array) -> Params:
-        """Fresh float32 params for every part of this variant (jitted: no eager flax init)."""
-        return _init(self, key)
+    def init(self, key: jax.Array, rows: tuple[jax.Array, ...] | None = None) -> Params:
+        """Fresh float32 params for every part of this variant: the values flax's
+        `Module.init` gives (`flax_init`), drawn as in `draw_params` (jitted, no eager flax
+        init). `rows` (`init_rows`) only help as arguments of a top-level jit."""
+        return _init(self, key, rows)
 
     # -- apply functions (pure in params; jit them or call under jit) -----------------------
     def patchify(self, images: jax.Array) -> jax.Array:
@@ -130,8 +135,103 @@ class TacMAE:
             )
 
 
+# -- init ---------------------------------------------------------------------------------
+# Flax draws every parameter with its own key, fold_in(part key, hash of its path), in its own
+# threefry loop: XLA:CPU compiles each of those loops and each parameter's output kernel on
+# its own (309 kernels, 7.3 s for config B). `draw_params` draws the same values with one
+# vmapped threefry for all weight matrices, then cuts each parameter out of it with a kernel
+# that parameters of one shape share (see bench/RESULTS.md).
+
+PARTS = ("encoder", "decoder", "head")
+_FIRST = {"kernel": 1, "scale": 1, "mask_token": 1, "bias": 2}  # flax's creation order
+
+
+class ParamSpec(NamedTuple):
+    """One parameter: its path in `params`, shape, initialiser name and flax's key hash."""
+
+    path: tuple[str, ...]
+    shape: tuple[int, ...]
+    init: str  # "kernel" (xavier uniform) | "bias" (zeros) | "scale" (ones) | "mask_token"
+    key_hash: int
+
+
+def _key_hash(suffix: tuple[str | int, ...]) -> int:
+    """The uint32 flax folds into a scope's key for `suffix` (flax.core.scope._fold_in_static)."""
+    m = hashlib.sha1()
+    for x in suffix:
+        if flax.config.flax_fix_rng_separator:
+            m.update(b"\00")
+        m.update(x.encode() if isinstance(x, str) else x.to_bytes((x.bit_length() + 7) // 8, "big"))
+    return int.from_bytes(m.digest()[:4], "big")
+
+
+@functools.cache
+def param_specs(model: TacMAE) -> tuple[ParamSpec, ...]:
+    """Every parameter of `model` (shapes from `jax.eval_shape` of `flax_init`)."""
+    shapes = jax.eval_shape(functools.partial(flax_init, model), jax.random.key(0))
+
+    def walk(tree: dict, path: tuple[str, ...]) -> list[ParamSpec]:
+        out = []
+        for name, leaf in tree.items():
+            if isinstance(leaf, dict):
+                out += walk(leaf, (*path, name))
+            else:  # a module's k-th parameter gets fold_in(key, hash(module path, k))
+                suffix = (*path[1:], _FIRST[name])
+                out.append(ParamSpec((*path, name), leaf.shape, name, _key_hash(suffix)))
+        return out
+
+    return tuple(walk(shapes, ()))
+
+
+def init_rows(model: TacMAE) -> tuple[np.ndarray, ...]:
+    """0, 1, ... one per weight matrix: pass them to a top-level jit as arguments so that
+    XLA cannot fold them into the kernels that cut out each matrix (which then stay shared)."""
+    n = sum(s.init == "kernel" for s in param_specs(model))
+    return tuple(np.int32(i) for i in range(n))
+
+
+def draw_params(model: TacMAE, key: jax.Array, rows: tuple[jax.Array, ...] | None) -> Params:
+    """`flax_init`'s values: per-parameter keys by one vmapped fold_in, every weight matrix's
+    uniform draws as a prefix of one vmapped `uniform` of the largest size (threefry bits
+    depend on the flat index only), scaled as `nn.initializers.xavier_uniform()` does."""
+    if not jax.config.jax_threefry_partitionable:  # the prefix property below needs it
+        return flax_init(model, key)
+    specs = param_specs(model)
+    part_keys = jax.random.split(key, len(PARTS))
+    mats = [s for s in specs if s.init == "kernel"]
+    rows = iter(rows if rows is not None else range(len(mats)))
+    keys = jax.vmap(jax.random.fold_in)(
+        part_keys[np.array([PARTS.index(s.path[0]) for s in mats])],
+        np.array([s.key_hash for s in mats], np.uint32),
+    )
+    longest = max(int(np.prod(s.shape)) for s in mats)
+    draws = jax.vmap(lambda k: jax.random.uniform(k, (longest,), jnp.float32, -1.0))(keys)
+    params: Params = {}
+    for spec in specs:
+        if spec.init == "kernel":
+            (fan_in, fan_out), i = spec.shape, next(rows)  # mats is specs' order
+            row = jax.lax.dynamic_index_in_dim(draws, i, keepdims=False)[: fan_in * fan_out]
+            variance = jnp.array(1.0 / ((fan_in + fan_out) / 2), jnp.float32)
+            value = row.reshape(spec.shape) * jnp.sqrt(3 * variance)
+        elif spec.init == "mask_token":
+            k = jax.random.fold_in(part_keys[PARTS.index(spec.path[0])], spec.key_hash)
+            value = MASK_TOKEN_INIT(k, spec.shape, jnp.float32)
+        else:
+            value = (jnp.zeros if spec.init == "bias" else jnp.ones)(spec.shape, jnp.float32)
+        node = params
+        for name in spec.path[:-1]:
+            node = node.setdefault(name, {})
+        node[spec.path[-1]] = value
+    return params
+
+
 @functools.partial(jax.jit, static_argnums=0)
-def _init(model: TacMAE, key: jax.Array) -> Params:
+def _init(model: TacMAE, key: jax.Array, rows: tuple[jax.Array, ...] | None) -> Params:
+    return draw_params(model, key, rows)
+
+
+def flax_init(model: TacMAE, key: jax.Array) -> Params:
+    """The reference: each part's flax `Module.init` (what `TacMAE.init` reproduces)."""
     k_enc, k_dec, k_head = jax.random.split(key, 3)
     n, k = model.num_patches, model.num_patches
     patches = jnp.zeros((1, n, model.patch_dim), jnp.float32)

@@ -18,6 +18,7 @@ from tacmae_jax.patches import sincos_pos_embed_2d
 Dtype = jnp.dtype
 
 xavier = nn.initializers.xavier_uniform()
+MASK_TOKEN_INIT = nn.initializers.normal(0.02)
 LN_EPS = 1e-6
 
 
@@ -152,7 +153,7 @@ class Decoder(nn.Module):
     def __call__(self, latents: jax.Array, ids_restore: jax.Array) -> jax.Array:
         x = dense(self.dim, self.dtype, "embed")(latents)
         n = ids_restore.shape[-1]
-        mask_token = self.param("mask_token", nn.initializers.normal(0.02), (self.dim,))
+        mask_token = self.param("mask_token", MASK_TOKEN_INIT, (self.dim,))
         fill = jnp.broadcast_to(
             mask_token.astype(self.dtype), (*x.shape[:-2], n - x.shape[-2], self.dim)
         )

@@ -11,7 +11,7 @@ import jax.numpy as jnp
 import optax
 
 from tacmae_jax.config import OptConfig, TrainConfig
-from tacmae_jax.models.tacmae import Params, TacMAE
+from tacmae_jax.models.tacmae import Params, TacMAE, init_rows
 
 # Parameter names that never get weight decay (besides every 1-D array: biases, norm scales).
 NO_DECAY_NAMES = ("mask_token", "cls_token", "pos_embed")
@@ -69,13 +69,15 @@ def make_optimizer(opt: OptConfig, train: TrainConfig) -> optax.GradientTransfor
 
 
 def create_state(model: TacMAE, tx: optax.GradientTransformation, key: jax.Array) -> TrainState:
-    """Fresh state, built under jit (no eager Flax init)."""
-    return _create(model, tx, key)
+    """Fresh state, built under jit (no eager Flax init; see `TacMAE.init` for `rows`)."""
+    return _create(model, tx, key, init_rows(model))
 
 
 @functools.partial(jax.jit, static_argnums=(0, 1))
-def _create(model: TacMAE, tx: optax.GradientTransformation, key: jax.Array) -> TrainState:
-    params = model.init(key)
+def _create(
+    model: TacMAE, tx: optax.GradientTransformation, key: jax.Array, rows: Any = None
+) -> TrainState:
+    params = model.init(key, rows)
     return TrainState(step=jnp.zeros((), jnp.int32), params=params, opt_state=tx.init(params))
 
 
