@@ -109,6 +109,8 @@ def get_config() -> ml_collections.ConfigDict:
     b.lr = 1e-3  # AdamW learning rate
     b.weight_decay = 1e-4
     b.steps = 0  # 0: as many steps as train.steps
+    b.pixel_mean = 0.5  # the CNNs' input standardisation: the same as the encoder's (model.*)
+    b.pixel_std = 0.07
 
     c.experiment = x = ml_collections.ConfigDict()
     x.variants = ("tacmae", "mae", "vit")  # Table I: TacMAE and its two ablations

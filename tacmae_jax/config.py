@@ -167,6 +167,10 @@ class BaselineConfig:
     lr: float = 1e-3  # AdamW learning rate (constant after warmup)
     weight_decay: float = 1e-4
     steps: int = 0  # training steps; 0: the same as train.steps
+    # the CNNs see (image - pixel_mean) / pixel_std; configs/default.py matches the encoder's
+    # input (0.5 / 0.07); the identity here keeps runs made before this field loading as they were
+    pixel_mean: float = 0.0
+    pixel_std: float = 1.0
 
 
 @dataclasses.dataclass(frozen=True)
@@ -401,6 +405,8 @@ def validate(cfg: Config) -> Config:
             raise TacMAEError(f"experiment: mask ratio {r} is outside [0, 1) or keeps no patch")
     if ex.seeds < 1 or ex.sweep_seeds < 1:
         raise TacMAEError("experiment.seeds and experiment.sweep_seeds must be at least 1")
+    if cfg.baseline.pixel_std <= 0 or m.pixel_std <= 0:
+        raise TacMAEError("model.pixel_std and baseline.pixel_std must be positive")
     _validate_transfer(cfg.transfer)
     s = d.select
     if abs(sum(s.split) - 1.0) > 1e-6 or min(s.split) < 0:

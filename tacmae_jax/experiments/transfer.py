@@ -15,6 +15,9 @@ here on the run's fabric data with the run's `baseline` settings.
 
 The objects are rendered with the encoder run's sensor and image settings (`data`), so the
 fine-tuned model sees what its pretraining saw; the `transfer` group comes from `--config`.
+TacMAE fine-tunes with `transfer.lr` (and the layer-wise decay); each CNN with its own
+training recipe's `baseline.lr` and `baseline.weight_decay`, the rest (steps, batch, warmup,
+cosine, data, augmentation) shared.
 """
 
 from __future__ import annotations
@@ -235,7 +238,10 @@ def _train_model(name: str, src: Sources, cfg: Config, sets: dict, out: Path, pr
         normalize = json.loads((runs[0] / "baseline.json").read_text()).get(
             "normalize", cfg.data.normalize
         )
-    tx = finetune.optimizer(t, scales)
+    if name == "tacmae":
+        tx = finetune.optimizer(t, scales)
+    else:  # each CNN fine-tunes with its own recipe's lr and weight decay (`baseline`)
+        tx = finetune.optimizer(t, lr=cfg.baseline.lr, weight_decay=cfg.baseline.weight_decay)
     train = sets["finetune"].select(role="adequate", split="train")
     params, hist, sec = _fit(
         net, tx, inits, cfg, train, seeds, normalize, vmap, LABELS[name], progress

@@ -122,6 +122,7 @@ class Baseline:
         """Images [..., H, W, C] -> (logits [..., classes], features [..., hidden])."""
         lead = images.shape[:-3]
         flat = images.reshape(-1, *images.shape[-3:])
+        flat = (flat - self.cfg.pixel_mean) / self.cfg.pixel_std  # as the ViT encoder's input
         logits, feats = self.module.apply({"params": params}, flat)
         return logits.reshape(*lead, -1), feats.reshape(*lead, -1)
 

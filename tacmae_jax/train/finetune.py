@@ -67,16 +67,25 @@ def scale_by_tree(scales: Params) -> optax.GradientTransformation:
     return optax.GradientTransformation(lambda _: optax.EmptyState(), update)
 
 
-def optimizer(t: TransferConfig, scales: Params | None = None) -> optax.GradientTransformation:
-    """AdamW (0.9, 0.999; decay masked off biases, norms, tokens), warmup + cosine to 1%."""
+def optimizer(
+    t: TransferConfig,
+    scales: Params | None = None,
+    lr: float | None = None,
+    weight_decay: float | None = None,
+) -> optax.GradientTransformation:
+    """AdamW (0.9, 0.999; decay masked off biases, norms, tokens), warmup + cosine to 1%.
+
+    `lr` / `weight_decay` default to the transfer group's (the CNNs pass their own)."""
+    peak = t.lr if lr is None else lr
     schedule = optax.warmup_cosine_decay_schedule(
         0.0,
-        t.lr,
+        peak,
         warmup_steps=min(t.warmup_steps, max(t.steps - 1, 0)),
         decay_steps=max(t.steps, t.warmup_steps + 1),
-        end_value=t.lr * 0.01,
+        end_value=peak * 0.01,
     )
-    tx = optax.adamw(schedule, b1=0.9, b2=0.999, weight_decay=t.weight_decay, mask=decay_mask)
+    wd = t.weight_decay if weight_decay is None else weight_decay
+    tx = optax.adamw(schedule, b1=0.9, b2=0.999, weight_decay=wd, mask=decay_mask)
     return tx if scales is None else optax.chain(tx, scale_by_tree(scales))
 
 
