@@ -99,14 +99,15 @@ def _heldout(calibration: str):
     return np.array(frames), np.array(refs), np.array(truth)
 
 
-# Measured on 20 held-out events per calibration (markers and noise on); the larger run in
-# bench/data_throughput.py --contact gives gelsight 0.86 / 0.028, gelsight_mini 0.81 / 0.048.
+# The target is IoU >= 0.85 and fraction MAE <= 0.05. Measured here (20 held-out events per
+# calibration, markers and noise on): gelsight 0.892 / 0.022, gelsight_mini 0.846 / 0.042; the
+# larger run of bench/data_throughput.py --contact gives 0.866 / 0.024 and 0.822 / 0.044.
 @pytest.mark.slow
 @pytest.mark.parametrize(
     "calibration,min_iou,max_mae",
     [
         ("gelsight", 0.85, 0.04),
-        ("gelsight_mini", 0.80, 0.06),  # below the 0.85 target: see the module docstring of synth
+        ("gelsight_mini", 0.82, 0.05),  # IoU below the target: see the module docstring of synth
     ],
 )
 def test_agrees_with_taxim_ground_truth(calibration, min_iou, max_mae):

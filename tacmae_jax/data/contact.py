@@ -1,8 +1,9 @@
 """Contact area of a tactile frame against its no-contact reference frame (OpenCV).
 
 The paper measures contact with `findContours`; the recipe here follows PyTouch, with the
-constants calibrated on taxim ground truth (`calibrate_contact` in `bench/data_throughput.py`,
-checked in `tests/test_contact.py`):
+constants calibrated on taxim ground truth of simulation seeds 101 and 102, apart from the
+held-out presses that `bench/data_throughput.py --contact` (seed 7) and
+`tests/test_contact.py` (seed 2024) measure:
 
 1. frame and reference resized to `work_width` (all pixel sizes are at that width);
 2. difference, minus its median (a global brightness drift cancels), high-passed (smooth
@@ -10,7 +11,8 @@ checked in `tests/test_contact.py`):
 3. mean absolute value over channels, box blur; marker dots (dark in frame or reference)
    are left out of the average, so markers and their shifts do not count;
 4. threshold, opening, erosion (undoes the blur's spread), regions kept only if they reach
-   `seed_factor * threshold` somewhere (hysteresis);
+   `seed_factor * threshold` somewhere (hysteresis), closing by `CLOSE_RADIUS` (the gaps
+   between touching threads belong to the contact, as in the simulated truth);
 5. external contours, small ones dropped, the rest filled; area over the field.
 """
 
@@ -20,6 +22,11 @@ import cv2
 import numpy as np
 
 from tacmae_jax.config import ContactConfig
+
+# Closing radius (px at `work_width`) bridging the untouched gaps between touching threads, as
+# the simulated truth does (`synth.TRUE_CLOSE_MM`, 1 mm: about 9 px of the default field).
+# Calibrated with the thresholds; a `ContactConfig` field once the config gains one.
+CLOSE_RADIUS = 9
 
 
 def _as_float(img: np.ndarray) -> np.ndarray:
@@ -111,6 +118,10 @@ def segment(a: np.ndarray, cfg: ContactConfig) -> tuple[np.ndarray, list]:
         _, labels = cv2.connectedComponents(binary)
         strong = np.unique(labels[(a > cfg.seed_factor * cfg.threshold) & (binary > 0)])
         binary = np.isin(labels, strong[strong > 0]).astype(np.uint8)
+    if CLOSE_RADIUS > 0:  # edge-padded: bays that open onto the field border close too
+        r = CLOSE_RADIUS
+        padded = np.pad(binary, r, mode="edge")
+        binary = cv2.morphologyEx(padded, cv2.MORPH_CLOSE, _disk(r))[r:-r, r:-r]
     return _filled_contours(binary, cfg.min_area_fraction * binary.size)
 
 
