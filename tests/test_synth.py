@@ -241,3 +241,43 @@ def test_cli_synth_writes_preview(tmp_path, configs_dir):
 def test_builtin_data_defaults_equal_configs_default(configs_dir):
     # `tacmae synth --out DIR` without --config must make what configs/default.py trains on
     assert config_lib.load_config(configs_dir / "default.py").data == config_lib.Config().data
+
+
+def _files(root):
+    return {p.relative_to(root).as_posix(): p.read_bytes() for p in root.rglob("*") if p.is_file()}
+
+
+def test_cli_synth_workers_2_equals_workers_1(tiny_data_dir, tmp_path, configs_dir, capsys):
+    out = tmp_path / "w2"
+    tiny = str(configs_dir / "tiny.py")
+    assert main(["synth", "--config", tiny, "--out", str(out), "--workers", "2", "--quiet"]) == 0
+    a, b = _files(tiny_data_dir), _files(out)  # the fixture is workers=1
+    assert sorted(a) == sorted(b)
+    assert [k for k in a if a[k] != b[k]] == []  # manifest.csv, dataset.json, every PNG
+    capsys.readouterr()
+    assert main(["synth", "--config", tiny, "--out", str(tmp_path / "x"), "--workers", "0"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "--workers" in err[0]
+    assert not (tmp_path / "x").exists()
+
+
+def test_interrupted_multi_worker_synth_leaves_nothing(tiny_cfg_small, tmp_path, monkeypatch):
+    import multiprocessing
+
+    from tacmae_jax import data
+    from tacmae_jax.data.writer import DatasetWriter
+
+    calls = []
+    add = DatasetWriter.add_event
+
+    def add_then_interrupt(self, *args, **kwargs):
+        calls.append(1)
+        if len(calls) == 3:
+            raise KeyboardInterrupt
+        return add(self, *args, **kwargs)
+
+    monkeypatch.setattr(DatasetWriter, "add_event", add_then_interrupt)
+    with pytest.raises(KeyboardInterrupt):
+        data.synthesize(tiny_cfg_small, tmp_path / "ds", progress=False, workers=2)
+    assert list(tmp_path.iterdir()) == []  # no data set, no temporary folder
+    assert multiprocessing.active_children() == []  # the workers are gone

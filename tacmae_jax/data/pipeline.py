@@ -2,12 +2,21 @@
 
 from __future__ import annotations
 
+import collections
+import contextlib
+import functools
+import itertools
 import json
+import multiprocessing
+import os
+import sys
+from collections.abc import Iterator
+from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
 
 from tqdm import tqdm
 
-from tacmae_jax.config import Config
+from tacmae_jax.config import Config, SynthConfig
 from tacmae_jax.data import synth, textures
 from tacmae_jax.data.contact import contact_fraction
 from tacmae_jax.data.dataset import load_dataset, read_info
@@ -15,23 +24,103 @@ from tacmae_jax.data.writer import DatasetWriter, data_settings, field_window
 from tacmae_jax.errors import TacMAEError
 
 
-def _write_event(w: DatasetWriter, ev: synth.SimEvent, cfg: Config, window) -> int:
-    """Crop one rendered press to the field, measure contact, select and store its frames."""
-    frames = ev.frames[(slice(None), *window)]
-    masks = ev.true_masks[(slice(None), *window)]
-    ref = ev.reference[window]
-    fractions = [contact_fraction(f, ref, cfg.data.contact) for f in frames]
-    return w.add_event(
-        ev.spec.name,
-        ev.spec.label,
-        ev.spec.placement,
-        ref,
-        frames,
-        fractions,
-        true_fractions=masks.mean(axis=(1, 2)).tolist(),
-        true_masks=masks,
-        group="full" if ev.spec.reach == "full" else "partial",
-    )
+def _measure_chunk(cfg: Config, chunk: list[synth.EventSpec], r: synth.Renderer) -> list[dict]:
+    """Render one chunk, crop each press to the field and measure its contact: the
+    `DatasetWriter.add_event` arguments of each event (plain arrays, cheap to pickle)."""
+    window = field_window(r.hw, cfg.data.image_size, cfg.data.fit)
+    out = []
+    for ev in synth.render_chunk(cfg, chunk, r):
+        frames = ev.frames[(slice(None), *window)]
+        masks = ev.true_masks[(slice(None), *window)]
+        ref = ev.reference[window]
+        out.append(
+            {
+                "event_id": ev.spec.name,
+                "label": ev.spec.label,
+                "placement": ev.spec.placement,
+                "reference": ref,
+                "frames": frames,
+                "fractions": [contact_fraction(f, ref, cfg.data.contact) for f in frames],
+                "true_fractions": masks.mean(axis=(1, 2)).tolist(),
+                "true_masks": masks,
+                "group": "full" if ev.spec.reach == "full" else "partial",
+            }
+        )
+    return out
+
+
+# --- worker processes (`synthesize(workers=N)`) -------------------------------------------
+
+
+def _worker_init(parent_pid: int, xla_cache: str | None) -> None:
+    """Spawned worker: no Ctrl-C of its own (the parent stops it), the parent's compilation
+    cache, and an exit if the parent dies. (Single-threaded XLA and OpenCV in the workers
+    made no difference on 2 cores, in CPU time or wall time, so the defaults stay.)"""
+    import signal
+    import threading
+    import time
+
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    if xla_cache:  # every compilation cached: taxim's setup alone is 64 small ones (4 s)
+        import jax
+
+        jax.config.update("jax_compilation_cache_dir", xla_cache)
+        jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
+
+    def watch() -> None:
+        while os.getppid() == parent_pid:
+            time.sleep(1.0)
+        os._exit(1)
+
+    threading.Thread(target=watch, daemon=True).start()
+
+
+@functools.lru_cache(maxsize=2)
+def _worker_renderer(s: SynthConfig) -> synth.Renderer:
+    return synth.Renderer(s)
+
+
+def _worker_chunk(cfg: Config, chunk: list[synth.EventSpec]) -> list[dict]:
+    return _measure_chunk(cfg, chunk, _worker_renderer(cfg.data.synth))
+
+
+def _parent_xla_cache() -> str | None:
+    if "jax" not in sys.modules:
+        return None
+    return sys.modules["jax"].config.jax_compilation_cache_dir or None
+
+
+def _measured_chunks(
+    cfg: Config, chunks: list[list[synth.EventSpec]], workers: int
+) -> Iterator[list[dict]]:
+    """`_measure_chunk` of each chunk, in order: here, or in `workers` spawned processes
+    (JAX is not fork-safe) with at most two chunks per worker in flight."""
+    if workers == 1:
+        r = synth.Renderer(cfg.data.synth)
+        for chunk in chunks:
+            yield _measure_chunk(cfg, chunk, r)
+        return
+    ctx = multiprocessing.get_context("spawn")
+    init = (os.getpid(), _parent_xla_cache())
+    pool = ProcessPoolExecutor(workers, mp_context=ctx, initializer=_worker_init, initargs=init)
+    with pool as ex:
+        try:
+            todo = iter(chunks)
+            running = collections.deque(
+                ex.submit(_worker_chunk, cfg, c) for c in itertools.islice(todo, 2 * workers)
+            )
+            while running:
+                done = running.popleft().result()
+                for c in itertools.islice(todo, 1):
+                    running.append(ex.submit(_worker_chunk, cfg, c))
+                yield done
+        except BaseException:  # an error or Ctrl-C here: stop the workers now
+            processes = getattr(ex, "_processes", None) or {}  # Python 3.14: terminate_workers()
+            for proc in list(processes.values()):
+                proc.terminate()
+            raise
+        finally:
+            ex.shutdown(wait=True, cancel_futures=True)
 
 
 def synthesize(
@@ -45,27 +134,31 @@ def synthesize(
     """Simulate `cfg.data.synth` with taxim and write the data set atomically to `out_dir`.
 
     If `out_dir` already holds a complete data set made with the same settings it is kept
-    as is (unless `overwrite`); any other existing content needs `overwrite`. `workers` is
-    accepted for the interface; rendering is batched in one process (events are seeded one
-    by one, so results never depend on batching).
+    as is (unless `overwrite`); any other existing content needs `overwrite`. With
+    `workers > 1` the fixed chunks of `synth.event_chunks` are rendered and measured in that
+    many spawned processes and written here, in order, through the one `DatasetWriter`: the
+    folder is byte-identical whatever `workers` is, and workers never write to disk.
     """
-    del workers
+    if workers < 1:
+        raise TacMAEError(f"workers must be at least 1, got {workers}")
     out = Path(out_dir)
     if not overwrite and _matches(out, cfg, "synth"):
         return out
     s = cfg.data.synth
     specs = synth.event_specs(s)
+    chunks = synth.event_chunks(s, specs)
     names = [c.name for c in textures.fabric_classes(s.num_classes)]
-    renderer = synth.Renderer(s)
-    window = field_window(renderer.hw, cfg.data.image_size, cfg.data.fit)
-    extra = {"calibration": s.calibration, "px_mm": renderer.px_mm}
+    extra = {"calibration": s.calibration, "px_mm": synth.sensor_px_mm(s)}
     with DatasetWriter(
         out, cfg, source="synth", class_names=names, overwrite=overwrite, extra=extra
     ) as w:
         bar = tqdm(total=len(specs), desc="synth", unit="event", disable=not progress)
-        for ev in synth.simulate(cfg, specs, renderer):
-            _write_event(w, ev, cfg, window)
-            bar.update(1)
+        workers = max(1, min(workers, len(chunks)))
+        with contextlib.closing(_measured_chunks(cfg, chunks, workers)) as measured:
+            for events in measured:
+                for ev in events:
+                    w.add_event(**ev)
+                    bar.update(1)
         bar.close()
         return w.commit()
 

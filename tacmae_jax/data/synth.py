@@ -4,8 +4,9 @@ A contact event is one press: a fabric sample (class texture + placement, option
 reach) is pressed deeper frame by frame. Depths are chosen from the distribution of the
 gap between fabric and gel, so the true contact grows from a touch to (nearly) the whole
 field; partial-reach events (object edge, tilt) stay low for the whole press. Every event is a
-pure function of `np.random.default_rng([seed, event_id])`; frames of several events are
-rendered in fixed-size taxim batches.
+pure function of `np.random.default_rng([seed, event_id])` and of its chunk (`event_chunks`:
+a few consecutive events whose frames are rendered together in fixed-size taxim batches),
+so it does not depend on how many processes share the rendering.
 
 Ground truth: a pixel is in contact where the fabric presses into the gel *surface* (for the
 domed `gelsight` gel, height <= gel height, not <= 0, or a flat press would touch everywhere
@@ -29,6 +30,7 @@ from __future__ import annotations
 
 import dataclasses
 import functools
+import json
 import math
 import warnings
 from collections.abc import Iterator
@@ -117,6 +119,12 @@ def calibration_folder(name: str) -> Path:
     return {"gelsight": taxim.CALIB_GELSIGHT, "gelsight_mini": taxim.CALIB_GELSIGHT_MINI}[name]
 
 
+def sensor_px_mm(cfg: SynthConfig) -> float:
+    """mm per render pixel: the calibration's field width (taxim's `params.json`) / render width."""
+    sensor = json.loads((calibration_folder(cfg.calibration) / "params.json").read_text())["sensor"]
+    return sensor["w"] * sensor["pixmm"] / cfg.render_hw[1]
+
+
 @functools.lru_cache(maxsize=4)
 def _taxim(calibration: str, contact_scale: float):
     """taxim's JAX simulator, built once per process and setting."""
@@ -135,8 +143,7 @@ class Renderer:
         self.cfg = cfg
         self.hw = tuple(cfg.render_hw)
         self.sim = _taxim(cfg.calibration, cfg.contact_scale)
-        sp = self.sim.sensor_params
-        self.px_mm = sp.w * sp.pixmm / self.hw[1]
+        self.px_mm = sensor_px_mm(cfg)
         self.gel = self._gel_surface()
         self._reference = None
 
@@ -316,26 +323,39 @@ def _finish_event(p: _Pending, rendered: np.ndarray, r: Renderer, names: list[st
     )
 
 
+def event_chunks(cfg: SynthConfig, specs: list[EventSpec]) -> list[list[EventSpec]]:
+    """`specs` in consecutive chunks of a few events whose frames fill whole taxim batches.
+
+    A chunk is the unit of rendering: its frames are stacked and rendered in `render_batch`
+    batches, so an event's pixels depend only on its chunk. Chunks depend on `cfg` and the
+    spec list alone (never on how many processes render them).
+    """
+    f = cfg.frames_per_event
+    per_chunk = max(1, min(16, math.lcm(f, cfg.render_batch) // f))
+    return [specs[i : i + per_chunk] for i in range(0, len(specs), per_chunk)]
+
+
+def render_chunk(cfg: Config, chunk: list[EventSpec], r: Renderer) -> list[SimEvent]:
+    """Render one chunk of `event_chunks` (its frames in fixed-size taxim batches)."""
+    classes = textures.fabric_classes(cfg.data.synth.num_classes)
+    names = [c.name for c in classes]
+    window = field_window(r.hw, cfg.data.image_size, cfg.data.fit)
+    f = cfg.data.synth.frames_per_event
+    pending = [_start_event(sp, classes[sp.label], r, window, cfg.data.synth.seed) for sp in chunk]
+    heights = np.concatenate(
+        [p.gap[None] + r.gel[None] - p.depths[:, None, None] for p in pending]
+    ).astype(np.float32)
+    rendered = r.render(heights)
+    return [
+        _finish_event(p, rendered[i * f : (i + 1) * f], r, names) for i, p in enumerate(pending)
+    ]
+
+
 def simulate(
     cfg: Config, specs: list[EventSpec] | None = None, renderer: Renderer | None = None
 ) -> Iterator[SimEvent]:
-    """Render the events of `cfg.data.synth` (or `specs`) in order, a few events per chunk."""
-    s = cfg.data.synth
-    r = renderer or Renderer(s)
-    specs = event_specs(s) if specs is None else specs
-    classes = textures.fabric_classes(s.num_classes)
-    names = [c.name for c in classes]
-    window = field_window(r.hw, cfg.data.image_size, cfg.data.fit)
-    f = s.frames_per_event
-    per_chunk = max(1, min(16, math.lcm(f, s.render_batch) // f))
-    for start in range(0, len(specs), per_chunk):
-        pending = [
-            _start_event(sp, classes[sp.label], r, window, s.seed)
-            for sp in specs[start : start + per_chunk]
-        ]
-        heights = np.concatenate(
-            [p.gap[None] + r.gel[None] - p.depths[:, None, None] for p in pending]
-        ).astype(np.float32)
-        rendered = r.render(heights)
-        for i, p in enumerate(pending):
-            yield _finish_event(p, rendered[i * f : (i + 1) * f], r, names)
+    """Render the events of `cfg.data.synth` (or `specs`) in order, chunk by chunk."""
+    r = renderer or Renderer(cfg.data.synth)
+    specs = event_specs(cfg.data.synth) if specs is None else specs
+    for chunk in event_chunks(cfg.data.synth, specs):
+        yield from render_chunk(cfg, chunk, r)
