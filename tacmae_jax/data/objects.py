@@ -304,40 +304,41 @@ def ensure_objects(cfg: Config, out_dir: str | Path, progress: bool = True) -> O
     names = list(cfg.transfer.objects)
     extra = {"calibration": cfg.data.synth.calibration, "px_mm": r.px_mm, "objects": want}
     t = cfg.transfer
-    if not _matches(paths.finetune, want):
-        with DatasetWriter(
-            paths.finetune, cfg, source="objects", class_names=names, overwrite=True, extra=extra
-        ) as w:
-            n = len(names) * t.events_per_object
-            for ev in tqdm(
-                finetune_events(cfg, r, window),
-                total=n,
-                desc="objects",
-                unit="event",
-                disable=not progress,
-                leave=False,
-            ):
-                _write(w, ev, cfg, window, list(range(len(ev.frames))))
-            w.commit()
-    if not _matches(paths.attempts, want):
-        acfg = _attempts_config(cfg)
-        with DatasetWriter(
-            paths.attempts, acfg, source="attempts", class_names=names, overwrite=True, extra=extra
-        ) as w:
-            n = len(names) * t.attempts
-            for ev, target in tqdm(
-                attempt_events(cfg, r, window),
-                total=n,
-                desc="attempts",
-                unit="touch",
-                disable=not progress,
-                leave=False,
-            ):
-                true = ev.true_masks[(slice(None), *window)].mean(axis=(1, 2))
-                pick = int(np.argmin(np.abs(true - target)))
-                _write(w, ev, acfg, window, [pick])
-            w.commit()
+    if not _matches(paths.finetune, want):  # every frame offered to the paper's selection
+        events = ((ev, list(range(len(ev.frames)))) for ev in finetune_events(cfg, r, window))
+        n = len(names) * t.events_per_object
+        _write_set(paths.finetune, cfg, "objects", names, extra, events, n, window, progress)
+    if not _matches(paths.attempts, want):  # the frame nearest each touch's target share
+        events = (
+            (ev, [int(np.argmin(np.abs(ev.true_masks[(slice(None), *window)].mean((1, 2)) - a)))])
+            for ev, a in attempt_events(cfg, r, window)
+        )
+        n = len(names) * t.attempts
+        _write_set(
+            paths.attempts,
+            _attempts_config(cfg),
+            "attempts",
+            names,
+            extra,
+            events,
+            n,
+            window,
+            progress,
+        )
     return paths
+
+
+def _write_set(path, cfg, source, names, extra, events, total, window, progress) -> None:
+    """One data set, written atomically: `events` yields (event, frame indices to offer)."""
+    with DatasetWriter(
+        path, cfg, source=source, class_names=names, overwrite=True, extra=extra
+    ) as w:
+        bar = tqdm(
+            events, total=total, desc=source, unit="event", disable=not progress, leave=False
+        )
+        for ev, keep in bar:
+            _write(w, ev, cfg, window, keep)
+        w.commit()
 
 
 def _write(w: DatasetWriter, ev: synth.SimEvent, cfg: Config, window, keep: list[int]) -> None:

@@ -12,7 +12,6 @@ import json
 import shutil
 from pathlib import Path
 
-import jax
 import orbax.checkpoint as ocp
 
 from tacmae_jax import config as config_lib
@@ -52,24 +51,17 @@ def _loaders(cfg: Config, train_sub, seeds, batch_size: int):
 def _train(init, step, cfg: Config, train_sub, seeds, steps, vmap: bool, progress: bool, desc: str):
     """Stacked (vmap) or one-by-one training; returns (per-seed params, histories, seconds)."""
     loaders = _loaders(cfg, train_sub, seeds, cfg.train.batch_size)
-    groups = [list(range(len(seeds)))] if vmap else [[i] for i in range(len(seeds))]
-    params, hist, seconds = [None] * len(seeds), [None] * len(seeds), 0.0
-    for idx in groups:
-        state, h, sec = replicas.run_replicas(
-            init,
-            step,
-            [seeds[i] for i in idx],
-            [loaders[i] for i in idx],
-            steps,
-            log_every=cfg.train.log_every,
-            progress=progress,
-            desc=desc,
-        )
-        seconds += sec
-        for j, i in enumerate(idx):
-            params[i] = jax.device_get(replicas.unstack(state.params, j))
-            hist[i] = h[j]
-    return params, hist, seconds
+    return replicas.train_groups(
+        init,
+        step,
+        seeds,
+        loaders,
+        steps,
+        vmap=vmap,
+        log_every=cfg.train.log_every,
+        progress=progress,
+        desc=desc,
+    )
 
 
 def _write_run(run_dir: Path, cfg: Config, history: list[dict]) -> None:

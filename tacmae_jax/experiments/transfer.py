@@ -134,26 +134,18 @@ def _fit(net, tx, init_params: list, cfg: Config, train, seeds, normalize, vmap,
         return finetune.train_step(net, tx, state, batch, key)
 
     loaders = _loaders(cfg, train, seeds, normalize)
-    groups = [list(range(len(seeds)))] if vmap else [[i] for i in range(len(seeds))]
-    params, hist, seconds = [None] * len(seeds), [None] * len(seeds), 0.0
-    for idx in groups:
-        states = _stack([finetune.init_state(net, tx, init_params[i]) for i in idx])
-        state, h, sec = replicas.run_replicas(
-            None,
-            step,
-            [seeds[i] for i in idx],
-            [loaders[i] for i in idx],
-            cfg.transfer.steps,
-            log_every=cfg.train.log_every,
-            progress=progress,
-            desc=desc,
-            states=states,
-        )
-        seconds += sec
-        for j, i in enumerate(idx):
-            params[i] = jax.device_get(replicas.unstack(state.params, j))
-            hist[i] = h[j]
-    return params, hist, seconds
+    return replicas.train_groups(
+        None,
+        step,
+        seeds,
+        loaders,
+        cfg.transfer.steps,
+        vmap=vmap,
+        log_every=cfg.train.log_every,
+        progress=progress,
+        desc=desc,
+        initial=lambda idx: _stack([finetune.init_state(net, tx, init_params[i]) for i in idx]),
+    )
 
 
 def _evaluate(net, params, images: np.ndarray, labels: np.ndarray, batch: int) -> np.ndarray:

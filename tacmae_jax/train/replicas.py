@@ -83,3 +83,40 @@ def _record(history, step: int, metrics: dict, log_every: int, last: int) -> Non
         return
     for r, rows in enumerate(history):
         rows.append({"step": step, **{k: float(np.asarray(v)[r]) for k, v in values.items()}})
+
+
+def train_groups(
+    init: Callable[[jax.Array], Any] | None,
+    step: Callable[[Any, dict, jax.Array], tuple[Any, dict]],
+    seeds: Sequence[int],
+    loaders: Sequence[Any],
+    steps: int,
+    *,
+    vmap: bool,
+    log_every: int = 20,
+    progress: bool = True,
+    desc: str = "train",
+    initial: Callable[[list[int]], Any] | None = None,
+) -> tuple[list[Any], list[list[dict[str, float]]], float]:
+    """All seeds stacked in one program (`vmap`) or one after another; returns per-seed
+    params (on the host), per-seed metric rows and the wall seconds of the step loops.
+    `initial(indices)`, if given, builds the stacked initial state of those seeds."""
+    groups = [list(range(len(seeds)))] if vmap else [[i] for i in range(len(seeds))]
+    params, hist, seconds = [None] * len(seeds), [None] * len(seeds), 0.0
+    for idx in groups:
+        state, h, sec = run_replicas(
+            init,
+            step,
+            [seeds[i] for i in idx],
+            [loaders[i] for i in idx],
+            steps,
+            log_every=log_every,
+            progress=progress,
+            desc=desc,
+            states=None if initial is None else initial(idx),
+        )
+        seconds += sec
+        for j, i in enumerate(idx):
+            params[i] = jax.device_get(unstack(state.params, j))
+            hist[i] = h[j]
+    return params, hist, seconds
