@@ -105,7 +105,9 @@ class CpuMeter:
         if busy is None or mine is None or self._busy0 is None:
             return None
         others = (busy - self._busy0) - (mine - self._self0)
-        return max(0.0, others / (self.hz * self.ncpu * max(dt, 1e-9)))
+        # a share of at most 1; /proc/stat counts in jiffies, so a window far shorter than one
+        # can read any multiple of it
+        return min(1.0, max(0.0, others / (self.hz * self.ncpu * max(dt, 1e-9))))
 
 
 def timed_windows(run, timing: Timing) -> dict[str, Any]:

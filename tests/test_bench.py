@@ -77,6 +77,7 @@ def test_cli_bench_measures_a_row_in_a_fresh_process(configs_dir, tmp_path):
 
 
 def test_timed_windows_reports_every_window():
-    timing = benchmark.Timing(steps=1, windows=2, max_windows=3, max_other_load=1.0)
+    # every window is clean: the load share is at most 1 (the meter clamps it)
+    timing = benchmark.Timing(steps=1, windows=2, max_windows=3, max_other_load=1.5)
     res = benchmark.timed_windows(lambda: 10, timing)
     assert len(res["windows"]) == 2 and res["clean_windows"] == 2 and res["median"] > 0
