@@ -70,10 +70,23 @@ def make_optimizer(opt: OptConfig, train: TrainConfig) -> optax.GradientTransfor
 
 def create_state(model: TacMAE, tx: optax.GradientTransformation, key: jax.Array) -> TrainState:
     """Fresh state, built under jit (no eager Flax init; see `TacMAE.init` for `rows`)."""
-    return _create(model, tx, key, init_rows(model))
+    if isinstance(key, jax.core.Tracer):  # under someone's jit: compiler options are theirs
+        return _create(model, tx, key)
+    return _create_jit()(model, tx, key, init_rows(model))
 
 
-@functools.partial(jax.jit, static_argnums=(0, 1))
+def compiler_options() -> dict[str, Any] | None:
+    """XLA options for the train step and the init: on CPUs, LLVM -O1 for their many small
+    kernels (compile of config B's step 12.6 s -> 10.9 s, images/s unchanged; create_state
+    3.33 -> 3.04 s CPU; see bench/RESULTS.md)."""
+    return {"xla_backend_optimization_level": 1} if jax.default_backend() == "cpu" else None
+
+
+@functools.cache
+def _create_jit() -> Any:
+    return jax.jit(_create, static_argnums=(0, 1), compiler_options=compiler_options())
+
+
 def _create(
     model: TacMAE, tx: optax.GradientTransformation, key: jax.Array, rows: Any = None
 ) -> TrainState:

@@ -16,7 +16,7 @@ import optax
 from tacmae_jax import losses
 from tacmae_jax.models.tacmae import Params, TacMAE
 from tacmae_jax.patches import full_mask, random_masking
-from tacmae_jax.train.state import TrainState
+from tacmae_jax.train.state import TrainState, compiler_options
 
 Batch = dict[str, jax.Array]  # {"image": [B, H, W, C] float32, "label": [B] int32}
 Metrics = dict[str, jax.Array]
@@ -88,12 +88,6 @@ def train_step(
         "grad_norm": optax.tree.norm(grads),
     }
     return TrainState(step=state.step + 1, params=params, opt_state=opt_state), metrics
-
-
-def compiler_options() -> dict[str, Any] | None:
-    """XLA options for the train step: on CPUs, LLVM -O1 for its few hundred small kernels
-    (compile of config B 12.6 s -> 10.9 s, images/s unchanged; see bench/RESULTS.md)."""
-    return {"xla_backend_optimization_level": 1} if jax.default_backend() == "cpu" else None
 
 
 def make_train_step(
