@@ -37,7 +37,7 @@ from tqdm import tqdm
 from tacmae_jax import config as config_lib
 from tacmae_jax.config import Config, TransferConfig
 from tacmae_jax.data import synth
-from tacmae_jax.data.contact import contact_fraction
+from tacmae_jax.data.contact import CLOSE_RADIUS, contact_fraction
 from tacmae_jax.data.dataset import read_info
 from tacmae_jax.data.textures import _rotate, grid_mm, smooth_noise
 from tacmae_jax.data.writer import DatasetWriter, field_window
@@ -271,7 +271,7 @@ def object_settings(cfg: Config) -> dict:
     out["sensor"] = {k: list(v) if isinstance(v, tuple) else v for k, v in sim.items()}
     out["image_size"] = list(cfg.data.image_size)
     out["channels"], out["fit"] = cfg.data.channels, cfg.data.fit
-    out["contact"] = dataclasses.asdict(cfg.data.contact)
+    out["contact"] = {**dataclasses.asdict(cfg.data.contact), "close_radius": CLOSE_RADIUS}
     return json.loads(json.dumps(out))
 
 
