@@ -42,7 +42,8 @@ def run_replicas(
     """Train `len(seeds)` replicas for `steps` steps.
 
     Returns (stacked final state, per-replica metric rows every `log_every` steps and at the
-    end, wall seconds of the step loop). The init key of replica i is `key(seeds[i])`, its mask
+    end, wall seconds of the step loop: the steps after the compiling first one, scaled to
+    `steps`). The init key of replica i is `key(seeds[i])`, its mask
     key `fold_in(key(seeds[i]), 1)`, its data comes from `loaders[i]`. `states`, if given, is
     the stacked initial state (e.g. fine-tuning from pretrained params) instead of `init`'s.
     """
@@ -63,6 +64,9 @@ def run_replicas(
     for i in range(steps):
         batch = stack_batches([next(it)[1] for it in iters])
         state, metrics = vstep(state, batch, mask_keys)
+        if i == 0 and steps > 1:  # the first step compiles: time the others
+            jax.block_until_ready(state)
+            t0 = time.perf_counter()
         if pending is not None:
             _record(history, *pending, log_every, steps)
         pending = (i + 1, metrics)
@@ -70,7 +74,9 @@ def run_replicas(
     _record(history, *pending, log_every, steps)
     jax.block_until_ready(state)
     bar.close()
-    return state, history, time.perf_counter() - t0
+    # seconds of the step loop without the compiling first step, scaled to all `steps`
+    seconds = (time.perf_counter() - t0) * (steps / (steps - 1) if steps > 1 else 1.0)
+    return state, history, seconds
 
 
 def _record(history, step: int, metrics: dict, log_every: int, last: int) -> None:
