@@ -148,7 +148,10 @@ def _fit(net, tx, init_params: list, cfg: Config, train, seeds, normalize, vmap,
     )
 
 
-def _evaluate(net, params, images: np.ndarray, labels: np.ndarray, batch: int) -> np.ndarray:
+def _evaluate(
+    net, params, images: np.ndarray, labels: np.ndarray, batch: int
+) -> tuple[np.ndarray, np.ndarray]:
+    """(predicted labels, true labels) over `images` in fixed-size jitted batches."""
     fn = finetune.predict_fn(net, params)
     return np.argmax(extract_batched(fn, images, batch), axis=-1), labels
 
