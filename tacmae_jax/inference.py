@@ -19,6 +19,7 @@ The model runs jitted: one program for single frames, one for padded batches.
 from __future__ import annotations
 
 import dataclasses
+import functools
 import json
 import shutil
 from pathlib import Path
@@ -29,10 +30,11 @@ import numpy as np
 
 from tacmae_jax.config import BaselineConfig, ModelConfig, build_group
 from tacmae_jax.errors import TacMAEError
+from tacmae_jax.evaluation.features import extract_batched
 from tacmae_jax.models.cnn import Baseline
 from tacmae_jax.models.tacmae import TacMAE
 from tacmae_jax.train.finetune import Classifier as _Net
-from tacmae_jax.train.finetune import CNNClassifier, ViTClassifier
+from tacmae_jax.train.finetune import CNNClassifier, ViTClassifier, predict_logits
 
 CLASSIFIER_FILE = "classifier.json"
 PARAMS_DIR = "params"
@@ -144,7 +146,6 @@ class Classifier:
         self.fit = meta.get("fit", "crop")
         self.image_shape = tuple(int(s) for s in meta["image_shape"])
         self.batch_size = int(batch_size)
-        self._logits = jax.jit(lambda p, x: jax.vmap(lambda im: net.logits(p, im))(x))
 
     # -- loading ------------------------------------------------------------------------------
     @classmethod
@@ -236,18 +237,12 @@ class Classifier:
 
     # -- prediction ---------------------------------------------------------------------------
     def logits(self, images: np.ndarray) -> np.ndarray:
-        """Preprocessed images `[B, H, W, C]` -> logits `[B, classes]` (fixed-size batches)."""
-        n = len(images)
-        if n == 1:
-            return np.asarray(self._logits(self.params, images))
-        b, outs = self.batch_size, []
-        for start in range(0, n, b):
-            chunk = images[start : start + b]
-            pad = b - len(chunk)
-            if pad:
-                chunk = np.concatenate([chunk, np.repeat(chunk[-1:], pad, axis=0)])
-            outs.append(np.asarray(self._logits(self.params, chunk))[: b - pad])
-        return np.concatenate(outs)
+        """Preprocessed images `[B, H, W, C]` -> logits `[B, classes]`: one frame as a batch of
+        one, more in padded fixed-size batches (the evaluator's `extract_batched`)."""
+        fn = functools.partial(predict_logits, self.net, self.params)
+        if len(images) == 1:
+            return np.asarray(fn(images))
+        return extract_batched(fn, images, self.batch_size)
 
     def predict(self, frame: np.ndarray, reference: np.ndarray) -> Prediction:
         """Label and probabilities of one uint8 frame `[H, W, 3]` (or a batch `[B, H, W, 3]`)."""
