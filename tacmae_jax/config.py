@@ -87,11 +87,12 @@ class ContactConfig:
     work_width: int = 128  # frames are resized to this width; pixel sizes below are at it
     marker_contrast: float = 0.3  # darker than (1 - this) x surround: a marker, ignored (0: off)
     highpass: float = 3.0  # Gaussian sigma removed from the difference (0 disables)
-    blur: int = 9  # box-blur size of the mean absolute difference
-    threshold: float = 0.006  # on the 0-1 scale
-    seed_factor: float = 2.5  # a region must reach seed_factor * threshold somewhere
+    smooth_weight: float = 0.13  # x the removed smooth part, subtracted: gel bent beside a contact
+    blur: int = 11  # box-blur size of the mean absolute difference
+    threshold: float = 0.004  # on the 0-1 scale
+    seed_factor: float = 3.5  # a region must reach seed_factor * threshold somewhere
     open_kernel: int = 5  # morphological opening
-    erode: int = 3  # erosion radius after opening (undoes the blur's spread)
+    erode: int = 5  # erosion radius after opening (undoes the blur's spread)
     min_area_fraction: float = 0.002  # contours smaller than this share of the field are dropped
 
 
@@ -304,9 +305,7 @@ def _build(cls: type, values: Any, where: str) -> Any:
         raise TacMAEError(
             f"unknown config key '{prefix}{unknown[0]}' (known: {', '.join(sorted(names))})"
         )
-    kwargs = {
-        k: _coerce(v, hints[k], f"{where}.{k}" if where else k) for k, v in values.items()
-    }
+    kwargs = {k: _coerce(v, hints[k], f"{where}.{k}" if where else k) for k, v in values.items()}
     return cls(**kwargs)
 
 
@@ -331,8 +330,11 @@ def _validate_data(d: DataConfig) -> None:
     c = d.contact
     if c.work_width < 16 or c.blur < 1 or c.threshold <= 0 or c.open_kernel < 0:
         raise TacMAEError("data.contact: work_width >= 16, blur >= 1, threshold > 0, open >= 0")
-    if c.erode < 0 or c.highpass < 0 or c.seed_factor < 0 or not 0 <= c.marker_contrast < 1:
-        raise TacMAEError("data.contact: erode, highpass, seed_factor >= 0, marker_contrast < 1")
+    signs = (c.erode, c.highpass, c.smooth_weight, c.seed_factor)
+    if min(signs) < 0 or not 0 <= c.marker_contrast < 1:
+        raise TacMAEError(
+            "data.contact: erode, highpass, smooth_weight, seed_factor >= 0, marker_contrast < 1"
+        )
     sel = d.select
     if not 0.0 <= sel.partial_min < sel.partial_max <= sel.adequate_min < 1.0:
         raise TacMAEError(

@@ -83,6 +83,23 @@ def test_small_blobs_are_dropped_and_contours_are_in_frame_coordinates():
     assert abs(x + w / 2 - 70) < 4 and abs(y + h / 2 - 60) < 4 and abs(w - 61) < 8
 
 
+def test_smooth_bend_beside_a_contact_does_not_count():
+    # A textured contact band with the gel's smooth shading falling off beside it (the bend of
+    # a pressed gel): the smooth part's penalty keeps the detection on the band.
+    ref = _background(128, 128)
+    band = np.zeros((128, 128), bool)
+    band[:, :30] = True
+    dist = cv2.distanceTransform((~band).astype(np.uint8), cv2.DIST_L2, 5)
+    bend = 60 * np.exp(-dist / 6) * ~band
+    frame = _textured(ref, band).astype(np.float32) + bend[..., None] * np.array([1, -0.5, 0.3])
+    frame = np.clip(frame, 0, 255).astype(np.uint8)
+    iou = {
+        w: contact.mask_iou(contact.contact_mask(frame, ref, ContactConfig(smooth_weight=w)), band)
+        for w in (0.0, ContactConfig().smooth_weight)
+    }
+    assert iou[ContactConfig().smooth_weight] > 0.95 > iou[0.0] + 0.03, iou
+
+
 def _heldout(calibration: str):
     """Frames, references and true masks of presses never used for calibration."""
     base = config_lib.Config()
@@ -99,20 +116,15 @@ def _heldout(calibration: str):
     return np.array(frames), np.array(refs), np.array(truth)
 
 
-# The target is IoU >= 0.85 and fraction MAE <= 0.05. Measured here (20 held-out events per
-# calibration, markers and noise on): gelsight 0.892 / 0.022, gelsight_mini 0.846 / 0.042; the
-# larger run of bench/data_throughput.py --contact gives 0.866 / 0.024 and 0.822 / 0.044.
+# The target is IoU >= 0.85 and fraction MAE <= 0.05, asserted as it is. Measured here (20
+# held-out events per calibration, markers and noise on): gelsight 0.888 / 0.018, gelsight_mini
+# 0.868 / 0.029; the larger run of bench/data_throughput.py --contact (80 events, seed 7) gives
+# 0.875 / 0.024 and 0.863 / 0.032.
 @pytest.mark.slow
-@pytest.mark.parametrize(
-    "calibration,min_iou,max_mae",
-    [
-        ("gelsight", 0.85, 0.04),
-        ("gelsight_mini", 0.82, 0.05),  # IoU below the target: see the module docstring of synth
-    ],
-)
-def test_agrees_with_taxim_ground_truth(calibration, min_iou, max_mae):
+@pytest.mark.parametrize("calibration", ["gelsight", "gelsight_mini"])
+def test_agrees_with_taxim_ground_truth(calibration):
     frames, refs, truth = _heldout(calibration)
     r = contact.evaluate(frames, refs, truth, ContactConfig())
     assert r["frames"] > 100
-    assert r["iou"] >= min_iou, r
-    assert r["mae"] <= max_mae, r
+    assert r["iou"] >= 0.85, r
+    assert r["mae"] <= 0.05, r

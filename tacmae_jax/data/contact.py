@@ -6,10 +6,15 @@ held-out presses that `bench/data_throughput.py --contact` (seed 7) and
 `tests/test_contact.py` (seed 2024) measure:
 
 1. frame and reference resized to `work_width` (all pixel sizes are at that width);
-2. difference, minus its median (a global brightness drift cancels), high-passed (smooth
-   shading of the gel around a contact is not contact; the imprint of the fabric is);
-3. mean absolute value over channels, box blur; marker dots (dark in frame or reference)
-   are left out of the average, so markers and their shifts do not count;
+2. difference, minus its median (a global brightness drift cancels), split by a Gaussian
+   (`highpass`) into a smooth part and the rest: the imprint of the fabric is textured, while
+   a gel bent beside a contact (taxim's spread deformation, a real gel's too) shades smoothly;
+3. mean absolute high-passed difference over channels, box blur; marker dots (dark in frame
+   or reference) are left out of the average, so markers and their shifts do not count; minus
+   `smooth_weight` x the box-blurred mean absolute smooth part (a large smooth shading with
+   little texture on it is a bend, not a contact: with the other constants recalibrated for
+   it, the IoU on held-out presses went from 0.822 to 0.863 on the flat `gelsight_mini` gel
+   and from 0.866 to 0.875 on the domed `gelsight` gel);
 4. threshold, opening, erosion (undoes the blur's spread), regions kept only if they reach
    `seed_factor * threshold` somewhere (hysteresis), closing by `CLOSE_RADIUS` (the gaps
    between touching threads belong to the contact, as in the simulated truth);
@@ -61,7 +66,8 @@ def marker_mask(img: np.ndarray, contrast: float) -> np.ndarray:
 def difference_map(
     frame: np.ndarray, reference: np.ndarray, cfg: ContactConfig | None = None
 ) -> np.ndarray:
-    """Blurred mean |high-passed frame - reference| at the working size, `[h, w]` float32."""
+    """Contact evidence at the working size, `[h, w]` float32: the blurred mean |high-passed
+    frame - reference| (markers left out) minus `smooth_weight` x the blurred mean |smooth part|."""
     cfg = cfg or ContactConfig()
     f, r = _as_float(frame), _as_float(reference)
     if f.shape != r.shape:
@@ -70,19 +76,27 @@ def difference_map(
     f, r = _resize(f, hw), _resize(r, hw)
     d = f - r
     d = d - np.median(d.reshape(-1, d.shape[-1]), axis=0)
-    if cfg.highpass > 0:
-        d = d - cv2.GaussianBlur(d, (0, 0), cfg.highpass, borderType=cv2.BORDER_REFLECT).reshape(
-            d.shape
-        )
-    a = np.abs(d).mean(axis=-1)
     k = (max(1, cfg.blur),) * 2
+    smooth = None
+    if cfg.highpass > 0:
+        low = cv2.GaussianBlur(d, (0, 0), cfg.highpass, borderType=cv2.BORDER_REFLECT)
+        low = low.reshape(d.shape)
+        d = d - low
+        if cfg.smooth_weight > 0:
+            smooth = cv2.blur(np.abs(low).mean(axis=-1), k, borderType=cv2.BORDER_REFLECT)
+    a = np.abs(d).mean(axis=-1)
     if cfg.marker_contrast <= 0:
-        return cv2.blur(a, k, borderType=cv2.BORDER_REFLECT)
-    markers = marker_mask(f, cfg.marker_contrast) | marker_mask(r, cfg.marker_contrast)
-    keep = 1.0 - cv2.dilate(markers.astype(np.uint8), np.ones((3, 3), np.uint8)).astype(np.float32)
-    num = cv2.blur(a * keep, k, borderType=cv2.BORDER_REFLECT)
-    den = cv2.blur(keep, k, borderType=cv2.BORDER_REFLECT)
-    return num / np.maximum(den, 0.05)
+        out = cv2.blur(a, k, borderType=cv2.BORDER_REFLECT)
+    else:
+        markers = marker_mask(f, cfg.marker_contrast) | marker_mask(r, cfg.marker_contrast)
+        keep = cv2.dilate(markers.astype(np.uint8), np.ones((3, 3), np.uint8))
+        keep = 1.0 - keep.astype(np.float32)
+        num = cv2.blur(a * keep, k, borderType=cv2.BORDER_REFLECT)
+        den = cv2.blur(keep, k, borderType=cv2.BORDER_REFLECT)
+        out = num / np.maximum(den, 0.05)
+    if smooth is not None:
+        out = out - cfg.smooth_weight * smooth
+    return out
 
 
 def _filled_contours(binary: np.ndarray, min_area: float) -> tuple[np.ndarray, list]:
