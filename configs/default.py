@@ -65,12 +65,13 @@ def get_config() -> ml_collections.ConfigDict:
     d.contact = ct = ml_collections.ConfigDict()
     ct.work_width = 128  # frames resized to this width for detection; sizes below at it
     ct.marker_contrast = 0.3  # marker dots (this much darker than around) are ignored; 0: off
-    ct.highpass = 3.0  # Gaussian sigma taken out of the difference (smooth gel shading)
-    ct.blur = 9  # box blur of |frame - reference|
-    ct.threshold = 0.006  # contact threshold on the 0-1 scale (calibrated on taxim truth)
-    ct.seed_factor = 2.5  # a region must exceed seed_factor * threshold somewhere
+    ct.highpass = 3.0  # Gaussian sigma splitting the difference into smooth part and texture
+    ct.smooth_weight = 0.13  # x the smooth part, subtracted (a gel bent beside a contact)
+    ct.blur = 11  # box blur of |frame - reference|
+    ct.threshold = 0.004  # contact threshold on the 0-1 scale (calibrated on taxim truth)
+    ct.seed_factor = 3.5  # a region must exceed seed_factor * threshold somewhere
     ct.open_kernel = 5  # morphological opening size
-    ct.erode = 3  # erosion radius after the opening
+    ct.erode = 5  # erosion radius after the opening
     ct.min_area_fraction = 0.002  # drop contours smaller than this share of the field
     d.select = sel = ml_collections.ConfigDict()
     sel.adequate_min = 0.5  # adequate contact: fraction > this

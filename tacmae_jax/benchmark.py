@@ -396,12 +396,10 @@ def data_markdown(data: dict | None) -> str:
 
 def plot_ratios(rows: list[dict], out_png: Path) -> Path:
     """Train images/s against mask ratio, one line per dtype (ViT as a marker at 0)."""
-    import matplotlib
+    from matplotlib.figure import Figure  # not pyplot: no global backend switch
 
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    fig, ax = plt.subplots(figsize=(4.8, 3.2), dpi=80)
+    fig = Figure(figsize=(4.8, 3.2), dpi=80)
+    ax = fig.subplots()
     size = rows[0]["image_size"] if rows else 0
     for dtype in DTYPES:
         pts = sorted(
@@ -420,7 +418,6 @@ def plot_ratios(rows: list[dict], out_png: Path) -> Path:
     ax.legend(fontsize=7)
     fig.tight_layout()
     fig.savefig(out_png)
-    plt.close(fig)
     return out_png
 
 

@@ -14,16 +14,12 @@ at once) by at least `TRUE_CONTACT_MM`, with gaps between touching threads narro
 2 x `TRUE_CLOSE_MM` bridged (the apparent contact area that `findContours` measures).
 taxim's `contact_scale` is lowered to 0.05 so the gel takes the fabric's shape over that
 whole area. Detection agrees with it (`bench/data_throughput.py --contact`, 80 held-out
-presses per gel) to IoU 0.866 / fraction MAE 0.024 on the domed `gelsight` gel and to IoU
-0.822 / MAE 0.044 on the flat `gelsight_mini` gel, short of the 0.85 IoU aimed for. A
-flat gel pressed flat keeps its normals, so taxim shows only the fabric's own relief there:
-weakly textured contact stays below any threshold that noise allows (full-contact frames
-of flat placements are under-detected), while beside thin contact bands (folds, object
-edges) taxim's smooth deformation, and imprints lighter than `TRUE_CONTACT_MM` (taxim's own
-contact cut is `contact_scale` x press depth, and presses on the flat gel are shallow), read
-as contact. No threshold for the gel fixes that: without the closing step, the best one for
-each frame, picked with the truth, gave IoU 0.854 on calibration presses (the best single
-threshold 0.81).
+presses per gel) to IoU 0.875 / fraction MAE 0.024 on the domed `gelsight` gel and to IoU
+0.863 / MAE 0.032 on the flat `gelsight_mini` gel. What is left: a flat gel pressed flat keeps
+its normals, so taxim shows only the fabric's own relief there and weakly textured contact
+stays below any threshold that noise allows (full-contact frames of flat placements are
+under-detected by 2-4% of the field), and beside thin contact bands taxim's deformation
+spreads past the truth (low-contact frames read about 1 point too large).
 """
 
 from __future__ import annotations

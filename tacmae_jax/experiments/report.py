@@ -11,13 +11,13 @@ import numpy as np
 from tacmae_jax.config import Config
 
 
-def _plt():
-    import matplotlib
+def _subplots(*grid, figsize, dpi, **kw):
+    """A figure and its axes without pyplot: no global backend switch (an inline notebook
+    backend keeps working), nothing left open (`savefig` renders with Agg)."""
+    from matplotlib.figure import Figure
 
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    return plt
+    fig = Figure(figsize=figsize, dpi=dpi)
+    return fig, fig.subplots(*grid, **kw)
 
 
 def _ms(result: dict, key: str) -> tuple[float, float]:
@@ -36,9 +36,8 @@ def ratio_figure(done: dict, out: Path) -> Path | None:
     )
     if not pts:
         return None
-    plt = _plt()
     x = [p[0] * 100 for p in pts]
-    fig, ax = plt.subplots(figsize=(4.8, 3.2), dpi=110)
+    fig, ax = _subplots(figsize=(4.8, 3.2), dpi=110)
     ax.errorbar(
         x,
         [p[2][0] for p in pts],
@@ -63,15 +62,13 @@ def ratio_figure(done: dict, out: Path) -> Path | None:
     ax.grid(alpha=0.3)
     fig.tight_layout()
     fig.savefig(out)
-    plt.close(fig)
     return out
 
 
 def training_curves(done: dict, out: Path) -> Path | None:
     from tacmae_jax.train.loop import read_metrics
 
-    plt = _plt()
-    fig, axes = plt.subplots(1, 2, figsize=(8, 3), dpi=100)
+    fig, axes = _subplots(1, 2, figsize=(8, 3), dpi=100)
     drawn = False
     for name, r in done.items():
         if r["kind"] == "sweep" or not r["seeds"]:
@@ -84,7 +81,6 @@ def training_curves(done: dict, out: Path) -> Path | None:
             axes[1].plot(steps, [row["ce"] for row in rows], label=name)
         drawn = True
     if not drawn:
-        plt.close(fig)
         return None
     axes[0].set_title("reconstruction loss (masked patches)")
     axes[1].set_title("cross-entropy (adequate train)")
@@ -95,17 +91,15 @@ def training_curves(done: dict, out: Path) -> Path | None:
             ax.legend(fontsize=7)
     fig.tight_layout()
     fig.savefig(out)
-    plt.close(fig)
     return out
 
 
 def confusion_figure(cm: list[list[int]], class_names: list[str], out: Path) -> Path:
-    plt = _plt()
     cm = np.asarray(cm, np.float64)
     norm = cm / np.maximum(cm.sum(1, keepdims=True), 1)
     k = len(class_names)
     size = min(2.5 + 0.28 * k, 9)
-    fig, ax = plt.subplots(figsize=(size, size), dpi=100)
+    fig, ax = _subplots(figsize=(size, size), dpi=100)
     ax.imshow(norm, cmap="Blues", vmin=0, vmax=1)
     ax.set_xticks(range(k), class_names, rotation=90, fontsize=6)
     ax.set_yticks(range(k), class_names, fontsize=6)
@@ -114,7 +108,6 @@ def confusion_figure(cm: list[list[int]], class_names: list[str], out: Path) -> 
     ax.set_title("TacMAE zero-shot, partial contact", fontsize=9)
     fig.tight_layout()
     fig.savefig(out)
-    plt.close(fig)
     return out
 
 
@@ -157,8 +150,7 @@ def reconstruction_figure(cfg: Config, done: dict, ds, out: Path) -> Path | None
     rows = [(n, i) for n, i in rows if i is not None]
     imgs = sub.arrays(cfg.data.normalize)[[i for _, i in rows]]
     ratios = list(cfg.experiment.recon_ratios)
-    plt = _plt()
-    fig, axes = plt.subplots(
+    fig, axes = _subplots(
         len(rows),
         1 + 2 * len(ratios),
         figsize=(1.3 * (1 + 2 * len(ratios)), 1.4 * len(rows)),
@@ -168,7 +160,6 @@ def reconstruction_figure(cfg: Config, done: dict, ds, out: Path) -> Path | None
     for c, ratio in enumerate(ratios):
         model, params = _recon_model(done, ratio)
         if model is None:
-            plt.close(fig)
             return None
         masked, pasted, _ = reconstruct_images(model, params, imgs, jax.random.key(c), ratio)
         for r in range(len(rows)):
@@ -185,7 +176,6 @@ def reconstruction_figure(cfg: Config, done: dict, ds, out: Path) -> Path | None
         ax.set_yticks([])
     fig.tight_layout()
     fig.savefig(out)
-    plt.close(fig)
     return out
 
 
@@ -291,13 +281,13 @@ def orderings(rows: dict) -> list[dict]:
         add(f"TacMAE above {b} after fine-tuning", ft("tacmae"), ft(b))
     sweep = [r for r in rows.values() if r["kind"] == "sweep"]
     if len(sweep) >= 3:
-        vals = [r["finetune"][0] for r in sweep] + [r["zero_shot"][0] for r in sweep]
-        spread = max(r["finetune"][0] for r in sweep) - min(r["finetune"][0] for r in sweep)
+        hi = max(r["finetune"][0] for r in sweep)
+        lo = min(r["finetune"][0] for r in sweep)
         checks.append(
             {
-                "claim": "the ratio curve is not flat (fine-tune spread > 2 points)",
-                "holds": bool(spread > 2.0),
-                "values": [spread, min(vals)],
+                "claim": "the ratio curve is not flat (best - worst fine-tune > 2 points)",
+                "holds": bool(hi - lo > 2.0),
+                "values": [hi, lo],
             }
         )
     return checks

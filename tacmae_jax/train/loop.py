@@ -239,13 +239,11 @@ def plot_losses(metrics_path: Path, out_png: Path) -> Path | None:
     rows = read_metrics(metrics_path)
     if not rows:
         return None
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    from matplotlib.figure import Figure  # not pyplot: no global backend switch
 
     steps = [r["step"] for r in rows]
-    fig, ax = plt.subplots(figsize=(5, 3.2), dpi=100)
+    fig = Figure(figsize=(5, 3.2), dpi=100)
+    ax = fig.subplots()
     for key in ("loss", "rec", "ce"):
         vals = [r.get(key, 0.0) for r in rows]
         if any(vals):
@@ -256,7 +254,6 @@ def plot_losses(metrics_path: Path, out_png: Path) -> Path | None:
     ax.set_title(out_png.parent.name)
     fig.tight_layout()
     fig.savefig(out_png)
-    plt.close(fig)
     return out_png
 
 
