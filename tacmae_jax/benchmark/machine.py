@@ -1,0 +1,119 @@
+"""The machine meter: what CPU a benchmark ran on, and how busy other processes kept it.
+
+- `cpu_info()`: the CPU model and the ISA flags that decide the matmul paths (avx2, avx512f,
+  avx512_bf16, amx_bf16), from /proc/cpuinfo (or `lscpu`); `machine_key` names a machine
+  kind by them, so results of different kinds are never mixed in one table.
+- `CpuMeter`: the CPU share other processes took during a timed window (from /proc/stat).
+"""
+
+from __future__ import annotations
+
+import os
+import platform
+import socket
+import subprocess
+import time
+from typing import Any
+
+ISA_FLAGS = ("avx2", "avx512f", "avx512_bf16", "amx_bf16")
+
+
+def parse_cpuinfo(text: str) -> tuple[str | None, set[str]]:
+    """(model name, flags) of the first processor in a /proc/cpuinfo or `lscpu` text."""
+    model, flags = None, set()
+    for line in text.splitlines():
+        key, _, value = line.partition(":")
+        key = key.strip().lower()
+        if key in ("model name", "model name(s)") and model is None:
+            model = value.strip() or None
+        elif key in ("flags", "features") and not flags:
+            flags = set(value.split())
+    return model, flags
+
+
+def cpu_info(cpuinfo_path: str = "/proc/cpuinfo") -> dict[str, Any]:
+    """{"cpu": model name, "isa": the ISA_FLAGS present, in that order}."""
+    model, flags = None, set()
+    try:
+        with open(cpuinfo_path) as f:
+            model, flags = parse_cpuinfo(f.read())
+    except OSError:
+        pass
+    if model is None or not flags:
+        try:
+            out = subprocess.run(["lscpu"], capture_output=True, text=True, timeout=10).stdout
+            m2, f2 = parse_cpuinfo(out)
+            model, flags = model or m2, flags or f2
+        except (OSError, subprocess.SubprocessError):
+            pass
+    return {"cpu": model or platform.processor() or "unknown", "isa": isa_of(flags)}
+
+
+def isa_of(flags: set[str]) -> list[str]:
+    return [f for f in ISA_FLAGS if f in flags]
+
+
+def machine_key(machine: dict[str, Any]) -> str:
+    """The machine kind a results table is kept for: CPU model + relevant flags."""
+    isa = "+".join(machine.get("isa") or []) or "no-avx2"
+    return f"{machine.get('cpu', 'unknown')} [{isa}]"
+
+
+def machine_info() -> dict[str, Any]:
+    """CPU model and flags, cores, memory, versions, host and load at the start of a run."""
+    import jax
+
+    mem_gb = None
+    try:
+        mem_gb = round(os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES") / 2**30, 1)
+    except (ValueError, OSError, AttributeError):
+        pass
+    return {
+        "host": socket.gethostname(),
+        **cpu_info(),
+        "cores": os.cpu_count(),
+        "memory_gb": mem_gb,
+        "jax": jax.__version__,
+        "python": platform.python_version(),
+        "load_avg_1m": round(os.getloadavg()[0], 2) if hasattr(os, "getloadavg") else None,
+    }
+
+
+class CpuMeter:
+    """CPU time taken by *other* processes between `start()` and `stop()`, as a share of all
+    cores (0: the machine was ours, 1: every core busy with someone else). Linux only."""
+
+    def __init__(self) -> None:
+        self.hz = os.sysconf("SC_CLK_TCK") if hasattr(os, "sysconf") else 100
+        self.ncpu = os.cpu_count() or 1
+        self._t0 = self._busy0 = self._self0 = None
+
+    @staticmethod
+    def _busy() -> int | None:
+        try:
+            with open("/proc/stat") as f:
+                v = [int(x) for x in f.readline().split()[1:9]]
+        except OSError:
+            return None
+        return sum(v) - v[3] - v[4]  # all but idle and iowait
+
+    @staticmethod
+    def _self() -> int | None:
+        try:
+            with open("/proc/self/stat") as f:
+                fields = f.read().rsplit(")", 1)[1].split()
+        except OSError:
+            return None
+        return int(fields[11]) + int(fields[12])  # utime + stime of all threads
+
+    def start(self) -> None:
+        self._t0, self._busy0, self._self0 = time.perf_counter(), self._busy(), self._self()
+
+    def stop(self) -> float | None:
+        busy, mine, dt = self._busy(), self._self(), time.perf_counter() - self._t0
+        if busy is None or mine is None or self._busy0 is None:
+            return None
+        others = (busy - self._busy0) - (mine - self._self0)
+        # a share of at most 1; /proc/stat counts in jiffies, so a window far shorter than one
+        # can read any multiple of it
+        return min(1.0, max(0.0, others / (self.hz * self.ncpu * max(dt, 1e-9))))

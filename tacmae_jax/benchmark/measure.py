@@ -1,0 +1,288 @@
+"""Measurement: train-step and encoder images/s of one row (a variant, mask ratio, dtype and
+image size), compile and init times, peak memory, XLA's FLOP count, and the matmul peak.
+
+Images/s here is always the steady state: compile and warm-up steps are excluded, and each
+figure is the median over timed windows (`timed_windows`), the ones taken while other
+processes used less than `Timing.max_other_load` of the CPU when there are enough of them.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import os
+import resource
+import statistics
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+from typing import Any
+
+from tacmae_jax.benchmark.machine import CpuMeter, cpu_info
+from tacmae_jax.errors import TacMAEError
+
+RATIOS = (0.1, 0.3, 0.5, 0.7, 0.9)
+DTYPES = ("float32", "bfloat16")
+
+
+@dataclasses.dataclass(frozen=True)
+class RowSpec:
+    """One measurement: a model variant at a mask ratio, dtype and image size."""
+
+    variant: str  # the config's MAE variant (tacmae | mae) or "vit" (supervised, no masking)
+    mask_ratio: float
+    compute_dtype: str
+    image_size: int
+    batch_size: int
+
+
+@dataclasses.dataclass(frozen=True)
+class Timing:
+    """How long to time: `windows` clean windows of `steps` steps after `warmup` steps."""
+
+    steps: int = 5
+    windows: int = 5
+    warmup: int = 3
+    max_windows: int = 15  # give up waiting for a quiet machine after this many
+    max_other_load: float = 0.15  # a window is clean if other processes used less CPU
+
+
+def timed_windows(run, timing: Timing) -> dict[str, Any]:
+    """Call `run()` (one window of work, returns items done) until `timing.windows` clean
+    windows were seen or `max_windows` ran; the median uses the clean ones if there are at
+    least half the windows asked, else all of them."""
+    meter, rates, loads = CpuMeter(), [], []
+    clean: list[int] = []
+    while len(rates) < timing.max_windows and len(clean) < timing.windows:
+        meter.start()
+        t0 = time.perf_counter()
+        items = run()
+        rates.append(items / (time.perf_counter() - t0))
+        loads.append(meter.stop())
+        if loads[-1] is None or loads[-1] < timing.max_other_load:
+            clean.append(len(rates) - 1)
+    used = clean if len(clean) >= max(2, timing.windows // 2) else list(range(len(rates)))
+    used_loads = [loads[i] for i in used if loads[i] is not None]
+    return {
+        "median": statistics.median(rates[i] for i in used),
+        "windows": [round(r, 2) for r in rates],
+        "other_load": [None if ld is None else round(ld, 3) for ld in loads],
+        "clean_windows": len(clean),
+        "used_other_load": round(statistics.median(used_loads), 3) if used_loads else None,
+    }
+
+
+# -- matmul peak ---------------------------------------------------------------------------
+
+
+def matmul_peak(dtype: str, n: int = 2048, timing: Timing = Timing(steps=2)) -> dict[str, Any]:
+    """GFLOP/s of one jitted n x n x n matmul in `dtype` (median of clean windows)."""
+    import jax
+    import jax.numpy as jnp
+
+    a = jnp.ones((n, n), dtype)
+    f = jax.jit(lambda x, y: x @ y)
+    f(a, a).block_until_ready()
+
+    def window() -> float:
+        for _ in range(timing.steps):
+            out = f(a, a)
+        out.block_until_ready()
+        return timing.steps * 2.0 * n**3 / 1e9
+
+    res = timed_windows(window, timing)
+    return {"dtype": dtype, "n": n, "gflops": round(res["median"], 1), **res}
+
+
+# -- one row -------------------------------------------------------------------------------
+
+
+def _model_and_tx(cd, spec: RowSpec):
+    """The typed config, model and optimizer of a row (the config dict is changed in place)."""
+    from tacmae_jax import config as config_lib
+    from tacmae_jax.models.tacmae import TacMAE
+    from tacmae_jax.train.state import lr_schedule, make_optimizer
+
+    cd.model.compute_dtype = spec.compute_dtype
+    cd.model.variant = spec.variant
+    if spec.variant != "vit":
+        cd.model.mask_ratio = spec.mask_ratio
+    cd.data.image_size = (spec.image_size, spec.image_size)
+    cd.train.batch_size = spec.batch_size
+    cfg = config_lib.from_configdict(cd)
+    shape = (spec.image_size, spec.image_size, cfg.data.channels)
+    model = TacMAE.from_config(cfg.model, shape, cfg.data.synth.num_classes)
+    return cfg, model, make_optimizer(cfg.opt, cfg.train), lr_schedule(cfg.opt, cfg.train)
+
+
+def _peak_rss_mb() -> float:
+    rss = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+    return rss / 1024.0 if sys.platform != "darwin" else rss / 2**20
+
+
+def measure_row(cd, spec: RowSpec, timing: Timing, encode: bool = True) -> dict[str, Any]:
+    """Measure one row in this process: steady-state train images/s (after `timing.warmup`
+    steps; compile excluded), the encoder's (skipped, 0.0, when `encode` is False), compile and
+    init seconds, peak RSS, XLA's FLOPs per step; each row names its CPU model and flags."""
+    import jax
+    import jax.numpy as jnp
+    import numpy as np
+
+    from tacmae_jax.models.tacmae import encode_features
+    from tacmae_jax.train.state import create_state
+    from tacmae_jax.train.step import make_train_step
+
+    cfg, model, tx, schedule = _model_and_tx(cd, spec)
+    rng = np.random.default_rng(0)
+    b = spec.batch_size
+    batch = {
+        "image": jnp.asarray(rng.random((b, *model.image_shape), dtype=np.float32)),
+        "label": jnp.asarray(rng.integers(0, model.num_classes, b), jnp.int32),
+    }
+    t0 = time.perf_counter()
+    state = jax.block_until_ready(create_state(model, tx, jax.random.key(0)))
+    init_s = time.perf_counter() - t0
+
+    step = make_train_step(model, tx, schedule)
+    key = jax.random.key(1)
+    t0 = time.perf_counter()
+    compiled = step.lower(state, batch, key).compile()
+    compile_s = time.perf_counter() - t0
+    cost = compiled.cost_analysis()
+    cost = cost[0] if isinstance(cost, (list, tuple)) else cost
+    flops = float(cost.get("flops", float("nan")))
+
+    for _ in range(timing.warmup):
+        state, metrics = compiled(state, batch, key)
+    jax.block_until_ready(state)
+
+    def train_window() -> int:
+        nonlocal state
+        for _ in range(timing.steps):
+            state, _ = compiled(state, batch, key)
+        jax.block_until_ready(state)
+        return timing.steps * b
+
+    train = timed_windows(train_window, timing)
+    loss = float(jax.device_get(metrics["loss"]))
+
+    enc_params = state.params["encoder"]
+    if encode:
+        encode_features(model, enc_params, batch["image"]).block_until_ready()
+
+    def encode_window() -> int:
+        for _ in range(timing.steps):
+            out = encode_features(model, enc_params, batch["image"])
+        out.block_until_ready()
+        return timing.steps * b
+
+    enc = timed_windows(encode_window, timing) if encode else {"median": 0.0, "windows": []}
+    return {
+        "framework": "jax",
+        **dataclasses.asdict(spec),
+        **cpu_info(),
+        "num_patches": model.num_patches,
+        "train_images_per_s": round(train["median"], 2),
+        "encode_images_per_s": round(enc["median"], 2),
+        "compile_s": round(compile_s, 2),
+        "init_s": round(init_s, 2),
+        "peak_rss_mb": round(_peak_rss_mb(), 1),
+        "flops_per_step": flops,
+        "train_gflops": round(flops * train["median"] / b / 1e9, 2),
+        "loss_after_warmup": loss,
+        "train_windows": train["windows"],
+        "train_other_load": train["other_load"],
+        "clean_windows": train["clean_windows"],
+        "other_load": train["used_other_load"],
+        "encode_windows": enc["windows"],
+    }
+
+
+def row_in_subprocess(
+    config: str, overrides: list[str], spec: RowSpec, timing: Timing, encode: bool = True
+) -> dict:
+    """`measure_row` in a fresh Python process: cold compile, own peak memory."""
+    payload = json.dumps(
+        {
+            "config": config,
+            "overrides": overrides,
+            "spec": dataclasses.asdict(spec),
+            "timing": dataclasses.asdict(timing),
+            "encode": encode,
+        }
+    )
+    env = {k: v for k, v in os.environ.items() if not k.startswith("JAX_COMPILATION_CACHE")}
+    env["JAX_ENABLE_COMPILATION_CACHE"] = "false"  # compile times are cold, never cached
+    proc = subprocess.run(
+        [sys.executable, "-m", "tacmae_jax.benchmark", "--row", payload],
+        capture_output=True,
+        text=True,
+        env=env,
+    )
+    if proc.returncode != 0:
+        raise TacMAEError(f"benchmark row {spec} failed:\n{proc.stderr[-2000:]}")
+    return {**json.loads(proc.stdout.strip().splitlines()[-1]), "cold_compile": True}
+
+
+def row_main(payload: str) -> None:
+    """The child side of `row_in_subprocess` (`python -m tacmae_jax.benchmark --row JSON`)."""
+    from tacmae_jax import config as config_lib
+
+    p = json.loads(payload)
+    cd = config_lib.load_configdict(p["config"])
+    config_lib.apply_overrides(cd, p["overrides"])
+    row = measure_row(cd, RowSpec(**p["spec"]), Timing(**p["timing"]), p.get("encode", True))
+    print(json.dumps(row))
+
+
+# -- the whole run -------------------------------------------------------------------------
+
+
+def row_specs(
+    base_variant: str,
+    ratios: tuple[float, ...],
+    dtypes: tuple[str, ...],
+    image_size: int,
+    batch_size: int,
+    with_vit: bool,
+    memory_size: int | None,
+) -> list[RowSpec]:
+    """The rows of a run: every ratio and the ViT variant per dtype, then the memory rows
+    (the headline ratio 0.7, or the largest ratio asked, at `memory_size` px)."""
+    specs = []
+    for dtype in dtypes:
+        specs += [RowSpec(base_variant, r, dtype, image_size, batch_size) for r in ratios]
+        if with_vit:
+            specs.append(RowSpec("vit", 0.0, dtype, image_size, batch_size))
+    if memory_size:
+        ratio = 0.7 if 0.7 in ratios or not ratios else max(ratios)
+        specs += [RowSpec(base_variant, ratio, d, memory_size, batch_size) for d in dtypes]
+    return specs
+
+
+def add_peak_shares(rows: list[dict], peaks: dict[str, float]) -> None:
+    for row in rows:
+        for dtype, gflops in peaks.items():
+            row[f"{dtype}_peak_share"] = round(row["train_gflops"] / gflops, 3)
+        row["matmul_peak_share"] = row[f"{row['compute_dtype']}_peak_share"]
+
+
+def data_throughput(script: Path, config: str) -> dict | None:
+    """The data side (taxim frames/s, synthesis events/s, loader batches/s) from the data
+    engineer's `bench/data_throughput.py`, run as is with `--out` into a temporary file."""
+    if not script.is_file():
+        return None
+    with tempfile.TemporaryDirectory() as tmp:
+        out = Path(tmp) / "data.json"
+        proc = subprocess.run(
+            [sys.executable, str(script), "--config", config, "--out", str(out)],
+            capture_output=True,
+            text=True,
+        )
+        if proc.returncode != 0 or not out.is_file():
+            return {"returncode": proc.returncode, "error": proc.stderr[-2000:]}
+        return json.loads(out.read_text())
+
+

@@ -1,0 +1,171 @@
+"""Report writer: the markdown tables, the ratio plot, and `bench/RESULTS.md`'s generated
+blocks. RESULTS.md keeps one block per machine kind (`machine.machine_key`: CPU model and
+ISA flags) and per table kind, between HTML-comment markers, and leaves the rest as it is.
+"""
+
+from __future__ import annotations
+
+import datetime
+import statistics
+from pathlib import Path
+from typing import Any
+
+from tacmae_jax.benchmark.machine import machine_key
+from tacmae_jax.benchmark.measure import DTYPES
+
+RESULTS_BEGIN, RESULTS_END = "<!-- bench:begin", "<!-- bench:end"
+TORCH_BEGIN, TORCH_END = "<!-- bench-torch:begin", "<!-- bench-torch:end"
+TORCH_HEADING = "## JAX against the PyTorch reference (issue 16)"
+
+
+def markdown_table(rows: list[dict], peaks: dict[str, float], peak_n: int = 2048) -> str:
+    head = (
+        "| variant | px | mask | dtype | train img/s | encode img/s | GFLOP/step | GFLOP/s "
+        "| peak share | compile s | init s | peak RSS MB | other load |\n"
+        "|---|---|---|---|---|---|---|---|---|---|---|---|---|\n"
+    )
+    lines = [
+        f"| {r['variant']} | {r['image_size']} | {r['mask_ratio']:.1f} | {r['compute_dtype']} "
+        f"| {r['train_images_per_s']:.1f} | {r['encode_images_per_s']:.1f} "
+        f"| {r['flops_per_step'] / 1e9:.2f} | {r['train_gflops']:.1f} "
+        f"| {100 * r['matmul_peak_share']:.0f}% | {r['compile_s']:.1f} | {r['init_s']:.1f} "
+        f"| {r['peak_rss_mb']:.0f} | {fmt_load(r['other_load'])} |"
+        for r in rows
+    ]
+    peak = ", ".join(f"{d} {g:.1f} GFLOP/s" for d, g in peaks.items())
+    return head + "\n".join(lines) + f"\n\nMatmul peak ({peak_n}^3, same run): {peak}.\n"
+
+
+def fmt_load(x: float | None) -> str:
+    return "-" if x is None else f"{100 * x:.0f}%"
+
+
+def data_markdown(data: dict | None) -> str:
+    """The data side in two lines (taxim rendering, TrainLoader), when it was measured."""
+    if not data or "taxim" not in data:
+        return "" if not data else f"\nData side: failed ({data.get('error', '')[-200:]}).\n"
+    t = data["taxim"][0]
+    text = (
+        f"\nData side (`bench/data_throughput.py`): taxim {t['frames_per_s']:.1f} frames/s at "
+        f"{t['render_hw'][0]}x{t['render_hw'][1]}, batch {t['batch']}"
+    )
+    if data.get("synth"):
+        text += f"; whole synthesis {data['synth'][0]['events_per_s']:.2f} events/s"
+    loader = ", ".join(
+        f"{r['normalize']}{'+aug' if r['augment'] else ''} {r['batches_per_s']:.0f}"
+        for r in data.get("loader", [])
+    )
+    return text + f"; TrainLoader batches/s (batch {data['loader'][0]['batch']}): {loader}.\n"
+
+
+def plot_ratios(rows: list[dict], out_png: Path) -> Path:
+    """Train images/s against mask ratio, one line per dtype (ViT as a marker at 0)."""
+    from matplotlib.figure import Figure  # not pyplot: no global backend switch
+
+    fig = Figure(figsize=(4.8, 3.2), dpi=80)
+    ax = fig.subplots()
+    size = rows[0]["image_size"] if rows else 0
+    for dtype in DTYPES:
+        pts = sorted(
+            (r["mask_ratio"], r["train_images_per_s"])
+            for r in rows
+            if r["compute_dtype"] == dtype and r["variant"] != "vit" and r["image_size"] == size
+        )
+        if pts:
+            ax.plot(*zip(*pts), marker="o", label=f"{dtype} train step")
+        vit = [r for r in rows if r["compute_dtype"] == dtype and r["variant"] == "vit"]
+        if vit:
+            ax.scatter([0.0], [vit[0]["train_images_per_s"]], marker="x", label=f"{dtype} ViT")
+    ax.set_xlabel("mask ratio")
+    ax.set_ylabel("images / s")
+    ax.set_title(f"train step, {size} px")
+    ax.legend(fontsize=7)
+    fig.tight_layout()
+    fig.savefig(out_png)
+    return out_png
+
+
+def machine_line(machine: dict[str, Any]) -> str:
+    return (
+        f"Machine: {machine['cpu']}, flags {'/'.join(machine['isa']) or 'none of'} "
+        f"(of avx2/avx512f/avx512_bf16/amx_bf16), {machine['cores']} cores, "
+        f"{machine['memory_gb']} GB, jax {machine['jax']}"
+        + (f", torch {machine['torch']}" if machine.get("torch") else "")
+        + f", 1-min load average at start {machine['load_avg_1m']}."
+    )
+
+
+def update_results_md(path: Path, table: str, command: str, machine: dict) -> None:
+    """Replace this machine kind's JAX-only block of `path`, keeping the rest."""
+    text = (
+        f"Latest run ({datetime.date.today().isoformat()}), `{command}`\n\n"
+        f"{machine_line(machine)}\n\n{table}"
+    )
+    update_block(path, RESULTS_BEGIN, RESULTS_END, machine_key(machine), text)
+
+
+def update_block(
+    path: Path, begin: str, end: str, key: str, body: str, heading: str | None = None
+) -> None:
+    """Put `body` between `<begin key -->` and `<end key -->` in `path`: in place of that
+    key's block if there is one, else after the last block of this kind (else after `heading`,
+    which is added at the end when missing)."""
+    open_m, close_m = f"{begin} {key} -->", f"{end} {key} -->"
+    block = f"{open_m}\n{body.rstrip()}\n{close_m}"
+    text = path.read_text() if path.exists() else "# Benchmark results\n"
+    if open_m in text and close_m in text:
+        pre, rest = text.split(open_m, 1)
+        text = pre + block + rest.split(close_m, 1)[1]
+    elif end in text:  # after the last block of this kind
+        i = text.rindex(end)
+        j = text.index("-->", i) + 3
+        text = text[:j] + "\n\n" + block + text[j:]
+    else:
+        if heading and heading not in text:
+            text = text.rstrip() + f"\n\n{heading}\n"
+        if heading:
+            i = text.index(heading) + len(heading)
+            text = text[:i] + "\n\n" + block + "\n" + text[i:]
+        else:
+            text = text.rstrip() + "\n\n" + block + "\n"
+    path.write_text(text)
+
+
+def torch_table(rows: list[dict]) -> str:
+    """Interleaved torch / JAX train-step rows and the JAX/torch ratio of each pair, then the
+    medians per mask ratio."""
+    head = (
+        "| repeat | mask | torch img/s | jax img/s | jax / torch | torch other load "
+        "| jax other load |\n|---|---|---|---|---|---|---|\n"
+    )
+    pairs: dict[tuple[int, float], dict[str, dict]] = {}
+    for r in rows:
+        pairs.setdefault((r["repeat"], r["mask_ratio"]), {})[r["framework"]] = r
+    lines, ratios = [], {}
+    for (rep, mask), p in sorted(pairs.items(), key=lambda kv: (kv[0][1], kv[0][0])):
+        t, j = p.get("torch"), p.get("jax")
+        if not (t and j):
+            continue
+        ratio = j["train_images_per_s"] / t["train_images_per_s"]
+        ratios.setdefault(mask, []).append((t["train_images_per_s"], j["train_images_per_s"]))
+        lines.append(
+            f"| {rep} | {mask:.1f} | {t['train_images_per_s']:.1f} | {j['train_images_per_s']:.1f} "
+            f"| {ratio:.2f}x | {fmt_load(t['other_load'])} | {fmt_load(j['other_load'])} |"
+        )
+    summary = ["", "| mask | torch img/s (median) | jax img/s (median) | jax / torch |"]
+    summary.append("|---|---|---|---|")
+    for mask, tj in sorted(ratios.items()):
+        tm = statistics.median(x[0] for x in tj)
+        jm = statistics.median(x[1] for x in tj)
+        summary.append(f"| {mask:.1f} | {tm:.1f} | {jm:.1f} | {jm / tm:.2f}x |")
+    return head + "\n".join(lines) + "\n" + "\n".join(summary) + "\n"
+
+
+def update_torch_results(path: Path, table: str, command: str, machine: dict, note: str) -> None:
+    """Replace this machine kind's torch-comparison block of `path`, keeping the rest."""
+    body = (
+        f"### {machine_key(machine)}\n\n"
+        f"Latest run ({datetime.date.today().isoformat()}), `{command}`\n\n"
+        f"{machine_line(machine)} {note}\n\n{table}"
+    )
+    update_block(path, TORCH_BEGIN, TORCH_END, machine_key(machine), body, TORCH_HEADING)
