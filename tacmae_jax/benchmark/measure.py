@@ -286,3 +286,30 @@ def data_throughput(script: Path, config: str) -> dict | None:
         return json.loads(out.read_text())
 
 
+def matmul_flops(fn, *args) -> int:
+    """FLOPs of the matmuls (`dot_general`) in `jax.make_jaxpr(fn)(*args)`, nested jaxprs
+    (jit, custom gradients) included; 2 per multiply-add. Loops are not unrolled."""
+    import jax
+
+    def prod(xs) -> int:
+        out = 1
+        for x in xs:
+            out *= int(x)
+        return out
+
+    def walk(jaxpr) -> int:
+        total = 0
+        for eqn in jaxpr.eqns:
+            if eqn.primitive.name == "dot_general":
+                lhs, rhs = (v.aval.shape for v in eqn.invars[:2])
+                (_, rc), (_, rb) = eqn.params["dimension_numbers"]
+                free_rhs = [d for i, d in enumerate(rhs) if i not in (*rc, *rb)]
+                total += 2 * prod(lhs) * prod(free_rhs)
+            for v in eqn.params.values():
+                for sub in v if isinstance(v, (list, tuple)) else (v,):
+                    inner = getattr(sub, "jaxpr", sub)
+                    if hasattr(inner, "eqns"):
+                        total += walk(inner)
+        return total
+
+    return walk(jax.make_jaxpr(fn)(*args).jaxpr)

@@ -148,4 +148,3 @@ def main(argv: list[str] | None = None) -> int:
         print(f"benchmark: error: {e}", file=sys.stderr)
         return 2
     return 0
-
