@@ -43,9 +43,14 @@ class FitResult:
     state: Any
     steps: int
     resumed_from: int | None
-    train_seconds: float
-    images_per_s: float
+    train_seconds: float  # wall seconds of the step loop, the first (compiling) step included
+    steady_images_per_s: float  # steady state: the steps after the first, compile excluded
     last_metrics: dict[str, float]
+
+    @property
+    def images_per_s(self) -> float:
+        """The steady-state figure (`steady_images_per_s`), under its old name."""
+        return self.steady_images_per_s
 
 
 def _fetch(metrics: dict[str, jax.Array]) -> dict[str, float]:
@@ -111,7 +116,7 @@ class _MetricsLog:
         done = step - self.n_last
         ips = done * self.batch_size / max(now - self.t_last, 1e-9) if self.n_last else None
         self.t_last, self.n_last = now, step
-        values = {"step": step, **values, "images_per_s": ips}
+        values = {"step": step, **values, "steady_images_per_s": ips}  # from step 1 on
         self.last = values
         if self.path is None:  # not the main process
             return
@@ -176,11 +181,10 @@ def _fit(cfg, workdir, loader, image_shape, num_classes, resume, progress, extra
             (workdir / METRICS_FILE).unlink(missing_ok=True)
     if par is not None:
         loader = distributed.ShardedLoader(loader, cfg.train.batch_size, par[0])
-    state, seconds = _run(
+    state, seconds, (steady_s, steady_n) = _run(
         cfg, workdir, model, tx, schedule, mngr, state, loader, start, progress and main, par
     )
-    done = cfg.train.steps - start
-    ips = done * cfg.train.batch_size / seconds if done and seconds > 0 else float("nan")
+    ips = steady_n * cfg.train.batch_size / steady_s if steady_n and steady_s > 0 else float("nan")
     checkpoint.export_model(workdir, model, state.params, extra_export)
     if main:
         plot_losses(workdir / METRICS_FILE, workdir / LOSS_PLOT)
@@ -200,7 +204,8 @@ def _parallel(cfg: Config, model: TacMAE, tx) -> tuple | None:
 
 
 def _run(cfg, workdir, model, tx, schedule, mngr, state, loader, start, progress, par=None):
-    """The step loop proper; returns (final state, wall seconds of the steps)."""
+    """The step loop proper; returns (final state, wall seconds of the steps, (seconds, steps)
+    of the steady state: every step after the first, which compiles)."""
     from tqdm.auto import tqdm
 
     t = cfg.train
@@ -221,11 +226,14 @@ def _run(cfg, workdir, model, tx, schedule, mngr, state, loader, start, progress
     )
     path = workdir / METRICS_FILE if jax.process_index() == 0 else None
     log = _MetricsLog(path, t.log_every, t.batch_size, t.steps, bar)
-    t0 = time.perf_counter()
+    t0 = t_steady = time.perf_counter()
     with preemption.steps():
         for step, batch in loader.iterate(start, t.steps - start):
             state, metrics = step_fn(state, batch, mask_key)
             done = step + 1
+            if done == start + 1:  # the first step compiles: the steady state starts after it
+                jax.block_until_ready(state)
+                t_steady = time.perf_counter()
             log.push(done, metrics)
             bar.update(1)
             stop = preemption.requested(done)  # every step: all processes must ask
@@ -238,7 +246,8 @@ def _run(cfg, workdir, model, tx, schedule, mngr, state, loader, start, progress
     log.flush()
     jax.block_until_ready(state)
     bar.close()
-    return state, time.perf_counter() - t0
+    end = time.perf_counter()
+    return state, end - t0, (end - t_steady, max(t.steps - start - 1, 0))
 
 
 def _last_metrics(path: Path) -> dict[str, float]:
