@@ -17,6 +17,7 @@ import argparse
 import dataclasses
 import datetime
 import json
+import os
 import subprocess
 import sys
 from pathlib import Path
@@ -83,7 +84,8 @@ def against_torch(args: argparse.Namespace) -> int:
                         f"{report.fmt_load(r['other_load'])}",
                         flush=True,
                     )
-    command = args.record_command or " ".join(["python bench/throughput.py", *sys.argv[1:]])
+    env = [f"{k}={os.environ[k]}" for k in ("OMP_WAIT_POLICY",) if k in os.environ]
+    command = args.record_command or " ".join([*env, "python bench/throughput.py", *sys.argv[1:]])
     table = report.torch_table(rows)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)

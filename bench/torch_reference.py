@@ -322,6 +322,7 @@ def measure_row(cd: Any, mask_ratio: float, batch_size: int, timing: Any) -> dic
         **cpu_info(),
         "num_params": count_params(model),
         "train_images_per_s": round(train["median"], 2),
+        "train_cpu_s_per_image": round(train["cpu_per_item"], 5),
         "warmup_s": round(warmup_s, 2),
         "loss_after_warmup": float(metrics["loss"]),
         "train_windows": train["windows"],

@@ -52,14 +52,16 @@ class Timing:
 def timed_windows(run, timing: Timing) -> dict[str, Any]:
     """Call `run()` (one window of work, returns items done) until `timing.windows` clean
     windows were seen or `max_windows` ran; the median uses the clean ones if there are at
-    least half the windows asked, else all of them."""
-    meter, rates, loads = CpuMeter(), [], []
+    least half the windows asked, else all of them. `cpu_per_item`: this process's CPU
+    seconds per item (all its threads; a thread pool that spins while waiting counts too)."""
+    meter, rates, loads, cpu = CpuMeter(), [], [], []
     clean: list[int] = []
     while len(rates) < timing.max_windows and len(clean) < timing.windows:
         meter.start()
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         items = run()
         rates.append(items / (time.perf_counter() - t0))
+        cpu.append((time.process_time() - c0) / items)
         loads.append(meter.stop())
         if loads[-1] is None or loads[-1] < timing.max_other_load:
             clean.append(len(rates) - 1)
@@ -67,6 +69,7 @@ def timed_windows(run, timing: Timing) -> dict[str, Any]:
     used_loads = [loads[i] for i in used if loads[i] is not None]
     return {
         "median": statistics.median(rates[i] for i in used),
+        "cpu_per_item": statistics.median(cpu[i] for i in used),
         "windows": [round(r, 2) for r in rates],
         "other_load": [None if ld is None else round(ld, 3) for ld in loads],
         "clean_windows": len(clean),
@@ -191,6 +194,7 @@ def measure_row(cd, spec: RowSpec, timing: Timing, encode: bool = True) -> dict[
         "peak_rss_mb": round(_peak_rss_mb(), 1),
         "flops_per_step": flops,
         "train_gflops": round(flops * train["median"] / b / 1e9, 2),
+        "train_cpu_s_per_image": round(train["cpu_per_item"], 5),
         "loss_after_warmup": loss,
         "train_windows": train["windows"],
         "train_other_load": train["other_load"],

@@ -135,8 +135,9 @@ def torch_table(rows: list[dict]) -> str:
     """Interleaved torch / JAX train-step rows and the JAX/torch ratio of each pair, then the
     medians per mask ratio."""
     head = (
-        "| repeat | mask | torch img/s | jax img/s | jax / torch | torch other load "
-        "| jax other load |\n|---|---|---|---|---|---|---|\n"
+        "| repeat | mask | torch img/s | jax img/s | jax / torch | torch CPU s/step "
+        "| jax CPU s/step | jax / torch per CPU-s | torch other load | jax other load |\n"
+        "|---|---|---|---|---|---|---|---|---|---|\n"
     )
     pairs: dict[tuple[int, float], dict[str, dict]] = {}
     for r in rows:
@@ -148,9 +149,11 @@ def torch_table(rows: list[dict]) -> str:
             continue
         ratio = j["train_images_per_s"] / t["train_images_per_s"]
         ratios.setdefault(mask, []).append((t["train_images_per_s"], j["train_images_per_s"]))
+        tc, jc = (r.get("train_cpu_s_per_image", float("nan")) * r["batch_size"] for r in (t, j))
         lines.append(
             f"| {rep} | {mask:.1f} | {t['train_images_per_s']:.1f} | {j['train_images_per_s']:.1f} "
-            f"| {ratio:.2f}x | {fmt_load(t['other_load'])} | {fmt_load(j['other_load'])} |"
+            f"| {ratio:.2f}x | {tc:.2f} | {jc:.2f} | {tc / jc:.2f}x "
+            f"| {fmt_load(t['other_load'])} | {fmt_load(j['other_load'])} |"
         )
     summary = ["", "| mask | torch img/s (median) | jax img/s (median) | jax / torch |"]
     summary.append("|---|---|---|---|")
