@@ -28,7 +28,7 @@ class GroupRun:
     run_dirs: list[Path]
     params: list[dict]  # per seed
     train_seconds: float
-    images_per_s: float
+    images_per_s: float  # steady state: run_replicas times the steps after the compiling one
 
 
 def _loaders(cfg: Config, train_sub, seeds, batch_size: int):
