@@ -16,6 +16,9 @@ _vit_base = runpy.run_path(str(pathlib.Path(__file__).with_name("vit_base.py")))
 def get_config():
     c = _vit_base()
     c.name = "paper"
+    # The paper's head ends in a ReLU after the logits too; measured here, that froze a 20-class
+    # head (ce stuck at ln 20, zero gradient), so model.head_final_relu stays False. The paper's
+    # head: --set model.head_final_relu=true.
     c.data.synth.num_classes = 118  # the fabric data set of Yuan et al. (CVPR 2017)
     c.data.synth.events_per_class = 40  # about 10 flat, 15 fold, 15 random presses per fabric
     c.train.steps = 20000

@@ -1,13 +1,16 @@
 """Typed configuration: the one boundary between `ml_collections.ConfigDict` and the library.
 
-`configs/*.py` return a ConfigDict with the groups `model`, `data`, `opt`, `train`, `eval`.
-`from_configdict` turns it into the frozen dataclasses below, checking every key and type;
-modules only ever see the dataclasses. `load_config(path, overrides)` reads a config file
-and applies dotted command-line overrides such as `train.steps=100`.
+The dataclasses below carry the defaults, one source: `configs/default.py` is exactly them,
+and the other `configs/*.py` state their changes to it. A config file returns a ConfigDict
+with the groups `model`, `data`, `opt`, `train`, `eval`, ...; `from_configdict` turns it into
+the frozen dataclasses, checking every key and type; modules only ever see the dataclasses.
+`load_config(config, overrides)` reads a config file (a path, or a shipped config's name:
+`default`, `tiny`, ...) and applies dotted command-line overrides such as `train.steps=100`.
 """
 
 from __future__ import annotations
 
+import ast
 import dataclasses
 import importlib.util
 import json
@@ -17,8 +20,15 @@ from pathlib import Path
 from typing import Any
 
 import ml_collections
+from absl import flags
+from ml_collections.config_flags import config_path as cd_path
+from ml_collections.config_flags import tuple_parser
 
 from tacmae_jax.errors import TacMAEError
+
+# The configs shipped with the package: the checkout's top-level configs/ (tacmae_jax/configs
+# is a link to it; a wheel holds the files themselves).
+CONFIG_DIR = Path(__file__).resolve().with_name("configs")
 
 VARIANTS = ("tacmae", "mae", "vit")
 BASELINES = ("yuan", "cao")
@@ -26,26 +36,29 @@ BASELINES = ("yuan", "cao")
 
 @dataclasses.dataclass(frozen=True)
 class ModelConfig:
-    """ViT encoder/decoder sizes, the head and the loss weights."""
+    """ViT encoder/decoder sizes, the head and the loss weights (the CPU default's sizes)."""
 
-    variant: str = "tacmae"  # tacmae (rec + ce) | mae (rec only) | vit (ce only, no masking)
-    patch_size: int = 8
-    enc_dim: int = 192
-    enc_depth: int = 6
-    enc_heads: int = 3
-    dec_dim: int = 128
-    dec_depth: int = 2
-    dec_heads: int = 4
-    mlp_ratio: float = 4.0
-    head_hidden: int = 256  # width of the head's first Dense layer
-    head_final_relu: bool = True  # the paper's ReLU after the logits
-    mask_ratio: float = 0.7
-    norm_pix_loss: bool = False
-    lambda_rec: float = 1.0
-    lambda_ce: float = 0.01
-    compute_dtype: str = "float32"  # float32 | bfloat16 (params stay float32)
-    pixel_mean: float = 0.5  # the encoder sees (image - pixel_mean) / pixel_std
-    pixel_std: float = 0.25  # (targets stay in image units)
+    variant: str = "tacmae"  # tacmae (rec + ce) | mae (rec only) | vit (ce only, all patches)
+    patch_size: int = 8  # 64x64 images -> 8x8 = 64 patches
+    enc_dim: int = 96  # encoder width
+    enc_depth: int = 3  # encoder blocks
+    enc_heads: int = 3  # encoder attention heads
+    dec_dim: int = 64  # decoder width
+    dec_depth: int = 1  # decoder blocks
+    dec_heads: int = 4  # decoder attention heads
+    mlp_ratio: float = 4.0  # MLP hidden width / model width
+    head_hidden: int = 96  # width of the classification head's hidden layer
+    # The paper's text puts a ReLU after the logits too ("each layer followed by a ReLU").
+    # Measured here: with it, the logits of a 20-class head clamp to 0 early and the whole
+    # network gets zero gradient (ce stuck at ln 20). So off; True is the paper's head.
+    head_final_relu: bool = False
+    mask_ratio: float = 0.7  # share of patches hidden from the encoder
+    norm_pix_loss: bool = True  # per-patch normalised targets: texture, not the static background
+    lambda_rec: float = 1.0  # weight of the masked reconstruction loss
+    lambda_ce: float = 0.01  # weight of the head's cross-entropy
+    compute_dtype: str = "float32"  # float32 | bfloat16 matmuls (params stay float32)
+    pixel_mean: float = 0.5  # encoder input: (image - pixel_mean) / pixel_std
+    pixel_std: float = 0.07  # about the std of background-subtracted frames (targets: image units)
 
     @property
     def effective_mask_ratio(self) -> float:
@@ -64,20 +77,20 @@ class ModelConfig:
 class SynthConfig:
     """The taxim fabric simulation used when no data folder is given."""
 
-    num_classes: int = 20
-    events_per_class: int = 96  # press sequences per class (split over the placements)
+    num_classes: int = 20  # fabric texture classes
+    events_per_class: int = 96  # presses per class (>= 400 partial-test frames at 20 classes)
     partial_event_fraction: float = 0.25  # events where only part of the field is reachable
-    frames_per_event: int = 12
+    frames_per_event: int = 12  # frames per press, deeper each frame
     render_hw: tuple[int, int] = (120, 160)  # taxim render size before resizing
     calibration: str = "gelsight"  # gelsight | gelsight_mini
     max_depth_mm: float = 2.5  # deepest press, mm past the first touch
     contact_scale: float = 0.05  # taxim's contact_scale (its 0.4 renders a shrunken contact)
     shadow: bool = False  # taxim shadows (about 3x slower)
-    markers: bool = True
-    noise: bool = True
+    markers: bool = True  # draw the gel's marker dots
+    noise: bool = True  # sensor noise (1/f, fixed pattern, gain, offset)
     jitter: float = 1.0  # scale of the per-sample texture jitter (pitch, angle, relief)
     render_batch: int = 16  # frames per taxim call
-    seed: int = 0
+    seed: int = 0  # simulation seed
 
 
 @dataclasses.dataclass(frozen=True)
@@ -107,12 +120,12 @@ class ContactConfig:
 class SelectConfig:
     """The paper's adequate/partial selection and the 7:2:1 split."""
 
-    adequate_min: float = 0.5
-    partial_min: float = 0.1
+    adequate_min: float = 0.5  # adequate contact: fraction > this
+    partial_min: float = 0.1  # partial contact: fraction in [partial_min, partial_max]
     partial_max: float = 0.4
-    partial_per_event: int = 3
-    split: tuple[float, float, float] = (0.7, 0.2, 0.1)
-    seed: int = 0
+    partial_per_event: int = 3  # partial frames drawn per press
+    split: tuple[float, float, float] = (0.7, 0.2, 0.1)  # train/val/test by press, by class
+    seed: int = 0  # selection and split seed
 
 
 @dataclasses.dataclass(frozen=True)
@@ -121,11 +134,11 @@ class DataConfig:
 
     dir: str = ""  # prepared data-set folder; empty: synthesize into <workdir>/data
     image_size: tuple[int, int] = (64, 64)  # (H, W) fed to the model
-    channels: int = 3
+    channels: int = 3  # RGB tactile frames
     normalize: str = "diff"  # raw (RGB in [0, 1]) | diff (clip((frame - ref) + 0.5, 0, 1))
     fit: str = "crop"  # crop (centre-crop to the aspect of image_size, then resize) | stretch
     augment: bool = True  # flips and small crops, pretraining only
-    prefetch: int = 2
+    prefetch: int = 2  # batches prepared ahead in a background thread
     synth: SynthConfig = SynthConfig()
     contact: ContactConfig = ContactConfig()
     select: SelectConfig = SelectConfig()
@@ -133,37 +146,37 @@ class DataConfig:
 
 @dataclasses.dataclass(frozen=True)
 class OptConfig:
-    """AdamW with warmup + cosine, as in the reference MAE recipe."""
+    """AdamW with warmup + cosine, as in the reference MAE recipe (its base_lr is 1.5e-4)."""
 
-    base_lr: float = 1.5e-4  # lr = base_lr * batch / 256
-    min_lr: float = 1e-6
-    warmup_steps: int = 100
-    weight_decay: float = 0.05
+    base_lr: float = 4e-3  # lr = base_lr * batch_size / 256 = 5e-4 (short runs on small data)
+    min_lr: float = 1e-6  # floor of the cosine schedule
+    warmup_steps: int = 30  # linear warmup, per step
+    weight_decay: float = 0.05  # AdamW decay, not on biases, norms, tokens, position embeddings
     b1: float = 0.9
     b2: float = 0.95
-    clip_norm: float = 0.0  # global-norm clipping; 0 disables
+    clip_norm: float = 0.0  # global-norm gradient clipping; 0 disables
 
 
 @dataclasses.dataclass(frozen=True)
 class TrainConfig:
     """The pretraining loop."""
 
-    batch_size: int = 64
-    steps: int = 1000
-    seed: int = 0
-    log_every: int = 20
-    ckpt_every: int = 200
-    keep_checkpoints: int = 3
+    batch_size: int = 32
+    steps: int = 300  # optimizer steps (about 2 epochs of the default adequate train split)
+    seed: int = 0  # init, masking and data-order seed
+    log_every: int = 20  # steps between metric lines
+    ckpt_every: int = 100  # steps between checkpoints
+    keep_checkpoints: int = 3  # checkpoints kept
 
 
 @dataclasses.dataclass(frozen=True)
 class EvalConfig:
     """Frozen-feature evaluation (zero-shot and linear probe)."""
 
-    batch_size: int = 256
-    probe_epochs: int = 100
-    probe_lr: float = 0.1
-    probe_weight_decay: float = 0.0
+    batch_size: int = 256  # feature-extraction batch
+    probe_epochs: int = 100  # linear-probe epochs
+    probe_lr: float = 0.1  # linear-probe learning rate
+    probe_weight_decay: float = 0.0  # linear-probe weight decay
     # headline input mode (both are always reported): all (every patch) | contact (the
     # detected contact region only; see tacmae_jax.evaluation.inputs)
     input: str = "all"
@@ -173,26 +186,24 @@ class EvalConfig:
 class BaselineConfig:
     """The CNN baselines (Yuan et al. 2018; Cao et al. 2020 with spatial attention only)."""
 
-    widths: tuple[int, ...] = (32, 64, 128)  # channels of the VGG-style conv blocks
-    hidden: int = 128  # feature width before the classifier
+    widths: tuple[int, ...] = (16, 32, 64)  # channels of the VGG-style conv blocks
+    hidden: int = 64  # feature width before the classifier
     lr: float = 1e-3  # AdamW learning rate (constant after warmup)
     weight_decay: float = 1e-4
     steps: int = 0  # training steps; 0: the same as train.steps
-    # the CNNs see (image - pixel_mean) / pixel_std; configs/default.py matches the encoder's
-    # input (0.5 / 0.07); the identity here keeps runs made before this field loading as they were
-    pixel_mean: float = 0.0
-    pixel_std: float = 1.0
+    pixel_mean: float = 0.5  # the CNNs see (image - pixel_mean) / pixel_std, as the encoder does
+    pixel_std: float = 0.07
 
 
 @dataclasses.dataclass(frozen=True)
 class ExperimentConfig:
     """What `tacmae experiment` runs: variants x seeds, baselines, the mask-ratio sweep."""
 
-    variants: tuple[str, ...] = ("tacmae", "mae", "vit")
-    baselines: tuple[str, ...] = ("yuan", "cao")
-    seeds: int = 3  # replicates per variant, reported as mean +- std
+    variants: tuple[str, ...] = ("tacmae", "mae", "vit")  # Table I: TacMAE and its ablations
+    baselines: tuple[str, ...] = ("yuan", "cao")  # Table II: the CNN baselines
+    seeds: int = 2  # replicates per variant, reported as mean +- std (the paper used 3)
     vmap_seeds: bool = True  # train the replicates in one compiled program where possible
-    sweep_ratios: tuple[float, ...] = (0.1, 0.3, 0.5, 0.7, 0.9)  # TacMAE mask-ratio sweep
+    sweep_ratios: tuple[float, ...] = (0.1, 0.5, 0.7, 0.9)  # mask-ratio sweep (0.7: main run)
     sweep_seeds: int = 1  # replicates per sweep point
     recon_ratios: tuple[float, ...] = (0.1, 0.7, 0.9)  # reconstruction figure
     transfer: bool = False  # also run the object-transfer study (the `transfer` group)
@@ -232,7 +243,7 @@ class TransferConfig:
     weight_decay: float = 0.05
     layer_decay: float = 0.75  # ViT layer-wise lr decay (reference MAE fine-tuning); 1: off
     mask_ratio: float = 0.0  # random masking while fine-tuning TacMAE (0: all patches)
-    seeds: int = 3  # fine-tuning replicates (encoder seed i when the run has several)
+    seeds: int = 2  # fine-tuning replicates (encoder seed i when the run has several)
     baselines: tuple[str, ...] = ("yuan", "cao")  # CNNs fine-tuned from fabric pretraining
 
 
@@ -318,11 +329,6 @@ def _build(cls: type, values: Any, where: str) -> Any:
         )
     kwargs = {k: _coerce(v, hints[k], f"{where}.{k}" if where else k) for k, v in values.items()}
     return cls(**kwargs)
-
-
-def build_group(cls: type, values: Any, where: str) -> Any:
-    """One config group (e.g. `ModelConfig`) from a dict, with the same key and type checks."""
-    return _build(cls, values, where)
 
 
 def _validate_data(d: DataConfig) -> None:
@@ -439,46 +445,122 @@ def from_configdict(cd: ml_collections.ConfigDict | dict) -> Config:
     return validate(_build(Config, cd, ""))
 
 
+# What the code did before these fields existed. A stored record (a run's config.json, an
+# export's model.json, a classifier.json) that lacks one was written by code that behaved so,
+# and loads as it ran; new configs take the dataclass defaults.
+RECORD_FALLBACKS: dict[str, dict[str, Any]] = {
+    "model": {"pixel_mean": 0.0, "pixel_std": 1.0},  # unstandardised encoder input
+    "baseline": {"pixel_mean": 0.0, "pixel_std": 1.0},  # unstandardised CNN input
+}
+
+
+def _fill_record(values: Any, where: str) -> Any:
+    if not isinstance(values, dict) or where not in RECORD_FALLBACKS:
+        return values
+    return {**RECORD_FALLBACKS[where], **values}
+
+
+def from_record(d: dict) -> Config:
+    """A stored run's config (its config.json as a dict), old records included."""
+    if not isinstance(d, dict):
+        raise TacMAEError(f"config: expected a group, got {d!r}")
+    filled = {**d, **{g: _fill_record(d.get(g, {}), g) for g in RECORD_FALLBACKS}}
+    return from_configdict(filled)
+
+
 def from_json(text: str) -> Config:
-    return from_configdict(json.loads(text))
+    """`from_record` of a config.json's text."""
+    return from_record(json.loads(text))
 
 
-def _parse_value(text: str) -> Any:
-    try:
-        return json.loads(text)
-    except json.JSONDecodeError:
-        low = text.lower()
-        if low in ("true", "false"):
-            return low == "true"
-        return text
+def build_group(cls: type, values: Any, where: str) -> Any:
+    """One config group of a stored record (e.g. `ModelConfig` from a model.json), checked as
+    `from_configdict` checks it; fields the record predates take `RECORD_FALLBACKS`."""
+    return _build(cls, _fill_record(values, where), where)
+
+
+# Override values parse by the type of the field they replace, with the parsers that
+# ml_collections' config_flags uses for `--config.a.b=v` (absl's, and its tuple parser).
+_PARSERS = {
+    bool: flags.BooleanParser(),
+    int: flags.IntegerParser(),
+    float: flags.FloatParser(),
+    str: flags.ArgumentParser(),
+    tuple: tuple_parser.TupleParser(),
+}
+
+
+def _parse_value(text: str, field_type: type) -> Any:
+    parser = _PARSERS.get(field_type)
+    if parser is not None:
+        return parser.parse(text)
+    try:  # a field without a scalar type (None, a list): a literal, else the string
+        return ast.literal_eval(text)
+    except (ValueError, SyntaxError):
+        return {"true": True, "false": False}.get(text.lower(), text)
 
 
 def apply_overrides(cd: ml_collections.ConfigDict, overrides: list[str]) -> None:
-    """Apply `a.b.c=value` overrides in place; values parse as JSON where they can."""
+    """Apply `a.b.c=value` overrides in place, each parsed by its field's type.
+
+    The ConfigDict is locked meanwhile, so an unknown key is refused rather than added; paths
+    are walked and set by ml_collections' `config_path`, and the ConfigDict's own type check
+    refuses a value of another type (ints widen to floats).
+    """
+    was_locked = cd.is_locked
+    cd.lock()
+    try:
+        _apply(cd, overrides)
+    finally:
+        if not was_locked:
+            cd.unlock()
+
+
+def _apply(cd: ml_collections.ConfigDict, overrides: list[str]) -> None:
     for item in overrides:
-        if "=" not in item:
+        key, eq, text = item.partition("=")
+        key = key.strip()
+        if not eq or not key:
             raise TacMAEError(f"override '{item}' is not of the form key=value")
-        key, text = item.split("=", 1)
-        node = cd
-        parts = key.strip().split(".")
-        for p in parts[:-1]:
-            if p not in node or not isinstance(node[p], ml_collections.ConfigDict):
-                raise TacMAEError(f"unknown config key '{key}'")
-            node = node[p]
-        if parts[-1] not in node:
-            raise TacMAEError(f"unknown config key '{key}'")
-        value = _parse_value(text)
-        old = node[parts[-1]]
-        if isinstance(old, tuple) and isinstance(value, list):
-            value = tuple(value)
-        with node.ignore_type():
-            node[parts[-1]] = value
+        try:
+            old = cd_path.get_value(key, cd)
+            field_type = cd_path.get_type(key, cd)
+        except (KeyError, AttributeError, IndexError, TypeError, ValueError):
+            raise TacMAEError(f"unknown config key '{key}'") from None
+        if isinstance(old, ml_collections.ConfigDict):
+            raise TacMAEError(f"config key '{key}' is a group; set one of its fields")
+        expected = getattr(field_type, "__name__", str(field_type))
+        try:
+            cd_path.set_value(key, cd, _parse_value(text, field_type))
+        except (ValueError, TypeError):
+            raise TacMAEError(f"config {key}: expected {expected}, got {text!r}") from None
 
 
-def load_configdict(path: str | Path) -> ml_collections.ConfigDict:
-    path = Path(path)
-    if not path.is_file():
-        raise TacMAEError(f"config file {path} does not exist")
+def shipped_configs() -> list[str]:
+    """Names of the configs shipped with the package (`load_config('default')`)."""
+    return sorted(p.stem for p in CONFIG_DIR.glob("*.py") if not p.stem.startswith("_"))
+
+
+def resolve_config(config: str | Path) -> Path:
+    """A config file from a path, or from the name of a shipped config ('default')."""
+    path = Path(config)
+    if path.is_file():
+        return path
+    name = str(config)
+    if name.isidentifier():
+        shipped = CONFIG_DIR / f"{name}.py"
+        if shipped.is_file() and not name.startswith("_"):
+            return shipped
+        raise TacMAEError(
+            f"config '{name}' is neither a file nor a shipped config "
+            f"(one of {', '.join(shipped_configs())})"
+        )
+    raise TacMAEError(f"config file {path} does not exist")
+
+
+def load_configdict(config: str | Path) -> ml_collections.ConfigDict:
+    """Run a config file's `get_config()`: a path, or a shipped config's name."""
+    path = resolve_config(config)
     spec = importlib.util.spec_from_file_location(f"_tacmae_cfg_{path.stem}", path)
     module = importlib.util.module_from_spec(spec)
     try:
@@ -490,9 +572,10 @@ def load_configdict(path: str | Path) -> ml_collections.ConfigDict:
     return module.get_config()
 
 
-def load_config(path: str | Path, overrides: list[str] | None = None) -> Config:
-    """Read `configs/<x>.py`, apply dotted overrides, return the typed `Config`."""
-    cd = load_configdict(path)
+def load_config(config: str | Path, overrides: list[str] | None = None) -> Config:
+    """Read a config (`configs/<x>.py`, or a shipped name such as `default`), apply dotted
+    overrides, return the typed `Config`."""
+    cd = load_configdict(config)
     apply_overrides(cd, overrides or [])
     return from_configdict(cd)
 
@@ -510,5 +593,6 @@ def replace(cfg: Config, **groups: dict[str, Any]) -> Config:
 
 
 def default_configdict() -> ml_collections.ConfigDict:
-    """A ConfigDict holding every field at its dataclass default (configs start from it)."""
-    return ml_collections.ConfigDict(Config().to_dict())
+    """A ConfigDict holding every field at its dataclass default (tuples stay tuples): what
+    `configs/default.py` returns, and what the other configs start from."""
+    return ml_collections.ConfigDict(dataclasses.asdict(Config()))

@@ -29,7 +29,7 @@ import jax
 import orbax.checkpoint as ocp
 
 from tacmae_jax import fs
-from tacmae_jax.config import Config, ModelConfig, build_group, from_configdict
+from tacmae_jax.config import Config, ModelConfig, build_group, from_record
 from tacmae_jax.errors import TacMAEError
 from tacmae_jax.models.tacmae import Params, TacMAE
 from tacmae_jax.train.state import TrainState
@@ -192,7 +192,7 @@ def read_config(workdir: str | Path) -> Config:
         cd = json.loads(path.read_text())
     except (OSError, ValueError) as e:
         raise TacMAEError(f"{path}: unreadable ({fs.reason(e)})") from e
-    return from_configdict(cd)
+    return from_record(cd)
 
 
 # -- the exported model (encoder for probes, head for zero-shot) ---------------------------

@@ -1,0 +1,77 @@
+"""The typed config: one source of defaults, overrides, shipped configs, old records."""
+
+import dataclasses
+import json
+
+import pytest
+
+from tacmae_jax import config
+from tacmae_jax.errors import TacMAEError
+
+GROUPS = [f.name for f in dataclasses.fields(config.Config) if f.name != "name"]
+
+
+@pytest.mark.parametrize("group", GROUPS)
+def test_dataclass_defaults_are_configs_default(configs_dir, group):
+    default = config.load_config(configs_dir / "default.py")
+    cls = type(getattr(default, group))
+    assert cls() == getattr(default, group), group
+    assert config.load_config("default") == default == config.Config()
+
+
+def test_no_default_the_project_measured_broken():
+    m = config.ModelConfig()
+    assert not m.head_final_relu  # froze the head: ce stuck at ln 20, zero gradient
+    assert m.norm_pix_loss and m.pixel_std == 0.07 and m.enc_dim == 96
+
+
+def test_overrides_parse_by_field_type(configs_dir):
+    cfg = config.load_config(
+        configs_dir / "tiny.py",
+        [
+            "data.image_size=[48,48]",
+            "model.variant=mae",
+            "parallel.distributed=true",
+            "opt.base_lr=1e-3",
+            "model.mask_ratio=0",  # an int widens to the float field
+            'experiment.variants=["tacmae","mae"]',
+            "data.dir=123",  # a string field keeps the text
+        ],
+    )
+    assert cfg.data.image_size == (48, 48) and cfg.model.variant == "mae"
+    assert cfg.parallel.distributed is True and cfg.opt.base_lr == 1e-3
+    assert cfg.model.mask_ratio == 0.0 and cfg.experiment.variants == ("tacmae", "mae")
+    assert cfg.data.dir == "123"
+
+
+@pytest.mark.parametrize(
+    "override,needle",
+    [
+        ("model.bogus=1", "unknown config key 'model.bogus'"),
+        ("nogroup.x=1", "unknown config key 'nogroup.x'"),
+        ("train.steps=ten", "config train.steps: expected int, got 'ten'"),
+        ("model.enc_dim=1.5", "config model.enc_dim: expected int"),
+        ("model.head_final_relu=maybe", "config model.head_final_relu: expected bool"),
+        ("model=1", "config key 'model' is a group"),
+        ("train.steps", "is not of the form key=value"),
+    ],
+)
+def test_bad_override_is_one_line(configs_dir, override, needle):
+    with pytest.raises(TacMAEError) as e:
+        config.load_config(configs_dir / "tiny.py", [override])
+    assert needle in str(e.value) and "\n" not in str(e.value)
+
+
+def test_old_record_loads_as_it_ran(tiny_cfg):
+    """A config.json / model.json written before model.pixel_* and baseline.pixel_* existed
+    loads with the unstandardised input its code used, not today's defaults."""
+    old = json.loads(tiny_cfg.to_json())
+    for group in ("model", "baseline"):
+        del old[group]["pixel_mean"], old[group]["pixel_std"]
+    cfg = config.from_json(json.dumps(old))
+    assert (cfg.model.pixel_mean, cfg.model.pixel_std) == (0.0, 1.0)
+    assert (cfg.baseline.pixel_mean, cfg.baseline.pixel_std) == (0.0, 1.0)
+    model = config.build_group(config.ModelConfig, old["model"], "model")
+    assert model.pixel_std == 1.0 and model.enc_dim == tiny_cfg.model.enc_dim
+    # a complete record is taken as written
+    assert config.from_json(tiny_cfg.to_json()) == tiny_cfg
