@@ -16,7 +16,11 @@ Command = Callable[[argparse.Namespace], int | None]
 
 
 def _add_config_args(p: argparse.ArgumentParser, required: bool = True) -> None:
-    p.add_argument("--config", required=required, help="configs/<name>.py")
+    p.add_argument(
+        "--config",
+        required=required,
+        help="a config file (configs/<name>.py), or a shipped config's name (default, tiny, ...)",
+    )
     p.add_argument(
         "--set",
         dest="overrides",
@@ -282,6 +286,19 @@ def _add_bench(sub: argparse._SubParsersAction) -> None:
 # --- entry point ----------------------------------------------------------------------
 
 
+def _cmd_config(args: argparse.Namespace) -> int:
+    from tacmae_jax import config as config_lib
+
+    print(config_lib.load_config(args.config, args.overrides).to_json())
+    return 0
+
+
+def _add_config(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("config", help="print a config, overrides applied, as the typed JSON")
+    _add_config_args(p)
+    p.set_defaults(func=_cmd_config)
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="tacmae", description="Tactile masked autoencoders (TacMAE) in JAX."
@@ -301,6 +318,7 @@ _SUBCOMMANDS: list[Callable[[argparse._SubParsersAction], None]] = [
     _add_prepare,
     _add_calibrate_contact,
     _add_bench,
+    _add_config,
 ]
 
 

@@ -62,6 +62,16 @@ def test_bad_override_is_one_line(configs_dir, override, needle):
     assert needle in str(e.value) and "\n" not in str(e.value)
 
 
+def test_shipped_config_by_name(configs_dir):
+    assert {"default", "tiny", "paper"} <= set(config.shipped_configs())
+    assert config.resolve_config("tiny").samefile(configs_dir / "tiny.py")
+    assert config.load_config("tiny", ["train.steps=3"]).train.steps == 3
+    with pytest.raises(TacMAEError, match="neither a file nor a shipped config"):
+        config.load_config("nope")
+    with pytest.raises(TacMAEError, match="nope.py does not exist"):
+        config.load_config("nope.py")
+
+
 def test_old_record_loads_as_it_ran(tiny_cfg):
     """A config.json / model.json written before model.pixel_* and baseline.pixel_* existed
     loads with the unstandardised input its code used, not today's defaults."""
