@@ -79,8 +79,8 @@ def _cmd_probe(args: argparse.Namespace) -> int:
     r = probe_run(args.workdir, args.data)
     print(f"zero-shot transfer to partial contact: {100 * r['zero_shot']:.1f}% "
           f"({r['zero_shot_by']})")
-    print(f"linear probe on partial contact: {100 * r['finetune']:.1f}% test "
-          f"({100 * r['finetune_val']:.1f}% val, epoch {r['finetune_best_epoch']})")
+    print(f"linear probe on partial contact: {100 * r['probe']:.1f}% test "
+          f"({100 * r['probe_val']:.1f}% val, epoch {r['probe_best_epoch']})")
     print(f"written to {args.workdir}/probe.json")
     return 0
 

@@ -31,7 +31,7 @@ def test_pretrain_standalone_then_probe(tmp_path, configs_dir, capsys):
     out = capsys.readouterr().out
     assert "linear probe on partial contact" in out
     res = json.loads((run / "probe.json").read_text())
-    assert 0.0 <= res["zero_shot"] <= 1.0 and 0.0 <= res["finetune"] <= 1.0
+    assert 0.0 <= res["zero_shot"] <= 1.0 and 0.0 <= res["probe"] <= 1.0
 
 
 def test_probe_without_finished_run_is_exit_2(tmp_path, capsys):
@@ -86,11 +86,11 @@ def test_tiny_experiment_end_to_end_and_resume(tmp_path, configs_dir, tiny_data,
     main = {"tacmae", "mae", "vit", "yuan", "cao", "oracle"}
     assert set(res["rows"]) >= main | {"sweep_0.50", "sweep_0.70"}
     for row in res["rows"].values():
-        assert 0 <= row["zero_shot"][0] <= 100 and 0 <= row["finetune"][0] <= 100
+        assert 0 <= row["zero_shot"][0] <= 100 and 0 <= row["probe"][0] <= 100
     for name in main:  # both input modes, each accuracy with its interval, in distribution too
         modes = res["rows"][name]["modes"]
         assert set(modes) == {"all", "contact"}, name
-        for cell in (modes[m][k] for m in modes for k in ("zero_shot", "finetune", "adequate")):
+        for cell in (modes[m][k] for m in modes for k in ("zero_shot", "probe", "adequate")):
             assert cell["lo"] <= cell["mean"] <= cell["hi"], (name, cell)
         assert 0 < res["rows"][name]["train_share"] < 1
     assert 0 < res["rows"]["tacmae"]["modes"]["contact"]["visible_share"] < 1
@@ -123,7 +123,7 @@ def test_tiny_experiment_end_to_end_and_resume(tmp_path, configs_dir, tiny_data,
     legacy["rows"] = {
         "tacmae": {
             k: res["rows"]["tacmae"][k]
-            for k in ("kind", "label", "mask_ratio", "zero_shot", "finetune", "n_seeds")
+            for k in ("kind", "label", "mask_ratio", "zero_shot", "probe", "n_seeds")
         }
     }
     assert "| TacMAE | all |" in report_lib.markdown(legacy)

@@ -222,13 +222,13 @@ def test_protocol_well_above_chance_on_easy_data(tiny_cfg, tmp_path):
         progress=False,
     )
     res = protocol.evaluate_export(run.workdir, _toy_evdata(contact=True), cfg.eval)
-    assert res["finetune"] > 0.6, res  # chance is 0.25
+    assert res["probe"] > 0.6, res  # chance is 0.25
     assert res["zero_shot"] > 0.4, res
     assert res["zero_shot_by"] == "head"
     assert sum(map(sum, res["zero_shot_confusion"])) == 96
     assert res["input"] == "all" and set(res["modes"]) == {"all", "contact"}
     for mode, m in res["modes"].items():
-        assert len(m["zero_shot_correct"]) == len(m["finetune_correct"]) == 96
+        assert len(m["zero_shot_correct"]) == len(m["probe_correct"]) == 96
         assert m["zero_shot"] == pytest.approx(np.mean(m["zero_shot_correct"]))
         assert m["adequate"] == pytest.approx(np.mean(m["adequate_correct"]))
         assert m["adequate"] > 0.4, (mode, m["adequate"])  # in distribution

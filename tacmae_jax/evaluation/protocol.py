@@ -4,9 +4,9 @@
   test frames with all patches visible. Models with a head (TacMAE, ViT, the CNNs) use it;
   plain MAE has none, so a linear classifier is fitted on its frozen adequate-contact
   features (train split, selected on adequate val) and tested on partial contact.
-- Fine-tuning (linear probe): frozen features of the encoder restored from its export, a
-  linear classifier trained on partial-contact train, selected on partial-contact val,
-  reported on partial-contact test.
+- Linear probe (`probe`; the paper's "fine-tuning" column): frozen features of the encoder
+  restored from its export, a linear classifier trained on partial-contact train, selected on
+  partial-contact val, reported on partial-contact test.
 - In distribution: the zero-shot classifier (head, or MAE's adequate linear classifier) on
   adequate-contact test, so that "did not learn" and "did not transfer" can be told apart.
 
@@ -21,6 +21,7 @@ import dataclasses
 import functools
 from collections.abc import Callable
 from pathlib import Path
+from typing import Any
 
 import jax
 import numpy as np
@@ -129,12 +130,34 @@ def probe(
 HEADLINE = (
     "zero_shot",
     "zero_shot_by",
-    "finetune",
-    "finetune_val",
-    "finetune_best_epoch",
+    "probe",
+    "probe_val",
+    "probe_best_epoch",
     "adequate",
     "zero_shot_confusion",
 )
+
+# The linear probe's numbers were called "finetune*" until it was named for what it is (it
+# trains a linear layer on frozen features; whole-model fine-tuning is `train.finetune`).
+RENAMED = {
+    "finetune": "probe",
+    "finetune_val": "probe_val",
+    "finetune_best_epoch": "probe_best_epoch",
+    "finetune_correct": "probe_correct",
+}
+
+
+def upgrade(obj: Any) -> Any:
+    """A stored result (result.json, results.json, probe.json) with today's key names: old
+    "finetune*" keys, and a check's "metric": "finetune", read as "probe*"."""
+    if isinstance(obj, list):
+        return [upgrade(v) for v in obj]
+    if not isinstance(obj, dict):
+        return obj
+    out = {RENAMED.get(k, k): upgrade(v) for k, v in obj.items()}
+    if out.get("metric") in RENAMED:
+        out["metric"] = RENAMED[out["metric"]]
+    return out
 
 
 def evaluate(
@@ -182,19 +205,19 @@ def _evaluate_mode(mode, feature_fn, logits_fn, data, ecfg, seed, patch_size) ->
         zs_pred, zs_how = lin.predict(feats["partial/test"]), "linear on adequate features"
         if ind:
             ind_pred = lin.predict(feats[IN_DISTRIBUTION])
-    ft = probe(feats, data, "partial/train", "partial/val", ecfg, seed)
-    ft_pred = ft.predict(feats["partial/test"])
+    lp = probe(feats, data, "partial/train", "partial/val", ecfg, seed)
+    lp_pred = lp.predict(feats["partial/test"])
     out = {
         "zero_shot": accuracy(zs_pred, test_y),
         "zero_shot_by": zs_how,
-        "finetune": accuracy(ft_pred, test_y),
-        "finetune_val": ft.val_accuracy,
-        "finetune_best_epoch": ft.best_epoch,
+        "probe": accuracy(lp_pred, test_y),
+        "probe_val": lp.val_accuracy,
+        "probe_best_epoch": lp.best_epoch,
         "adequate": float("nan"),
         "zero_shot_confusion": confusion_matrix(zs_pred, test_y, data.num_classes).tolist(),
         # per-frame 0/1 (partial/test, adequate/test order) for the bootstrap intervals
         "zero_shot_correct": (zs_pred == test_y).astype(int).tolist(),
-        "finetune_correct": (ft_pred == test_y).astype(int).tolist(),
+        "probe_correct": (lp_pred == test_y).astype(int).tolist(),
         "adequate_correct": [],
     }
     if ind_pred is not None:

@@ -163,7 +163,7 @@ def _run_experiment(
         bar.set_postfix(job=job.label)
         out = workdir / "runs" / job.name
         if (out / RESULT_FILE).is_file():
-            done[job.name] = json.loads((out / RESULT_FILE).read_text())
+            done[job.name] = protocol.upgrade(json.loads((out / RESULT_FILE).read_text()))
             continue
         reused = _reusable(job, done)
         if reused is not None:

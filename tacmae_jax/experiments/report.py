@@ -11,6 +11,7 @@ import numpy as np
 from tacmae_jax import fs
 from tacmae_jax.config import Config
 from tacmae_jax.evaluation import inputs, stats
+from tacmae_jax.evaluation.protocol import upgrade
 
 
 def _subplots(*grid, figsize, dpi, **kw):
@@ -32,7 +33,7 @@ def _ms(result: dict, key: str) -> tuple[float, float]:
 
 def ratio_figure(done: dict, out: Path) -> Path | None:
     pts = sorted(
-        (r["mask_ratio"], _ms(r, "zero_shot"), _ms(r, "finetune"))
+        (r["mask_ratio"], _ms(r, "zero_shot"), _ms(r, "probe"))
         for r in done.values()
         if r["kind"] == "sweep"
     )
@@ -47,7 +48,7 @@ def ratio_figure(done: dict, out: Path) -> Path | None:
         color="tab:red",
         marker="o",
         capsize=3,
-        label="fine-tuning (linear probe)",
+        label="linear probe",
     )
     ax.errorbar(
         x,
@@ -182,6 +183,7 @@ def reconstruction_figure(cfg: Config, done: dict, ds, out: Path) -> Path | None
 
 
 def make_figures(cfg: Config, workdir: Path, done: dict, ds, evdata) -> dict[str, str]:
+    done = upgrade(done)
     figs = {}
     for name, fn in (
         ("ratio", lambda p: ratio_figure(done, p)),
@@ -199,7 +201,7 @@ def make_figures(cfg: Config, workdir: Path, done: dict, ds, evdata) -> dict[str
 
 # -- numbers --------------------------------------------------------------------------------
 
-METRICS = ("zero_shot", "finetune", "adequate")  # partial test twice, then adequate test
+METRICS = ("zero_shot", "probe", "adequate")  # partial test twice, then adequate test
 MODES = ("all", "contact")
 
 
@@ -245,6 +247,7 @@ def _correct(evals: list[dict] | None, key: str) -> list | None:
 def summarize(cfg: Config, done: dict, ds, data_path, timing: dict, seconds: float) -> dict:
     from tacmae_jax.experiments.paper import paper_numbers
 
+    done = upgrade(done)  # jobs' result.json from before the probe's rename too
     rows, correct = {}, {}
     for name, r in done.items():
         modes, correct[name] = {}, {}
@@ -263,7 +266,7 @@ def summarize(cfg: Config, done: dict, ds, data_path, timing: dict, seconds: flo
             "label": r["label"],
             "mask_ratio": r["mask_ratio"],
             "zero_shot": _ms(r, "zero_shot"),  # the headline mode (eval.input), mean, std
-            "finetune": _ms(r, "finetune"),
+            "probe": _ms(r, "probe"),
             "modes": modes,
             "n_seeds": len(r["seeds"]),
             "train_seconds": train,
@@ -355,20 +358,20 @@ def orderings(rows: dict, correct: dict, mode: str) -> list[dict]:
             check.update(diff=ma["mean"] - mb["mean"], lo=None, hi=None, verdict="unresolved")
         checks.append(check)
 
-    zs, ft = "zero-shot transfer", "fine-tuning"
+    zs, lp = "zero-shot transfer", "the linear probe"
     add(f"TacMAE above the supervised ViT in {zs}", "tacmae", "vit", "zero_shot")
     add(f"TacMAE above plain MAE in {zs}", "tacmae", "mae", "zero_shot")
     add(f"ViT above plain MAE in {zs}", "vit", "mae", "zero_shot")
-    add(f"TacMAE above the supervised ViT after {ft}", "tacmae", "vit", "finetune")
-    add(f"TacMAE above plain MAE after {ft}", "tacmae", "mae", "finetune")
+    add(f"TacMAE above the supervised ViT with {lp}", "tacmae", "vit", "probe")
+    add(f"TacMAE above plain MAE with {lp}", "tacmae", "mae", "probe")
     for b in ("yuan", "cao"):
         add(f"TacMAE above {b} in {zs}", "tacmae", b, "zero_shot")
-        add(f"TacMAE above {b} after {ft}", "tacmae", b, "finetune")
+        add(f"TacMAE above {b} with {lp}", "tacmae", b, "probe")
     sweep = {r["mask_ratio"]: k for k, r in rows.items() if r["kind"] == "sweep"}
     best = next((k for r, k in sweep.items() if abs(r - PAPER_BEST_RATIO) < 1e-9), None)
     for r, k in sorted(sweep.items()):
         if best is not None and k != best:
-            add(f"masking {PAPER_BEST_RATIO:.0%} above {r:.0%} after {ft}", best, k, "finetune")
+            add(f"masking {PAPER_BEST_RATIO:.0%} above {r:.0%} with {lp}", best, k, "probe")
     return checks
 
 
@@ -392,7 +395,7 @@ def _row_cells(row: dict, mode: str) -> list[str] | None:
             return None
         m = {  # a results.json from before the input modes: mean ± std of every patch
             "zero_shot": {"mean": row["zero_shot"][0], "std": row["zero_shot"][1]},
-            "finetune": {"mean": row["finetune"][0], "std": row["finetune"][1]},
+            "probe": {"mean": row["probe"][0], "std": row["probe"][1]},
             "adequate": None,
         }
     return [_ci(m.get(k)) for k in METRICS]
@@ -400,7 +403,7 @@ def _row_cells(row: dict, mode: str) -> list[str] | None:
 
 def _table(rows: dict, keys: list[str], names: dict, paper: dict, modes) -> list[str]:
     out = [
-        "| network | input | zero-shot | fine-tune | adequate test | zero-shot (paper) "
+        "| network | input | zero-shot | linear probe | adequate test | zero-shot (paper) "
         "| fine-tune (paper) |",
         "|---|---|---|---|---|---|---|",
     ]
@@ -435,7 +438,15 @@ def _verdict_text(c: dict) -> str:
     )
 
 
+def load_results(path: str | Path) -> dict:
+    """An experiment's results.json, older ones included (their keys renamed: `upgrade`)."""
+    import json
+
+    return upgrade(json.loads(Path(path).read_text()))
+
+
 def markdown(res: dict) -> str:
+    res = upgrade(res)
     rows, paper = res["rows"], res["paper"]
     s = res["settings"]
     headline = res.get("input", "all")
@@ -498,7 +509,7 @@ def markdown(res: dict) -> str:
             "",
             "## Mask-ratio sweep (TacMAE, %)",
             "",
-            "| mask ratio | input | zero-shot | fine-tune | adequate test | seeds |",
+            "| mask ratio | input | zero-shot | linear probe | adequate test | seeds |",
             "|---|---|---|---|---|---|",
         ]
         for r in sweep:

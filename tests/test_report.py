@@ -1,0 +1,67 @@
+"""The report reads results written before the linear probe's metric was named `probe`."""
+
+import json
+
+from tacmae_jax.evaluation.protocol import upgrade
+from tacmae_jax.experiments import report
+
+
+def _cell(mean):
+    return {"mean": mean, "std": 1.0, "lo": mean - 2.0, "hi": mean + 2.0}
+
+
+def _old_results() -> dict:
+    """A small results.json as written when the probe was called `finetune`."""
+    row = {
+        "kind": "variant",
+        "label": "tacmae",
+        "mask_ratio": 0.7,
+        "zero_shot": [40.0, 1.0],
+        "finetune": [61.5, 2.0],
+        "modes": {"all": {"zero_shot": _cell(40.0), "finetune": _cell(61.5),
+                          "adequate": _cell(80.0)}},
+        "n_seeds": 2,
+        "train_seconds": 5.0,
+        "wall_seconds": 10.0,
+        "train_share": 0.5,
+        "images_per_s": 100.0,
+    }
+    check = {"claim": "TacMAE above the supervised ViT after fine-tuning", "mode": "all",
+             "metric": "finetune", "values": [61.5, 50.0], "diff": 11.5, "lo": 3.0, "hi": 20.0,
+             "verdict": "holds"}
+    return {
+        "config": "old", "data": "d", "num_classes": 4,
+        "counts": {"partial/test": 40}, "rows": {"tacmae": row}, "input": "all",
+        "checks": [check], "checks_by_mode": {"all": [check]},
+        "paper": {"table1": {"tacmae": (71.4, 1.5, 85.8, 1.7)}, "table2": {}, "ratio": {}},
+        "seconds": 20.0, "job_seconds": {"tacmae": 10.0}, "train_share": 0.25,
+        "machine": "x86_64", "figures": {},
+        "settings": {"image_size": [32, 32], "patch_size": 8, "encoder": "2x32",
+                     "decoder": "1x32", "steps": 30, "batch_size": 16, "seeds": 2,
+                     "normalize": "diff"},
+    }
+
+
+def test_old_results_json_reads_as_probe(tmp_path):
+    path = tmp_path / "results.json"
+    path.write_text(json.dumps(_old_results()))
+    res = report.load_results(path)
+    row = res["rows"]["tacmae"]
+    assert row["probe"] == [61.5, 2.0] and "finetune" not in row
+    assert row["modes"]["all"]["probe"]["mean"] == 61.5
+    assert res["checks"][0]["metric"] == "probe"
+    text = report.markdown(json.loads(path.read_text()))  # the raw old dict renders too
+    assert "| TacMAE | all | 40.0 [38.0, 42.0] | 61.5 [59.5, 63.5] |" in text
+    assert "linear probe" in text and "holds" in text
+
+
+def test_old_job_result_summarises_as_probe():
+    """A job's result.json (per seed) from before the rename: keys and per-frame lists."""
+    seed = {"zero_shot": 0.5, "finetune": 0.75, "finetune_val": 0.7, "finetune_best_epoch": 3,
+            "adequate": 0.9, "zero_shot_correct": [1, 0, 1, 0], "finetune_correct": [1, 1, 1, 0],
+            "adequate_correct": [1, 1, 1, 1]}
+    old = {"kind": "variant", "label": "tacmae", "mask_ratio": 0.7, "seeds": [seed, seed]}
+    new = upgrade(old)
+    assert new["seeds"][0]["probe"] == 0.75 and new["seeds"][0]["probe_correct"] == [1, 1, 1, 0]
+    assert new["seeds"][0]["probe_best_epoch"] == 3 and "finetune" not in new["seeds"][0]
+    assert upgrade(new) == new and old["seeds"][0]["finetune"] == 0.75  # idempotent, a copy
