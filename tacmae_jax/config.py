@@ -167,6 +167,7 @@ class TrainConfig:
     log_every: int = 20  # steps between metric lines
     ckpt_every: int = 100  # steps between checkpoints
     keep_checkpoints: int = 3  # checkpoints kept
+    tensorboard: bool = True  # TensorBoard events in <workdir>/tensorboard beside metrics.jsonl
 
 
 @dataclasses.dataclass(frozen=True)

@@ -22,6 +22,12 @@ def test_pretrain_standalone_then_probe(tmp_path, configs_dir, capsys):
     assert (run / "export" / "model.json").is_file() and (run / "loss.png").is_file()
     rows = [json.loads(ln) for ln in (run / "metrics.jsonl").read_text().splitlines()]
     assert rows[-1]["step"] == 30 and rows[-1]["loss"] < rows[0]["loss"]
+    from tacmae_jax.train import tblog  # the same scalars as TensorBoard events
+
+    events = {(t, s): v for t, s, v in tblog.read_scalars(run / "tensorboard")}
+    assert [events[("train/loss", r["step"])] for r in rows] == pytest.approx(
+        [r["loss"] for r in rows], rel=1e-6
+    )
     # running again in the finished workdir resumes at the end and changes nothing
     before = (run / "export" / "model.json").read_text()
     assert cli.main(argv) == 0

@@ -161,6 +161,10 @@ def write_config(workdir: Path, cfg: Config) -> None:
     path = workdir / CONFIG_FILE
     if path.exists():
         old = json.loads(path.read_text())
+        try:  # a record from before a field existed compares at the value it ran with
+            old = from_record(old).to_dict()
+        except TacMAEError:
+            pass
         new = cfg.to_dict()
         if old != new:
             diff = _first_difference(old, new)

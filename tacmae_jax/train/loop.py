@@ -1,4 +1,5 @@
-"""The pretraining loop: batches in, jitted steps, metrics as JSON lines, checkpoints, export.
+"""The pretraining loop: batches in, jitted steps, metrics as JSON lines (and TensorBoard
+events, `train.tblog`), checkpoints, export.
 
 `fit` runs on any loader with `iterate(start_step, num_steps) -> (step, batch)` pairs that
 are a pure function of the step; `pretrain` wires it to a prepared data set on disk.
@@ -22,7 +23,7 @@ from tacmae_jax import distributed, fs
 from tacmae_jax.config import Config
 from tacmae_jax.errors import TacMAEError
 from tacmae_jax.models.tacmae import TacMAE
-from tacmae_jax.train import checkpoint, preemption
+from tacmae_jax.train import checkpoint, preemption, tblog
 from tacmae_jax.train.state import abstract_state, create_state, lr_schedule, make_optimizer
 from tacmae_jax.train.step import make_train_step, train_step
 
@@ -84,8 +85,11 @@ def _step_of(line: str) -> float:
 class _MetricsLog:
     """Metrics fetched one step late (keeps dispatch asynchronous), logged every N steps."""
 
-    def __init__(self, path: Path, log_every: int, batch_size: int, last_step: int, bar: Any):
+    def __init__(
+        self, path: Path, log_every: int, batch_size: int, last_step: int, bar: Any, tb=None
+    ):
         self.path, self.log_every, self.batch_size, self.bar = path, log_every, batch_size, bar
+        self.tb = tb  # a tblog.ScalarWriter (main process, train.tensorboard) or None
         self.last_step = last_step
         self.pending: tuple[int, dict[str, jax.Array]] | None = None
         self.last: dict[str, float] = {}
@@ -101,6 +105,8 @@ class _MetricsLog:
         if self.pending is not None:
             self._handle(*self.pending)
             self.pending = None
+        if self.tb is not None:  # events on disk up to every checkpoint
+            self.tb.flush()
 
     def _handle(self, step: int, metrics: dict[str, jax.Array]) -> None:
         values = _fetch(metrics)  # the step after it is already queued, so this rarely waits
@@ -117,6 +123,8 @@ class _MetricsLog:
             return
         with self.path.open("a") as f:
             f.write(json.dumps(values) + "\n")
+        if self.tb is not None:
+            self.tb.write(values)
         if self.bar is not None:
             self.bar.set_postfix(
                 loss=f"{values['loss']:.4f}",
@@ -220,7 +228,8 @@ def _run(cfg, workdir, model, tx, schedule, mngr, state, loader, start, progress
         dynamic_ncols=True,
     )
     path = workdir / METRICS_FILE if jax.process_index() == 0 else None
-    log = _MetricsLog(path, t.log_every, t.batch_size, t.steps, bar)
+    tb = tblog.open_writer(workdir, start, t.tensorboard) if path is not None else None
+    log = _MetricsLog(path, t.log_every, t.batch_size, t.steps, bar, tb)
     t0 = time.perf_counter()
     with preemption.steps():
         for step, batch in loader.iterate(start, t.steps - start):
@@ -236,6 +245,8 @@ def _run(cfg, workdir, model, tx, schedule, mngr, state, loader, start, progress
                 bar.close()
                 raise preemption.saved(done, mngr.directory)
     log.flush()
+    if tb is not None:
+        tb.close()
     jax.block_until_ready(state)
     bar.close()
     return state, time.perf_counter() - t0
