@@ -46,6 +46,9 @@ class ModelConfig:
     compute_dtype: str = "float32"  # float32 | bfloat16 (params stay float32)
     pixel_mean: float = 0.5  # the encoder sees (image - pixel_mean) / pixel_std
     pixel_std: float = 0.25  # (targets stay in image units)
+    # hot-path switches, each with a stock twin tested equal (tests/test_ops.py):
+    ops: str = "fused"  # fused (GELU/softmax/LayerNorm with hand-written VJPs) | stock (jax.nn)
+    param_init: str = "fast"  # fast (one vmapped draw, flax's values) | flax (Module.init)
 
     @property
     def effective_mask_ratio(self) -> float:
@@ -154,6 +157,7 @@ class TrainConfig:
     log_every: int = 20
     ckpt_every: int = 200
     keep_checkpoints: int = 3
+    cpu_compile: str = "o1"  # o1 (LLVM -O1 on CPUs: faster compiles) | stock (XLA's default)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -402,6 +406,13 @@ def validate(cfg: Config) -> Config:
     for name, dim, heads in (("enc", m.enc_dim, m.enc_heads), ("dec", m.dec_dim, m.dec_heads)):
         if dim % heads:
             raise TacMAEError(f"model.{name}_dim {dim} is not divisible by {name}_heads {heads}")
+    for name, value, known in (
+        ("model.ops", m.ops, ("fused", "stock")),
+        ("model.param_init", m.param_init, ("fast", "flax")),
+        ("train.cpu_compile", cfg.train.cpu_compile, ("o1", "stock")),
+    ):
+        if value not in known:
+            raise TacMAEError(f"{name}: '{value}' is not one of {', '.join(known)}")
     if m.compute_dtype not in ("float32", "bfloat16"):
         raise TacMAEError(f"model.compute_dtype: '{m.compute_dtype}' is not float32 or bfloat16")
     if d.normalize not in ("raw", "diff"):

@@ -138,7 +138,9 @@ def put_state(state: Any, shardings: Any) -> Any:
 
 def make_parallel_train_step(step_fn: Any, state_sh: Any, mesh: Mesh) -> Any:
     """Jit `step_fn(state, batch, key) -> (state, metrics)` with mesh shardings, donated."""
-    return jax.jit(
+    from tacmae_jax.train.jit import jit  # the training programs' compiler options
+
+    return jit(
         step_fn,
         in_shardings=(state_sh, batch_sharding(mesh), replicated(mesh)),
         out_shardings=(state_sh, replicated(mesh)),

@@ -29,6 +29,7 @@ from tacmae_jax.errors import TacMAEError
 from tacmae_jax.evaluation import protocol
 from tacmae_jax.experiments import groups, report
 from tacmae_jax.models.cnn import Baseline
+from tacmae_jax.train import jit as jit_lib
 from tacmae_jax.train import preemption
 
 RESULT_FILE = "result.json"
@@ -132,7 +133,11 @@ def run_experiment(
     SIGTERM / SIGINT stop it after the current training step (checkpointed) or between jobs
     with `Preempted`; the same call then continues where it stopped."""
     workdir = Path(workdir)
-    with fs.use_run_dir(workdir), preemption.handle_signals():
+    with (
+        fs.use_run_dir(workdir),
+        preemption.handle_signals(),
+        jit_lib.cpu_compile(cfg.train.cpu_compile),
+    ):
         return _run_experiment(cfg, workdir, data_dir, progress, only)
 
 

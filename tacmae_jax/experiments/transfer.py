@@ -43,6 +43,7 @@ from tacmae_jax.experiments.paper import TABLE3 as PAPER
 from tacmae_jax.experiments.paper import TABLE3_AVERAGE as PAPER_AVERAGE
 from tacmae_jax.models.cnn import Baseline
 from tacmae_jax.train import finetune, preemption, replicas
+from tacmae_jax.train import jit as jit_lib
 
 RESULT_FILE = "result.json"
 # The paper's Table III (successes out of 12 per object).
@@ -327,7 +328,9 @@ def run_transfer(
     models with `Preempted`; the same call then continues where it stopped."""
     workdir = Path(workdir)
     with fs.use_run_dir(workdir), preemption.handle_signals():
-        return _run_transfer(encoder_run, workdir, transfer_cfg, progress)
+        cfg = transfer_config(find_sources(encoder_run), transfer_cfg)
+        with jit_lib.cpu_compile(cfg.train.cpu_compile):
+            return _run_transfer(encoder_run, workdir, transfer_cfg, progress)
 
 
 def _run_transfer(

@@ -1,17 +1,19 @@
-"""GELU, softmax and LayerNorm with hand-written gradients that keep one residual each.
+"""GELU, softmax and LayerNorm of the ViT, behind the `model.ops` switch.
 
-Autodiff of the plain formulas saves every intermediate for the backward pass: the erf GELU
-keeps four arrays of the MLP's hidden size, the softmax two of the attention's, flax's
-LayerNorm four of the model's width. Each function here saves only what its gradient needs
-(the input, the output, or the normalised input and the inverse std) and recomputes the
-rest, which is cheap elementwise work. Values are the same formulas; see bench/RESULTS.md
-for the memory and speed this buys.
+`fused` (the default): hand-written gradients that keep one residual each. Autodiff of the
+plain formulas saves every intermediate for the backward pass (the erf GELU four arrays of
+the MLP's hidden size, the softmax two of the attention's, a LayerNorm four of the model's
+width); these save only what their gradient needs and recompute the rest, which is cheap
+elementwise work. `stock`: `jax.nn.gelu`, `jax.nn.softmax` and the LayerNorm formula, all
+differentiated by JAX. Both compute the same values (tests/test_ops.py); bench/RESULTS.md
+has the speed and memory of each.
 """
 
 from __future__ import annotations
 
 import functools
 import math
+from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -81,3 +83,35 @@ def _layer_norm_bwd(eps, res, g):
 
 
 layer_norm.defvjp(_layer_norm_fwd, _layer_norm_bwd)
+
+
+def stock_gelu(x: jax.Array) -> jax.Array:
+    return jax.nn.gelu(x, approximate=False)
+
+
+def stock_softmax(x: jax.Array) -> jax.Array:
+    return jax.nn.softmax(x, axis=-1)
+
+
+def stock_layer_norm(x: jax.Array, scale: jax.Array, bias: jax.Array, eps: float) -> jax.Array:
+    return _layer_norm_fwd(x, scale, bias, eps)[0]
+
+
+class Ops(NamedTuple):
+    gelu: object
+    softmax: object
+    layer_norm: object
+
+
+OPS = {
+    "fused": Ops(gelu, softmax, layer_norm),
+    "stock": Ops(stock_gelu, stock_softmax, stock_layer_norm),
+}
+
+
+def get(name: str) -> Ops:
+    """The ops of the `model.ops` setting `name` (fused | stock)."""
+    try:
+        return OPS[name]
+    except KeyError:
+        raise ValueError(f"model.ops: '{name}' is not one of {', '.join(OPS)}") from None

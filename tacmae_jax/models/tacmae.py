@@ -67,7 +67,9 @@ class TacMAE:
     @functools.cached_property
     def encoder(self) -> Encoder:
         c = self.cfg
-        return Encoder(self.grid_hw, c.enc_dim, c.enc_depth, c.enc_heads, c.mlp_ratio, self.dtype)
+        return Encoder(
+            self.grid_hw, c.enc_dim, c.enc_depth, c.enc_heads, c.mlp_ratio, self.dtype, c.ops
+        )
 
     @functools.cached_property
     def decoder(self) -> Decoder:
@@ -80,6 +82,7 @@ class TacMAE:
             self.patch_dim,
             c.mlp_ratio,
             self.dtype,
+            c.ops,
         )
 
     @functools.cached_property
@@ -89,8 +92,9 @@ class TacMAE:
 
     def init(self, key: jax.Array, rows: tuple[jax.Array, ...] | None = None) -> Params:
         """Fresh float32 params for every part of this variant: the values flax's
-        `Module.init` gives (`flax_init`), drawn as in `draw_params` (jitted, no eager flax
-        init). `rows` (`init_rows`) only help as arguments of a top-level jit."""
+        `Module.init` gives (`flax_init`); with `model.param_init = "fast"` drawn as in
+        `draw_params` (jitted, no eager flax init; `rows` (`init_rows`) only help as
+        arguments of a top-level jit), with "flax" by `flax_init` itself."""
         return _init(self, key, rows)
 
     # -- apply functions (pure in params; jit them or call under jit) -----------------------
@@ -240,6 +244,8 @@ def draw_params(model: TacMAE, key: jax.Array, rows: tuple[jax.Array, ...] | Non
 
 @functools.partial(jax.jit, static_argnums=0)
 def _init(model: TacMAE, key: jax.Array, rows: tuple[jax.Array, ...] | None) -> Params:
+    if model.cfg.param_init == "flax":
+        return flax_init(model, key)
     return draw_params(model, key, rows)
 
 
@@ -281,9 +287,10 @@ def predict_logits(
 def reconstruct(
     model: TacMAE, params: Params, images: jax.Array, key: jax.Array, mask_ratio: float
 ) -> tuple[jax.Array, jax.Array]:
-    """Masked reconstruction for pictures: returns (pred images [B,H,W,C], mask [B,N]).
+    """Masked reconstruction for pictures: returns (pred patches [B, N, P*P*C], mask [B, N]).
 
-    Predictions are in target space (per-patch normalised when `norm_pix_loss` is on; see
+    `model.unpatchify(pred)` gives images [B, H, W, C]. Predictions are in target space
+    (per-patch normalised when `norm_pix_loss` is on; see
     `losses.unnormalize_pred` to map them back to pixels)."""
     keys = jax.random.split(key, images.shape[0])
     m = batch_masking(keys, model.num_patches, mask_ratio)

@@ -12,7 +12,7 @@ import flax.linen as nn
 import jax
 import jax.numpy as jnp
 
-from tacmae_jax.models.ops import gelu, layer_norm, softmax
+from tacmae_jax.models import ops as ops_lib
 from tacmae_jax.patches import sincos_pos_embed_2d
 
 Dtype = jnp.dtype
@@ -30,21 +30,24 @@ def dense(features: int, dtype: Dtype, name: str | None = None) -> nn.Dense:
 class _Affine(nn.Module):
     """The scale and bias of a LayerNorm, under the names `nn.LayerNorm` gives them."""
 
+    ops: str = "fused"
+
     @nn.compact
     def __call__(self, x: jax.Array) -> jax.Array:
         scale = self.param("scale", nn.initializers.ones, (x.shape[-1],))
         bias = self.param("bias", nn.initializers.zeros, (x.shape[-1],))
-        return layer_norm(x, scale, bias, LN_EPS)
+        return ops_lib.get(self.ops).layer_norm(x, scale, bias, LN_EPS)
 
 
 class LayerNorm(nn.Module):
     """LayerNorm (eps 1e-6) computed in float32, returned in the compute dtype."""
 
     dtype: Dtype = jnp.float32
+    ops: str = "fused"  # `model.ops`: see models/ops.py
 
     @nn.compact
     def __call__(self, x: jax.Array) -> jax.Array:
-        return _Affine(name="ln")(x.astype(jnp.float32)).astype(self.dtype)
+        return _Affine(self.ops, name="ln")(x.astype(jnp.float32)).astype(self.dtype)
 
 
 class Attention(nn.Module):
@@ -54,6 +57,7 @@ class Attention(nn.Module):
     dim: int
     heads: int
     dtype: Dtype = jnp.float32
+    ops: str = "fused"
 
     @nn.compact
     def __call__(self, x: jax.Array, keep: jax.Array | None = None) -> jax.Array:
@@ -67,7 +71,7 @@ class Attention(nn.Module):
         if keep is not None:  # a hidden key gets weight exactly 0 (exp underflows)
             hidden = jnp.finfo(jnp.float32).min
             logits = jnp.where(keep[..., None, None, :], logits, hidden)
-        weights = softmax(logits).astype(self.dtype)
+        weights = ops_lib.get(self.ops).softmax(logits).astype(self.dtype)
         out = jnp.einsum("...hqk,...khd->...qhd", weights, v)
         out = out.reshape(*x.shape[:-1], self.dim)
         return dense(self.dim, self.dtype, "proj")(out)
@@ -79,11 +83,12 @@ class Mlp(nn.Module):
     dim: int
     hidden: int
     dtype: Dtype = jnp.float32
+    ops: str = "fused"
 
     @nn.compact
     def __call__(self, x: jax.Array) -> jax.Array:
         h = dense(self.hidden, self.dtype, "fc1")(x)
-        h = gelu(h)
+        h = ops_lib.get(self.ops).gelu(h)
         return dense(self.dim, self.dtype, "fc2")(h)
 
 
@@ -94,15 +99,16 @@ class Block(nn.Module):
     heads: int
     mlp_ratio: float = 4.0
     dtype: Dtype = jnp.float32
+    ops: str = "fused"
 
     @nn.compact
     def __call__(self, x: jax.Array, keep: jax.Array | None = None) -> jax.Array:
-        x = x + Attention(self.dim, self.heads, self.dtype, name="attn")(
-            LayerNorm(self.dtype, name="norm1")(x), keep
+        x = x + Attention(self.dim, self.heads, self.dtype, self.ops, name="attn")(
+            LayerNorm(self.dtype, self.ops, name="norm1")(x), keep
         )
         hidden = int(self.dim * self.mlp_ratio)
-        return x + Mlp(self.dim, hidden, self.dtype, name="mlp")(
-            LayerNorm(self.dtype, name="norm2")(x)
+        return x + Mlp(self.dim, hidden, self.dtype, self.ops, name="mlp")(
+            LayerNorm(self.dtype, self.ops, name="norm2")(x)
         )
 
 
@@ -138,6 +144,10 @@ class Encoder(nn.Module):
     heads: int
     mlp_ratio: float = 4.0
     dtype: Dtype = jnp.float32
+    ops: str = "fused"
+
+    def _block(self, i: int) -> Block:
+        return Block(self.dim, self.heads, self.mlp_ratio, self.dtype, self.ops, name=f"block{i}")
 
     @nn.compact
     def __call__(
@@ -154,8 +164,8 @@ class Encoder(nn.Module):
             patches = jnp.where(keep[..., None], patches, 0)
         x = dense(self.dim, self.dtype, "patch_embed")(patches.astype(self.dtype)) + pos
         for i in range(self.depth):
-            x = Block(self.dim, self.heads, self.mlp_ratio, self.dtype, name=f"block{i}")(x, keep)
-        return LayerNorm(self.dtype, name="norm")(x)
+            x = self._block(i)(x, keep)
+        return LayerNorm(self.dtype, self.ops, name="norm")(x)
 
 
 class Decoder(nn.Module):
@@ -173,6 +183,10 @@ class Decoder(nn.Module):
     patch_dim: int
     mlp_ratio: float = 4.0
     dtype: Dtype = jnp.float32
+    ops: str = "fused"
+
+    def _block(self, i: int) -> Block:
+        return Block(self.dim, self.heads, self.mlp_ratio, self.dtype, self.ops, name=f"block{i}")
 
     @nn.compact
     def __call__(self, latents: jax.Array, ids_restore: jax.Array) -> jax.Array:
@@ -185,8 +199,8 @@ class Decoder(nn.Module):
         x = gather_tokens(jnp.concatenate([x, fill], axis=-2), ids_restore)
         x = x + jnp.asarray(sincos_pos_embed_2d(self.dim, self.grid_hw), self.dtype)
         for i in range(self.depth):
-            x = Block(self.dim, self.heads, self.mlp_ratio, self.dtype, name=f"block{i}")(x)
-        x = LayerNorm(self.dtype, name="norm")(x)
+            x = self._block(i)(x)
+        x = LayerNorm(self.dtype, self.ops, name="norm")(x)
         return dense(self.patch_dim, self.dtype, "pred")(x).astype(jnp.float32)
 
 

@@ -24,7 +24,10 @@ from tacmae_jax.config import TransferConfig
 from tacmae_jax.models.cnn import Baseline
 from tacmae_jax.models.tacmae import Params, TacMAE
 from tacmae_jax.patches import random_masking
-from tacmae_jax.train.state import TrainState, decay_mask
+from tacmae_jax.train import optim
+from tacmae_jax.train import state as state_lib
+from tacmae_jax.train.state import TrainState
+from tacmae_jax.train.step import update
 
 _BLOCK = re.compile(r"block(\d+)$")
 
@@ -55,16 +58,7 @@ def layer_decay_scales(params: Params, depth: int, decay: float) -> Params:
     )
 
 
-def scale_by_tree(scales: Params) -> optax.GradientTransformation:
-    """Multiply each update leaf by its constant in `scales` (a layer-wise lr)."""
-
-    def update(updates, state, params=None):
-        del params
-        return jax.tree_util.tree_map(
-            lambda u, s: u * jnp.asarray(s, u.dtype), updates, scales
-        ), state
-
-    return optax.GradientTransformation(lambda _: optax.EmptyState(), update)
+scale_by_tree = optim.scale_by_tree  # the name older callers import
 
 
 def optimizer(
@@ -73,20 +67,14 @@ def optimizer(
     lr: float | None = None,
     weight_decay: float | None = None,
 ) -> optax.GradientTransformation:
-    """AdamW (0.9, 0.999; decay masked off biases, norms, tokens), warmup + cosine to 1%.
+    """AdamW (0.9, 0.999; decay masked off biases, norms, tokens), warmup + cosine to 1%,
+    with the per-parameter lr `scales` (layer-wise decay) when given.
 
     `lr` / `weight_decay` default to the transfer group's (the CNNs pass their own)."""
     peak = t.lr if lr is None else lr
-    schedule = optax.warmup_cosine_decay_schedule(
-        0.0,
-        peak,
-        warmup_steps=min(t.warmup_steps, max(t.steps - 1, 0)),
-        decay_steps=max(t.steps, t.warmup_steps + 1),
-        end_value=peak * 0.01,
-    )
+    schedule = optim.warmup_cosine(peak, t.steps, t.warmup_steps, peak * 0.01)
     wd = t.weight_decay if weight_decay is None else weight_decay
-    tx = optax.adamw(schedule, b1=0.9, b2=0.999, weight_decay=wd, mask=decay_mask)
-    return tx if scales is None else optax.chain(tx, scale_by_tree(scales))
+    return optim.adamw(schedule, weight_decay=wd, lr_scales=scales)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -162,7 +150,7 @@ Classifier = ViTClassifier | CNNClassifier
 
 
 def init_state(net: Classifier, tx: optax.GradientTransformation, params: Params) -> TrainState:
-    return TrainState(step=jnp.zeros((), jnp.int32), params=params, opt_state=tx.init(params))
+    return state_lib.init_state(params, tx)
 
 
 def train_step(
@@ -173,23 +161,13 @@ def train_step(
     key: jax.Array,
 ) -> tuple[TrainState, dict]:
     """One step of cross-entropy on the batch, vmapped per example (one key each)."""
-    n = batch["image"].shape[0]
-    step_key = jax.random.fold_in(key, state.step)
-    keys = jax.vmap(lambda i: jax.random.fold_in(step_key, i))(jnp.arange(n))
 
-    def loss_fn(params):
-        def one(image, label, k):
-            logits = net.logits(params, image, k)
-            return losses.cross_entropy(logits, label), (jnp.argmax(logits) == label)
+    def loss(params: Params, ex: dict, k: jax.Array):
+        logits = net.logits(params, ex["image"], k)
+        ce = losses.cross_entropy(logits, ex["label"])
+        return ce, {"ce": ce, "acc": (jnp.argmax(logits) == ex["label"]).astype(jnp.float32)}
 
-        ce, correct = jax.vmap(one)(batch["image"], batch["label"], keys)
-        return jnp.mean(ce), jnp.mean(correct.astype(jnp.float32))
-
-    (loss, acc), grads = jax.value_and_grad(loss_fn, has_aux=True)(state.params)
-    updates, opt_state = tx.update(grads, state.opt_state, state.params)
-    params = optax.apply_updates(state.params, updates)
-    new = TrainState(step=state.step + 1, params=params, opt_state=opt_state)
-    return new, {"loss": loss, "ce": loss, "acc": acc}
+    return update(tx, state, loss, batch, key)
 
 
 @functools.partial(jax.jit, static_argnums=0)

@@ -23,6 +23,7 @@ from tacmae_jax.config import Config
 from tacmae_jax.errors import TacMAEError
 from tacmae_jax.models.tacmae import TacMAE
 from tacmae_jax.train import checkpoint, preemption
+from tacmae_jax.train import jit as jit_lib
 from tacmae_jax.train.state import abstract_state, create_state, lr_schedule, make_optimizer
 from tacmae_jax.train.step import make_train_step, train_step
 
@@ -141,7 +142,11 @@ def fit(
     workdir = Path(workdir)
     distributed.initialize(cfg.parallel)
     main = jax.process_index() == 0
-    with fs.use_run_dir(workdir, lock=main), preemption.handle_signals():
+    with (
+        fs.use_run_dir(workdir, lock=main),
+        preemption.handle_signals(),
+        jit_lib.cpu_compile(cfg.train.cpu_compile),
+    ):
         return _fit(cfg, workdir, loader, image_shape, num_classes, resume, progress, extra_export)
 
 

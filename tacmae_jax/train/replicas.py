@@ -23,6 +23,7 @@ import numpy as np
 
 from tacmae_jax.errors import TacMAEError
 from tacmae_jax.train import checkpoint, preemption
+from tacmae_jax.train.jit import jit
 
 
 def stack_batches(batches: Sequence[dict[str, np.ndarray]]) -> dict[str, np.ndarray]:
@@ -73,9 +74,9 @@ def run_replicas(
         state, meta = restored
         start, history, prior = int(meta["step"]), meta["history"], float(meta["seconds"])
     else:
-        state = jax.jit(jax.vmap(init))(keys) if states is None else states
+        state = jit(jax.vmap(init))(keys) if states is None else states
         start, history, prior = 0, [[] for _ in seeds], 0.0
-    vstep = jax.jit(jax.vmap(step), donate_argnums=0)
+    vstep = jit(jax.vmap(step), donate_argnums=0)
     iters = [ld.iterate(start, steps - start) for ld in loaders]
     bar = tqdm(
         total=steps,

@@ -1,12 +1,16 @@
-"""The per-example loss and the vmapped, jitted train step.
+"""The one update of every training path, and the pretraining objective it is given.
 
-`example_loss` is written for one image; `batch_loss` vmaps it over the batch with one mask
-key per example (`fold_in(fold_in(key, step), example_index)`), so masks differ per sample
-and depend only on the seed, the step and the example's place in the global batch.
+`update(tx, state, per_example_loss, batch, key)` vmaps a loss written for one example over
+the batch with one key per example (`fold_in(fold_in(key, step), example_index)`, so masks
+differ per sample and depend only on the seed, the step and the example's place in the
+global batch), averages, differentiates and applies the optimizer. Pretraining
+(`train_step`), the CNN baselines (`supervised`) and fine-tuning (`finetune`) each supply
+their per-example loss; `jit.jit` compiles the result.
 """
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from typing import Any
 
 import jax
@@ -16,10 +20,13 @@ import optax
 from tacmae_jax import losses
 from tacmae_jax.models.tacmae import Params, TacMAE
 from tacmae_jax.patches import full_mask, random_masking
-from tacmae_jax.train.state import TrainState, compiler_options
+from tacmae_jax.train.jit import jit
+from tacmae_jax.train.state import TrainState
 
 Batch = dict[str, jax.Array]  # {"image": [B, H, W, C] float32, "label": [B] int32}
 Metrics = dict[str, jax.Array]
+# (params, one example {"image": [H, W, C], "label": []}, its key) -> (loss, aux scalars)
+ExampleLoss = Callable[[Any, dict[str, jax.Array], jax.Array], tuple[jax.Array, Metrics]]
 
 
 def example_loss(
@@ -64,6 +71,33 @@ def batch_loss(
     return jnp.mean(per_loss), jax.tree_util.tree_map(jnp.mean, aux)
 
 
+def update(
+    tx: optax.GradientTransformation,
+    state: TrainState,
+    per_example_loss: ExampleLoss,
+    batch: Batch,
+    key: jax.Array,
+    schedule: optax.Schedule | None = None,
+) -> tuple[TrainState, Metrics]:
+    """One optimizer step on the batch mean of `per_example_loss`, vmapped over `batch`.
+
+    Metrics: the mean loss, the mean of each aux scalar, the gradient's global norm, and the
+    step's learning rate when `schedule` is given."""
+    keys = example_keys(key, state.step, batch["image"].shape[0])
+
+    def loss_fn(params: Any) -> tuple[jax.Array, Metrics]:
+        per, aux = jax.vmap(per_example_loss, in_axes=(None, 0, 0))(params, batch, keys)
+        return jnp.mean(per), jax.tree_util.tree_map(jnp.mean, aux)
+
+    (loss, aux), grads = jax.value_and_grad(loss_fn, has_aux=True)(state.params)
+    updates, opt_state = tx.update(grads, state.opt_state, state.params)
+    params = optax.apply_updates(state.params, updates)
+    metrics = {"loss": loss, **aux, "grad_norm": optax.tree.norm(grads)}
+    if schedule is not None:
+        metrics["lr"] = schedule(state.step)
+    return TrainState(step=state.step + 1, params=params, opt_state=opt_state), metrics
+
+
 def train_step(
     model: TacMAE,
     tx: optax.GradientTransformation,
@@ -72,22 +106,12 @@ def train_step(
     batch: Batch,
     key: jax.Array,
 ) -> tuple[TrainState, Metrics]:
-    """One AdamW step on `batch`; `key` is the run's mask key (the step is folded in here)."""
-    keys = example_keys(key, state.step, batch["image"].shape[0])
+    """One pretraining step on `batch`; `key` is the run's mask key (the step is folded in)."""
 
-    def loss_fn(params: Params) -> tuple[jax.Array, dict[str, jax.Array]]:
-        return batch_loss(model, params, batch, keys)
+    def loss(params: Params, ex: dict[str, jax.Array], k: jax.Array):
+        return example_loss(model, params, ex["image"], ex["label"], k)
 
-    (loss, aux), grads = jax.value_and_grad(loss_fn, has_aux=True)(state.params)
-    updates, opt_state = tx.update(grads, state.opt_state, state.params)
-    params = optax.apply_updates(state.params, updates)
-    metrics = {
-        "loss": loss,
-        **aux,
-        "lr": schedule(state.step),
-        "grad_norm": optax.tree.norm(grads),
-    }
-    return TrainState(step=state.step + 1, params=params, opt_state=opt_state), metrics
+    return update(tx, state, loss, batch, key, schedule)
 
 
 def make_train_step(
@@ -98,4 +122,4 @@ def make_train_step(
     def step(state: TrainState, batch: Batch, key: jax.Array) -> tuple[TrainState, Metrics]:
         return train_step(model, tx, schedule, state, batch, key)
 
-    return jax.jit(step, donate_argnums=0, compiler_options=compiler_options())
+    return jit(step, donate_argnums=0)

@@ -1,5 +1,5 @@
-"""Supervised training of the CNN baselines: per-example cross-entropy vmapped over the batch,
-AdamW with a linear warmup and a cosine decay."""
+"""Supervised training of the CNN baselines: the per-example cross-entropy given to the one
+update (`step.update`), AdamW with a linear warmup and a cosine decay (`optim`)."""
 
 from __future__ import annotations
 
@@ -12,23 +12,21 @@ import optax
 from tacmae_jax import losses
 from tacmae_jax.config import BaselineConfig
 from tacmae_jax.models.cnn import Baseline
-from tacmae_jax.train.state import TrainState, decay_mask
+from tacmae_jax.train import optim
+from tacmae_jax.train import state as state_lib
+from tacmae_jax.train.state import TrainState
+from tacmae_jax.train.step import update
 
 
 def baseline_optimizer(cfg: BaselineConfig, steps: int) -> optax.GradientTransformation:
-    schedule = optax.warmup_cosine_decay_schedule(
-        0.0,
-        cfg.lr,
-        warmup_steps=min(50, steps // 10),
-        decay_steps=max(steps, 1),
-        end_value=cfg.lr * 0.01,
-    )
-    return optax.adamw(schedule, weight_decay=cfg.weight_decay, mask=decay_mask)
+    """AdamW (0.9, 0.999) at `cfg.lr`, warmup for a tenth of the steps (at most 50), cosine
+    decay to 1% of the lr."""
+    schedule = optim.warmup_cosine(cfg.lr, steps, min(50, steps // 10), cfg.lr * 0.01)
+    return optim.adamw(schedule, weight_decay=cfg.weight_decay)
 
 
 def init_state(model: Baseline, tx: optax.GradientTransformation, key: jax.Array) -> TrainState:
-    params = model.init(key)
-    return TrainState(step=jnp.zeros((), jnp.int32), params=params, opt_state=tx.init(params))
+    return state_lib.init_state(model.init(key), tx)
 
 
 def example_loss(model: Baseline, params: Any, image: jax.Array, label: jax.Array):
@@ -45,16 +43,12 @@ def train_step(
     key: jax.Array,
 ) -> tuple[TrainState, dict]:
     """One step; `key` is unused (no masking) but kept for the common replica interface."""
-    del key
+    if key is None:  # update() folds the step into a key for every example
+        key = jax.random.key(0)
 
-    def loss_fn(params):
-        ce, acc = jax.vmap(example_loss, in_axes=(None, None, 0, 0))(
-            model, params, batch["image"], batch["label"]
-        )
-        return jnp.mean(ce), jnp.mean(acc)
+    def loss(params: Any, ex: dict, k: jax.Array):
+        del k
+        ce, acc = example_loss(model, params, ex["image"], ex["label"])
+        return ce, {"ce": ce, "acc": acc}
 
-    (loss, acc), grads = jax.value_and_grad(loss_fn, has_aux=True)(state.params)
-    updates, opt_state = tx.update(grads, state.opt_state, state.params)
-    params = optax.apply_updates(state.params, updates)
-    new = TrainState(step=state.step + 1, params=params, opt_state=opt_state)
-    return new, {"loss": loss, "ce": loss, "acc": acc}
+    return update(tx, state, loss, batch, key)

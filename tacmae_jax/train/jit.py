@@ -1,0 +1,48 @@
+"""The one jit helper of the training paths, with the CPU compiler options.
+
+`jit(fun, ...)` is `jax.jit` plus `compiler_options()`. On CPUs the default is LLVM -O1
+(`train.cpu_compile = "o1"`): the train step has many small kernels, and -O1 compiles them
+faster at the same steady-state speed (bench/RESULTS.md). `"stock"` leaves XLA's defaults.
+"""
+
+from __future__ import annotations
+
+import contextlib
+from collections.abc import Iterator
+from typing import Any
+
+import jax
+
+CPU_COMPILE = ("o1", "stock")
+_setting = {"cpu_compile": "o1"}
+
+
+def set_cpu_compile(name: str) -> None:
+    """Choose the compiler options of every later `jit` (the `train.cpu_compile` switch)."""
+    if name not in CPU_COMPILE:
+        raise ValueError(f"cpu_compile: '{name}' is not one of {', '.join(CPU_COMPILE)}")
+    _setting["cpu_compile"] = name
+
+
+@contextlib.contextmanager
+def cpu_compile(name: str) -> Iterator[None]:
+    """`set_cpu_compile(name)` for the duration of a run, then the previous setting again."""
+    previous = _setting["cpu_compile"]
+    set_cpu_compile(name)
+    try:
+        yield
+    finally:
+        _setting["cpu_compile"] = previous
+
+
+def compiler_options(cpu_compile: str | None = None) -> dict[str, Any] | None:
+    """XLA options for the training programs under the `cpu_compile` setting."""
+    name = _setting["cpu_compile"] if cpu_compile is None else cpu_compile
+    if name == "o1" and jax.default_backend() == "cpu":
+        return {"xla_backend_optimization_level": 1}
+    return None
+
+
+def jit(fun: Any, **kwargs: Any) -> Any:
+    """`jax.jit(fun, **kwargs)` with the training compiler options."""
+    return jax.jit(fun, compiler_options=compiler_options(), **kwargs)
