@@ -43,7 +43,9 @@ class ModelConfig:
     norm_pix_loss: bool = False
     lambda_rec: float = 1.0
     lambda_ce: float = 0.01
-    compute_dtype: str = "float32"  # float32 | bfloat16 (params stay float32)
+    # float32 | bfloat16 (bf16 dot operands, f32 accumulation; params stay float32) | auto
+    # (bfloat16 where the CPU has AMX or AVX512-BF16, or on an accelerator; else float32)
+    compute_dtype: str = "float32"
     pixel_mean: float = 0.5  # the encoder sees (image - pixel_mean) / pixel_std
     pixel_std: float = 0.25  # (targets stay in image units)
     # hot-path switches, each with a stock twin tested equal (tests/test_ops.py):
@@ -413,8 +415,10 @@ def validate(cfg: Config) -> Config:
     ):
         if value not in known:
             raise TacMAEError(f"{name}: '{value}' is not one of {', '.join(known)}")
-    if m.compute_dtype not in ("float32", "bfloat16"):
-        raise TacMAEError(f"model.compute_dtype: '{m.compute_dtype}' is not float32 or bfloat16")
+    if m.compute_dtype not in ("float32", "bfloat16", "auto"):
+        raise TacMAEError(
+            f"model.compute_dtype: '{m.compute_dtype}' is not float32, bfloat16 or auto"
+        )
     if d.normalize not in ("raw", "diff"):
         raise TacMAEError(f"data.normalize: '{d.normalize}' is not raw or diff")
     if cfg.eval.input not in ("all", "contact"):

@@ -18,6 +18,8 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 
+from tacmae_jax import hardware
+
 SQRT_HALF = 1 / math.sqrt(2)
 INV_SQRT_2PI = 1 / math.sqrt(2 * math.pi)
 
@@ -115,3 +117,58 @@ def get(name: str) -> Ops:
         return OPS[name]
     except KeyError:
         raise ValueError(f"model.ops: '{name}' is not one of {', '.join(OPS)}") from None
+
+
+# -- bfloat16 matmuls -----------------------------------------------------------------------
+# XLA:CPU runs a dot on the CPU's bf16 matrix units (AMX, AVX512-BF16) only when both
+# operands are bf16 and the result is f32 (`preferred_element_type`). Autodiff of such a dot
+# gives transposed dots with an f32 cotangent, which fall back to the slow path; the VJPs
+# below cast the cotangent to bf16 and write each gradient dot in the forward's form.
+# Where the machine has no bf16 matrix units, XLA:CPU cannot run such a dot ("Unsupported
+# element type for DotThunk: BF16 x BF16 = F32"); there the bf16-rounded operands go into an
+# f32 dot, which computes the same products and sums at float32 speed.
+
+
+def _dot(spec: str, a: jax.Array, b: jax.Array) -> jax.Array:
+    a, b = a.astype(jnp.bfloat16), b.astype(jnp.bfloat16)
+    if not hardware.bf16_matmul_units():
+        a, b = a.astype(jnp.float32), b.astype(jnp.float32)
+    return jnp.einsum(spec, a, b, preferred_element_type=jnp.float32)
+
+
+def _grad_specs(spec: str) -> tuple[str, str, str]:
+    ins, out = spec.split("->")
+    a, b = ins.split(",")
+    return a, b, out
+
+
+@functools.partial(jax.custom_vjp, nondiff_argnums=(0,))
+def bf16_einsum(spec: str, a: jax.Array, b: jax.Array) -> jax.Array:
+    """`einsum(spec, a, b)` with bf16 operands and an f32 result, forward and backward.
+
+    Every index of `spec` must appear in two of its three terms (a contraction, a batch or
+    an output index), so that each gradient is an einsum of the same kind."""
+    return _dot(spec, a, b)
+
+
+def _bf16_einsum_fwd(spec, a, b):
+    return bf16_einsum(spec, a, b), (a, b)
+
+
+def _bf16_einsum_bwd(spec, res, g):
+    a, b = res
+    sa, sb, so = _grad_specs(spec)
+    da, db = _dot(f"{so},{sb}->{sa}", g, b), _dot(f"{sa},{so}->{sb}", a, g)
+    return da.astype(a.dtype), db.astype(b.dtype)
+
+
+bf16_einsum.defvjp(_bf16_einsum_fwd, _bf16_einsum_bwd)
+
+
+def bf16_matmul(x: jax.Array, w: jax.Array) -> jax.Array:
+    """`x [..., K] @ w [K, N]` -> f32 [..., N] on bf16 operands (the Dense layers' dot).
+
+    Its weight gradient contracts every leading axis of `x` at once (`...k,...n->kn`); under
+    the train step's vmap over examples, XLA folds the per-example sum into that contraction."""
+    lead = "".join(chr(ord("a") + i) for i in range(x.ndim - 1))
+    return bf16_einsum(f"{lead}k,kn->{lead}n", x, w)

@@ -24,6 +24,7 @@ import numpy as np
 
 from tacmae_jax.config import ModelConfig
 from tacmae_jax.errors import TacMAEError
+from tacmae_jax.hardware import resolve_compute_dtype
 from tacmae_jax.models.vit import MASK_TOKEN_INIT, Decoder, Encoder, Head, masked_mean
 from tacmae_jax.patches import batch_masking, grid_shape, patchify, unpatchify
 
@@ -61,7 +62,8 @@ class TacMAE:
 
     @property
     def dtype(self) -> jnp.dtype:
-        return jnp.dtype(self.cfg.compute_dtype)
+        """The compute dtype (`auto`: bfloat16 where the machine has bf16 matrix units)."""
+        return jnp.dtype(resolve_compute_dtype(self.cfg.compute_dtype))
 
     # -- modules ----------------------------------------------------------------------------
     @functools.cached_property

@@ -22,8 +22,24 @@ MASK_TOKEN_INIT = nn.initializers.normal(0.02)
 LN_EPS = 1e-6
 
 
-def dense(features: int, dtype: Dtype, name: str | None = None) -> nn.Dense:
-    """A Dense layer with the reference MAE init: xavier-uniform weights, zero bias."""
+class Bf16Dense(nn.Module):
+    """`nn.Dense`'s parameters (same names, order and init), its dot on bf16 operands with
+    f32 accumulation, forward and backward (`ops.bf16_matmul`); returns bfloat16."""
+
+    features: int
+
+    @nn.compact
+    def __call__(self, x: jax.Array) -> jax.Array:
+        kernel = self.param("kernel", xavier, (x.shape[-1], self.features))
+        bias = self.param("bias", nn.initializers.zeros, (self.features,))
+        return (ops_lib.bf16_matmul(x, kernel) + bias).astype(jnp.bfloat16)
+
+
+def dense(features: int, dtype: Dtype, name: str | None = None) -> nn.Module:
+    """A Dense layer with the reference MAE init: xavier-uniform weights, zero bias
+    (`Bf16Dense` when the compute dtype is bfloat16)."""
+    if jnp.dtype(dtype) == jnp.bfloat16:
+        return Bf16Dense(features, name=name)
     return nn.Dense(features, dtype=dtype, kernel_init=xavier, name=name)
 
 
@@ -67,12 +83,19 @@ class Attention(nn.Module):
         split = jnp.split(qkv, 3, axis=-1)
         q, k, v = (t.reshape(*x.shape[:-1], self.heads, head_dim) for t in split)
         q = q * jnp.asarray(head_dim**-0.5, self.dtype)
-        logits = jnp.einsum("...qhd,...khd->...hqk", q, k, preferred_element_type=jnp.float32)
+        bf16 = jnp.dtype(self.dtype) == jnp.bfloat16
+        if bf16:
+            logits = ops_lib.bf16_einsum("...qhd,...khd->...hqk", q, k)
+        else:
+            logits = jnp.einsum("...qhd,...khd->...hqk", q, k, preferred_element_type=jnp.float32)
         if keep is not None:  # a hidden key gets weight exactly 0 (exp underflows)
             hidden = jnp.finfo(jnp.float32).min
             logits = jnp.where(keep[..., None, None, :], logits, hidden)
         weights = ops_lib.get(self.ops).softmax(logits).astype(self.dtype)
-        out = jnp.einsum("...hqk,...khd->...qhd", weights, v)
+        if bf16:
+            out = ops_lib.bf16_einsum("...hqk,...khd->...qhd", weights, v).astype(self.dtype)
+        else:
+            out = jnp.einsum("...hqk,...khd->...qhd", weights, v)
         out = out.reshape(*x.shape[:-1], self.dim)
         return dense(self.dim, self.dtype, "proj")(out)
 

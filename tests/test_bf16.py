@@ -1,0 +1,120 @@
+"""The bfloat16 step: bf16 dot operands with f32 accumulation in every dot of the compiled
+step, forward and backward (checked on the lowering, which needs no bf16 hardware), losses
+that follow the float32 step, and `compute_dtype = "auto"`."""
+
+import re
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from tacmae_jax import config, hardware
+from tacmae_jax.models import ops
+from tacmae_jax.models.tacmae import TacMAE
+from tacmae_jax.train import state as state_lib
+from tacmae_jax.train import step as step_lib
+from tests.arrays import ArrayLoader, toy_images
+
+SHAPE = (16, 16, 3)
+DOT = re.compile(
+    r"stablehlo\.dot_general .*: \((tensor<[^>]*>), (tensor<[^>]*>)\) -> (tensor<[^>]*>)"
+)
+
+
+def _setup(tiny_cfg, dtype, variant="tacmae"):
+    cfg = config.replace(
+        tiny_cfg,
+        model={"patch_size": 4, "enc_depth": 1, "compute_dtype": dtype, "variant": variant},
+        train={"steps": 50, "batch_size": 8},
+        opt={"warmup_steps": 5},
+    )
+    model = TacMAE.from_config(cfg.model, SHAPE, 4)
+    tx, sched = (
+        state_lib.make_optimizer(cfg.opt, cfg.train),
+        state_lib.lr_schedule(cfg.opt, cfg.train),
+    )
+    return cfg, model, tx, sched
+
+
+def _batch(n=8, seed=0):
+    images, labels = toy_images(n, hw=SHAPE[:2], num_classes=4, seed=seed)
+    return {"image": jnp.asarray(images), "label": jnp.asarray(labels)}
+
+
+@pytest.mark.parametrize("variant", ["tacmae", "vit"])
+def test_every_dot_of_the_bf16_step_takes_bf16_and_accumulates_in_f32(
+    tiny_cfg, variant, monkeypatch
+):
+    # the lowering a CPU with bf16 matrix units gets (lowering needs no such unit)
+    monkeypatch.setattr(hardware, "bf16_matmul_units", lambda: True)
+    _, model, tx, sched = _setup(tiny_cfg, "bfloat16", variant)
+    state = jax.eval_shape(lambda k: state_lib._create(model, tx, k), jax.random.key(0))
+
+    def step(s, b, k):
+        return step_lib.train_step(model, tx, sched, s, b, k)
+
+    text = jax.jit(step).lower(state, _batch(), jax.random.key(1)).as_text()
+    dots = DOT.findall(text)
+    # forward, input gradient and weight gradient of each of the 6 (ViT: 5) Dense layers per
+    # block ... at least 3 dots per Dense layer and per attention einsum
+    assert len(dots) >= 3 * 8, len(dots)
+    bad = [d for d in dots if not (d[0].endswith("xbf16>") and d[1].endswith("xbf16>"))]
+    bad += [d for d in dots if not d[2].endswith("xf32>")]
+    assert not bad, bad[:3]
+
+
+def test_f32_step_has_no_bf16(tiny_cfg):
+    _, model, tx, sched = _setup(tiny_cfg, "float32")
+    state = jax.eval_shape(lambda k: state_lib._create(model, tx, k), jax.random.key(0))
+    text = (
+        jax.jit(lambda s, b, k: step_lib.train_step(model, tx, sched, s, b, k))
+        .lower(state, _batch(), jax.random.key(1))
+        .as_text()
+    )
+    assert "bf16" not in text
+
+
+def test_bf16_einsum_gradients_match_f32():
+    a = jax.random.normal(jax.random.key(0), (5, 6, 7))
+    b = jax.random.normal(jax.random.key(1), (5, 7, 3))
+    w = jax.random.normal(jax.random.key(2), (5, 6, 3))
+    spec = "bik,bkj->bij"
+    f = lambda fn: jax.jit(jax.grad(lambda x, y: jnp.sum(w * fn(x, y)), argnums=(0, 1)))(a, b)
+    ga = f(lambda x, y: ops.bf16_einsum(spec, x, y))
+    gb = f(lambda x, y: jnp.einsum(spec, x, y))
+    for u, v in zip(ga, gb):
+        assert u.dtype == jnp.float32
+        np.testing.assert_allclose(u, v, rtol=0.05, atol=0.05 * float(jnp.abs(v).max()))
+
+
+def test_bf16_losses_follow_f32_over_50_steps(tiny_cfg):
+    """Same init, data and masks: the bf16 run's loss stays within 5% (+0.02) of the f32
+    run's at every one of 50 steps."""
+    curves = {}
+    images, labels = toy_images(64, hw=SHAPE[:2], num_classes=4)
+    for dtype in ("float32", "bfloat16"):
+        cfg, model, tx, sched = _setup(tiny_cfg, dtype)
+        step = step_lib.make_train_step(model, tx, sched)
+        state = state_lib.create_state(model, tx, jax.random.key(0))
+        losses = []
+        for _, b in ArrayLoader(images, labels, 8).iterate(0, 50):
+            state, m = step(state, b, jax.random.key(1))
+            losses.append(float(m["loss"]))
+        curves[dtype] = np.array(losses)
+    f32, bf16 = curves["float32"], curves["bfloat16"]
+    assert np.all(np.isfinite(bf16))
+    assert np.all(np.abs(bf16 - f32) <= 0.05 * np.abs(f32) + 0.02), np.abs(bf16 - f32).max()
+    assert f32[-10:].mean() < f32[:5].mean()  # the runs did train
+
+
+def test_auto_compute_dtype_follows_the_cpu(monkeypatch):
+    monkeypatch.setattr(hardware, "cpu_flags", lambda: frozenset({"avx2", "amx_bf16"}))
+    assert hardware.resolve_compute_dtype("auto") == (
+        "bfloat16" if jax.default_backend() == "cpu" else "bfloat16"
+    )
+    if jax.default_backend() == "cpu":
+        monkeypatch.setattr(hardware, "cpu_flags", lambda: frozenset({"avx2", "fma"}))
+        assert hardware.resolve_compute_dtype("auto") == "float32"
+    assert hardware.resolve_compute_dtype("float32") == "float32"
+    assert hardware.resolve_compute_dtype("bfloat16") == "bfloat16"
