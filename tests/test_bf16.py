@@ -118,3 +118,16 @@ def test_auto_compute_dtype_follows_the_cpu(monkeypatch):
         assert hardware.resolve_compute_dtype("auto") == "float32"
     assert hardware.resolve_compute_dtype("float32") == "float32"
     assert hardware.resolve_compute_dtype("bfloat16") == "bfloat16"
+
+
+def test_bf16_weight_gradients_are_one_dot_over_the_batch(tiny_cfg):
+    """No per-example weight-gradient dot `[B, K, N]` (and a sum) in the compiled step: each
+    Dense kernel's gradient contracts the batch's tokens in one dot."""
+    _, model, tx, sched = _setup(tiny_cfg, "bfloat16")
+    state = jax.eval_shape(lambda k: state_lib._create(model, tx, k), jax.random.key(0))
+    kernels = {tuple(x.shape) for x in jax.tree_util.tree_leaves(state.params) if len(x.shape) == 2}
+    step = jax.jit(lambda s, b, k: step_lib.train_step(model, tx, sched, s, b, k))
+    text = step.lower(state, _batch(), jax.random.key(1)).compile().as_text()
+    shapes = re.findall(r"= f32\[(\d+),(\d+),(\d+)\]\{[0-9,]*\} dot\(", text)
+    per_example = [s for s in shapes if int(s[0]) == 8 and (int(s[1]), int(s[2])) in kernels]
+    assert not per_example, per_example

@@ -11,12 +11,15 @@ has the speed and memory of each.
 
 from __future__ import annotations
 
+import contextlib
 import functools
 import math
+from collections.abc import Iterator
 from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
+from jax.custom_batching import custom_vmap
 
 from tacmae_jax import hardware
 
@@ -165,10 +168,48 @@ def _bf16_einsum_bwd(spec, res, g):
 bf16_einsum.defvjp(_bf16_einsum_fwd, _bf16_einsum_bwd)
 
 
+_PER_EXAMPLE = {"depth": 0}  # > 0 while a per-example loss is traced under a batch vmap
+
+
+@contextlib.contextmanager
+def per_example_vmap() -> Iterator[None]:
+    """Mark the tracing of a loss that `jax.vmap` maps over examples with shared params
+    (`train.step.update` does): inside it, `bf16_matmul` batches its weight gradient."""
+    _PER_EXAMPLE["depth"] += 1
+    try:
+        yield
+    finally:
+        _PER_EXAMPLE["depth"] -= 1
+
+
+def _matmul(x: jax.Array, w: jax.Array) -> jax.Array:
+    lead = "".join(chr(ord("a") + i) for i in range(x.ndim - 1))
+    return bf16_einsum(f"{lead}k,kn->{lead}n", x, w)
+
+
+@custom_vmap
+def _matmul_shared_w(x: jax.Array, w: jax.Array) -> jax.Array:
+    return _matmul(x, w)
+
+
+@_matmul_shared_w.def_vmap
+def _matmul_shared_w_vmap(axis_size: int, in_batched: list, x: jax.Array, w: jax.Array):
+    x_batched, w_batched = in_batched
+    if not w_batched:  # the batch axis becomes one more leading axis of x
+        return _matmul(x if x_batched else jnp.broadcast_to(x, (axis_size, *x.shape)), w), True
+    if not x_batched:
+        x = jnp.broadcast_to(x, (axis_size, *x.shape))
+    return jax.vmap(_matmul)(x, w), True  # a weight per replica (e.g. vmapped seeds)
+
+
 def bf16_matmul(x: jax.Array, w: jax.Array) -> jax.Array:
     """`x [..., K] @ w [K, N]` -> f32 [..., N] on bf16 operands (the Dense layers' dot).
 
-    Its weight gradient contracts every leading axis of `x` at once (`...k,...n->kn`); under
-    the train step's vmap over examples, XLA folds the per-example sum into that contraction."""
-    lead = "".join(chr(ord("a") + i) for i in range(x.ndim - 1))
-    return bf16_einsum(f"{lead}k,kn->{lead}n", x, w)
+    Its weight gradient contracts every leading axis of `x` at once (`...k,...n->kn`).
+    Inside `per_example_vmap()` the example axis of `jax.vmap` becomes one more such axis
+    (a `custom_vmap` rule), so the weight gradient stays one dot over the batch's tokens
+    instead of one small dot per example and a sum. (`custom_vmap` has no reverse mode of
+    its own outside a vmap, hence the explicit marker.)"""
+    if _PER_EXAMPLE["depth"]:
+        return _matmul_shared_w(x, w)
+    return _matmul(x, w)

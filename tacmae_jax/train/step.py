@@ -18,6 +18,7 @@ import jax.numpy as jnp
 import optax
 
 from tacmae_jax import losses
+from tacmae_jax.models.ops import per_example_vmap
 from tacmae_jax.models.tacmae import Params, TacMAE
 from tacmae_jax.patches import full_mask, random_masking
 from tacmae_jax.train.jit import jit
@@ -86,7 +87,8 @@ def update(
     keys = example_keys(key, state.step, batch["image"].shape[0])
 
     def loss_fn(params: Any) -> tuple[jax.Array, Metrics]:
-        per, aux = jax.vmap(per_example_loss, in_axes=(None, 0, 0))(params, batch, keys)
+        with per_example_vmap():  # shared params: bf16 weight gradients batch over examples
+            per, aux = jax.vmap(per_example_loss, in_axes=(None, 0, 0))(params, batch, keys)
         return jnp.mean(per), jax.tree_util.tree_map(jnp.mean, aux)
 
     (loss, aux), grads = jax.value_and_grad(loss_fn, has_aux=True)(state.params)
