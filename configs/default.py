@@ -35,7 +35,9 @@ def get_config() -> ml_collections.ConfigDict:
     m.norm_pix_loss = True  # per-patch normalised targets: texture, not the static background
     m.lambda_rec = 1.0  # weight of the masked reconstruction loss
     m.lambda_ce = 0.01  # weight of the head's cross-entropy
-    m.compute_dtype = "float32"  # float32 | bfloat16 matmuls (params stay float32)
+    m.compute_dtype = "float32"  # float32 | bfloat16 (bf16 dots, f32 accumulation) | auto
+    m.ops = "fused"  # fused (hand-written VJPs of GELU/softmax/LayerNorm) | stock (jax.nn)
+    m.param_init = "fast"  # fast (one vmapped draw of flax's values) | flax (Module.init)
     m.pixel_mean = 0.5  # encoder input: (image - pixel_mean) / pixel_std
     m.pixel_std = 0.07  # about the std of background-subtracted frames
 
@@ -104,6 +106,7 @@ def get_config() -> ml_collections.ConfigDict:
     t.log_every = 20  # steps between metric lines
     t.ckpt_every = 100  # steps between checkpoints
     t.keep_checkpoints = 3  # checkpoints kept
+    t.cpu_compile = "o1"  # o1 (LLVM -O1 on CPUs: faster compiles) | stock (XLA's default)
 
     c.eval = e = ml_collections.ConfigDict()
     e.batch_size = 256  # feature-extraction batch

@@ -1,0 +1,166 @@
+"""Each hot-path switch against its stock twin: init, compile and steady-state train speed.
+
+The switches (`model.ops`, `model.param_init`, `train.cpu_compile`) each have a stock path
+that tests/test_core.py holds equal to the fast one; this measures what each fast path buys,
+so that every default is the faster of the two. Every row runs in a fresh process (cold
+compile, own memory); the two settings of a switch alternate, `--repeats` times each, in one
+run. Config B (configs/bench.py), float32, mask 0.7, batch 32.
+
+    python bench/switches.py                      # prints the table
+    python bench/switches.py --write bench/RESULTS.md
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import statistics
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+SWITCHES = {
+    "model.ops": ("fused", "stock"),
+    "model.param_init": ("fast", "flax"),
+    "train.cpu_compile": ("o1", "stock"),
+}
+MARK = "<!-- switches -->"
+
+
+def measure(switch: str, value: str, steps: int, config: str) -> dict:
+    """One row in this process: init seconds, compile seconds, steady-state images/s."""
+    import jax
+    import jax.numpy as jnp
+    import numpy as np
+
+    from tacmae_jax import config as config_lib
+    from tacmae_jax.models.tacmae import TacMAE
+    from tacmae_jax.train import jit as jit_lib
+    from tacmae_jax.train import state as state_lib
+    from tacmae_jax.train import step as step_lib
+
+    cfg = config_lib.load_config(config, [f"{switch}={value}"])
+    shape = (*cfg.data.image_size, cfg.data.channels)
+    model = TacMAE.from_config(cfg.model, shape, cfg.data.synth.num_classes)
+    tx = state_lib.make_optimizer(cfg.opt, cfg.train)
+    sched = state_lib.lr_schedule(cfg.opt, cfg.train)
+    rng = np.random.default_rng(0)
+    b = cfg.train.batch_size
+    batch = {
+        "image": jnp.asarray(rng.random((b, *shape), dtype=np.float32)),
+        "label": jnp.asarray(rng.integers(0, model.num_classes, b), jnp.int32),
+    }
+    with jit_lib.cpu_compile(cfg.train.cpu_compile):
+        t0 = time.perf_counter()
+        state = jax.block_until_ready(state_lib.create_state(model, tx, jax.random.key(0)))
+        init_s = time.perf_counter() - t0
+        step = step_lib.make_train_step(model, tx, sched)
+        key = jax.random.key(1)
+        t0 = time.perf_counter()
+        compiled = step.lower(state, batch, key).compile()
+        compile_s = time.perf_counter() - t0
+    for _ in range(3):  # warm-up
+        state, _ = compiled(state, batch, key)
+    jax.block_until_ready(state)
+    windows = []
+    for _ in range(3):
+        t0 = time.perf_counter()
+        for _ in range(steps):
+            state, _ = compiled(state, batch, key)
+        jax.block_until_ready(state)
+        windows.append(steps * b / (time.perf_counter() - t0))
+    return {
+        "switch": switch,
+        "value": value,
+        "init_s": round(init_s, 2),
+        "compile_s": round(compile_s, 2),
+        "steady_images_per_s": round(statistics.median(windows), 1),
+    }
+
+
+def _subprocess_row(switch: str, value: str, steps: int, config: str) -> dict:
+    args = f"{switch!r}, {value!r}, {steps}, {config!r}"
+    code = (
+        f"import json, sys; sys.path.insert(0, {str(ROOT)!r}); "
+        f"from bench.switches import measure; print(json.dumps(measure({args})))"
+    )
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=ROOT)
+    if out.returncode:
+        raise SystemExit(f"bench/switches.py: {switch}={value} failed:\n{out.stderr[-2000:]}")
+    return json.loads(out.stdout.strip().splitlines()[-1])
+
+
+def machine() -> str:
+    from tacmae_jax import hardware
+
+    model = "unknown CPU"
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                model = line.split(":", 1)[1].strip()
+                break
+    except OSError:
+        pass
+    flags = [f for f in ("avx2", "avx512f", "avx512_bf16", "amx_bf16") if f in hardware.cpu_flags()]
+    return f"{model} ({', '.join(flags) or 'no avx2'})"
+
+
+def table(rows: list[dict]) -> str:
+    lines = [
+        "| switch | setting | init (s) | compile (s) | steady train img/s | runs |",
+        "|---|---|---|---|---|---|",
+    ]
+    for switch, values in SWITCHES.items():
+        for value in values:
+            rs = [r for r in rows if r["switch"] == switch and r["value"] == value]
+            if not rs:
+                continue
+            med = {k: statistics.median(r[k] for r in rs) for k in rs[0] if k.endswith("_s")}
+            lines.append(
+                f"| {switch} | {value}{' (default)' if value == values[0] else ''} | "
+                f"{med['init_s']:.2f} | {med['compile_s']:.2f} | "
+                f"{' / '.join(str(r['steady_images_per_s']) for r in rs)} | {len(rs)} |"
+            )
+    return "\n".join(lines)
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--config", default=str(ROOT / "configs" / "bench.py"))
+    p.add_argument("--repeats", type=int, default=2, help="runs of each setting (alternating)")
+    p.add_argument("--steps", type=int, default=10, help="steps per timing window (3 windows)")
+    p.add_argument("--only", choices=sorted(SWITCHES), help="one switch only")
+    p.add_argument("--write", type=Path, help="replace the switches section of this file")
+    a = p.parse_args(argv)
+    rows = []
+    for switch, values in SWITCHES.items():
+        if a.only and switch != a.only:
+            continue
+        for _ in range(a.repeats):
+            for value in values:
+                rows.append(_subprocess_row(switch, value, a.steps, a.config))
+                print(json.dumps(rows[-1]), flush=True)
+    text = (
+        f"{MARK}\nMachine: {machine()}; config B, float32, mask 0.7, batch 32; each row a fresh "
+        f"process, settings alternating, {a.repeats} runs each; steady state = median of 3 "
+        f"windows of {a.steps} steps after 3 warm-up steps (compile excluded).\n"
+        f"Command: `python bench/switches.py --repeats {a.repeats} --steps {a.steps}`\n\n"
+        f"{table(rows)}\n{MARK}"
+    )
+    print(text)
+    if a.write:
+        old = a.write.read_text() if a.write.exists() else ""
+        if old.count(MARK) >= 2:
+            head, _, rest = old.partition(MARK)
+            _, _, tail = rest.partition(MARK)
+            new = head + text + tail
+        else:
+            new = old.rstrip() + "\n\n## Switches: fast path against stock twin\n\n" + text + "\n"
+        a.write.write_text(new)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
