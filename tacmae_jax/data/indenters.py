@@ -26,6 +26,11 @@ KINDS = ("sphere", "cylinder", "flat")
 _FAR_MM = 10.0  # off the indenter: far from the gel
 _FILLET_MM = 0.5  # edge radius of a flat punch
 MAX_DEPTH_MM = 1.5  # deepest press past the first touch
+# Shallowest press past the first touch: a press, not a graze. The truth counts the gel pressed
+# by synth.TRUE_CONTACT_MM (0.02 mm), so a long cylinder strip or a punch face on the flat gel
+# covers 2-6% of the field 0.02-0.04 mm deep, where taxim barely shades the gel; the
+# shallowest sphere of the scenes (8 mm, 2%) goes 0.12 mm deep.
+MIN_DEPTH_MM = 0.1
 DRIFT_GAIN = 0.03  # std of the frame's gain drift against the reference
 DRIFT_OFFSET = 0.01  # std of its offset drift (0-1 scale)
 DRIFT_GRADIENT = 0.03  # std of the gain change across the field (slow illumination gradient)
@@ -64,10 +69,13 @@ def elevation(p: Press, hw: tuple[int, int], px_mm: float) -> np.ndarray:
     return np.where(inside, z, -_FAR_MM).astype(np.float32)
 
 
-def press_depth(gap: np.ndarray, px_mm: float, fraction: float) -> float:
-    """Depth (mm past first touch, at most `MAX_DEPTH_MM`) whose true contact covers
-    `fraction` of the field (a flat punch on a flat gel stops at its face)."""
-    lo, hi = 0.0, MAX_DEPTH_MM
+def press_depth(
+    gap: np.ndarray, px_mm: float, fraction: float, min_depth: float = MIN_DEPTH_MM
+) -> float:
+    """Depth (mm past first touch, `min_depth` to `MAX_DEPTH_MM`) whose true contact covers
+    `fraction` of the field, or the nearest it gets (a flat punch's face touches all at once;
+    a press shallower than `min_depth` goes that deep and covers more)."""
+    lo, hi = min_depth, MAX_DEPTH_MM
     for _ in range(30):
         mid = 0.5 * (lo + hi)
         frac = synth.true_contact(np.maximum(mid - gap, 0.0), px_mm).mean()
