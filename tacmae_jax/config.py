@@ -90,8 +90,16 @@ class ContactConfig:
     highpass: float = 3.0  # Gaussian sigma removed from the difference (0 disables)
     smooth_weight: float = 0.13  # x the weak smooth part, subtracted: gel bent beside a contact
     bend: float = 12.0  # smooth part above this many floors counts as contact (smooth indenter)
-    smooth_rel: float = 0.6  # ... where above this share of its region's peak (the rim)
-    smooth_erode: int = 3  # erosion radius of the smooth contact (its shading spreads)
+    smooth_peak: float = 8.0  # a smooth region counts where it peaks above this many floors
+    smooth_floor: float = 4.0  # smooth regions: connected shading above this many floors
+    smooth_rel: float = 0.5  # ... a pixel of it above this share of its peak (nearby: below)
+    smooth_local: int = 0  # peak within this radius (an unevenly lit field); 0: the region's
+    smooth_texture: float = 2.0  # x the texture above the floor, added to the smooth shading
+    smooth_gate: float = 2.5  # a smooth-contact pixel has texture above this many floors
+    smooth_close: int = 2  # closing radius of the smooth contact (a cylinder's dark axis)
+    smooth_erode: int = 0  # erosion radius of the smooth contact (its shading spreads)
+    rim_hole: float = 3.0  # a low-shading hole this deep (px) in a rim is a flat face
+    rim_grow: int = 2  # the face reaches this far (px) into its rim
     blur: int = 11  # box-blur size of the mean absolute difference
     floor_quantile: float = 0.25  # noise floor: this quantile of the textured evidence
     min_floor: float = 0.002  # floor at least this (0-1 scale: half a grey level of 8 bits)
@@ -342,11 +350,12 @@ def _validate_data(d: DataConfig) -> None:
     if c.work_width < 16 or c.blur < 1 or c.threshold <= 0 or c.open_kernel < 0:
         raise TacMAEError("data.contact: work_width >= 16, blur >= 1, threshold > 0, open >= 0")
     signs = (c.erode, c.highpass, c.smooth_weight, c.seed_factor, c.bend, c.close_radius,
-             c.smooth_erode, c.smooth_rel)
+             c.smooth_erode, c.smooth_rel, c.smooth_peak, c.smooth_floor, c.smooth_local,
+             c.smooth_texture, c.smooth_gate, c.smooth_close, c.rim_hole, c.rim_grow)
     if min(signs) < 0 or not 0 <= c.marker_contrast < 1:
         raise TacMAEError(
-            "data.contact: erode, highpass, smooth_weight, seed_factor, bend, close_radius >= 0, "
-            "marker_contrast < 1"
+            "data.contact: erode, highpass, smooth_weight, seed_factor, bend, close_radius and "
+            "the smooth_* and rim_* settings >= 0, marker_contrast < 1"
         )
     if not 0 < c.floor_quantile < 1 or c.min_floor <= 0:
         raise TacMAEError("data.contact: floor_quantile in (0, 1), min_floor > 0")

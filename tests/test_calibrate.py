@@ -13,7 +13,7 @@ from tacmae_jax.config import ContactConfig, SynthConfig
 from tacmae_jax.data import calibrate, contact, indenters, synth
 
 # A small grid for the test (the full `calibrate.GRID` takes a few seconds more).
-GRID = {"threshold": (1.6, 3.0), "bend": (4.0, 8.0, 16.0), "smooth_erode": (0, 3)}
+GRID = {"threshold": (1.6, 3.0), "smooth_peak": (4.0, 8.0, 16.0), "smooth_erode": (0, 3)}
 
 
 @pytest.fixture(scope="module")

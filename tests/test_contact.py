@@ -127,14 +127,16 @@ def test_strong_smooth_contact_counts(hw):
     ref = _noisy(_background(h, w), seed=3)
     frame = _noisy(ref.astype(np.float32) + _shaded_sphere(h, w, r, center), seed=4)
     truth = _disk(h, w, r, center)
+    peak = ContactConfig().smooth_peak
     iou = {
-        b: contact.mask_iou(contact.contact_mask(frame, ref, ContactConfig(bend=b)), truth)
-        for b in (ContactConfig().bend, 1e9)
+        b: contact.mask_iou(contact.contact_mask(frame, ref, ContactConfig(smooth_peak=b)), truth)
+        for b in (peak, 1e9)
     }
-    # the smooth path finds the ball; at 120x160 the texture path alone (bend never reached)
-    # misses most of it, at 480x640 the rim's sharp edge shows in the texture too
-    gain = 0.2 if hw[0] == 120 else 0.0
-    assert iou[ContactConfig().bend] > 0.55 and iou[ContactConfig().bend] >= iou[1e9] + gain, iou
+    # the smooth path finds the ball (its centre shades, so it is no flat face); at 120x160 the
+    # texture path alone (smooth path off) misses most of it, at 480x640 the rim's sharp edge
+    # shows in the texture too (the smooth path moves it by at most a point)
+    gain = 0.2 if hw[0] == 120 else -0.01
+    assert iou[peak] > 0.75 and iou[peak] >= iou[1e9] + gain, iou
 
 
 def test_brightness_drift_and_gradient_alone_are_no_contact():
@@ -216,7 +218,7 @@ def test_agrees_with_taxim_ground_truth(calibration):
 
 # --- smooth indenters rendered with taxim (spheres, cylinders, flat punches) -------------------
 
-_INDENTER_SEED = 4242  # test scenes only; the constants were tuned on seed 11
+_INDENTER_SEED = 4242  # test scenes only, never tune on it; the constants were tuned on 11-12
 
 
 @pytest.fixture(scope="module")

@@ -4,8 +4,9 @@ A calibration folder holds what a GelSight user records: `reference.png` (a no-c
 frame), press frames (`*.png|jpg`), and labels, either `circles.csv` (columns `file, x, y, r`
 in pixels), `circles.json` (`{"press_0.png": [x, y, r], ...}`), or one mask per frame
 (`<frame>_mask.png`, white = contact). The fit searches a small grid of the detector's
-sensor-dependent constants (threshold and bend in noise floors, the rim share and the two
-erosions) for the best mean IoU against the labels; the evidence maps are computed once.
+sensor-dependent constants (the texture threshold and the smooth-contact peak in noise
+floors, the rim share and the two erosions) for the best mean IoU against the labels; the
+evidence maps are computed once.
 The result is a JSON file that `prepare` and `synth` take with `--contact FILE`.
 """
 
@@ -29,9 +30,9 @@ from tacmae_jax.errors import TacMAEError
 # The constants that depend on a sensor's gain, optics and gel; the rest stay as configured.
 GRID = {
     "threshold": (1.2, 1.6, 2.4, 3.5),
-    "bend": (4.0, 8.0, 12.0, 18.0),
+    "smooth_peak": (4.0, 8.0, 12.0, 18.0),
     "smooth_rel": (0.5, 0.7),
-    "smooth_erode": (0, 3, 6),
+    "smooth_erode": (0, 2, 4),
     "erode": (3, 5),
 }
 

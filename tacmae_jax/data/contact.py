@@ -13,12 +13,14 @@ floor, measured on the data, so one setting holds across sensors, gains and fram
 4. textured contact (fabric): texture above `threshold` floors less `smooth_weight` x the weak
    smooth shading (a gel bent beside a contact shades smoothly, a contact is textured);
    opening, erosion (undoes the blur's spread), hysteresis (`seed_factor`);
-5. smooth contact (ball, can, finger): shading above `bend` floors and `smooth_rel` x the
-   peak of its region (the rim shades most), closed, filled, eroded by `smooth_erode`;
+5. smooth contact (ball, can, flat punch; `smooth_contact`): shading follows the gel's slope,
+   so a ball or a can fills its strong shading, while a flat face is the unshaded hole inside
+   the rim where the gel slopes away from it; regions peaking above `smooth_peak` floors,
+   their pixels above `smooth_rel` x the peak, with texture (a merely bent gel has none);
 6. both together, closed by `close_radius` (gaps between touching threads belong to the
    contact, as in the simulated truth), external contours, small ones dropped, filled.
 
-The constants are tuned on simulated presses (fabric seeds 101-103, indenter seed 11) and
+The constants are tuned on simulated presses (fabric seeds 101-103, indenter seeds 11-12) and
 can be fitted to a sensor from labelled presses (`data.calibrate`).
 """
 
@@ -138,28 +140,88 @@ def noise_floor(tex: np.ndarray, cfg: ContactConfig) -> float:
 
 def combine(tex: np.ndarray, smooth: np.ndarray, floor: float, cfg: ContactConfig) -> np.ndarray:
     """Textured contact evidence `[h, w]` in noise floors: the texture minus `smooth_weight` x
-    the smooth shading up to `bend` floors (a gel bent beside a contact shades weakly)."""
+    the smooth shading up to `bend` floors (a gel bent beside a contact shades weakly; stronger
+    shading is left to `smooth_contact`)."""
     return (tex - cfg.smooth_weight * np.minimum(smooth, cfg.bend * floor)) / floor
 
 
-def smooth_contact(smooth: np.ndarray, floor: float, cfg: ContactConfig) -> np.ndarray:
-    """Contact of a smooth indenter (ball, can, finger), uint8 `[h, w]`: shading above `bend`
-    floors and above `smooth_rel` x the peak of its region (the rim of the contact shades
-    most), filled, eroded by `smooth_erode` (the shading spreads past the rim)."""
-    s = smooth / floor
-    strong = (s > cfg.bend).astype(np.uint8)
-    n, labels = cv2.connectedComponents(strong)
+_SHADE_MIN = 1.5  # a smooth region shades (smooth part alone) above this x `smooth_floor`
+_FACE_SHADE = 0.25  # a flat face shades below this share of its rim on average
+_HOLE_COMPACT = 2.5  # a flat face's hole: area at most this x pi x its inscribed radius^2
+_HOLE_SHARE = 0.15  # ... and at least this share of its rim's convex hull (a sphere's centre
+# shades little too, but over a smaller share: slope grows from the centre to the rim)
+
+
+def smooth_contact(
+    smooth: np.ndarray, floor: float, cfg: ContactConfig, tex: np.ndarray | None = None
+) -> np.ndarray:
+    """Contact of a smooth indenter (ball, can, flat punch), uint8 `[h, w]`.
+
+    Shading follows the gel's slope. A ball or a can slopes most at its rim, so its contact is
+    the region its strong shading fills; a flat face does not slope at all, so its contact is
+    the unshaded hole its rim encloses (the gel slopes just outside the face). Shading is the
+    smooth part plus `smooth_texture` x the texture above the floor (a gentle cylinder shades
+    little but its rims show in the texture); a region is connected shading above
+    `smooth_floor` floors that peaks above `smooth_peak`; its pixels above `smooth_rel` x the
+    peak within `smooth_local` px (an unevenly lit field) and with texture above `smooth_gate`
+    floors (a gel merely bent beside a contact shades smoothly, without texture), closed by
+    `smooth_close`. A hole inside a region's convex hull, compact and `rim_hole` px deep, is a
+    face: it grows by `rim_grow` px into its rim; any other region is
+    filled and eroded by `smooth_erode`.
+    """
+    shade = smooth / floor
+    s = shade
+    if tex is not None and cfg.smooth_texture > 0:
+        s = shade + cfg.smooth_texture * np.maximum(tex / floor - 1.0, 0.0)
+    out = np.zeros(s.shape, np.uint8)
+    n, labels = cv2.connectedComponents((s > cfg.smooth_floor).astype(np.uint8))
     if n <= 1:
-        return np.zeros(s.shape, np.uint8)
+        return out
     peak = np.zeros(n, np.float32)
     np.maximum.at(peak, labels.reshape(-1), s.reshape(-1))
-    ridge = ((s > cfg.smooth_rel * peak[labels]) & (labels > 0)).astype(np.uint8)
-    if cfg.close_radius > 0:  # a rim shaded unevenly (lights from one side) still closes
-        ridge = cv2.morphologyEx(ridge, cv2.MORPH_CLOSE, _disk(cfg.close_radius))
-    filled, _ = _filled_contours(ridge, 0.0)
-    if cfg.smooth_erode > 0:
-        filled = cv2.erode(filled, _disk(cfg.smooth_erode))
-    return filled
+    shaded = np.zeros(n, np.float32)  # texture alone is the textured path's
+    np.maximum.at(shaded, labels.reshape(-1), shade.reshape(-1))
+    peak[shaded < _SHADE_MIN * cfg.smooth_floor] = 0.0
+    level = peak[labels]
+    if cfg.smooth_local > 0:
+        level = np.minimum(level, cv2.dilate(s, _disk(cfg.smooth_local)))
+    rim = (s > cfg.smooth_rel * level) & (peak[labels] >= cfg.smooth_peak) & (labels > 0)
+    if tex is not None and cfg.smooth_gate > 0:
+        rim &= tex > cfg.smooth_gate * floor
+    rim = rim.astype(np.uint8)
+    if cfg.smooth_close > 0:  # edge-padded: a strip that runs off the field closes too
+        r = cfg.smooth_close
+        rim = cv2.morphologyEx(np.pad(rim, r, mode="edge"), cv2.MORPH_CLOSE, _disk(r))[r:-r, r:-r]
+    nr, rims = cv2.connectedComponents(rim)
+    for k in range(1, nr):
+        region = (rims == k).astype(np.uint8)
+        filled, contours = _filled_contours(region, 0.0)
+        face = _face(shade, region, contours, cfg) if cfg.rim_hole > 0 else None
+        if face is None:
+            face = cv2.erode(filled, _disk(cfg.smooth_erode)) if cfg.smooth_erode > 0 else filled
+        out |= face
+    return out
+
+
+def _face(s: np.ndarray, region: np.ndarray, contours: list, cfg: ContactConfig):
+    """The flat face a rim `region` encloses (uint8 `[h, w]`), or None: the largest hole of
+    its convex hull, if compact, deep, large enough and unshaded (`s`: the smooth shading; a
+    ball's centre shades more and more towards its rim)."""
+    hull = np.zeros_like(region)
+    cv2.fillPoly(hull, [cv2.convexHull(np.concatenate(contours))], 1)
+    hole = ((hull > 0) & (region == 0)).astype(np.uint8)
+    if not hole.any():
+        return None
+    _, holes, stats, _ = cv2.connectedComponentsWithStats(hole)
+    j = 1 + int(np.argmax(stats[1:, cv2.CC_STAT_AREA]))
+    one = (holes == j).astype(np.uint8)
+    depth = float(cv2.distanceTransform(np.pad(one, 1), cv2.DIST_L2, 3)[1:-1, 1:-1].max())
+    area = float(stats[j, cv2.CC_STAT_AREA])
+    if depth < cfg.rim_hole or area > _HOLE_COMPACT * np.pi * depth**2:
+        return None
+    if area < _HOLE_SHARE * hull.sum() or s[one > 0].mean() >= _FACE_SHADE * s[region > 0].max():
+        return None
+    return cv2.dilate(one, _disk(cfg.rim_grow)) if cfg.rim_grow > 0 else one
 
 
 def difference_map(
@@ -180,7 +242,7 @@ def detect(
 ) -> tuple[np.ndarray, list]:
     """Evidence maps -> filled contact mask at the working size (uint8 0/1), kept contours:
     textured contact and smooth-indenter contact together."""
-    return segment(combine(tex, smooth, floor, cfg), cfg, smooth_contact(smooth, floor, cfg))
+    return segment(combine(tex, smooth, floor, cfg), cfg, smooth_contact(smooth, floor, cfg, tex))
 
 
 def event_floor(frames, reference: np.ndarray, cfg: ContactConfig | None = None) -> float:
