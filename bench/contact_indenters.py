@@ -3,7 +3,8 @@
     python bench/contact_indenters.py                 # both gels, 120x160 and 480x640
     python bench/contact_indenters.py --per-kind 6 --sizes 120x160 --out results/ind.json
 
-Spheres 2-8 mm, cylinders 2-8 mm, flat punches 1-3 mm, contact 2-30% of the field, with
+Spheres 2-8 mm, cylinders 2-8 mm, flat punches 1-3 mm, contact 2-30% of the field, pressed
+at least `indenters.MIN_DEPTH_MM` past the first touch, with
 markers, noise, a brightness drift and an illumination gradient (`data.indenters.scene`); each
 frame is detected on its own noise floor with the default settings (or `--contact FILE`).
 """

@@ -240,14 +240,14 @@ def test_spheres_and_no_contact_with_drift(indenter_scenes, calibration, hw):
     r = indenters.measure(presses, frames, ref, truth)
     assert r["no_contact_max"] <= 0.002, r  # markers, noise, drift and gradient: no contact
     # A regression floor, not the target: the 0.85 is the strict xfail below. Spheres
-    # read 0.64-0.87 on the bench (seed 77) since markers move with the smoothed press.
+    # read 0.71-0.90 on the bench (seed 77).
     assert r["sphere"] >= 0.6, r
 
 
 @pytest.mark.xfail(
     strict=True,
-    reason="cylinders and flat punches: taxim shades a cylinder's "
-    "strip barely above the floor, a punch's edge spreads past its face",
+    reason="cylinders and flat punches: on the flat gel a diagonal strip shades little more "
+    "than the bend beside it; a punch's rim open on one side is filled out to its edge",
 )
 def test_all_indenters_reach_the_target(indenter_scenes):
     for key, scene in indenter_scenes.items():
