@@ -148,8 +148,7 @@ def combine(tex: np.ndarray, smooth: np.ndarray, floor: float, cfg: ContactConfi
 _SHADE_MIN = 1.5  # a smooth region shades (smooth part alone) above this x `smooth_floor`
 _FACE_SHADE = 0.25  # a flat face shades below this share of its rim on average
 _HOLE_COMPACT = 2.5  # a flat face's hole: area at most this x pi x its inscribed radius^2
-_HOLE_SHARE = 0.15  # ... and at least this share of its rim's convex hull (a sphere's centre
-# shades little too, but over a smaller share: slope grows from the centre to the rim)
+_HOLE_SHARE = 0.15  # ... and at least this share of its rim's convex hull
 
 
 def smooth_contact(
@@ -162,12 +161,13 @@ def smooth_contact(
     the unshaded hole its rim encloses (the gel slopes just outside the face). Shading is the
     smooth part plus `smooth_texture` x the texture above the floor (a gentle cylinder shades
     little but its rims show in the texture); a region is connected shading above
-    `smooth_floor` floors that peaks above `smooth_peak`; its pixels above `smooth_rel` x the
-    peak within `smooth_local` px (an unevenly lit field) and with texture above `smooth_gate`
-    floors (a gel merely bent beside a contact shades smoothly, without texture), closed by
-    `smooth_close`. A hole inside a region's convex hull, compact and `rim_hole` px deep, is a
-    face: it grows by `rim_grow` px into its rim; any other region is
-    filled and eroded by `smooth_erode`.
+    `smooth_floor` floors whose smooth part alone reaches 1.5 x that (texture alone is the
+    textured path's) and that peaks above `smooth_peak`; its pixels above `smooth_rel` x the
+    peak (within `smooth_local` px: an unevenly lit field) and with texture above
+    `smooth_gate` floors (a gel merely bent beside a contact shades smoothly, without
+    texture), closed by `smooth_close`. An unshaded hole inside a region's convex hull,
+    compact and `rim_hole` px deep, is a face, grown by `rim_grow` px into its rim; any other
+    region is filled and eroded by `smooth_erode`.
     """
     shade = smooth / floor
     s = shade
