@@ -56,9 +56,14 @@ class ModelConfig:
     norm_pix_loss: bool = True  # per-patch normalised targets: texture, not the static background
     lambda_rec: float = 1.0  # weight of the masked reconstruction loss
     lambda_ce: float = 0.01  # weight of the head's cross-entropy
-    compute_dtype: str = "float32"  # float32 | bfloat16 matmuls (params stay float32)
+    # float32 | bfloat16 (bf16 dot operands, f32 accumulation; params stay float32) | auto
+    # (bfloat16 where the CPU has AMX or AVX512-BF16, or on an accelerator; else float32)
+    compute_dtype: str = "float32"
     pixel_mean: float = 0.5  # encoder input: (image - pixel_mean) / pixel_std
     pixel_std: float = 0.07  # about the std of background-subtracted frames (targets: image units)
+    # hot-path switches, each with a stock twin tested equal (tests/test_ops.py):
+    ops: str = "fused"  # fused (GELU/softmax/LayerNorm with hand-written VJPs) | stock (jax.nn)
+    param_init: str = "fast"  # fast (one vmapped draw, flax's values) | flax (Module.init)
 
     @property
     def effective_mask_ratio(self) -> float:
@@ -103,8 +108,16 @@ class ContactConfig:
     highpass: float = 3.0  # Gaussian sigma removed from the difference (0 disables)
     smooth_weight: float = 0.13  # x the weak smooth part, subtracted: gel bent beside a contact
     bend: float = 12.0  # smooth part above this many floors counts as contact (smooth indenter)
-    smooth_rel: float = 0.6  # ... where above this share of its region's peak (the rim)
-    smooth_erode: int = 3  # erosion radius of the smooth contact (its shading spreads)
+    smooth_peak: float = 8.0  # a smooth region counts where it peaks above this many floors
+    smooth_floor: float = 4.0  # smooth regions: connected shading above this many floors
+    smooth_rel: float = 0.5  # ... a pixel of it above this share of its peak (nearby: below)
+    smooth_local: int = 0  # peak within this radius (an unevenly lit field); 0: the region's
+    smooth_texture: float = 2.0  # x the texture above the floor, added to the smooth shading
+    smooth_gate: float = 2.5  # a smooth-contact pixel has texture above this many floors
+    smooth_close: int = 2  # closing radius of the smooth contact (a cylinder's dark axis)
+    smooth_erode: int = 0  # erosion radius of the smooth contact (its shading spreads)
+    rim_hole: float = 3.0  # a low-shading hole this deep (px) in a rim is a flat face
+    rim_grow: int = 2  # the face reaches this far (px) into its rim
     blur: int = 11  # box-blur size of the mean absolute difference
     floor_quantile: float = 0.25  # noise floor: this quantile of the textured evidence
     min_floor: float = 0.002  # floor at least this (0-1 scale: half a grey level of 8 bits)
@@ -167,6 +180,7 @@ class TrainConfig:
     log_every: int = 20  # steps between metric lines
     ckpt_every: int = 100  # steps between checkpoints
     keep_checkpoints: int = 3  # checkpoints kept
+    cpu_compile: str = "o1"  # o1 (LLVM -O1 on CPUs: faster compiles) | stock (XLA's default)
     tensorboard: bool = True  # TensorBoard events in <workdir>/tensorboard beside metrics.jsonl
 
 
@@ -349,11 +363,12 @@ def _validate_data(d: DataConfig) -> None:
     if c.work_width < 16 or c.blur < 1 or c.threshold <= 0 or c.open_kernel < 0:
         raise TacMAEError("data.contact: work_width >= 16, blur >= 1, threshold > 0, open >= 0")
     signs = (c.erode, c.highpass, c.smooth_weight, c.seed_factor, c.bend, c.close_radius,
-             c.smooth_erode, c.smooth_rel)
+             c.smooth_erode, c.smooth_rel, c.smooth_peak, c.smooth_floor, c.smooth_local,
+             c.smooth_texture, c.smooth_gate, c.smooth_close, c.rim_hole, c.rim_grow)
     if min(signs) < 0 or not 0 <= c.marker_contrast < 1:
         raise TacMAEError(
-            "data.contact: erode, highpass, smooth_weight, seed_factor, bend, close_radius >= 0, "
-            "marker_contrast < 1"
+            "data.contact: erode, highpass, smooth_weight, seed_factor, bend, close_radius and "
+            "the smooth_* and rim_* settings >= 0, marker_contrast < 1"
         )
     if not 0 < c.floor_quantile < 1 or c.min_floor <= 0:
         raise TacMAEError("data.contact: floor_quantile in (0, 1), min_floor > 0")
@@ -409,8 +424,17 @@ def validate(cfg: Config) -> Config:
     for name, dim, heads in (("enc", m.enc_dim, m.enc_heads), ("dec", m.dec_dim, m.dec_heads)):
         if dim % heads:
             raise TacMAEError(f"model.{name}_dim {dim} is not divisible by {name}_heads {heads}")
-    if m.compute_dtype not in ("float32", "bfloat16"):
-        raise TacMAEError(f"model.compute_dtype: '{m.compute_dtype}' is not float32 or bfloat16")
+    for name, value, known in (
+        ("model.ops", m.ops, ("fused", "stock")),
+        ("model.param_init", m.param_init, ("fast", "flax")),
+        ("train.cpu_compile", cfg.train.cpu_compile, ("o1", "stock")),
+    ):
+        if value not in known:
+            raise TacMAEError(f"{name}: '{value}' is not one of {', '.join(known)}")
+    if m.compute_dtype not in ("float32", "bfloat16", "auto"):
+        raise TacMAEError(
+            f"model.compute_dtype: '{m.compute_dtype}' is not float32, bfloat16 or auto"
+        )
     if d.normalize not in ("raw", "diff"):
         raise TacMAEError(f"data.normalize: '{d.normalize}' is not raw or diff")
     if cfg.eval.input not in ("all", "contact"):
