@@ -1,5 +1,5 @@
 """`fit` reports steady-state throughput: images/s over the steps after the first (which
-compiles), under one name in its result and in metrics.jsonl."""
+compiles), in its result and in metrics.jsonl."""
 
 import json
 
@@ -25,5 +25,6 @@ def test_fit_reports_steady_images_per_s_without_the_compiling_step(tiny_cfg, tm
     assert res.images_per_s == res.steady_images_per_s
     text = (tmp_path / "run" / loop.METRICS_FILE).read_text()
     lines = [json.loads(ln) for ln in text.splitlines()]
-    assert lines[0]["steady_images_per_s"] is None  # step 1: nothing timed yet
-    assert all(r["steady_images_per_s"] > 0 for r in lines[1:]) and "images_per_s" not in lines[0]
+    # metrics.jsonl times from the end of step 1 on, so its images/s are steady too
+    assert lines[0]["images_per_s"] is None  # step 1: nothing timed yet
+    assert all(r["images_per_s"] > 0 for r in lines[1:])

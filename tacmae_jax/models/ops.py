@@ -1,20 +1,27 @@
-"""GELU, softmax and LayerNorm with hand-written gradients that keep one residual each.
+"""GELU, softmax and LayerNorm of the ViT, behind the `model.ops` switch.
 
-Autodiff of the plain formulas saves every intermediate for the backward pass: the erf GELU
-keeps four arrays of the MLP's hidden size, the softmax two of the attention's, flax's
-LayerNorm four of the model's width. Each function here saves only what its gradient needs
-(the input, the output, or the normalised input and the inverse std) and recomputes the
-rest, which is cheap elementwise work. Values are the same formulas; see bench/RESULTS.md
-for the memory and speed this buys.
+`fused` (the default): hand-written gradients that keep one residual each. Autodiff of the
+plain formulas saves every intermediate for the backward pass (the erf GELU four arrays of
+the MLP's hidden size, the softmax two of the attention's, a LayerNorm four of the model's
+width); these save only what their gradient needs and recompute the rest, which is cheap
+elementwise work. `stock`: `jax.nn.gelu`, `jax.nn.softmax` and the LayerNorm formula, all
+differentiated by JAX. Both compute the same values (tests/test_ops.py); bench/RESULTS.md
+has the speed and memory of each.
 """
 
 from __future__ import annotations
 
+import contextlib
 import functools
 import math
+from collections.abc import Iterator
+from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
+from jax.custom_batching import custom_vmap
+
+from tacmae_jax import hardware
 
 SQRT_HALF = 1 / math.sqrt(2)
 INV_SQRT_2PI = 1 / math.sqrt(2 * math.pi)
@@ -81,3 +88,128 @@ def _layer_norm_bwd(eps, res, g):
 
 
 layer_norm.defvjp(_layer_norm_fwd, _layer_norm_bwd)
+
+
+def stock_gelu(x: jax.Array) -> jax.Array:
+    return jax.nn.gelu(x, approximate=False)
+
+
+def stock_softmax(x: jax.Array) -> jax.Array:
+    return jax.nn.softmax(x, axis=-1)
+
+
+def stock_layer_norm(x: jax.Array, scale: jax.Array, bias: jax.Array, eps: float) -> jax.Array:
+    return _layer_norm_fwd(x, scale, bias, eps)[0]
+
+
+class Ops(NamedTuple):
+    gelu: object
+    softmax: object
+    layer_norm: object
+
+
+OPS = {
+    "fused": Ops(gelu, softmax, layer_norm),
+    "stock": Ops(stock_gelu, stock_softmax, stock_layer_norm),
+}
+
+
+def get(name: str) -> Ops:
+    """The ops of the `model.ops` setting `name` (fused | stock)."""
+    try:
+        return OPS[name]
+    except KeyError:
+        raise ValueError(f"model.ops: '{name}' is not one of {', '.join(OPS)}") from None
+
+
+# -- bfloat16 matmuls -----------------------------------------------------------------------
+# XLA:CPU runs a dot on the CPU's bf16 matrix units (AMX, AVX512-BF16) only when both
+# operands are bf16 and the result is f32 (`preferred_element_type`). Autodiff of such a dot
+# gives transposed dots with an f32 cotangent, which fall back to the slow path; the VJPs
+# below cast the cotangent to bf16 and write each gradient dot in the forward's form.
+# Where the machine has no bf16 matrix units, XLA:CPU cannot run such a dot ("Unsupported
+# element type for DotThunk: BF16 x BF16 = F32"); there the bf16-rounded operands go into an
+# f32 dot, which computes the same products and sums at float32 speed.
+
+
+def _dot(spec: str, a: jax.Array, b: jax.Array) -> jax.Array:
+    a, b = a.astype(jnp.bfloat16), b.astype(jnp.bfloat16)
+    if not hardware.bf16_matmul_units():
+        a, b = a.astype(jnp.float32), b.astype(jnp.float32)
+    return jnp.einsum(spec, a, b, preferred_element_type=jnp.float32)
+
+
+def _grad_specs(spec: str) -> tuple[str, str, str]:
+    ins, out = spec.split("->")
+    a, b = ins.split(",")
+    return a, b, out
+
+
+@functools.partial(jax.custom_vjp, nondiff_argnums=(0,))
+def bf16_einsum(spec: str, a: jax.Array, b: jax.Array) -> jax.Array:
+    """`einsum(spec, a, b)` with bf16 operands and an f32 result, forward and backward.
+
+    Every index of `spec` must appear in two of its three terms (a contraction, a batch or
+    an output index), so that each gradient is an einsum of the same kind."""
+    return _dot(spec, a, b)
+
+
+def _bf16_einsum_fwd(spec, a, b):
+    return bf16_einsum(spec, a, b), (a, b)
+
+
+def _bf16_einsum_bwd(spec, res, g):
+    a, b = res
+    sa, sb, so = _grad_specs(spec)
+    da, db = _dot(f"{so},{sb}->{sa}", g, b), _dot(f"{sa},{so}->{sb}", a, g)
+    return da.astype(a.dtype), db.astype(b.dtype)
+
+
+bf16_einsum.defvjp(_bf16_einsum_fwd, _bf16_einsum_bwd)
+
+
+_PER_EXAMPLE = {"depth": 0}  # > 0 while a per-example loss is traced under a batch vmap
+
+
+@contextlib.contextmanager
+def per_example_vmap() -> Iterator[None]:
+    """Mark the tracing of a loss that `jax.vmap` maps over examples with shared params
+    (`train.step.update` does): inside it, `bf16_matmul` batches its weight gradient."""
+    _PER_EXAMPLE["depth"] += 1
+    try:
+        yield
+    finally:
+        _PER_EXAMPLE["depth"] -= 1
+
+
+def _matmul(x: jax.Array, w: jax.Array) -> jax.Array:
+    lead = "".join(chr(ord("a") + i) for i in range(x.ndim - 1))
+    return bf16_einsum(f"{lead}k,kn->{lead}n", x, w)
+
+
+@custom_vmap
+def _matmul_shared_w(x: jax.Array, w: jax.Array) -> jax.Array:
+    return _matmul(x, w)
+
+
+@_matmul_shared_w.def_vmap
+def _matmul_shared_w_vmap(axis_size: int, in_batched: list, x: jax.Array, w: jax.Array):
+    x_batched, w_batched = in_batched
+    if not w_batched:  # the batch axis becomes one more leading axis of x
+        return _matmul(x if x_batched else jnp.broadcast_to(x, (axis_size, *x.shape)), w), True
+    if not x_batched:
+        x = jnp.broadcast_to(x, (axis_size, *x.shape))
+    return jax.vmap(_matmul)(x, w), True  # a weight per replica (e.g. vmapped seeds)
+
+
+def bf16_matmul(x: jax.Array, w: jax.Array) -> jax.Array:
+    """`x [..., K] @ w [K, N]` -> f32 [..., N] on bf16 operands (the Dense layers' dot).
+
+    Its weight gradient contracts every leading axis of `x` at once (`...k,...n->kn`).
+    Inside `per_example_vmap()` the example axis of `jax.vmap` becomes one more such axis
+    (a `custom_vmap` rule), so the weight gradient stays one dot over the batch's tokens
+    instead of one small dot per example and a sum. (`custom_vmap` has no reverse mode of
+    its own outside a vmap, hence the explicit marker.)"""
+    if _PER_EXAMPLE["depth"]:
+        return _matmul_shared_w(x, w)
+    return _matmul(x, w)

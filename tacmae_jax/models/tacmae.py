@@ -24,6 +24,7 @@ import numpy as np
 
 from tacmae_jax.config import ModelConfig
 from tacmae_jax.errors import TacMAEError
+from tacmae_jax.hardware import resolve_compute_dtype
 from tacmae_jax.models.vit import MASK_TOKEN_INIT, Decoder, Encoder, Head, masked_mean
 from tacmae_jax.patches import batch_masking, grid_shape, patchify, unpatchify
 
@@ -61,13 +62,16 @@ class TacMAE:
 
     @property
     def dtype(self) -> jnp.dtype:
-        return jnp.dtype(self.cfg.compute_dtype)
+        """The compute dtype (`auto`: bfloat16 where the machine has bf16 matrix units)."""
+        return jnp.dtype(resolve_compute_dtype(self.cfg.compute_dtype))
 
     # -- modules ----------------------------------------------------------------------------
     @functools.cached_property
     def encoder(self) -> Encoder:
         c = self.cfg
-        return Encoder(self.grid_hw, c.enc_dim, c.enc_depth, c.enc_heads, c.mlp_ratio, self.dtype)
+        return Encoder(
+            self.grid_hw, c.enc_dim, c.enc_depth, c.enc_heads, c.mlp_ratio, self.dtype, c.ops
+        )
 
     @functools.cached_property
     def decoder(self) -> Decoder:
@@ -80,6 +84,7 @@ class TacMAE:
             self.patch_dim,
             c.mlp_ratio,
             self.dtype,
+            c.ops,
         )
 
     @functools.cached_property
@@ -89,8 +94,9 @@ class TacMAE:
 
     def init(self, key: jax.Array, rows: tuple[jax.Array, ...] | None = None) -> Params:
         """Fresh float32 params for every part of this variant: the values flax's
-        `Module.init` gives (`flax_init`), drawn as in `draw_params` (jitted, no eager flax
-        init). `rows` (`init_rows`) only help as arguments of a top-level jit."""
+        `Module.init` gives (`flax_init`); with `model.param_init = "fast"` drawn as in
+        `draw_params` (jitted, no eager flax init; `rows` (`init_rows`) only help as
+        arguments of a top-level jit), with "flax" by `flax_init` itself."""
         return _init(self, key, rows)
 
     # -- apply functions (pure in params; jit them or call under jit) -----------------------
@@ -240,6 +246,8 @@ def draw_params(model: TacMAE, key: jax.Array, rows: tuple[jax.Array, ...] | Non
 
 @functools.partial(jax.jit, static_argnums=0)
 def _init(model: TacMAE, key: jax.Array, rows: tuple[jax.Array, ...] | None) -> Params:
+    if model.cfg.param_init == "flax":
+        return flax_init(model, key)
     return draw_params(model, key, rows)
 
 
@@ -281,9 +289,10 @@ def predict_logits(
 def reconstruct(
     model: TacMAE, params: Params, images: jax.Array, key: jax.Array, mask_ratio: float
 ) -> tuple[jax.Array, jax.Array]:
-    """Masked reconstruction for pictures: returns (pred images [B,H,W,C], mask [B,N]).
+    """Masked reconstruction for pictures: returns (pred patches [B, N, P*P*C], mask [B, N]).
 
-    Predictions are in target space (per-patch normalised when `norm_pix_loss` is on; see
+    `model.unpatchify(pred)` gives images [B, H, W, C]. Predictions are in target space
+    (per-patch normalised when `norm_pix_loss` is on; see
     `losses.unnormalize_pred` to map them back to pixels)."""
     keys = jax.random.split(key, images.shape[0])
     m = batch_masking(keys, model.num_patches, mask_ratio)

@@ -1,4 +1,5 @@
-"""The pretraining loop: batches in, jitted steps, metrics as JSON lines, checkpoints, export.
+"""The pretraining loop: batches in, jitted steps, metrics as JSON lines (and TensorBoard
+events, `train.tblog`), checkpoints, export.
 
 `fit` runs on any loader with `iterate(start_step, num_steps) -> (step, batch)` pairs that
 are a pure function of the step; `pretrain` wires it to a prepared data set on disk.
@@ -22,7 +23,8 @@ from tacmae_jax import distributed, fs
 from tacmae_jax.config import Config
 from tacmae_jax.errors import TacMAEError
 from tacmae_jax.models.tacmae import TacMAE
-from tacmae_jax.train import checkpoint, preemption
+from tacmae_jax.train import checkpoint, preemption, tblog
+from tacmae_jax.train import jit as jit_lib
 from tacmae_jax.train.state import abstract_state, create_state, lr_schedule, make_optimizer
 from tacmae_jax.train.step import make_train_step, train_step
 
@@ -89,8 +91,11 @@ def _step_of(line: str) -> float:
 class _MetricsLog:
     """Metrics fetched one step late (keeps dispatch asynchronous), logged every N steps."""
 
-    def __init__(self, path: Path, log_every: int, batch_size: int, last_step: int, bar: Any):
+    def __init__(
+        self, path: Path, log_every: int, batch_size: int, last_step: int, bar: Any, tb=None
+    ):
         self.path, self.log_every, self.batch_size, self.bar = path, log_every, batch_size, bar
+        self.tb = tb  # a tblog.ScalarWriter (main process, train.tensorboard) or None
         self.last_step = last_step
         self.pending: tuple[int, dict[str, jax.Array]] | None = None
         self.last: dict[str, float] = {}
@@ -106,6 +111,8 @@ class _MetricsLog:
         if self.pending is not None:
             self._handle(*self.pending)
             self.pending = None
+        if self.tb is not None:  # events on disk up to every checkpoint
+            self.tb.flush()
 
     def _handle(self, step: int, metrics: dict[str, jax.Array]) -> None:
         values = _fetch(metrics)  # the step after it is already queued, so this rarely waits
@@ -116,12 +123,14 @@ class _MetricsLog:
         done = step - self.n_last
         ips = done * self.batch_size / max(now - self.t_last, 1e-9) if self.n_last else None
         self.t_last, self.n_last = now, step
-        values = {"step": step, **values, "steady_images_per_s": ips}  # from step 1 on
+        values = {"step": step, **values, "images_per_s": ips}  # steady: timed from step 1 on
         self.last = values
         if self.path is None:  # not the main process
             return
         with self.path.open("a") as f:
             f.write(json.dumps(values) + "\n")
+        if self.tb is not None:
+            self.tb.write(values)
         if self.bar is not None:
             self.bar.set_postfix(
                 loss=f"{values['loss']:.4f}",
@@ -146,7 +155,11 @@ def fit(
     workdir = Path(workdir)
     distributed.initialize(cfg.parallel)
     main = jax.process_index() == 0
-    with fs.use_run_dir(workdir, lock=main), preemption.handle_signals():
+    with (
+        fs.use_run_dir(workdir, lock=main),
+        preemption.handle_signals(),
+        jit_lib.cpu_compile(cfg.train.cpu_compile),
+    ):
         return _fit(cfg, workdir, loader, image_shape, num_classes, resume, progress, extra_export)
 
 
@@ -225,7 +238,8 @@ def _run(cfg, workdir, model, tx, schedule, mngr, state, loader, start, progress
         dynamic_ncols=True,
     )
     path = workdir / METRICS_FILE if jax.process_index() == 0 else None
-    log = _MetricsLog(path, t.log_every, t.batch_size, t.steps, bar)
+    tb = tblog.open_writer(workdir, start, t.tensorboard) if path is not None else None
+    log = _MetricsLog(path, t.log_every, t.batch_size, t.steps, bar, tb)
     t0 = t_steady = time.perf_counter()
     with preemption.steps():
         for step, batch in loader.iterate(start, t.steps - start):
@@ -244,6 +258,8 @@ def _run(cfg, workdir, model, tx, schedule, mngr, state, loader, start, progress
                 bar.close()
                 raise preemption.saved(done, mngr.directory)
     log.flush()
+    if tb is not None:
+        tb.close()
     jax.block_until_ready(state)
     bar.close()
     end = time.perf_counter()
