@@ -132,10 +132,11 @@ def get(name: str) -> Ops:
 # f32 dot, which computes the same products and sums at float32 speed.
 
 
-def _dot(spec: str, a: jax.Array, b: jax.Array) -> jax.Array:
-    a, b = a.astype(jnp.bfloat16), b.astype(jnp.bfloat16)
-    if not hardware.bf16_matmul_units():
-        a, b = a.astype(jnp.float32), b.astype(jnp.float32)
+def _dot(spec: str, a: jax.Array, b: jax.Array, bf16: bool) -> jax.Array:
+    if bf16:
+        a, b = a.astype(jnp.bfloat16), b.astype(jnp.bfloat16)
+        if not hardware.bf16_matmul_units():
+            a, b = a.astype(jnp.float32), b.astype(jnp.float32)
     return jnp.einsum(spec, a, b, preferred_element_type=jnp.float32)
 
 
@@ -145,27 +146,38 @@ def _grad_specs(spec: str) -> tuple[str, str, str]:
     return a, b, out
 
 
-@functools.partial(jax.custom_vjp, nondiff_argnums=(0,))
-def bf16_einsum(spec: str, a: jax.Array, b: jax.Array) -> jax.Array:
-    """`einsum(spec, a, b)` with bf16 operands and an f32 result, forward and backward.
+@functools.partial(jax.custom_vjp, nondiff_argnums=(0, 3))
+def vjp_einsum(spec: str, a: jax.Array, b: jax.Array, bf16: bool = False) -> jax.Array:
+    """`einsum(spec, a, b)` -> f32 whose gradients are einsums of the forward's form (no
+    transposed copy of an operand; a weight gradient `...k,...n->kn` as one 2-D contraction
+    over all rows), and with `bf16`, bf16 operands and f32 accumulation in all three dots.
 
     Every index of `spec` must appear in two of its three terms (a contraction, a batch or
     an output index), so that each gradient is an einsum of the same kind."""
-    return _dot(spec, a, b)
+    return _dot(spec, a, b, bf16)
 
 
-def _bf16_einsum_fwd(spec, a, b):
-    return bf16_einsum(spec, a, b), (a, b)
+def _vjp_einsum_fwd(spec, a, b, bf16):
+    return vjp_einsum(spec, a, b, bf16), (a, b)
 
 
-def _bf16_einsum_bwd(spec, res, g):
+def _vjp_einsum_bwd(spec, bf16, res, g):
     a, b = res
     sa, sb, so = _grad_specs(spec)
-    da, db = _dot(f"{so},{sb}->{sa}", g, b), _dot(f"{sa},{so}->{sb}", a, g)
+    da = _dot(f"{so},{sb}->{sa}", g, b, bf16)
+    if sb == "kn" and a.ndim > 2:  # a weight gradient: one contraction over every token row
+        db = _dot("mk,mn->kn", a.reshape(-1, a.shape[-1]), g.reshape(-1, g.shape[-1]), bf16)
+    else:
+        db = _dot(f"{sa},{so}->{sb}", a, g, bf16)
     return da.astype(a.dtype), db.astype(b.dtype)
 
 
-bf16_einsum.defvjp(_bf16_einsum_fwd, _bf16_einsum_bwd)
+vjp_einsum.defvjp(_vjp_einsum_fwd, _vjp_einsum_bwd)
+
+
+def bf16_einsum(spec: str, a: jax.Array, b: jax.Array) -> jax.Array:
+    """`vjp_einsum` on bf16 operands with f32 accumulation, forward and backward."""
+    return vjp_einsum(spec, a, b, True)
 
 
 _PER_EXAMPLE = {"depth": 0}  # > 0 while a per-example loss is traced under a batch vmap
@@ -174,7 +186,7 @@ _PER_EXAMPLE = {"depth": 0}  # > 0 while a per-example loss is traced under a ba
 @contextlib.contextmanager
 def per_example_vmap() -> Iterator[None]:
     """Mark the tracing of a loss that `jax.vmap` maps over examples with shared params
-    (`train.step.update` does): inside it, `bf16_matmul` batches its weight gradient."""
+    (`train.step.update` does): inside it, `matmul` batches its weight gradient."""
     _PER_EXAMPLE["depth"] += 1
     try:
         yield
@@ -182,28 +194,36 @@ def per_example_vmap() -> Iterator[None]:
         _PER_EXAMPLE["depth"] -= 1
 
 
-def _matmul(x: jax.Array, w: jax.Array) -> jax.Array:
+def _einsum_matmul(x: jax.Array, w: jax.Array, bf16: bool) -> jax.Array:
     lead = "".join(chr(ord("a") + i) for i in range(x.ndim - 1))
-    return bf16_einsum(f"{lead}k,kn->{lead}n", x, w)
+    return vjp_einsum(f"{lead}k,kn->{lead}n", x, w, bf16)
 
 
-@custom_vmap
-def _matmul_shared_w(x: jax.Array, w: jax.Array) -> jax.Array:
-    return _matmul(x, w)
+def _shared_weight_matmul(bf16: bool):
+    """`_einsum_matmul` whose vmap over examples with one weight folds the example axis into
+    x's leading axes (so the weight gradient stays one dot)."""
+
+    @custom_vmap
+    def mm(x: jax.Array, w: jax.Array) -> jax.Array:
+        return _einsum_matmul(x, w, bf16)
+
+    @mm.def_vmap
+    def _rule(axis_size: int, in_batched: list, x: jax.Array, w: jax.Array):
+        x_batched, w_batched = in_batched
+        if not x_batched:
+            x = jnp.broadcast_to(x, (axis_size, *x.shape))
+        if not w_batched:
+            return _einsum_matmul(x, w, bf16), True
+        return jax.vmap(lambda u, v: _einsum_matmul(u, v, bf16))(x, w), True  # per replica
+
+    return mm
 
 
-@_matmul_shared_w.def_vmap
-def _matmul_shared_w_vmap(axis_size: int, in_batched: list, x: jax.Array, w: jax.Array):
-    x_batched, w_batched = in_batched
-    if not w_batched:  # the batch axis becomes one more leading axis of x
-        return _matmul(x if x_batched else jnp.broadcast_to(x, (axis_size, *x.shape)), w), True
-    if not x_batched:
-        x = jnp.broadcast_to(x, (axis_size, *x.shape))
-    return jax.vmap(_matmul)(x, w), True  # a weight per replica (e.g. vmapped seeds)
+_SHARED = {True: _shared_weight_matmul(True), False: _shared_weight_matmul(False)}
 
 
-def bf16_matmul(x: jax.Array, w: jax.Array) -> jax.Array:
-    """`x [..., K] @ w [K, N]` -> f32 [..., N] on bf16 operands (the Dense layers' dot).
+def matmul(x: jax.Array, w: jax.Array, bf16: bool = False) -> jax.Array:
+    """`x [..., K] @ w [K, N]` -> f32 [..., N] (the Dense layers' dot) through `vjp_einsum`.
 
     Its weight gradient contracts every leading axis of `x` at once (`...k,...n->kn`).
     Inside `per_example_vmap()` the example axis of `jax.vmap` becomes one more such axis
@@ -211,5 +231,10 @@ def bf16_matmul(x: jax.Array, w: jax.Array) -> jax.Array:
     instead of one small dot per example and a sum. (`custom_vmap` has no reverse mode of
     its own outside a vmap, hence the explicit marker.)"""
     if _PER_EXAMPLE["depth"]:
-        return _matmul_shared_w(x, w)
-    return _matmul(x, w)
+        return _SHARED[bf16](x, w)
+    return _einsum_matmul(x, w, bf16)
+
+
+def bf16_matmul(x: jax.Array, w: jax.Array) -> jax.Array:
+    """`matmul` on bf16 operands with f32 accumulation."""
+    return matmul(x, w, True)

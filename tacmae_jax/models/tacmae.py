@@ -90,7 +90,7 @@ class TacMAE:
     @functools.cached_property
     def head(self) -> Head:
         c = self.cfg
-        return Head(c.head_hidden, self.num_classes, c.head_final_relu, self.dtype)
+        return Head(c.head_hidden, self.num_classes, c.head_final_relu, self.dtype, c.ops)
 
     def init(self, key: jax.Array, rows: tuple[jax.Array, ...] | None = None) -> Params:
         """Fresh float32 params for every part of this variant: the values flax's

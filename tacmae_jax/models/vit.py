@@ -22,24 +22,33 @@ MASK_TOKEN_INIT = nn.initializers.normal(0.02)
 LN_EPS = 1e-6
 
 
-class Bf16Dense(nn.Module):
-    """`nn.Dense`'s parameters (same names, order and init), its dot on bf16 operands with
-    f32 accumulation, forward and backward (`ops.bf16_matmul`); returns bfloat16."""
+class EinsumDense(nn.Module):
+    """`nn.Dense`'s parameters (same names, order and init) through `ops.matmul`: gradients
+    in the forward's form; with `bf16`, bf16 operands and f32 accumulation in every dot
+    (and a bfloat16 result)."""
 
     features: int
+    bf16: bool = False
 
     @nn.compact
     def __call__(self, x: jax.Array) -> jax.Array:
         kernel = self.param("kernel", xavier, (x.shape[-1], self.features))
         bias = self.param("bias", nn.initializers.zeros, (self.features,))
-        return (ops_lib.bf16_matmul(x, kernel) + bias).astype(jnp.bfloat16)
+        y = ops_lib.matmul(x, kernel, self.bf16) + bias
+        return y.astype(jnp.bfloat16 if self.bf16 else jnp.float32)
 
 
-def dense(features: int, dtype: Dtype, name: str | None = None) -> nn.Module:
-    """A Dense layer with the reference MAE init: xavier-uniform weights, zero bias
-    (`Bf16Dense` when the compute dtype is bfloat16)."""
+def dense(
+    features: int, dtype: Dtype, name: str | None = None, ops: str = "fused"
+) -> nn.Module:
+    """A Dense layer with the reference MAE init: xavier-uniform weights, zero bias.
+
+    `EinsumDense` in bfloat16, and in float32 under `model.ops = "fused"`; `nn.Dense` (JAX's
+    own gradient) under "stock"."""
     if jnp.dtype(dtype) == jnp.bfloat16:
-        return Bf16Dense(features, name=name)
+        return EinsumDense(features, True, name=name)
+    if ops == "fused":
+        return EinsumDense(features, False, name=name)
     return nn.Dense(features, dtype=dtype, kernel_init=xavier, name=name)
 
 
@@ -78,7 +87,7 @@ class Attention(nn.Module):
     @nn.compact
     def __call__(self, x: jax.Array, keep: jax.Array | None = None) -> jax.Array:
         head_dim = self.dim // self.heads
-        qkv = dense(3 * self.dim, self.dtype, "qkv")(x)
+        qkv = dense(3 * self.dim, self.dtype, "qkv", self.ops)(x)
         # split (its gradient is one concatenate), not index (three pads and a sum)
         split = jnp.split(qkv, 3, axis=-1)
         q, k, v = (t.reshape(*x.shape[:-1], self.heads, head_dim) for t in split)
@@ -97,7 +106,7 @@ class Attention(nn.Module):
         else:
             out = jnp.einsum("...hqk,...khd->...qhd", weights, v)
         out = out.reshape(*x.shape[:-1], self.dim)
-        return dense(self.dim, self.dtype, "proj")(out)
+        return dense(self.dim, self.dtype, "proj", self.ops)(out)
 
 
 class Mlp(nn.Module):
@@ -110,9 +119,9 @@ class Mlp(nn.Module):
 
     @nn.compact
     def __call__(self, x: jax.Array) -> jax.Array:
-        h = dense(self.hidden, self.dtype, "fc1")(x)
+        h = dense(self.hidden, self.dtype, "fc1", self.ops)(x)
         h = ops_lib.get(self.ops).gelu(h)
-        return dense(self.dim, self.dtype, "fc2")(h)
+        return dense(self.dim, self.dtype, "fc2", self.ops)(h)
 
 
 class Block(nn.Module):
@@ -185,7 +194,7 @@ class Encoder(nn.Module):
             patches, pos = gather_tokens(patches, ids_keep), gather_tokens(pos, ids_keep)
         if keep is not None:  # hidden pixels never enter (not even as 0 x inf in attention)
             patches = jnp.where(keep[..., None], patches, 0)
-        x = dense(self.dim, self.dtype, "patch_embed")(patches.astype(self.dtype)) + pos
+        x = dense(self.dim, self.dtype, "patch_embed", self.ops)(patches.astype(self.dtype)) + pos
         for i in range(self.depth):
             x = self._block(i)(x, keep)
         return LayerNorm(self.dtype, self.ops, name="norm")(x)
@@ -213,7 +222,7 @@ class Decoder(nn.Module):
 
     @nn.compact
     def __call__(self, latents: jax.Array, ids_restore: jax.Array) -> jax.Array:
-        x = dense(self.dim, self.dtype, "embed")(latents)
+        x = dense(self.dim, self.dtype, "embed", self.ops)(latents)
         n = ids_restore.shape[-1]
         mask_token = self.param("mask_token", MASK_TOKEN_INIT, (self.dim,))
         fill = jnp.broadcast_to(
@@ -224,7 +233,7 @@ class Decoder(nn.Module):
         for i in range(self.depth):
             x = self._block(i)(x)
         x = LayerNorm(self.dtype, self.ops, name="norm")(x)
-        return dense(self.patch_dim, self.dtype, "pred")(x).astype(jnp.float32)
+        return dense(self.patch_dim, self.dtype, "pred", self.ops)(x).astype(jnp.float32)
 
 
 class Head(nn.Module):
@@ -239,10 +248,11 @@ class Head(nn.Module):
     num_classes: int
     final_relu: bool = True
     dtype: Dtype = jnp.float32
+    ops: str = "fused"
 
     @nn.compact
     def __call__(self, latents: jax.Array, keep: jax.Array | None = None) -> jax.Array:
         pooled = masked_mean(latents, keep).astype(self.dtype)
-        h = nn.relu(dense(self.hidden, self.dtype, "fc1")(pooled))
-        logits = dense(self.num_classes, self.dtype, "fc2")(h).astype(jnp.float32)
+        h = nn.relu(dense(self.hidden, self.dtype, "fc1", self.ops)(pooled))
+        logits = dense(self.num_classes, self.dtype, "fc2", self.ops)(h).astype(jnp.float32)
         return nn.relu(logits) if self.final_relu else logits
