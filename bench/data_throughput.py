@@ -22,9 +22,9 @@ from pathlib import Path
 import numpy as np
 
 from tacmae_jax import config as config_lib
-from tacmae_jax import data
-from tacmae_jax.data import synth
+from tacmae_jax import data, sim
 from tacmae_jax.data.writer import DatasetWriter, field_window
+from tacmae_jax.sim import synth
 
 
 def bench_taxim(cfg, batches: int = 6) -> dict:
@@ -60,7 +60,7 @@ def bench_synth_events(cfg, events: int = 24) -> dict:
     synth.Renderer(s).reference()  # warm
     with tempfile.TemporaryDirectory() as tmp:
         t0 = time.perf_counter()
-        data.synthesize(small, Path(tmp) / "ds", progress=False)
+        sim.synthesize(small, Path(tmp) / "ds", progress=False)
         dt = time.perf_counter() - t0
     n = s.num_classes * s.events_per_class
     total = cfg.data.synth.num_classes * cfg.data.synth.events_per_class

@@ -171,14 +171,14 @@ def _add_contact_arg(p: argparse.ArgumentParser) -> None:
 
 
 def _cmd_synth(args: argparse.Namespace) -> int:
-    from tacmae_jax import data
+    from tacmae_jax import data, sim
     from tacmae_jax.data import signal
 
     if args.workers < 1:
         raise TacMAEError(f"--workers must be at least 1, got {args.workers}")
     fs.check_run_dir(args.out, "--out")
     cfg = _contact_config(args)
-    out = data.synthesize(
+    out = sim.synthesize(
         cfg, args.out, progress=not args.quiet, workers=args.workers, overwrite=args.overwrite
     )
     if args.preview:

@@ -34,6 +34,6 @@ def configs_dir():
 @pytest.fixture(scope="session")
 def tiny_data_dir(tmp_path_factory, tiny_cfg):
     """The tiny config's simulated data set, synthesized once per session (about 10 s)."""
-    from tacmae_jax import data
+    from tacmae_jax import sim
 
-    return data.synthesize(tiny_cfg, tmp_path_factory.mktemp("tinydata") / "ds", progress=False)
+    return sim.synthesize(tiny_cfg, tmp_path_factory.mktemp("tinydata") / "ds", progress=False)

@@ -297,7 +297,7 @@ def test_failed_dataset_write_keeps_previous(tiny_cfg, tiny_data_dir, tmp_path, 
 
     import cv2
 
-    from tacmae_jax import data
+    from tacmae_jax import data, sim
 
     out = tmp_path / "ds"
     shutil.copytree(tiny_data_dir, out)
@@ -311,7 +311,7 @@ def test_failed_dataset_write_keeps_previous(tiny_cfg, tiny_data_dir, tmp_path, 
 
     monkeypatch.setattr(cv2, "imwrite", imwrite)
     with pytest.raises(TacMAEError, match="could not be written"):
-        data.synthesize(tiny_cfg, out, progress=False, overwrite=True)
+        sim.synthesize(tiny_cfg, out, progress=False, overwrite=True)
     assert sorted(p.relative_to(out) for p in out.rglob("*")) == before
     assert not [p for p in tmp_path.iterdir() if p.name.startswith(".")]
     data.load_dataset(out)
@@ -384,13 +384,13 @@ def test_unusable_paths_are_one_line_errors(command, configs_dir, tmp_path, caps
 
 
 def test_overwrite_never_replaces_a_foreign_folder(tiny_cfg, tmp_path):
-    from tacmae_jax import data
+    from tacmae_jax import sim
 
     foreign = tmp_path / "mine"
     foreign.mkdir()
     (foreign / "thesis.tex").write_text("years of work")
     with pytest.raises(TacMAEError, match="not a data set"):
-        data.synthesize(tiny_cfg, foreign, progress=False, overwrite=True)
+        sim.synthesize(tiny_cfg, foreign, progress=False, overwrite=True)
     assert (foreign / "thesis.tex").read_text() == "years of work"
 
 

@@ -2,7 +2,7 @@
 
 Each runs in a fresh kernel (this interpreter) in its own temporary folder, so nothing is
 written into the repository; the folder is seeded with the session's tiny simulated data set,
-which is what the notebooks' `data.synthesize` call would make (it keeps a matching data set).
+which is what the notebooks' `sim.synthesize` call would make (it keeps a matching data set).
 Kernels inherit the environment, so the session's persistent XLA cache (conftest) is shared.
 """
 

@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from tacmae_jax import config as config_lib
-from tacmae_jax import data
+from tacmae_jax import data, sim
 from tacmae_jax.config import SelectConfig
 from tacmae_jax.data import select, writer
 from tacmae_jax.errors import TacMAEError
@@ -149,21 +149,21 @@ def test_folder_without_summary_does_not_load(tmp_path):
 
 
 def test_ensure_dataset_reuses_given_and_synthesized(tiny_cfg, tiny_data_dir, tmp_path):
-    assert data.ensure_dataset(tiny_cfg, tmp_path, str(tiny_data_dir)) == tiny_data_dir
+    assert sim.ensure_dataset(tiny_cfg, tmp_path, str(tiny_data_dir)) == tiny_data_dir
     with pytest.raises(TacMAEError):
-        data.ensure_dataset(tiny_cfg, tmp_path, str(tmp_path / "missing"))
+        sim.ensure_dataset(tiny_cfg, tmp_path, str(tmp_path / "missing"))
     wrong = config_lib.replace(tiny_cfg, data={"image_size": (64, 64)}, model={"patch_size": 8})
     with pytest.raises(TacMAEError, match="images are 32x32"):
-        data.ensure_dataset(wrong, tmp_path, str(tiny_data_dir))
+        sim.ensure_dataset(wrong, tmp_path, str(tiny_data_dir))
     small = config_lib.replace(
         tiny_cfg,
         data={"synth": dataclasses.replace(tiny_cfg.data.synth, num_classes=2, events_per_class=3)},
     )
-    path = data.ensure_dataset(small, tmp_path / "run", progress=False)
+    path = sim.ensure_dataset(small, tmp_path / "run", progress=False)
     assert path == tmp_path / "run" / "data" and data.load_dataset(path).num_classes == 2
     stamp = os.stat(path / "dataset.json").st_mtime_ns
-    assert data.ensure_dataset(small, tmp_path / "run", progress=False) == path
+    assert sim.ensure_dataset(small, tmp_path / "run", progress=False) == path
     assert os.stat(path / "dataset.json").st_mtime_ns == stamp  # reused, not rewritten
     other = config_lib.replace(small, data={"synth": dataclasses.replace(small.data.synth, seed=5)})
-    data.ensure_dataset(other, tmp_path / "run", progress=False)
+    sim.ensure_dataset(other, tmp_path / "run", progress=False)
     assert os.stat(path / "dataset.json").st_mtime_ns != stamp  # settings changed: remade

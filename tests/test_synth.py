@@ -11,7 +11,7 @@ import pytest
 from tacmae_jax import config as config_lib
 from tacmae_jax.cli import main
 from tacmae_jax.config import SynthConfig
-from tacmae_jax.data import synth, textures
+from tacmae_jax.sim import synth, textures
 
 PX = 18.88 / 160  # mm per pixel at the default render size
 HW = (120, 160)
@@ -182,13 +182,13 @@ def _digest(root):
 
 
 def test_synthesize_tiny_is_complete_and_byte_identical(tiny_cfg, tiny_data_dir, tmp_path):
-    from tacmae_jax import data
+    from tacmae_jax import sim
 
     info = json.loads((tiny_data_dir / "dataset.json").read_text())
     by = info["counts"]["by_role_split"]
     assert all(by[r][s] > 0 for r in ("adequate", "partial") for s in ("train", "val", "test"))
     assert info["source"] == "synth" and len(info["class_names"]) == 4
-    again = data.synthesize(tiny_cfg, tmp_path / "again", progress=False)
+    again = sim.synthesize(tiny_cfg, tmp_path / "again", progress=False)
     assert (again / "manifest.csv").read_bytes() == (tiny_data_dir / "manifest.csv").read_bytes()
     assert _digest(again) == _digest(tiny_data_dir)
 
@@ -272,7 +272,7 @@ def test_cli_synth_workers_2_equals_workers_1(tiny_data_dir, tmp_path, configs_d
 def test_interrupted_multi_worker_synth_leaves_nothing(tiny_cfg_small, tmp_path, monkeypatch):
     import multiprocessing
 
-    from tacmae_jax import data
+    from tacmae_jax import sim
     from tacmae_jax.data.writer import DatasetWriter
 
     calls = []
@@ -286,6 +286,6 @@ def test_interrupted_multi_worker_synth_leaves_nothing(tiny_cfg_small, tmp_path,
 
     monkeypatch.setattr(DatasetWriter, "add_event", add_then_interrupt)
     with pytest.raises(KeyboardInterrupt):
-        data.synthesize(tiny_cfg_small, tmp_path / "ds", progress=False, workers=2)
+        sim.synthesize(tiny_cfg_small, tmp_path / "ds", progress=False, workers=2)
     assert list(tmp_path.iterdir()) == []  # no data set, no temporary folder
     assert multiprocessing.active_children() == []  # the workers are gone

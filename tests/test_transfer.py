@@ -11,7 +11,7 @@ import pytest
 
 import tacmae_jax as tm
 from tacmae_jax import cli, config, data
-from tacmae_jax.data import objects
+from tacmae_jax.sim import objects
 from tacmae_jax.train import finetune
 
 # --- layer-wise lr decay --------------------------------------------------------------------
@@ -221,8 +221,8 @@ def test_classifier_round_trip_matches_the_evaluator(tiny_study, tiny_cfg):
 @pytest.mark.slow
 def test_classifier_preprocesses_raw_sensor_frames(tiny_study, tiny_run):
     """A raw render-size frame gives what the data-set writer would have stored and fed."""
-    from tacmae_jax.data import synth
     from tacmae_jax.data.writer import field_window, to_stored
+    from tacmae_jax.sim import synth
 
     out, _ = tiny_study
     cfg = config.from_json((out / "config.json").read_text())

@@ -1,7 +1,8 @@
-"""Tactile data: taxim-simulated fabric presses, contact area, selection, splits, loaders.
+"""Tactile data sets: the on-disk format and loader, contact area, selection, splits, the atomic
+writer, and readers for real recordings. The simulator that writes data sets is `tacmae_jax.sim`.
 
-from tacmae_jax import data
-path = data.ensure_dataset(cfg, workdir)          # synthesize once, or a given folder
+from tacmae_jax import data, sim
+path = sim.ensure_dataset(cfg, workdir)           # a given folder, or the simulated default
 ds = data.load_dataset(path)
 train = ds.select(role="adequate", split="train")
 loader = data.TrainLoader(train, 64, seed=0, normalize="raw", augment=True, prefetch=2)
@@ -14,11 +15,11 @@ from tacmae_jax.data.dataset import (
     SPLITS,
     Dataset,
     TrainLoader,
+    describe,
     load_dataset,
     normalize_images,
 )
 from tacmae_jax.data.ingest import prepare
-from tacmae_jax.data.pipeline import describe, ensure_dataset, synthesize
 from tacmae_jax.data.preview import write_preview
 from tacmae_jax.data.select import assign_splits, select_frames
 
@@ -33,12 +34,10 @@ __all__ = [
     "contact_fraction",
     "contact_mask",
     "describe",
-    "ensure_dataset",
     "load_dataset",
     "mask_iou",
     "normalize_images",
     "prepare",
     "select_frames",
-    "synthesize",
     "write_preview",
 ]

@@ -207,6 +207,21 @@ def read_info(root: Path) -> dict:
     return info
 
 
+def describe(path: str | Path) -> str:
+    """One line: images per role and split, classes, events."""
+    info = read_info(Path(path))
+    c = info["counts"]
+    parts = [
+        f"{role} " + "/".join(str(c["by_role_split"][role][s]) for s in ("train", "val", "test"))
+        for role in ("adequate", "partial")
+    ]
+    return (
+        f"{path}: {c['images']} images from {c['events']} events, "
+        f"{len(info['class_names'])} classes; train/val/test {', '.join(parts)}"
+        + (f"; skipped {len(info['skipped'])} bad inputs" if info.get("skipped") else "")
+    )
+
+
 def _parse_row(row: dict, line: int, path: Path, num_classes: int) -> dict:
     where = f"{path} line {line}"
     try:

@@ -19,8 +19,8 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from tacmae_jax.data import synth
-from tacmae_jax.data.textures import _rotate, grid_mm
+from tacmae_jax.sim import synth
+from tacmae_jax.sim.textures import _rotate, grid_mm
 
 KINDS = ("sphere", "cylinder", "flat")
 _FAR_MM = 10.0  # off the indenter: far from the gel

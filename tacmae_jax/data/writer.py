@@ -21,7 +21,7 @@ import cv2
 import numpy as np
 
 from tacmae_jax.config import Config
-from tacmae_jax.data.dataset import COLUMNS, FORMAT, ROLES, SPLITS, VERSION
+from tacmae_jax.data.dataset import COLUMNS, FORMAT, ROLES, SPLITS, VERSION, read_info
 from tacmae_jax.data.select import assign_splits, select_frames
 from tacmae_jax.errors import TacMAEError
 
@@ -71,7 +71,7 @@ def _write_png(path: Path, img: np.ndarray) -> None:
 
 
 def data_settings(cfg: Config, source: str) -> dict:
-    """What a data set depends on; `ensure_dataset` reuses a folder only if these match."""
+    """What a data set depends on; a folder is reused only if these match (`settings_match`)."""
     d = cfg.data
     out = {
         "source": source,
@@ -90,6 +90,28 @@ def data_settings(cfg: Config, source: str) -> dict:
             for k, v in dataclasses.asdict(d.synth).items()
         }
     return out
+
+
+def settings_match(out: Path, cfg: Config, source: str) -> bool:
+    """Is `out` a complete data set made with the settings `cfg` would use?"""
+    try:
+        info = read_info(out)
+    except TacMAEError:
+        return False
+    want = json.loads(json.dumps(data_settings(cfg, source)))
+    return info.get("settings") == want
+
+
+def check_compatible(path: Path, cfg: Config) -> None:
+    """The data set's image size and channels must be what the model is configured for."""
+    info = read_info(path)
+    size, ch = list(info["image_size"]), info["channels"]
+    if size != list(cfg.data.image_size) or ch != cfg.data.channels:
+        raise TacMAEError(
+            f"{path}: images are {size[0]}x{size[1]}x{ch}, the config wants "
+            f"{cfg.data.image_size[0]}x{cfg.data.image_size[1]}x{cfg.data.channels} "
+            "(re-run tacmae synth/prepare with this config)"
+        )
 
 
 def _pid_alive(pid: int) -> bool:

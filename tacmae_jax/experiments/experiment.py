@@ -141,11 +141,11 @@ def _run_experiment(
 ) -> dict:
     from tqdm.auto import tqdm
 
-    from tacmae_jax import data
+    from tacmae_jax import data, sim
 
     t_start = time.perf_counter()
     _check_experiment_workdir(workdir, cfg)
-    path = data.ensure_dataset(cfg, workdir, data_dir, progress=progress)
+    path = sim.ensure_dataset(cfg, workdir, data_dir, progress=progress)
     ds = data.load_dataset(path)
     evdata = protocol.load_eval_data(ds, cfg.data.normalize, source=path, contact=cfg.data.contact)
     if tuple(ds.image_shape) != (*cfg.data.image_size, cfg.data.channels):

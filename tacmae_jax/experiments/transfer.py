@@ -334,7 +334,7 @@ def _run_transfer(
     encoder_run: str | Path, workdir: Path, transfer_cfg: Config | None, progress: bool
 ) -> dict:
     from tacmae_jax import data
-    from tacmae_jax.data import objects
+    from tacmae_jax.sim import objects
     from tacmae_jax.train.checkpoint import write_config
 
     t_start = time.perf_counter()

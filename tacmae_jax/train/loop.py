@@ -296,15 +296,15 @@ def pretrain(
 
 
 def _pretrain(cfg: Config, workdir: Path, data_dir, resume: bool, progress: bool) -> FitResult:
-    from tacmae_jax import data
+    from tacmae_jax import data, sim
 
     main = jax.process_index() == 0
     if main:
         checkpoint.write_config(workdir, cfg)  # refuse a workdir of another run before any work
-        path = data.ensure_dataset(cfg, workdir, data_dir, progress=progress)
+        path = sim.ensure_dataset(cfg, workdir, data_dir, progress=progress)
     checkpoint.barrier("tacmae_data_ready")  # other processes then find the finished data set
     if not main:
-        path = data.ensure_dataset(cfg, workdir, data_dir, progress=False)
+        path = sim.ensure_dataset(cfg, workdir, data_dir, progress=False)
     ds = data.load_dataset(path)
     train = ds.select(role="adequate", split="train")
     if len(train) == 0:

@@ -36,8 +36,8 @@ import cv2
 import numpy as np
 
 from tacmae_jax.config import Config, SynthConfig
-from tacmae_jax.data import textures
 from tacmae_jax.data.writer import field_window
+from tacmae_jax.sim import textures
 
 # Marker grid of the gel (fixed per sensor): spacing, dot radius (mm), darkness.
 MARKER_SPACING_MM = 1.3

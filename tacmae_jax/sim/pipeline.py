@@ -1,4 +1,5 @@
-"""From a config to a data set on disk: `synthesize` (taxim) and `ensure_dataset`."""
+"""From a config to a simulated data set on disk: `synthesize` (taxim, through the data-set
+writer) and `ensure_dataset` (a given folder, or the simulated default made once)."""
 
 from __future__ import annotations
 
@@ -6,7 +7,6 @@ import collections
 import contextlib
 import functools
 import itertools
-import json
 import multiprocessing
 import os
 import sys
@@ -17,11 +17,11 @@ from pathlib import Path
 from tqdm import tqdm
 
 from tacmae_jax.config import Config, SynthConfig
-from tacmae_jax.data import synth, textures
 from tacmae_jax.data.contact import event_fractions
-from tacmae_jax.data.dataset import load_dataset, read_info
-from tacmae_jax.data.writer import DatasetWriter, data_settings, field_window
+from tacmae_jax.data.dataset import load_dataset
+from tacmae_jax.data.writer import DatasetWriter, check_compatible, field_window, settings_match
 from tacmae_jax.errors import TacMAEError
+from tacmae_jax.sim import synth, textures
 
 
 def _measure_chunk(cfg: Config, chunk: list[synth.EventSpec], r: synth.Renderer) -> list[dict]:
@@ -54,8 +54,7 @@ def _measure_chunk(cfg: Config, chunk: list[synth.EventSpec], r: synth.Renderer)
 
 def _worker_init(parent_pid: int, xla_cache: str | None) -> None:
     """Spawned worker: no Ctrl-C of its own (the parent stops it), the parent's compilation
-    cache, and an exit if the parent dies. (Single-threaded XLA and OpenCV in the workers
-    made no difference on 2 cores, in CPU time or wall time, so the defaults stay.)"""
+    cache, and an exit if the parent dies."""
     import signal
     import threading
     import time
@@ -142,7 +141,7 @@ def synthesize(
     if workers < 1:
         raise TacMAEError(f"workers must be at least 1, got {workers}")
     out = Path(out_dir)
-    if not overwrite and _matches(out, cfg, "synth"):
+    if not overwrite and settings_match(out, cfg, "synth"):
         return out
     s = cfg.data.synth
     specs = synth.event_specs(s)
@@ -163,28 +162,6 @@ def synthesize(
         return w.commit()
 
 
-def _matches(out: Path, cfg: Config, source: str) -> bool:
-    """Is `out` a complete data set made with the settings `cfg` would use?"""
-    try:
-        info = read_info(out)
-    except TacMAEError:
-        return False
-    want = json.loads(json.dumps(data_settings(cfg, source)))
-    return info.get("settings") == want
-
-
-def check_compatible(path: Path, cfg: Config) -> None:
-    """The data set's image size and channels must be what the model is configured for."""
-    info = read_info(path)
-    size, ch = list(info["image_size"]), info["channels"]
-    if size != list(cfg.data.image_size) or ch != cfg.data.channels:
-        raise TacMAEError(
-            f"{path}: images are {size[0]}x{size[1]}x{ch}, the config wants "
-            f"{cfg.data.image_size[0]}x{cfg.data.image_size[1]}x{cfg.data.channels} "
-            "(re-run tacmae synth/prepare with this config)"
-        )
-
-
 def ensure_dataset(
     cfg: Config, workdir: str | Path, data_dir: str | None = None, progress: bool = True
 ) -> Path:
@@ -198,21 +175,6 @@ def ensure_dataset(
         check_compatible(path, cfg)
         return path
     path = Path(workdir) / "data"
-    if not _matches(path, cfg, "synth"):
+    if not settings_match(path, cfg, "synth"):
         synthesize(cfg, path, progress=progress, overwrite=True)
     return path
-
-
-def describe(path: str | Path) -> str:
-    """One line: images per role and split, classes, events."""
-    info = read_info(Path(path))
-    c = info["counts"]
-    parts = [
-        f"{role} " + "/".join(str(c["by_role_split"][role][s]) for s in ("train", "val", "test"))
-        for role in ("adequate", "partial")
-    ]
-    return (
-        f"{path}: {c['images']} images from {c['events']} events, "
-        f"{len(info['class_names'])} classes; train/val/test {', '.join(parts)}"
-        + (f"; skipped {len(info['skipped'])} bad inputs" if info.get("skipped") else "")
-    )

@@ -36,12 +36,12 @@ from tqdm import tqdm
 
 from tacmae_jax import config as config_lib
 from tacmae_jax.config import Config, TransferConfig
-from tacmae_jax.data import synth
 from tacmae_jax.data.contact import event_fractions
 from tacmae_jax.data.dataset import read_info
-from tacmae_jax.data.textures import _rotate, grid_mm, smooth_noise
 from tacmae_jax.data.writer import DatasetWriter, field_window
 from tacmae_jax.errors import TacMAEError
+from tacmae_jax.sim import synth
+from tacmae_jax.sim.textures import _rotate, grid_mm, smooth_noise
 
 FINETUNE_DIR = "finetune"
 ATTEMPTS_DIR = "attempts"
