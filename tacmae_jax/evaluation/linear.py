@@ -1,9 +1,16 @@
-"""The linear probe of the reference MAE: non-affine feature normalisation, then a linear
-classifier (init std 0.01), trained on frozen features and selected on a validation split.
+"""A linear probe on frozen features: each feature standardised with the training set's mean
+and variance (computed once, no affine), then a linear classifier (init std 0.01) trained with
+SGD and selected on a validation split.
 
-The whole fit is one jitted program: epochs of SGD with momentum and a cosine schedule over
-shuffled minibatches (`lax.scan`), validation accuracy after every epoch, and the weights of
-the best validation epoch kept (ties go to the earliest).
+It is not the reference MAE's probe (facebookresearch/mae `main_linprobe.py`), which puts a
+non-affine BatchNorm before the linear layer (batch statistics while training, running ones
+after) and trains it with LARS: here the normalisation is fixed data-set statistics and the
+optimizer is SGD with momentum 0.9, a cosine schedule and optional weight decay, as a cheap,
+deterministic probe for small data sets.
+
+The whole fit is one jitted program: epochs of SGD over shuffled minibatches (`lax.scan`),
+validation accuracy after every epoch, and the weights of the best validation epoch kept (ties
+go to the earliest).
 """
 
 from __future__ import annotations
@@ -16,7 +23,7 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
-BN_EPS = 1e-6
+NORM_EPS = 1e-6
 
 
 @dataclasses.dataclass(frozen=True)
@@ -29,7 +36,7 @@ class LinearProbe:
     val_accuracy: float
 
     def logits(self, feats: np.ndarray) -> np.ndarray:
-        z = (feats - self.mean) / np.sqrt(self.var + BN_EPS)
+        z = (feats - self.mean) / np.sqrt(self.var + NORM_EPS)
         return z @ self.w + self.b
 
     def predict(self, feats: np.ndarray) -> np.ndarray:
@@ -63,8 +70,8 @@ def fit_linear_probe(
     """Fit on (train_x [N, F], train_y [N]); select the epoch by accuracy on the val split."""
     train_x = np.asarray(train_x, np.float32)
     mean, var = train_x.mean(0), train_x.var(0)
-    z = (train_x - mean) / np.sqrt(var + BN_EPS)
-    zv = (np.asarray(val_x, np.float32) - mean) / np.sqrt(var + BN_EPS)
+    z = (train_x - mean) / np.sqrt(var + NORM_EPS)
+    zv = (np.asarray(val_x, np.float32) - mean) / np.sqrt(var + NORM_EPS)
     bs = int(min(batch_size, len(z)))
     w, b, best_epoch, best_acc = _fit(
         jnp.asarray(z),

@@ -13,13 +13,12 @@ domed `gelsight` gel, height <= gel height, not <= 0, or a flat press would touc
 at once) by at least `TRUE_CONTACT_MM`, with gaps between touching threads narrower than
 2 x `TRUE_CLOSE_MM` bridged (the apparent contact area that `findContours` measures).
 taxim's `contact_scale` is lowered to 0.05 so the gel takes the fabric's shape over that
-whole area. Detection agrees with it (`bench/data_throughput.py --contact`, 80 held-out
-presses per gel) to IoU 0.86 / fraction MAE 0.03 on the domed `gelsight` gel and to IoU
-0.84 / MAE 0.04 on the flat `gelsight_mini` gel (bench/RESULTS.md). A flat gel pressed flat keeps
-its normals, so taxim shows only the fabric's own relief there and weakly textured contact
-stays below any threshold that noise allows (full-contact frames of flat placements are
-under-detected by 2-4% of the field), and beside thin contact bands taxim's deformation
-spreads past the truth (low-contact frames read about 1 point too large).
+whole area. How well detection agrees with this truth, per gel, is measured on held-out
+presses by `bench/data_throughput.py --contact` (bench/RESULTS.md). Two known gaps: a flat gel
+pressed flat keeps its normals, so taxim shows only the fabric's own relief there and weakly
+textured contact stays below any threshold that noise allows (full-contact frames of flat
+placements are slightly under-detected); beside thin contact bands taxim's deformation spreads
+past the truth (low-contact frames read slightly too large).
 """
 
 from __future__ import annotations
