@@ -37,3 +37,51 @@ def tiny_data_dir(tmp_path_factory, tiny_cfg):
     from tacmae_jax import sim
 
     return sim.synthesize(tiny_cfg, tmp_path_factory.mktemp("tinydata") / "ds", progress=False)
+
+
+# --- runs (test_end_to_end, test_transfer, test_notebooks) ------------------------------------
+
+
+@pytest.fixture(scope="session")
+def tiny_run(tmp_path_factory, configs_dir):
+    """`tacmae pretrain` of the tiny config without --data (it simulates its own data set into
+    `<run>/data`), once per session: test_end_to_end checks the run, test_transfer fine-tunes
+    and classifies with its encoder, and 03_your_data loads it as the saved encoder.
+    Returns the run folder and the argv that made it."""
+    from tacmae_jax import cli
+
+    run = tmp_path_factory.mktemp("pretrain") / "run"
+    argv = ["pretrain", "--config", str(configs_dir / "tiny.py"), "--workdir", str(run), "--quiet"]
+    assert cli.main(argv) == 0
+    return run, argv
+
+
+@pytest.fixture(scope="session")
+def easy_data_dir(tmp_path_factory, tiny_cfg):
+    """A data set in the on-disk format where learning is certain: 4 classes of presses whose
+    contact disk has the class's own colour (red, green, blue, yellow) on a grey gel, 10
+    presses per class growing from 5% to 85% of the field, written through the data writer."""
+    import numpy as np
+
+    from tacmae_jax.data.writer import DatasetWriter
+
+    colours = [(200, 60, 60), (60, 200, 60), (60, 60, 200), (200, 200, 60)]
+    h, w = tiny_cfg.data.image_size
+    yy, xx = np.mgrid[:h, :w]
+    rng = np.random.default_rng(0)
+    out = tmp_path_factory.mktemp("easydata") / "ds"
+    names = ["red", "green", "blue", "yellow"]
+    with DatasetWriter(out, tiny_cfg, source="prepare", class_names=names) as wr:
+        for label, colour in enumerate(colours):
+            for e in range(10):
+                ref = np.clip(128 + rng.normal(0, 4, (h, w, 3)), 0, 255).astype(np.uint8)
+                cy, cx = h / 2 + rng.uniform(-2, 2), w / 2 + rng.uniform(-2, 2)
+                frames, fractions = [], []
+                for share in (0.05, 0.15, 0.25, 0.35, 0.6, 0.85):
+                    disk = (yy - cy) ** 2 + (xx - cx) ** 2 <= share * h * w / np.pi
+                    f = ref.copy()
+                    f[disk] = np.clip(np.array(colour) + rng.normal(0, 8, (disk.sum(), 3)), 0, 255)
+                    frames.append(f)
+                    fractions.append(float(disk.mean()))
+                wr.add_event(f"{names[label]}_{e:02d}", label, "", ref, frames, fractions)
+        return wr.commit()

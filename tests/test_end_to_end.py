@@ -2,6 +2,7 @@
 
 import json
 
+import numpy as np
 import pytest
 
 from tacmae_jax import cli
@@ -13,11 +14,11 @@ def tiny_data(tiny_data_dir):
 
 
 @pytest.mark.slow
-def test_pretrain_standalone_then_probe(tmp_path, configs_dir, capsys):
-    """No --data: the tiny config simulates its own data set into the workdir."""
-    run = tmp_path / "run"
-    argv = ["pretrain", "--config", str(configs_dir / "tiny.py"), "--workdir", str(run), "--quiet"]
-    assert cli.main(argv) == 0
+def test_pretrain_standalone_then_probe(tiny_run, easy_data_dir, capsys):
+    """No --data: the tiny config simulates its own data set into the workdir (conftest). Its
+    accuracies on the 4 fabrics are not certain after 30 steps; the probe's on data whose
+    classes differ by colour is (conftest `easy_data_dir`)."""
+    run, argv = tiny_run
     assert (run / "data" / "manifest.csv").is_file()
     assert (run / "export" / "model.json").is_file() and (run / "loss.png").is_file()
     rows = [json.loads(ln) for ln in (run / "metrics.jsonl").read_text().splitlines()]
@@ -31,7 +32,14 @@ def test_pretrain_standalone_then_probe(tmp_path, configs_dir, capsys):
     out = capsys.readouterr().out
     assert "linear probe on partial contact" in out
     res = json.loads((run / "probe.json").read_text())
-    assert 0.0 <= res["zero_shot"] <= 1.0 and 0.0 <= res["finetune"] <= 1.0
+    m = res["modes"]["all"]  # the headline numbers are the per-frame results of the `all` mode
+    assert res["zero_shot"] == pytest.approx(np.mean(m["zero_shot_correct"]))
+    assert res["finetune"] == pytest.approx(np.mean(m["finetune_correct"]))
+    # the same encoder, probed where learning is certain: well above chance (0.25)
+    assert cli.main(["probe", "--workdir", str(run), "--data", str(easy_data_dir)]) == 0
+    easy = json.loads((run / "probe.json").read_text())
+    assert easy["data_dir"] == str(easy_data_dir)
+    assert easy["finetune"] >= 0.75, easy
 
 
 def test_probe_without_finished_run_is_exit_2(tmp_path, capsys):
@@ -85,8 +93,9 @@ def test_tiny_experiment_end_to_end_and_resume(tmp_path, configs_dir, tiny_data,
     assert study["encoders"][0].endswith("runs/tacmae/seed0")
     main = {"tacmae", "mae", "vit", "yuan", "cao", "oracle"}
     assert set(res["rows"]) >= main | {"sweep_0.50", "sweep_0.70"}
-    for row in res["rows"].values():
-        assert 0 <= row["zero_shot"][0] <= 100 and 0 <= row["finetune"][0] <= 100
+    for name, row in res["rows"].items():  # the headline numbers are the `all` cells (eval.input)
+        for k in ("zero_shot", "finetune"):
+            assert row[k][0] == pytest.approx(row["modes"]["all"][k]["mean"]), (name, k, row)
     for name in main:  # both input modes, each accuracy with its interval, in distribution too
         modes = res["rows"][name]["modes"]
         assert set(modes) == {"all", "contact"}, name

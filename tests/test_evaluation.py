@@ -237,18 +237,9 @@ def test_protocol_well_above_chance_on_easy_data(tiny_cfg, tmp_path):
     assert res["modes"]["contact"]["zero_shot_correct"] != res["modes"]["all"]["zero_shot_correct"]
 
 
-def test_protocol_refuses_mismatched_data(tiny_cfg, tmp_path):
+def test_protocol_refuses_mismatched_data(tiny_cfg, tiny_run):
     from tacmae_jax.evaluation import protocol
 
-    x, y = toy_images(32, seed=1)
-    cfg = config.replace(tiny_cfg, train={"steps": 2})
-    run = loop.fit(
-        cfg,
-        tmp_path / "r",
-        ArrayLoader(x, y, 16),
-        image_shape=(32, 32, 3),
-        num_classes=4,
-        progress=False,
-    )
+    run = tiny_run[0]  # the session's tiny pretraining run (conftest), 32x32x3 images
     with pytest.raises(ValueError, match=r"trained on images of shape \(32, 32, 3\)"):
-        protocol.evaluate_export(run.workdir, _toy_evdata(n=8, hw=(16, 16)), cfg.eval)
+        protocol.evaluate_export(run, _toy_evdata(n=8, hw=(16, 16)), tiny_cfg.eval)

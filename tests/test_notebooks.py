@@ -2,7 +2,8 @@
 
 Each runs in a fresh kernel (this interpreter) in its own temporary folder, so nothing is
 written into the repository; the folder is seeded with the session's tiny simulated data set,
-which is what the notebooks' `sim.synthesize` call would make (it keeps a matching data set).
+which is what the notebooks' `sim.synthesize` call would make (it keeps a matching data set),
+and 03_your_data is given the session's tiny pretraining run as its saved encoder.
 Kernels inherit the environment, so the session's persistent XLA cache (conftest) is shared.
 """
 
@@ -42,11 +43,16 @@ def test_notebooks_exist_and_are_small():
 
 
 @pytest.mark.parametrize("path", NOTEBOOKS, ids=[p.stem for p in NOTEBOOKS])
-def test_notebook_runs_at_tiny_scale(path, tmp_path, monkeypatch, kernel_dir, tiny_data_dir):
+def test_notebook_runs_at_tiny_scale(
+    path, tmp_path, monkeypatch, kernel_dir, tiny_data_dir, tiny_run
+):
     monkeypatch.setenv("TACMAE_NOTEBOOK_SCALE", "tiny")
     monkeypatch.setenv("JUPYTER_PATH", str(kernel_dir))
-    for var in ("TACMAE_NOTEBOOK_RUNS", "TACMAE_NOTEBOOK_SRC", "TACMAE_NOTEBOOK_ENCODER"):
+    for var in ("TACMAE_NOTEBOOK_RUNS", "TACMAE_NOTEBOOK_SRC"):
         monkeypatch.delenv(var, raising=False)
+    # 03_your_data loads a saved encoder (at full scale 01_quickstart's): the session's tiny
+    # pretraining run, the same tiny.py run that 01 makes at this scale.
+    monkeypatch.setenv("TACMAE_NOTEBOOK_ENCODER", str(tiny_run[0]))
     shutil.copytree(tiny_data_dir, tmp_path / "runs" / "fabrics_tiny")
     nb = nbformat.read(path, as_version=4)
     client = nbclient.NotebookClient(

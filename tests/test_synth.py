@@ -1,7 +1,6 @@
 """Simulated fabrics: textures, placements, press sequences, markers, noise, determinism."""
 
 import dataclasses
-import hashlib
 import json
 
 import cv2
@@ -173,24 +172,12 @@ def test_simulation_is_deterministic_and_independent_of_batching(tiny_cfg_small)
     assert np.array_equal(a[0].frames, c[0].frames)
 
 
-def _digest(root):
-    h = hashlib.sha256()
-    for p in sorted(root.rglob("*")):
-        if p.is_file() and p.name != "dataset.json":
-            h.update(p.relative_to(root).as_posix().encode() + p.read_bytes())
-    return h.hexdigest()
-
-
-def test_synthesize_tiny_is_complete_and_byte_identical(tiny_cfg, tiny_data_dir, tmp_path):
-    from tacmae_jax import sim
-
+def test_synthesized_tiny_data_set_is_complete(tiny_data_dir):
+    # byte-identical on a second run: test_cli_synth_workers_2_equals_workers_1 remakes it
     info = json.loads((tiny_data_dir / "dataset.json").read_text())
     by = info["counts"]["by_role_split"]
     assert all(by[r][s] > 0 for r in ("adequate", "partial") for s in ("train", "val", "test"))
     assert info["source"] == "synth" and len(info["class_names"]) == 4
-    again = sim.synthesize(tiny_cfg, tmp_path / "again", progress=False)
-    assert (again / "manifest.csv").read_bytes() == (tiny_data_dir / "manifest.csv").read_bytes()
-    assert _digest(again) == _digest(tiny_data_dir)
 
 
 def test_cli_synth_writes_preview(tmp_path, configs_dir, capsys):
@@ -256,6 +243,8 @@ def _files(root):
 
 
 def test_cli_synth_workers_2_equals_workers_1(tiny_data_dir, tmp_path, configs_dir, capsys):
+    """A second synthesis of the tiny data set, in two worker processes, is byte-identical to
+    the session's (`sim.synthesize`, one process): deterministic, whatever the workers."""
     out = tmp_path / "w2"
     tiny = str(configs_dir / "tiny.py")
     assert main(["synth", "--config", tiny, "--out", str(out), "--workers", "2", "--quiet"]) == 0

@@ -115,29 +115,13 @@ def test_bad_transfer_config_is_one_line(tmp_path, configs_dir, capsys):
 
 
 @pytest.fixture(scope="module")
-def tiny_run(tmp_path_factory, tiny_data_dir, configs_dir):
-    run = tmp_path_factory.mktemp("transfer") / "pretrain"
-    argv = [
-        "pretrain",
-        "--config",
-        str(configs_dir / "tiny.py"),
-        "--workdir",
-        str(run),
-        "--data",
-        str(tiny_data_dir),
-        "--quiet",
-    ]
-    assert cli.main(argv) == 0
-    return run
-
-
-@pytest.fixture(scope="module")
-def tiny_study(tiny_run, configs_dir):
-    out = tiny_run.parent / "study"
+def tiny_study(tiny_run, configs_dir, tmp_path_factory):
+    """The tiny study from the session's pretraining run (conftest `tiny_run`)."""
+    out = tmp_path_factory.mktemp("transfer") / "study"
     argv = [
         "transfer",
         "--encoder",
-        str(tiny_run),
+        str(tiny_run[0]),
         "--config",
         str(configs_dir / "tiny.py"),
         "--workdir",
@@ -243,12 +227,13 @@ def test_classifier_preprocesses_raw_sensor_frames(tiny_study, tiny_run):
     with pytest.raises(tm.TacMAEError, match="does not match"):
         clf.predict(frame, ref[:-2])
     # a pretraining run with a head classifies its own (fabric) classes zero-shot
-    zs = tm.Classifier.load(tiny_run)
-    ds = data.load_dataset(json.loads((tiny_run / "export" / "model.json").read_text())["data_dir"])
+    run = tiny_run[0]
+    zs = tm.Classifier.load(run)
+    ds = data.load_dataset(json.loads((run / "export" / "model.json").read_text())["data_dir"])
     test = ds.select(role="partial", split="test")
     from tacmae_jax.train.checkpoint import load_export
 
-    model, params, meta = load_export(tiny_run, parts=("encoder", "head"))
+    model, params, meta = load_export(run, parts=("encoder", "head"))
     want = np.argmax(
         np.asarray(tm.predict_logits(model, params, test.arrays(meta["normalize"]))), -1
     )
