@@ -5,7 +5,7 @@
 
 Spheres 2-8 mm, cylinders 2-8 mm, flat punches 1-3 mm, contact 2-30% of the field, pressed
 at least `indenters.MIN_DEPTH_MM` past the first touch, with
-markers, noise, a brightness drift and an illumination gradient (`data.indenters.scene`); each
+markers, noise, a brightness drift and an illumination gradient (`sim.indenters.scene`); each
 frame is detected on its own noise floor with the default settings (or `--contact FILE`).
 """
 
@@ -18,7 +18,7 @@ import time
 from pathlib import Path
 
 from tacmae_jax.config import Config
-from tacmae_jax.data import indenters
+from tacmae_jax.sim import indenters
 
 
 def main(argv: list[str] | None = None) -> int:

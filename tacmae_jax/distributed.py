@@ -134,15 +134,3 @@ def put_state(state: Any, shardings: Any) -> Any:
         jax.device_get(state),
         shardings,
     )
-
-
-def make_parallel_train_step(step_fn: Any, state_sh: Any, mesh: Mesh) -> Any:
-    """Jit `step_fn(state, batch, key) -> (state, metrics)` with mesh shardings, donated."""
-    from tacmae_jax.train.jit import jit  # the training programs' compiler options
-
-    return jit(
-        step_fn,
-        in_shardings=(state_sh, batch_sharding(mesh), replicated(mesh)),
-        out_shardings=(state_sh, replicated(mesh)),
-        donate_argnums=0,
-    )

@@ -10,8 +10,8 @@ import pytest
 
 from tacmae_jax.cli import main
 from tacmae_jax.config import ContactConfig, SynthConfig
-from tacmae_jax.data import calibrate, contact, indenters
-from tacmae_jax.sim import synth
+from tacmae_jax.data import calibrate, contact
+from tacmae_jax.sim import indenters, synth
 
 # A small grid for the test (the full `calibrate.GRID` takes a few seconds more).
 GRID = {"threshold": (1.6, 3.0), "smooth_peak": (4.0, 8.0, 16.0), "smooth_erode": (0, 3)}

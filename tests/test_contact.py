@@ -9,10 +9,10 @@ import pytest
 
 from tacmae_jax import config as config_lib
 from tacmae_jax.config import ContactConfig
-from tacmae_jax.data import contact, indenters
+from tacmae_jax.data import contact
 from tacmae_jax.data.writer import field_window
 from tacmae_jax.errors import TacMAEError
-from tacmae_jax.sim import synth
+from tacmae_jax.sim import indenters, synth
 
 
 def _background(h, w, seed=0):

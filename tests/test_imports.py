@@ -12,14 +12,12 @@ DESIGN.md's flow (config -> sim -> data -> models -> ...) is the way data moves;
 against it, except between sim and data: sim writes through data's writer and data knows no
 simulator, so sim ranks above data here.
 
-  0 errors, fs            the user-facing exception; atomic files and locks
+  0 errors, fs, hardware  the user-facing exception; atomic files and locks; CPU flags
   1 config                typed configs, validation, the shipped defaults
   2 patches               pure patchify, masking, sin-cos embeddings
   3 data                  format, writer, contact, selection, ingest, loading (no simulator)
-  4 sim                   the taxim simulator; writes through data's writer.
-                          data/indenters.py ranks here: simulator code (taxim indenter presses
-                          for the contact benchmarks) that still lives in data/, and nothing
-                          in data/ imports it.
+  4 sim                   the taxim simulator (fabrics, objects, indenter scenes); writes
+                          through data's writer
   5 models                ViT/TacMAE/CNN modules and hot-path ops
   6 losses                reconstruction and classification losses
   7 distributed           mesh, sharding, jax.distributed
@@ -39,11 +37,11 @@ PKG = "tacmae_jax"
 ROOT = Path(__file__).resolve().parents[1] / PKG
 
 LAYERS = [
-    ["errors", "fs"],
+    ["errors", "fs", "hardware"],
     ["config"],
     ["patches"],
     ["data"],
-    ["sim", "data.indenters"],
+    ["sim"],
     ["models"],
     ["losses"],
     ["distributed"],
@@ -170,5 +168,5 @@ def test_no_upward_import():
 
 def test_cycle_and_layer_checks_can_fail():
     assert cycles({"a": {"b"}, "b": {"c"}, "c": {"a"}, "d": {"a"}}) == [["a", "b", "c"]]
-    assert layer("tacmae_jax.data.indenters") > layer("tacmae_jax.data.writer")
+    assert layer("tacmae_jax.sim.indenters") > layer("tacmae_jax.data.writer")
     assert layer("tacmae_jax.cli") > layer("tacmae_jax") > layer("tacmae_jax.experiments.report")

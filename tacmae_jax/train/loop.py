@@ -26,7 +26,7 @@ from tacmae_jax.models.tacmae import TacMAE
 from tacmae_jax.train import checkpoint, preemption, tblog
 from tacmae_jax.train import jit as jit_lib
 from tacmae_jax.train.state import abstract_state, create_state, lr_schedule, make_optimizer
-from tacmae_jax.train.step import make_train_step, train_step
+from tacmae_jax.train.step import make_parallel_train_step, make_train_step, train_step
 
 METRICS_FILE = "metrics.jsonl"
 LOSS_PLOT = "loss.png"
@@ -225,7 +225,7 @@ def _run(cfg, workdir, model, tx, schedule, mngr, state, loader, start, progress
     if par is None:
         step_fn = make_train_step(model, tx, schedule)
     else:
-        step_fn = distributed.make_parallel_train_step(
+        step_fn = make_parallel_train_step(
             functools.partial(train_step, model, tx, schedule), par[1], par[0]
         )
     mask_key = jax.random.fold_in(jax.random.key(t.seed), 1)  # purpose 1: masking

@@ -125,3 +125,16 @@ def make_train_step(
         return train_step(model, tx, schedule, state, batch, key)
 
     return jit(step, donate_argnums=0)
+
+
+def make_parallel_train_step(step_fn: Any, state_sh: Any, mesh: Any) -> Any:
+    """Jit `step_fn(state, batch, key) -> (state, metrics)` with mesh shardings (the batch
+    over the data axis, the key and metrics replicated), state donated."""
+    from tacmae_jax import distributed
+
+    return jit(
+        step_fn,
+        in_shardings=(state_sh, distributed.batch_sharding(mesh), distributed.replicated(mesh)),
+        out_shardings=(state_sh, distributed.replicated(mesh)),
+        donate_argnums=0,
+    )
