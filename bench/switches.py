@@ -93,18 +93,10 @@ def _subprocess_row(switch: str, value: str, steps: int, config: str) -> dict:
 
 
 def machine() -> str:
-    from tacmae_jax import hardware
+    from tacmae_jax.benchmark.machine import cpu_info
 
-    model = "unknown CPU"
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                model = line.split(":", 1)[1].strip()
-                break
-    except OSError:
-        pass
-    flags = [f for f in ("avx2", "avx512f", "avx512_bf16", "amx_bf16") if f in hardware.cpu_flags()]
-    return f"{model} ({', '.join(flags) or 'no avx2'})"
+    info = cpu_info()
+    return f"{info['cpu']} ({', '.join(info['isa']) or 'no avx2'})"
 
 
 def table(rows: list[dict]) -> str:

@@ -10,17 +10,26 @@ import jax
 BF16_FLAGS = ("amx_bf16", "avx512_bf16")  # /proc/cpuinfo flags of CPU bf16 matrix units
 
 
+def parse_cpuinfo(text: str) -> tuple[str | None, set[str]]:
+    """(model name, flags) of the first processor in a /proc/cpuinfo or `lscpu` text."""
+    model, flags = None, set()
+    for line in text.splitlines():
+        key, _, value = line.partition(":")
+        key = key.strip().lower()
+        if key in ("model name", "model name(s)") and model is None:
+            model = value.strip() or None
+        elif key in ("flags", "features") and not flags:
+            flags = set(value.split())
+    return model, flags
+
+
 @functools.cache
 def cpu_flags() -> frozenset[str]:
     """The flags of the first CPU in /proc/cpuinfo (empty where there is none)."""
     try:
-        text = Path("/proc/cpuinfo").read_text()
+        return frozenset(parse_cpuinfo(Path("/proc/cpuinfo").read_text())[1])
     except OSError:
         return frozenset()
-    for line in text.splitlines():
-        if line.startswith("flags"):
-            return frozenset(line.split(":", 1)[1].split())
-    return frozenset()
 
 
 def bf16_matmul_units() -> bool:

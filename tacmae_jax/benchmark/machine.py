@@ -15,20 +15,9 @@ import subprocess
 import time
 from typing import Any
 
+from tacmae_jax.hardware import parse_cpuinfo
+
 ISA_FLAGS = ("avx2", "avx512f", "avx512_bf16", "amx_bf16")
-
-
-def parse_cpuinfo(text: str) -> tuple[str | None, set[str]]:
-    """(model name, flags) of the first processor in a /proc/cpuinfo or `lscpu` text."""
-    model, flags = None, set()
-    for line in text.splitlines():
-        key, _, value = line.partition(":")
-        key = key.strip().lower()
-        if key in ("model name", "model name(s)") and model is None:
-            model = value.strip() or None
-        elif key in ("flags", "features") and not flags:
-            flags = set(value.split())
-    return model, flags
 
 
 def cpu_info(cpuinfo_path: str = "/proc/cpuinfo") -> dict[str, Any]:

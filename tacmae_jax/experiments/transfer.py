@@ -328,21 +328,21 @@ def run_transfer(
     models with `Preempted`; the same call then continues where it stopped."""
     workdir = Path(workdir)
     with fs.use_run_dir(workdir), preemption.handle_signals():
-        cfg = transfer_config(find_sources(encoder_run), transfer_cfg)
+        src = find_sources(encoder_run)
+        cfg = transfer_config(src, transfer_cfg)
         with jit_lib.cpu_compile(cfg.train.cpu_compile):
-            return _run_transfer(encoder_run, workdir, transfer_cfg, progress)
+            return _run_transfer(encoder_run, src, cfg, workdir, progress)
 
 
 def _run_transfer(
-    encoder_run: str | Path, workdir: Path, transfer_cfg: Config | None, progress: bool
+    encoder_run: str | Path, src, cfg: Config, workdir: Path, progress: bool
 ) -> dict:
+    """The study for the resolved sources and config (`run_transfer` resolves them once)."""
     from tacmae_jax import data
     from tacmae_jax.sim import objects
     from tacmae_jax.train.checkpoint import write_config
 
     t_start = time.perf_counter()
-    src = find_sources(encoder_run)
-    cfg = transfer_config(src, transfer_cfg)
     write_config(workdir, cfg)  # one study per folder: another config is refused
     paths = objects.ensure_objects(cfg, workdir / "objects", progress=progress)
     sets = {

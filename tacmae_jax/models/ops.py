@@ -234,7 +234,3 @@ def matmul(x: jax.Array, w: jax.Array, bf16: bool = False) -> jax.Array:
         return _SHARED[bf16](x, w)
     return _einsum_matmul(x, w, bf16)
 
-
-def bf16_matmul(x: jax.Array, w: jax.Array) -> jax.Array:
-    """`matmul` on bf16 operands with f32 accumulation."""
-    return matmul(x, w, True)
