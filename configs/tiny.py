@@ -22,6 +22,7 @@ def get_config():
     c.model.head_hidden = 32
     c.data.image_size = (32, 32)
     c.data.prefetch = 1
+    c.data.workers = 1  # a few presses: spawning workers would cost more than it saves
     c.data.synth.num_classes = 4
     c.data.synth.events_per_class = 6
     c.data.synth.frames_per_event = 8

@@ -178,12 +178,13 @@ def _cmd_synth(args: argparse.Namespace) -> int:
     from tacmae_jax import data, sim
     from tacmae_jax.data import signal
 
-    if args.workers < 1:
-        raise TacMAEError(f"--workers must be at least 1, got {args.workers}")
+    if args.workers is not None and args.workers < 0:
+        raise TacMAEError(f"--workers must be 0 (one per CPU core) or more, got {args.workers}")
     fs.check_run_dir(args.out, "--out")
     cfg = _contact_config(args)
+    workers = cfg.data.workers if args.workers is None else args.workers
     out = sim.synthesize(
-        cfg, args.out, progress=not args.quiet, workers=args.workers, overwrite=args.overwrite
+        cfg, args.out, progress=not args.quiet, workers=workers, overwrite=args.overwrite
     )
     if args.preview:
         data.write_preview(out, args.preview, cfg.data.contact)
@@ -199,8 +200,9 @@ def _add_synth(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--preview", default=None, metavar="PNG",
                    help="also draw sample frames with their contact contours")
     p.add_argument("--overwrite", action="store_true", help="replace an existing folder")
-    p.add_argument("--workers", type=int, default=1, metavar="N",
-                   help="render in N processes (same data set whatever N is)")
+    p.add_argument("--workers", type=int, default=None, metavar="N",
+                   help="render in N processes, 0: one per CPU core (default: data.workers, "
+                        "0); the same data set whatever N is")
     _add_contact_arg(p)
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=_cmd_synth)

@@ -152,6 +152,7 @@ class DataConfig:
     fit: str = "crop"  # crop (centre-crop to the aspect of image_size, then resize) | stretch
     augment: bool = True  # flips and small crops, pretraining only
     prefetch: int = 2  # batches prepared ahead in a background thread
+    workers: int = 0  # processes simulating data and detecting contact (0: one per CPU core)
     synth: SynthConfig = SynthConfig()
     contact: ContactConfig = ContactConfig()
     select: SelectConfig = SelectConfig()
@@ -352,6 +353,8 @@ def _validate_data(d: DataConfig) -> None:
         raise TacMAEError(f"data.image_size {d.image_size} / data.channels {d.channels} invalid")
     if d.fit not in ("crop", "stretch"):
         raise TacMAEError(f"data.fit: '{d.fit}' is not crop or stretch")
+    if d.workers < 0:
+        raise TacMAEError(f"data.workers must be 0 (one per CPU core) or more, got {d.workers}")
     s = d.synth
     if s.num_classes < 1 or s.events_per_class < 1 or s.frames_per_event < 2:
         raise TacMAEError("data.synth: num_classes, events_per_class >= 1, frames_per_event >= 2")

@@ -202,6 +202,21 @@ def test_contact_mode_inputs_hide_the_untouched_pixels():
     np.testing.assert_allclose(raw_bg, 0.2)
 
 
+def test_contact_masks_in_worker_processes_equal_one_process(tiny_data_dir, monkeypatch):
+    """Detection in spawned workers gives the masks of the one-process loop, in order."""
+    from tacmae_jax import data
+    from tacmae_jax.evaluation import inputs
+
+    sub = data.load_dataset(tiny_data_dir).select(role="partial")
+    frames, refs = sub.images()[:24], sub.references()[:24]
+    one = inputs.contact_masks(frames, refs)
+    assert one.shape == frames.shape[:3] and one.any()
+    monkeypatch.setattr(inputs, "PARALLEL_MIN", 8)  # the tiny set is below the real cut-off
+    np.testing.assert_array_equal(inputs.contact_masks(frames, refs, workers=2), one)
+    with pytest.raises(ValueError, match="one reference per frame"):
+        inputs.contact_masks(frames, refs[:3])
+
+
 def test_protocol_well_above_chance_on_easy_data(tiny_cfg, tmp_path):
     from tacmae_jax.evaluation import protocol
 

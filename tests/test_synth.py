@@ -252,7 +252,7 @@ def test_cli_synth_workers_2_equals_workers_1(tiny_data_dir, tmp_path, configs_d
     assert sorted(a) == sorted(b)
     assert [k for k in a if a[k] != b[k]] == []  # manifest.csv, dataset.json, every PNG
     capsys.readouterr()
-    assert main(["synth", "--config", tiny, "--out", str(tmp_path / "x"), "--workers", "0"]) == 2
+    assert main(["synth", "--config", tiny, "--out", str(tmp_path / "x"), "--workers", "-1"]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "--workers" in err[0]
     assert not (tmp_path / "x").exists()

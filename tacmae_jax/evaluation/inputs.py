@@ -14,6 +14,8 @@ it touched without being distracted by the untouched gel around it.
 
 from __future__ import annotations
 
+import os
+
 import numpy as np
 
 from tacmae_jax.config import ContactConfig
@@ -22,17 +24,61 @@ MODES = ("all", "contact")
 COVERAGE = 0.5  # a patch is visible in `contact` mode if at least this share of it is touched
 
 
+PARALLEL_MIN = 512  # frames: below this, detecting in this process beats starting workers
+
+
 def contact_masks(
-    frames: np.ndarray, references: np.ndarray, cfg: ContactConfig | None = None
+    frames: np.ndarray,
+    references: np.ndarray,
+    cfg: ContactConfig | None = None,
+    workers: int = 1,
 ) -> np.ndarray:
     """Detected contact of uint8 frames `[n, H, W, C]` against their references:
-    bool `[n, H, W]`."""
+    bool `[n, H, W]`. `workers` > 1 (0: one per CPU core) detects chunks of frames in that
+    many spawned processes (the detector is per frame and deterministic: the same masks)."""
+    n = len(frames)
+    if len(references) != n:
+        raise ValueError("contact_masks: one reference per frame")
+    if workers == 0:
+        workers = _cpu_count()
+    if workers <= 1 or n < PARALLEL_MIN:
+        return _detect(frames, references, cfg)
+    import multiprocessing
+    from concurrent.futures import ProcessPoolExecutor
+
+    step = -(-n // (4 * workers))  # a few chunks per worker, so that none waits long at the end
+    starts = range(0, n, step)
+    ctx = multiprocessing.get_context("spawn")  # JAX (imported here) is not fork-safe
+    with ProcessPoolExecutor(workers, mp_context=ctx) as ex:
+        try:
+            parts = list(
+                ex.map(
+                    _detect,
+                    [frames[i : i + step] for i in starts],
+                    [references[i : i + step] for i in starts],
+                    [cfg] * len(starts),
+                )
+            )
+        except BaseException:
+            ex.shutdown(wait=False, cancel_futures=True)
+            raise
+    return np.concatenate(parts)
+
+
+def _detect(frames: np.ndarray, references: np.ndarray, cfg: ContactConfig | None) -> np.ndarray:
     from tacmae_jax.data.contact import contact_mask
 
     out = np.zeros(frames.shape[:3], bool)
     for i, (f, r) in enumerate(zip(frames, references, strict=True)):
         out[i] = contact_mask(f, r, cfg)
     return out
+
+
+def _cpu_count() -> int:
+    try:
+        return len(os.sched_getaffinity(0))
+    except AttributeError:  # not Linux
+        return os.cpu_count() or 1
 
 
 def background(references: np.ndarray, normalize: str) -> np.ndarray:

@@ -73,9 +73,11 @@ def load_eval_data(
     normalize: str,
     source: str | Path = "the data set",
     contact: ContactConfig | None = None,
+    workers: int = 1,
 ) -> EvalData:
     """Arrays of the protocol splits of a loaded `data.Dataset`, with contact masks detected
-    on the stored frames (`contact`: the detector's settings) and no-contact backgrounds."""
+    on the stored frames (`contact`: the detector's settings; `workers` processes, 0: one per
+    CPU core) and no-contact backgrounds."""
     splits, masks, backs = {}, {}, {}
     for name in (*SPLITS, IN_DISTRIBUTION):
         role, split = name.split("/")
@@ -86,7 +88,7 @@ def load_eval_data(
             raise TacMAEError(f"{source} has no {role}-contact frames in its {split} split")
         splits[name] = (sub.arrays(normalize), np.asarray(sub.labels, np.int32))
         refs = sub.references()
-        masks[name] = inputs.contact_masks(sub.images(), refs, contact)
+        masks[name] = inputs.contact_masks(sub.images(), refs, contact, workers)
         backs[name] = inputs.background(refs, normalize)
     return EvalData(
         splits, ds.num_classes, list(ds.class_names), tuple(ds.image_shape), masks, backs
@@ -273,7 +275,9 @@ def probe_run(
     ecfg = ecfg or read_config(run_dir).eval
     ds = data_lib.load_dataset(path)
     contact = read_config(run_dir).data.contact
-    evdata = load_eval_data(ds, meta.get("normalize", "raw"), source=path, contact=contact)
+    evdata = load_eval_data(
+        ds, meta.get("normalize", "raw"), source=path, contact=contact, workers=0
+    )
     result = evaluate_export(run_dir, evdata, ecfg)
     result["data_dir"] = str(path)
     fs.write_json(run_dir / "probe.json", result)

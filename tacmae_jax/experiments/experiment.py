@@ -152,7 +152,9 @@ def _run_experiment(
     _check_experiment_workdir(workdir, cfg)
     path = sim.ensure_dataset(cfg, workdir, data_dir, progress=progress)
     ds = data.load_dataset(path)
-    evdata = protocol.load_eval_data(ds, cfg.data.normalize, source=path, contact=cfg.data.contact)
+    evdata = protocol.load_eval_data(
+        ds, cfg.data.normalize, source=path, contact=cfg.data.contact, workers=cfg.data.workers
+    )
     if tuple(ds.image_shape) != (*cfg.data.image_size, cfg.data.channels):
         raise TacMAEError(
             f"{path} holds images of shape {tuple(ds.image_shape)}, but the config asks for "

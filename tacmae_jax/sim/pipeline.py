@@ -83,6 +83,14 @@ def _worker_chunk(cfg: Config, chunk: list[synth.EventSpec]) -> list[dict]:
     return _measure_chunk(cfg, chunk, _worker_renderer(cfg.data.synth))
 
 
+def _cpu_count() -> int:
+    """The cores this process may run on (the affinity mask, not the machine's count)."""
+    try:
+        return len(os.sched_getaffinity(0))
+    except AttributeError:  # not Linux
+        return os.cpu_count() or 1
+
+
 def _parent_xla_cache() -> str | None:
     if "jax" not in sys.modules:
         return None
@@ -136,10 +144,12 @@ def synthesize(
     as is (unless `overwrite`); any other existing content needs `overwrite`. With
     `workers > 1` the fixed chunks of `synth.event_chunks` are rendered and measured in that
     many spawned processes and written here, in order, through the one `DatasetWriter`: the
-    folder is byte-identical whatever `workers` is, and workers never write to disk.
+    folder is byte-identical whatever `workers` is, and workers never write to disk;
+    `workers=0` is one per CPU core. `ensure_dataset` uses `cfg.data.workers`.
     """
-    if workers < 1:
-        raise TacMAEError(f"workers must be at least 1, got {workers}")
+    if workers < 0:
+        raise TacMAEError(f"workers must be 0 (one per CPU core) or more, got {workers}")
+    workers = workers or _cpu_count()
     out = Path(out_dir)
     if not overwrite and settings_match(out, cfg, "synth"):
         return out
@@ -176,5 +186,5 @@ def ensure_dataset(
         return path
     path = Path(workdir) / "data"
     if not settings_match(path, cfg, "synth"):
-        synthesize(cfg, path, progress=progress, overwrite=True)
+        synthesize(cfg, path, progress=progress, overwrite=True, workers=cfg.data.workers)
     return path
