@@ -224,6 +224,10 @@ class ExperimentConfig:
     recon_ratios: tuple[float, ...] = (0.1, 0.7, 0.9)  # reconstruction figure
     transfer: bool = False  # also run the object-transfer study (the `transfer` group)
     oracle: bool = True  # the ceiling: the supervised ViT trained on partial-contact train
+    # learning-rate multipliers tried per job on its validation split before training
+    # (experiments.tuning; empty: the configured rates); tune_steps 0: the job's own steps
+    tune_lr: tuple[float, ...] = ()
+    tune_steps: int = 0
 
 
 OBJECTS = (
@@ -458,6 +462,8 @@ def validate(cfg: Config) -> Config:
             raise TacMAEError(f"experiment: mask ratio {r} is outside [0, 1) or keeps no patch")
     if ex.seeds < 1 or ex.sweep_seeds < 1:
         raise TacMAEError("experiment.seeds and experiment.sweep_seeds must be at least 1")
+    if any(v <= 0 for v in ex.tune_lr) or ex.tune_steps < 0:
+        raise TacMAEError("experiment.tune_lr: positive multipliers; experiment.tune_steps >= 0")
     if cfg.baseline.pixel_std <= 0 or m.pixel_std <= 0:
         raise TacMAEError("model.pixel_std and baseline.pixel_std must be positive")
     _validate_transfer(cfg.transfer)

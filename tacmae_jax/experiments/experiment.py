@@ -27,7 +27,7 @@ from tacmae_jax import fs
 from tacmae_jax.config import Config
 from tacmae_jax.errors import TacMAEError
 from tacmae_jax.evaluation import protocol
-from tacmae_jax.experiments import groups, report
+from tacmae_jax.experiments import groups, report, tuning
 from tacmae_jax.models.cnn import Baseline
 from tacmae_jax.train import jit as jit_lib
 from tacmae_jax.train import preemption
@@ -89,6 +89,10 @@ def _evaluate_baseline(name: str, cfg: Config, ds, params: dict, data, seed: int
 def run_job(job: Job, ds, data, out: Path, *, vmap: bool, progress: bool, data_dir: str) -> dict:
     t0 = time.perf_counter()
     kw = dict(progress=progress, desc=job.label)
+    tuned = None
+    if job.cfg.experiment.tune_lr:  # the learning rate, chosen on the validation split
+        tuned = tuning.tune(job, ds, data, out, progress=progress, data_dir=data_dir)
+        job = dataclasses.replace(job, cfg=tuning.scaled(job.cfg, job.kind, tuned["chosen"]))
     if job.kind == "baseline":  # CNN seeds train one after another (see the group's note)
         g = groups.train_baseline_group(job.name, job.cfg, ds, out, list(job.seeds), **kw)
         evals = [
@@ -114,9 +118,12 @@ def run_job(job: Job, ds, data, out: Path, *, vmap: bool, progress: bool, data_d
         "images_per_s": g.images_per_s,
         "wall_seconds": time.perf_counter() - t0,
         "vmap_seeds": vmap,
+        "lr": tuning.learning_rate(job.cfg, job.kind),
+        "tuning": tuned,
     }
     fs.write_json(out / RESULT_FILE, result)
     shutil.rmtree(out / groups.CHECKPOINTS, ignore_errors=True)  # the job is done
+    shutil.rmtree(out / tuning.TUNE_DIR, ignore_errors=True)
     return result
 
 

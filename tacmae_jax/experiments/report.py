@@ -273,6 +273,8 @@ def summarize(cfg: Config, done: dict, ds, data_path, timing: dict, seconds: flo
             "wall_seconds": wall,
             "train_share": train / wall if train is not None and wall else None,
             "images_per_s": r.get("images_per_s"),
+            "lr": r.get("lr"),
+            "tuning": r.get("tuning"),
         }
     counts = {
         f"{role}/{split}": len(ds.select(role=role, split=split))
@@ -576,6 +578,26 @@ def markdown(res: dict) -> str:
             f"| {name} | {sec:.0f} | {r['train_seconds']:.1f} | {share:.0%} | "
             f"{r['images_per_s']:.0f} |"
         )
+    tuned = {k: r for k, r in rows.items() if r.get("tuning")}
+    if tuned:
+        out += [
+            "",
+            "## Learning rates",
+            "",
+            "Chosen per job on its validation split (`experiments.tuning`): the first seed "
+            "trained once per multiplier of the configured rate, scored by the model's own "
+            "classifier on every patch.",
+            "",
+            "| job | split | " + " | ".join(
+                f"x{v:g}" for v in next(iter(tuned.values()))["tuning"]["scales"]
+            ) + " | chosen | lr |",
+            "|---|---|" + "---|" * len(next(iter(tuned.values()))["tuning"]["scales"])
+            + "---|---|",
+        ]
+        for name, r in tuned.items():
+            t = r["tuning"]
+            vals = " | ".join(f"{100 * v:.1f}" for v in t["val"])
+            out.append(f"| {name} | {t['split']} | {vals} | x{t['chosen']:g} | {t['lr']:.2e} |")
     if res.get("train_share") is not None:
         out += [
             "",

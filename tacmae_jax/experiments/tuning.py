@@ -1,0 +1,121 @@
+"""Per-job learning-rate selection on the validation split, the same way for every model.
+
+With `experiment.tune_lr` set (multipliers of a job's configured learning rate: `opt.base_lr`
+for TacMAE, MAE, ViT, the oracle and the sweep points, `baseline.lr` for the CNNs), each job
+first trains its first seed once per multiplier for `experiment.tune_steps` steps (0: the
+job's own budget), scores each on the validation split of the contact it trains on (adequate;
+the oracle: partial), and trains its seeds with the best. The score is the model's own
+classifier on every patch: the head (TacMAE, ViT, the CNNs), or for MAE, which has none, a
+linear probe fitted on its adequate-train features. Ties go to the first listed. Each
+multiplier's score is kept in the job folder, so a resumed job does not train it again. The
+test splits and the partial-contact numbers of adequate-trained models are never read.
+"""
+
+from __future__ import annotations
+
+import functools
+import json
+import shutil
+from pathlib import Path
+
+import jax
+import numpy as np
+
+from tacmae_jax import config as config_lib
+from tacmae_jax import fs
+from tacmae_jax.config import Config
+from tacmae_jax.evaluation import protocol
+from tacmae_jax.evaluation.features import extract_batched
+from tacmae_jax.models.cnn import Baseline
+from tacmae_jax.models.tacmae import TacMAE, encode_features, predict_logits
+
+TUNE_DIR = "tuning"  # under the job folder while it tunes; removed with the job's checkpoints
+
+
+def scaled(cfg: Config, kind: str, scale: float) -> Config:
+    """`cfg` with the learning rate of a job of `kind` multiplied by `scale`."""
+    if kind == "baseline":
+        return config_lib.replace(cfg, baseline={"lr": cfg.baseline.lr * scale})
+    return config_lib.replace(cfg, opt={"base_lr": cfg.opt.base_lr * scale})
+
+
+def learning_rate(cfg: Config, kind: str) -> float:
+    """The configured peak learning rate of a job of `kind` (per step, after batch scaling)."""
+    if kind == "baseline":
+        return cfg.baseline.lr
+    return cfg.opt.base_lr * cfg.train.batch_size / 256
+
+
+def _val_split(kind: str) -> str:
+    return "partial/val" if kind == "oracle" else "adequate/val"
+
+
+def _head_accuracy(logits_fn, data: protocol.EvalData, split: str, batch: int) -> float:
+    x, y = data[split]
+    return float(np.mean(np.argmax(extract_batched(logits_fn, x, batch), -1) == y))
+
+
+def score_tacmae(model: TacMAE, params: dict, data: protocol.EvalData, kind: str, ecfg) -> float:
+    """Validation accuracy of a ViT-family model: its head, or a linear probe for MAE."""
+    split = _val_split(kind)
+    if "head" in params:
+        fn = functools.partial(predict_logits, model, params)
+        return _head_accuracy(fn, data, split, ecfg.batch_size)
+    feat = functools.partial(encode_features, model, params["encoder"])
+    train = split.replace("val", "train")
+    feats = {s: extract_batched(feat, data[s][0], ecfg.batch_size) for s in (train, split)}
+    return protocol.probe(feats, data, train, split, ecfg).val_accuracy
+
+
+def score_baseline(name: str, cfg: Config, ds, params: dict, data: protocol.EvalData) -> float:
+    model = Baseline(name, cfg.baseline, tuple(ds.image_shape), ds.num_classes)
+
+    @jax.jit
+    def logits(x):
+        return model.apply(params, x)[0]
+
+    return _head_accuracy(logits, data, "adequate/val", cfg.eval.batch_size)
+
+
+def tune(job, ds, data: protocol.EvalData, out: Path, *, progress: bool, data_dir: str) -> dict:
+    """Train `job`'s first seed at each multiplier of `experiment.tune_lr`; return
+    `{"scales", "val", "chosen", "lr", "steps", "split"}` (`chosen`: the best multiplier)."""
+    from tacmae_jax.experiments import groups
+
+    ex = job.cfg.experiment
+    seed = [job.seeds[0]]
+    vals = []
+    for scale in ex.tune_lr:
+        done = out / TUNE_DIR / f"x{scale:g}.json"
+        if done.is_file():
+            vals.append(float(json.loads(done.read_text())["val"]))
+            continue
+        cfg = scaled(job.cfg, job.kind, scale)
+        if ex.tune_steps:
+            cfg = config_lib.replace(
+                cfg, train={"steps": ex.tune_steps}, baseline={"steps": ex.tune_steps}
+            )
+        where = out / TUNE_DIR / f"x{scale:g}"
+        kw = dict(progress=progress, desc=f"{job.label} lr x{scale:g}")
+        if job.kind == "baseline":
+            g = groups.train_baseline_group(job.name, cfg, ds, where, seed, **kw)
+            vals.append(score_baseline(job.name, cfg, ds, g.params[0], data))
+        else:
+            role = "partial" if job.kind == "oracle" else "adequate"
+            g = groups.train_tacmae_group(
+                cfg, ds, where, seed, vmap=False, data_dir=data_dir, role=role, **kw
+            )
+            model = TacMAE.from_config(cfg.model, tuple(ds.image_shape), ds.num_classes)
+            vals.append(score_tacmae(model, g.params[0], data, job.kind, cfg.eval))
+        fs.write_json(done, {"scale": scale, "val": vals[-1]})
+        shutil.rmtree(where, ignore_errors=True)
+    best = int(np.argmax(vals))  # the first (smallest listed) of equal scores
+    chosen = ex.tune_lr[best]
+    return {
+        "scales": list(ex.tune_lr),
+        "val": vals,
+        "chosen": chosen,
+        "lr": learning_rate(scaled(job.cfg, job.kind, chosen), job.kind),
+        "steps": ex.tune_steps or None,
+        "split": _val_split(job.kind) if job.kind != "baseline" else "adequate/val",
+    }

@@ -1,0 +1,49 @@
+"""Per-job learning-rate selection on the validation split (experiments.tuning)."""
+
+import json
+
+import pytest
+
+from tacmae_jax import cli, config
+from tacmae_jax.experiments import tuning
+
+
+def test_scaled_multiplies_the_rate_of_its_own_kind(tiny_cfg):
+    vit = tuning.scaled(tiny_cfg, "variant", 2.5)
+    assert vit.opt.base_lr == pytest.approx(2.5 * tiny_cfg.opt.base_lr)
+    assert vit.baseline.lr == tiny_cfg.baseline.lr
+    cnn = tuning.scaled(tiny_cfg, "baseline", 0.5)
+    assert cnn.baseline.lr == pytest.approx(0.5 * tiny_cfg.baseline.lr)
+    assert cnn.opt.base_lr == tiny_cfg.opt.base_lr
+    per_step = tiny_cfg.opt.base_lr * tiny_cfg.train.batch_size / 256
+    assert tuning.learning_rate(tiny_cfg, "sweep") == pytest.approx(per_step)
+    with pytest.raises(config.TacMAEError, match="tune_lr"):
+        config.replace(tiny_cfg, experiment={"tune_lr": (1.0, -2.0)})
+
+
+@pytest.mark.slow
+def test_experiment_tunes_each_job_on_validation_then_trains_with_the_best(
+    tmp_path, configs_dir, tiny_data_dir
+):
+    work = tmp_path / "exp"
+    argv = ["experiment", "--config", str(configs_dir / "tiny.py"), "--workdir", str(work),
+            "--data", str(tiny_data_dir), "--quiet", "--only", "mae", "--only", "yuan",
+            "--set", "experiment.seeds=1", "--set", "train.steps=10",
+            "--set", "experiment.tune_lr=[0.3,3.0]", "--set", "experiment.tune_steps=6"]
+    assert cli.main(argv) == 0
+    cfg = config.load_config(configs_dir / "tiny.py")
+    for job, kind, base in (("mae", "variant", cfg.opt.base_lr * 16 / 256),
+                            ("yuan", "baseline", cfg.baseline.lr)):
+        r = json.loads((work / "runs" / job / "result.json").read_text())
+        t = r["tuning"]
+        assert t["scales"] == [0.3, 3.0] and t["split"] == "adequate/val" and t["steps"] == 6
+        assert all(0.0 <= v <= 1.0 for v in t["val"]) and len(t["val"]) == 2
+        best = t["scales"][max(range(2), key=lambda i: (t["val"][i], -i))]
+        assert t["chosen"] == best
+        assert r["lr"] == pytest.approx(t["lr"]) and t["lr"] == pytest.approx(best * base)
+        seed_cfg = json.loads((work / "runs" / job / "seed0" / "config.json").read_text())
+        got = seed_cfg["baseline"]["lr"] if kind == "baseline" else seed_cfg["opt"]["base_lr"]
+        assert got * (16 / 256 if kind == "variant" else 1) == pytest.approx(t["lr"])
+        assert not (work / "runs" / job / tuning.TUNE_DIR).exists()  # cleaned with the job
+    report = (work / "report.md").read_text()
+    assert "## Learning rates" in report and "| yuan | adequate/val |" in report
