@@ -85,3 +85,15 @@ def test_old_record_loads_as_it_ran(tiny_cfg):
     assert model.pixel_std == 1.0 and model.enc_dim == tiny_cfg.model.enc_dim
     # a complete record is taken as written
     assert config.from_json(tiny_cfg.to_json()) == tiny_cfg
+
+
+def test_every_shipped_config_loads_and_validates(configs_dir):
+    """Each configs/*.py builds a valid Config; long is the default with more budget only."""
+    names = sorted(p.stem for p in configs_dir.glob("*.py") if p.stem != "__init__")
+    assert {"default", "tiny", "long", "paper", "bench", "transfer", "vit_base"} <= set(names)
+    cfgs = {n: config.load_config(configs_dir / f"{n}.py") for n in names}
+    assert all(c.name == n for n, c in cfgs.items()), {n: c.name for n, c in cfgs.items()}
+    long, default = cfgs["long"], cfgs["default"]
+    assert long.model == default.model and long.data == default.data
+    assert long.train.steps >= 5 * default.train.steps and long.experiment.seeds >= 3
+    assert long.experiment.tune_lr and 1.0 in long.experiment.tune_lr

@@ -254,9 +254,28 @@ def evaluate_export(run_dir: str | Path, data: EvalData, ecfg: EvalConfig) -> di
     from tacmae_jax.train.checkpoint import load_export
 
     model, _, meta = load_export(run_dir, parts=())
-    parts = tuple(p for p in ("encoder", "head") if p in meta["parts"])
+    parts = tuple(p for p in ("encoder", "head", "decoder") if p in meta["parts"])
     model, params, meta = load_export(run_dir, parts=parts)
-    return evaluate_tacmae(model, params, data, ecfg, where=str(run_dir))
+    out = evaluate_tacmae(model, params, data, ecfg, where=str(run_dir))
+    if "decoder" in params and data.masks is not None and IN_DISTRIBUTION in data.splits:
+        out["reconstruction"] = reconstruction_by_contact(model, params, data, ecfg)
+    return out
+
+
+def reconstruction_by_contact(model: TacMAE, params: dict, data: EvalData, ecfg) -> dict:
+    """The norm_pix reconstruction loss at the model's mask ratio on adequate-contact test,
+    on touched and untouched patches (`evaluation.reconstruction.loss_by_contact`), and the
+    untouched share of the adequate-train patches the pretraining sees."""
+    from tacmae_jax.evaluation.reconstruction import loss_by_contact
+
+    p = model.cfg.patch_size
+    touched = inputs.patch_coverage(data.masks[IN_DISTRIBUTION], p) >= inputs.COVERAGE
+    out = loss_by_contact(
+        model, params, data[IN_DISTRIBUTION][0], touched, model.cfg.mask_ratio, ecfg.batch_size
+    )
+    train = inputs.patch_coverage(data.masks["adequate/train"], p) >= inputs.COVERAGE
+    out["train_untouched_share"] = float(1.0 - train.mean())
+    return out
 
 
 def probe_run(

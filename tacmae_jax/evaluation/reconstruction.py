@@ -32,3 +32,64 @@ def reconstruct_images(
     masked = model.unpatchify(target * (1 - m) + fill * m)
     pasted = model.unpatchify(target * (1 - m) + pred * m)
     return np.asarray(masked), np.asarray(pasted), np.asarray(mask)
+
+
+def patch_errors(
+    model: TacMAE, params: Params, images: np.ndarray, key: jax.Array, mask_ratio: float
+) -> tuple[np.ndarray, np.ndarray]:
+    """Per-patch reconstruction error in the training loss's target space (norm_pix when
+    the model was trained with it), and the mask: `[B, N]` each (1 = hidden)."""
+    import jax.numpy as jnp
+
+    from tacmae_jax.losses import normalize_targets
+
+    pred, mask = reconstruct(model, params, images, key, mask_ratio)
+    target = model.patchify(jnp.asarray(images))
+    if model.cfg.norm_pix_loss:
+        target = normalize_targets(target)
+    err = jnp.mean(jnp.square(pred.astype(jnp.float32) - target), axis=-1)
+    return np.asarray(err), np.asarray(mask)
+
+
+def loss_by_contact(
+    model: TacMAE,
+    params: Params,
+    images: np.ndarray,
+    touched: np.ndarray,
+    mask_ratio: float,
+    batch_size: int = 256,
+    seed: int = 0,
+) -> dict:
+    """The reconstruction loss on hidden patches, split by contact.
+
+    `touched` `[n, N]` marks the patches the sensor touched (`inputs.visible_patches`' rule).
+    With `diff` input an untouched patch's norm_pix target is the gel's sensor noise, scaled
+    to unit variance, which no model can predict (its loss stays near 1); the split says how
+    much of a loss above 0.6 is that. Returns `rec` (every hidden patch, the training loss),
+    `rec_touched`, `rec_untouched` (NaN when there are none) and `untouched_share` (of the
+    hidden patches)."""
+    key = jax.random.key(seed)
+    errs, masks = [], []
+    n = len(images)
+    for i, start in enumerate(range(0, n, batch_size)):
+        chunk = images[start : start + batch_size]
+        pad = batch_size - len(chunk)  # one compiled shape
+        if pad:
+            chunk = np.concatenate([chunk, np.repeat(chunk[-1:], pad, axis=0)])
+        e, m = patch_errors(model, params, chunk, jax.random.fold_in(key, i), mask_ratio)
+        errs.append(e[: batch_size - pad])
+        masks.append(m[: batch_size - pad])
+    err, hidden = np.concatenate(errs), np.concatenate(masks) > 0.5
+    touched = np.asarray(touched, bool)
+
+    def mean(sel):
+        return float(err[sel].mean()) if sel.any() else float("nan")
+
+    return {
+        "rec": mean(hidden),
+        "rec_touched": mean(hidden & touched),
+        "rec_untouched": mean(hidden & ~touched),
+        "untouched_share": float((hidden & ~touched).sum() / max(hidden.sum(), 1)),
+        "frames": n,
+        "mask_ratio": mask_ratio,
+    }

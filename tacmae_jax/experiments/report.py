@@ -244,6 +244,17 @@ def _correct(evals: list[dict] | None, key: str) -> list | None:
     return lists
 
 
+REC_KEYS = ("rec", "rec_touched", "rec_untouched", "untouched_share", "train_untouched_share")
+
+
+def _reconstruction(result: dict) -> dict | None:
+    """Mean over seeds of each seed's `reconstruction` (protocol.reconstruction_by_contact)."""
+    recs = [e["reconstruction"] for e in result.get("seeds", []) if e.get("reconstruction")]
+    if not recs:
+        return None
+    return {k: float(np.nanmean([r[k] for r in recs])) for k in REC_KEYS}
+
+
 def summarize(cfg: Config, done: dict, ds, data_path, timing: dict, seconds: float) -> dict:
     from tacmae_jax.experiments.paper import paper_numbers
 
@@ -275,6 +286,7 @@ def summarize(cfg: Config, done: dict, ds, data_path, timing: dict, seconds: flo
             "images_per_s": r.get("images_per_s"),
             "lr": r.get("lr"),
             "tuning": r.get("tuning"),
+            "reconstruction": _reconstruction(r),
         }
     counts = {
         f"{role}/{split}": len(ds.select(role=role, split=split))
@@ -578,6 +590,30 @@ def markdown(res: dict) -> str:
             f"| {name} | {sec:.0f} | {r['train_seconds']:.1f} | {share:.0%} | "
             f"{r['images_per_s']:.0f} |"
         )
+    recs = {k: r for k, r in rows.items() if r.get("reconstruction")}
+    if recs:
+        out += [
+            "",
+            "## Reconstruction loss by contact",
+            "",
+            "norm_pix loss on the hidden patches of adequate-contact test frames at each model's "
+            "mask ratio (mean over seeds), on the patches the sensor touched (at least "
+            f"{inputs.COVERAGE:.0%} covered by the detected contact) and on the untouched ones, "
+            "whose target is the gel's sensor noise at unit variance (with `diff` input no model "
+            "can predict it: its loss stays near 1).",
+            "",
+            "| job | mask | all hidden | touched | untouched | untouched share (hidden, test) "
+            "| untouched share (adequate-train patches) |",
+            "|---|---|---|---|---|---|---|",
+        ]
+        for name, r in recs.items():
+            c = r["reconstruction"]
+            ratio = "" if r.get("mask_ratio") is None else f"{r['mask_ratio']:.2f}"
+            out.append(
+                f"| {name} | {ratio} | {c['rec']:.3f} | {c['rec_touched']:.3f} | "
+                f"{c['rec_untouched']:.3f} | {c['untouched_share']:.0%} | "
+                f"{c['train_untouched_share']:.0%} |"
+            )
     tuned = {k: r for k, r in rows.items() if r.get("tuning")}
     if tuned:
         out += [
