@@ -4,7 +4,7 @@
     tacmae experiment --config long --workdir runs/long
 
 Same data, models and evaluation as configs/default.py; what changes is the budget. Each job
-first trains its first seed for 300 steps at 0.5x, 1x and 2x its configured learning rate,
+first trains its first seed for 300 steps at 0.5x, 1x, 2.5x and 6.25x its configured rate,
 scored on its own validation split (`experiments.tuning`), then trains its seeds with the
 best. The issue asked for 10x the default's budget within 90 minutes on 2 cores; measured
 throughput on this project's 2-vCPU machines (bench/RESULTS.md: about 640 training images/s
@@ -24,6 +24,6 @@ def get_config():
     c.train.steps = 1500
     c.train.ckpt_every = 250
     c.experiment.seeds = 3
-    c.experiment.tune_lr = (0.5, 1.0, 2.0)
+    c.experiment.tune_lr = (0.5, 1.0, 2.5, 6.25)
     c.experiment.tune_steps = 300
     return c

@@ -162,7 +162,9 @@ class DataConfig:
 class OptConfig:
     """AdamW with warmup + cosine, as in the reference MAE recipe (its base_lr is 1.5e-4)."""
 
-    base_lr: float = 4e-3  # lr = base_lr * batch_size / 256 = 5e-4 (short runs on small data)
+    # lr = base_lr * batch_size / 256 = 1.25e-3: at 4e-3, x2.5 and x6.25, 300 steps, TacMAE's
+    # head read 26.9 / 32.5 / 31.0% on adequate val, the ViT's 51.6 / 61.0 / 64.6%
+    base_lr: float = 1e-2
     min_lr: float = 1e-6  # floor of the cosine schedule
     warmup_steps: int = 30  # linear warmup, per step
     weight_decay: float = 0.05  # AdamW decay, not on biases, norms, tokens, position embeddings
@@ -226,7 +228,7 @@ class ExperimentConfig:
     oracle: bool = True  # the ceiling: the supervised ViT trained on partial-contact train
     # learning-rate multipliers tried per job on its validation split before training
     # (experiments.tuning; empty: the configured rates); tune_steps 0: the job's own steps
-    tune_lr: tuple[float, ...] = ()
+    tune_lr: tuple[float, ...] = (1.0, 2.5)
     tune_steps: int = 0
 
 
@@ -485,6 +487,7 @@ def from_configdict(cd: ml_collections.ConfigDict | dict) -> Config:
 RECORD_FALLBACKS: dict[str, dict[str, Any]] = {
     "model": {"pixel_mean": 0.0, "pixel_std": 1.0},  # unstandardised encoder input
     "baseline": {"pixel_mean": 0.0, "pixel_std": 1.0},  # unstandardised CNN input
+    "experiment": {"tune_lr": ()},  # the configured learning rates, untuned
 }
 
 

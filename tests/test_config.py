@@ -83,6 +83,9 @@ def test_old_record_loads_as_it_ran(tiny_cfg):
     assert (cfg.baseline.pixel_mean, cfg.baseline.pixel_std) == (0.0, 1.0)
     model = config.build_group(config.ModelConfig, old["model"], "model")
     assert model.pixel_std == 1.0 and model.enc_dim == tiny_cfg.model.enc_dim
+    default = json.loads(config.Config().to_json())  # tunes by default; before: untuned
+    del default["experiment"]["tune_lr"], default["experiment"]["tune_steps"]
+    assert config.from_json(json.dumps(default)).experiment.tune_lr == ()
     # a complete record is taken as written
     assert config.from_json(tiny_cfg.to_json()) == tiny_cfg
 

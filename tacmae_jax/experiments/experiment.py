@@ -86,12 +86,25 @@ def _evaluate_baseline(name: str, cfg: Config, ds, params: dict, data, seed: int
     return protocol.evaluate(feats, logits, data, cfg.eval, seed)
 
 
-def run_job(job: Job, ds, data, out: Path, *, vmap: bool, progress: bool, data_dir: str) -> dict:
+def run_job(
+    job: Job,
+    ds,
+    data,
+    out: Path,
+    *,
+    vmap: bool,
+    progress: bool,
+    data_dir: str,
+    tuned: dict | None = None,
+) -> dict:
+    """Train and evaluate one job. With `experiment.tune_lr` its learning rate is chosen on
+    the validation split first (`experiments.tuning`), unless `tuned` (a sweep point: the
+    main TacMAE job's choice, so that the mask ratio is the only change) is given."""
     t0 = time.perf_counter()
     kw = dict(progress=progress, desc=job.label)
-    tuned = None
-    if job.cfg.experiment.tune_lr:  # the learning rate, chosen on the validation split
+    if job.cfg.experiment.tune_lr and tuned is None:
         tuned = tuning.tune(job, ds, data, out, progress=progress, data_dir=data_dir)
+    if tuned is not None:
         job = dataclasses.replace(job, cfg=tuning.scaled(job.cfg, job.kind, tuned["chosen"]))
     if job.kind == "baseline":  # CNN seeds train one after another (see the group's note)
         g = groups.train_baseline_group(job.name, job.cfg, ds, out, list(job.seeds), **kw)
@@ -183,6 +196,7 @@ def _run_experiment(
         if reused is not None:
             done[job.name] = {**reused, "job": job.name, "kind": "sweep", "label": job.label}
             continue
+        main_tuning = (done.get("tacmae") or {}).get("tuning")
         done[job.name] = run_job(
             job,
             ds,
@@ -191,6 +205,9 @@ def _run_experiment(
             vmap=cfg.experiment.vmap_seeds,
             progress=progress,
             data_dir=str(Path(path).absolute()),
+            tuned={**main_tuning, "reused_from": "tacmae"}
+            if job.kind == "sweep" and main_tuning
+            else None,
         )
         timing[job.name] = done[job.name]["wall_seconds"]
         fs.write_json(timeline_file, timing)

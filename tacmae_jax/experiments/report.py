@@ -633,7 +633,8 @@ def markdown(res: dict) -> str:
         for name, r in tuned.items():
             t = r["tuning"]
             vals = " | ".join(f"{100 * v:.1f}" for v in t["val"])
-            out.append(f"| {name} | {t['split']} | {vals} | x{t['chosen']:g} | {t['lr']:.2e} |")
+            split = f"{t['reused_from']}'s" if t.get("reused_from") else t["split"]
+            out.append(f"| {name} | {split} | {vals} | x{t['chosen']:g} | {t['lr']:.2e} |")
     if res.get("train_share") is not None:
         out += [
             "",

@@ -1,14 +1,16 @@
 """Per-job learning-rate selection on the validation split, the same way for every model.
 
 With `experiment.tune_lr` set (multipliers of a job's configured learning rate: `opt.base_lr`
-for TacMAE, MAE, ViT, the oracle and the sweep points, `baseline.lr` for the CNNs), each job
-first trains its first seed once per multiplier for `experiment.tune_steps` steps (0: the
-job's own budget), scores each on the validation split of the contact it trains on (adequate;
+for TacMAE, MAE, ViT and the oracle, `baseline.lr` for the CNNs), each job first trains its
+first seed once per multiplier for `experiment.tune_steps` steps (0: the job's own budget),
+scores each on the validation split of the contact it trains on (adequate;
 the oracle: partial), and trains its seeds with the best. The score is the model's own
 classifier on every patch: the head (TacMAE, ViT, the CNNs), or for MAE, which has none, a
 linear probe fitted on its adequate-train features. Ties go to the first listed. Each
 multiplier's score is kept in the job folder, so a resumed job does not train it again. The
 test splits and the partial-contact numbers of adequate-trained models are never read.
+The mask-ratio sweep's points take the main TacMAE job's choice (`experiment.run_job`), so
+that the ratio is the only thing that changes along the sweep.
 """
 
 from __future__ import annotations
