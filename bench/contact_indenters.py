@@ -2,11 +2,16 @@
 
     python bench/contact_indenters.py                 # both gels, 120x160 and 480x640
     python bench/contact_indenters.py --per-kind 6 --sizes 120x160 --out results/ind.json
+    python bench/contact_indenters.py --kinds sphere --fraction 0.01,0.04 --per-kind 6 \
+        --sizes 120x160,240x320,480x640 --jpeg 90     # small spheres, JPEG-stored frames
 
 Spheres 2-8 mm, cylinders 2-8 mm, flat punches 1-3 mm, contact 2-30% of the field, pressed
 at least `indenters.MIN_DEPTH_MM` past the first touch, with
 markers, noise, a brightness drift and an illumination gradient (`sim.indenters.scene`); each
 frame is detected on its own noise floor with the default settings (or `--contact FILE`).
+`--kinds` and `--fraction` pick the indenters and the contact range (a range below 2% counts
+presses with true contact >= half its low end); `--jpeg`, `--gradient`, `--vignette` and
+`--stale` add recording conditions (`sim.indenters.Conditions`).
 """
 
 from __future__ import annotations
@@ -27,8 +32,18 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--sizes", default="120x160,480x640")
     p.add_argument("--seed", type=int, default=77)
     p.add_argument("--contact", default=None, help="calibration JSON (default: built-in)")
+    p.add_argument("--kinds", default=",".join(indenters.KINDS), help="indenter kinds")
+    p.add_argument("--fraction", default="0.02,0.3", help="true contact range (lo,hi)")
+    p.add_argument("--jpeg", type=int, default=0, help="JPEG quality of frames (0: lossless)")
+    p.add_argument("--gradient", type=float, default=1.0, help="x the illumination gradient")
+    p.add_argument("--vignette", type=float, default=0.0, help="radial gain fall-off")
+    p.add_argument("--stale", type=float, default=0.0, help="reference's own noise (x 1 grey)")
     p.add_argument("--out", default=None, help="write the rows as JSON here")
     args = p.parse_args(argv)
+    kinds = tuple(args.kinds.split(","))
+    lo, hi = (float(v) for v in args.fraction.split(","))
+    min_true = 0.02 if lo >= 0.02 else 0.5 * lo
+    cond = indenters.Conditions(args.jpeg, args.gradient, args.vignette, args.stale)
     cfg = Config()
     if args.contact:
         from tacmae_jax.data.calibrate import with_contact
@@ -38,8 +53,10 @@ def main(argv: list[str] | None = None) -> int:
     for hw in [tuple(int(v) for v in s.split("x")) for s in args.sizes.split(",")]:
         for cal in ("gelsight", "gelsight_mini"):
             t = time.time()
-            scene = indenters.scene(cal, hw, args.per_kind, args.seed)
-            r = indenters.measure(*scene, cfg.data.contact)
+            scene = indenters.scene(
+                cal, hw, args.per_kind, args.seed, kinds=kinds, fractions=(lo, hi), cond=cond
+            )
+            r = indenters.measure(*scene, cfg.data.contact, min_true=min_true)
             rows.append(
                 {
                     "calibration": cal,

@@ -34,6 +34,25 @@ MIN_DEPTH_MM = 0.1
 DRIFT_GAIN = 0.03  # std of the frame's gain drift against the reference
 DRIFT_OFFSET = 0.01  # std of its offset drift (0-1 scale)
 DRIFT_GRADIENT = 0.03  # std of the gain change across the field (slow illumination gradient)
+STALE_NOISE = 0.004  # `Conditions.stale`: std of the reference's extra noise (0-1 scale, ~1 grey)
+
+
+@dataclasses.dataclass(frozen=True)
+class Conditions:
+    """What a real recording may have that a taxim scene lacks (all off by default).
+
+    `jpeg`: frame and reference saved as JPEG of this quality (0: lossless), as a webcam or a
+    video file stores them; `gradient`: x the drift's illumination gradient (`DRIFT_GRADIENT`);
+    `vignette`: the frame's gain falls by this share towards the field's corners (radially,
+    quadratic in the distance from the centre) against the reference, a change of the LED's
+    light the drift fit's plane does not model; `stale`: the reference recorded some seconds
+    earlier, i.e. with its own fixed-pattern and 1/f noise (std `stale` x `STALE_NOISE` each)
+    on top of what it shares with the frames."""
+
+    jpeg: int = 0
+    gradient: float = 1.0
+    vignette: float = 0.0
+    stale: float = 0.0
 
 
 @dataclasses.dataclass(frozen=True)
@@ -102,22 +121,39 @@ def random_presses(
     return out
 
 
-def _drift(img: np.ndarray, rng: np.random.Generator) -> np.ndarray:
-    """`img [H, W, 3]` under another gain, offset and a slow linear illumination gradient."""
+def _drift(
+    img: np.ndarray, rng: np.random.Generator, cond: Conditions = Conditions()
+) -> np.ndarray:
+    """`img [H, W, 3]` under another gain, offset and a slow linear illumination gradient
+    (`cond.gradient` x `DRIFT_GRADIENT`), and `cond.vignette` (a radial fall-off)."""
     h, w = img.shape[:2]
     ys, xs = np.mgrid[0:h, 0:w].astype(np.float32)
-    gx, gy = DRIFT_GRADIENT * rng.standard_normal(2)
+    gx, gy = cond.gradient * DRIFT_GRADIENT * rng.standard_normal(2)
     gain = 1.0 + DRIFT_GAIN * rng.standard_normal() + gx * (xs / w - 0.5) + gy * (ys / h - 0.5)
+    if cond.vignette > 0:
+        gain = gain - cond.vignette * 2.0 * ((xs / w - 0.5) ** 2 + (ys / h - 0.5) ** 2)
     offset = DRIFT_OFFSET * rng.standard_normal(3).astype(np.float32)
     return img * gain[..., None] + offset
 
 
+def _jpeg(img: np.ndarray, quality: int) -> np.ndarray:
+    """uint8 `[H, W, 3]` RGB through a JPEG encode and decode at `quality`."""
+    ok, buf = cv2.imencode(".jpg", img[..., ::-1], [cv2.IMWRITE_JPEG_QUALITY, int(quality)])
+    assert ok
+    return cv2.imdecode(buf, cv2.IMREAD_COLOR)[..., ::-1].copy()
+
+
 def render_presses(
-    r: synth.Renderer, presses: list[Press], rng: np.random.Generator, drift: bool = True
+    r: synth.Renderer,
+    presses: list[Press],
+    rng: np.random.Generator,
+    drift: bool = True,
+    cond: Conditions = Conditions(),
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Frames `[N, H, W, 3]` uint8, their shared reference `[H, W, 3]` uint8 and true contact
     `[N, H, W]` bool; markers and noise as `r.cfg` says, plus `drift` between reference and
-    frames. A press with fraction 0 stays clear of the gel (a no-contact frame)."""
+    frames and the recording `cond`itions. A press with fraction 0 stays clear of the gel (a
+    no-contact frame)."""
     gaps, depths = [], []
     for p in presses:
         gap = -elevation(p, r.hw, r.px_mm) - r.gel
@@ -140,11 +176,19 @@ def render_presses(
         ]
         rendered = rendered * (1.0 - synth.MARKER_DARKNESS * np.array(dots))[..., None]
     if drift:
-        rendered = np.stack([_drift(f, rng) for f in rendered])
+        rendered = np.stack([_drift(f, rng, cond) for f in rendered])
     if r.cfg.noise:
         rendered, ref = synth.add_sensor_noise(rendered, ref, rng)
+    if cond.stale > 0:  # the reference's own fixed pattern and 1/f noise
+        extra = rng.standard_normal(ref.shape).astype(np.float32)
+        extra += synth.pink_noise(rng, (1, *ref.shape))[0]
+        ref = np.clip(ref + cond.stale * STALE_NOISE * extra, 0.0, 1.0)
     truth = synth.true_contact(penetration, r.px_mm)
-    return synth._to_uint8(rendered), synth._to_uint8(ref), truth
+    frames, ref = synth._to_uint8(rendered), synth._to_uint8(ref)
+    if cond.jpeg > 0:
+        frames = np.stack([_jpeg(f, cond.jpeg) for f in frames])
+        ref = _jpeg(ref, cond.jpeg)
+    return frames, ref, truth
 
 
 def circle_of(mask: np.ndarray) -> tuple[float, float, float]:
@@ -187,27 +231,38 @@ def write_calibration_folder(
 
 
 def scene(
-    calibration: str, hw: tuple[int, int], per_kind: int, seed: int, no_contact: int = 2
+    calibration: str,
+    hw: tuple[int, int],
+    per_kind: int,
+    seed: int,
+    no_contact: int = 2,
+    kinds: tuple[str, ...] = KINDS,
+    fractions: tuple[float, float] = (0.02, 0.3),
+    cond: Conditions = Conditions(),
 ) -> tuple[list[Press], np.ndarray, np.ndarray, np.ndarray]:
-    """A test scene: `per_kind` presses of each kind (contact 2-30% of the field) and
-    `no_contact` frames, with markers, noise and drift: (presses, frames, reference, truth)."""
+    """A test scene: `per_kind` presses of each of `kinds` (true contact log-uniform in
+    `fractions` of the field) and `no_contact` frames, with markers, noise and drift, recorded
+    under `cond`: (presses, frames, reference, truth)."""
     from tacmae_jax.config import SynthConfig
 
-    n = per_kind * len(KINDS) + no_contact
+    for k in kinds:
+        if k not in KINDS:
+            raise ValueError(f"indenter kind '{k}' is not one of {KINDS}")
+    n = per_kind * len(kinds) + no_contact
     cfg = SynthConfig(calibration=calibration, render_hw=tuple(hw), render_batch=n)
     r = synth.Renderer(cfg)  # one taxim batch of the whole scene
     rng = np.random.default_rng([seed, hw[0]])
     field = (hw[0] * r.px_mm, hw[1] * r.px_mm)
-    presses = random_presses(rng, per_kind * len(KINDS), field, fractions=(0.02, 0.3))
+    presses = random_presses(rng, per_kind * len(kinds), field, kinds, tuple(fractions))
     presses += [Press("sphere", 4.0, (0.0, 0.0), 0.0, 0.0)] * no_contact
-    frames, ref, truth = render_presses(r, presses, rng)
+    frames, ref, truth = render_presses(r, presses, rng, cond=cond)
     return presses, frames, ref, truth
 
 
 def measure(presses, frames, reference, truth, cfg=None, min_true: float = 0.02) -> dict:
     """Per kind: mean IoU of `contact.contact_mask` (each frame on its own noise floor) over
-    presses with true contact >= `min_true`, and the largest fraction detected on a
-    no-contact frame."""
+    presses with true contact >= `min_true` (a scene of smaller contacts passes less), and the
+    largest fraction detected on a no-contact frame."""
     from tacmae_jax.data import contact
 
     ious: dict[str, list[float]] = {}
