@@ -115,7 +115,7 @@ class ContactConfig:
     smooth_texture: float = 2.0  # x the texture above the floor, added to the smooth shading
     smooth_gate: float = 2.5  # a smooth-contact pixel has texture above this many floors
     smooth_close: int = 2  # closing radius of the smooth contact (a cylinder's dark axis)
-    smooth_erode: int = 0  # erosion radius of the smooth contact (its shading spreads)
+    smooth_erode: int = 1  # erosion radius of the smooth contact (highpass spreads its shading)
     rim_hole: float = 3.0  # a low-shading hole this deep (px) in a rim is a flat face
     rim_grow: int = 2  # the face reaches this far (px) into its rim
     blur: int = 11  # box-blur size of the mean absolute difference

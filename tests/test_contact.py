@@ -271,3 +271,23 @@ def test_indenter_truth_follows_the_target_fraction():
     frac = synth.true_contact(np.maximum(depth - gap, 0.0), px_mm).mean()
     assert frac == pytest.approx(0.1, abs=0.02)
     assert np.pi * a_px**2 / (hw[0] * hw[1]) == pytest.approx(frac, rel=0.05)
+
+
+# Drawn at random (secrets.randbelow) for this test alone; the small-sphere changes (smooth
+# erosion, textured regions seeded by a smooth contact) were tuned on seeds 31-32.
+_SMALL_SPHERE_SEED = 45007
+
+
+@pytest.mark.parametrize("calibration", ["gelsight", "gelsight_mini"])
+def test_small_spheres(calibration):
+    # A calibration ball covering 1-4% of the field (as in the real GelSight frames: a
+    # contact 40-70 px across at 480x640), 5 presses at 240x320 with markers, noise and drift.
+    # The tuning seeds read 0.80-0.87 (domed) and 0.76-0.80 (flat) here; the detector before
+    # the change 0.75-0.80 and 0.70-0.75; the fixed-threshold baseline on real frames
+    # 0.58 and 0.65.
+    presses, frames, ref, truth = indenters.scene(
+        calibration, (240, 320), 5, _SMALL_SPHERE_SEED, kinds=("sphere",), fractions=(0.01, 0.04)
+    )
+    r = indenters.measure(presses, frames, ref, truth, min_true=0.005)
+    assert r["no_contact_max"] <= 0.002, r
+    assert r["sphere"] >= 0.7, r

@@ -12,15 +12,18 @@ floor, measured on the data, so one setting holds across sensors, gains and fram
    the lowest over its frames (`event_floor`: a full-contact frame has no untouched field);
 4. textured contact (fabric): texture above `threshold` floors less `smooth_weight` x the weak
    smooth shading (a gel bent beside a contact shades smoothly, a contact is textured);
-   opening, erosion (undoes the blur's spread), hysteresis (`seed_factor`);
+   opening, erosion (undoes the blur's spread), hysteresis (`seed_factor`, or touching a
+   smooth contact of step 5: a small ball's texture rarely reaches the seed level);
 5. smooth contact (ball, can, flat punch; `smooth_contact`): shading follows the gel's slope,
    so a ball or a can fills its strong shading, while a flat face is the unshaded hole inside
    the rim where the gel slopes away from it; regions peaking above `smooth_peak` floors,
-   their pixels above `smooth_rel` x the peak, with texture (a merely bent gel has none);
+   their pixels above `smooth_rel` x the peak, with texture (a merely bent gel has none),
+   eroded by `smooth_erode` (the high-pass Gaussian spreads a rim's shading outwards);
 6. both together, closed by `close_radius` (gaps between touching threads belong to the
    contact, as in the simulated truth), external contours, small ones dropped, filled.
 
-The constants are tuned on simulated presses (fabric seeds 101-103, indenter seeds 11-12) and
+The constants are tuned on simulated presses (fabric seeds 101-103, indenter seeds 11-12, small
+spheres 31-32) and
 can be fitted to a sensor from labelled presses (`data.calibrate`).
 """
 
@@ -286,7 +289,8 @@ def segment(
     a: np.ndarray, cfg: ContactConfig, extra: np.ndarray | None = None
 ) -> tuple[np.ndarray, list]:
     """Textured evidence `[h, w]` (noise floors), plus an `extra` mask (uint8) of smooth
-    contact, -> filled contact mask (uint8 0/1) and the kept contours."""
+    contact, -> filled contact mask (uint8 0/1) and the kept contours. A textured region
+    counts where it reaches `seed_factor` x `threshold` or touches the smooth contact."""
     binary = (a > cfg.threshold).astype(np.uint8)
     if cfg.open_kernel > 1:
         kernel = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (cfg.open_kernel,) * 2)
@@ -295,7 +299,10 @@ def segment(
         binary = cv2.erode(binary, _disk(cfg.erode))
     if cfg.seed_factor > 1:
         _, labels = cv2.connectedComponents(binary)
-        strong = np.unique(labels[(a > cfg.seed_factor * cfg.threshold) & (binary > 0)])
+        seed = a > cfg.seed_factor * cfg.threshold
+        if extra is not None:  # a textured region that a smooth contact touches is seeded
+            seed = seed | (extra > 0)
+        strong = np.unique(labels[seed & (binary > 0)])
         binary = np.isin(labels, strong[strong > 0]).astype(np.uint8)
     if extra is not None:
         binary = binary | extra
