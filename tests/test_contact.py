@@ -282,7 +282,7 @@ _SMALL_SPHERE_SEED = 45007
 def test_small_spheres(calibration):
     # A calibration ball covering 1-4% of the field (as in the real GelSight frames: a
     # contact 40-70 px across at 480x640), 5 presses at 240x320 with markers, noise and drift.
-    # The tuning seeds read 0.80-0.87 (domed) and 0.76-0.80 (flat) here; the detector before
+    # The tuning seeds read 0.84-0.87 (domed) and 0.76-0.80 (flat) here; the detector before
     # the change 0.75-0.80 and 0.70-0.75; the fixed-threshold baseline on real frames
     # 0.58 and 0.65.
     presses, frames, ref, truth = indenters.scene(

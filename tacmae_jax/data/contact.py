@@ -23,8 +23,7 @@ floor, measured on the data, so one setting holds across sensors, gains and fram
    contact, as in the simulated truth), external contours, small ones dropped, filled.
 
 The constants are tuned on simulated presses (fabric seeds 101-103, indenter seeds 11-12, small
-spheres 31-32) and
-can be fitted to a sensor from labelled presses (`data.calibrate`).
+spheres 31-32) and can be fitted to a sensor from labelled presses (`data.calibrate`).
 """
 
 from __future__ import annotations
