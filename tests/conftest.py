@@ -1,6 +1,9 @@
 """Shared fixtures: tiny configs and models (dims 16-32, 1-2 layers, small images)."""
 
+import contextlib
+import fcntl
 import os
+import shutil
 import sys
 import tempfile
 from pathlib import Path
@@ -31,12 +34,39 @@ def configs_dir():
 # --- data (test_synth, test_prepare, test_loader) -----------------------------------------
 
 
+@contextlib.contextmanager
+def _once_per_run(tmp_path_factory, name: str):
+    """A folder for a session fixture's output, and whether it is still to be made.
+
+    Serially that is a fresh folder. Under pytest-xdist each worker is its own session and
+    would make the fixture again: the workers of one run share the parent of their base temp
+    folders, so the first worker to ask makes it there (holding a lock the others wait on) and
+    the others reuse it. Only for fixtures that the tests read and never change."""
+    if "PYTEST_XDIST_WORKER" not in os.environ:
+        yield tmp_path_factory.mktemp(name), True
+        return
+    root = tmp_path_factory.getbasetemp().parent
+    folder, done = root / f"shared-{name}", root / f"shared-{name}.done"
+    with open(root / f"shared-{name}.lock", "w") as lock:
+        fcntl.flock(lock, fcntl.LOCK_EX)  # released when the file closes
+        if done.exists():
+            yield folder, False
+            return
+        shutil.rmtree(folder, ignore_errors=True)  # left by a worker that failed to make it
+        folder.mkdir()
+        yield folder, True
+        done.touch()
+
+
 @pytest.fixture(scope="session")
 def tiny_data_dir(tmp_path_factory, tiny_cfg):
-    """The tiny config's simulated data set, synthesized once per session (about 10 s)."""
+    """The tiny config's simulated data set, synthesized once per run (about 10 s)."""
     from tacmae_jax import sim
 
-    return sim.synthesize(tiny_cfg, tmp_path_factory.mktemp("tinydata") / "ds", progress=False)
+    with _once_per_run(tmp_path_factory, "tinydata") as (folder, make):
+        if make:
+            sim.synthesize(tiny_cfg, folder / "ds", progress=False)
+    return folder / "ds"
 
 
 # --- runs (test_end_to_end, test_transfer, test_notebooks) ------------------------------------
@@ -85,3 +115,35 @@ def easy_data_dir(tmp_path_factory, tiny_cfg):
                     fractions.append(float(disk.mean()))
                 wr.add_event(f"{names[label]}_{e:02d}", label, "", ref, frames, fractions)
         return wr.commit()
+
+
+# Rough serial seconds of the largest groups below (2-core machine). A worker starts them first,
+# so no long group is left to the end while the other worker sits idle.
+_GROUP_SECONDS = {
+    "tiny_run": 110,  # tiny_run, 3 notebooks, the transfer study, pretrain + probe
+    "test_end_to_end": 90,  # the tiny experiment
+    "test_distributed": 60,
+    "test_faults": 55,
+    "test_evaluation": 45,
+    "test_contact": 35,
+    "test_train": 30,
+    "test_resume_kill": 20,
+}
+
+
+def pytest_collection_modifyitems(config, items):
+    """Under pytest-xdist (pyproject's addopts: `-n 2 --dist loadgroup`) a worker gets whole
+    groups: the tests that use the session's tiny pretraining run (`tiny_run`, which a worker
+    would otherwise train again, and which some of them run and probe in place) share one
+    group, and every other test goes with its module, so module fixtures are made once. On the
+    workers the largest groups come first (`--no-loadscope-reorder` keeps this order); a
+    serial run (`-n 0`) keeps the collection order."""
+    if not config.pluginmanager.hasplugin("xdist"):
+        return
+    groups = {}
+    for item in items:
+        group = "tiny_run" if "tiny_run" in item.fixturenames else item.module.__name__
+        item.add_marker(pytest.mark.xdist_group(group))
+        groups[item.nodeid] = group
+    if hasattr(config, "workerinput"):  # an xdist worker: every worker sorts alike
+        items.sort(key=lambda it: -_GROUP_SECONDS.get(groups[it.nodeid], 0))
