@@ -203,7 +203,8 @@ def test_contact_mode_inputs_hide_the_untouched_pixels():
 
 
 def test_contact_masks_in_worker_processes_equal_one_process(tiny_data_dir, monkeypatch):
-    """Detection in spawned workers gives the masks of the one-process loop, in order."""
+    """Detection in spawned workers gives the masks of the one-process loop, in order, per
+    frame or per press (the press's floor: `event_masks`)."""
     from tacmae_jax import data
     from tacmae_jax.evaluation import inputs
 
@@ -211,9 +212,17 @@ def test_contact_masks_in_worker_processes_equal_one_process(tiny_data_dir, monk
     frames, refs = sub.images()[:24], sub.references()[:24]
     one = inputs.contact_masks(frames, refs)
     assert one.shape == frames.shape[:3] and one.any()
+    events = sub.event_ids[:24]
+    pressed = inputs.contact_masks(frames, refs, events=events)  # each press on its own floor
+    from tacmae_jax.data.contact import event_masks
+
+    first = [i for i, e in enumerate(events) if e == events[0]]
+    np.testing.assert_array_equal(pressed[first], event_masks(frames[first], refs[first[0]]))
     monkeypatch.setattr(inputs, "PARALLEL_MIN", 8)  # the tiny set is below the real cut-off
     np.testing.assert_array_equal(inputs.contact_masks(frames, refs, workers=2), one)
-    with pytest.raises(ValueError, match="one reference per frame"):
+    both = inputs.contact_masks(frames, refs, workers=2, events=events)
+    np.testing.assert_array_equal(both, pressed)
+    with pytest.raises(ValueError, match="one reference"):
         inputs.contact_masks(frames, refs[:3])
 
 
@@ -258,3 +267,21 @@ def test_protocol_refuses_mismatched_data(tiny_cfg, tiny_run):
     run = tiny_run[0]  # the session's tiny pretraining run (conftest), 32x32x3 images
     with pytest.raises(ValueError, match=r"trained on images of shape \(32, 32, 3\)"):
         protocol.evaluate_export(run, _toy_evdata(n=8, hw=(16, 16)), tiny_cfg.eval)
+
+
+def test_eval_masks_measure_each_press_on_its_own_floor(tiny_data_dir):
+    """Adequate frames (> 50% contact) have no untouched field to measure a noise floor on:
+    the protocol's masks use the press's floor over all its stored frames, so they cover
+    more of an adequate frame than of a partial one (per frame, the floor of a full contact
+    is overestimated and its mask shrinks below the partial frames')."""
+    from tacmae_jax import data
+    from tacmae_jax.evaluation import protocol
+
+    ds = data.load_dataset(tiny_data_dir)
+    ev = protocol.load_eval_data(ds, "diff")
+    for split in ("train", "test"):
+        adequate, partial = ev.masks[f"adequate/{split}"], ev.masks[f"partial/{split}"]
+        assert adequate.mean() > 0.5 > partial.mean() > 0.05, split
+        true = ds.select(role="adequate", split=split).true_masks()
+        iou = (adequate & true).sum() / (adequate | true).sum()
+        assert iou > 0.7, (split, iou)

@@ -262,6 +262,21 @@ def event_fractions(frames, reference: np.ndarray, cfg: ContactConfig | None = N
     return [float(detect(t, s, floor, cfg)[0].mean()) for t, s in maps]
 
 
+def event_masks(frames, reference: np.ndarray, cfg: ContactConfig | None = None) -> np.ndarray:
+    """Contact mask of each frame of one press at the frames' size, bool `[n, H, W]`, all
+    against the press's `event_floor` (as `event_fractions` measures them)."""
+    cfg = cfg or ContactConfig()
+    maps = [evidence_maps(f, reference, cfg) for f in frames]
+    floor = min(noise_floor(tex, cfg) for tex, _ in maps)
+    h, w = np.asarray(frames[0]).shape[:2]
+    return np.stack(
+        [
+            cv2.resize(detect(t, s, floor, cfg)[0], (w, h), interpolation=cv2.INTER_NEAREST)
+            for t, s in maps
+        ]
+    ).astype(bool)
+
+
 def _filled_contours(binary: np.ndarray, min_area: float) -> tuple[np.ndarray, list]:
     """External contours of a uint8 mask, small ones dropped, filled: (mask uint8, contours)."""
     contours, _ = cv2.findContours(binary, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_SIMPLE)

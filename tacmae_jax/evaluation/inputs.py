@@ -15,6 +15,7 @@ it touched without being distracted by the untouched gel around it.
 from __future__ import annotations
 
 import os
+from collections.abc import Sequence
 
 import numpy as np
 
@@ -32,46 +33,72 @@ def contact_masks(
     references: np.ndarray,
     cfg: ContactConfig | None = None,
     workers: int = 1,
+    events: Sequence[str] | None = None,
 ) -> np.ndarray:
     """Detected contact of uint8 frames `[n, H, W, C]` against their references:
-    bool `[n, H, W]`. `workers` > 1 (0: one per CPU core) detects chunks of frames in that
-    many spawned processes (the detector is per frame and deterministic: the same masks)."""
+    bool `[n, H, W]`.
+
+    With `events` (one press id per frame) the frames of a press are detected against the
+    press's noise floor (`data.contact.event_masks`: the lowest of its frames' floors, as data
+    preparation measured them), else each frame against its own, which a frame in full contact
+    overestimates (it has no untouched field to measure it on). `workers` > 1 (0: one per CPU
+    core) detects chunks of presses in that many spawned processes (the same masks)."""
     n = len(frames)
-    if len(references) != n:
-        raise ValueError("contact_masks: one reference per frame")
+    if len(references) != n or (events is not None and len(events) != n):
+        raise ValueError("contact_masks: one reference (and event id) per frame")
+    ids = list(range(n)) if events is None else list(events)
+    groups: dict = {}
+    for i, e in enumerate(ids):
+        groups.setdefault(e, []).append(i)
+    jobs = list(groups.values())
     if workers == 0:
         workers = _cpu_count()
+    out = np.zeros(frames.shape[:3], bool)
     if workers <= 1 or n < PARALLEL_MIN:
-        return _detect(frames, references, cfg)
+        for rows in jobs:
+            out[rows] = _detect(frames[rows], references[rows[0]], cfg, events is not None)
+        return out
     import multiprocessing
     from concurrent.futures import ProcessPoolExecutor
 
-    step = -(-n // (4 * workers))  # a few chunks per worker, so that none waits long at the end
-    starts = range(0, n, step)
+    per = -(-len(jobs) // (4 * workers))  # a few chunks per worker, none waits long at the end
+    chunks = [jobs[i : i + per] for i in range(0, len(jobs), per)]
     ctx = multiprocessing.get_context("spawn")  # JAX (imported here) is not fork-safe
     with ProcessPoolExecutor(workers, mp_context=ctx) as ex:
         try:
-            parts = list(
-                ex.map(
-                    _detect,
-                    [frames[i : i + step] for i in starts],
-                    [references[i : i + step] for i in starts],
-                    [cfg] * len(starts),
+            futures = [
+                (
+                    chunk,
+                    ex.submit(
+                        _detect_chunk,
+                        [frames[rows] for rows in chunk],
+                        [references[rows[0]] for rows in chunk],
+                        cfg,
+                        events is not None,
+                    ),
                 )
-            )
+                for chunk in chunks
+            ]
+            for chunk, fut in futures:
+                for rows, masks in zip(chunk, fut.result(), strict=True):
+                    out[rows] = masks
         except BaseException:
             ex.shutdown(wait=False, cancel_futures=True)
             raise
-    return np.concatenate(parts)
-
-
-def _detect(frames: np.ndarray, references: np.ndarray, cfg: ContactConfig | None) -> np.ndarray:
-    from tacmae_jax.data.contact import contact_mask
-
-    out = np.zeros(frames.shape[:3], bool)
-    for i, (f, r) in enumerate(zip(frames, references, strict=True)):
-        out[i] = contact_mask(f, r, cfg)
     return out
+
+
+def _detect(frames, reference, cfg, one_press: bool) -> np.ndarray:
+    """Masks of frames sharing `reference`: one press's (its floor), or each on its own."""
+    from tacmae_jax.data.contact import contact_mask, event_masks
+
+    if one_press:
+        return event_masks(frames, reference, cfg)
+    return np.stack([contact_mask(f, reference, cfg) for f in frames])
+
+
+def _detect_chunk(frame_groups, references, cfg, one_press: bool) -> list[np.ndarray]:
+    return [_detect(f, r, cfg, one_press) for f, r in zip(frame_groups, references, strict=True)]
 
 
 def _cpu_count() -> int:

@@ -87,9 +87,18 @@ def load_eval_data(
                 continue
             raise TacMAEError(f"{source} has no {role}-contact frames in its {split} split")
         splits[name] = (sub.arrays(normalize), np.asarray(sub.labels, np.int32))
-        refs = sub.references()
-        masks[name] = inputs.contact_masks(sub.images(), refs, contact, workers)
-        backs[name] = inputs.background(refs, normalize)
+        backs[name] = inputs.background(sub.references(), normalize)
+    # Each press against its own noise floor, measured over all its stored frames (a press's
+    # frames share a split; its partial frames have the untouched field its full ones lack).
+    for split in sorted({name.split("/")[1] for name in splits}):
+        sub = ds.select(split=split)
+        found = inputs.contact_masks(
+            sub.images(), sub.references(), contact, workers, events=sub.event_ids
+        )
+        roles = np.asarray(sub.column("role")).astype(str)
+        for role in ("adequate", "partial"):
+            if f"{role}/{split}" in splits:
+                masks[f"{role}/{split}"] = found[roles == role]
     return EvalData(
         splits, ds.num_classes, list(ds.class_names), tuple(ds.image_shape), masks, backs
     )
