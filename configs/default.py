@@ -1,5 +1,6 @@
 """The CPU default: simulated fabrics, a small TacMAE, sized so that the whole protocol
-(`tacmae experiment`) finishes in about 19 minutes on 2 CPU cores (6.5 of them simulate the data).
+(`tacmae experiment`) finishes in about 25 minutes on 2 CPU cores (7-8 of them simulate the
+data; learning rates are chosen per job on validation, x1 or x2.5, before training).
 
     tacmae experiment --config default --workdir runs/default
     tacmae pretrain --config configs/default.py --workdir runs/pretrain
