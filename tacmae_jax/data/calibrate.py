@@ -32,7 +32,7 @@ GRID = {
     "threshold": (1.2, 1.6, 2.4, 3.5),
     "smooth_peak": (4.0, 8.0, 12.0, 18.0),
     "smooth_rel": (0.5, 0.7),
-    "smooth_erode": (0, 2, 4),
+    "smooth_erode": (0, 1, 2, 4),  # 1: the default (the high-pass spreads a rim by 1-2 px)
     "erode": (3, 5),
 }
 
