@@ -63,8 +63,13 @@ def contact_masks(
 
     per = -(-len(jobs) // (4 * workers))  # a few chunks per worker, none waits long at the end
     chunks = [jobs[i : i + per] for i in range(0, len(jobs), per)]
+    from tacmae_jax.sim.pipeline import worker_init  # no Ctrl-C of their own, die with us
+
     ctx = multiprocessing.get_context("spawn")  # JAX (imported here) is not fork-safe
-    with ProcessPoolExecutor(workers, mp_context=ctx) as ex:
+    pool = ProcessPoolExecutor(
+        workers, mp_context=ctx, initializer=worker_init, initargs=(os.getpid(),)
+    )
+    with pool as ex:
         try:
             futures = [
                 (

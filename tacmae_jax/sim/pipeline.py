@@ -52,7 +52,7 @@ def _measure_chunk(cfg: Config, chunk: list[synth.EventSpec], r: synth.Renderer)
 # --- worker processes (`synthesize(workers=N)`) -------------------------------------------
 
 
-def _worker_init(parent_pid: int, xla_cache: str | None) -> None:
+def worker_init(parent_pid: int, xla_cache: str | None = None) -> None:
     """Spawned worker: no Ctrl-C of its own (the parent stops it), the parent's compilation
     cache, and an exit if the parent dies."""
     import signal
@@ -109,7 +109,7 @@ def _measured_chunks(
         return
     ctx = multiprocessing.get_context("spawn")
     init = (os.getpid(), _parent_xla_cache())
-    pool = ProcessPoolExecutor(workers, mp_context=ctx, initializer=_worker_init, initargs=init)
+    pool = ProcessPoolExecutor(workers, mp_context=ctx, initializer=worker_init, initargs=init)
     with pool as ex:
         try:
             todo = iter(chunks)
