@@ -1,8 +1,10 @@
-"""What the machine's matrix units can do, for `model.compute_dtype = "auto"`."""
+"""What the machine can do: its usable cores, and what its matrix units can do, for
+`model.compute_dtype = "auto"`."""
 
 from __future__ import annotations
 
 import functools
+import os
 from pathlib import Path
 
 import jax
@@ -24,6 +26,14 @@ def parse_cpuinfo(text: str) -> tuple[str | None, set[str]]:
 
 
 @functools.cache
+def usable_cores() -> int:
+    """The cores this process may run on (its affinity mask, not the machine's count)."""
+    try:
+        return len(os.sched_getaffinity(0))
+    except AttributeError:  # not Linux
+        return os.cpu_count() or 1
+
+
 def cpu_flags() -> frozenset[str]:
     """The flags of the first CPU in /proc/cpuinfo (empty where there is none)."""
     try:

@@ -52,7 +52,9 @@ def contact_masks(
         groups.setdefault(e, []).append(i)
     jobs = list(groups.values())
     if workers == 0:
-        workers = _cpu_count()
+        from tacmae_jax.hardware import usable_cores
+
+        workers = usable_cores()
     out = np.zeros(frames.shape[:3], bool)
     if workers <= 1 or n < PARALLEL_MIN:
         for rows in jobs:
@@ -61,10 +63,10 @@ def contact_masks(
     import multiprocessing
     from concurrent.futures import ProcessPoolExecutor
 
-    per = -(-len(jobs) // (4 * workers))  # a few chunks per worker, none waits long at the end
-    chunks = [jobs[i : i + per] for i in range(0, len(jobs), per)]
     from tacmae_jax.sim.pipeline import worker_init  # no Ctrl-C of their own, die with us
 
+    per = -(-len(jobs) // (4 * workers))  # a few chunks per worker, none waits long at the end
+    chunks = [jobs[i : i + per] for i in range(0, len(jobs), per)]
     ctx = multiprocessing.get_context("spawn")  # JAX (imported here) is not fork-safe
     pool = ProcessPoolExecutor(
         workers, mp_context=ctx, initializer=worker_init, initargs=(os.getpid(),)
@@ -104,13 +106,6 @@ def _detect(frames, reference, cfg, one_press: bool) -> np.ndarray:
 
 def _detect_chunk(frame_groups, references, cfg, one_press: bool) -> list[np.ndarray]:
     return [_detect(f, r, cfg, one_press) for f, r in zip(frame_groups, references, strict=True)]
-
-
-def _cpu_count() -> int:
-    try:
-        return len(os.sched_getaffinity(0))
-    except AttributeError:  # not Linux
-        return os.cpu_count() or 1
 
 
 def background(references: np.ndarray, normalize: str) -> np.ndarray:

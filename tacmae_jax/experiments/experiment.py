@@ -20,15 +20,12 @@ import shutil
 import time
 from pathlib import Path
 
-import jax
-
 from tacmae_jax import config as config_lib
 from tacmae_jax import fs
 from tacmae_jax.config import Config
 from tacmae_jax.errors import TacMAEError
 from tacmae_jax.evaluation import protocol
 from tacmae_jax.experiments import groups, report, tuning
-from tacmae_jax.models.cnn import Baseline
 from tacmae_jax.train import jit as jit_lib
 from tacmae_jax.train import preemption
 
@@ -73,16 +70,7 @@ def _reusable(job: Job, done: dict[str, dict]) -> dict | None:
 
 
 def _evaluate_baseline(name: str, cfg: Config, ds, params: dict, data, seed: int) -> dict:
-    model = Baseline(name, cfg.baseline, tuple(ds.image_shape), ds.num_classes)
-
-    @jax.jit
-    def feats(x):
-        return model.apply(params, x)[1]
-
-    @jax.jit
-    def logits(x):
-        return model.apply(params, x)[0]
-
+    feats, logits = groups.baseline_fns(name, cfg, ds, params)
     return protocol.evaluate(feats, logits, data, cfg.eval, seed)
 
 
@@ -112,9 +100,15 @@ def run_job(
             _evaluate_baseline(job.name, job.cfg, ds, p, data, s) for p, s in zip(g.params, g.seeds)
         ]
     else:
-        role = "partial" if job.kind == "oracle" else "adequate"
         g = groups.train_tacmae_group(
-            job.cfg, ds, out, list(job.seeds), data_dir=data_dir, role=role, vmap=vmap, **kw
+            job.cfg,
+            ds,
+            out,
+            list(job.seeds),
+            data_dir=data_dir,
+            role=groups.train_role(job.kind),
+            vmap=vmap,
+            **kw,
         )
         # the protocol restores the encoder (and head) from each run's orbax export on disk
         evals = [protocol.evaluate_export(d, data, job.cfg.eval) for d in g.run_dirs]

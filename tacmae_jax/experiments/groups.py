@@ -47,6 +47,29 @@ def _loaders(cfg: Config, train_sub, seeds, batch_size: int):
     ]
 
 
+def train_role(kind: str) -> str:
+    """The contact a job of `kind` trains (and chooses its learning rate) on: the oracle
+    partial, every other job adequate."""
+    return "partial" if kind == "oracle" else "adequate"
+
+
+def baseline_fns(name: str, cfg: Config, ds, params: dict):
+    """Jitted `(features(x), logits(x))` of a trained CNN baseline."""
+    import jax
+
+    model = Baseline(name, cfg.baseline, tuple(ds.image_shape), ds.num_classes)
+
+    @jax.jit
+    def feats(x):
+        return model.apply(params, x)[1]
+
+    @jax.jit
+    def logits(x):
+        return model.apply(params, x)[0]
+
+    return feats, logits
+
+
 CHECKPOINTS = "checkpoints"  # under the job folder while it trains; removed once it is done
 
 

@@ -8,7 +8,7 @@ from pathlib import Path
 import jax
 import numpy as np
 
-from tacmae_jax import fs
+from tacmae_jax import fs, hardware
 from tacmae_jax.config import Config
 from tacmae_jax.evaluation import inputs, stats
 from tacmae_jax.evaluation.protocol import upgrade
@@ -320,15 +320,9 @@ def summarize(cfg: Config, done: dict, ds, data_path, timing: dict, seconds: flo
         "seconds": seconds,
         "job_seconds": timing,
         "train_share": trained / seconds if seconds else None,
-        "machine": f"{platform.machine()}, {_cores()} cores, jax {jax.__version__}",
+        "machine": f"{platform.machine()}, {hardware.usable_cores()} cores, jax {jax.__version__}",
         "settings": _settings(cfg),
     }
-
-
-def _cores() -> int:
-    import os
-
-    return len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count()
 
 
 def _settings(cfg: Config) -> dict:
@@ -616,6 +610,7 @@ def markdown(res: dict) -> str:
             )
     tuned = {k: r for k, r in rows.items() if r.get("tuning")}
     if tuned:
+        scales = next(iter(tuned.values()))["tuning"]["scales"]  # one grid per experiment
         out += [
             "",
             "## Learning rates",
@@ -624,11 +619,8 @@ def markdown(res: dict) -> str:
             "trained once per multiplier of the configured rate, scored by the model's own "
             "classifier on every patch.",
             "",
-            "| job | split | " + " | ".join(
-                f"x{v:g}" for v in next(iter(tuned.values()))["tuning"]["scales"]
-            ) + " | chosen | lr |",
-            "|---|---|" + "---|" * len(next(iter(tuned.values()))["tuning"]["scales"])
-            + "---|---|",
+            "| job | split | " + " | ".join(f"x{v:g}" for v in scales) + " | chosen | lr |",
+            "|---|---|" + "---|" * len(scales) + "---|---|",
         ]
         for name, r in tuned.items():
             t = r["tuning"]

@@ -20,7 +20,6 @@ import json
 import shutil
 from pathlib import Path
 
-import jax
 import numpy as np
 
 from tacmae_jax import config as config_lib
@@ -28,7 +27,7 @@ from tacmae_jax import fs
 from tacmae_jax.config import Config
 from tacmae_jax.evaluation import protocol
 from tacmae_jax.evaluation.features import extract_batched
-from tacmae_jax.models.cnn import Baseline
+from tacmae_jax.experiments import groups
 from tacmae_jax.models.tacmae import TacMAE, encode_features, predict_logits
 
 TUNE_DIR = "tuning"  # under the job folder while it tunes; removed with the job's checkpoints
@@ -49,7 +48,7 @@ def learning_rate(cfg: Config, kind: str) -> float:
 
 
 def _val_split(kind: str) -> str:
-    return "partial/val" if kind == "oracle" else "adequate/val"
+    return f"{groups.train_role(kind)}/val"
 
 
 def _head_accuracy(logits_fn, data: protocol.EvalData, split: str, batch: int) -> float:
@@ -70,20 +69,14 @@ def score_tacmae(model: TacMAE, params: dict, data: protocol.EvalData, kind: str
 
 
 def score_baseline(name: str, cfg: Config, ds, params: dict, data: protocol.EvalData) -> float:
-    model = Baseline(name, cfg.baseline, tuple(ds.image_shape), ds.num_classes)
-
-    @jax.jit
-    def logits(x):
-        return model.apply(params, x)[0]
-
-    return _head_accuracy(logits, data, "adequate/val", cfg.eval.batch_size)
+    """Validation accuracy of a CNN baseline's own classifier."""
+    _, logits = groups.baseline_fns(name, cfg, ds, params)
+    return _head_accuracy(logits, data, _val_split("baseline"), cfg.eval.batch_size)
 
 
 def tune(job, ds, data: protocol.EvalData, out: Path, *, progress: bool, data_dir: str) -> dict:
     """Train `job`'s first seed at each multiplier of `experiment.tune_lr`; return
     `{"scales", "val", "chosen", "lr", "steps", "split"}` (`chosen`: the best multiplier)."""
-    from tacmae_jax.experiments import groups
-
     ex = job.cfg.experiment
     seed = [job.seeds[0]]
     vals = []
@@ -103,7 +96,7 @@ def tune(job, ds, data: protocol.EvalData, out: Path, *, progress: bool, data_di
             g = groups.train_baseline_group(job.name, cfg, ds, where, seed, **kw)
             vals.append(score_baseline(job.name, cfg, ds, g.params[0], data))
         else:
-            role = "partial" if job.kind == "oracle" else "adequate"
+            role = groups.train_role(job.kind)
             g = groups.train_tacmae_group(
                 cfg, ds, where, seed, vmap=False, data_dir=data_dir, role=role, **kw
             )
@@ -119,5 +112,5 @@ def tune(job, ds, data: protocol.EvalData, out: Path, *, progress: bool, data_di
         "chosen": chosen,
         "lr": learning_rate(scaled(job.cfg, job.kind, chosen), job.kind),
         "steps": ex.tune_steps or None,
-        "split": _val_split(job.kind) if job.kind != "baseline" else "adequate/val",
+        "split": _val_split(job.kind),
     }

@@ -16,6 +16,7 @@ from pathlib import Path
 
 from tqdm import tqdm
 
+from tacmae_jax import hardware
 from tacmae_jax.config import Config, SynthConfig
 from tacmae_jax.data.contact import event_fractions
 from tacmae_jax.data.dataset import load_dataset
@@ -83,14 +84,6 @@ def _worker_chunk(cfg: Config, chunk: list[synth.EventSpec]) -> list[dict]:
     return _measure_chunk(cfg, chunk, _worker_renderer(cfg.data.synth))
 
 
-def _cpu_count() -> int:
-    """The cores this process may run on (the affinity mask, not the machine's count)."""
-    try:
-        return len(os.sched_getaffinity(0))
-    except AttributeError:  # not Linux
-        return os.cpu_count() or 1
-
-
 def _parent_xla_cache() -> str | None:
     if "jax" not in sys.modules:
         return None
@@ -149,7 +142,7 @@ def synthesize(
     """
     if workers < 0:
         raise TacMAEError(f"workers must be 0 (one per CPU core) or more, got {workers}")
-    workers = workers or _cpu_count()
+    workers = workers or hardware.usable_cores()
     out = Path(out_dir)
     if not overwrite and settings_match(out, cfg, "synth"):
         return out
