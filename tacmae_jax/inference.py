@@ -20,6 +20,15 @@ touch is a partial contact), as the evaluator's `contact` mode does (`evaluation
 the contact mask is detected on the model-size frame against its reference; a ViT sees the
 patches it covers as its visible set, a CNN the frame with untouched pixels set to the
 no-contact background.
+
+The detector measures contact in units of the sensor's noise floor (`data.contact`). By
+default each frame's floor is estimated on the frame itself, from its untouched field; a
+frame in full contact has none, so its floor comes out too high and its contact too small.
+Two ways around that, as data preparation does it:
+
+    floor = clf.noise_floor(no_contact_frames, reference)   # once per sensor (or per press)
+    clf.predict(frame, reference, input="contact", floor=floor)
+    clf.predict(press_frames, reference, input="contact", floor="press")  # lowest of a press
 """
 
 from __future__ import annotations
@@ -247,11 +256,30 @@ class Classifier:
         r = np.stack([self._to_model_size(f, "reference") for f in references])
         return x, r
 
+    def noise_floor(self, frames: np.ndarray, reference: np.ndarray, contact=None) -> float:
+        """The detector's noise floor of a sensor (0-1 scale), measured on uint8 frames `[B, H,
+        W, 3]` of it against `reference` at the model's size, as `predict` sees them: the
+        lowest of the frames' own floors (`data.contact.event_floor`). Give no-contact frames
+        (or a whole press, which starts with little contact) and pass the result to
+        `predict(..., floor=...)`."""
+        from tacmae_jax.data.contact import event_floor
+
+        frames = np.asarray(frames)
+        frames = frames[None] if frames.ndim == 3 else frames
+        x, r = self._model_size(frames, np.asarray(reference))
+        return event_floor(list(x), r[0], contact)
+
     def model_inputs(
-        self, frames: np.ndarray, references: np.ndarray, input: str = "all", contact=None
+        self,
+        frames: np.ndarray,
+        references: np.ndarray,
+        input: str = "all",
+        contact=None,
+        floor: float | str | None = None,
     ) -> tuple[np.ndarray, np.ndarray | None]:
         """(images, keep or None) of uint8 frames in input mode `all` or `contact`
-        (`contact`: a `ContactConfig` for the detector; None: the calibrated defaults)."""
+        (`contact`: a `ContactConfig` for the detector; None: the calibrated defaults;
+        `floor`: the detector's noise floor, module docstring)."""
         from tacmae_jax.data.dataset import normalize_images
         from tacmae_jax.evaluation import inputs
 
@@ -261,7 +289,18 @@ class Classifier:
         images = normalize_images(x, r, self.normalize)
         if input == "all":
             return images, None
-        masks = inputs.contact_masks(x, r, contact)
+        events, given = None, None
+        if isinstance(floor, str):
+            if floor != "press":
+                raise TacMAEError(f"floor: '{floor}' is not 'press', a number or None")
+            if not all(np.array_equal(r[0], ri) for ri in r[1:]):
+                raise TacMAEError("floor='press': the frames of a press share one reference")
+            events = ["press"] * len(x)
+        elif floor is not None:
+            given = float(floor)
+            if not (np.isfinite(given) and given > 0):
+                raise TacMAEError(f"floor: must be a positive noise floor (0-1 scale), got {floor}")
+        masks = inputs.contact_masks(x, r, contact, events=events, floor=given)
         patch = self.net.model.cfg.patch_size if isinstance(self.net, ViTClassifier) else None
         return inputs.model_inputs(
             input, images, masks, inputs.background(r, self.normalize), patch
@@ -279,16 +318,23 @@ class Classifier:
         return extract_batched(fn, images, self.batch_size, *extra)
 
     def predict(
-        self, frame: np.ndarray, reference: np.ndarray, input: str = "all", contact=None
+        self,
+        frame: np.ndarray,
+        reference: np.ndarray,
+        input: str = "all",
+        contact=None,
+        floor: float | str | None = None,
     ) -> Prediction:
         """Label and probabilities of one uint8 frame `[H, W, 3]` (or a batch `[B, H, W, 3]`),
-        seen whole (`input="all"`) or only where it touches (`"contact"`, module docstring)."""
+        seen whole (`input="all"`) or only where it touches (`"contact"`; `floor`: None, each
+        frame's own noise floor; a number, the sensor's from `noise_floor`; "press", the batch
+        is one press against one reference: module docstring)."""
         frame = np.asarray(frame)
         single = frame.ndim == 3
         frames = frame[None] if single else frame
         ref = np.asarray(reference)
         refs = ref[None] if single and ref.ndim == 3 else ref
-        logits = self.logits(*self.model_inputs(frames, refs, input, contact))
+        logits = self.logits(*self.model_inputs(frames, refs, input, contact, floor))
         z = logits - logits.max(axis=-1, keepdims=True)
         probs = np.exp(z) / np.exp(z).sum(axis=-1, keepdims=True)
         labels = probs.argmax(axis=-1)

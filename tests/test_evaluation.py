@@ -222,6 +222,16 @@ def test_contact_masks_in_worker_processes_equal_one_process(tiny_data_dir, monk
     np.testing.assert_array_equal(inputs.contact_masks(frames, refs, workers=2), one)
     both = inputs.contact_masks(frames, refs, workers=2, events=events)
     np.testing.assert_array_equal(both, pressed)
+    # a sensor's floor, given: every frame against it, in one process or several
+    from tacmae_jax.data.contact import event_floor
+
+    floor = event_floor(frames[first], refs[first[0]])
+    given = inputs.contact_masks(frames, refs, floor=floor)
+    np.testing.assert_array_equal(given[first], pressed[first])
+    np.testing.assert_array_equal(inputs.contact_masks(frames, refs, workers=2, floor=floor), given)
+    assert inputs.contact_masks(frames, refs, floor=4 * floor).sum() < given.sum()
+    with pytest.raises(ValueError, match="positive"):
+        inputs.contact_masks(frames, refs, floor=0.0)
     with pytest.raises(ValueError, match="one reference"):
         inputs.contact_masks(frames, refs[:3])
 

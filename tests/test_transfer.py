@@ -203,6 +203,39 @@ def test_classifier_round_trip_matches_the_evaluator(tiny_study, tiny_cfg):
 
 
 @pytest.mark.slow
+def test_classifier_contact_floor_of_a_press(tiny_study, tiny_data_dir):
+    """A frame in full contact has no untouched field to measure the noise floor on: alone it
+    shrinks its contact; with its press's floor (`floor="press"` or `noise_floor`) it gets
+    the masks data preparation measured."""
+    from tacmae_jax.data.contact import event_masks
+    from tacmae_jax.evaluation import inputs
+
+    out, _ = tiny_study
+    clf = tm.Classifier.load(out / "models" / "tacmae" / "seed0")
+    ds = data.load_dataset(tiny_data_dir)
+    ids = ds.event_ids
+    ev = ids[int(np.flatnonzero(ds.column("role") == "adequate")[0])]
+    rows = [i for i, e in enumerate(ids) if e == ev]
+    frames, ref = ds.images()[rows], ds.references()[rows[0]]
+    full = int(np.argmax(event_masks(frames, ref).mean(axis=(1, 2))))
+    patch = clf.net.model.cfg.patch_size
+    want = inputs.visible_patches(event_masks(frames, ref), patch)
+    _, keep = clf.model_inputs(frames, np.broadcast_to(ref, frames.shape), "contact", None, "press")
+    np.testing.assert_array_equal(keep, want)
+    floor = clf.noise_floor(frames, ref)
+    _, keep_f = clf.model_inputs(frames, np.broadcast_to(ref, frames.shape), "contact", None, floor)
+    np.testing.assert_array_equal(keep_f, want)
+    _, own = clf.model_inputs(frames[full : full + 1], ref[None], "contact")
+    assert own[0].sum() < want[full].sum()  # its own floor: too high, contact too small
+    a = clf.predict(frames[full], ref, input="contact", floor=floor)
+    b = clf.predict(frames, ref, input="contact", floor="press")
+    assert a.label == b.label[full]
+    for bad, msg in ((0.0, "positive"), ("sensor", "not 'press'")):
+        with pytest.raises(tm.TacMAEError, match=msg):
+            clf.predict(frames[full], ref, input="contact", floor=bad)
+
+
+@pytest.mark.slow
 def test_classifier_preprocesses_raw_sensor_frames(tiny_study, tiny_run):
     """A raw render-size frame gives what the data-set writer would have stored and fed."""
     from tacmae_jax.data.writer import field_window, to_stored

@@ -262,12 +262,16 @@ def event_fractions(frames, reference: np.ndarray, cfg: ContactConfig | None = N
     return [float(detect(t, s, floor, cfg)[0].mean()) for t, s in maps]
 
 
-def event_masks(frames, reference: np.ndarray, cfg: ContactConfig | None = None) -> np.ndarray:
+def event_masks(
+    frames, reference: np.ndarray, cfg: ContactConfig | None = None, floor: float | None = None
+) -> np.ndarray:
     """Contact mask of each frame of one press at the frames' size, bool `[n, H, W]`, all
-    against the press's `event_floor` (as `event_fractions` measures them)."""
+    against the press's `event_floor` (as `event_fractions` measures them), or against a
+    given `floor` (a sensor's, measured once on no-contact frames)."""
     cfg = cfg or ContactConfig()
     maps = [evidence_maps(f, reference, cfg) for f in frames]
-    floor = min(noise_floor(tex, cfg) for tex, _ in maps)
+    if floor is None:
+        floor = min(noise_floor(tex, cfg) for tex, _ in maps)
     h, w = np.asarray(frames[0]).shape[:2]
     return np.stack(
         [

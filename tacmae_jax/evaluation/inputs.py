@@ -34,6 +34,7 @@ def contact_masks(
     cfg: ContactConfig | None = None,
     workers: int = 1,
     events: Sequence[str] | None = None,
+    floor: float | None = None,
 ) -> np.ndarray:
     """Detected contact of uint8 frames `[n, H, W, C]` against their references:
     bool `[n, H, W]`.
@@ -41,8 +42,12 @@ def contact_masks(
     With `events` (one press id per frame) the frames of a press are detected against the
     press's noise floor (`data.contact.event_masks`: the lowest of its frames' floors, as data
     preparation measured them), else each frame against its own, which a frame in full contact
-    overestimates (it has no untouched field to measure it on). `workers` > 1 (0: one per CPU
-    core) detects chunks of presses in that many spawned processes (the same masks)."""
+    overestimates (it has no untouched field to measure it on). A given `floor` (a sensor's
+    noise floor on the 0-1 scale, measured on no-contact frames: `data.contact.event_floor`)
+    replaces both estimates. `workers` > 1 (0: one per CPU core) detects chunks of presses in
+    that many spawned processes (the same masks)."""
+    if floor is not None and not (np.isfinite(floor) and floor > 0):
+        raise ValueError(f"contact_masks: floor must be a positive number, got {floor}")
     n = len(frames)
     if len(references) != n or (events is not None and len(events) != n):
         raise ValueError("contact_masks: one reference (and event id) per frame")
@@ -58,7 +63,7 @@ def contact_masks(
     out = np.zeros(frames.shape[:3], bool)
     if workers <= 1 or n < PARALLEL_MIN:
         for rows in jobs:
-            out[rows] = _detect(frames[rows], references[rows[0]], cfg, events is not None)
+            out[rows] = _detect(frames[rows], references[rows[0]], cfg, events is not None, floor)
         return out
     import multiprocessing
     from concurrent.futures import ProcessPoolExecutor
@@ -82,6 +87,7 @@ def contact_masks(
                         [references[rows[0]] for rows in chunk],
                         cfg,
                         events is not None,
+                        floor,
                     ),
                 )
                 for chunk in chunks
@@ -95,17 +101,21 @@ def contact_masks(
     return out
 
 
-def _detect(frames, reference, cfg, one_press: bool) -> np.ndarray:
-    """Masks of frames sharing `reference`: one press's (its floor), or each on its own."""
+def _detect(frames, reference, cfg, one_press: bool, floor: float | None) -> np.ndarray:
+    """Masks of frames sharing `reference`: one press's (its floor), or each on its own, or
+    all against a given `floor`."""
     from tacmae_jax.data.contact import contact_mask, event_masks
 
-    if one_press:
-        return event_masks(frames, reference, cfg)
+    if one_press or floor is not None:
+        return event_masks(frames, reference, cfg, floor)
     return np.stack([contact_mask(f, reference, cfg) for f in frames])
 
 
-def _detect_chunk(frame_groups, references, cfg, one_press: bool) -> list[np.ndarray]:
-    return [_detect(f, r, cfg, one_press) for f, r in zip(frame_groups, references, strict=True)]
+def _detect_chunk(frame_groups, references, cfg, one_press: bool, floor) -> list[np.ndarray]:
+    return [
+        _detect(f, r, cfg, one_press, floor)
+        for f, r in zip(frame_groups, references, strict=True)
+    ]
 
 
 def background(references: np.ndarray, normalize: str) -> np.ndarray:
