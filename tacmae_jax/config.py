@@ -219,7 +219,7 @@ class ExperimentConfig:
 
     variants: tuple[str, ...] = ("tacmae", "mae", "vit")  # Table I: TacMAE and its ablations
     baselines: tuple[str, ...] = ("yuan", "cao")  # Table II: the CNN baselines
-    seeds: int = 2  # replicates per variant, reported as mean +- std (the paper used 3)
+    seeds: int = 3  # replicates per job (the paper used 3); with tune_lr, the first is tuning's
     vmap_seeds: bool = True  # train the replicates in one compiled program where possible
     sweep_ratios: tuple[float, ...] = (0.1, 0.5, 0.7, 0.9)  # mask-ratio sweep (0.7: main run)
     sweep_seeds: int = 1  # replicates per sweep point

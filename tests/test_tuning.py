@@ -47,3 +47,39 @@ def test_experiment_tunes_each_job_on_validation_then_trains_with_the_best(
         assert not (work / "runs" / job / tuning.TUNE_DIR).exists()  # cleaned with the job
     report = (work / "report.md").read_text()
     assert "## Learning rates" in report and "| yuan | adequate/val |" in report
+
+
+@pytest.mark.slow
+def test_first_seed_is_the_chosen_tuning_run_when_tuning_has_the_seeds_budget(
+    tmp_path, configs_dir, tiny_data_dir
+):
+    """tune_steps 0: the chosen rate's tuning run is the first seed's own run, kept; the job
+    trains only the other seeds. The kept run equals a fresh run at the chosen rate."""
+    base = ["--config", str(configs_dir / "tiny.py"), "--data", str(tiny_data_dir), "--quiet",
+            "--only", "mae", "--only", "yuan", "--set", "train.steps=8",
+            "--set", "experiment.vmap_seeds=false"]
+    work = tmp_path / "tuned"
+    argv = ["experiment", *base, "--workdir", str(work), "--set", "experiment.seeds=2",
+            "--set", "experiment.tune_lr=[0.3,3.0]"]
+    assert cli.main(argv) == 0
+    fresh = {}
+    for job in ("mae", "yuan"):
+        r = json.loads((work / "runs" / job / "result.json").read_text())
+        assert [s["seed"] for s in r["seeds"]] == [0, 1]
+        assert r["tuning"]["run"] == str(work / "runs" / job / "seed0")
+        assert not (work / "runs" / job / tuning.TUNE_DIR).exists()
+        fresh[job] = r
+    # the same first seed trained on its own at the chosen rates, without tuning
+    cfg = config.load_config(configs_dir / "tiny.py")
+    chosen = {j: fresh[j]["tuning"]["chosen"] for j in fresh}
+    again = tmp_path / "fresh"
+    argv = ["experiment", *base, "--workdir", str(again), "--set", "experiment.seeds=1",
+            "--set", "experiment.tune_lr=[]",
+            "--set", f"opt.base_lr={cfg.opt.base_lr * chosen['mae']!r}",
+            "--set", f"baseline.lr={cfg.baseline.lr * chosen['yuan']!r}"]
+    assert cli.main(argv) == 0
+    for job in ("mae", "yuan"):
+        kept = (work / "runs" / job / "seed0" / "metrics.jsonl").read_text()
+        assert kept == (again / "runs" / job / "seed0" / "metrics.jsonl").read_text()
+        r = json.loads((again / "runs" / job / "result.json").read_text())
+        assert r["seeds"][0]["zero_shot"] == fresh[job]["seeds"][0]["zero_shot"]

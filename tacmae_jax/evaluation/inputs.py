@@ -101,7 +101,7 @@ def contact_masks(
     return out
 
 
-def _detect(frames, reference, cfg, one_press: bool, floor: float | None) -> np.ndarray:
+def _detect(frames, reference, cfg, one_press: bool, floor: float | None = None) -> np.ndarray:
     """Masks of frames sharing `reference`: one press's (its floor), or each on its own, or
     all against a given `floor`."""
     from tacmae_jax.data.contact import contact_mask, event_masks
@@ -111,7 +111,7 @@ def _detect(frames, reference, cfg, one_press: bool, floor: float | None) -> np.
     return np.stack([contact_mask(f, reference, cfg) for f in frames])
 
 
-def _detect_chunk(frame_groups, references, cfg, one_press: bool, floor) -> list[np.ndarray]:
+def _detect_chunk(frame_groups, references, cfg, one_press: bool, floor=None) -> list[np.ndarray]:
     return [
         _detect(f, r, cfg, one_press, floor)
         for f, r in zip(frame_groups, references, strict=True)

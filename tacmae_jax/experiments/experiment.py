@@ -74,6 +74,31 @@ def _evaluate_baseline(name: str, cfg: Config, ds, params: dict, data, seed: int
     return protocol.evaluate(feats, logits, data, cfg.eval, seed)
 
 
+def _with_kept_run(job: Job, ds, out: Path, g, kept: Path | None, tuned: dict | None):
+    """The job's group run with its first seed's run (kept from tuning) moved in front."""
+    if kept is None:
+        return g
+    first = job.seeds[0]
+    run_dir = out / f"seed{first}"
+    shutil.rmtree(run_dir, ignore_errors=True)  # an earlier attempt's, if any
+    kept.replace(run_dir)
+    params = (
+        [groups.restore_baseline_params(job.name, job.cfg, ds, run_dir)]
+        if job.kind == "baseline"
+        else [None]  # evaluated from its export on disk
+    )
+    steps = groups.baseline_steps(job.cfg) if job.kind == "baseline" else job.cfg.train.steps
+    sec = float(tuned["run_seconds"] or 0.0) + (g.train_seconds if g else 0.0)
+    images = len(job.seeds) * steps * job.cfg.train.batch_size
+    return groups.GroupRun(
+        [first, *(g.seeds if g else [])],
+        [run_dir, *(g.run_dirs if g else [])],
+        [*params, *(g.params if g else [])],
+        sec,
+        images / max(sec, 1e-9),
+    )
+
+
 def run_job(
     job: Job,
     ds,
@@ -90,27 +115,36 @@ def run_job(
     main TacMAE job's choice, so that the mask ratio is the only change) is given."""
     t0 = time.perf_counter()
     kw = dict(progress=progress, desc=job.label)
+    kept = None  # the first seed's run, trained while tuning (`tuning`: tune_steps 0)
     if job.cfg.experiment.tune_lr and tuned is None:
         tuned = tuning.tune(job, ds, data, out, progress=progress, data_dir=data_dir)
+        kept = Path(tuned["run"]) if tuned.get("run") else None
     if tuned is not None:
         job = dataclasses.replace(job, cfg=tuning.scaled(job.cfg, job.kind, tuned["chosen"]))
+    seeds = list(job.seeds[1:] if kept else job.seeds)
     if job.kind == "baseline":  # CNN seeds train one after another (see the group's note)
-        g = groups.train_baseline_group(job.name, job.cfg, ds, out, list(job.seeds), **kw)
+        g = groups.train_baseline_group(job.name, job.cfg, ds, out, seeds, **kw) if seeds else None
+    else:
+        g = None
+        if seeds:
+            g = groups.train_tacmae_group(
+                job.cfg,
+                ds,
+                out,
+                seeds,
+                data_dir=data_dir,
+                role=groups.train_role(job.kind),
+                vmap=vmap and len(seeds) > 1,
+                **kw,
+            )
+    g = _with_kept_run(job, ds, out, g, kept, tuned)
+    if kept is not None:
+        tuned = {**tuned, "run": str(g.run_dirs[0])}  # where it lives now
+    if job.kind == "baseline":
         evals = [
             _evaluate_baseline(job.name, job.cfg, ds, p, data, s) for p, s in zip(g.params, g.seeds)
         ]
-    else:
-        g = groups.train_tacmae_group(
-            job.cfg,
-            ds,
-            out,
-            list(job.seeds),
-            data_dir=data_dir,
-            role=groups.train_role(job.kind),
-            vmap=vmap,
-            **kw,
-        )
-        # the protocol restores the encoder (and head) from each run's orbax export on disk
+    else:  # the protocol restores the encoder (and head) from each run's orbax export on disk
         evals = [protocol.evaluate_export(d, data, job.cfg.eval) for d in g.run_dirs]
     for e, s, d in zip(evals, g.seeds, g.run_dirs):
         e.update(seed=s, run_dir=str(d))

@@ -70,6 +70,22 @@ def baseline_fns(name: str, cfg: Config, ds, params: dict):
     return feats, logits
 
 
+def restore_baseline_params(name: str, cfg: Config, ds, run_dir: Path) -> dict:
+    """The parameters a baseline group saved in `run_dir/params`."""
+    import jax
+
+    model = Baseline(name, cfg.baseline, tuple(ds.image_shape), ds.num_classes)
+    abstract = jax.eval_shape(model.init, jax.random.key(0))
+    return checkpoint.restore_params(run_dir / "params", abstract)
+
+
+def complete_run(run_dir: Path) -> bool:
+    """Whether a seed folder of a group holds a finished run (its last file is written)."""
+    return (run_dir / "baseline.json").is_file() or (
+        run_dir / checkpoint.EXPORT_DIR / checkpoint.MODEL_FILE
+    ).is_file()
+
+
 CHECKPOINTS = "checkpoints"  # under the job folder while it trains; removed once it is done
 
 

@@ -9,6 +9,12 @@ classifier on every patch: the head (TacMAE, ViT, the CNNs), or for MAE, which h
 linear probe fitted on its adequate-train features. Ties go to the first listed. Each
 multiplier's score is kept in the job folder, so a resumed job does not train it again. The
 test splits and the partial-contact numbers of adequate-trained models are never read.
+
+With `tune_steps = 0` a tuning run is exactly the first seed's run at that rate (same config,
+seed, data order and steps), so the chosen one is kept and becomes that seed's run
+(`experiment.run_job`); the job then trains only its other seeds. Every job's first seed is
+thus the run its validation score picked, the same rule for every model; the test split is
+still unseen. (A resumed job whose chosen run folder is gone trains every seed.)
 The mask-ratio sweep's points take the main TacMAE job's choice (`experiment.run_job`), so
 that the ratio is the only thing that changes along the sweep.
 """
@@ -79,11 +85,14 @@ def tune(job, ds, data: protocol.EvalData, out: Path, *, progress: bool, data_di
     `{"scales", "val", "chosen", "lr", "steps", "split"}` (`chosen`: the best multiplier)."""
     ex = job.cfg.experiment
     seed = [job.seeds[0]]
-    vals = []
+    keep = not ex.tune_steps  # a tuning run is the first seed's own run at that rate
+    vals, secs = [], []
     for scale in ex.tune_lr:
         done = out / TUNE_DIR / f"x{scale:g}.json"
         if done.is_file():
-            vals.append(float(json.loads(done.read_text())["val"]))
+            rec = json.loads(done.read_text())
+            vals.append(float(rec["val"]))
+            secs.append(float(rec.get("train_seconds", 0.0)))
             continue
         cfg = scaled(job.cfg, job.kind, scale)
         if ex.tune_steps:
@@ -102,10 +111,19 @@ def tune(job, ds, data: protocol.EvalData, out: Path, *, progress: bool, data_di
             )
             model = TacMAE.from_config(cfg.model, tuple(ds.image_shape), ds.num_classes)
             vals.append(score_tacmae(model, g.params[0], data, job.kind, cfg.eval))
-        fs.write_json(done, {"scale": scale, "val": vals[-1]})
-        shutil.rmtree(where, ignore_errors=True)
+        secs.append(g.train_seconds)
+        fs.write_json(done, {"scale": scale, "val": vals[-1], "train_seconds": secs[-1]})
+        if not keep:
+            shutil.rmtree(where, ignore_errors=True)
     best = int(np.argmax(vals))  # the first (smallest listed) of equal scores
     chosen = ex.tune_lr[best]
+    run = None
+    if keep:
+        for scale in ex.tune_lr:
+            if scale != chosen:
+                shutil.rmtree(out / TUNE_DIR / f"x{scale:g}", ignore_errors=True)
+        kept = out / TUNE_DIR / f"x{chosen:g}" / f"seed{seed[0]}"
+        run = str(kept) if groups.complete_run(kept) else None
     return {
         "scales": list(ex.tune_lr),
         "val": vals,
@@ -113,4 +131,6 @@ def tune(job, ds, data: protocol.EvalData, out: Path, *, progress: bool, data_di
         "lr": learning_rate(scaled(job.cfg, job.kind, chosen), job.kind),
         "steps": ex.tune_steps or None,
         "split": _val_split(job.kind),
+        "run": run,  # the chosen rate's run of the first seed, kept for it (or None)
+        "run_seconds": secs[best] if run else None,
     }
