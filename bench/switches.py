@@ -1,7 +1,9 @@
 """Each hot-path switch against its stock twin: init, compile and steady-state train speed.
 
 The switches (`model.ops`, `model.param_init`, `train.cpu_compile`) each have a stock path
-that tests/test_core.py holds equal to the fast one; this measures what each fast path buys,
+that tests/test_core.py holds equal to the fast one; `$TACMAE_CPU_MALLOC` (an environment
+variable, read at `import tacmae_jax`: `hardware.reuse_freed_memory`) changes no numbers, only
+whether glibc keeps freed memory for the next step. This measures what each fast path buys,
 so that every default is the faster of the two. Every row runs in a fresh process (cold
 compile, own memory); the two settings of a switch alternate, `--repeats` times each, in one
 run. Config B (configs/bench.py), float32, mask 0.7, batch 32.
@@ -14,6 +16,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import statistics
 import subprocess
 import sys
@@ -25,23 +28,28 @@ SWITCHES = {
     "model.ops": ("fused", "stock"),
     "model.param_init": ("fast", "flax"),
     "train.cpu_compile": ("o1", "stock"),
+    "$TACMAE_CPU_MALLOC": ("reuse", "stock"),  # an environment variable, not a config field
 }
 MARK = "<!-- switches -->"
 
 
-def measure(switch: str, value: str, steps: int, config: str) -> dict:
+def measure(switch: str, value: str, steps: int, config: str, ratio: float = 0.7) -> dict:
     """One row in this process: init seconds, compile seconds, steady-state images/s."""
     import jax
     import jax.numpy as jnp
     import numpy as np
 
     from tacmae_jax import config as config_lib
+    from tacmae_jax import hardware
     from tacmae_jax.models.tacmae import TacMAE
     from tacmae_jax.train import jit as jit_lib
     from tacmae_jax.train import state as state_lib
     from tacmae_jax.train import step as step_lib
 
-    cfg = config_lib.load_config(config, [f"{switch}={value}"])
+    if switch.startswith("$") and hardware.malloc_state() != value:
+        raise SystemExit(f"{switch}={value}: the allocator is '{hardware.malloc_state()}'")
+    sets = [f"model.mask_ratio={ratio}"] + ([] if switch.startswith("$") else [f"{switch}={value}"])
+    cfg = config_lib.load_config(config, sets)
     shape = (*cfg.data.image_size, cfg.data.channels)
     model = TacMAE.from_config(cfg.model, shape, cfg.data.synth.num_classes)
     tx = state_lib.make_optimizer(cfg.opt, cfg.train)
@@ -80,13 +88,18 @@ def measure(switch: str, value: str, steps: int, config: str) -> dict:
     }
 
 
-def _subprocess_row(switch: str, value: str, steps: int, config: str) -> dict:
-    args = f"{switch!r}, {value!r}, {steps}, {config!r}"
+def _subprocess_row(switch: str, value: str, steps: int, config: str, ratio: float) -> dict:
+    args = f"{switch!r}, {value!r}, {steps}, {config!r}, {ratio!r}"
     code = (
         f"import json, sys; sys.path.insert(0, {str(ROOT)!r}); "
         f"from bench.switches import measure; print(json.dumps(measure({args})))"
     )
-    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=ROOT)
+    env = dict(os.environ)
+    if switch.startswith("$"):
+        env[switch[1:]] = value
+    out = subprocess.run(
+        [sys.executable, "-c", code], capture_output=True, text=True, cwd=ROOT, env=env
+    )
     if out.returncode:
         raise SystemExit(f"bench/switches.py: {switch}={value} failed:\n{out.stderr[-2000:]}")
     return json.loads(out.stdout.strip().splitlines()[-1])
@@ -124,6 +137,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--repeats", type=int, default=2, help="runs of each setting (alternating)")
     p.add_argument("--steps", type=int, default=10, help="steps per timing window (3 windows)")
     p.add_argument("--only", choices=sorted(SWITCHES), help="one switch only")
+    p.add_argument("--ratio", type=float, default=0.7, help="mask ratio")
     p.add_argument("--write", type=Path, help="replace the switches section of this file")
     a = p.parse_args(argv)
     rows = []
@@ -132,13 +146,14 @@ def main(argv: list[str] | None = None) -> int:
             continue
         for _ in range(a.repeats):
             for value in values:
-                rows.append(_subprocess_row(switch, value, a.steps, a.config))
+                rows.append(_subprocess_row(switch, value, a.steps, a.config, a.ratio))
                 print(json.dumps(rows[-1]), flush=True)
     text = (
-        f"{MARK}\nMachine: {machine()}; config B, float32, mask 0.7, batch 32; each row a fresh "
-        f"process, settings alternating, {a.repeats} runs each; steady state = median of 3 "
-        f"windows of {a.steps} steps after 3 warm-up steps (compile excluded).\n"
-        f"Command: `python bench/switches.py --repeats {a.repeats} --steps {a.steps}`\n\n"
+        f"{MARK}\nMachine: {machine()}; config B, float32, mask {a.ratio:g}, batch 32; "
+        f"each row a fresh process, settings alternating, {a.repeats} runs each; steady state "
+        f"= median of 3 windows of {a.steps} steps after 3 warm-up steps (compile excluded).\n"
+        f"Command: `python bench/switches.py --repeats {a.repeats} --steps {a.steps}"
+        f"{'' if a.ratio == 0.7 else f' --ratio {a.ratio:g}'}`\n\n"
         f"{table(rows)}\n{MARK}"
     )
     print(text)

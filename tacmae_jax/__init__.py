@@ -9,6 +9,7 @@
     pred = clf.predict(frame, reference)                         # .label .name .probs
 """
 
+from tacmae_jax import hardware as _hardware
 from tacmae_jax.config import Config, load_config
 from tacmae_jax.errors import TacMAEError
 from tacmae_jax.inference import Classifier, Prediction, save_classifier
@@ -23,6 +24,8 @@ from tacmae_jax.patches import (
 )
 
 __version__ = "0.1.0"
+
+_hardware.reuse_freed_memory()  # before JAX starts its CPU threads: see tacmae_jax.hardware
 
 __all__ = [
     "Classifier",

@@ -1,10 +1,14 @@
 """What the machine can do: its usable cores, and what its matrix units can do, for
-`model.compute_dtype = "auto"`."""
+`model.compute_dtype = "auto"`; and how the process's C allocator treats XLA:CPU's
+per-execution buffers (`reuse_freed_memory`)."""
 
 from __future__ import annotations
 
+import ctypes
 import functools
 import os
+import platform
+import sys
 from pathlib import Path
 
 import jax
@@ -54,3 +58,64 @@ def resolve_compute_dtype(name: str) -> str:
     if name != "auto":
         return name
     return "bfloat16" if bf16_matmul_units() else "float32"
+
+
+# -- the C allocator ------------------------------------------------------------------------
+# XLA:CPU allocates each execution's temporaries as one buffer (498 MB for a train step of
+# configs/bench.py at mask 0.1) with posix_memalign from the worker thread that runs it.
+# glibc serves a request that large from a fresh mmap in a thread's arena, whatever
+# M_MMAP_THRESHOLD says, and unmaps it on free, so every step page-faults its temporaries
+# in again: 140k minor faults and about 0.2 s of system time per step on 2 cores
+# (bench/RESULTS.md, "The allocator"). One arena (M_ARENA_MAX 1) without mmap
+# (M_MMAP_MAX 0) and a high trim threshold keeps freed memory in the heap for the next step.
+# A thread picks its arena at its first allocation, so this must run before JAX starts its
+# CPU client's threads: `import tacmae_jax` does it.
+
+MALLOC_ENV = "TACMAE_CPU_MALLOC"  # reuse (default) | stock: leave glibc's malloc as it is
+_M_TRIM_THRESHOLD, _M_MMAP_MAX, _M_ARENA_MAX = -1, -4, -8  # glibc's mallopt parameters
+_MALLOC = {"state": None}
+
+
+def reuse_freed_memory() -> str:
+    """Make glibc keep freed memory for reuse instead of unmapping it (see above); once per
+    process, before JAX starts. Returns the state: "reuse" (set), "stock" (`$TACMAE_CPU_MALLOC`
+    said so), "late" (JAX had started: it cannot help now), "unsupported" (not glibc).
+
+    The cost: memory the process has freed is not given back to the OS, so its resident size
+    stays at its peak until it exits."""
+    if _MALLOC["state"] is not None:
+        return _MALLOC["state"]
+    mode = os.environ.get(MALLOC_ENV, "reuse")
+    if mode not in ("reuse", "stock"):
+        from tacmae_jax.errors import TacMAEError
+
+        raise TacMAEError(f"${MALLOC_ENV}: '{mode}' is not one of reuse, stock")
+    from jax._src import xla_bridge
+
+    if mode == "stock":
+        state = "stock"
+    elif not sys.platform.startswith("linux") or platform.libc_ver()[0] != "glibc":
+        state = "unsupported"
+    elif xla_bridge.backends_are_initialized():
+        state = "late"
+    else:
+        try:
+            libc = ctypes.CDLL(None)
+            ok = all(
+                libc.mallopt(param, value) == 1
+                for param, value in (
+                    (_M_ARENA_MAX, 1),
+                    (_M_MMAP_MAX, 0),
+                    (_M_TRIM_THRESHOLD, 2**31 - 1),
+                )
+            )
+        except (OSError, AttributeError):
+            ok = False
+        state = "reuse" if ok else "unsupported"
+    _MALLOC["state"] = state
+    return state
+
+
+def malloc_state() -> str:
+    """What `reuse_freed_memory` did in this process ("not set" before it ran)."""
+    return _MALLOC["state"] or "not set"

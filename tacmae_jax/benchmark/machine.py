@@ -15,6 +15,7 @@ import subprocess
 import time
 from typing import Any
 
+from tacmae_jax import hardware
 from tacmae_jax.hardware import parse_cpuinfo
 
 ISA_FLAGS = ("avx2", "avx512f", "avx512_bf16", "amx_bf16")
@@ -65,6 +66,7 @@ def machine_info() -> dict[str, Any]:
         "jax": jax.__version__,
         "python": platform.python_version(),
         "load_avg_1m": round(os.getloadavg()[0], 2) if hasattr(os, "getloadavg") else None,
+        "malloc": hardware.malloc_state(),  # $TACMAE_CPU_MALLOC: see hardware.reuse_freed_memory
     }
 
 

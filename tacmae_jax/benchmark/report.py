@@ -91,6 +91,7 @@ def machine_line(machine: dict[str, Any]) -> str:
         f"(of avx2/avx512f/avx512_bf16/amx_bf16), {machine['cores']} cores, "
         f"{machine['memory_gb']} GB, jax {machine['jax']}"
         + (f", torch {machine['torch']}" if machine.get("torch") else "")
+        + (f", allocator {machine['malloc']}" if machine.get("malloc") else "")
         + f", 1-min load average at start {machine['load_avg_1m']}."
     )
 

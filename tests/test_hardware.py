@@ -1,0 +1,64 @@
+"""The process's C allocator (`hardware.reuse_freed_memory`, set by `import tacmae_jax`):
+XLA:CPU's per-execution temporaries are kept for the next execution instead of being unmapped
+and page-faulted in again. Each case runs in a fresh interpreter, since the setting must come
+before JAX starts its threads."""
+
+import os
+import platform
+import subprocess
+import sys
+
+import pytest
+
+glibc = pytest.mark.skipif(
+    not sys.platform.startswith("linux") or platform.libc_ver()[0] != "glibc",
+    reason="the allocator setting is glibc's",
+)
+
+# one execution with a 64 MB temporary (a cumulative sum that feeds a reduction), repeated
+FAULTS = """
+import resource
+import tacmae_jax
+import jax, jax.numpy as jnp
+from tacmae_jax import hardware
+x = jnp.ones((4096, 4096), jnp.float32)
+f = jax.jit(lambda x: jnp.sum(jnp.cumsum(x, axis=0) * x))
+for _ in range(6):  # the heap settles at its steady size
+    f(x).block_until_ready()
+r0 = resource.getrusage(resource.RUSAGE_SELF).ru_minflt
+for _ in range(4):
+    f(x).block_until_ready()
+print(hardware.malloc_state(), (resource.getrusage(resource.RUSAGE_SELF).ru_minflt - r0) / 4)
+"""
+
+
+def _python(code: str, **env: str) -> subprocess.CompletedProcess:
+    return subprocess.run(
+        [sys.executable, "-c", code], capture_output=True, text=True, env={**os.environ, **env}
+    )
+
+
+@glibc
+def test_freed_temporaries_are_reused_not_faulted_in_again():
+    reuse = _python(FAULTS, TACMAE_CPU_MALLOC="reuse")
+    stock = _python(FAULTS, TACMAE_CPU_MALLOC="stock")
+    assert reuse.returncode == 0 and stock.returncode == 0, reuse.stderr[-2000:] + stock.stderr
+    state, faults = reuse.stdout.split()[-2:]
+    stock_state, stock_faults = stock.stdout.split()[-2:]
+    assert (state, stock_state) == ("reuse", "stock")
+    pages = 64 * 2**20 // 4096
+    assert float(stock_faults) > pages / 2  # glibc maps the temporary afresh every call
+    assert float(faults) < pages / 20  # kept in the heap
+
+
+@glibc
+def test_too_late_once_jax_has_started_and_bad_values_named():
+    late = _python(
+        "import jax; jax.numpy.ones(1).block_until_ready()\n"
+        "import tacmae_jax; print(tacmae_jax.hardware.malloc_state())",
+        TACMAE_CPU_MALLOC="reuse",
+    )
+    assert late.returncode == 0 and late.stdout.split()[-1] == "late"
+    bad = _python("import tacmae_jax", TACMAE_CPU_MALLOC="fast")
+    assert bad.returncode != 0
+    assert "$TACMAE_CPU_MALLOC: 'fast' is not one of reuse, stock" in bad.stderr
