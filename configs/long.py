@@ -8,8 +8,9 @@ first trains its first seed for 300 steps at 0.5x, 1x, 2.5x and 6.25x its config
 scored on its own validation split (`experiments.tuning`), then trains its seeds with the
 best. The issue asked for 10x the default's budget within 90 minutes on 2 cores; measured
 throughput on this project's 2-vCPU machines (bench/RESULTS.md: about 640 training images/s
-for TacMAE, 420 for the ViT, 260-270 for the CNNs) puts 10x with 3 seeds near 3 hours, so
-this is 5x.
+for TacMAE, 420 for the ViT, 260-270 for the CNNs) put 10x with 3 seeds near 3 hours, so
+this is 5x. Measured (README, "The long run"): about 65 min of running on a 2-vCPU AMD EPYC
+on data already simulated (4681 s user, 1151 s system CPU time).
 """
 
 import pathlib
