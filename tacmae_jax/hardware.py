@@ -67,7 +67,8 @@ def resolve_compute_dtype(name: str) -> str:
 # M_MMAP_THRESHOLD says, and unmaps it on free, so every step page-faults its temporaries
 # in again: 140k minor faults and about 0.2 s of system time per step on 2 cores
 # (bench/RESULTS.md, "The allocator"). One arena (M_ARENA_MAX 1) without mmap
-# (M_MMAP_MAX 0) and a high trim threshold keeps freed memory in the heap for the next step.
+# (M_MMAP_MAX 0) and a high trim threshold keeps freed memory in the heap for the next step
+# (the heap grows over the first few executions, then they fault nothing).
 # A thread picks its arena at its first allocation, so this must run before JAX starts its
 # CPU client's threads: `import tacmae_jax` does it.
 

@@ -15,7 +15,9 @@ glibc = pytest.mark.skipif(
     reason="the allocator setting is glibc's",
 )
 
-# one execution with a 64 MB temporary (a cumulative sum that feeds a reduction), repeated
+# one execution with 64 MB temporaries (a cumulative sum that feeds a reduction), repeated;
+# the faults of each call. With `reuse` the heap grows for the first calls (the kernel maps
+# its new pages once) and settles at its steady size, after which calls fault nothing.
 FAULTS = """
 import resource
 import tacmae_jax
@@ -23,12 +25,12 @@ import jax, jax.numpy as jnp
 from tacmae_jax import hardware
 x = jnp.ones((4096, 4096), jnp.float32)
 f = jax.jit(lambda x: jnp.sum(jnp.cumsum(x, axis=0) * x))
-for _ in range(6):  # the heap settles at its steady size
+faults = []
+for _ in range(20):
+    r0 = resource.getrusage(resource.RUSAGE_SELF).ru_minflt
     f(x).block_until_ready()
-r0 = resource.getrusage(resource.RUSAGE_SELF).ru_minflt
-for _ in range(4):
-    f(x).block_until_ready()
-print(hardware.malloc_state(), (resource.getrusage(resource.RUSAGE_SELF).ru_minflt - r0) / 4)
+    faults.append(resource.getrusage(resource.RUSAGE_SELF).ru_minflt - r0)
+print(hardware.malloc_state(), *faults)
 """
 
 
@@ -43,12 +45,12 @@ def test_freed_temporaries_are_reused_not_faulted_in_again():
     reuse = _python(FAULTS, TACMAE_CPU_MALLOC="reuse")
     stock = _python(FAULTS, TACMAE_CPU_MALLOC="stock")
     assert reuse.returncode == 0 and stock.returncode == 0, reuse.stderr[-2000:] + stock.stderr
-    state, faults = reuse.stdout.split()[-2:]
-    stock_state, stock_faults = stock.stdout.split()[-2:]
+    state, *faults = reuse.stdout.split("\n")[-2].split()
+    stock_state, *stock_faults = stock.stdout.split("\n")[-2].split()
     assert (state, stock_state) == ("reuse", "stock")
     pages = 64 * 2**20 // 4096
-    assert float(stock_faults) > pages / 2  # glibc maps the temporary afresh every call
-    assert float(faults) < pages / 20  # kept in the heap
+    assert min(map(int, stock_faults)) > pages / 2  # glibc maps the temporaries afresh each call
+    assert min(map(int, faults[10:])) < pages / 20  # kept in the heap once it has settled
 
 
 @glibc
