@@ -91,13 +91,11 @@ def reuse_freed_memory() -> str:
         from tacmae_jax.errors import TacMAEError
 
         raise TacMAEError(f"${MALLOC_ENV}: '{mode}' is not one of reuse, stock")
-    from jax._src import xla_bridge
-
     if mode == "stock":
         state = "stock"
     elif not sys.platform.startswith("linux") or platform.libc_ver()[0] != "glibc":
         state = "unsupported"
-    elif xla_bridge.backends_are_initialized():
+    elif _jax_started():
         state = "late"
     else:
         try:
@@ -115,6 +113,16 @@ def reuse_freed_memory() -> str:
         state = "reuse" if ok else "unsupported"
     _MALLOC["state"] = state
     return state
+
+
+def _jax_started() -> bool:
+    """Whether JAX has started a backend (and its threads); True when it cannot tell."""
+    try:
+        from jax._src import xla_bridge
+
+        return bool(xla_bridge.backends_are_initialized())
+    except (ImportError, AttributeError):  # a JAX without this private helper: stay safe
+        return True
 
 
 def malloc_state() -> str:

@@ -297,10 +297,11 @@ class Classifier:
                 raise TacMAEError("floor='press': the frames of a press share one reference")
             events = ["press"] * len(x)
         elif floor is not None:
-            given = float(floor)
-            if not (np.isfinite(given) and given > 0):
-                raise TacMAEError(f"floor: must be a positive noise floor (0-1 scale), got {floor}")
-        masks = inputs.contact_masks(x, r, contact, events=events, floor=given)
+            given = floor
+        try:  # the detector checks a given floor
+            masks = inputs.contact_masks(x, r, contact, events=events, floor=given)
+        except (TypeError, ValueError) as e:
+            raise TacMAEError(f"floor: {e}") from None
         patch = self.net.model.cfg.patch_size if isinstance(self.net, ViTClassifier) else None
         return inputs.model_inputs(
             input, images, masks, inputs.background(r, self.normalize), patch

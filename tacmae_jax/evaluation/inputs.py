@@ -46,8 +46,8 @@ def contact_masks(
     noise floor on the 0-1 scale, measured on no-contact frames: `data.contact.event_floor`)
     replaces both estimates. `workers` > 1 (0: one per CPU core) detects chunks of presses in
     that many spawned processes (the same masks)."""
-    if floor is not None and not (np.isfinite(floor) and floor > 0):
-        raise ValueError(f"contact_masks: floor must be a positive number, got {floor}")
+    if floor is not None and not (np.isfinite(float(floor)) and floor > 0):
+        raise ValueError(f"must be a positive noise floor (0-1 scale), got {floor}")
     n = len(frames)
     if len(references) != n or (events is not None and len(events) != n):
         raise ValueError("contact_masks: one reference (and event id) per frame")

@@ -82,7 +82,8 @@ def score_baseline(name: str, cfg: Config, ds, params: dict, data: protocol.Eval
 
 def tune(job, ds, data: protocol.EvalData, out: Path, *, progress: bool, data_dir: str) -> dict:
     """Train `job`'s first seed at each multiplier of `experiment.tune_lr`; return
-    `{"scales", "val", "chosen", "lr", "steps", "split"}` (`chosen`: the best multiplier)."""
+    `{"scales", "val", "chosen", "lr", "steps", "split", "run", "run_seconds"}` (`chosen`:
+    the best multiplier; `run`: its first-seed run folder, kept when `tune_steps` is 0)."""
     ex = job.cfg.experiment
     seed = [job.seeds[0]]
     keep = not ex.tune_steps  # a tuning run is the first seed's own run at that rate
