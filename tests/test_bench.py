@@ -81,3 +81,43 @@ def test_timed_windows_reports_every_window():
     timing = benchmark.Timing(steps=1, windows=2, max_windows=3, max_other_load=1.5)
     res = benchmark.timed_windows(lambda: 10, timing)
     assert len(res["windows"]) == 2 and res["clean_windows"] == 2 and res["median"] > 0
+
+
+def test_ratio_interval_against_numpy_and_its_readings():
+    import math
+
+    import numpy as np
+
+    from tacmae_jax.benchmark import report
+
+    ratios = [0.89, 1.22, 1.00, 0.96, 0.92]
+    mean, lo, hi = report.ratio_interval(ratios)
+    logs = np.log(ratios)
+    half = 2.776 * logs.std(ddof=1) / math.sqrt(5)  # t(0.975, 4 df)
+    assert mean == np.exp(logs.mean()).item()
+    assert (lo, hi) == (np.exp(logs.mean() - half).item(), np.exp(logs.mean() + half).item())
+    assert report.ratio_reading(lo, hi).startswith("level")
+    assert report.ratio_reading(*report.ratio_interval([1.17, 1.17, 1.27, 1.14, 1.21])[1:]) == (
+        "ahead"
+    )
+    assert report.ratio_reading(*report.ratio_interval([0.80, 0.85, 0.83])[1:]) == "behind"
+    assert math.isnan(report.ratio_interval([1.1])[1])  # one pair: no interval
+    assert report._t975(11) == 2.228  # between table rows: the wider one
+
+
+def test_torch_table_reads_each_mask_ratio():
+    from tacmae_jax.benchmark import report
+
+    def row(fw, rep, mask, ips):
+        return {"framework": fw, "repeat": rep, "mask_ratio": mask, "train_images_per_s": ips,
+                "train_cpu_s_per_image": 0.05, "batch_size": 32, "other_load": 0.0}
+
+    rows = []
+    for rep, (t, j) in enumerate([(100.0, 120.0), (90.0, 110.0), (95.0, 118.0)]):
+        rows += [row("torch", rep, 0.9, t), row("jax", rep, 0.9, j)]
+    rows += [row("torch", 0, 0.1, 40.0), row("jax", 0, 0.1, 38.0)]
+    table = report.torch_table(rows)
+    line9 = next(x for x in table.splitlines() if x.startswith("| 0.9 | 3 |"))
+    assert line9.endswith("| ahead |")
+    line1 = next(x for x in table.splitlines() if x.startswith("| 0.1 | 1 |"))
+    assert "one pair" in line1

@@ -6,6 +6,7 @@ ISA flags) and per table kind, between HTML-comment markers, and leaves the rest
 from __future__ import annotations
 
 import datetime
+import math
 import statistics
 from pathlib import Path
 from typing import Any
@@ -156,13 +157,56 @@ def torch_table(rows: list[dict]) -> str:
             f"| {ratio:.2f}x | {tc:.2f} | {jc:.2f} | {tc / jc:.2f}x "
             f"| {fmt_load(t['other_load'])} | {fmt_load(j['other_load'])} |"
         )
-    summary = ["", "| mask | torch img/s (median) | jax img/s (median) | jax / torch |"]
-    summary.append("|---|---|---|---|")
+    summary = [
+        "",
+        "| mask | pairs | torch img/s (median) | jax img/s (median) | jax / torch (medians) "
+        "| jax / torch per pair: geometric mean [95% interval] | reading |",
+        "|---|---|---|---|---|---|---|",
+    ]
     for mask, tj in sorted(ratios.items()):
         tm = statistics.median(x[0] for x in tj)
         jm = statistics.median(x[1] for x in tj)
-        summary.append(f"| {mask:.1f} | {tm:.1f} | {jm:.1f} | {jm / tm:.2f}x |")
+        mean, lo, hi = ratio_interval([j / t for t, j in tj])
+        span = f"{mean:.2f}x [{lo:.2f}, {hi:.2f}]" if len(tj) > 1 else f"{mean:.2f}x (one pair)"
+        summary.append(
+            f"| {mask:.1f} | {len(tj)} | {tm:.1f} | {jm:.1f} | {jm / tm:.2f}x | {span} "
+            f"| {ratio_reading(lo, hi) if len(tj) > 1 else 'one pair: no interval'} |"
+        )
     return head + "\n".join(lines) + "\n" + "\n".join(summary) + "\n"
+
+
+# Student's t, two-sided 95%, by degrees of freedom (1.96 beyond the table)
+_T975 = {1: 12.706, 2: 4.303, 3: 3.182, 4: 2.776, 5: 2.571, 6: 2.447, 7: 2.365, 8: 2.306,
+         9: 2.262, 10: 2.228, 12: 2.179, 15: 2.131, 20: 2.086, 30: 2.042}
+
+
+def _t975(df: int) -> float:
+    """The 97.5% quantile of Student's t with `df` degrees of freedom (the next lower df in
+    the table where `df` is not in it: a wider interval, never a narrower one)."""
+    if df < 1:
+        raise ValueError("a t interval needs at least two pairs")
+    return _T975[max(k for k in _T975 if k <= df)] if df <= 30 else 1.96
+
+
+def ratio_interval(ratios: list[float]) -> tuple[float, float, float]:
+    """Geometric mean of per-pair speed ratios and its 95% t interval (on the log ratios: a
+    pair is one torch row and one JAX row run one after the other, so the machine's slow
+    drifts cancel within it and the pairs are the independent draws)."""
+    logs = [math.log(r) for r in ratios]
+    mean = statistics.fmean(logs)
+    if len(logs) < 2:
+        return math.exp(mean), float("nan"), float("nan")
+    half = _t975(len(logs) - 1) * statistics.stdev(logs) / math.sqrt(len(logs))
+    return math.exp(mean), math.exp(mean - half), math.exp(mean + half)
+
+
+def ratio_reading(lo: float, hi: float) -> str:
+    """JAX *ahead* when the whole interval is above 1, *behind* below 1, else *level*."""
+    if lo > 1.0:
+        return "ahead"
+    if hi < 1.0:
+        return "behind"
+    return "level (the interval holds 1)"
 
 
 def update_torch_results(path: Path, table: str, command: str, machine: dict, note: str) -> None:
