@@ -11,7 +11,8 @@ markers, noise, a brightness drift and an illumination gradient (`sim.indenters.
 frame is detected on its own noise floor with the default settings (or `--contact FILE`).
 `--kinds` and `--fraction` pick the indenters and the contact range (a range below 2% counts
 presses with true contact >= half its low end); `--jpeg`, `--gradient`, `--vignette` and
-`--stale` add recording conditions (`sim.indenters.Conditions`).
+`--stale` add recording conditions, `--contrast` a sensor that shades more strongly than taxim's
+calibration (`sim.indenters.Conditions`).
 """
 
 from __future__ import annotations
@@ -38,12 +39,13 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--gradient", type=float, default=1.0, help="x the illumination gradient")
     p.add_argument("--vignette", type=float, default=0.0, help="radial gain fall-off")
     p.add_argument("--stale", type=float, default=0.0, help="reference's own noise (x 1 grey)")
+    p.add_argument("--contrast", type=float, default=1.0, help="x taxim's shading (a real sensor)")
     p.add_argument("--out", default=None, help="write the rows as JSON here")
     args = p.parse_args(argv)
     kinds = tuple(args.kinds.split(","))
     lo, hi = (float(v) for v in args.fraction.split(","))
     min_true = 0.02 if lo >= 0.02 else 0.5 * lo
-    cond = indenters.Conditions(args.jpeg, args.gradient, args.vignette, args.stale)
+    cond = indenters.Conditions(args.jpeg, args.gradient, args.vignette, args.stale, args.contrast)
     cfg = Config()
     if args.contact:
         from tacmae_jax.data.calibrate import with_contact

@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import itertools
 import json
 import sys
 import tempfile
@@ -117,10 +118,13 @@ def bench_loader(cfg, path: Path, steps: int = 300) -> list[dict]:
     return out
 
 
-def bench_contact(cfg, seed: int = 7, classes: int = 20, events: int = 4) -> list[dict]:
-    """Mean IoU / fraction MAE against taxim truth (frames with true contact >= 5%)."""
+def bench_contact(
+    cfg, seed: int = 7, classes: int = 20, events: int = 4, contrasts=(1.0,)
+) -> list[dict]:
+    """Mean IoU / fraction MAE against taxim truth (frames with true contact >= 5%), per gel
+    and per `contrasts` (x taxim's shading: `data.synth.contrast`)."""
     out = []
-    for calibration in ("gelsight", "gelsight_mini"):
+    for calibration, contrast in itertools.product(("gelsight", "gelsight_mini"), contrasts):
         s = dataclasses.replace(
             cfg.data.synth,
             calibration=calibration,
@@ -129,6 +133,7 @@ def bench_contact(cfg, seed: int = 7, classes: int = 20, events: int = 4) -> lis
             events_per_class=events,
             markers=True,
             noise=True,
+            contrast=float(contrast),
         )
         c = config_lib.replace(cfg, data={"synth": s})
         win = field_window(s.render_hw, c.data.image_size, c.data.fit)
@@ -138,7 +143,8 @@ def bench_contact(cfg, seed: int = 7, classes: int = 20, events: int = 4) -> lis
             refs += [ev.reference[win]] * len(ev.frames)
             truth += list(ev.true_masks[(slice(None), *win)])
         r = data.contact.evaluate(np.array(frames), np.array(refs), np.array(truth), c.data.contact)
-        out.append({"calibration": calibration, "events": classes * events, **r})
+        row = {"calibration": calibration, "contrast": float(contrast)}
+        out.append({**row, "events": classes * events, **r})
     return out
 
 
@@ -158,6 +164,9 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--data", default=None, help="data set for the loader (default: random)")
     p.add_argument("--contact", action="store_true", help="also measure contact IoU / MAE")
     p.add_argument("--no-synth", action="store_true", help="skip the whole-pipeline timing")
+    p.add_argument(
+        "--contrast", default="1", help="contact rows at these x taxim's shading (e.g. 1,4)"
+    )
     p.add_argument("--out", default=None, help="write the results as JSON here")
     args = p.parse_args(argv)
     cfg = (
@@ -175,7 +184,8 @@ def main(argv: list[str] | None = None) -> int:
         results["loader"] = bench_loader(cfg, path)
     print(_table("\nTrainLoader", results["loader"]), flush=True)
     if args.contact:
-        results["contact"] = bench_contact(cfg)
+        contrasts = tuple(float(v) for v in args.contrast.split(","))
+        results["contact"] = bench_contact(cfg, contrasts=contrasts)
         print(
             _table("\ncontact area vs taxim truth (held-out, markers + noise)", results["contact"]),
             flush=True,

@@ -94,6 +94,9 @@ class SynthConfig:
     markers: bool = True  # draw the gel's marker dots
     noise: bool = True  # sensor noise (1/f, fixed pattern, gain, offset)
     jitter: float = 1.0  # scale of the per-sample texture jitter (pitch, angle, relief)
+    # x taxim's shading (frame - no-contact render, before markers and noise): a sensor with
+    # brighter LEDs, a more reflective gel or more camera gain than the calibration
+    contrast: float = 1.0
     render_batch: int = 16  # frames per taxim call
     seed: int = 0  # simulation seed
 
@@ -122,6 +125,9 @@ class ContactConfig:
     floor_quantile: float = 0.25  # noise floor: this quantile of the textured evidence
     min_floor: float = 0.002  # floor at least this (0-1 scale: half a grey level of 8 bits)
     threshold: float = 1.8  # contact threshold, in noise floors
+    # ... and at least this share of its region's peak: a strong contact (a real sensor shades
+    # 4-10x taxim's gain) lifts the gel's bend around it far above the floor; 0 disables
+    tex_rel: float = 0.1
     seed_factor: float = 3.5  # a region must reach seed_factor * threshold somewhere
     open_kernel: int = 5  # morphological opening
     erode: int = 5  # erosion radius after opening (undoes the blur's spread)
@@ -368,6 +374,8 @@ def _validate_data(d: DataConfig) -> None:
         raise TacMAEError("data.synth: render_hw >= 16, render_batch >= 1, max_depth_mm > 0")
     if not 0.0 <= s.partial_event_fraction <= 1.0 or not 0.0 <= s.contact_scale < 1.0:
         raise TacMAEError("data.synth: partial_event_fraction in [0, 1], contact_scale in [0, 1)")
+    if not s.contrast > 0:
+        raise TacMAEError(f"data.synth.contrast must be > 0 (x taxim's shading), got {s.contrast}")
     c = d.contact
     if c.work_width < 16 or c.blur < 1 or c.threshold <= 0 or c.open_kernel < 0:
         raise TacMAEError("data.contact: work_width >= 16, blur >= 1, threshold > 0, open >= 0")
@@ -381,6 +389,8 @@ def _validate_data(d: DataConfig) -> None:
         )
     if not 0 < c.floor_quantile < 1 or c.min_floor <= 0:
         raise TacMAEError("data.contact: floor_quantile in (0, 1), min_floor > 0")
+    if not 0 <= c.tex_rel < 1:
+        raise TacMAEError(f"data.contact.tex_rel must be in [0, 1) (of a peak), got {c.tex_rel}")
     sel = d.select
     if not 0.0 <= sel.partial_min < sel.partial_max <= sel.adequate_min < 1.0:
         raise TacMAEError(
@@ -488,6 +498,7 @@ RECORD_FALLBACKS: dict[str, dict[str, Any]] = {
     "model": {"pixel_mean": 0.0, "pixel_std": 1.0},  # unstandardised encoder input
     "baseline": {"pixel_mean": 0.0, "pixel_std": 1.0},  # unstandardised CNN input
     "experiment": {"tune_lr": ()},  # the configured learning rates, untuned
+    "data.contact": {"tex_rel": 0.0},  # texture above the threshold alone
 }
 
 
@@ -501,7 +512,12 @@ def from_record(d: dict) -> Config:
     """A stored run's config (its config.json as a dict), old records included."""
     if not isinstance(d, dict):
         raise TacMAEError(f"config: expected a group, got {d!r}")
-    filled = {**d, **{g: _fill_record(d.get(g, {}), g) for g in RECORD_FALLBACKS}}
+    top = [g for g in RECORD_FALLBACKS if "." not in g]
+    filled = {**d, **{g: _fill_record(d.get(g, {}), g) for g in top}}
+    for g in RECORD_FALLBACKS:  # nested groups (data.contact) where the record has the parent
+        parent, _, child = g.partition(".")
+        if child and isinstance(filled.get(parent), dict) and child in filled[parent]:
+            filled[parent] = {**filled[parent], child: _fill_record(filled[parent][child], g)}
     return from_configdict(filled)
 
 

@@ -57,6 +57,10 @@ def test_round_trip_recovers_the_best_grid_point(folder, tmp_path):
 
     cfg = calibrate.with_contact(Config(), out)
     assert dataclasses.asdict(cfg.data.contact) == doc["contact"]
+    # a file written before tex_rel existed was fitted on a detector without it
+    del doc["contact"]["tex_rel"]
+    out.write_text(json.dumps(doc))
+    assert calibrate.with_contact(Config(), out).data.contact.tex_rel == 0.0
 
 
 def test_mask_labels_read_like_circles(folder, tmp_path):

@@ -54,6 +54,8 @@ def test_overrides_parse_by_field_type(configs_dir):
         ("model.head_final_relu=maybe", "config model.head_final_relu: expected bool"),
         ("model=1", "config key 'model' is a group"),
         ("train.steps", "is not of the form key=value"),
+        ("data.synth.contrast=0", "data.synth.contrast must be > 0"),
+        ("data.contact.tex_rel=1.0", "data.contact.tex_rel must be in [0, 1)"),
     ],
 )
 def test_bad_override_is_one_line(configs_dir, override, needle):
@@ -86,6 +88,10 @@ def test_old_record_loads_as_it_ran(tiny_cfg):
     default = json.loads(config.Config().to_json())  # tunes by default; before: untuned
     del default["experiment"]["tune_lr"], default["experiment"]["tune_steps"]
     assert config.from_json(json.dumps(default)).experiment.tune_lr == ()
+    # a nested group: contact settings recorded before tex_rel existed had none
+    del old["data"]["contact"]["tex_rel"]
+    assert config.from_json(json.dumps(old)).data.contact.tex_rel == 0.0
+    assert config.Config().data.contact.tex_rel > 0
     # a complete record is taken as written
     assert config.from_json(tiny_cfg.to_json()) == tiny_cfg
 

@@ -186,15 +186,16 @@ def test_bad_input_is_a_one_line_error(case):
 HELDOUT_SEED = 739062
 
 
-def _heldout(calibration: str):
+def _heldout(calibration: str, seed: int = HELDOUT_SEED, contrast: float = 1.0):
     """Frames, references and true masks of presses never used for calibration."""
     base = config_lib.Config()
     s = dataclasses.replace(
         base.data.synth,
         calibration=calibration,
-        seed=HELDOUT_SEED,
+        seed=seed,
         num_classes=10,
         events_per_class=2,
+        contrast=contrast,
     )
     cfg = config_lib.replace(base, data={"synth": s})
     win = field_window(s.render_hw, cfg.data.image_size, cfg.data.fit)
@@ -215,6 +216,61 @@ def test_agrees_with_taxim_ground_truth(calibration):
     assert r["frames"] > 100
     assert r["iou"] >= 0.85, r
     assert r["mae"] <= 0.05, r
+
+
+# Drawn at random (secrets.randbelow) for the strong-shading tests alone; `tex_rel` was chosen on
+# fabric seeds 101-102, small spheres 31-32 and indenters 11, at contrast 1 and 4.
+_CONTRAST_SEED = 281923
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("calibration", ["gelsight", "gelsight_mini"])
+def test_fabric_on_a_sensor_that_shades_4x_more(calibration):
+    # A real GelSight shades a contact 4-10x more than taxim's calibration. Thresholds in noise
+    # floors alone then take the gel bent around a press for contact: on the tuning presses
+    # the detector without `tex_rel` read IoU 0.74 / 0.60 here (0.89 / 0.84 with it).
+    frames, refs, truth = _heldout(calibration, _CONTRAST_SEED, contrast=4.0)
+    r = contact.evaluate(frames, refs, truth, ContactConfig())
+    off = contact.evaluate(frames, refs, truth, dataclasses.replace(ContactConfig(), tex_rel=0.0))
+    assert r["frames"] > 100
+    assert r["iou"] >= 0.8, r
+    assert r["mae"] <= 0.06, r
+    assert r["iou"] > off["iou"] + 0.03, (r, off)
+
+
+def test_share_of_peak_against_numpy():
+    rng = np.random.default_rng(3)
+    a = rng.uniform(0.0, 1.0, (24, 30)).astype(np.float32)
+    binary = np.zeros(a.shape, np.uint8)
+    binary[2:10, 3:12] = 1  # two separate regions with peaks of their own
+    binary[14:22, 15:28] = 1
+    a[5, 6], a[18, 20] = 20.0, 5.0
+    got = contact._share_of_peak(a, binary, 0.1)
+    want = np.zeros_like(binary)
+    for sl in (np.s_[2:10, 3:12], np.s_[14:22, 15:28]):
+        region = a[sl]
+        want[sl] = region >= 0.1 * region.max()
+    np.testing.assert_array_equal(got, want)
+    assert got[2:10, 3:12].sum() < binary[2:10, 3:12].sum()  # the 20-peak region lost pixels
+    assert contact._share_of_peak(a, np.zeros_like(binary), 0.1).sum() == 0
+
+
+def test_a_strong_contact_keeps_its_edge():
+    # A blurred disk: the threshold in floors alone moves its edge outwards as the contrast
+    # grows; a share of the peak keeps it where it is (within the blur's spread).
+    h, w = 96, 128
+    disk = _disk(h, w, 14).astype(np.float32)
+    blurred = cv2.GaussianBlur(disk, (0, 0), 5.0)
+    cfg = dataclasses.replace(ContactConfig(), seed_factor=1.0, close_radius=0, erode=0)
+    areas = {}
+    for gain in (5.0, 50.0):
+        for rel in (0.0, 0.4):  # 0.4 x the peak is above the threshold at both gains
+            c = dataclasses.replace(cfg, tex_rel=rel)
+            areas[gain, rel] = int(contact.segment(gain * blurred, c)[0].sum())
+    true = disk.sum()
+    assert areas[50.0, 0.0] > 1.5 * true  # the weak tail of a strong contact, counted
+    assert abs(areas[50.0, 0.4] - areas[5.0, 0.4]) <= 0.02 * true  # the same edge at both
+    assert abs(areas[50.0, 0.4] - true) < 0.3 * true
 
 
 # --- smooth indenters rendered with taxim (spheres, cylinders, flat punches) -------------------

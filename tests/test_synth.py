@@ -172,6 +172,28 @@ def test_simulation_is_deterministic_and_independent_of_batching(tiny_cfg_small)
     assert np.array_equal(a[0].frames, c[0].frames)
 
 
+def test_contrast_scales_the_shading_not_the_noise(tiny_cfg_small):
+    # `data.synth.contrast`: the same press shaded x2 against the same reference; markers and
+    # noise off, so the change from the reference is the shading alone (up to 8-bit rounding)
+    def first(contrast):
+        s = dataclasses.replace(
+            tiny_cfg_small.data.synth, markers=False, noise=False, contrast=contrast
+        )
+        cfg = config_lib.replace(tiny_cfg_small, data={"synth": s})
+        spec = synth.event_specs(cfg.data.synth)[:1]
+        return next(iter(synth.simulate(cfg, spec)))
+
+    one, two = first(1.0), first(2.0)
+    assert np.array_equal(one.reference, two.reference)
+    assert np.array_equal(one.true_masks, two.true_masks)
+    d1 = one.frames[-1].astype(np.float64) - one.reference
+    d2 = two.frames[-1].astype(np.float64) - two.reference
+    strong = np.abs(d1) >= 4  # away from rounding and from clipping at 0 / 255
+    strong &= (two.frames[-1] > 0) & (two.frames[-1] < 255)
+    assert strong.sum() > 100
+    np.testing.assert_allclose(d2[strong], 2.0 * d1[strong], atol=1.5)
+
+
 def test_synthesized_tiny_data_set_is_complete(tiny_data_dir):
     # byte-identical on a second run: test_cli_synth_workers_2_equals_workers_1 remakes it
     info = json.loads((tiny_data_dir / "dataset.json").read_text())

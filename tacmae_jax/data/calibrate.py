@@ -5,7 +5,8 @@ frame), press frames (`*.png|jpg`), and labels, either `circles.csv` (columns `f
 in pixels), `circles.json` (`{"press_0.png": [x, y, r], ...}`), or one mask per frame
 (`<frame>_mask.png`, white = contact). The fit searches a small grid of the detector's
 sensor-dependent constants (the texture threshold and the smooth-contact peak in noise
-floors, the rim share and the two erosions) for the best mean IoU against the labels; the
+floors, the rim share, the two erosions and the texture's share of its peak, which depends on
+how strongly the sensor shades a contact) for the best mean IoU against the labels; the
 evidence maps are computed once.
 The result is a JSON file that `prepare` and `synth` take with `--contact FILE`.
 """
@@ -34,6 +35,7 @@ GRID = {
     "smooth_rel": (0.5, 0.7),
     "smooth_erode": (0, 1, 2, 4),  # 1: the default (the high-pass spreads a rim by 1-2 px)
     "erode": (3, 5),
+    "tex_rel": (0.0, 0.1, 0.25),  # 0.1: the default; more for a sensor that shades strongly
 }
 
 

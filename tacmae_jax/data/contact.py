@@ -11,7 +11,9 @@ floor, measured on the data, so one setting holds across sensors, gains and fram
    floor is the `floor_quantile` of the blurred mean |texture| (`noise_floor`), for a press
    the lowest over its frames (`event_floor`: a full-contact frame has no untouched field);
 4. textured contact (fabric): texture above `threshold` floors less `smooth_weight` x the weak
-   smooth shading (a gel bent beside a contact shades smoothly, a contact is textured);
+   smooth shading (a gel bent beside a contact shades smoothly, a contact is textured), and
+   above `tex_rel` x its region's peak (floors scale with the noise, a contact's halo with
+   the sensor's contrast: the gel bent around a strong contact is far above the floor);
    opening, erosion (undoes the blur's spread), hysteresis (`seed_factor`, or touching a
    smooth contact of step 5: a small ball's texture rarely reaches the seed level);
 5. smooth contact (ball, can, flat punch; `smooth_contact`): shading follows the gel's slope,
@@ -303,13 +305,28 @@ def _work_mask(
     return detect(tex, smooth, noise_floor(tex, cfg) if floor is None else floor, cfg)
 
 
+def _share_of_peak(a: np.ndarray, binary: np.ndarray, rel: float) -> np.ndarray:
+    """The pixels of each connected region of `binary` where `a` reaches `rel` x the region's
+    peak (uint8). The edge of a blurred contact sits at a share of its plateau, whatever the
+    gain; a threshold in floors alone moves it outwards as the contrast grows."""
+    n, labels = cv2.connectedComponents(binary)
+    if n <= 1:
+        return binary
+    peak = np.zeros(n, np.float32)
+    np.maximum.at(peak, labels.reshape(-1), a.reshape(-1).astype(np.float32))
+    return (binary.astype(bool) & (a >= rel * peak[labels])).astype(np.uint8)
+
+
 def segment(
     a: np.ndarray, cfg: ContactConfig, extra: np.ndarray | None = None
 ) -> tuple[np.ndarray, list]:
     """Textured evidence `[h, w]` (noise floors), plus an `extra` mask (uint8) of smooth
     contact, -> filled contact mask (uint8 0/1) and the kept contours. A textured region
-    counts where it reaches `seed_factor` x `threshold` or touches the smooth contact."""
+    counts where it reaches `seed_factor` x `threshold` or touches the smooth contact; its
+    pixels count above `threshold` and above `tex_rel` x the region's peak."""
     binary = (a > cfg.threshold).astype(np.uint8)
+    if cfg.tex_rel > 0:
+        binary = _share_of_peak(a, binary, cfg.tex_rel)
     if cfg.open_kernel > 1:
         kernel = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (cfg.open_kernel,) * 2)
         binary = cv2.morphologyEx(binary, cv2.MORPH_OPEN, kernel)

@@ -47,12 +47,17 @@ class Conditions:
     quadratic in the distance from the centre) against the reference, a change of the LED's
     light the drift fit's plane does not model; `stale`: the reference recorded some seconds
     earlier, i.e. with its own fixed-pattern and 1/f noise (std `stale` x `STALE_NOISE` each)
-    on top of what it shares with the frames."""
+    on top of what it shares with the frames; `contrast`: x taxim's shading of the gel (the
+    frame's change from the no-contact render, before markers, drift and noise), a sensor with
+    brighter LEDs, a more reflective gel or more camera gain than taxim's calibration: the same
+    deformation, the same camera noise, a stronger signal (the issue's real GelSight frames
+    shade a calibration ball's contact by 24-33 grey levels, taxim a shallow one by 2-4)."""
 
     jpeg: int = 0
     gradient: float = 1.0
     vignette: float = 0.0
     stale: float = 0.0
+    contrast: float = 1.0
 
 
 @dataclasses.dataclass(frozen=True)
@@ -165,6 +170,8 @@ def render_presses(
     rendered = r.render(gaps + r.gel[None] - depths[:, None, None])
     penetration = np.maximum(depths[:, None, None] - gaps, 0.0)
     ref = r.reference().copy()
+    if cond.contrast != 1.0:
+        rendered = np.clip(ref + cond.contrast * (rendered - ref), 0.0, 1.0)
     if r.cfg.markers:
         ref = (
             ref

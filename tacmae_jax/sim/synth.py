@@ -296,6 +296,8 @@ def _finish_event(p: _Pending, rendered: np.ndarray, r: Renderer, names: list[st
     """Markers, noise and quantisation of one rendered press."""
     penetration = np.maximum(p.depths[:, None, None] - p.gap[None], 0.0)  # [F, H, W] mm
     frames, ref = rendered, r.reference().copy()
+    if r.cfg.contrast != 1.0:  # a sensor that shades the same deformation more strongly
+        frames = np.clip(ref + r.cfg.contrast * (frames - ref), 0.0, 1.0)
     if r.cfg.markers:
         ref = ref * (1.0 - MARKER_DARKNESS * _marker_darkness(r.hw, r.px_mm, None))[..., None]
         frames = np.stack(
