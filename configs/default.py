@@ -1,5 +1,5 @@
 """The CPU default: simulated fabrics, a small TacMAE, sized so that the whole protocol
-(`tacmae experiment`) finishes in about 25 minutes on 2 CPU cores (7-8 of them simulate the
+(`tacmae experiment`) finishes in about 22 minutes on 2 CPU cores (5 of them simulate the
 data; learning rates are chosen per job on validation, x1 or x2.5, and the chosen run is the
 job's first seed).
 
