@@ -224,7 +224,7 @@ _CONTRAST_SEED = 281923
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("calibration", ["gelsight", "gelsight_mini"])
+@pytest.mark.parametrize("calibration", ["gelsight_mini"])  # the worst case; the bench has both
 def test_fabric_on_a_sensor_that_shades_4x_more(calibration):
     # A real GelSight shades a contact 4-10x more than taxim's calibration. Thresholds in noise
     # floors alone then take the gel bent around a press for contact. The bench (seed 7, 80
