@@ -170,8 +170,7 @@ def render_presses(
     rendered = r.render(gaps + r.gel[None] - depths[:, None, None])
     penetration = np.maximum(depths[:, None, None] - gaps, 0.0)
     ref = r.reference().copy()
-    if cond.contrast != 1.0:
-        rendered = np.clip(ref + cond.contrast * (rendered - ref), 0.0, 1.0)
+    rendered = synth.with_contrast(rendered, ref, cond.contrast)
     if r.cfg.markers:
         ref = (
             ref

@@ -269,6 +269,14 @@ def true_contact(penetration: np.ndarray, px_mm: float) -> np.ndarray:
     return out.reshape(penetration.shape)
 
 
+def with_contrast(frames: np.ndarray, reference: np.ndarray, contrast: float) -> np.ndarray:
+    """Rendered `frames` with their change from the no-contact `reference` render x `contrast`
+    (before markers and noise): a sensor that shades the same deformation more strongly."""
+    if contrast == 1.0:
+        return frames
+    return np.clip(reference + contrast * (frames - reference), 0.0, 1.0)
+
+
 def _to_uint8(img: np.ndarray) -> np.ndarray:
     return np.clip(np.round(img * 255.0), 0, 255).astype(np.uint8)
 
@@ -296,8 +304,7 @@ def _finish_event(p: _Pending, rendered: np.ndarray, r: Renderer, names: list[st
     """Markers, noise and quantisation of one rendered press."""
     penetration = np.maximum(p.depths[:, None, None] - p.gap[None], 0.0)  # [F, H, W] mm
     frames, ref = rendered, r.reference().copy()
-    if r.cfg.contrast != 1.0:  # a sensor that shades the same deformation more strongly
-        frames = np.clip(ref + r.cfg.contrast * (frames - ref), 0.0, 1.0)
+    frames = with_contrast(frames, ref, r.cfg.contrast)
     if r.cfg.markers:
         ref = ref * (1.0 - MARKER_DARKNESS * _marker_darkness(r.hw, r.px_mm, None))[..., None]
         frames = np.stack(
