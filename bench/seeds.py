@@ -65,16 +65,13 @@ def main() -> None:
     shape, b, k = (*cfg.data.image_size, cfg.data.channels), cfg.train.batch_size, 20
     seeds = list(range(args.seeds))
     model = TacMAE.from_config(cfg.model, shape, k)
-    tx, sched = (
-        state_lib.make_optimizer(cfg.opt, cfg.train),
-        state_lib.lr_schedule(cfg.opt, cfg.train),
-    )
+    tx = state_lib.make_optimizer(cfg.opt, cfg.train)
     cnn = Baseline("yuan", cfg.baseline, shape, k)
     ctx = supervised.baseline_optimizer(cfg.baseline, args.steps)
     cases = {
         f"tacmae@{cfg.model.mask_ratio}": (
             lambda key: state_lib.create_state(model, tx, key),
-            lambda s, bt, key: step_lib.train_step(model, tx, sched, s, bt, key),
+            lambda s, bt, key: step_lib.train_step(model, tx, s, bt, key),
         ),
         "yuan cnn": (
             lambda key: supervised.init_state(cnn, ctx, key),

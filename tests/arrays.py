@@ -50,12 +50,11 @@ def pretrain_fns(cfg, image_shape=(32, 32, 3), num_classes=4):
 
     model = TacMAE.from_config(cfg.model, image_shape, num_classes)
     tx = state_lib.make_optimizer(cfg.opt, cfg.train)
-    sched = state_lib.lr_schedule(cfg.opt, cfg.train)
 
     def init(key):
         return state_lib.create_state(model, tx, key)
 
     def step(state, batch, key):
-        return step_lib.train_step(model, tx, sched, state, batch, key)
+        return step_lib.train_step(model, tx, state, batch, key)
 
     return init, step

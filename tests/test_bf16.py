@@ -30,11 +30,7 @@ def _setup(tiny_cfg, dtype, variant="tacmae"):
         opt={"warmup_steps": 5},
     )
     model = TacMAE.from_config(cfg.model, SHAPE, 4)
-    tx, sched = (
-        state_lib.make_optimizer(cfg.opt, cfg.train),
-        state_lib.lr_schedule(cfg.opt, cfg.train),
-    )
-    return cfg, model, tx, sched
+    return cfg, model, state_lib.make_optimizer(cfg.opt, cfg.train)
 
 
 def _batch(n=8, seed=0):
@@ -48,11 +44,11 @@ def test_every_dot_of_the_bf16_step_takes_bf16_and_accumulates_in_f32(
 ):
     # the lowering a CPU with bf16 matrix units gets (lowering needs no such unit)
     monkeypatch.setattr(hardware, "bf16_matmul_units", lambda: True)
-    _, model, tx, sched = _setup(tiny_cfg, "bfloat16", variant)
+    _, model, tx = _setup(tiny_cfg, "bfloat16", variant)
     state = jax.eval_shape(lambda k: state_lib._create(model, tx, k), jax.random.key(0))
 
     def step(s, b, k):
-        return step_lib.train_step(model, tx, sched, s, b, k)
+        return step_lib.train_step(model, tx, s, b, k)
 
     text = jax.jit(step).lower(state, _batch(), jax.random.key(1)).as_text()
     dots = DOT.findall(text)
@@ -65,10 +61,10 @@ def test_every_dot_of_the_bf16_step_takes_bf16_and_accumulates_in_f32(
 
 
 def test_f32_step_has_no_bf16(tiny_cfg):
-    _, model, tx, sched = _setup(tiny_cfg, "float32")
+    _, model, tx = _setup(tiny_cfg, "float32")
     state = jax.eval_shape(lambda k: state_lib._create(model, tx, k), jax.random.key(0))
     text = (
-        jax.jit(lambda s, b, k: step_lib.train_step(model, tx, sched, s, b, k))
+        jax.jit(lambda s, b, k: step_lib.train_step(model, tx, s, b, k))
         .lower(state, _batch(), jax.random.key(1))
         .as_text()
     )
@@ -94,8 +90,8 @@ def test_bf16_losses_follow_f32_over_50_steps(tiny_cfg):
     curves = {}
     images, labels = toy_images(64, hw=SHAPE[:2], num_classes=4)
     for dtype in ("float32", "bfloat16"):
-        cfg, model, tx, sched = _setup(tiny_cfg, dtype)
-        step = step_lib.make_train_step(model, tx, sched)
+        cfg, model, tx = _setup(tiny_cfg, dtype)
+        step = step_lib.make_train_step(model, tx)
         state = state_lib.create_state(model, tx, jax.random.key(0))
         losses = []
         for _, b in ArrayLoader(images, labels, 8).iterate(0, 50):
@@ -123,10 +119,10 @@ def test_auto_compute_dtype_follows_the_cpu(monkeypatch):
 def test_bf16_weight_gradients_are_one_dot_over_the_batch(tiny_cfg):
     """No per-example weight-gradient dot `[B, K, N]` (and a sum) in the compiled step: each
     Dense kernel's gradient contracts the batch's tokens in one dot."""
-    _, model, tx, sched = _setup(tiny_cfg, "bfloat16")
+    _, model, tx = _setup(tiny_cfg, "bfloat16")
     state = jax.eval_shape(lambda k: state_lib._create(model, tx, k), jax.random.key(0))
     kernels = {tuple(x.shape) for x in jax.tree_util.tree_leaves(state.params) if len(x.shape) == 2}
-    step = jax.jit(lambda s, b, k: step_lib.train_step(model, tx, sched, s, b, k))
+    step = jax.jit(lambda s, b, k: step_lib.train_step(model, tx, s, b, k))
     text = step.lower(state, _batch(), jax.random.key(1)).compile().as_text()
     shapes = re.findall(r"= f32\[(\d+),(\d+),(\d+)\]\{[0-9,]*\} dot\(", text)
     per_example = [s for s in shapes if int(s[0]) == 8 and (int(s[1]), int(s[2])) in kernels]

@@ -18,6 +18,7 @@ from tacmae_jax.train import step as step_lib
 from tests.arrays import toy_images
 
 SHAPE = (16, 16, 3)
+CONSTANT = optim.WarmupCosine(steps=1, warmup_steps=0)  # no warmup, and its end is the peak
 
 
 def _cfg(tiny_cfg, **model):
@@ -42,7 +43,7 @@ def test_update_is_adamw_on_the_batch_mean_of_the_per_example_loss():
     w0 = {"w": jnp.array([[1.0, -2.0], [0.5, 3.0]]), "b": jnp.array([0.1, -0.1])}
     x = jnp.array([[1.0, 2.0], [-1.0, 0.5], [0.0, 1.0]])
     y = jnp.array([0.5, -1.0, 2.0])
-    tx = optim.adamw(optax.constant_schedule(0.1), weight_decay=0.5)
+    tx = optim.adamw(CONSTANT, peak=0.1, weight_decay=0.5)
 
     def per_example(p, ex, k):
         del k
@@ -72,13 +73,68 @@ def test_update_is_adamw_on_the_batch_mean_of_the_per_example_loss():
 def test_lr_scales_scale_the_whole_update():
     p = {"a": jnp.ones((2, 2)), "c": jnp.ones((2, 2))}
     g = {"a": jnp.full((2, 2), 0.3), "c": jnp.full((2, 2), 0.3)}
-    sched = optax.constant_schedule(0.1)
-    plain = optim.adamw(sched, weight_decay=0.1)
-    scaled = optim.adamw(sched, weight_decay=0.1, lr_scales={"a": 1.0, "c": 0.25})
+    plain = optim.adamw(CONSTANT, peak=0.1, weight_decay=0.1)
+    scaled = optim.adamw(CONSTANT, peak=0.1, weight_decay=0.1, lr_scales={"a": 1.0, "c": 0.25})
     u1, _ = plain.update(g, plain.init(p), p)
     u2, _ = scaled.update(g, scaled.init(p), p)
     np.testing.assert_allclose(u2["a"], u1["a"])
     np.testing.assert_allclose(u2["c"], 0.25 * np.asarray(u1["c"]), rtol=1e-6)
+
+
+def test_warmup_cosine_of_the_peak_matches_optax_schedule():
+    """The schedule with its peak as data equals optax's warmup_cosine_decay_schedule (float32
+    rounding), at a Python peak and a traced one, with an absolute or a relative floor."""
+    counts = np.arange(0, 26)
+    for warm, floor, share in ((5, 1e-3, 1.0), (5, np.inf, 0.01), (0, 0.5, 1.0)):
+        s = optim.WarmupCosine(20, warm, floor=floor, floor_share=share)
+        traced = jax.jit(jax.vmap(s, in_axes=(None, 0)))(counts, jnp.array([2.0, 4.0]))
+        for peak, got_traced in zip((2.0, 4.0), traced):
+            end = min(floor, share * peak)
+            ref = optax.warmup_cosine_decay_schedule(0.0, peak, warm, 20, end)
+            want = np.array([float(ref(c)) for c in counts])
+            np.testing.assert_allclose(np.asarray(s(counts, peak)), want, rtol=2e-6, atol=1e-7)
+            np.testing.assert_allclose(np.asarray(got_traced), want, rtol=2e-6, atol=1e-7)
+
+
+def test_adamw_follows_optax_adamw_and_keeps_its_rate():
+    """`optim.adamw` is optax.adamw (same transforms, same order) with the peak in its state:
+    5 steps of both agree to float32 rounding, the state holds the rate of the last update,
+    and `with_peak` changes the rate without a new program."""
+    p = {"w": jnp.array([[1.0, -2.0], [0.5, 3.0]]), "b": jnp.array([0.1, -0.1])}
+    sched = optim.WarmupCosine(8, 2, floor=1e-3)
+    ours = optim.adamw(sched, peak=0.1, weight_decay=0.05, b2=0.95)
+    ref = optax.adamw(
+        optax.warmup_cosine_decay_schedule(0.0, 0.1, 2, 8, 1e-3),
+        b2=0.95,
+        weight_decay=0.05,
+        mask=optim.decay_mask,
+    )
+    grad = lambda q: jax.grad(lambda q: jnp.sum(jnp.sin(q["w"]) ** 2) + jnp.sum(q["b"] ** 3))(q)
+    a, sa, b, sb = p, ours.init(p), p, ref.init(p)
+    for i in range(5):
+        ua, sa = ours.update(grad(a), sa, a)
+        ub, sb = ref.update(grad(b), sb, b)
+        a, b = optax.apply_updates(a, ua), optax.apply_updates(b, ub)
+        assert float(optim.applied_lr(sa)) == pytest.approx(float(sched(i, 0.1)), rel=1e-6)
+        chex.assert_trees_all_close(a, b, rtol=1e-5, atol=1e-7)
+    assert optim.applied_lr(ref.init(p)) is None  # another optimizer's state has no rate
+
+    @jax.jit
+    def one(state, q):
+        u, state = ours.update(grad(q), state, q)
+        return optax.apply_updates(q, u), state
+
+    fresh = optim.adamw(sched, peak=0.3, weight_decay=0.05, b2=0.95)
+    q1, s1 = one(optim.with_peak(ours.init(p), 0.3), p)
+    q2, s2 = one(fresh.init(p), p)  # the same program (traced once), bit for bit
+    assert one._cache_size() == 1
+    chex.assert_trees_all_equal((q1, s1), (q2, s2))
+    # a stacked state: each replica at its own peak
+    stacked = jax.tree_util.tree_map(lambda x: jnp.stack([x, x]), ours.init(p))
+    stacked = optim.with_peak(stacked, jnp.array([0.1, 0.3]))
+    qs, ss = jax.vmap(one)(stacked, jax.tree_util.tree_map(lambda x: jnp.stack([x, x]), p))
+    np.testing.assert_allclose(np.asarray(optim.applied_lr(ss)), [sched(0, 0.1), sched(0, 0.3)])
+    chex.assert_trees_all_close(jax.tree_util.tree_map(lambda x: x[1], qs), q2, rtol=1e-6)
 
 
 def test_warmup_cosine_reaches_peak_and_end():
@@ -125,15 +181,12 @@ def test_fast_init_draws_flax_init_values(tiny_cfg):
 def test_cpu_compile_switch_keeps_the_step(tiny_cfg):
     cfg = _cfg(tiny_cfg)
     model = TacMAE.from_config(cfg.model, SHAPE, 4)
-    tx, sched = (
-        state_lib.make_optimizer(cfg.opt, cfg.train),
-        state_lib.lr_schedule(cfg.opt, cfg.train),
-    )
+    tx = state_lib.make_optimizer(cfg.opt, cfg.train)
     batch, key = _batch(), jax.random.key(1)
     out = {}
     for name in jit_lib.CPU_COMPILE:
         with jit_lib.cpu_compile(name):
-            step = step_lib.make_train_step(model, tx, sched)
+            step = step_lib.make_train_step(model, tx)
             state = state_lib.create_state(model, tx, jax.random.key(0))
             out[name] = step(state, batch, key)
     assert jit_lib.compiler_options() == jit_lib.compiler_options("o1")  # restored

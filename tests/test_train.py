@@ -16,8 +16,7 @@ from tacmae_jax.train import step as step_lib
 def _setup(cfg, num_classes=4):
     model = TacMAE.from_config(cfg.model, (32, 32, 3), num_classes)
     tx = state_lib.make_optimizer(cfg.opt, cfg.train)
-    sched = state_lib.lr_schedule(cfg.opt, cfg.train)
-    return model, tx, sched
+    return model, tx
 
 
 @pytest.fixture(scope="module")
@@ -27,7 +26,7 @@ def batch():
 
 
 def test_batch_loss_is_mean_of_per_example_losses(tiny_cfg, batch):
-    model, _, _ = _setup(tiny_cfg)
+    model, _ = _setup(tiny_cfg)
     params = model.init(jax.random.key(0))
     keys = step_lib.example_keys(jax.random.key(1), jnp.int32(3), 16)
     loss, aux = step_lib.batch_loss(model, params, batch, keys)
@@ -43,7 +42,7 @@ def test_batch_loss_is_mean_of_per_example_losses(tiny_cfg, batch):
 
 def test_train_step_lowers_loss_without_retracing(tiny_cfg, batch, monkeypatch):
     cfg = config.replace(tiny_cfg, opt={"warmup_steps": 0, "base_lr": 0.02}, train={"steps": 200})
-    model, tx, sched = _setup(cfg)
+    model, tx = _setup(cfg)
     traces = []
     original = step_lib.train_step
 
@@ -52,7 +51,7 @@ def test_train_step_lowers_loss_without_retracing(tiny_cfg, batch, monkeypatch):
         return original(*args, **kwargs)
 
     monkeypatch.setattr(step_lib, "train_step", counting)
-    step = step_lib.make_train_step(model, tx, sched)
+    step = step_lib.make_train_step(model, tx)
     state = state_lib.create_state(model, tx, jax.random.key(0))
     key = jax.random.key(7)
     losses = []
@@ -69,8 +68,8 @@ def test_variants_train(tiny_cfg, batch, variant):
     cfg = config.replace(
         tiny_cfg, model={"variant": variant}, opt={"warmup_steps": 0, "base_lr": 0.02}
     )
-    model, tx, sched = _setup(cfg)
-    step = step_lib.make_train_step(model, tx, sched)
+    model, tx = _setup(cfg)
+    step = step_lib.make_train_step(model, tx)
     state = state_lib.create_state(model, tx, jax.random.key(0))
     state, first = step(state, batch, jax.random.key(0))
     for _ in range(8):
@@ -96,7 +95,7 @@ def test_schedule_warmup_cosine_and_scaling():
 
 
 def test_weight_decay_mask(tiny_cfg):
-    model, _, _ = _setup(tiny_cfg)
+    model, _ = _setup(tiny_cfg)
     params = model.init(jax.random.key(0))
     mask = state_lib.decay_mask(params)
     assert mask["encoder"]["block0"]["attn"]["qkv"]["kernel"] is True
@@ -107,8 +106,8 @@ def test_weight_decay_mask(tiny_cfg):
 
 
 def test_same_seed_same_params_different_seed_differs(tiny_cfg, batch):
-    model, tx, sched = _setup(tiny_cfg)
-    step = step_lib.make_train_step(model, tx, sched)
+    model, tx = _setup(tiny_cfg)
+    step = step_lib.make_train_step(model, tx)
 
     def run(seed):
         s = state_lib.create_state(model, tx, jax.random.key(seed))

@@ -106,7 +106,7 @@ def _model_and_tx(cd, spec: RowSpec):
     """The typed config, model and optimizer of a row (the config dict is changed in place)."""
     from tacmae_jax import config as config_lib
     from tacmae_jax.models.tacmae import TacMAE
-    from tacmae_jax.train.state import lr_schedule, make_optimizer
+    from tacmae_jax.train.state import make_optimizer
 
     cd.model.compute_dtype = spec.compute_dtype
     cd.model.variant = spec.variant
@@ -117,7 +117,7 @@ def _model_and_tx(cd, spec: RowSpec):
     cfg = config_lib.from_configdict(cd)
     shape = (spec.image_size, spec.image_size, cfg.data.channels)
     model = TacMAE.from_config(cfg.model, shape, cfg.data.synth.num_classes)
-    return cfg, model, make_optimizer(cfg.opt, cfg.train), lr_schedule(cfg.opt, cfg.train)
+    return cfg, model, make_optimizer(cfg.opt, cfg.train)
 
 
 def _peak_rss_mb() -> float:
@@ -137,7 +137,7 @@ def measure_row(cd, spec: RowSpec, timing: Timing, encode: bool = True) -> dict[
     from tacmae_jax.train.state import create_state
     from tacmae_jax.train.step import make_train_step
 
-    cfg, model, tx, schedule = _model_and_tx(cd, spec)
+    cfg, model, tx = _model_and_tx(cd, spec)
     rng = np.random.default_rng(0)
     b = spec.batch_size
     batch = {
@@ -148,7 +148,7 @@ def measure_row(cd, spec: RowSpec, timing: Timing, encode: bool = True) -> dict[
     state = jax.block_until_ready(create_state(model, tx, jax.random.key(0)))
     init_s = time.perf_counter() - t0
 
-    step = make_train_step(model, tx, schedule)
+    step = make_train_step(model, tx)
     key = jax.random.key(1)
     t0 = time.perf_counter()
     compiled = step.lower(state, batch, key).compile()

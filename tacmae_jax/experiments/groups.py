@@ -134,13 +134,12 @@ def train_tacmae_group(
     train_sub = ds.select(role=role, split="train")
     model = TacMAE.from_config(cfg.model, tuple(ds.image_shape), ds.num_classes)
     tx = state_lib.make_optimizer(cfg.opt, cfg.train)
-    schedule = state_lib.lr_schedule(cfg.opt, cfg.train)
 
     def init(key):
         return state_lib.create_state(model, tx, key)
 
     def step(state, batch, key):
-        return step_lib.train_step(model, tx, schedule, state, batch, key)
+        return step_lib.train_step(model, tx, state, batch, key)
 
     params, hist, sec = _train(
         init, step, cfg, train_sub, seeds, cfg.train.steps, vmap, progress, desc, out

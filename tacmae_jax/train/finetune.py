@@ -72,9 +72,9 @@ def optimizer(
 
     `lr` / `weight_decay` default to the transfer group's (the CNNs pass their own)."""
     peak = t.lr if lr is None else lr
-    schedule = optim.warmup_cosine(peak, t.steps, t.warmup_steps, peak * 0.01)
+    schedule = optim.WarmupCosine(t.steps, t.warmup_steps, floor_share=0.01)
     wd = t.weight_decay if weight_decay is None else weight_decay
-    return optim.adamw(schedule, weight_decay=wd, lr_scales=scales)
+    return optim.adamw(schedule, peak=peak, weight_decay=wd, lr_scales=scales)
 
 
 @dataclasses.dataclass(frozen=True)

@@ -25,7 +25,7 @@ from tacmae_jax.errors import TacMAEError
 from tacmae_jax.models.tacmae import TacMAE
 from tacmae_jax.train import checkpoint, preemption, tblog
 from tacmae_jax.train import jit as jit_lib
-from tacmae_jax.train.state import abstract_state, create_state, lr_schedule, make_optimizer
+from tacmae_jax.train.state import abstract_state, create_state, make_optimizer
 from tacmae_jax.train.step import make_parallel_train_step, make_train_step, train_step
 
 METRICS_FILE = "metrics.jsonl"
@@ -168,7 +168,7 @@ def _fit(cfg, workdir, loader, image_shape, num_classes, resume, progress, extra
     if main:
         checkpoint.write_config(workdir, cfg)
     model = TacMAE.from_config(cfg.model, image_shape, num_classes)
-    tx, schedule = make_optimizer(cfg.opt, cfg.train), lr_schedule(cfg.opt, cfg.train)
+    tx = make_optimizer(cfg.opt, cfg.train)
     par = _parallel(cfg, model, tx)
     mngr = checkpoint.manager(workdir, cfg.train.keep_checkpoints)
     start, resumed_from, restored = 0, None, None
@@ -195,7 +195,7 @@ def _fit(cfg, workdir, loader, image_shape, num_classes, resume, progress, extra
     if par is not None:
         loader = distributed.ShardedLoader(loader, cfg.train.batch_size, par[0])
     state, seconds, (steady_s, steady_n) = _run(
-        cfg, workdir, model, tx, schedule, mngr, state, loader, start, progress and main, par
+        cfg, workdir, model, tx, mngr, state, loader, start, progress and main, par
     )
     ips = steady_n * cfg.train.batch_size / steady_s if steady_n and steady_s > 0 else float("nan")
     checkpoint.export_model(workdir, model, state.params, extra_export)
@@ -216,18 +216,16 @@ def _parallel(cfg: Config, model: TacMAE, tx) -> tuple | None:
     return mesh, distributed.state_sharding(mesh, abstract_state(model, tx), p.fsdp)
 
 
-def _run(cfg, workdir, model, tx, schedule, mngr, state, loader, start, progress, par=None):
+def _run(cfg, workdir, model, tx, mngr, state, loader, start, progress, par=None):
     """The step loop proper; returns (final state, wall seconds of the steps, (seconds, steps)
     of the steady state: every step after the first, which compiles)."""
     from tqdm.auto import tqdm
 
     t = cfg.train
     if par is None:
-        step_fn = make_train_step(model, tx, schedule)
+        step_fn = make_train_step(model, tx)
     else:
-        step_fn = make_parallel_train_step(
-            functools.partial(train_step, model, tx, schedule), par[1], par[0]
-        )
+        step_fn = make_parallel_train_step(functools.partial(train_step, model, tx), par[1], par[0])
     mask_key = jax.random.fold_in(jax.random.key(t.seed), 1)  # purpose 1: masking
     bar = tqdm(
         total=t.steps,

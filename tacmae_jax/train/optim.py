@@ -4,11 +4,19 @@ optional global-norm clip and optional per-parameter lr scales.
 Every training path builds its optimizer here: pretraining (`state.make_optimizer`), the CNN
 baselines (`supervised.baseline_optimizer`) and whole-model fine-tuning
 (`finetune.optimizer`, whose layer-wise lr decay is one use of the lr scales).
+
+The schedule's peak learning rate is data, not code: it lives in the optimizer state
+(`PeakLrState`), so one compiled step trains at any rate, and the replicas of a vmapped group
+each at their own (`with_peak`): the learning-rate search trains its rates side by side in
+the program that then trains the seeds. The state also keeps the rate of its last update,
+which the train step logs (`applied_lr`).
 """
 
 from __future__ import annotations
 
-from typing import Any
+import dataclasses
+import math
+from typing import Any, NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -30,17 +38,78 @@ def decay_mask(params: Params) -> Params:
     return jax.tree_util.tree_map_with_path(keep, params)
 
 
+@dataclasses.dataclass(frozen=True)
+class WarmupCosine:
+    """Per-step linear warmup from 0 to the peak (in at most `steps - 1` steps), then cosine
+    decay to `end = min(floor, floor_share * peak)` at `steps` and after: a function of the
+    step count and of the peak, `schedule(count, peak)`, in float32."""
+
+    steps: int
+    warmup_steps: int
+    floor: float = math.inf  # an absolute end value (pretraining: `opt.min_lr`)
+    floor_share: float = 1.0  # or a share of the peak (the CNNs, fine-tuning: 0.01)
+
+    def __call__(self, count: jax.Array, peak: jax.Array) -> jax.Array:
+        warm = min(self.warmup_steps, max(self.steps - 1, 0))
+        decay = max(self.steps, warm + 1) - warm
+        c = jnp.asarray(count, jnp.float32)
+        peak = jnp.asarray(peak, jnp.float32)
+        end = jnp.minimum(jnp.float32(self.floor), jnp.float32(self.floor_share) * peak)
+        rising = peak * (c / max(warm, 1))
+        t = jnp.clip(c - warm, 0.0, float(decay)) / decay
+        falling = end + (peak - end) * (0.5 * (1.0 + jnp.cos(jnp.pi * t)))
+        return jnp.where(c < warm, rising, falling)
+
+    def at(self, peak: float) -> optax.Schedule:
+        """The schedule at a fixed peak, as a function of the step count alone."""
+        return lambda count: self(count, peak)
+
+
 def warmup_cosine(peak: float, steps: int, warmup_steps: int, end: float) -> optax.Schedule:
     """Per-step linear warmup from 0 to `peak` (at most `steps - 1` steps), then cosine decay
-    to `end` at `steps`."""
-    warmup = min(warmup_steps, max(steps - 1, 0))
-    return optax.warmup_cosine_decay_schedule(
-        init_value=0.0,
-        peak_value=peak,
-        warmup_steps=warmup,
-        decay_steps=max(steps, warmup + 1),
-        end_value=end,
+    to `end` (at most `peak`) at `steps`."""
+    return WarmupCosine(steps, warmup_steps, floor=end).at(peak)
+
+
+class PeakLrState(NamedTuple):
+    """State of `scale_by_peak_schedule`."""
+
+    count: jax.Array  # int32: updates applied
+    peak_lr: jax.Array  # float32: the schedule's peak learning rate
+    last_lr: jax.Array  # float32: the learning rate of the last update
+
+
+def scale_by_peak_schedule(schedule: WarmupCosine, peak: float) -> optax.GradientTransformation:
+    """Scale updates by `-schedule(count, peak_lr)` with `peak_lr` in the state (`peak` at
+    init): optax's `scale_by_learning_rate` with the peak as data."""
+
+    def init(params):
+        del params
+        zero = jnp.zeros([], jnp.float32)
+        return PeakLrState(jnp.zeros([], jnp.int32), jnp.asarray(peak, jnp.float32), zero)
+
+    def update(updates, state, params=None):
+        del params
+        lr = schedule(state.count, state.peak_lr)
+        updates = jax.tree_util.tree_map(lambda g: jnp.asarray(-lr, g.dtype) * g, updates)
+        return updates, PeakLrState(optax.safe_increment(state.count), state.peak_lr, lr)
+
+    return optax.GradientTransformation(init, update)
+
+
+def with_peak(opt_state: Any, peak: jax.Array) -> Any:
+    """`opt_state` (of an `adamw` optimizer; stacked or not) with its schedule's peak learning
+    rate set to `peak` (a float, or one per replica of a stacked state)."""
+    current = optax.tree_utils.tree_get(opt_state, "peak_lr")
+    return optax.tree_utils.tree_set(
+        opt_state, peak_lr=jnp.broadcast_to(jnp.asarray(peak, jnp.float32), current.shape)
     )
+
+
+def applied_lr(opt_state: Any) -> jax.Array | None:
+    """The learning rate of the last update of an `adamw` optimizer state (None for another
+    optimizer's state)."""
+    return optax.tree_utils.tree_get(opt_state, "last_lr")
 
 
 def scale_by_tree(scales: Params) -> optax.GradientTransformation:
@@ -56,18 +125,25 @@ def scale_by_tree(scales: Params) -> optax.GradientTransformation:
 
 
 def adamw(
-    schedule: optax.Schedule,
+    schedule: WarmupCosine,
     *,
+    peak: float,
     weight_decay: float,
     b1: float = 0.9,
     b2: float = 0.999,
     clip_norm: float = 0.0,
     lr_scales: Params | None = None,
 ) -> optax.GradientTransformation:
-    """AdamW on `schedule`, decay masked by `decay_mask`; `clip_norm > 0` clips the global
-    gradient norm first; `lr_scales` (a pytree of floats like the params) scales each leaf's
-    update afterwards, weight decay included (as a per-group lr does in PyTorch)."""
-    tx = optax.adamw(schedule, b1=b1, b2=b2, weight_decay=weight_decay, mask=decay_mask)
+    """AdamW on `schedule` from the peak learning rate `peak` (kept in the state: `with_peak`
+    changes it), decay masked by `decay_mask`; `clip_norm > 0` clips the global gradient norm
+    first; `lr_scales` (a pytree of floats like the params) scales each leaf's update
+    afterwards, weight decay included (as a per-group lr does in PyTorch). The order of
+    operations is optax.adamw's."""
+    tx = optax.chain(
+        optax.scale_by_adam(b1=b1, b2=b2),
+        optax.add_decayed_weights(weight_decay, decay_mask),
+        scale_by_peak_schedule(schedule, peak),
+    )
     if clip_norm > 0:
         tx = optax.chain(optax.clip_by_global_norm(clip_norm), tx)
     if lr_scales is not None:

@@ -31,16 +31,23 @@ def peak_lr(opt: OptConfig, batch_size: int) -> float:
     return opt.base_lr * batch_size / 256.0
 
 
+def schedule(opt: OptConfig, train: TrainConfig) -> optim.WarmupCosine:
+    """Per-step linear warmup from 0, then cosine decay to `min_lr` (at most the peak) at
+    `train.steps`, as a function of the step and the peak (`optim.WarmupCosine`)."""
+    return optim.WarmupCosine(train.steps, opt.warmup_steps, floor=opt.min_lr)
+
+
 def lr_schedule(opt: OptConfig, train: TrainConfig) -> optax.Schedule:
-    """Per-step linear warmup from 0, then cosine decay to `min_lr` at `train.steps`."""
-    peak = peak_lr(opt, train.batch_size)
-    return optim.warmup_cosine(peak, train.steps, opt.warmup_steps, min(opt.min_lr, peak))
+    """The configured learning rate of each step: `schedule` at `peak_lr`."""
+    return schedule(opt, train).at(peak_lr(opt, train.batch_size))
 
 
 def make_optimizer(opt: OptConfig, train: TrainConfig) -> optax.GradientTransformation:
-    """AdamW (betas b1/b2, decay masked off biases/norms/tokens), optional global-norm clip."""
+    """AdamW (betas b1/b2, decay masked off biases/norms/tokens), optional global-norm clip;
+    its peak learning rate `peak_lr` is in its state (`optim.with_peak`)."""
     return optim.adamw(
-        lr_schedule(opt, train),
+        schedule(opt, train),
+        peak=peak_lr(opt, train.batch_size),
         weight_decay=opt.weight_decay,
         b1=opt.b1,
         b2=opt.b2,

@@ -21,6 +21,7 @@ from tacmae_jax import losses
 from tacmae_jax.models.ops import per_example_vmap
 from tacmae_jax.models.tacmae import Params, TacMAE
 from tacmae_jax.patches import full_mask, random_masking
+from tacmae_jax.train import optim
 from tacmae_jax.train.jit import jit
 from tacmae_jax.train.state import TrainState
 
@@ -78,12 +79,11 @@ def update(
     per_example_loss: ExampleLoss,
     batch: Batch,
     key: jax.Array,
-    schedule: optax.Schedule | None = None,
 ) -> tuple[TrainState, Metrics]:
     """One optimizer step on the batch mean of `per_example_loss`, vmapped over `batch`.
 
     Metrics: the mean loss, the mean of each aux scalar, the gradient's global norm, and the
-    step's learning rate when `schedule` is given."""
+    step's learning rate (`lr`) when the optimizer is `optim.adamw`, which keeps it."""
     keys = example_keys(key, state.step, batch["image"].shape[0])
 
     def loss_fn(params: Any) -> tuple[jax.Array, Metrics]:
@@ -95,15 +95,15 @@ def update(
     updates, opt_state = tx.update(grads, state.opt_state, state.params)
     params = optax.apply_updates(state.params, updates)
     metrics = {"loss": loss, **aux, "grad_norm": optax.tree.norm(grads)}
-    if schedule is not None:
-        metrics["lr"] = schedule(state.step)
+    lr = optim.applied_lr(opt_state)
+    if lr is not None:
+        metrics["lr"] = lr
     return TrainState(step=state.step + 1, params=params, opt_state=opt_state), metrics
 
 
 def train_step(
     model: TacMAE,
     tx: optax.GradientTransformation,
-    schedule: optax.Schedule,
     state: TrainState,
     batch: Batch,
     key: jax.Array,
@@ -113,16 +113,14 @@ def train_step(
     def loss(params: Params, ex: dict[str, jax.Array], k: jax.Array):
         return example_loss(model, params, ex["image"], ex["label"], k)
 
-    return update(tx, state, loss, batch, key, schedule)
+    return update(tx, state, loss, batch, key)
 
 
-def make_train_step(
-    model: TacMAE, tx: optax.GradientTransformation, schedule: optax.Schedule
-) -> Any:
+def make_train_step(model: TacMAE, tx: optax.GradientTransformation) -> Any:
     """`train_step` with the model and optimizer closed over, jitted once, state donated."""
 
     def step(state: TrainState, batch: Batch, key: jax.Array) -> tuple[TrainState, Metrics]:
-        return train_step(model, tx, schedule, state, batch, key)
+        return train_step(model, tx, state, batch, key)
 
     return jit(step, donate_argnums=0)
 

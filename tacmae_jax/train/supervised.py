@@ -21,8 +21,8 @@ from tacmae_jax.train.step import update
 def baseline_optimizer(cfg: BaselineConfig, steps: int) -> optax.GradientTransformation:
     """AdamW (0.9, 0.999) at `cfg.lr`, warmup for a tenth of the steps (at most 50), cosine
     decay to 1% of the lr."""
-    schedule = optim.warmup_cosine(cfg.lr, steps, min(50, steps // 10), cfg.lr * 0.01)
-    return optim.adamw(schedule, weight_decay=cfg.weight_decay)
+    schedule = optim.WarmupCosine(steps, min(50, steps // 10), floor_share=0.01)
+    return optim.adamw(schedule, peak=cfg.lr, weight_decay=cfg.weight_decay)
 
 
 def init_state(model: Baseline, tx: optax.GradientTransformation, key: jax.Array) -> TrainState:
