@@ -24,6 +24,7 @@ from tacmae_jax.config import TransferConfig
 from tacmae_jax.models.cnn import Baseline
 from tacmae_jax.models.tacmae import Params, TacMAE
 from tacmae_jax.patches import random_masking
+from tacmae_jax.train import jit as jit_lib
 from tacmae_jax.train import optim
 from tacmae_jax.train import state as state_lib
 from tacmae_jax.train.state import TrainState
@@ -126,7 +127,9 @@ class CNNClassifier:
         return cls(Baseline(base.name, base.cfg, base.image_shape, num_classes))
 
     def init(self, key: jax.Array, pretrained: Params) -> Params:
-        fresh = self.model.init(key)
+        # under the training compiler options: XLA's default -O2 takes 7-9 s on this CNN's
+        # initialisers (LLVM -O1: 1.4-1.9 s, on a 2-core EPYC), for one new layer
+        fresh = _cnn_init(self.model, key)
         return {**pretrained, "cls": fresh["cls"]}
 
     def logits(
@@ -147,6 +150,16 @@ class CNNClassifier:
 
 
 Classifier = ViTClassifier | CNNClassifier
+
+
+def _cnn_init(model: Baseline, key: jax.Array) -> Params:
+    return _cnn_init_for(repr(jit_lib.compiler_options()))(model, key)
+
+
+@functools.cache
+def _cnn_init_for(options: str):
+    del options  # the cache key: one program per compiler setting
+    return jit_lib.jit(lambda model, key: model.init(key), static_argnums=0)
 
 
 def init_state(net: Classifier, tx: optax.GradientTransformation, params: Params) -> TrainState:
