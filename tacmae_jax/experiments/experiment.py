@@ -117,7 +117,7 @@ def run_job(
     kw = dict(progress=progress, desc=job.label)
     kept = None  # the first seed's run, trained while tuning (`tuning`: tune_steps 0)
     if job.cfg.experiment.tune_lr and tuned is None:
-        tuned = tuning.tune(job, ds, data, out, progress=progress, data_dir=data_dir)
+        tuned = tuning.tune(job, ds, data, out, progress=progress, data_dir=data_dir, vmap=vmap)
         kept = Path(tuned["run"]) if tuned.get("run") else None
     if tuned is not None:
         job = dataclasses.replace(job, cfg=tuning.scaled(job.cfg, job.kind, tuned["chosen"]))

@@ -89,8 +89,35 @@ def complete_run(run_dir: Path) -> bool:
 CHECKPOINTS = "checkpoints"  # under the job folder while it trains; removed once it is done
 
 
+def _runs(cfg: Config, out: Path, seeds, run_cfgs, run_dirs) -> tuple[list, list, list[str]]:
+    """Each run's config (with its seed), folder and checkpoint tag (its seed, or its folder
+    under `out` where folders are given)."""
+    run_cfgs = [cfg] * len(seeds) if run_cfgs is None else list(run_cfgs)
+    tags = [str(s) for s in seeds]
+    if run_dirs is None:
+        run_dirs = [out / f"seed{s}" for s in seeds]
+    else:
+        run_dirs = [Path(d) for d in run_dirs]
+        tags = [d.relative_to(out).as_posix().replace("/", "_") for d in run_dirs]
+    if not len(run_cfgs) == len(run_dirs) == len(seeds):
+        raise ValueError("one config and one folder per seed")
+    cfgs = [config_lib.replace(c, train={"seed": s}) for c, s in zip(run_cfgs, seeds)]
+    return cfgs, run_dirs, tags
+
+
 def _train(
-    init, step, cfg: Config, train_sub, seeds, steps, vmap: bool, progress: bool, desc: str, out
+    init,
+    step,
+    cfg: Config,
+    train_sub,
+    seeds,
+    steps,
+    vmap: bool,
+    progress: bool,
+    desc: str,
+    out,
+    peaks=None,
+    tags=None,
 ):
     """Stacked (vmap) or one-by-one training; returns (per-seed params, histories, seconds).
     Preemption checkpoints go to `out/checkpoints/` (see `replicas.run_replicas`)."""
@@ -106,6 +133,8 @@ def _train(
         progress=progress,
         desc=desc,
         checkpoint_dir=out / CHECKPOINTS,
+        peaks=peaks,
+        tags=tags,
     )
 
 
@@ -128,9 +157,15 @@ def train_tacmae_group(
     desc: str,
     data_dir: str,
     role: str = "adequate",
+    run_cfgs: list[Config] | None = None,
+    run_dirs: list[Path] | None = None,
 ) -> GroupRun:
     """Pretrain `cfg.model` on the train split of `role` contact (adequate; partial for the
-    oracle) for each seed; export every encoder."""
+    oracle) for each seed; export every encoder into `out/seed<seed>`.
+
+    `run_cfgs` / `run_dirs` (one per seed) give each run its own config, which may differ from
+    `cfg` in the learning rate only (the rates of a learning-rate search: one program trains
+    them all, see `optim`), and its own folder."""
     train_sub = ds.select(role=role, split="train")
     model = TacMAE.from_config(cfg.model, tuple(ds.image_shape), ds.num_classes)
     tx = state_lib.make_optimizer(cfg.opt, cfg.train)
@@ -141,20 +176,19 @@ def train_tacmae_group(
     def step(state, batch, key):
         return step_lib.train_step(model, tx, state, batch, key)
 
+    cfgs, dirs, tags = _runs(cfg, out, seeds, run_cfgs, run_dirs)
+    peaks = [state_lib.peak_lr(c.opt, c.train.batch_size) for c in cfgs]
     params, hist, sec = _train(
-        init, step, cfg, train_sub, seeds, cfg.train.steps, vmap, progress, desc, out
+        init, step, cfg, train_sub, seeds, cfg.train.steps, vmap, progress, desc, out, peaks, tags
     )
-    dirs = []
     extra = {
         "data_dir": data_dir,
         "normalize": cfg.data.normalize,
         "class_names": list(ds.class_names),
     }
-    for seed, p, h in zip(seeds, params, hist):
-        run_dir = out / f"seed{seed}"
-        _write_run(run_dir, config_lib.replace(cfg, train={"seed": seed}), h)
+    for run_cfg, run_dir, p, h in zip(cfgs, dirs, params, hist):
+        _write_run(run_dir, run_cfg, h)
         checkpoint.export_model(run_dir, model, p, extra)
-        dirs.append(run_dir)
     ips = len(seeds) * cfg.train.steps * cfg.train.batch_size / max(sec, 1e-9)
     return GroupRun(list(seeds), dirs, params, sec, ips)
 
@@ -172,8 +206,11 @@ def train_baseline_group(
     *,
     progress: bool,
     desc: str,
+    run_cfgs: list[Config] | None = None,
+    run_dirs: list[Path] | None = None,
 ) -> GroupRun:
-    """Supervised training of a CNN baseline on adequate-contact train, for each seed."""
+    """Supervised training of a CNN baseline on adequate-contact train, for each seed, into
+    `out/seed<seed>` (`run_cfgs` / `run_dirs`: as `train_tacmae_group`'s, `baseline.lr`)."""
     train_sub = ds.select(role="adequate", split="train")
     model = Baseline(name, cfg.baseline, tuple(ds.image_shape), ds.num_classes)
     steps = baseline_steps(cfg)
@@ -188,13 +225,13 @@ def train_baseline_group(
     # Convolutions vmapped over seeds lower to grouped convolutions, which XLA:CPU runs 3-7x
     # slower than the seeds one after another (bench/RESULTS.md, "Seeds"), so the baselines
     # always train their seeds sequentially.
+    cfgs, dirs, tags = _runs(cfg, out, seeds, run_cfgs, run_dirs)
+    peaks = [c.baseline.lr for c in cfgs]
     params, hist, sec = _train(
-        init, step, cfg, train_sub, seeds, steps, False, progress, desc, out
+        init, step, cfg, train_sub, seeds, steps, False, progress, desc, out, peaks, tags
     )
-    dirs = []
-    for seed, p, h in zip(seeds, params, hist):
-        run_dir = out / f"seed{seed}"
-        _write_run(run_dir, config_lib.replace(cfg, train={"seed": seed}), h)
+    for run_dir, run_cfg, p, h in zip(dirs, cfgs, params, hist):
+        _write_run(run_dir, run_cfg, h)
         checkpoint.save_params(run_dir / "params", p)
         fs.write_text(
             run_dir / "baseline.json",
@@ -209,6 +246,5 @@ def train_baseline_group(
                 indent=2,
             ),
         )
-        dirs.append(run_dir)
     ips = len(seeds) * steps * cfg.train.batch_size / max(sec, 1e-9)
     return GroupRun(list(seeds), dirs, params, sec, ips)

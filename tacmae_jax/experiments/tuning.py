@@ -10,8 +10,14 @@ linear probe fitted on its adequate-train features. Ties go to the first listed.
 multiplier's score is kept in the job folder, so a resumed job does not train it again. The
 test splits and the partial-contact numbers of adequate-trained models are never read.
 
+The rates are data of one compiled program (the peak learning rate lives in the optimizer
+state, `train.optim`): the ViT family trains them side by side as the replicas of one vmapped
+step, the same program that then trains the job's other seeds (with `experiment.vmap_seeds`;
+else one after another, as the CNNs always do).
+
 With `tune_steps = 0` a tuning run is exactly the first seed's run at that rate (same config,
-seed, data order and steps), so the chosen one is kept and becomes that seed's run
+seed, data order and steps; side by side, up to the vmap's float rounding, as the other seeds
+are), so the chosen one is kept and becomes that seed's run
 (`experiment.run_job`); the job then trains only its other seeds. Every job's first seed is
 thus the run its validation score picked, the same rule for every model; the test split is
 still unseen. (A resumed job whose chosen run folder is gone trains every seed.)
@@ -80,50 +86,63 @@ def score_baseline(name: str, cfg: Config, ds, params: dict, data: protocol.Eval
     return _head_accuracy(logits, data, _val_split("baseline"), cfg.eval.batch_size)
 
 
-def tune(job, ds, data: protocol.EvalData, out: Path, *, progress: bool, data_dir: str) -> dict:
+def tune(
+    job, ds, data: protocol.EvalData, out: Path, *, progress: bool, data_dir: str, vmap: bool
+) -> dict:
     """Train `job`'s first seed at each multiplier of `experiment.tune_lr`; return
     `{"scales", "val", "chosen", "lr", "steps", "split", "run", "run_seconds"}` (`chosen`:
-    the best multiplier; `run`: its first-seed run folder, kept when `tune_steps` is 0)."""
+    the best multiplier; `run`: its first-seed run folder, kept when `tune_steps` is 0).
+
+    The rates train as the replicas of one program (the rate is in the optimizer state), side
+    by side for the ViT family when `vmap` (as its seeds do), one after another for the CNNs;
+    their step-loop seconds are shared equally among them."""
     ex = job.cfg.experiment
-    seed = [job.seeds[0]]
+    seed = job.seeds[0]
     keep = not ex.tune_steps  # a tuning run is the first seed's own run at that rate
-    vals, secs = [], []
-    for scale in ex.tune_lr:
-        done = out / TUNE_DIR / f"x{scale:g}.json"
-        if done.is_file():
-            rec = json.loads(done.read_text())
-            vals.append(float(rec["val"]))
-            secs.append(float(rec.get("train_seconds", 0.0)))
-            continue
-        cfg = scaled(job.cfg, job.kind, scale)
+    where = out / TUNE_DIR
+    done = {s: where / f"x{s:g}.json" for s in ex.tune_lr}
+    todo = [s for s in ex.tune_lr if not done[s].is_file()]
+    if todo:
+        cfgs = [scaled(job.cfg, job.kind, s) for s in todo]
         if ex.tune_steps:
-            cfg = config_lib.replace(
-                cfg, train={"steps": ex.tune_steps}, baseline={"steps": ex.tune_steps}
-            )
-        where = out / TUNE_DIR / f"x{scale:g}"
-        kw = dict(progress=progress, desc=f"{job.label} lr x{scale:g}")
+            cfgs = [
+                config_lib.replace(
+                    c, train={"steps": ex.tune_steps}, baseline={"steps": ex.tune_steps}
+                )
+                for c in cfgs
+            ]
+        kw = dict(
+            progress=progress,
+            desc=f"{job.label} lr " + ", ".join(f"x{s:g}" for s in todo),
+            run_cfgs=cfgs,
+            run_dirs=[where / f"x{s:g}" / f"seed{seed}" for s in todo],
+        )
+        seeds = [seed] * len(todo)
         if job.kind == "baseline":
-            g = groups.train_baseline_group(job.name, cfg, ds, where, seed, **kw)
-            vals.append(score_baseline(job.name, cfg, ds, g.params[0], data))
+            g = groups.train_baseline_group(job.name, cfgs[0], ds, where, seeds, **kw)
+            vals = [score_baseline(job.name, cfgs[0], ds, p, data) for p in g.params]
         else:
             role = groups.train_role(job.kind)
             g = groups.train_tacmae_group(
-                cfg, ds, where, seed, vmap=False, data_dir=data_dir, role=role, **kw
+                cfgs[0], ds, where, seeds, vmap=vmap, data_dir=data_dir, role=role, **kw
             )
-            model = TacMAE.from_config(cfg.model, tuple(ds.image_shape), ds.num_classes)
-            vals.append(score_tacmae(model, g.params[0], data, job.kind, cfg.eval))
-        secs.append(g.train_seconds)
-        fs.write_json(done, {"scale": scale, "val": vals[-1], "train_seconds": secs[-1]})
-        if not keep:
-            shutil.rmtree(where, ignore_errors=True)
+            model = TacMAE.from_config(cfgs[0].model, tuple(ds.image_shape), ds.num_classes)
+            vals = [score_tacmae(model, p, data, job.kind, cfgs[0].eval) for p in g.params]
+        for s, v in zip(todo, vals):
+            rec = {"scale": s, "val": v, "train_seconds": g.train_seconds / len(todo)}
+            fs.write_json(done[s], rec)
+        shutil.rmtree(where / groups.CHECKPOINTS, ignore_errors=True)
+    recs = [json.loads(done[s].read_text()) for s in ex.tune_lr]
+    vals = [float(r["val"]) for r in recs]
+    secs = [float(r.get("train_seconds", 0.0)) for r in recs]
     best = int(np.argmax(vals))  # the first (smallest listed) of equal scores
     chosen = ex.tune_lr[best]
     run = None
+    for scale in ex.tune_lr:
+        if not keep or scale != chosen:
+            shutil.rmtree(where / f"x{scale:g}", ignore_errors=True)
     if keep:
-        for scale in ex.tune_lr:
-            if scale != chosen:
-                shutil.rmtree(out / TUNE_DIR / f"x{scale:g}", ignore_errors=True)
-        kept = out / TUNE_DIR / f"x{chosen:g}" / f"seed{seed[0]}"
+        kept = where / f"x{chosen:g}" / f"seed{seed}"
         run = str(kept) if groups.complete_run(kept) else None
     return {
         "scales": list(ex.tune_lr),

@@ -22,7 +22,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from tacmae_jax.errors import TacMAEError
-from tacmae_jax.train import checkpoint, preemption
+from tacmae_jax.train import checkpoint, optim, preemption
 from tacmae_jax.train.jit import jit
 
 
@@ -46,6 +46,7 @@ def run_replicas(
     desc: str = "train",
     states: Any = None,
     checkpoint_dir: str | Path | None = None,
+    peaks: Sequence[float] | None = None,
 ) -> tuple[Any, list[list[dict[str, float]]], float]:
     """Train `len(seeds)` replicas for `steps` steps.
 
@@ -54,6 +55,8 @@ def run_replicas(
     `steps`). The init key of replica i is `key(seeds[i])`, its mask
     key `fold_in(key(seeds[i]), 1)`, its data comes from `loaders[i]`. `states`, if given, is
     the stacked initial state (e.g. fine-tuning from pretrained params) instead of `init`'s.
+    `peaks`, if given, is each replica's peak learning rate (`optim.with_peak`: the replicas
+    of one program may train at different rates), else the optimizer's own.
     `checkpoint_dir` (see the module docstring) also keeps the final state, so that a group
     already done is not trained again; the caller removes it when it no longer needs it.
     """
@@ -75,6 +78,11 @@ def run_replicas(
         start, history, prior = int(meta["step"]), meta["history"], float(meta["seconds"])
     else:
         state = jit(jax.vmap(init))(keys) if states is None else states
+        if peaks is not None:
+            if len(peaks) != len(seeds):
+                raise ValueError("run_replicas: one peak learning rate per replica")
+            opt_state = optim.with_peak(state.opt_state, jnp.asarray(peaks, jnp.float32))
+            state = state.replace(opt_state=opt_state)
         start, history, prior = 0, [[] for _ in seeds], 0.0
     vstep = jit(jax.vmap(step), donate_argnums=0)
     iters = [ld.iterate(start, steps - start) for ld in loaders]
@@ -150,11 +158,18 @@ def train_groups(
     desc: str = "train",
     initial: Callable[[list[int]], Any] | None = None,
     checkpoint_dir: str | Path | None = None,
+    peaks: Sequence[float] | None = None,
+    tags: Sequence[str] | None = None,
 ) -> tuple[list[Any], list[list[dict[str, float]]], float]:
     """All seeds stacked in one program (`vmap`) or one after another; returns per-seed
     params (on the host), per-seed metric rows and the wall seconds of the step loops.
-    `initial(indices)`, if given, builds the stacked initial state of those seeds.
-    `checkpoint_dir`: each group's `run_replicas` checkpoints in a folder of it."""
+    `initial(indices)`, if given, builds the stacked initial state of those seeds; `peaks`
+    (one per seed) their peak learning rates (`run_replicas`). `checkpoint_dir`: each group's
+    `run_replicas` checkpoints in a folder of it, named by the `tags` of its runs (default:
+    their seeds; give tags where one seed trains more than once, e.g. at several rates)."""
+    tags = [str(s) for s in seeds] if tags is None else [str(t) for t in tags]
+    if len(set(tags)) != len(tags) or len(tags) != len(seeds):
+        raise ValueError("train_groups: one distinct tag per run")
     groups = [list(range(len(seeds)))] if vmap else [[i] for i in range(len(seeds))]
     params, hist, seconds = [None] * len(seeds), [None] * len(seeds), 0.0
     for idx in groups:
@@ -170,7 +185,8 @@ def train_groups(
             states=None if initial is None else initial(idx),
             checkpoint_dir=None
             if checkpoint_dir is None
-            else Path(checkpoint_dir) / ("seeds-" + "-".join(str(seeds[i]) for i in idx)),
+            else Path(checkpoint_dir) / ("seeds-" + "-".join(tags[i] for i in idx)),
+            peaks=None if peaks is None else [peaks[i] for i in idx],
         )
         seconds += sec
         for j, i in enumerate(idx):
