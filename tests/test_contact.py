@@ -208,7 +208,6 @@ def _heldout(calibration: str, seed: int = HELDOUT_SEED, contrast: float = 1.0):
 
 
 # The target is IoU >= 0.85 and fraction MAE <= 0.05, asserted as it is.
-@pytest.mark.slow
 @pytest.mark.parametrize("calibration", ["gelsight", "gelsight_mini"])
 def test_agrees_with_taxim_ground_truth(calibration):
     frames, refs, truth = _heldout(calibration)
@@ -223,7 +222,6 @@ def test_agrees_with_taxim_ground_truth(calibration):
 _CONTRAST_SEED = 281923
 
 
-@pytest.mark.slow
 @pytest.mark.parametrize("calibration", ["gelsight_mini"])  # the worst case; the bench has both
 def test_fabric_on_a_sensor_that_shades_4x_more(calibration):
     # A real GelSight shades a contact 4-10x more than taxim's calibration. Thresholds in noise

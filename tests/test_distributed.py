@@ -132,7 +132,7 @@ def _two_processes(script: str, arg: str) -> list[str]:
     return outs
 
 
-@pytest.mark.slow
+@pytest.mark.slow  # by default the sharded step runs in one process (four devices, above)
 def test_two_processes_match_single_and_resume(tmp_path, configs_dir, tiny_cfg):
     import jax
     import numpy as np

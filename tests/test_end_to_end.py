@@ -13,7 +13,6 @@ def tiny_data(tiny_data_dir):
     return tiny_data_dir  # conftest: the tiny config's data set, synthesized once per session
 
 
-@pytest.mark.slow
 def test_pretrain_standalone_then_probe(tiny_run, easy_data_dir, capsys):
     """No --data: the tiny config simulates its own data set into the workdir (conftest). Its
     accuracies on the 4 fabrics are not certain after 30 steps; the probe's on data whose
@@ -71,7 +70,6 @@ def test_experiment_rejects_unknown_variant(tmp_path, configs_dir, capsys):
     assert "unknown variant 'bert'" in capsys.readouterr().err
 
 
-@pytest.mark.slow
 def test_tiny_experiment_end_to_end_and_resume(tmp_path, configs_dir, tiny_data, capsys):
     work = tmp_path / "exp"
     argv = [

@@ -81,7 +81,7 @@ def test_reconstruct_images_pastes_visible_patches_and_unnormalises(tiny_cfg):
     np.testing.assert_allclose(p_recon[hid], (pred * std + mean)[hid], rtol=1e-4, atol=1e-5)
 
 
-@pytest.mark.parametrize("name", ["yuan", "cao"])
+@pytest.mark.parametrize("name", ["yuan", pytest.param("cao", marks=pytest.mark.slow)])
 def test_baselines_shapes_and_training(name, tiny_cfg):
     model = Baseline(name, tiny_cfg.baseline, (32, 32, 3), 4)
     params = model.init(jax.random.key(0))

@@ -163,6 +163,9 @@ CHILD = textwrap.dedent(
 )
 
 
+# slow: the experiment's SIGTERM (test_replicas_preempted_...) and a SIGKILL of `tacmae pretrain`
+# (test_resume_kill) run by default
+@pytest.mark.slow
 def test_sigterm_saves_current_step_and_resumes_bit_identical(
     configs_dir, tiny_data_dir, tmp_path
 ):

@@ -42,7 +42,18 @@ def test_notebooks_exist_and_are_small():
         assert p.stat().st_size < 400_000, p.name
 
 
-@pytest.mark.parametrize("path", NOTEBOOKS, ids=[p.stem for p in NOTEBOOKS])
+# 02_mask_ratio (the sweep through the experiment API, which the tiny experiment test runs
+# too) is `slow`: deselected by default, run with `-m slow`.
+SLOW_NOTEBOOKS = {"02_mask_ratio"}
+
+
+@pytest.mark.parametrize(
+    "path",
+    [
+        pytest.param(p, id=p.stem, marks=[pytest.mark.slow] if p.stem in SLOW_NOTEBOOKS else [])
+        for p in NOTEBOOKS
+    ],
+)
 def test_notebook_runs_at_tiny_scale(
     path, tmp_path, monkeypatch, kernel_dir, tiny_data_dir, tiny_run
 ):

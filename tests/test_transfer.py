@@ -138,7 +138,6 @@ def tiny_study(tiny_run, configs_dir, tmp_path_factory):
     return out, argv
 
 
-@pytest.mark.slow
 def test_transfer_study_writes_the_table(tiny_study):
     out, _ = tiny_study
     res = json.loads((out / "results.json").read_text())
@@ -164,7 +163,6 @@ def test_transfer_study_writes_the_table(tiny_study):
     assert len(att) == n_obj * n_att and set(att.column("split")) == {"test"}
 
 
-@pytest.mark.slow
 def test_transfer_resumes_without_retraining(tiny_study, capsys):
     out, argv = tiny_study
     before = {p: p.stat().st_mtime_ns for p in (out / "models").glob("*/result.json")}
@@ -176,7 +174,6 @@ def test_transfer_resumes_without_retraining(tiny_study, capsys):
     assert "holds a different config" in capsys.readouterr().err
 
 
-@pytest.mark.slow
 def test_classifier_round_trip_matches_the_evaluator(tiny_study, tiny_cfg):
     out, _ = tiny_study
     res = {
@@ -202,7 +199,6 @@ def test_classifier_round_trip_matches_the_evaluator(tiny_study, tiny_cfg):
         np.testing.assert_allclose(one.probs, part.probs[4], rtol=1e-4, atol=1e-6)
 
 
-@pytest.mark.slow
 def test_classifier_contact_floor_of_a_press(tiny_study, tiny_data_dir):
     """A frame in full contact has no untouched field to measure the noise floor on: alone it
     shrinks its contact; with its press's floor (`floor="press"` or `noise_floor`) it gets
@@ -235,7 +231,6 @@ def test_classifier_contact_floor_of_a_press(tiny_study, tiny_data_dir):
             clf.predict(frames[full], ref, input="contact", floor=bad)
 
 
-@pytest.mark.slow
 def test_classifier_preprocesses_raw_sensor_frames(tiny_study, tiny_run):
     """A raw render-size frame gives what the data-set writer would have stored and fed."""
     from tacmae_jax.data.writer import field_window, to_stored
@@ -273,7 +268,6 @@ def test_classifier_preprocesses_raw_sensor_frames(tiny_study, tiny_run):
     np.testing.assert_array_equal(zs.predict(test.images(), test.references()).label, want)
 
 
-@pytest.mark.slow
 def test_latency_benchmark_runs_at_a_tiny_size(tiny_study, tmp_path, capsys):
     import runpy
 

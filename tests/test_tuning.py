@@ -21,7 +21,7 @@ def test_scaled_multiplies_the_rate_of_its_own_kind(tiny_cfg):
         config.replace(tiny_cfg, experiment={"tune_lr": (1.0, -2.0)})
 
 
-@pytest.mark.slow
+@pytest.mark.slow  # tune_steps > 0; the default (0) is the next test's, which CI runs
 def test_experiment_tunes_each_job_on_validation_then_trains_with_the_best(
     tmp_path, configs_dir, tiny_data_dir
 ):
@@ -49,7 +49,6 @@ def test_experiment_tunes_each_job_on_validation_then_trains_with_the_best(
     assert "## Learning rates" in report and "| yuan | adequate/val |" in report
 
 
-@pytest.mark.slow
 def test_first_seed_is_the_chosen_tuning_run_when_tuning_has_the_seeds_budget(
     tmp_path, configs_dir, tiny_data_dir
 ):
