@@ -138,10 +138,10 @@ def test_adamw_follows_optax_adamw_and_keeps_its_rate():
 
 
 def test_warmup_cosine_reaches_peak_and_end():
-    s = optim.warmup_cosine(1.0, steps=20, warmup_steps=5, end=0.1)
+    s = optim.WarmupCosine(steps=20, warmup_steps=5, floor=0.1).at(1.0)
     assert float(s(0)) == 0.0 and abs(float(s(5)) - 1.0) < 1e-6
     assert abs(float(s(20)) - 0.1) < 1e-6
-    short = optim.warmup_cosine(1.0, steps=3, warmup_steps=10, end=0.0)  # warmup clipped
+    short = optim.WarmupCosine(steps=3, warmup_steps=10, floor=0.0).at(1.0)  # warmup clipped
     assert abs(float(short(2)) - 1.0) < 1e-6
 
 

@@ -152,14 +152,7 @@ class CNNClassifier:
 Classifier = ViTClassifier | CNNClassifier
 
 
-def _cnn_init(model: Baseline, key: jax.Array) -> Params:
-    return _cnn_init_for(repr(jit_lib.compiler_options()))(model, key)
-
-
-@functools.cache
-def _cnn_init_for(options: str):
-    del options  # the cache key: one program per compiler setting
-    return jit_lib.jit(lambda model, key: model.init(key), static_argnums=0)
+_cnn_init = jit_lib.per_setting(lambda model, key: model.init(key), static_argnums=0)
 
 
 def init_state(net: Classifier, tx: optax.GradientTransformation, params: Params) -> TrainState:

@@ -46,3 +46,18 @@ def compiler_options(cpu_compile: str | None = None) -> dict[str, Any] | None:
 def jit(fun: Any, **kwargs: Any) -> Any:
     """`jax.jit(fun, **kwargs)` with the training compiler options."""
     return jax.jit(fun, compiler_options=compiler_options(), **kwargs)
+
+
+def per_setting(fun: Any, **kwargs: Any) -> Any:
+    """`fun` jitted (`jit(fun, **kwargs)`) once per compiler setting and kept: for a
+    module-level function called eagerly again and again (a state's or a layer's init), which
+    a fresh `jit` per call would trace and compile each time."""
+    programs: dict[str, Any] = {}
+
+    def call(*args: Any) -> Any:
+        setting = repr(compiler_options())
+        if setting not in programs:
+            programs[setting] = jit(fun, **kwargs)
+        return programs[setting](*args)
+
+    return call

@@ -65,12 +65,6 @@ class WarmupCosine:
         return lambda count: self(count, peak)
 
 
-def warmup_cosine(peak: float, steps: int, warmup_steps: int, end: float) -> optax.Schedule:
-    """Per-step linear warmup from 0 to `peak` (at most `steps - 1` steps), then cosine decay
-    to `end` (at most `peak`) at `steps`."""
-    return WarmupCosine(steps, warmup_steps, floor=end).at(peak)
-
-
 class PeakLrState(NamedTuple):
     """State of `scale_by_peak_schedule`."""
 

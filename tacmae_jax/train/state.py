@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import functools
 from typing import Any
 
 import flax.struct
@@ -64,26 +63,19 @@ def create_state(model: TacMAE, tx: optax.GradientTransformation, key: jax.Array
     """Fresh state, built under jit (no eager Flax init; see `TacMAE.init` for `rows`)."""
     if isinstance(key, jax.core.Tracer):  # under someone's jit: compiler options are theirs
         return _create(model, tx, key)
-    return _create_jit()(model, tx, key, init_rows(model))
+    return _create_jit(model, tx, key, init_rows(model))
 
 
 compiler_options = jit_lib.compiler_options  # the name older callers import
-
-
-def _create_jit() -> Any:
-    return _create_jit_for(repr(jit_lib.compiler_options()))
-
-
-@functools.cache
-def _create_jit_for(options: str) -> Any:
-    del options  # the cache key: one program per compiler setting
-    return jit_lib.jit(_create, static_argnums=(0, 1))
 
 
 def _create(
     model: TacMAE, tx: optax.GradientTransformation, key: jax.Array, rows: Any = None
 ) -> TrainState:
     return init_state(model.init(key, rows), tx)
+
+
+_create_jit = jit_lib.per_setting(_create, static_argnums=(0, 1))  # one program per setting
 
 
 def abstract_state(model: TacMAE, tx: optax.GradientTransformation) -> TrainState:
