@@ -133,6 +133,13 @@ class ContactConfig:
     erode: int = 5  # erosion radius after opening (undoes the blur's spread)
     close_radius: int = 9  # closing radius: gaps between touching threads belong to the contact
     min_area_fraction: float = 0.002  # contours smaller than this share of the field are dropped
+    # A strong contact's edge, redrawn at a finer width (the frame's own if narrower; 0: off):
+    # the work width's blurs and erosions spread a small ball's contact over its halo
+    edge_width: int = 256
+    edge_strong: float = 12.0  # ... for regions peaking above this many floors of the fine map
+    edge_rel: float = 0.4  # ... as its pixels above this share of the region's peak
+    edge_step: float = 0.25  # ... where the map drops by this share of the peak across the edge
+    edge_convex: float = 0.9  # ... and the new region is convex (area / hull area at least this)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -387,6 +394,13 @@ def _validate_data(d: DataConfig) -> None:
             "data.contact: erode, highpass, smooth_weight, seed_factor, bend, close_radius and "
             "the smooth_* and rim_* settings >= 0, marker_contrast < 1"
         )
+    if not (c.edge_width == 0 or c.edge_width >= 16) or min(c.edge_strong, c.edge_step) < 0:
+        raise TacMAEError("data.contact: edge_width 0 (off) or >= 16, edge_strong, edge_step >= 0")
+    if not 0 < c.edge_rel < 1 or not 0 <= c.edge_convex <= 1:
+        raise TacMAEError(
+            f"data.contact: edge_rel in (0, 1), edge_convex in [0, 1]; got {c.edge_rel}, "
+            f"{c.edge_convex}"
+        )
     if not 0 < c.floor_quantile < 1 or c.min_floor <= 0:
         raise TacMAEError("data.contact: floor_quantile in (0, 1), min_floor > 0")
     if not 0 <= c.tex_rel < 1:
@@ -498,7 +512,8 @@ RECORD_FALLBACKS: dict[str, dict[str, Any]] = {
     "model": {"pixel_mean": 0.0, "pixel_std": 1.0},  # unstandardised encoder input
     "baseline": {"pixel_mean": 0.0, "pixel_std": 1.0},  # unstandardised CNN input
     "experiment": {"tune_lr": ()},  # the configured learning rates, untuned
-    "data.contact": {"tex_rel": 0.0},  # texture above the threshold alone
+    "data.contact": {"tex_rel": 0.0, "edge_width": 0},  # texture above the threshold alone,
+    # edges at the work width
 }
 
 

@@ -58,9 +58,10 @@ def test_round_trip_recovers_the_best_grid_point(folder, tmp_path):
     cfg = calibrate.with_contact(Config(), out)
     assert dataclasses.asdict(cfg.data.contact) == doc["contact"]
     # a file written before tex_rel existed was fitted on a detector without it
-    del doc["contact"]["tex_rel"]
+    del doc["contact"]["tex_rel"], doc["contact"]["edge_width"]
     out.write_text(json.dumps(doc))
-    assert calibrate.with_contact(Config(), out).data.contact.tex_rel == 0.0
+    old = calibrate.with_contact(Config(), out).data.contact
+    assert old.tex_rel == 0.0 and old.edge_width == 0  # ... and without the edge refinement
 
 
 def test_mask_labels_read_like_circles(folder, tmp_path):

@@ -56,6 +56,8 @@ def test_overrides_parse_by_field_type(configs_dir):
         ("train.steps", "is not of the form key=value"),
         ("data.synth.contrast=0", "data.synth.contrast must be > 0"),
         ("data.contact.tex_rel=1.0", "data.contact.tex_rel must be in [0, 1)"),
+        ("data.contact.edge_rel=0", "data.contact: edge_rel in (0, 1), edge_convex in [0, 1]"),
+        ("data.contact.edge_width=8", "data.contact: edge_width 0 (off) or >= 16"),
     ],
 )
 def test_bad_override_is_one_line(configs_dir, override, needle):
@@ -89,9 +91,10 @@ def test_old_record_loads_as_it_ran(tiny_cfg):
     del default["experiment"]["tune_lr"], default["experiment"]["tune_steps"]
     assert config.from_json(json.dumps(default)).experiment.tune_lr == ()
     # a nested group: contact settings recorded before tex_rel existed had none
-    del old["data"]["contact"]["tex_rel"]
+    del old["data"]["contact"]["tex_rel"], old["data"]["contact"]["edge_width"]
     assert config.from_json(json.dumps(old)).data.contact.tex_rel == 0.0
-    assert config.Config().data.contact.tex_rel > 0
+    assert config.from_json(json.dumps(old)).data.contact.edge_width == 0  # edges not redrawn
+    assert config.Config().data.contact.tex_rel > 0 and config.Config().data.contact.edge_width
     # a complete record is taken as written
     assert config.from_json(tiny_cfg.to_json()) == tiny_cfg
 

@@ -272,6 +272,62 @@ def test_a_strong_contact_keeps_its_edge():
     assert abs(areas[50.0, 0.4] - true) < 0.3 * true
 
 
+def _radial(h, w, profile):
+    yy, xx = np.mgrid[0:h, 0:w].astype(np.float32)
+    return profile(np.hypot(xx - w / 2, yy - h / 2)).astype(np.float32)
+
+
+def test_refine_edges_redraws_a_strong_contact_at_its_step():
+    # The fine map of a small ball: a plateau (its shading) out to r = 20, the bent gel's weaker
+    # halo (0.2 of it) out to 36, and the noise floor. The work-width region took the halo.
+    h, w, floor = 192, 256, 0.01
+    a = _radial(h, w, lambda r: np.where(r < 20, 1.0, np.where(r < 36, 0.2, 0.01)))
+    coarse = cv2.resize(_disk(h, w, 36).astype(np.uint8), (128, 96), interpolation=cv2.INTER_AREA)
+    cfg = ContactConfig()
+    got = contact.refine_edges(coarse, (a, floor), cfg)
+    assert got.shape == (h, w)
+    assert contact.mask_iou(got > 0, _disk(h, w, 20)) > 0.95
+    # the same region peaking under `edge_strong` floors stays as it was, at the work size
+    assert contact.refine_edges(coarse, (a, 1.0 / (cfg.edge_strong - 1.0)), cfg) is coarse
+    # no step at the share of the peak (a contact that shades unevenly inside): kept as well
+    ramp = _radial(h, w, lambda r: np.clip(1.0 - r / 40.0, 0.01, 1.0))
+    assert contact.refine_edges(coarse, (ramp, floor), cfg) is coarse
+    # a ragged plateau (a textured contact's uneven shading) with the same step: kept too
+    ys, xs = np.mgrid[0:h, 0:w]
+    ragged = np.where(np.hypot(xs - w / 2, ys - h / 2) < 20, 1.0, 0.01)
+    cross = (np.abs(xs - w / 2) < 8) | (np.abs(ys - h / 2) < 8)  # wider than the closing
+    ragged = np.where(cross, 0.01, ragged)
+    ragged = np.where(np.hypot(xs - w / 2, ys - h / 2) < 33, np.maximum(ragged, 0.2), ragged)
+    assert contact._solidity((ragged >= 0.4).astype(np.uint8)) < cfg.edge_convex
+    assert contact.refine_edges(coarse, (ragged.astype(np.float32), floor), cfg) is coarse
+    # two regions, one redrawn: the other keeps its work-width outline, upsampled
+    two = coarse.copy()
+    two[:20, :20] = 1  # a corner region where the map is at its floor
+    both = contact.refine_edges(two, (a, floor), cfg)
+    up = cv2.resize(two, (w, h), interpolation=cv2.INTER_NEAREST)
+    np.testing.assert_array_equal(both[:40, :40], up[:40, :40])
+    assert contact.mask_iou(both[60:, 60:] > 0, _disk(h, w, 20)[60:, 60:]) > 0.95
+    assert contact._solidity(_disk(h, w, 20).astype(np.uint8)) > 0.97
+    # off: the mask as it is
+    assert contact.refine_edges(coarse, None, cfg) is coarse
+
+
+def test_a_small_strong_ball_keeps_its_size():
+    # A ball covering 1.5% of a 480x640 field, shaded strongly (as the issue's real frames:
+    # 24-33 grey levels inside), the gel bent around it shading 0.15 of that out to twice its
+    # radius, the markers' grid and camera noise. At the work width the bend is contact.
+    h, w = 480, 640
+    r = int(np.sqrt(0.015 * h * w / np.pi))
+    ref = _noisy(_background(h, w), seed=7)
+    shade = _radial(h, w, lambda d: np.where(d < r, 30.0, np.where(d < 2 * r, 4.5, 0.0)))
+    frame = _noisy(ref.astype(np.float32) + shade[..., None], seed=8)
+    truth = _disk(h, w, r)
+    m = contact.contact_mask(frame, ref)
+    off = contact.contact_mask(frame, ref, dataclasses.replace(ContactConfig(), edge_width=0))
+    assert contact.mask_iou(m, truth) > 0.85
+    assert contact.mask_iou(m, truth) > contact.mask_iou(off, truth) + 0.1
+
+
 # --- smooth indenters rendered with taxim (spheres, cylinders, flat punches) -------------------
 
 _INDENTER_SEED = 4242  # test scenes only, never tune on it; the constants were tuned on 11-12
@@ -346,3 +402,30 @@ def test_small_spheres(calibration):
     r = indenters.measure(presses, frames, ref, truth, min_true=0.005)
     assert r["no_contact_max"] <= 0.002, r
     assert r["sphere"] >= 0.7, r
+
+
+# Drawn at random (secrets.randbelow) for this test alone; the edge refinement was tuned on
+# fabric seeds 101-102, indenters 11 and small spheres 31-32.
+_STRONG_BALL_SEED = 526995
+
+
+def test_small_balls_on_a_sensor_that_shades_4x_more():
+    # The issue's real case: a calibration ball covering 1-4% of the field on a sensor that
+    # shades 4x more than taxim's calibration (domed gel; the flat gel gains little, README).
+    # The bench (seed 77) reads 0.89-0.92 at 120x160-480x640, 0.38-0.45 without the refinement.
+    scene = indenters.scene(
+        "gelsight",
+        (240, 320),
+        5,
+        _STRONG_BALL_SEED,
+        kinds=("sphere",),
+        fractions=(0.01, 0.04),
+        cond=indenters.Conditions(contrast=4.0),
+    )
+    r = indenters.measure(*scene, min_true=0.005)
+    off = indenters.measure(
+        *scene, dataclasses.replace(ContactConfig(), edge_width=0), min_true=0.005
+    )
+    assert r["no_contact_max"] <= 0.002, r
+    assert r["sphere"] >= 0.8, r
+    assert r["sphere"] > off["sphere"] + 0.2, (r, off)

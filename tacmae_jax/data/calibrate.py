@@ -6,8 +6,9 @@ in pixels), `circles.json` (`{"press_0.png": [x, y, r], ...}`), or one mask per 
 (`<frame>_mask.png`, white = contact). The fit searches a small grid of the detector's
 sensor-dependent constants (the texture threshold and the smooth-contact peak in noise
 floors, the rim share, the two erosions and the texture's share of its peak, which depends on
-how strongly the sensor shades a contact) for the best mean IoU against the labels; the
-evidence maps are computed once.
+how strongly the sensor shades a contact) for the best mean IoU against the labels, then at
+that point the edge refinement's share and step (`EDGE_GRID`); the evidence maps are computed
+once.
 The result is a JSON file that `prepare` and `synth` take with `--contact FILE`.
 """
 
@@ -24,7 +25,14 @@ import numpy as np
 
 from tacmae_jax import config as config_lib
 from tacmae_jax.config import Config, ContactConfig
-from tacmae_jax.data.contact import detect, evidence_maps, mask_iou, noise_floor
+from tacmae_jax.data.contact import (
+    detect,
+    edge_map,
+    evidence_maps,
+    mask_iou,
+    noise_floor,
+    refine_edges,
+)
 from tacmae_jax.data.ingest import IMAGE_EXT, natural_key, read_image
 from tacmae_jax.errors import TacMAEError
 
@@ -36,6 +44,15 @@ GRID = {
     "smooth_erode": (0, 1, 2, 4),  # 1: the default (the high-pass spreads a rim by 1-2 px)
     "erode": (3, 5),
     "tex_rel": (0.0, 0.1, 0.25),  # 0.1: the default; more for a sensor that shades strongly
+}
+# Searched at the best point of GRID: a strong contact's edge at a share of its peak, where the
+# difference steps down by a share of it and the region is convex (`contact.refine_edges`);
+# edge_width 0 is off.
+EDGE_GRID = {
+    "edge_width": (0, 256),
+    "edge_rel": (0.3, 0.4, 0.5),
+    "edge_step": (0.25, 0.45),
+    "edge_convex": (0.8, 0.9),
 }
 
 
@@ -119,35 +136,66 @@ def fit(
     masks: list[np.ndarray],
     base: ContactConfig | None = None,
     grid: dict | None = None,
+    edge_grid: dict | None = None,
 ) -> tuple[ContactConfig, float, float]:
-    """Best grid point for mean IoU against `masks`: (settings, its IoU, IoU of `base`)."""
+    """Best settings for mean IoU against `masks`: the best point of `grid` (default `GRID`),
+    then of `edge_grid` (default `EDGE_GRID`; {}: none) around it. Returns (settings, their
+    IoU, IoU of `base`)."""
     base = base or ContactConfig()
     grid = GRID if grid is None else grid
+    edge_grid = EDGE_GRID if edge_grid is None else edge_grid
     maps = [evidence_maps(f, reference, base) for f in frames]
     floor = min(noise_floor(tex, base) for tex, _ in maps)
-    small = [
-        cv2.resize(m.astype(np.uint8), (t.shape[1], t.shape[0]), interpolation=cv2.INTER_AREA) > 0
-        for m, (t, _) in zip(masks, maps, strict=True)
-    ]
+    fine: dict[int, list] = {}  # the fine maps depend on the width alone of the searched settings
+
+    def fine_maps(width: int) -> list:
+        if width not in fine:
+            cfg = dataclasses.replace(base, edge_width=width)
+            fine[width] = [edge_map(f, reference, cfg) for f in frames]
+        return fine[width]
+    labels: dict[tuple[int, int], list[np.ndarray]] = {}
+
+    def label(i: int, shape: tuple[int, int]) -> np.ndarray:
+        if shape not in labels:
+            labels[shape] = [
+                cv2.resize(m.astype(np.uint8), shape[::-1], interpolation=cv2.INTER_AREA) > 0
+                for m in masks
+            ]
+        return labels[shape][i]
 
     def score(cfg: ContactConfig) -> float:
-        return float(
-            np.mean(
-                [
-                    mask_iou(detect(t, s, floor, cfg)[0] > 0, m)
-                    for (t, s), m in zip(maps, small, strict=True)
-                ]
-            )
-        )
+        ious = []
+        for i, (t, s) in enumerate(maps):
+            m = detect(t, s, floor, cfg)[0]
+            if cfg.edge_width > 0:
+                m = refine_edges(m, fine_maps(cfg.edge_width)[i], cfg)
+            ious.append(mask_iou(m > 0, label(i, m.shape)))
+        return float(np.mean(ious))
 
-    best, best_iou = base, score(base)
-    base_iou = best_iou
-    keys = list(grid)
-    for values in itertools.product(*(grid[k] for k in keys)):
-        cfg = dataclasses.replace(base, **dict(zip(keys, values, strict=True)))
-        iou = score(cfg)
-        if iou > best_iou + 1e-9:
-            best, best_iou = cfg, iou
+    def search(start: ContactConfig, start_iou: float, g: dict) -> tuple[ContactConfig, float]:
+        best, best_iou, seen = start, start_iou, set()
+        keys = list(g)
+        for values in itertools.product(*(g[k] for k in keys)):
+            cfg = dataclasses.replace(start, **dict(zip(keys, values, strict=True)))
+            if cfg.edge_width == 0:  # the refinement's share and step do nothing then
+                cfg = dataclasses.replace(
+                    cfg,
+                    edge_rel=start.edge_rel,
+                    edge_step=start.edge_step,
+                    edge_convex=start.edge_convex,
+                )
+            if cfg in seen:
+                continue
+            seen.add(cfg)
+            iou = score(cfg)
+            if iou > best_iou + 1e-9:
+                best, best_iou = cfg, iou
+        return best, best_iou
+
+    base_iou = score(base)
+    best, best_iou = search(base, base_iou, grid)
+    if edge_grid:
+        best, best_iou = search(best, best_iou, edge_grid)
     return best, best_iou, base_iou
 
 

@@ -22,10 +22,15 @@ floor, measured on the data, so one setting holds across sensors, gains and fram
    their pixels above `smooth_rel` x the peak, with texture (a merely bent gel has none),
    eroded by `smooth_erode` (the high-pass Gaussian spreads a rim's shading outwards);
 6. both together, closed by `close_radius` (gaps between touching threads belong to the
-   contact, as in the simulated truth), external contours, small ones dropped, filled.
+   contact, as in the simulated truth), external contours, small ones dropped, filled;
+7. a strong contact's edge redrawn at `edge_width` (`refine_edges`): where the difference
+   drops from its plateau, a share of the region's peak, if that outline is convex and the
+   drop a step (a ball's, a can's or a punch's edge; a textured contact shades unevenly
+   inside, and its share of the peak is ragged: it keeps its work-width region).
 
 The constants are tuned on simulated presses (fabric seeds 101-103, indenter seeds 11-12, small
-spheres 31-32) and can be fitted to a sensor from labelled presses (`data.calibrate`).
+spheres 31-32; step 7 on fabric 101-102, indenters 11 and small spheres 31-32 at contrast 1
+and 4) and can be fitted to a sensor from labelled presses (`data.calibrate`).
 """
 
 from __future__ import annotations
@@ -91,13 +96,11 @@ def _marker_free_blur(a: np.ndarray, keep: np.ndarray | None, k: int) -> np.ndar
     return _blur(a * keep, k) / np.maximum(_blur(keep, k), 0.05)
 
 
-def evidence_maps(
-    frame: np.ndarray, reference: np.ndarray, cfg: ContactConfig | None = None
-) -> tuple[np.ndarray, np.ndarray]:
-    """Textured and smooth contact evidence at the working size, each `[h, w]` float32: the
-    blurred mean |high-passed residual| and the blurred mean |smooth residual|, where the
-    residual is frame - reference minus its fitted drift, markers left out of the averages."""
-    cfg = cfg or ContactConfig()
+def _residual(
+    frame: np.ndarray, reference: np.ndarray, cfg: ContactConfig, width: int
+) -> tuple[np.ndarray, np.ndarray | None]:
+    """frame - reference at `width` px wide, `[h, w, C]` float32, less its fitted gain drift
+    and illumination plane, and the weights of the marker-free pixels (`[h, w]`, or None)."""
     f, r = _as_float(frame), _as_float(reference)
     if f.shape != r.shape:
         raise TacMAEError(
@@ -110,7 +113,7 @@ def evidence_maps(
                 f"{what} is constant ({'all black' if img.max() < 1.0 / 255.0 else 'one value'}): "
                 "not a tactile sensor image"
             )
-    hw = _work_shape(f.shape[:2], cfg.work_width)
+    hw = _work_shape(f.shape[:2], width)
     f, r = _resize(f, hw), _resize(r, hw)
     d = f - r
     d = d - np.median(d.reshape(-1, d.shape[-1]), axis=0)
@@ -120,13 +123,24 @@ def evidence_maps(
         keep = 1.0 - cv2.dilate(markers.astype(np.uint8), np.ones((3, 3), np.uint8))
         keep = keep.astype(np.float32)
     if cfg.drift_fit:  # gain and gradient from the field the first pass calls untouched
-        a = _blur(np.abs(d).mean(axis=-1), cfg.blur)
+        a = _blur(np.abs(d).mean(axis=-1), max(1, round(cfg.blur * width / cfg.work_width)))
         clear = a <= 2.0 * np.median(a)
         if keep is not None:
             clear &= keep > 0
         gain = np.median(f[clear], axis=0) / np.maximum(np.median(r[clear], axis=0), 1e-3)
         d = f / gain - r
         d = d - _plane(d, clear)
+    return d, keep
+
+
+def evidence_maps(
+    frame: np.ndarray, reference: np.ndarray, cfg: ContactConfig | None = None
+) -> tuple[np.ndarray, np.ndarray]:
+    """Textured and smooth contact evidence at the working size, each `[h, w]` float32: the
+    blurred mean |high-passed residual| and the blurred mean |smooth residual|, where the
+    residual is frame - reference minus its fitted drift, markers left out of the averages."""
+    cfg = cfg or ContactConfig()
+    d, keep = _residual(frame, reference, cfg, cfg.work_width)
     low = np.zeros_like(d)
     if cfg.highpass > 0:
         low = cv2.GaussianBlur(d, (0, 0), cfg.highpass, borderType=cv2.BORDER_REFLECT)
@@ -134,6 +148,88 @@ def evidence_maps(
     tex = _marker_free_blur(np.abs(d - low).mean(axis=-1), keep, cfg.blur)
     smooth = np.abs(low).mean(axis=-1)
     return tex, smooth
+
+
+# Sizes of the edge refinement, as shares of the fine map's width.
+_EDGE_BOX = 0.02  # box blur of the fine |difference|
+_EDGE_MARGIN = 0.04  # the new edge lies within this of the work-width region
+_EDGE_CLOSE = 0.02  # closing of the new region (markers and a ball's unshaded centre)
+_EDGE_RING = 0.015  # the bands inside and outside the new edge that measure its step
+
+
+def edge_map(
+    frame: np.ndarray, reference: np.ndarray, cfg: ContactConfig
+) -> tuple[np.ndarray, float] | None:
+    """The fine map of `refine_edges`: the box-blurred mean |residual| at `edge_width` (or the
+    frame's width if narrower), markers left out, and its noise floor; None when off."""
+    if cfg.edge_width <= 0:
+        return None
+    width = min(cfg.edge_width, np.asarray(frame).shape[1])
+    d, keep = _residual(frame, reference, cfg, width)
+    a = _marker_free_blur(np.abs(d).mean(axis=-1), keep, max(1, round(_EDGE_BOX * width)))
+    return a, max(float(np.quantile(a, cfg.floor_quantile)), cfg.min_floor)
+
+
+def refine_edges(
+    mask: np.ndarray, fine: tuple[np.ndarray, float] | None, cfg: ContactConfig
+) -> np.ndarray:
+    """A strong contact's edge redrawn on the `edge_map`: a uint8 mask at the fine map's size,
+    or `mask` itself where nothing is redrawn (or `fine` is None).
+
+    At the work width a small contact is a few blurs across: the evidence of a ball covering
+    1-2% of the field spreads over the gel bent and the markers shifted around it, and the
+    mask comes out two to three times the contact. A contact's edge is where the difference
+    drops from its plateau: each region of `mask` whose fine map peaks (95th percentile) above
+    `edge_strong` floors becomes the part of the map above `edge_rel` x that peak near it,
+    closed and filled, if that is a smooth indenter's contact: convex (`edge_convex`: a ball, a
+    can, a punch; a share of a textured contact's uneven shading is ragged) and bounded by a
+    step (the map drops by `edge_step` x the peak across the new edge; a slope cut anywhere is
+    no edge). Any other region stays as it was."""
+    if fine is None or not mask.any():
+        return mask
+    a, floor = fine
+    h, w = a.shape
+    up = cv2.resize(mask, (w, h), interpolation=cv2.INTER_NEAREST)
+    n, labels = cv2.connectedComponents(up)
+    out, redrawn = np.zeros_like(up), False
+    margin = _disk(max(1, round(_EDGE_MARGIN * w)))
+    ring = _disk(max(1, round(_EDGE_RING * w)))
+    rc = round(_EDGE_CLOSE * w)
+    for j in range(1, n):
+        region = (labels == j).astype(np.uint8)
+        inside = region > 0
+        peak = float(np.quantile(a[inside], 0.95))
+        if peak < cfg.edge_strong * floor:
+            out |= region
+            continue
+        b = ((a >= cfg.edge_rel * peak) & (cv2.dilate(region, margin) > 0)).astype(np.uint8)
+        if rc > 0:
+            b = cv2.morphologyEx(np.pad(b, rc, mode="edge"), cv2.MORPH_CLOSE, _disk(rc))
+            b = b[rc:-rc, rc:-rc]
+        nb, parts = cv2.connectedComponents(b)
+        hit = np.unique(parts[inside & (b > 0)])
+        new, _ = _filled_contours(np.isin(parts, hit[hit > 0]).astype(np.uint8), 0.0)
+        band_in = (new > 0) & ~(cv2.erode(new, ring) > 0)
+        band_out = (cv2.dilate(new, ring) > 0) & (new == 0) & inside
+        if band_in.sum() < 3 or band_out.sum() < 3:
+            out |= region
+            continue
+        step = float(np.median(a[band_in]) - np.median(a[band_out]))
+        if step >= cfg.edge_step * peak and _solidity(new) >= cfg.edge_convex:
+            out |= new
+            redrawn = True
+        else:
+            out |= region
+    return out if redrawn else mask  # nothing redrawn: the work-width mask, as without
+
+
+def _solidity(mask: np.ndarray) -> float:
+    """Area over convex-hull area of a mask's outer contours (1 for a convex region)."""
+    contours, _ = cv2.findContours(mask, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_SIMPLE)
+    if not contours:
+        return 0.0
+    hull = cv2.contourArea(cv2.convexHull(np.concatenate(contours)))
+    return float(sum(cv2.contourArea(c) for c in contours) / max(hull, 1.0))
 
 
 def noise_floor(tex: np.ndarray, cfg: ContactConfig) -> float:
@@ -249,6 +345,15 @@ def detect(
     return segment(combine(tex, smooth, floor, cfg), cfg, smooth_contact(smooth, floor, cfg, tex))
 
 
+def _frame_mask(frame, reference, maps, floor: float, cfg: ContactConfig) -> np.ndarray:
+    """`detect` of one frame's evidence `maps`, its strong edges refined (`refine_edges`):
+    uint8 0/1 at the edge map's size (the work size when refinement is off)."""
+    work = detect(*maps, floor, cfg)[0]
+    if cfg.edge_width <= 0 or not work.any():
+        return work
+    return refine_edges(work, edge_map(frame, reference, cfg), cfg)
+
+
 def event_floor(frames, reference: np.ndarray, cfg: ContactConfig | None = None) -> float:
     """Noise floor of a press: the lowest of its frames' own floors (a press starts with
     little contact; a frame in full contact has no untouched field to measure it on)."""
@@ -261,7 +366,10 @@ def event_fractions(frames, reference: np.ndarray, cfg: ContactConfig | None = N
     cfg = cfg or ContactConfig()
     maps = [evidence_maps(f, reference, cfg) for f in frames]
     floor = min(noise_floor(tex, cfg) for tex, _ in maps)
-    return [float(detect(t, s, floor, cfg)[0].mean()) for t, s in maps]
+    return [
+        float(_frame_mask(f, reference, m, floor, cfg).mean())
+        for f, m in zip(frames, maps, strict=True)
+    ]
 
 
 def event_masks(
@@ -277,8 +385,10 @@ def event_masks(
     h, w = np.asarray(frames[0]).shape[:2]
     return np.stack(
         [
-            cv2.resize(detect(t, s, floor, cfg)[0], (w, h), interpolation=cv2.INTER_NEAREST)
-            for t, s in maps
+            cv2.resize(
+                _frame_mask(f, reference, m, floor, cfg), (w, h), interpolation=cv2.INTER_NEAREST
+            )
+            for f, m in zip(frames, maps, strict=True)
         ]
     ).astype(bool)
 
@@ -300,9 +410,14 @@ def _disk(radius: int) -> np.ndarray:
 def _work_mask(
     frame: np.ndarray, reference: np.ndarray, cfg: ContactConfig, floor: float | None
 ) -> tuple[np.ndarray, list]:
-    """Filled contact mask at the working size (uint8 0/1) and its kept contours."""
+    """Filled contact mask at the working size, or the edge map's where edges are refined
+    (uint8 0/1), and its kept contours."""
     tex, smooth = evidence_maps(frame, reference, cfg)
-    return detect(tex, smooth, noise_floor(tex, cfg) if floor is None else floor, cfg)
+    work, kept = detect(tex, smooth, noise_floor(tex, cfg) if floor is None else floor, cfg)
+    if cfg.edge_width <= 0 or not work.any():
+        return work, kept
+    fine = refine_edges(work, edge_map(frame, reference, cfg), cfg)
+    return (work, kept) if fine is work else _filled_contours(fine, 0.0)
 
 
 def _share_of_peak(a: np.ndarray, binary: np.ndarray, rel: float) -> np.ndarray:
@@ -414,8 +529,8 @@ def evaluate(
     for idx in presses.values():
         maps = [evidence_maps(frames[i], references[i], cfg) for i in idx]
         floor = min(noise_floor(tex, cfg) for tex, _ in maps)
-        for i, (t, s) in zip(idx, maps, strict=True):
-            work = detect(t, s, floor, cfg)[0]
+        for i, m in zip(idx, maps, strict=True):
+            work = _frame_mask(frames[i], references[i], m, floor, cfg)
             h, w = true_masks[i].shape
             masks[i] = cv2.resize(work, (w, h), interpolation=cv2.INTER_NEAREST).astype(bool)
     ious, errs = [], []
