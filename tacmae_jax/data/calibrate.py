@@ -7,8 +7,8 @@ in pixels), `circles.json` (`{"press_0.png": [x, y, r], ...}`), or one mask per 
 sensor-dependent constants (the texture threshold and the smooth-contact peak in noise
 floors, the rim share, the two erosions and the texture's share of its peak, which depends on
 how strongly the sensor shades a contact) for the best mean IoU against the labels, then at
-that point the edge refinement's share and step (`EDGE_GRID`); the evidence maps are computed
-once.
+that point the edge refinement's share, step and convexity, or none (`EDGE_GRID`); the
+evidence maps are computed once.
 The result is a JSON file that `prepare` and `synth` take with `--contact FILE`.
 """
 
@@ -153,6 +153,7 @@ def fit(
             cfg = dataclasses.replace(base, edge_width=width)
             fine[width] = [edge_map(f, reference, cfg) for f in frames]
         return fine[width]
+
     labels: dict[tuple[int, int], list[np.ndarray]] = {}
 
     def label(i: int, shape: tuple[int, int]) -> np.ndarray:
@@ -177,7 +178,7 @@ def fit(
         keys = list(g)
         for values in itertools.product(*(g[k] for k in keys)):
             cfg = dataclasses.replace(start, **dict(zip(keys, values, strict=True)))
-            if cfg.edge_width == 0:  # the refinement's share and step do nothing then
+            if cfg.edge_width == 0:  # the refinement's other settings do nothing then
                 cfg = dataclasses.replace(
                     cfg,
                     edge_rel=start.edge_rel,
