@@ -206,7 +206,7 @@ def refine_edges(
         if rc > 0:
             b = cv2.morphologyEx(np.pad(b, rc, mode="edge"), cv2.MORPH_CLOSE, _disk(rc))
             b = b[rc:-rc, rc:-rc]
-        nb, parts = cv2.connectedComponents(b)
+        _, parts = cv2.connectedComponents(b)
         hit = np.unique(parts[inside & (b > 0)])
         new, _ = _filled_contours(np.isin(parts, hit[hit > 0]).astype(np.uint8), 0.0)
         band_in = (new > 0) & ~(cv2.erode(new, ring) > 0)
@@ -345,13 +345,15 @@ def detect(
     return segment(combine(tex, smooth, floor, cfg), cfg, smooth_contact(smooth, floor, cfg, tex))
 
 
+def _refined(work: np.ndarray, frame, reference, cfg: ContactConfig) -> np.ndarray:
+    """`refine_edges` of a frame's work-size mask, its fine map made only where there is a
+    region to redraw: the mask itself, or uint8 0/1 at the edge map's size."""
+    return refine_edges(work, edge_map(frame, reference, cfg) if work.any() else None, cfg)
+
+
 def _frame_mask(frame, reference, maps, floor: float, cfg: ContactConfig) -> np.ndarray:
-    """`detect` of one frame's evidence `maps`, its strong edges refined (`refine_edges`):
-    uint8 0/1 at the edge map's size (the work size when refinement is off)."""
-    work = detect(*maps, floor, cfg)[0]
-    if cfg.edge_width <= 0 or not work.any():
-        return work
-    return refine_edges(work, edge_map(frame, reference, cfg), cfg)
+    """`detect` of one frame's evidence `maps`, its strong edges redrawn (`_refined`)."""
+    return _refined(detect(*maps, floor, cfg)[0], frame, reference, cfg)
 
 
 def event_floor(frames, reference: np.ndarray, cfg: ContactConfig | None = None) -> float:
@@ -414,9 +416,7 @@ def _work_mask(
     (uint8 0/1), and its kept contours."""
     tex, smooth = evidence_maps(frame, reference, cfg)
     work, kept = detect(tex, smooth, noise_floor(tex, cfg) if floor is None else floor, cfg)
-    if cfg.edge_width <= 0 or not work.any():
-        return work, kept
-    fine = refine_edges(work, edge_map(frame, reference, cfg), cfg)
+    fine = _refined(work, frame, reference, cfg)
     return (work, kept) if fine is work else _filled_contours(fine, 0.0)
 
 
