@@ -1,0 +1,175 @@
+"""How a trained head's accuracy depends on how many patches it pools: every patch, a random
+visible set at a mask ratio (the view TacMAE's head trains on), or the detected contact.
+
+    python bench/head_visible.py --run runs/default                 # tacmae and vit jobs
+    python bench/head_visible.py --run runs/default --jobs tacmae --ratios 0.7 --draws 10
+    python bench/head_visible.py --run runs/default --out bench/results/head_visible.json
+
+TacMAE's head trains on the pooled latents of 30% of the patches (mask 0.7) and is tested on
+all of them (the paper's "uncorrupted images"); the supervised ViT trains and tests on all.
+If the head is tuned to the pooled statistics of a small visible set, its accuracy on a random
+visible set of its training size is above its accuracy on every patch. Each cell is the mean
+over the job's seeds and `--draws` random sets per frame (one mask draw per frame and draw,
+RNG seed 0), with the 95% bootstrap interval of `evaluation.stats` over seeds and frames;
+each difference is paired (same frames, same seeds). Reads the experiment's exports and data
+set; writes nothing unless --out is given (then the JSON and a markdown table beside it).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+from tacmae_jax.data.dataset import load_dataset
+from tacmae_jax.errors import TacMAEError
+from tacmae_jax.evaluation import inputs, stats
+from tacmae_jax.evaluation.features import extract_batched
+from tacmae_jax.models.tacmae import predict_logits
+from tacmae_jax.patches import num_kept
+from tacmae_jax.train.checkpoint import load_export, read_config
+
+SPLITS = ("adequate/test", "partial/test")
+
+
+def random_keep(rng: np.random.Generator, n: int, num_patches: int, ratio: float) -> np.ndarray:
+    """`[n, N]` bool: `num_kept(N, ratio)` patches of each row visible, drawn uniformly."""
+    k = num_kept(num_patches, ratio)
+    order = np.argsort(rng.random((n, num_patches)), axis=1)
+    keep = np.zeros((n, num_patches), bool)
+    np.put_along_axis(keep, order[:, :k], True, axis=1)
+    return keep
+
+
+def _seed_dirs(run: Path, job: str) -> list[Path]:
+    dirs = sorted(p for p in (run / "runs" / job).glob("seed*") if (p / "export").is_dir())
+    if not dirs:
+        raise TacMAEError(f"{run / 'runs' / job}: no seed folder with an export")
+    return dirs
+
+
+def measure(run: Path, data: Path | None, jobs, ratios, draws: int, contact: bool, batch: int):
+    cfg = read_config(run)  # the experiment's contact detector and input normalisation
+    if data is None:  # the data set its results.json names (`--data`, or its own synthesis)
+        res = run / "results.json"
+        data = Path(json.loads(res.read_text())["data"]) if res.is_file() else run / "data"
+    ds = load_dataset(data)
+    found = None
+    if contact:  # as the protocol detects them: each press against its own floor, over all
+        test = ds.select(split="test")  # of its stored frames (`protocol.load_eval_data`)
+        masks = inputs.contact_masks(
+            test.images(), test.references(), cfg.data.contact, 0, test.event_ids
+        )
+        roles = np.asarray(test.column("role")).astype(str)
+        found = {f"{r}/test": masks[roles == r] for r in ("adequate", "partial")}
+    split_data = {}
+    for name in SPLITS:
+        role, split = name.split("/")
+        sub = ds.select(role=role, split=split)
+        x, y = sub.arrays(cfg.data.normalize), np.asarray(sub.labels)
+        split_data[name] = (x, y, found[name] if contact else None)
+    views = ["all", *[f"random {r:g}" for r in ratios], *(["contact"] if contact else [])]
+    out = {"run": str(run), "data": str(data), "draws": draws, "views": views, "jobs": {}}
+    for job in jobs:
+        per_view = {name: {v: [] for v in views} for name in SPLITS}
+        for seed_dir in _seed_dirs(run, job):
+            model, params, meta = load_export(seed_dir, parts=("encoder", "head"))
+            if meta.get("normalize", cfg.data.normalize) != cfg.data.normalize:
+                raise TacMAEError(f"{seed_dir}: trained on {meta['normalize']} input")
+            n_patches = model.num_patches
+
+            def logits(images, keep, model=model, params=params):
+                return predict_logits(model, params, images, keep)
+
+            for name, (x, y, masks) in split_data.items():
+                rng = np.random.default_rng(0)
+                for view in views:
+                    if view == "all":
+                        keep_sets = [np.ones((len(x), n_patches), bool)]
+                    elif view == "contact":
+                        keep_sets = [inputs.visible_patches(masks, model.cfg.patch_size)]
+                    else:
+                        r = float(view.split()[1])
+                        keep_sets = [random_keep(rng, len(x), n_patches, r) for _ in range(draws)]
+                    hits = [
+                        extract_batched(logits, x, batch, k).argmax(-1) == y for k in keep_sets
+                    ]
+                    per_view[name][view].append(np.mean(hits, axis=0))
+        result = {}
+        for name in SPLITS:
+            cells = {v: stats.accuracy_interval(per_view[name][v]) for v in views}
+            diffs = {
+                v: stats.paired_difference(per_view[name][v], per_view[name]["all"])
+                for v in views
+                if v != "all"
+            }
+            result[name] = {"accuracy": cells, "minus_all": diffs}
+        out["jobs"][job] = {"seeds": len(_seed_dirs(run, job)), **result}
+    return out
+
+
+def markdown(report: dict) -> str:
+    lines = [
+        f"Run: `{report['run']}`; {report['draws']} random visible sets per frame and view.",
+        "",
+        "| job | test split | " + " | ".join(report["views"]) + " |",
+        "|---|---|" + "---|" * len(report["views"]),
+    ]
+    for job, r in report["jobs"].items():
+        for name in SPLITS:
+            cells = []
+            for v in report["views"]:
+                a = r[name]["accuracy"][v]
+                cell = f"{a['mean']:.1f} [{a['lo']:.1f}, {a['hi']:.1f}]"
+                if v != "all":
+                    d = r[name]["minus_all"][v]
+                    word = {"holds": "above", "reversed": "below"}.get(d["verdict"], "level")
+                    cell += f"; {d['diff']:+.1f} [{d['lo']:+.1f}, {d['hi']:+.1f}] {word}"
+                cells.append(cell)
+            lines.append(f"| {job} ({r['seeds']} seeds) | {name} | " + " | ".join(cells) + " |")
+    lines += [
+        "",
+        "Each cell other than `all`: the accuracy; its paired difference from `all`, and",
+        "whether its 95% interval lies above 0, below 0, or straddles it (level).",
+    ]
+    return "\n".join(lines) + "\n"
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("--run", required=True, help="a `tacmae experiment` workdir")
+    p.add_argument("--data", help="its data set (default: the one its results.json names)")
+    p.add_argument("--jobs", nargs="+", default=["tacmae", "vit"])
+    p.add_argument("--ratios", nargs="+", type=float, default=[0.5, 0.7, 0.9])
+    p.add_argument("--draws", type=int, default=5)
+    p.add_argument("--no-contact", action="store_true", help="skip the detected-contact view")
+    p.add_argument("--batch", type=int, default=256)
+    p.add_argument("--out", help="write the JSON here (and the markdown beside it)")
+    a = p.parse_args(argv)
+    run = Path(a.run)
+    try:
+        if a.draws < 1:
+            raise TacMAEError("--draws: at least 1")
+        t0 = time.perf_counter()
+        data = Path(a.data) if a.data else None
+        report = measure(run, data, a.jobs, a.ratios, a.draws, not a.no_contact, a.batch)
+        report["seconds"] = round(time.perf_counter() - t0, 1)
+    except TacMAEError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    md = markdown(report)
+    print(md, end="")
+    if a.out:
+        out = Path(a.out)
+        out.parent.mkdir(parents=True, exist_ok=True)
+        out.write_text(json.dumps(report, indent=1) + "\n")
+        out.with_suffix(".md").write_text(md)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
