@@ -54,6 +54,7 @@ def _seed_dirs(run: Path, job: str) -> list[Path]:
 
 def measure(run: Path, data: Path | None, jobs, ratios, draws: int, contact: bool, batch: int):
     cfg = read_config(run)  # the experiment's contact detector and input normalisation
+    seed_dirs = {job: _seed_dirs(run, job) for job in jobs}  # before any work: fail fast
     if data is None:  # the data set its results.json names (`--data`, or its own synthesis)
         res = run / "results.json"
         data = Path(json.loads(res.read_text())["data"]) if res.is_file() else run / "data"
@@ -76,7 +77,7 @@ def measure(run: Path, data: Path | None, jobs, ratios, draws: int, contact: boo
     out = {"run": str(run), "data": str(data), "draws": draws, "views": views, "jobs": {}}
     for job in jobs:
         per_view = {name: {v: [] for v in views} for name in SPLITS}
-        for seed_dir in _seed_dirs(run, job):
+        for seed_dir in seed_dirs[job]:
             model, params, meta = load_export(seed_dir, parts=("encoder", "head"))
             if meta.get("normalize", cfg.data.normalize) != cfg.data.normalize:
                 raise TacMAEError(f"{seed_dir}: trained on {meta['normalize']} input")
@@ -108,7 +109,7 @@ def measure(run: Path, data: Path | None, jobs, ratios, draws: int, contact: boo
                 if v != "all"
             }
             result[name] = {"accuracy": cells, "minus_all": diffs}
-        out["jobs"][job] = {"seeds": len(_seed_dirs(run, job)), **result}
+        out["jobs"][job] = {"seeds": len(seed_dirs[job]), **result}
     return out
 
 

@@ -29,11 +29,9 @@ def test_batch_loss_is_mean_of_per_example_losses(tiny_cfg, batch):
     model, _ = _setup(tiny_cfg)
     params = model.init(jax.random.key(0))
     keys = step_lib.example_keys(jax.random.key(1), jnp.int32(3), 16)
-    loss, aux = step_lib.batch_loss(model, params, batch, keys)
-    singles = [
-        step_lib.example_loss(model, params, batch["image"][i], batch["label"][i], keys[i])
-        for i in range(16)
-    ]
+    loss, aux = jax.jit(step_lib.batch_loss, static_argnums=0)(model, params, batch, keys)
+    one = jax.jit(step_lib.example_loss, static_argnums=0)  # each example on its own, no vmap
+    singles = [one(model, params, batch["image"][i], batch["label"][i], keys[i]) for i in range(16)]
     np.testing.assert_allclose(float(loss), np.mean([float(s[0]) for s in singles]), rtol=1e-5)
     np.testing.assert_allclose(
         float(aux["rec"]), np.mean([float(s[1]["rec"]) for s in singles]), rtol=1e-5
