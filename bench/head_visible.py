@@ -29,6 +29,7 @@ from tacmae_jax.data.dataset import load_dataset
 from tacmae_jax.errors import TacMAEError
 from tacmae_jax.evaluation import inputs, stats
 from tacmae_jax.evaluation.features import extract_batched
+from tacmae_jax.evaluation.protocol import load_eval_data
 from tacmae_jax.models.tacmae import predict_logits
 from tacmae_jax.patches import num_kept
 from tacmae_jax.train.checkpoint import load_export, read_config
@@ -52,28 +53,16 @@ def _seed_dirs(run: Path, job: str) -> list[Path]:
     return dirs
 
 
-def measure(run: Path, data: Path | None, jobs, ratios, draws: int, contact: bool, batch: int):
+def measure(run: Path, data: Path | None, jobs, ratios, draws: int, batch: int) -> dict:
     cfg = read_config(run)  # the experiment's contact detector and input normalisation
     seed_dirs = {job: _seed_dirs(run, job) for job in jobs}  # before any work: fail fast
     if data is None:  # the data set its results.json names (`--data`, or its own synthesis)
         res = run / "results.json"
         data = Path(json.loads(res.read_text())["data"]) if res.is_file() else run / "data"
+    # the test splits and their contact masks exactly as the experiment's evaluation made them
     ds = load_dataset(data)
-    found = None
-    if contact:  # as the protocol detects them: each press against its own floor, over all
-        test = ds.select(split="test")  # of its stored frames (`protocol.load_eval_data`)
-        masks = inputs.contact_masks(
-            test.images(), test.references(), cfg.data.contact, 0, test.event_ids
-        )
-        roles = np.asarray(test.column("role")).astype(str)
-        found = {f"{r}/test": masks[roles == r] for r in ("adequate", "partial")}
-    split_data = {}
-    for name in SPLITS:
-        role, split = name.split("/")
-        sub = ds.select(role=role, split=split)
-        x, y = sub.arrays(cfg.data.normalize), np.asarray(sub.labels)
-        split_data[name] = (x, y, found[name] if contact else None)
-    views = ["all", *[f"random {r:g}" for r in ratios], *(["contact"] if contact else [])]
+    evdata = load_eval_data(ds, cfg.data.normalize, data, cfg.data.contact, 0, SPLITS)
+    views = ["all", *[f"random {r:g}" for r in ratios], "contact"]
     out = {"run": str(run), "data": str(data), "draws": draws, "views": views, "jobs": {}}
     for job in jobs:
         per_view = {name: {v: [] for v in views} for name in SPLITS}
@@ -81,24 +70,23 @@ def measure(run: Path, data: Path | None, jobs, ratios, draws: int, contact: boo
             model, params, meta = load_export(seed_dir, parts=("encoder", "head"))
             if meta.get("normalize", cfg.data.normalize) != cfg.data.normalize:
                 raise TacMAEError(f"{seed_dir}: trained on {meta['normalize']} input")
-            n_patches = model.num_patches
 
-            def logits(images, keep, model=model, params=params):
-                return predict_logits(model, params, images, keep)
+            def labels(x_b, *keep_b, model=model, params=params):
+                return predict_logits(model, params, x_b, *keep_b).argmax(-1)
 
-            for name, (x, y, masks) in split_data.items():
+            for name in SPLITS:
+                images, y = evdata.splits[name]
                 rng = np.random.default_rng(0)
                 for view in views:
-                    if view == "all":
-                        keep_sets = [np.ones((len(x), n_patches), bool)]
-                    elif view == "contact":
-                        keep_sets = [inputs.visible_patches(masks, model.cfg.patch_size)]
+                    if view in inputs.MODES:
+                        x, keep = evdata.model_inputs(view, name, model.cfg.patch_size)
+                        keep_sets = [() if keep is None else (keep,)]
                     else:
-                        r = float(view.split()[1])
-                        keep_sets = [random_keep(rng, len(x), n_patches, r) for _ in range(draws)]
-                    hits = [
-                        extract_batched(logits, x, batch, k).argmax(-1) == y for k in keep_sets
-                    ]
+                        x, r = images, float(view.split()[1])
+                        keep_sets = [
+                            (random_keep(rng, len(x), model.num_patches, r),) for _ in range(draws)
+                        ]
+                    hits = [extract_batched(labels, x, batch, *k) == y for k in keep_sets]
                     per_view[name][view].append(np.mean(hits, axis=0))
         result = {}
         for name in SPLITS:
@@ -147,7 +135,6 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--jobs", nargs="+", default=["tacmae", "vit"])
     p.add_argument("--ratios", nargs="+", type=float, default=[0.5, 0.7, 0.9])
     p.add_argument("--draws", type=int, default=5)
-    p.add_argument("--no-contact", action="store_true", help="skip the detected-contact view")
     p.add_argument("--batch", type=int, default=256)
     p.add_argument("--out", help="write the JSON here (and the markdown beside it)")
     a = p.parse_args(argv)
@@ -157,7 +144,7 @@ def main(argv: list[str] | None = None) -> int:
             raise TacMAEError("--draws: at least 1")
         t0 = time.perf_counter()
         data = Path(a.data) if a.data else None
-        report = measure(run, data, a.jobs, a.ratios, a.draws, not a.no_contact, a.batch)
+        report = measure(run, data, a.jobs, a.ratios, a.draws, a.batch)
         report["seconds"] = round(time.perf_counter() - t0, 1)
     except TacMAEError as e:
         print(f"error: {e}", file=sys.stderr)

@@ -155,8 +155,8 @@ def test_tiny_experiment_end_to_end_and_resume(tmp_path, configs_dir, tiny_data,
     assert bench["main"](argv_b + ["--ratios", "0.5"]) == 0
     head = json.loads(out.read_text())
     for job in ("tacmae", "vit"):
+        got = head["jobs"][job]
         for mode in ("all", "contact"):
-            got = head["jobs"][job]
             want = res["rows"][job]["modes"][mode]
             assert got["adequate/test"]["accuracy"][mode]["mean"] == pytest.approx(
                 want["adequate"]["mean"]

@@ -74,16 +74,19 @@ def load_eval_data(
     source: str | Path = "the data set",
     contact: ContactConfig | None = None,
     workers: int = 1,
+    names: tuple[str, ...] | None = None,
 ) -> EvalData:
     """Arrays of the protocol splits of a loaded `data.Dataset`, with contact masks detected
     on the stored frames (`contact`: the detector's settings; `workers` processes, 0: one per
-    CPU core) and no-contact backgrounds."""
+    CPU core) and no-contact backgrounds. `names` (e.g. `("adequate/test", "partial/test")`)
+    loads only those role/split views; by default the protocol's, `IN_DISTRIBUTION` if any."""
     splits, masks, backs = {}, {}, {}
-    for name in (*SPLITS, IN_DISTRIBUTION):
+    optional = () if names is not None else (IN_DISTRIBUTION,)
+    for name in (*SPLITS, IN_DISTRIBUTION) if names is None else names:
         role, split = name.split("/")
         sub = ds.select(role=role, split=split)
         if len(sub) == 0:
-            if name == IN_DISTRIBUTION:
+            if name in optional:
                 continue
             raise TacMAEError(f"{source} has no {role}-contact frames in its {split} split")
         splits[name] = (sub.arrays(normalize), np.asarray(sub.labels, np.int32))
