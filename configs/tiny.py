@@ -33,6 +33,7 @@ def get_config():
     c.train.steps = 30
     c.train.log_every = 5
     c.train.ckpt_every = 10
+    c.train.cpu_compile = "o0"  # runs of this size are all compilation: -O0 halves it
     c.eval.batch_size = 64
     c.eval.probe_epochs = 30
     c.baseline.widths = (8, 16)

@@ -196,7 +196,7 @@ class TrainConfig:
     log_every: int = 20  # steps between metric lines
     ckpt_every: int = 100  # steps between checkpoints
     keep_checkpoints: int = 3  # checkpoints kept
-    cpu_compile: str = "o1"  # o1 (LLVM -O1 on CPUs: faster compiles) | stock (XLA's default)
+    cpu_compile: str = "o1"  # o1 (LLVM -O1 on CPUs: faster compiles) | o0 (toy runs) | stock
     tensorboard: bool = True  # TensorBoard events in <workdir>/tensorboard beside metrics.jsonl
 
 
@@ -460,7 +460,7 @@ def validate(cfg: Config) -> Config:
     for name, value, known in (
         ("model.ops", m.ops, ("fused", "stock")),
         ("model.param_init", m.param_init, ("fast", "flax")),
-        ("train.cpu_compile", cfg.train.cpu_compile, ("o1", "stock")),
+        ("train.cpu_compile", cfg.train.cpu_compile, ("o1", "o0", "stock")),
     ):
         if value not in known:
             raise TacMAEError(f"{name}: '{value}' is not one of {', '.join(known)}")

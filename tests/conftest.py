@@ -13,7 +13,13 @@ import pytest
 # One persistent XLA cache for the whole session, inherited by the subprocess tests: the same
 # tiny programs compile once instead of once per test.
 os.environ.setdefault("JAX_COMPILATION_CACHE_DIR", tempfile.mkdtemp(prefix="tacmae-xla-"))
-os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0.5")
+os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0.2")
+# The suite is mostly XLA compilation of toy models, whose run time does not matter: LLVM -O0
+# for every program (configs/tiny.py sets the same for the training programs, which pass their
+# own option), inherited by the subprocess tests.
+if "xla_backend_optimization_level" not in os.environ.get("XLA_FLAGS", ""):
+    flags = os.environ.get("XLA_FLAGS", "") + " --xla_backend_optimization_level=0"
+    os.environ["XLA_FLAGS"] = flags.strip()
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(Path(__file__).parent))  # tests/arrays.py
@@ -117,17 +123,19 @@ def easy_data_dir(tmp_path_factory, tiny_cfg):
         return wr.commit()
 
 
-# Rough serial seconds of the largest groups below (2-core machine). A worker starts them first,
-# so no long group is left to the end while the other worker sits idle.
+# Rough seconds of the largest groups below (2 workers on a 2-core machine, 2026-12-21). A
+# worker starts them first, so no long group is left to the end while the other sits idle.
 _GROUP_SECONDS = {
-    "tiny_run": 110,  # tiny_run, 3 notebooks, the transfer study, pretrain + probe
-    "test_end_to_end": 90,  # the tiny experiment
+    "test_end_to_end": 170,  # the tiny experiment
+    "tiny_run": 135,  # tiny_run, 3 notebooks, the transfer study, pretrain + probe
+    "test_contact": 110,
+    "test_evaluation": 100,
+    "test_train": 90,
+    "test_faults": 85,
     "test_distributed": 60,
-    "test_faults": 55,
-    "test_evaluation": 45,
-    "test_contact": 35,
-    "test_train": 30,
-    "test_resume_kill": 20,
+    "test_bench": 50,
+    "test_resume_kill": 47,
+    "test_tuning": 46,
 }
 
 

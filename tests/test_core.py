@@ -184,13 +184,15 @@ def test_cpu_compile_switch_keeps_the_step(tiny_cfg):
     tx = state_lib.make_optimizer(cfg.opt, cfg.train)
     batch, key = _batch(), jax.random.key(1)
     out = {}
-    for name in jit_lib.CPU_COMPILE:
+    assert jit_lib.compiler_options("o0") == {"xla_backend_optimization_level": 0}
+    assert jit_lib.compiler_options("stock") is None  # XLA_FLAGS and XLA's defaults apply
+    for name in ("o1", "o0"):  # o0: the tiny config's, and the suite's XLA_FLAGS (conftest)
         with jit_lib.cpu_compile(name):
             step = step_lib.make_train_step(model, tx)
             state = state_lib.create_state(model, tx, jax.random.key(0))
             out[name] = step(state, batch, key)
     assert jit_lib.compiler_options() == jit_lib.compiler_options("o1")  # restored
-    (s1, m1), (s2, m2) = out["o1"], out["stock"]
+    (s1, m1), (s2, m2) = out["o1"], out["o0"]
     np.testing.assert_allclose(m1["loss"], m2["loss"], rtol=1e-6)
     chex.assert_trees_all_close(s1.params, s2.params, atol=1e-6)
     with pytest.raises(ValueError, match="cpu_compile"):

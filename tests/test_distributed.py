@@ -43,7 +43,11 @@ MESH_CHILD = textwrap.dedent(
 
 
 def _env(**extra):
-    env = {k: v for k, v in os.environ.items() if k != "XLA_FLAGS"}
+    """The environment of a child: the suite's compile flags (tests/conftest.py) stay, a forced
+    device count comes only from `extra`."""
+    env = dict(os.environ)
+    flags = [f for f in env.get("XLA_FLAGS", "").split() if "device_count" not in f]
+    env["XLA_FLAGS"] = " ".join(flags + extra.pop("XLA_FLAGS", "").split())
     env.update(extra)
     return env
 

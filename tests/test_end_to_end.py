@@ -81,17 +81,20 @@ def test_tiny_experiment_end_to_end_and_resume(tmp_path, configs_dir, tiny_data,
         "--data",
         str(tiny_data),
         "--quiet",
-        # the object-transfer study from the experiment's own encoders and CNNs
+        # the object-transfer study from the experiment's own encoders and one of its CNNs
+        # (tests/test_transfer.py runs the study with both kinds of baseline)
         "--set",
         "experiment.transfer=true",
         "--set",
         "transfer.seeds=1",
         "--set",
         "transfer.steps=12",
+        "--set",
+        'transfer.baselines=["cao"]',
     ]
     assert cli.main(argv) == 0
     res = json.loads((work / "results.json").read_text())
-    assert set(res["transfer"]["average_success"]) == {"tacmae", "yuan", "cao"}
+    assert set(res["transfer"]["average_success"]) == {"tacmae", "cao"}
     study = json.loads((work / "transfer" / "results.json").read_text())
     assert study["encoder_kind"] == "experiment"
     assert study["encoders"][0].endswith("runs/tacmae/seed0")

@@ -35,8 +35,14 @@ print(hardware.malloc_state(), *faults)
 
 
 def _python(code: str, **env: str) -> subprocess.CompletedProcess:
+    # XLA's own optimisation level, not the suite's -O0 (tests/conftest.py): the case is one
+    # large program's run time
+    flags = os.environ.get("XLA_FLAGS", "").replace("--xla_backend_optimization_level=0", "")
     return subprocess.run(
-        [sys.executable, "-c", code], capture_output=True, text=True, env={**os.environ, **env}
+        [sys.executable, "-c", code],
+        capture_output=True,
+        text=True,
+        env={**os.environ, "XLA_FLAGS": flags.strip(), **env},
     )
 
 

@@ -2,7 +2,9 @@
 
 `jit(fun, ...)` is `jax.jit` plus `compiler_options()`. On CPUs the default is LLVM -O1
 (`train.cpu_compile = "o1"`): the train step has many small kernels, and -O1 compiles them
-faster at the same steady-state speed (bench/RESULTS.md). `"stock"` leaves XLA's defaults.
+faster at the same steady-state speed (bench/RESULTS.md). `"o0"` (LLVM -O0) halves the
+compile again but runs the step about 2x slower: for toy configs whose runs are mostly
+compilation (`configs/tiny.py`, the tests). `"stock"` leaves XLA's defaults.
 """
 
 from __future__ import annotations
@@ -13,7 +15,8 @@ from typing import Any
 
 import jax
 
-CPU_COMPILE = ("o1", "stock")
+CPU_COMPILE = ("o1", "o0", "stock")
+_LEVEL = {"o1": 1, "o0": 0}
 _setting = {"cpu_compile": "o1"}
 
 
@@ -38,8 +41,8 @@ def cpu_compile(name: str) -> Iterator[None]:
 def compiler_options(cpu_compile: str | None = None) -> dict[str, Any] | None:
     """XLA options for the training programs under the `cpu_compile` setting."""
     name = _setting["cpu_compile"] if cpu_compile is None else cpu_compile
-    if name == "o1" and jax.default_backend() == "cpu":
-        return {"xla_backend_optimization_level": 1}
+    if name in _LEVEL and jax.default_backend() == "cpu":
+        return {"xla_backend_optimization_level": _LEVEL[name]}
     return None
 
 
