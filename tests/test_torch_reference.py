@@ -39,6 +39,17 @@ def test_machine_meter_parses_model_and_flags(tmp_path):
     assert machine.machine_key(info) == "Intel(R) Xeon(R) Platinum 8480+ [avx2]"
     lscpu = "Model name:            AMD EPYC\nFlags:                 fpu avx2 fma\n"
     assert machine.parse_cpuinfo(lscpu) == ("AMD EPYC", {"fpu", "avx2", "fma"})
+    # a vague model name: the family and model numbers tell Zen 2 from Zen 3
+    zen3 = "cpu family\t: 25\nmodel\t\t: 1\nmodel name\t: AMD EPYC\nflags\t\t: avx2\n"
+    path.write_text(zen3)
+    info = machine.cpu_info(str(path))
+    assert info == {"cpu": "AMD EPYC", "isa": ["avx2"], "cpu_family": 25, "cpu_model": 1}
+    assert machine.machine_key(info) == "AMD EPYC (family 25 model 1) [avx2]"
+    assert machine.cpu_generation("CPU family:  23\nModel:  49\nModel name:  AMD EPYC\n") == {
+        "cpu_family": 23,
+        "cpu_model": 49,
+    }
+    assert machine.cpu_generation("model name\t: AMD EPYC\n") == {}
 
 
 def _reference():

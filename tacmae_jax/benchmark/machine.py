@@ -1,8 +1,9 @@
 """The machine meter: what CPU a benchmark ran on, and how busy other processes kept it.
 
-- `cpu_info()`: the CPU model and the ISA flags that decide the matmul paths (avx2, avx512f,
-  avx512_bf16, amx_bf16), from /proc/cpuinfo (or `lscpu`); `machine_key` names a machine
-  kind by them, so results of different kinds are never mixed in one table.
+- `cpu_info()`: the CPU model, its family and model numbers, and the ISA flags that decide
+  the matmul paths (avx2, avx512f, avx512_bf16, amx_bf16), from /proc/cpuinfo (or `lscpu`);
+  `machine_key` names a machine kind by them, so results of different kinds are never mixed
+  in one table.
 - `CpuMeter`: the CPU share other processes took during a timed window (from /proc/stat).
 """
 
@@ -36,7 +37,26 @@ def cpu_info(cpuinfo_path: str = "/proc/cpuinfo") -> dict[str, Any]:
             model, flags = model or m2, flags or f2
         except (OSError, subprocess.SubprocessError):
             pass
-    return {"cpu": model or platform.processor() or "unknown", "isa": isa_of(flags)}
+    info = {"cpu": model or platform.processor() or "unknown", "isa": isa_of(flags)}
+    try:
+        with open(cpuinfo_path) as f:
+            info.update(cpu_generation(f.read()))
+    except OSError:
+        pass
+    return info
+
+
+def cpu_generation(text: str) -> dict[str, int]:
+    """{"cpu_family", "cpu_model"} of the first processor in a /proc/cpuinfo or `lscpu` text,
+    where both are given: a virtual machine's model name can be as vague as "AMD EPYC", which
+    covers Zen 1 to Zen 4, and the step's speed against torch differs between them."""
+    out: dict[str, int] = {}
+    for line in text.splitlines():
+        key, _, value = line.partition(":")
+        name = {"cpu family": "cpu_family", "model": "cpu_model"}.get(key.strip().lower())
+        if name and name not in out and value.strip().isdigit():
+            out[name] = int(value)
+    return out if len(out) == 2 else {}
 
 
 def isa_of(flags: set[str]) -> list[str]:
@@ -44,9 +64,13 @@ def isa_of(flags: set[str]) -> list[str]:
 
 
 def machine_key(machine: dict[str, Any]) -> str:
-    """The machine kind a results table is kept for: CPU model + relevant flags."""
+    """The machine kind a results table is kept for: CPU model (with its family and model
+    numbers where they were recorded) + relevant flags."""
     isa = "+".join(machine.get("isa") or []) or "no-avx2"
-    return f"{machine.get('cpu', 'unknown')} [{isa}]"
+    gen = ""
+    if "cpu_family" in machine and "cpu_model" in machine:
+        gen = f" (family {machine['cpu_family']} model {machine['cpu_model']})"
+    return f"{machine.get('cpu', 'unknown')}{gen} [{isa}]"
 
 
 def machine_info() -> dict[str, Any]:
