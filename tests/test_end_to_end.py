@@ -82,7 +82,7 @@ def test_tiny_experiment_end_to_end_and_resume(tmp_path, configs_dir, tiny_data,
         str(tiny_data),
         "--quiet",
         # the object-transfer study from the experiment's own encoders and one of its CNNs
-        # (tests/test_transfer.py runs the study with both kinds of baseline)
+        # (tests/test_transfer.py runs the standalone study with the other, yuan)
         "--set",
         "experiment.transfer=true",
         "--set",
