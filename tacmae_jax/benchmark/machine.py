@@ -23,27 +23,25 @@ ISA_FLAGS = ("avx2", "avx512f", "avx512_bf16", "amx_bf16")
 
 
 def cpu_info(cpuinfo_path: str = "/proc/cpuinfo") -> dict[str, Any]:
-    """{"cpu": model name, "isa": the ISA_FLAGS present, in that order}."""
-    model, flags = None, set()
+    """{"cpu": model name, "isa": the ISA_FLAGS present, in that order, and "cpu_family",
+    "cpu_model" where the text gives them}."""
+    text = ""
     try:
         with open(cpuinfo_path) as f:
-            model, flags = parse_cpuinfo(f.read())
+            text = f.read()
     except OSError:
         pass
+    model, flags = parse_cpuinfo(text)
+    generation = cpu_generation(text)
     if model is None or not flags:
         try:
             out = subprocess.run(["lscpu"], capture_output=True, text=True, timeout=10).stdout
             m2, f2 = parse_cpuinfo(out)
             model, flags = model or m2, flags or f2
+            generation = generation or cpu_generation(out)
         except (OSError, subprocess.SubprocessError):
             pass
-    info = {"cpu": model or platform.processor() or "unknown", "isa": isa_of(flags)}
-    try:
-        with open(cpuinfo_path) as f:
-            info.update(cpu_generation(f.read()))
-    except OSError:
-        pass
-    return info
+    return {"cpu": model or platform.processor() or "unknown", "isa": isa_of(flags), **generation}
 
 
 def cpu_generation(text: str) -> dict[str, int]:
