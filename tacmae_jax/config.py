@@ -118,7 +118,9 @@ class ContactConfig:
     smooth_texture: float = 2.0  # x the texture above the floor, added to the smooth shading
     smooth_gate: float = 2.5  # a smooth-contact pixel has texture above this many floors
     smooth_close: int = 2  # closing radius of the smooth contact (a cylinder's dark axis)
-    smooth_erode: int = 1  # erosion radius of the smooth contact (highpass spreads its shading)
+    # erosion radius of the smooth contact: the high-pass spreads its shading by 1-2 px, and on a
+    # real gel the bulge around a pressed ball shades too (taxim's calibration presses: 3)
+    smooth_erode: int = 3
     rim_hole: float = 3.0  # a low-shading hole this deep (px) in a rim is a flat face
     rim_grow: int = 2  # the face reaches this far (px) into its rim
     blur: int = 11  # box-blur size of the mean absolute difference
@@ -140,6 +142,11 @@ class ContactConfig:
     edge_rel: float = 0.4  # ... as its pixels above this share of the region's peak
     edge_step: float = 0.25  # ... where the map drops by this share of the peak across the edge
     edge_convex: float = 0.9  # ... and the new region is convex (area / hull area at least this)
+    # ... but a region whose core shades at least this share of its peak (a blob, not a ball's
+    # ring: a sensor whose shading saturates on steep slopes) ends where the map fades to
+    # edge_floors floors, if that lies further out; 0 disables
+    edge_blob: float = 0.6
+    edge_floors: float = 18.0
 
 
 @dataclasses.dataclass(frozen=True)
@@ -400,6 +407,11 @@ def _validate_data(d: DataConfig) -> None:
         raise TacMAEError(
             f"data.contact: edge_rel in (0, 1), edge_convex in [0, 1]; got {c.edge_rel}, "
             f"{c.edge_convex}"
+        )
+    if not 0 <= c.edge_blob <= 1 or c.edge_floors <= 0:
+        raise TacMAEError(
+            f"data.contact: edge_blob in [0, 1] (0: off), edge_floors > 0; got {c.edge_blob}, "
+            f"{c.edge_floors}"
         )
     if not 0 < c.floor_quantile < 1 or c.min_floor <= 0:
         raise TacMAEError("data.contact: floor_quantile in (0, 1), min_floor > 0")

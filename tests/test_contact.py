@@ -272,6 +272,10 @@ def test_a_strong_contact_keeps_its_edge():
     assert abs(areas[50.0, 0.4] - true) < 0.3 * true
 
 
+def _up(mask, h, w):
+    return cv2.resize(mask, (w, h), interpolation=cv2.INTER_NEAREST)
+
+
 def _radial(h, w, profile):
     yy, xx = np.mgrid[0:h, 0:w].astype(np.float32)
     return profile(np.hypot(xx - w / 2, yy - h / 2)).astype(np.float32)
@@ -289,9 +293,15 @@ def test_refine_edges_redraws_a_strong_contact_at_its_step():
     assert contact.mask_iou(got > 0, _disk(h, w, 20)) > 0.95
     # the same region peaking under `edge_strong` floors stays as it was, at the work size
     assert contact.refine_edges(coarse, (a, 1.0 / (cfg.edge_strong - 1.0)), cfg) is coarse
-    # no step at the share of the peak (a contact that shades unevenly inside): kept as well
+    # no step at the share of the peak (a contact that shades unevenly inside): kept as well,
+    # unless it shades as a blob (below)
     ramp = _radial(h, w, lambda r: np.clip(1.0 - r / 40.0, 0.01, 1.0))
-    assert contact.refine_edges(coarse, (ramp, floor), cfg) is coarse
+    no_blob = dataclasses.replace(cfg, edge_blob=0.0)
+    assert contact.refine_edges(coarse, (ramp, floor), no_blob) is coarse
+    rise, fall = (lambda r: 0.1 + 0.9 * (r / 20) ** 2), (lambda r: np.clip(2 - r / 20, 0, 1))
+    ring = _radial(h, w, lambda r: np.where(r < 20, rise(r), fall(r)))
+    assert not contact._is_blob(ring, _up(coarse, h, w), 1.0, cfg)  # a ball's ring
+    assert contact.refine_edges(coarse, (ring, floor), cfg) is coarse
     # a ragged plateau (a textured contact's uneven shading) with the same step: kept too
     ys, xs = np.mgrid[0:h, 0:w]
     ragged = np.where(np.hypot(xs - w / 2, ys - h / 2) < 20, 1.0, 0.01)
@@ -310,6 +320,31 @@ def test_refine_edges_redraws_a_strong_contact_at_its_step():
     assert contact._solidity(_disk(h, w, 20).astype(np.uint8)) > 0.97
     # off: the mask as it is
     assert contact.refine_edges(coarse, None, cfg) is coarse
+
+
+def test_a_blob_ends_where_its_shading_fades_to_edge_floors():
+    # A sensor that saturates on steep slopes (the GelSight Mini's real presses) shades a ball
+    # as a blob that fades out through the contact's edge, with no plateau to step down from:
+    # its edge is where the fine map falls to `edge_floors` floors, wherever the work-width
+    # region ended (here inside it, as the smooth path's share of the peak leaves it).
+    h, w, floor = 192, 256, 0.01
+    cfg = ContactConfig()
+    edge = 40.0 * (1.0 - cfg.edge_floors * floor)  # 1 - r / 40 falls to 18 floors at r = 32.8
+    blob = _radial(h, w, lambda r: np.clip(1.0 - r / 40.0, 0.01, 1.0))
+    for work_radius in (26, 36):  # the work-width region inside the edge, or outside it
+        coarse = cv2.resize(
+            _disk(h, w, work_radius).astype(np.uint8), (128, 96), interpolation=cv2.INTER_AREA
+        )
+        assert contact._is_blob(blob, _up(coarse, h, w), 1.0, cfg)
+        got = contact.refine_edges(coarse, (blob, floor), cfg)
+        assert contact.mask_iou(got > 0, _disk(h, w, round(edge))) > 0.93, work_radius
+    # a strong blob whose share of the peak lies further out than edge_floors keeps that share
+    dim = dataclasses.replace(cfg, edge_floors=70.0)
+    coarse = cv2.resize(_disk(h, w, 20).astype(np.uint8), (128, 96), interpolation=cv2.INTER_AREA)
+    assert contact.refine_edges(coarse, (blob, floor), dim) is coarse
+    # off: as before
+    off = dataclasses.replace(cfg, edge_blob=0.0)
+    assert contact.refine_edges(coarse, (blob, floor), off) is coarse
 
 
 def test_a_small_strong_ball_keeps_its_size():

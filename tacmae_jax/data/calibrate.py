@@ -41,18 +41,19 @@ GRID = {
     "threshold": (1.2, 1.6, 2.4, 3.5),
     "smooth_peak": (4.0, 8.0, 12.0, 18.0),
     "smooth_rel": (0.5, 0.7),
-    "smooth_erode": (0, 1, 2, 4),  # 1: the default (the high-pass spreads a rim by 1-2 px)
+    "smooth_erode": (0, 1, 2, 3, 4),  # 3: the default (the high-pass spread and the bulge)
     "erode": (3, 5),
     "tex_rel": (0.0, 0.1, 0.25),  # 0.1: the default; more for a sensor that shades strongly
 }
 # Searched at the best point of GRID: a strong contact's edge at a share of its peak, where the
-# difference steps down by a share of it and the region is convex (`contact.refine_edges`);
-# edge_width 0 is off.
+# difference steps down by a share of it and the region is convex, and a blob's where it fades
+# to a number of floors (`contact.refine_edges`); edge_width 0 is off.
 EDGE_GRID = {
     "edge_width": (0, 256),
     "edge_rel": (0.3, 0.4, 0.5),
     "edge_step": (0.25, 0.45),
     "edge_convex": (0.8, 0.9),
+    "edge_floors": (12.0, 18.0, 26.0),
 }
 
 
@@ -184,6 +185,7 @@ def fit(
                     edge_rel=start.edge_rel,
                     edge_step=start.edge_step,
                     edge_convex=start.edge_convex,
+                    edge_floors=start.edge_floors,
                 )
             if cfg in seen:
                 continue

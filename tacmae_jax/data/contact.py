@@ -26,11 +26,14 @@ floor, measured on the data, so one setting holds across sensors, gains and fram
 7. a strong contact's edge redrawn at `edge_width` (`refine_edges`): where the difference
    drops from its plateau, a share of the region's peak, if that outline is convex and the
    drop a step (a ball's, a can's or a punch's edge; a textured contact shades unevenly
-   inside, and its share of the peak is ragged: it keeps its work-width region).
+   inside, and its share of the peak is ragged: it keeps its work-width region); a contact
+   that shades as a blob (bright centre: a sensor that saturates) ends at `edge_floors` floors.
 
 The constants are tuned on simulated presses (fabric seeds 101-103, indenter seeds 11-12, small
 spheres 31-32; step 7 on fabric 101-102, indenters 11 and small spheres 31-32 at contrast 1
-and 4) and can be fitted to a sensor from labelled presses (`data.calibrate`).
+and 4) and, for `smooth_erode` and the blob edge, on the even-numbered half of the real
+calibration presses that ship with taxim (`data.real_presses`; the odd half is held out), and
+can be fitted to a sensor from labelled presses (`data.calibrate`).
 """
 
 from __future__ import annotations
@@ -184,7 +187,12 @@ def refine_edges(
     closed and filled, if that is a smooth indenter's contact: convex (`edge_convex`: a ball, a
     can, a punch; a share of a textured contact's uneven shading is ragged) and bounded by a
     step (the map drops by `edge_step` x the peak across the new edge; a slope cut anywhere is
-    no edge). Any other region stays as it was."""
+    no edge; the step is measured within the region). A region with no such edge that shades as
+    a blob (`_is_blob`: a sensor whose response saturates, as the GelSight Mini's does) fades
+    out through its edge instead: it is redrawn where the map falls to `edge_floors` floors (on
+    both of taxim's real calibration sets the annotated circle lies at a median 18 floors), if
+    that lies outside the share of the peak, convex and with a step of `edge_step` x that level
+    anywhere near the region. Any other region stays as it was."""
     if fine is None or not mask.any():
         return mask
     a, floor = fine
@@ -202,25 +210,54 @@ def refine_edges(
         if peak < cfg.edge_strong * floor:
             out |= region
             continue
-        b = ((a >= cfg.edge_rel * peak) & (cv2.dilate(region, margin) > 0)).astype(np.uint8)
-        if rc > 0:
-            b = cv2.morphologyEx(np.pad(b, rc, mode="edge"), cv2.MORPH_CLOSE, _disk(rc))
-            b = b[rc:-rc, rc:-rc]
-        _, parts = cv2.connectedComponents(b)
-        hit = np.unique(parts[inside & (b > 0)])
-        new, _ = _filled_contours(np.isin(parts, hit[hit > 0]).astype(np.uint8), 0.0)
-        band_in = (new > 0) & ~(cv2.erode(new, ring) > 0)
-        band_out = (cv2.dilate(new, ring) > 0) & (new == 0) & inside
-        if band_in.sum() < 3 or band_out.sum() < 3:
+        near = cv2.dilate(region, margin) > 0
+        edge = (ring, rc, cfg.edge_convex)
+        new = _stepped(a, inside, near, inside, cfg.edge_rel * peak, cfg.edge_step * peak, edge)
+        level = cfg.edge_floors * floor
+        if new is None and level < cfg.edge_rel * peak and _is_blob(a, region, peak, cfg):
+            new = _stepped(a, inside, near, near, level, cfg.edge_step * level, edge)
+        if new is None:
             out |= region
-            continue
-        step = float(np.median(a[band_in]) - np.median(a[band_out]))
-        if step >= cfg.edge_step * peak and _solidity(new) >= cfg.edge_convex:
+        else:
             out |= new
             redrawn = True
-        else:
-            out |= region
     return out if redrawn else mask  # nothing redrawn: the work-width mask, as without
+
+
+def _stepped(a, inside, near, outer, level: float, min_step: float, edge) -> np.ndarray | None:
+    """The part of the fine map `a` at or above `level` near a region (`inside`), closed and
+    filled (uint8), if it is convex and bounded by a step: the median of `a` just inside the
+    new edge at least `min_step` above the median just outside it, within `outer`; else None.
+    `edge`: the ring that measures the step, the closing radius, the convexity required."""
+    ring, rc, convex = edge
+    b = ((a >= level) & near).astype(np.uint8)
+    if rc > 0:
+        b = cv2.morphologyEx(np.pad(b, rc, mode="edge"), cv2.MORPH_CLOSE, _disk(rc))
+        b = b[rc:-rc, rc:-rc]
+    _, parts = cv2.connectedComponents(b)
+    hit = np.unique(parts[inside & (b > 0)])
+    new, _ = _filled_contours(np.isin(parts, hit[hit > 0]).astype(np.uint8), 0.0)
+    band_in = (new > 0) & ~(cv2.erode(new, ring) > 0)
+    band_out = (cv2.dilate(new, ring) > 0) & (new == 0) & outer
+    if band_in.sum() < 3 or band_out.sum() < 3:
+        return None
+    step = float(np.median(a[band_in]) - np.median(a[band_out]))
+    return new if step >= min_step and _solidity(new) >= convex else None
+
+
+def _is_blob(a: np.ndarray, region: np.ndarray, peak: float, cfg: ContactConfig) -> bool:
+    """Whether a strong region shades as a blob rather than a ring: its core (the pixels at
+    least 0.6 of its largest inner distance from the edge) at `edge_blob` x its peak or more.
+    A ball shades with the gel's slope, so on a sensor whose response follows the slope its
+    centre is dim and its rim bright (taxim's two gels: core 0.24-0.46 of the peak; the domed
+    GelSight's real presses: 0.26-0.42); where the response saturates on steep slopes, the
+    centre shades as strongly as the rim (the GelSight Mini's real presses: 0.68-0.89) and the
+    shading fades out through the contact's edge instead of stepping down at it."""
+    if cfg.edge_blob <= 0:
+        return False
+    depth = cv2.distanceTransform(np.pad(region, 1), cv2.DIST_L2, 3)[1:-1, 1:-1]
+    core = depth >= 0.6 * depth.max()
+    return bool(np.median(a[core]) >= cfg.edge_blob * peak)
 
 
 def _solidity(mask: np.ndarray) -> float:

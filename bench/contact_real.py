@@ -1,0 +1,128 @@
+"""Contact detection on real GelSight frames: taxim's calibration presses, annotated circles.
+
+    python bench/contact_real.py                      # both sensors, defaults and calibrated
+    python bench/contact_real.py --no-calibrate --contact contact.json --out real.json
+
+The frames are the real recordings taxim's two calibrations were fitted on
+(`tacmae_jax.data.real_presses`): the domed GelSight (48 presses of a ball, contact 3.5-4.3%
+of the 480x640 field) and the flat GelSight Mini (24 presses, 1.3-3.3%), one no-contact
+reference each, the contact circle annotated on every press. For each sensor it reports the
+mean IoU of `contact_mask` against the annotated disks, on every press and on the two halves
+of `RealPresses.halves` (even / odd), its mean fraction error, the time per frame, and two
+references: a fixed-threshold detector (grey |frame - reference|, Gaussian blur, threshold in
+grey levels, opening, the largest contour filled: the simplest thing a user would write,
+threshold 15 grey levels) and, unless `--no-calibrate`, the detector calibrated on the even
+half (`data.calibrate.fit`, as `tacmae calibrate-contact` does) and scored on the odd half.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import sys
+import time
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from tacmae_jax.config import Config
+from tacmae_jax.data import calibrate, contact, real_presses
+
+
+def fixed_threshold(frame: np.ndarray, reference: np.ndarray, grey: float = 15.0) -> np.ndarray:
+    """The plain detector: mean |frame - reference| over the channels (grey levels of 8 bits),
+    Gaussian blur (9 px), above `grey`, opened by a 7 px square, the largest contour filled."""
+    d = np.abs(frame.astype(np.float32) - reference.astype(np.float32)).mean(axis=-1)
+    m = (cv2.GaussianBlur(d, (9, 9), 0) > grey).astype(np.uint8)
+    m = cv2.morphologyEx(m, cv2.MORPH_OPEN, np.ones((7, 7), np.uint8))
+    contours, _ = cv2.findContours(m, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_SIMPLE)
+    out = np.zeros_like(m)
+    if contours:
+        cv2.drawContours(out, [max(contours, key=cv2.contourArea)], -1, 1, cv2.FILLED)
+    return out > 0
+
+
+def score(masks: list[np.ndarray], truth: np.ndarray, idx: np.ndarray) -> dict[str, float]:
+    """Mean IoU and fraction error of `masks[idx]` against `truth[idx]`."""
+    iou = [contact.mask_iou(masks[i], truth[i]) for i in idx]
+    err = [abs(float(masks[i].mean() - truth[i].mean())) for i in idx]
+    return {"iou": float(np.mean(iou)), "fraction_error": float(np.mean(err)), "frames": len(idx)}
+
+
+def bench_sensor(sensor: str, cfg, calibrated: bool) -> list[dict]:
+    p = real_presses.load(sensor)
+    truth = p.masks()
+    even, odd = p.halves()
+    every = np.arange(len(p))
+    t = time.perf_counter()
+    det = [contact.contact_mask(f, p.reference, cfg) for f in p.frames]
+    ms = 1000.0 * (time.perf_counter() - t) / len(p)
+    plain = [fixed_threshold(f, p.reference) for f in p.frames]
+    rows = []
+    for name, masks, extra in (
+        ("tacmae_jax", det, {"ms_per_frame": round(ms, 1)}),
+        ("fixed threshold 15", plain, {}),
+    ):
+        for half, idx in (("all", every), ("even", even), ("odd", odd)):
+            rows.append(
+                {
+                    "sensor": sensor,
+                    "detector": name,
+                    "presses": half,
+                    **score(masks, truth, idx),
+                    **extra,
+                }
+            )
+    if calibrated:
+        t = time.perf_counter()
+        fitted, fit_iou, _ = calibrate.fit(
+            [p.frames[i] for i in even], p.reference, [truth[i] for i in even], base=cfg
+        )
+        seconds = time.perf_counter() - t
+        cal = {i: contact.contact_mask(p.frames[i], p.reference, fitted) for i in odd}
+        rows.append(
+            {
+                "sensor": sensor,
+                "detector": "calibrated on even",
+                "presses": "odd",
+                **score(cal, truth, odd),
+                "fit_iou_even": round(fit_iou, 3),
+                "fit_seconds": round(seconds, 1),
+                "changed": {
+                    k: v for k, v in dataclasses.asdict(fitted).items() if getattr(cfg, k) != v
+                },
+            }
+        )
+    return rows
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--sensors", default=",".join(real_presses.SENSORS))
+    ap.add_argument("--contact", default=None, help="calibration JSON (default: built-in)")
+    ap.add_argument("--no-calibrate", action="store_true", help="skip the even/odd calibration")
+    ap.add_argument("--out", default=None, help="write the rows as JSON here")
+    args = ap.parse_args(argv)
+    cfg = Config()
+    if args.contact:
+        cfg = calibrate.with_contact(cfg, args.contact)
+    rows = []
+    for sensor in args.sensors.split(","):
+        for row in bench_sensor(sensor, cfg.data.contact, not args.no_calibrate):
+            rows.append(row)
+            print(
+                "  ".join(
+                    f"{k} {v:.3f}" if isinstance(v, float) else f"{k} {v}" for k, v in row.items()
+                ),
+                flush=True,
+            )
+    if args.out:
+        Path(args.out).parent.mkdir(parents=True, exist_ok=True)
+        Path(args.out).write_text(json.dumps(rows, indent=1) + "\n")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,114 @@
+"""Contact detection on real sensor frames: the calibration presses that ship with taxim."""
+
+from __future__ import annotations
+
+import dataclasses
+import importlib.util
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from tacmae_jax.config import ContactConfig
+from tacmae_jax.data import calibrate, contact, real_presses
+from tacmae_jax.errors import TacMAEError
+
+_BENCH = Path(__file__).resolve().parents[1] / "bench" / "contact_real.py"
+
+
+@pytest.fixture(scope="module", params=real_presses.SENSORS)
+def presses(request):
+    return real_presses.load(request.param)
+
+
+def _bench():
+    spec = importlib.util.spec_from_file_location("contact_real", _BENCH)
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
+def test_the_real_presses_load_with_their_circles(presses):
+    n = len(presses)
+    assert n >= 20 and presses.frames.shape == (n, 480, 640, 3)
+    assert presses.frames.dtype == np.uint8 and presses.reference.shape == (480, 640, 3)
+    x, y, r = presses.circles.T
+    assert (r > 10).all() and (x - r >= 0).all() and (x + r < 640).all()
+    assert (y - r >= 0).all() and (y + r < 480).all()
+    masks = presses.masks()
+    np.testing.assert_allclose(masks.sum((1, 2)), np.pi * r**2, rtol=0.03)
+    even, odd = presses.halves()
+    assert sorted(np.concatenate([even, odd])) == list(range(n)) and len(even) - len(odd) in (0, 1)
+    # the annotated contact is where the frame differs from the reference: 24-33 grey levels
+    # inside against a few outside (the issue's reading of the same frames)
+    d = np.abs(presses.frames.astype(np.float32) - presses.reference).mean(-1)
+    assert np.median(d[masks]) > 5 * np.median(d[~masks])
+
+
+def test_defaults_find_the_real_contacts(presses):
+    # The default detector on every real press of both sensors, against the annotated circles
+    # and against the plain fixed-threshold detector a user would write first.
+    bench = _bench()
+    truth = presses.masks()
+    ours = [contact.contact_mask(f, presses.reference) for f in presses.frames]
+    plain = [bench.fixed_threshold(f, presses.reference) for f in presses.frames]
+    idx = np.arange(len(presses))
+    got, base = bench.score(ours, truth, idx), bench.score(plain, truth, idx)
+    bar = {"gelsight": 0.75, "gelsight_mini": 0.62}[presses.sensor]
+    assert got["iou"] >= bar, got
+    assert got["iou"] > base["iou"] + 0.01, (got, base)
+    assert min(contact.mask_iou(m, t) for m, t in zip(ours, truth, strict=True)) > 0.4
+    assert got["fraction_error"] < 0.012
+
+
+def test_no_contact_on_the_real_reference(presses):
+    # The sensor's own no-contact frame with fresh camera noise and a brightness drift: the
+    # thresholds sit in units of the noise floor measured on the frame, so nothing is found.
+    rng = np.random.default_rng(0)
+    ref = presses.reference.astype(np.float32)
+    for sigma, gain in ((1.0, 1.0), (3.0, 1.04)):
+        noisy = np.clip(ref * gain + rng.normal(0, sigma, ref.shape), 0, 255).astype(np.uint8)
+        assert contact.contact_mask(noisy, presses.reference).mean() <= 0.002, (sigma, gain)
+
+
+def test_the_blob_edge_is_what_the_flat_gel_needs():
+    # The GelSight Mini shades a ball as a blob (its core as bright as its rim); without the
+    # blob edge its contact comes out too small, with it the mask grows towards the circle.
+    p = real_presses.load("gelsight_mini")
+    truth = p.masks()
+    idx = p.halves()[1][:6]
+    off = dataclasses.replace(ContactConfig(), edge_blob=0.0)
+    with_blob = [contact.contact_mask(p.frames[i], p.reference) for i in idx]
+    without = [contact.contact_mask(p.frames[i], p.reference, off) for i in idx]
+    iou = lambda ms: np.mean([contact.mask_iou(m, truth[i]) for m, i in zip(ms, idx)])  # noqa: E731
+    assert iou(with_blob) > iou(without) + 0.05
+    assert np.mean([m.mean() for m in with_blob]) > np.mean([m.mean() for m in without])
+
+
+def test_calibrate_contact_on_real_presses(tmp_path):
+    # The user's workflow on real frames: a calibration folder of six presses of the domed
+    # GelSight, read and fitted as `tacmae calibrate-contact` does (on a small grid here; the
+    # command itself is tested in test_calibrate), and the result held out on six others.
+    p = real_presses.load("gelsight")
+    even, odd = p.halves()
+    src = real_presses.write_calibration_folder(tmp_path / "cal", p, even[:6])
+    frames, ref, masks = calibrate.read_folder(src)
+    assert len(frames) == 6 and ref.shape == (480, 640, 3)
+    assert contact.mask_iou(masks[0], p.masks()[even[0]]) > 0.97  # cv2.circle's raster
+    grid = {"smooth_erode": (1, 3, 5), "tex_rel": (0.1, 0.25)}
+    fitted, fit_iou, base_iou = calibrate.fit(frames, ref, masks, grid=grid, edge_grid={})
+    assert fit_iou >= base_iou
+    held = odd[:6]
+    truth = p.masks()
+    score = lambda cfg: np.mean(  # noqa: E731
+        [
+            contact.mask_iou(contact.contact_mask(p.frames[i], p.reference, cfg), truth[i])
+            for i in held
+        ]
+    )
+    assert score(fitted) > score(ContactConfig()) - 0.03  # six presses do not overfit it away
+
+
+def test_an_unknown_sensor_is_named():
+    with pytest.raises(TacMAEError, match="sensor 'digit' is not one of gelsight, gelsight_mini"):
+        real_presses.load("digit")
