@@ -112,3 +112,4 @@ def test_calibrate_contact_on_real_presses(tmp_path):
 def test_an_unknown_sensor_is_named():
     with pytest.raises(TacMAEError, match="sensor 'digit' is not one of gelsight, gelsight_mini"):
         real_presses.load("digit")
+

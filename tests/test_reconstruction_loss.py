@@ -41,3 +41,23 @@ def test_loss_by_contact_matches_numpy_and_splits_the_hidden_patches(tiny_cfg):
     assert 0 < share < 1 and got["frames"] == 5
     none = loss_by_contact(model, params, images, np.zeros((5, 16), bool), 0.75, batch_size=4)
     assert np.isnan(none["rec_touched"]) and none["untouched_share"] == 1.0
+
+
+def test_rec_floor_targets_are_the_models_targets():
+    # bench/rec_floor.py builds the reconstruction targets in NumPy; they must be the model's
+    # (patches.patchify, losses.normalize_targets), or its floor measures something else.
+    import importlib.util
+    from pathlib import Path
+
+    import jax.numpy as jnp
+
+    from tacmae_jax import losses, patches
+
+    bench = Path(__file__).resolve().parents[1] / "bench" / "rec_floor.py"
+    spec = importlib.util.spec_from_file_location("rec_floor", bench)
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    x = np.random.default_rng(0).random((3, 16, 24, 3)).astype(np.float32)
+    ours = mod.norm_pix(mod.patches(x, 8))
+    ref = losses.normalize_targets(patches.patchify(jnp.asarray(x), 8))
+    np.testing.assert_allclose(ours, np.asarray(ref), rtol=1e-4, atol=1e-4)

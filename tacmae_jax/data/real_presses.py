@@ -54,7 +54,7 @@ class RealPresses:
 
     def halves(self) -> tuple[np.ndarray, np.ndarray]:
         """Indices of the even and of the odd presses: one half to calibrate on, one held out
-        (neighbouring presses are neighbouring places on the gel, so both halves cover it)."""
+        (interleaved, so both halves span the whole recording)."""
         idx = np.arange(len(self))
         return idx[0::2], idx[1::2]
 

@@ -63,9 +63,10 @@ def loss_by_contact(
     """The reconstruction loss on hidden patches, split by contact.
 
     `touched` `[n, N]` marks the patches the sensor touched (`inputs.visible_patches`' rule).
-    With `diff` input an untouched patch's norm_pix target is the gel's sensor noise, scaled
-    to unit variance, which no model can predict (its loss stays near 1); the split says how
-    much of a loss above 0.6 is that. Returns `rec` (every hidden patch, the training loss),
+    With `diff` input an untouched patch's norm_pix target is what is left of the markers, the
+    gel's faint bend and its noise, scaled to unit variance (noise alone costs about 0.27 there
+    and 0.015 on a touched patch: `bench/rec_floor.py`); the split says how much of a loss
+    above 0.6 lies on the untouched patches. Returns `rec` (every hidden patch, the training loss),
     `rec_touched`, `rec_untouched` (NaN when there are none) and `untouched_share` (of the
     hidden patches)."""
     key = jax.random.key(seed)

@@ -593,8 +593,9 @@ def markdown(res: dict) -> str:
             "norm_pix loss on the hidden patches of adequate-contact test frames at each model's "
             "mask ratio (mean over seeds), on the patches the sensor touched (at least "
             f"{inputs.COVERAGE:.0%} covered by the detected contact) and on the untouched ones, "
-            "whose target is the gel's sensor noise at unit variance (with `diff` input no model "
-            "can predict it: its loss stays near 1).",
+            "whose target is what is left of the markers, the gel's faint bend and its noise, "
+            "at unit variance (`bench/rec_floor.py`: noise alone costs about 0.27 there and 0.015 "
+            "on touched patches).",
             "",
             "| job | mask | all hidden | touched | untouched | untouched share (hidden, test) "
             "| untouched share (adequate-train patches) |",

@@ -1,0 +1,115 @@
+"""What sensor noise alone costs the norm_pix reconstruction loss: a floor under the MAE's loss.
+
+    python bench/rec_floor.py                                 # configs/default.py, 4 a class
+    python bench/rec_floor.py --events-per-class 8 --out bench/results/rec-floor.json
+
+Synthesises the same presses twice, with the configured sensor noise and without it (taxim
+renders the press, then the noise is drawn from the press's own generator after everything
+else, so both sets hold the same presses), keeps the adequate-contact frames both sets select
+(same press, same frame index), and builds each frame's reconstruction target as the model
+sees it: the configured input normalisation (`diff` by default), patches of
+`model.patch_size`, and the per-patch standardisation of `model.norm_pix_loss`. The mean
+squared difference between a patch's target with noise and without it is what a model would
+still pay on that patch if it predicted the clean patch exactly: about the share of the loss
+that no model can remove (an estimate: the best prediction given the clean frame can shrink a
+little towards the patch mean, and a real model does not see the hidden patch at all). It is
+reported on the patches the press touched (at least half of the patch in the true contact)
+and on the untouched ones, whose clean target is nearly flat, so their noise is all of it.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import sys
+import tempfile
+from pathlib import Path
+
+import numpy as np
+
+from tacmae_jax import config as config_lib
+from tacmae_jax.data import dataset
+from tacmae_jax.sim import pipeline
+
+_EPS = 1e-6  # losses.NORM_PIX_EPS
+
+
+def patches(x: np.ndarray, p: int) -> np.ndarray:
+    """`[n, H, W, C]` -> `[n, N, p * p * C]`, row-major patches (as `patches.patchify`)."""
+    n, h, w, c = x.shape
+    x = x.reshape(n, h // p, p, w // p, p, c).transpose(0, 1, 3, 2, 4, 5)
+    return x.reshape(n, (h // p) * (w // p), p * p * c)
+
+
+def norm_pix(t: np.ndarray) -> np.ndarray:
+    """Per-patch standardisation with the unbiased variance, as `losses.normalize_targets`."""
+    return (t - t.mean(-1, keepdims=True)) / np.sqrt(t.var(-1, ddof=1, keepdims=True) + _EPS)
+
+
+def targets(ds, cfg) -> dict[tuple[str, int], tuple[np.ndarray, np.ndarray]]:
+    """(press, frame index) -> (norm_pix targets `[N, D]`, touched share of each patch `[N]`)
+    of a data set's adequate-contact frames."""
+    sel = ds.select(role="adequate")
+    x = dataset.normalize_images(sel.images(), sel.references(), cfg.data.normalize)
+    p = cfg.model.patch_size
+    t = patches(x, p)
+    t = norm_pix(t) if cfg.model.norm_pix_loss else t
+    touched = patches(sel.true_masks()[..., None].astype(np.float32), p).mean(-1)
+    keys = zip(sel.event_ids, np.asarray(sel.column("frame_index")).astype(int), strict=True)
+    return {(e, int(f)): (t[i], touched[i]) for i, (e, f) in enumerate(keys)}
+
+
+def measure(cfg, workdir: Path, workers: int) -> dict:
+    sets = {}
+    for noise in (True, False):
+        c = config_lib.replace(
+            cfg, data={"synth": dataclasses.replace(cfg.data.synth, noise=noise)}
+        )
+        out = pipeline.synthesize(c, workdir / f"noise_{noise}", progress=False, workers=workers)
+        sets[noise] = targets(dataset.load_dataset(out), c)
+    both = sorted(set(sets[True]) & set(sets[False]))
+    touched_sq, untouched_sq = [], []
+    for k in both:
+        (tn, share), (tc, _) = sets[True][k], sets[False][k]
+        sq = ((tn - tc) ** 2).mean(-1)
+        touched_sq.append(sq[share >= 0.5])
+        untouched_sq.append(sq[share < 0.5])
+    touched, untouched = np.concatenate(touched_sq), np.concatenate(untouched_sq)
+    allp = np.concatenate([touched, untouched])
+    return {
+        "frames": len(both),
+        "frames_noisy_set": len(sets[True]),
+        "frames_clean_set": len(sets[False]),
+        "patches_touched": int(touched.size),
+        "patches_untouched": int(untouched.size),
+        "floor_all": float(allp.mean()),
+        "floor_touched": float(touched.mean()),
+        "floor_touched_median": float(np.median(touched)),
+        "floor_untouched": float(untouched.mean()),
+        "untouched_share": float(untouched.size / allp.size),
+    }
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--config", default="configs/default.py")
+    ap.add_argument("--events-per-class", type=int, default=4)
+    ap.add_argument("--workers", type=int, default=0, help="0: one per CPU core")
+    ap.add_argument("--out", default=None, help="write the result as JSON here")
+    args = ap.parse_args(argv)
+    cfg = config_lib.load_config(args.config)
+    s = dataclasses.replace(cfg.data.synth, events_per_class=args.events_per_class)
+    cfg = config_lib.replace(cfg, data={"synth": s})
+    with tempfile.TemporaryDirectory() as tmp:
+        row = measure(cfg, Path(tmp), args.workers)
+    row = {"config": args.config, "events_per_class": args.events_per_class, **row}
+    print("  ".join(f"{k} {v:.3f}" if isinstance(v, float) else f"{k} {v}" for k, v in row.items()))
+    if args.out:
+        Path(args.out).parent.mkdir(parents=True, exist_ok=True)
+        Path(args.out).write_text(json.dumps(row, indent=1) + "\n")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
