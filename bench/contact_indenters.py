@@ -18,11 +18,10 @@ calibration (`sim.indenters.Conditions`).
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 import time
-from pathlib import Path
 
+from tacmae_jax.benchmark.report import row_line, write_json
 from tacmae_jax.config import Config
 from tacmae_jax.sim import indenters
 
@@ -67,16 +66,9 @@ def main(argv: list[str] | None = None) -> int:
                     "seconds": round(time.time() - t, 1),
                 }
             )
-            print(
-                "  ".join(
-                    f"{k} {v:.3f}" if isinstance(v, float) else f"{k} {v}"
-                    for k, v in rows[-1].items()
-                ),
-                flush=True,
-            )
+            print(row_line(rows[-1]), flush=True)
     if args.out:
-        Path(args.out).parent.mkdir(parents=True, exist_ok=True)
-        Path(args.out).write_text(json.dumps(rows, indent=1) + "\n")
+        write_json(args.out, rows)
     return 0
 
 

@@ -19,14 +19,13 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import json
 import sys
 import time
-from pathlib import Path
 
 import cv2
 import numpy as np
 
+from tacmae_jax.benchmark.report import row_line, write_json
 from tacmae_jax.config import Config
 from tacmae_jax.data import calibrate, contact, real_presses
 
@@ -112,15 +111,9 @@ def main(argv: list[str] | None = None) -> int:
     for sensor in args.sensors.split(","):
         for row in bench_sensor(sensor, cfg.data.contact, not args.no_calibrate):
             rows.append(row)
-            print(
-                "  ".join(
-                    f"{k} {v:.3f}" if isinstance(v, float) else f"{k} {v}" for k, v in row.items()
-                ),
-                flush=True,
-            )
+            print(row_line(row), flush=True)
     if args.out:
-        Path(args.out).parent.mkdir(parents=True, exist_ok=True)
-        Path(args.out).write_text(json.dumps(rows, indent=1) + "\n")
+        write_json(args.out, rows)
     return 0
 
 

@@ -14,7 +14,6 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import itertools
-import json
 import sys
 import tempfile
 import time
@@ -24,6 +23,7 @@ import numpy as np
 
 from tacmae_jax import config as config_lib
 from tacmae_jax import data, sim
+from tacmae_jax.benchmark.report import write_json
 from tacmae_jax.data.writer import DatasetWriter, field_window
 from tacmae_jax.sim import synth
 
@@ -191,8 +191,7 @@ def main(argv: list[str] | None = None) -> int:
             flush=True,
         )
     if args.out:
-        Path(args.out).parent.mkdir(parents=True, exist_ok=True)
-        Path(args.out).write_text(json.dumps(results, indent=1) + "\n")
+        write_json(args.out, results)
     return 0
 
 

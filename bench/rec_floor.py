@@ -7,8 +7,8 @@ Synthesises the same presses twice, with the configured sensor noise and without
 renders the press, then the noise is drawn from the press's own generator after everything
 else, so both sets hold the same presses), keeps the adequate-contact frames both sets select
 (same press, same frame index), and builds each frame's reconstruction target as the model
-sees it: the configured input normalisation (`diff` by default), patches of
-`model.patch_size`, and the per-patch standardisation of `model.norm_pix_loss`. The mean
+sees it: the configured input normalisation (`diff` by default), `patches.patchify` at
+`model.patch_size`, and `losses.normalize_targets` where `model.norm_pix_loss` is set. The mean
 squared difference between a patch's target with noise and without it is what a model would
 still pay on that patch if it predicted the clean patch exactly: about the share of the loss
 that no model can remove (an estimate: the best prediction given the clean frame can shrink a
@@ -21,30 +21,18 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import json
 import sys
 import tempfile
 from pathlib import Path
 
+import jax.numpy as jnp
 import numpy as np
 
 from tacmae_jax import config as config_lib
+from tacmae_jax import losses, patches
+from tacmae_jax.benchmark.report import row_line, write_json
 from tacmae_jax.data import dataset
 from tacmae_jax.sim import pipeline
-
-_EPS = 1e-6  # losses.NORM_PIX_EPS
-
-
-def patches(x: np.ndarray, p: int) -> np.ndarray:
-    """`[n, H, W, C]` -> `[n, N, p * p * C]`, row-major patches (as `patches.patchify`)."""
-    n, h, w, c = x.shape
-    x = x.reshape(n, h // p, p, w // p, p, c).transpose(0, 1, 3, 2, 4, 5)
-    return x.reshape(n, (h // p) * (w // p), p * p * c)
-
-
-def norm_pix(t: np.ndarray) -> np.ndarray:
-    """Per-patch standardisation with the unbiased variance, as `losses.normalize_targets`."""
-    return (t - t.mean(-1, keepdims=True)) / np.sqrt(t.var(-1, ddof=1, keepdims=True) + _EPS)
 
 
 def targets(ds, cfg) -> dict[tuple[str, int], tuple[np.ndarray, np.ndarray]]:
@@ -53,9 +41,10 @@ def targets(ds, cfg) -> dict[tuple[str, int], tuple[np.ndarray, np.ndarray]]:
     sel = ds.select(role="adequate")
     x = dataset.normalize_images(sel.images(), sel.references(), cfg.data.normalize)
     p = cfg.model.patch_size
-    t = patches(x, p)
-    t = norm_pix(t) if cfg.model.norm_pix_loss else t
-    touched = patches(sel.true_masks()[..., None].astype(np.float32), p).mean(-1)
+    t = patches.patchify(jnp.asarray(x), p)  # the model's own targets
+    t = np.asarray(losses.normalize_targets(t) if cfg.model.norm_pix_loss else t)
+    touched = np.asarray(patches.patchify(jnp.asarray(sel.true_masks()[..., None], jnp.float32), p))
+    touched = touched.mean(-1)
     keys = zip(sel.event_ids, np.asarray(sel.column("frame_index")).astype(int), strict=True)
     return {(e, int(f)): (t[i], touched[i]) for i, (e, f) in enumerate(keys)}
 
@@ -104,10 +93,9 @@ def main(argv: list[str] | None = None) -> int:
     with tempfile.TemporaryDirectory() as tmp:
         row = measure(cfg, Path(tmp), args.workers)
     row = {"config": args.config, "events_per_class": args.events_per_class, **row}
-    print("  ".join(f"{k} {v:.3f}" if isinstance(v, float) else f"{k} {v}" for k, v in row.items()))
+    print(row_line(row))
     if args.out:
-        Path(args.out).parent.mkdir(parents=True, exist_ok=True)
-        Path(args.out).write_text(json.dumps(row, indent=1) + "\n")
+        write_json(args.out, row)
     return 0
 
 

@@ -6,6 +6,7 @@ ISA flags) and per table kind, between HTML-comment markers, and leaves the rest
 from __future__ import annotations
 
 import datetime
+import json
 import math
 import statistics
 from pathlib import Path
@@ -17,6 +18,20 @@ from tacmae_jax.benchmark.measure import DTYPES
 RESULTS_BEGIN, RESULTS_END = "<!-- bench:begin", "<!-- bench:end"
 TORCH_BEGIN, TORCH_END = "<!-- bench-torch:begin", "<!-- bench-torch:end"
 TORCH_HEADING = "## JAX against the PyTorch reference (issue 16)"
+
+
+def row_line(row: dict[str, Any]) -> str:
+    """One result row on a line, as the bench scripts print them: `key value` pairs, floats
+    to 3 decimals."""
+    return "  ".join(f"{k} {v:.3f}" if isinstance(v, float) else f"{k} {v}" for k, v in row.items())
+
+
+def write_json(path: str | Path, obj: Any) -> Path:
+    """`obj` as indented JSON at `path` (its folder made first), for the bench scripts' `--out`."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(json.dumps(obj, indent=1) + "\n")
+    return path
 
 
 def markdown_table(rows: list[dict], peaks: dict[str, float], peak_n: int = 2048) -> str:
