@@ -254,6 +254,38 @@ def test_share_of_peak_against_numpy():
     assert contact._share_of_peak(a, np.zeros_like(binary), 0.1).sum() == 0
 
 
+@pytest.mark.parametrize("channels", [1, 3, 4])
+def test_channel_mean_is_numpys_mean_to_the_bit(channels):
+    rng = np.random.default_rng(channels)
+    for scale in (1e-4, 1.0, 300.0):
+        x = (rng.normal(size=(33, 47, channels)) * scale).astype(np.float32)
+        np.testing.assert_array_equal(contact._channel_mean(x), x.mean(axis=-1))
+    x64 = rng.normal(size=(5, 6, 3))  # not float32: NumPy's own mean
+    np.testing.assert_array_equal(contact._channel_mean(x64), x64.mean(axis=-1))
+
+
+def test_a_prepared_reference_gives_the_same_masks():
+    ref = _background(120, 160)
+    frames = [_textured(ref, _disk(120, 160, r), seed=r) for r in (20, 35, 50)]
+    prepared = contact.prepare_reference(ref)
+    for f in frames:
+        np.testing.assert_array_equal(
+            contact.contact_mask(f, prepared), contact.contact_mask(f, ref)
+        )
+    np.testing.assert_array_equal(
+        contact.event_masks(frames, prepared),
+        np.stack(
+            [
+                contact.event_masks([f], ref, floor=contact.event_floor(frames, ref))[0]
+                for f in frames
+            ]
+        ),
+    )
+    assert contact.prepare_reference(prepared) is prepared
+    with pytest.raises(TacMAEError, match="differ in size"):
+        contact.contact_mask(frames[0][:60], prepared)
+
+
 def test_a_strong_contact_keeps_its_edge():
     # A blurred disk: the threshold in floors alone moves its edge outwards as the contrast
     # grows; a share of the peak keeps it where it is (within the blur's spread).

@@ -31,6 +31,7 @@ from tacmae_jax.data.contact import (
     evidence_maps,
     mask_iou,
     noise_floor,
+    prepare_reference,
     refine_edges,
 )
 from tacmae_jax.data.ingest import IMAGE_EXT, natural_key, read_image
@@ -145,6 +146,7 @@ def fit(
     base = base or ContactConfig()
     grid = GRID if grid is None else grid
     edge_grid = EDGE_GRID if edge_grid is None else edge_grid
+    reference = prepare_reference(reference)
     maps = [evidence_maps(f, reference, base) for f in frames]
     floor = min(noise_floor(tex, base) for tex, _ in maps)
     fine: dict[int, list] = {}  # the fine maps depend on the width alone of the searched settings

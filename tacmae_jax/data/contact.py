@@ -38,6 +38,8 @@ can be fitted to a sensor from labelled presses (`data.calibrate`).
 
 from __future__ import annotations
 
+import functools
+
 import cv2
 import numpy as np
 
@@ -55,6 +57,42 @@ def _as_float(img: np.ndarray) -> np.ndarray:
     return img.astype(np.float32)
 
 
+def _channel_mean(x: np.ndarray) -> np.ndarray:
+    """`x.mean(axis=-1)` of a float32 `[..., C]` array, the same values, without NumPy's slow
+    reduction over a short inner axis: for a few channels NumPy adds them one after another
+    in float32 and divides by the count, and so does this (about 14x faster on 3 channels)."""
+    c = x.shape[-1]
+    if x.dtype != np.float32 or not 1 <= c <= 8:
+        return x.mean(axis=-1)
+    s = x[..., 0].copy()
+    for k in range(1, c):
+        s += x[..., k]
+    s /= np.float32(c)
+    return s
+
+
+class _Reference:
+    """A no-contact reference prepared once for all the frames of a press: float32, and at
+    each working size resized, with its marker dots (the work every frame would redo)."""
+
+    def __init__(self, reference: np.ndarray):
+        self.image = _as_float(reference)
+        self._sized: dict = {}
+
+    def at(self, hw: tuple[int, int], contrast: float) -> tuple[np.ndarray, np.ndarray | None]:
+        key = (hw, contrast)
+        if key not in self._sized:
+            r = _resize(self.image, hw)
+            self._sized[key] = (r, marker_mask(r, contrast) if contrast > 0 else None)
+        return self._sized[key]
+
+
+def prepare_reference(reference) -> _Reference:
+    """A reference frame prepared for detecting many frames against it: pass the result
+    wherever a `reference` is asked for (the same masks, less work per frame)."""
+    return reference if isinstance(reference, _Reference) else _Reference(reference)
+
+
 def _work_shape(shape: tuple[int, int], width: int) -> tuple[int, int]:
     h, w = shape
     return max(1, round(h * width / w)), width
@@ -69,19 +107,27 @@ def _resize(img: np.ndarray, hw: tuple[int, int]) -> np.ndarray:
 
 def marker_mask(img: np.ndarray, contrast: float) -> np.ndarray:
     """Marker dots of a float `[h, w, C]` image: darker than `(1 - contrast)` x surround."""
-    gray = img.mean(axis=-1)
+    gray = _channel_mean(img)
     surround = cv2.blur(gray, (9, 9), borderType=cv2.BORDER_REFLECT)
     return gray < (1.0 - contrast) * surround
+
+
+@functools.lru_cache(maxsize=16)
+def _plane_basis(h: int, w: int) -> np.ndarray:
+    """`[h * w, 3]` float32: 1, x and y of each pixel, centred (read-only, shared)."""
+    ys, xs = np.mgrid[0:h, 0:w].astype(np.float32)
+    basis = np.stack([np.ones_like(xs), xs / w - 0.5, ys / h - 0.5], -1).reshape(-1, 3)
+    basis.setflags(write=False)
+    return basis
 
 
 def _plane(d: np.ndarray, keep: np.ndarray) -> np.ndarray:
     """Least-squares plane of each channel of `d [h, w, C]` over the pixels `keep`, `[h, w, C]`
     (a slow illumination gradient between reference and frame)."""
     h, w, c = d.shape
-    ys, xs = np.mgrid[0:h, 0:w].astype(np.float32)
-    basis = np.stack([np.ones_like(xs), xs / w - 0.5, ys / h - 0.5], -1).reshape(-1, 3)
-    sel = keep.reshape(-1)
-    b, y = basis[sel], d.reshape(-1, c)[sel]
+    basis = _plane_basis(h, w)
+    sel = keep.reshape(-1)  # np.compress: the rows of a boolean index, about 3x faster
+    b, y = np.compress(sel, basis, axis=0), np.compress(sel, d.reshape(-1, c), axis=0)
     if len(b) < 3:
         return np.zeros_like(d)
     coef = np.linalg.solve(b.T @ b + 1e-9 * np.eye(3, dtype=b.dtype), b.T @ y)  # normal equations
@@ -100,11 +146,12 @@ def _marker_free_blur(a: np.ndarray, keep: np.ndarray | None, k: int) -> np.ndar
 
 
 def _residual(
-    frame: np.ndarray, reference: np.ndarray, cfg: ContactConfig, width: int
+    frame: np.ndarray, reference: np.ndarray | _Reference, cfg: ContactConfig, width: int
 ) -> tuple[np.ndarray, np.ndarray | None]:
     """frame - reference at `width` px wide, `[h, w, C]` float32, less its fitted gain drift
     and illumination plane, and the weights of the marker-free pixels (`[h, w]`, or None)."""
-    f, r = _as_float(frame), _as_float(reference)
+    ref = prepare_reference(reference)
+    f, r = _as_float(frame), ref.image
     if f.shape != r.shape:
         raise TacMAEError(
             f"frame {f.shape[1]}x{f.shape[0]}x{f.shape[2]} and reference "
@@ -117,20 +164,24 @@ def _residual(
                 "not a tactile sensor image"
             )
     hw = _work_shape(f.shape[:2], width)
-    f, r = _resize(f, hw), _resize(r, hw)
+    f = _resize(f, hw)
+    r, r_markers = ref.at(hw, cfg.marker_contrast)
     d = f - r
     d = d - np.median(d.reshape(-1, d.shape[-1]), axis=0)
     keep = None
     if cfg.marker_contrast > 0:
-        markers = marker_mask(f, cfg.marker_contrast) | marker_mask(r, cfg.marker_contrast)
+        markers = marker_mask(f, cfg.marker_contrast) | r_markers
         keep = 1.0 - cv2.dilate(markers.astype(np.uint8), np.ones((3, 3), np.uint8))
         keep = keep.astype(np.float32)
     if cfg.drift_fit:  # gain and gradient from the field the first pass calls untouched
-        a = _blur(np.abs(d).mean(axis=-1), max(1, round(cfg.blur * width / cfg.work_width)))
+        a = _blur(_channel_mean(np.abs(d)), max(1, round(cfg.blur * width / cfg.work_width)))
         clear = a <= 2.0 * np.median(a)
         if keep is not None:
             clear &= keep > 0
-        gain = np.median(f[clear], axis=0) / np.maximum(np.median(r[clear], axis=0), 1e-3)
+        sel, c = clear.reshape(-1), f.shape[-1]
+        f_clear = np.compress(sel, f.reshape(-1, c), axis=0)
+        r_clear = np.compress(sel, r.reshape(-1, c), axis=0)
+        gain = np.median(f_clear, axis=0) / np.maximum(np.median(r_clear, axis=0), 1e-3)
         d = f / gain - r
         d = d - _plane(d, clear)
     return d, keep
@@ -148,8 +199,8 @@ def evidence_maps(
     if cfg.highpass > 0:
         low = cv2.GaussianBlur(d, (0, 0), cfg.highpass, borderType=cv2.BORDER_REFLECT)
         low = low.reshape(d.shape)
-    tex = _marker_free_blur(np.abs(d - low).mean(axis=-1), keep, cfg.blur)
-    smooth = np.abs(low).mean(axis=-1)
+    tex = _marker_free_blur(_channel_mean(np.abs(d - low)), keep, cfg.blur)
+    smooth = _channel_mean(np.abs(low))
     return tex, smooth
 
 
@@ -169,7 +220,7 @@ def edge_map(
         return None
     width = min(cfg.edge_width, np.asarray(frame).shape[1])
     d, keep = _residual(frame, reference, cfg, width)
-    a = _marker_free_blur(np.abs(d).mean(axis=-1), keep, max(1, round(_EDGE_BOX * width)))
+    a = _marker_free_blur(_channel_mean(np.abs(d)), keep, max(1, round(_EDGE_BOX * width)))
     return a, max(float(np.quantile(a, cfg.floor_quantile)), cfg.min_floor)
 
 
@@ -396,13 +447,13 @@ def _frame_mask(frame, reference, maps, floor: float, cfg: ContactConfig) -> np.
 def event_floor(frames, reference: np.ndarray, cfg: ContactConfig | None = None) -> float:
     """Noise floor of a press: the lowest of its frames' own floors (a press starts with
     little contact; a frame in full contact has no untouched field to measure it on)."""
-    cfg = cfg or ContactConfig()
+    cfg, reference = cfg or ContactConfig(), prepare_reference(reference)
     return min(noise_floor(evidence_maps(f, reference, cfg)[0], cfg) for f in frames)
 
 
 def event_fractions(frames, reference: np.ndarray, cfg: ContactConfig | None = None) -> list[float]:
     """Contact fraction of each frame of one press, all against the press's `event_floor`."""
-    cfg = cfg or ContactConfig()
+    cfg, reference = cfg or ContactConfig(), prepare_reference(reference)
     maps = [evidence_maps(f, reference, cfg) for f in frames]
     floor = min(noise_floor(tex, cfg) for tex, _ in maps)
     return [
@@ -417,7 +468,7 @@ def event_masks(
     """Contact mask of each frame of one press at the frames' size, bool `[n, H, W]`, all
     against the press's `event_floor` (as `event_fractions` measures them), or against a
     given `floor` (a sensor's, measured once on no-contact frames)."""
-    cfg = cfg or ContactConfig()
+    cfg, reference = cfg or ContactConfig(), prepare_reference(reference)
     maps = [evidence_maps(f, reference, cfg) for f in frames]
     if floor is None:
         floor = min(noise_floor(tex, cfg) for tex, _ in maps)
@@ -451,6 +502,7 @@ def _work_mask(
 ) -> tuple[np.ndarray, list]:
     """Filled contact mask at the working size, or the edge map's where edges are refined
     (uint8 0/1), and its kept contours."""
+    reference = prepare_reference(reference)
     tex, smooth = evidence_maps(frame, reference, cfg)
     work, kept = detect(tex, smooth, noise_floor(tex, cfg) if floor is None else floor, cfg)
     fine = _refined(work, frame, reference, cfg)
@@ -564,10 +616,11 @@ def evaluate(
         presses.setdefault(np.asarray(r).tobytes(), []).append(i)
     masks = [None] * len(frames)
     for idx in presses.values():
-        maps = [evidence_maps(frames[i], references[i], cfg) for i in idx]
+        ref = prepare_reference(references[idx[0]])
+        maps = [evidence_maps(frames[i], ref, cfg) for i in idx]
         floor = min(noise_floor(tex, cfg) for tex, _ in maps)
         for i, m in zip(idx, maps, strict=True):
-            work = _frame_mask(frames[i], references[i], m, floor, cfg)
+            work = _frame_mask(frames[i], ref, m, floor, cfg)
             h, w = true_masks[i].shape
             masks[i] = cv2.resize(work, (w, h), interpolation=cv2.INTER_NEAREST).astype(bool)
     ious, errs = [], []
