@@ -4,6 +4,7 @@ Numbers are never checked here (benchmarks are not unit tests), only that they a
 """
 
 import json
+import sys
 
 from tacmae_jax import benchmark, cli
 
@@ -109,8 +110,15 @@ def test_torch_table_reads_each_mask_ratio():
     from tacmae_jax.benchmark import report
 
     def row(fw, rep, mask, ips):
-        return {"framework": fw, "repeat": rep, "mask_ratio": mask, "train_images_per_s": ips,
-                "train_cpu_s_per_image": 0.05, "batch_size": 32, "other_load": 0.0}
+        return {
+            "framework": fw,
+            "repeat": rep,
+            "mask_ratio": mask,
+            "train_images_per_s": ips,
+            "train_cpu_s_per_image": 0.05,
+            "batch_size": 32,
+            "other_load": 0.0,
+        }
 
     rows = []
     for rep, (t, j) in enumerate([(100.0, 120.0), (90.0, 110.0), (95.0, 118.0)]):
@@ -121,3 +129,78 @@ def test_torch_table_reads_each_mask_ratio():
     assert line9.endswith("| ahead |")
     line1 = next(x for x in table.splitlines() if x.startswith("| 0.1 | 1 |"))
     assert "one pair" in line1
+
+
+def _dots_module(configs_dir):
+    import importlib.util
+
+    path = configs_dir.parent / "bench" / "dots.py"
+    spec = importlib.util.spec_from_file_location("bench_dots", path)
+    mod = importlib.util.module_from_spec(spec)
+    sys.modules[spec.name] = mod  # its dataclasses look their module up there
+    spec.loader.exec_module(mod)
+    return mod
+
+
+def test_dots_einsum_flops_and_canonical_layout_against_numpy(configs_dir):
+    import jax.numpy as jnp
+    import numpy as np
+    from jax import lax
+
+    dots = _dots_module(configs_dir)
+    rng = np.random.default_rng(0)
+    cases = [  # (lhs, rhs, dimension numbers): forward, input and weight gradients, attention
+        ((6, 4), (4, 5), (((1,), (0,)), ((), ()))),
+        ((6, 5), (4, 5), (((1,), (1,)), ((), ()))),
+        ((6, 4), (6, 5), (((0,), (0,)), ((), ()))),
+        ((2, 3, 7, 4), (2, 3, 4, 7), (((3,), (2,)), ((0, 1), (0, 1)))),
+        ((2, 7, 3, 4), (2, 7, 3, 4), (((1,), (1,)), ((0, 2), (0, 2)))),
+    ]
+    for lhs, rhs, dims in cases:
+        a = rng.standard_normal(lhs).astype(np.float32)
+        b = rng.standard_normal(rhs).astype(np.float32)
+        d = dots.Dot(lhs, rhs, dims, "float32", "float32")
+        want = np.asarray(lax.dot_general(jnp.asarray(a), jnp.asarray(b), dims))
+        np.testing.assert_allclose(np.einsum(d.einsum(), a, b), want, rtol=1e-5, atol=1e-5)
+        (lc, rc), (lb, rb) = dims
+        k = int(np.prod([lhs[i] for i in lc]))
+        assert d.flops == 2 * want.size * k  # one multiply-add per output element and k
+        cl, cr, cdims = dots.canonical(d)
+        assert cdims[0] == ((len(cl) - 1,), (len(cr) - 2,))  # [.., M, K] x [.., K, N]
+        assert (
+            2 * int(np.prod(cl)) * cr[-1] == d.flops and int(np.prod(cl[:-1])) * cr[-1] == want.size
+        )
+
+
+def test_dots_of_a_jitted_gradient_are_found_and_counted(configs_dir):
+    import jax
+    import jax.numpy as jnp
+
+    dots = _dots_module(configs_dir)
+
+    @jax.jit
+    def loss(x, w1, w2):
+        return jnp.sum(jax.jit(lambda h: h @ w2)(jnp.tanh(x @ w1)))
+
+    x, w1, w2 = jnp.ones((8, 3)), jnp.ones((3, 4)), jnp.ones((4, 2))
+    found = dots.jaxpr_dots(jax.make_jaxpr(jax.grad(loss, argnums=(1, 2)))(x, w1, w2))
+    # 2 forward dots; backward: dw2, dh (input gradient of the second), dw1 (none for x)
+    assert sum(found.values()) == 5
+    assert {d.flops for d in found} == {2 * 8 * 3 * 4, 2 * 8 * 4 * 2}
+    assert all(d.lhs_dtype == "float32" for d in found)
+
+
+def test_dots_bench_on_the_tiny_config_writes_rows_and_its_block(configs_dir, tmp_path):
+    import json
+
+    dots = _dots_module(configs_dir)
+    md, out = tmp_path / "RESULTS.md", tmp_path / "dots.json"
+    argv = ["--config", str(configs_dir / "tiny.py"), "--mask-ratio", "0.5", "--reps", "1"]
+    argv += ["--no-bf16", "--top", "3", "--out", str(out), "--results-md", str(md)]
+    assert dots.main(argv) == 0
+    (res,) = json.loads(out.read_text())["results"]
+    assert res["totals"]["dots"] == sum(r["count"] for r in res["rows"]) > 10
+    assert all(r["jax_us"] > 0 and r["jax_canonical_us"] > 0 for r in res["rows"])
+    text = md.read_text()
+    assert dots.HEADING in text and "<!-- bench-dots:begin" in text
+    assert text.count("\n| `") == 3  # the top 3 dots
