@@ -1,5 +1,5 @@
 """The CPU default: simulated fabrics, a small TacMAE, sized so that the whole protocol
-(`tacmae experiment`) finishes in about 20-40 minutes on 2 CPU cores, by the machine (5-8 of
+(`tacmae experiment`) finishes in about 15-30 minutes on 2 CPU cores, by the machine (4-8 of
 them simulate the data; learning rates are chosen per job on validation, x1 or x2.5, and the
 chosen run is the job's first seed).
 
