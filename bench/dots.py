@@ -48,79 +48,7 @@ BEGIN, END = "<!-- bench-dots:begin", "<!-- bench-dots:end"
 HEADING = "## Every dot of the step, alone: JAX against torch (issue 16)"
 
 
-@dataclasses.dataclass(frozen=True)
-class Dot:
-    """One `dot_general` of the step: operand shapes and dtypes, dimension numbers
-    `((lhs_contract, rhs_contract), (lhs_batch, rhs_batch))`, accumulation dtype or None."""
-
-    lhs: tuple[int, ...]
-    rhs: tuple[int, ...]
-    dims: tuple
-    lhs_dtype: str
-    rhs_dtype: str
-    accumulate: str | None = None
-
-    @property
-    def flops(self) -> int:
-        (_, rc), (_, rb) = self.dims
-        free_rhs = [d for i, d in enumerate(self.rhs) if i not in (*rc, *rb)]
-        return 2 * int(np.prod(self.lhs)) * int(np.prod(free_rhs, dtype=np.int64))
-
-    def einsum(self) -> str:
-        """The same contraction as an einsum string, output in dot_general's order (batch,
-        lhs free, rhs free)."""
-        (lc, rc), (lb, rb) = self.dims
-        letters = iter("abcdefghijklmnopqrstuvwxyz")
-        lhs = [next(letters) for _ in self.lhs]
-        rhs = [""] * len(self.rhs)
-        for i, j in zip(lc, rc, strict=True):
-            rhs[j] = lhs[i]
-        for i, j in zip(lb, rb, strict=True):
-            rhs[j] = lhs[i]
-        rhs = [c or next(letters) for c in rhs]
-        out = [lhs[i] for i in lb]
-        out += [c for i, c in enumerate(lhs) if i not in (*lc, *lb)]
-        out += [c for j, c in enumerate(rhs) if j not in (*rc, *rb)]
-        return f"{''.join(lhs)},{''.join(rhs)}->{''.join(out)}"
-
-    def describe(self) -> str:
-        return f"{self.einsum()} {list(self.lhs)}x{list(self.rhs)}"
-
-
-def jaxpr_dots(closed_jaxpr) -> dict[Dot, int]:
-    """Every `dot_general` of a jaxpr and the jaxprs nested in it (jit, custom gradients,
-    custom vmap rules), with how many times each occurs. A loop's body counts once."""
-    found: dict[Dot, int] = {}
-
-    def walk(jaxpr) -> None:
-        for eqn in jaxpr.eqns:
-            if eqn.primitive.name == "dot_general":
-                lhs, rhs = (v.aval for v in eqn.invars[:2])
-                pet = eqn.params.get("preferred_element_type")
-                dims = tuple(
-                    tuple(tuple(int(i) for i in d) for d in p)
-                    for p in eqn.params["dimension_numbers"]
-                )
-                d = Dot(
-                    tuple(lhs.shape),
-                    tuple(rhs.shape),
-                    dims,
-                    str(lhs.dtype),
-                    str(rhs.dtype),
-                    None if pet is None else str(np.dtype(pet)),
-                )
-                found[d] = found.get(d, 0) + 1
-            for v in eqn.params.values():
-                for sub in v if isinstance(v, (list, tuple)) else (v,):
-                    inner = getattr(sub, "jaxpr", sub)
-                    if hasattr(inner, "eqns"):
-                        walk(inner)
-
-    walk(closed_jaxpr.jaxpr)
-    return found
-
-
-def step_dots(cd, spec: measure.RowSpec) -> dict[Dot, int]:
+def step_dots(cd, spec: measure.RowSpec) -> dict[measure.Dot, int]:
     """The dots of the train step of `spec` (a row of the throughput benchmark)."""
     import jax
     import jax.numpy as jnp
@@ -135,15 +63,20 @@ def step_dots(cd, spec: measure.RowSpec) -> dict[Dot, int]:
         "label": jnp.zeros((b,), jnp.int32),
     }
     state = create_state(model, tx, jax.random.key(0))
-    traced = make_train_step(model, tx).trace(state, batch, jax.random.key(1))  # jitted: no
-    return jaxpr_dots(traced.jaxpr)  # make_jaxpr around it (its compiler options are top-level)
+    # the step is jitted with compiler options, which only a top-level jit may carry: trace
+    # it (make_jaxpr around it would nest it)
+    traced = make_train_step(model, tx).trace(state, batch, jax.random.key(1))
+    return measure.jaxpr_dots(traced.jaxpr)
 
 
-def canonical(d: Dot) -> tuple[tuple, tuple, tuple]:
+def canonical(d: measure.Dot) -> tuple[tuple, tuple, tuple]:
     """Operand shapes and dimension numbers of `d` as `[B, M, K] x [B, K, N]` (no batch:
     `[M, K] x [K, N]`): the same FLOPs with neither operand transposed."""
     (lc, rc), (lb, rb) = d.dims
-    size = lambda shape, idx: int(np.prod([shape[i] for i in idx], dtype=np.int64))  # noqa: E731
+
+    def size(shape, idx) -> int:
+        return int(np.prod([shape[i] for i in idx], dtype=np.int64))
+
     bsz = size(d.lhs, lb)
     m = size(d.lhs, [i for i in range(len(d.lhs)) if i not in (*lc, *lb)])
     k = size(d.lhs, lc)
@@ -178,7 +111,7 @@ def time_jax(lhs, rhs, dims, dtype: str, accumulate: str | None, reps: int) -> f
     return _median_time(lambda: f(a, b).block_until_ready(), reps)
 
 
-def time_torch(d: Dot, reps: int) -> float | None:
+def time_torch(d: measure.Dot, reps: int) -> float | None:
     """Seconds of `torch.einsum` of the same contraction in float32, or None without torch."""
     try:
         import torch
@@ -192,7 +125,7 @@ def time_torch(d: Dot, reps: int) -> float | None:
         return _median_time(lambda: torch.einsum(spec, a, b), reps)
 
 
-def _bf16_time(d: Dot, reps: int) -> float | None:
+def _bf16_time(d: measure.Dot, reps: int) -> float | None:
     """`time_jax` of the bf16 form, or None where XLA:CPU runs no such lone dot (a CPU
     without bf16 units: "Unsupported element type for DotThunk", BF16 x BF16 = F32)."""
     import jax
@@ -205,7 +138,9 @@ def _bf16_time(d: Dot, reps: int) -> float | None:
         return None
 
 
-def measure_dots(dots: dict[Dot, int], reps: int, bf16: bool = True) -> list[dict[str, Any]]:
+def measure_dots(
+    dots: dict[measure.Dot, int], reps: int, bf16: bool = True
+) -> list[dict[str, Any]]:
     """One row per distinct dot: its count per step, GFLOP, and microseconds in each form."""
     rows = []
     for d, count in sorted(dots.items(), key=lambda kv: -kv[0].flops * kv[1]):
@@ -306,19 +241,14 @@ def main(argv: list[str] | None = None) -> int:
     from tacmae_jax import hardware
 
     threads = args.threads or hardware.usable_cores()
-    try:
-        import torch
-
-        torch.set_num_threads(threads)
-    except ImportError:
-        print("torch not installed (pip install -e '.[bench]'): no torch column", file=sys.stderr)
     machine = machine_lib.machine_info()
     try:
         import torch
 
+        torch.set_num_threads(threads)
         machine["torch"] = torch.__version__
     except ImportError:
-        pass
+        print("torch not installed (pip install -e '.[bench]'): no torch column", file=sys.stderr)
     print(machine_line(machine), flush=True)
     results = []
     for ratio in args.mask_ratio:

@@ -37,6 +37,30 @@ def configs_dir():
     return ROOT / "configs"
 
 
+def _load_bench(name: str):
+    """`bench/<name>.py` as a module (registered in `sys.modules`: its dataclasses look
+    their module up there), loaded once per session."""
+    import importlib.util
+
+    key = f"bench_{name}"
+    if key not in sys.modules:
+        spec = importlib.util.spec_from_file_location(key, ROOT / "bench" / f"{name}.py")
+        mod = importlib.util.module_from_spec(spec)
+        sys.modules[key] = mod
+        try:
+            spec.loader.exec_module(mod)
+        except BaseException:
+            del sys.modules[key]
+            raise
+    return sys.modules[key]
+
+
+@pytest.fixture(scope="session")
+def bench_script():
+    """Loader of the bench scripts the tests run: `bench_script("dots").main([...])`."""
+    return _load_bench
+
+
 # --- data (test_synth, test_prepare, test_loader) -----------------------------------------
 
 

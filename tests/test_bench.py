@@ -4,9 +4,9 @@ Numbers are never checked here (benchmarks are not unit tests), only that they a
 """
 
 import json
-import sys
 
 from tacmae_jax import benchmark, cli
+from tacmae_jax.benchmark import measure
 
 REQUIRED = (
     "variant",
@@ -131,23 +131,12 @@ def test_torch_table_reads_each_mask_ratio():
     assert "one pair" in line1
 
 
-def _dots_module(configs_dir):
-    import importlib.util
-
-    path = configs_dir.parent / "bench" / "dots.py"
-    spec = importlib.util.spec_from_file_location("bench_dots", path)
-    mod = importlib.util.module_from_spec(spec)
-    sys.modules[spec.name] = mod  # its dataclasses look their module up there
-    spec.loader.exec_module(mod)
-    return mod
-
-
-def test_dots_einsum_flops_and_canonical_layout_against_numpy(configs_dir):
+def test_dots_einsum_flops_and_canonical_layout_against_numpy(bench_script):
     import jax.numpy as jnp
     import numpy as np
     from jax import lax
 
-    dots = _dots_module(configs_dir)
+    dots = bench_script("dots")
     rng = np.random.default_rng(0)
     cases = [  # (lhs, rhs, dimension numbers): forward, input and weight gradients, attention
         ((6, 4), (4, 5), (((1,), (0,)), ((), ()))),
@@ -159,7 +148,7 @@ def test_dots_einsum_flops_and_canonical_layout_against_numpy(configs_dir):
     for lhs, rhs, dims in cases:
         a = rng.standard_normal(lhs).astype(np.float32)
         b = rng.standard_normal(rhs).astype(np.float32)
-        d = dots.Dot(lhs, rhs, dims, "float32", "float32")
+        d = measure.Dot(lhs, rhs, dims, "float32", "float32")
         want = np.asarray(lax.dot_general(jnp.asarray(a), jnp.asarray(b), dims))
         np.testing.assert_allclose(np.einsum(d.einsum(), a, b), want, rtol=1e-5, atol=1e-5)
         (lc, rc), (lb, rb) = dims
@@ -172,28 +161,28 @@ def test_dots_einsum_flops_and_canonical_layout_against_numpy(configs_dir):
         )
 
 
-def test_dots_of_a_jitted_gradient_are_found_and_counted(configs_dir):
+def test_dots_of_a_jitted_gradient_are_found_and_counted():
     import jax
     import jax.numpy as jnp
-
-    dots = _dots_module(configs_dir)
 
     @jax.jit
     def loss(x, w1, w2):
         return jnp.sum(jax.jit(lambda h: h @ w2)(jnp.tanh(x @ w1)))
 
     x, w1, w2 = jnp.ones((8, 3)), jnp.ones((3, 4)), jnp.ones((4, 2))
-    found = dots.jaxpr_dots(jax.make_jaxpr(jax.grad(loss, argnums=(1, 2)))(x, w1, w2))
+    found = measure.jaxpr_dots(jax.make_jaxpr(jax.grad(loss, argnums=(1, 2)))(x, w1, w2))
     # 2 forward dots; backward: dw2, dh (input gradient of the second), dw1 (none for x)
     assert sum(found.values()) == 5
     assert {d.flops for d in found} == {2 * 8 * 3 * 4, 2 * 8 * 4 * 2}
     assert all(d.lhs_dtype == "float32" for d in found)
 
 
-def test_dots_bench_on_the_tiny_config_writes_rows_and_its_block(configs_dir, tmp_path):
+def test_dots_bench_on_the_tiny_config_writes_rows_and_its_block(
+    bench_script, configs_dir, tmp_path
+):
     import json
 
-    dots = _dots_module(configs_dir)
+    dots = bench_script("dots")
     md, out = tmp_path / "RESULTS.md", tmp_path / "dots.json"
     argv = ["--config", str(configs_dir / "tiny.py"), "--mask-ratio", "0.5", "--reps", "1"]
     argv += ["--no-bf16", "--top", "3", "--out", str(out), "--results-md", str(md)]

@@ -3,8 +3,6 @@
 from __future__ import annotations
 
 import dataclasses
-import importlib.util
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -13,19 +11,10 @@ from tacmae_jax.config import ContactConfig
 from tacmae_jax.data import calibrate, contact, real_presses
 from tacmae_jax.errors import TacMAEError
 
-_BENCH = Path(__file__).resolve().parents[1] / "bench" / "contact_real.py"
-
 
 @pytest.fixture(scope="module", params=real_presses.SENSORS)
 def presses(request):
     return real_presses.load(request.param)
-
-
-def _bench():
-    spec = importlib.util.spec_from_file_location("contact_real", _BENCH)
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
 
 
 def test_the_real_presses_load_with_their_circles(presses):
@@ -45,10 +34,10 @@ def test_the_real_presses_load_with_their_circles(presses):
     assert np.median(d[masks]) > 5 * np.median(d[~masks])
 
 
-def test_defaults_find_the_real_contacts(presses):
+def test_defaults_find_the_real_contacts(presses, bench_script):
     # The default detector on every real press of both sensors, against the annotated circles
     # and against the plain fixed-threshold detector a user would write first.
-    bench = _bench()
+    bench = bench_script("contact_real")
     truth = presses.masks()
     ours = [contact.contact_mask(f, presses.reference) for f in presses.frames]
     plain = [bench.fixed_threshold(f, presses.reference) for f in presses.frames]
@@ -112,4 +101,3 @@ def test_calibrate_contact_on_real_presses(tmp_path):
 def test_an_unknown_sensor_is_named():
     with pytest.raises(TacMAEError, match="sensor 'digit' is not one of gelsight, gelsight_mini"):
         real_presses.load("digit")
-

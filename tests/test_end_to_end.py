@@ -70,7 +70,9 @@ def test_experiment_rejects_unknown_variant(tmp_path, configs_dir, capsys):
     assert "unknown variant 'bert'" in capsys.readouterr().err
 
 
-def test_tiny_experiment_end_to_end_and_resume(tmp_path, configs_dir, tiny_data, capsys):
+def test_tiny_experiment_end_to_end_and_resume(
+    tmp_path, configs_dir, tiny_data, capsys, bench_script
+):
     work = tmp_path / "exp"
     argv = [
         "experiment",
@@ -150,12 +152,10 @@ def test_tiny_experiment_end_to_end_and_resume(tmp_path, configs_dir, tiny_data,
     assert (work / "runs" / "tacmae" / "seed0" / "export" / "encoder").is_dir()
     # bench/head_visible.py re-scores the exported heads by another path: on every patch and
     # on the detected contact it gives the experiment's own numbers
-    import runpy
-
-    bench = runpy.run_path(str(configs_dir.parent / "bench" / "head_visible.py"))
+    bench = bench_script("head_visible")
     out = tmp_path / "head.json"
     argv_b = ["--run", str(work), "--data", str(tiny_data), "--draws", "2", "--out", str(out)]
-    assert bench["main"](argv_b + ["--ratios", "0.5"]) == 0
+    assert bench.main(argv_b + ["--ratios", "0.5"]) == 0
     head = json.loads(out.read_text())
     for job in ("tacmae", "vit"):
         got = head["jobs"][job]
@@ -169,7 +169,7 @@ def test_tiny_experiment_end_to_end_and_resume(tmp_path, configs_dir, tiny_data,
             ), (job, mode)
         assert "random 0.5" in got["partial/test"]["minus_all"]
     assert "| tacmae (" in out.with_suffix(".md").read_text()
-    assert bench["main"](argv_b + ["--jobs", "nothing"]) == 2  # one line, no traceback
+    assert bench.main(argv_b + ["--jobs", "nothing"]) == 2  # one line, no traceback
     # resume: a finished job is kept, a removed one is redone
     keep = (work / "runs" / "tacmae" / "result.json").read_text()
     (work / "runs" / "cao" / "result.json").unlink()

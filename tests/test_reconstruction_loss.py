@@ -43,22 +43,17 @@ def test_loss_by_contact_matches_numpy_and_splits_the_hidden_patches(tiny_cfg):
     assert np.isnan(none["rec_touched"]) and none["untouched_share"] == 1.0
 
 
-
-def test_rec_floor_compares_the_same_presses_with_and_without_noise(tmp_path, configs_dir):
+def test_rec_floor_compares_the_same_presses_with_and_without_noise(
+    tmp_path, configs_dir, bench_script
+):
     # bench/rec_floor.py: the noise-free twin of a data set holds the same presses (taxim's
     # noise is drawn last), so the targets of a touched patch differ by the noise alone: far
     # less than an untouched patch's, whose clean target is nearly flat, and far below the
     # 2.0 two unrelated standardised patches would differ by.
-    import importlib.util
-    from pathlib import Path
-
     from tacmae_jax import config as config_lib
 
-    bench = Path(__file__).resolve().parents[1] / "bench" / "rec_floor.py"
-    spec = importlib.util.spec_from_file_location("rec_floor", bench)
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    row = mod.measure(config_lib.load_config(str(configs_dir / "tiny.py")), tmp_path, workers=1)
+    cfg = config_lib.load_config(str(configs_dir / "tiny.py"))
+    row = bench_script("rec_floor").measure(cfg, tmp_path, workers=1)
     assert row["frames"] > 0 and row["patches_touched"] > 0 and row["patches_untouched"] > 0
     assert 0.0 < row["floor_touched"] < row["floor_untouched"] < 1.0
     assert row["floor_touched"] < 0.2

@@ -87,12 +87,8 @@ def test_report_on_the_tiny_data_set(tiny_data_dir, tmp_path):
     json.dumps(r)  # the bench script writes it as JSON
 
 
-def test_bench_script_writes_json_and_markdown(tiny_data_dir, tmp_path):
-    import runpy
-    from pathlib import Path
-
-    bench = Path(__file__).parents[1] / "bench" / "data_signal.py"
-    main = runpy.run_path(str(bench))["main"]
+def test_bench_script_writes_json_and_markdown(tiny_data_dir, tmp_path, bench_script):
+    main = bench_script("data_signal").main
     out = tmp_path / "signal.json"
     assert main(["--data", str(tiny_data_dir), "--out", str(out)]) == 0
     report = json.loads(out.read_text())

@@ -4,9 +4,6 @@ the machine meter reads the CPU flags that key the benchmark's tables.
 
 The torch tests are skipped when torch is not installed (`pip install -e '.[bench]'`)."""
 
-import importlib.util
-import sys
-from pathlib import Path
 
 import jax
 import jax.numpy as jnp
@@ -52,19 +49,14 @@ def test_machine_meter_parses_model_and_flags(tmp_path):
     assert machine.cpu_generation("model name\t: AMD EPYC\n") == {}
 
 
-def _reference():
+def _reference(bench_script):
     pytest.importorskip("torch")
-    path = Path(__file__).parents[1] / "bench" / "torch_reference.py"
-    spec = importlib.util.spec_from_file_location("torch_reference", path)
-    mod = importlib.util.module_from_spec(spec)
-    sys.modules.setdefault("torch_reference", mod)
-    spec.loader.exec_module(mod)
-    return mod
+    return bench_script("torch_reference")
 
 
 @pytest.mark.parametrize("ratio", [0.5, 0.75])
-def test_torch_reference_matches_jax_params_and_forward_flops(configs_dir, ratio):
-    tr = _reference()
+def test_torch_reference_matches_jax_params_and_forward_flops(configs_dir, bench_script, ratio):
+    tr = _reference(bench_script)
     cd = config_lib.load_configdict(str(configs_dir / "tiny.py"))
     cfg, model, _, images, labels = tr.build(cd, ratio, batch_size=4)
     shape = (*cfg.data.image_size, cfg.data.channels)
@@ -82,8 +74,8 @@ def test_torch_reference_matches_jax_params_and_forward_flops(configs_dir, ratio
     assert tr.forward_matmul_flops(explicit, images, labels, ratio) == jax_flops > 0
 
 
-def test_torch_reference_trains_and_sdpa_equals_written_attention(configs_dir):
-    tr = _reference()
+def test_torch_reference_trains_and_sdpa_equals_written_attention(configs_dir, bench_script):
+    tr = _reference(bench_script)
     torch = tr.torch
     cd = config_lib.load_configdict(str(configs_dir / "tiny.py"))
     cfg, model, opt, images, labels = tr.build(cd, 0.5, batch_size=8)

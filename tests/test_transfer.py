@@ -2,7 +2,6 @@
 and the `Classifier` inference API (round trip, same predictions as the batch evaluator)."""
 
 import json
-from pathlib import Path
 
 import jax
 import jax.numpy as jnp
@@ -268,15 +267,13 @@ def test_classifier_preprocesses_raw_sensor_frames(tiny_study, tiny_run):
     np.testing.assert_array_equal(zs.predict(test.images(), test.references()).label, want)
 
 
-def test_latency_benchmark_runs_at_a_tiny_size(tiny_study, tmp_path, capsys):
-    import runpy
-
+def test_latency_benchmark_runs_at_a_tiny_size(tiny_study, tmp_path, capsys, bench_script):
     out, _ = tiny_study
-    bench = runpy.run_path(str(Path(__file__).parents[1] / "bench" / "latency.py"))
+    bench = bench_script("latency")
     res_file = tmp_path / "lat.json"
     model = str(out / "models" / "tacmae" / "seed0")
     argv = ["--model", model, "--frames", "3", "--warmup", "1", "--render-hw", "48", "64"]
-    assert bench["main"]([*argv, "--out", str(res_file)]) == 0
+    assert bench.main([*argv, "--out", str(res_file)]) == 0
     row = json.loads(res_file.read_text())["rows"][0]
     assert row["kind"] == "vit" and row["predict_raw_frame"]["median_ms"] > 0
     assert "model only ms" in capsys.readouterr().out

@@ -20,6 +20,8 @@ import time
 from pathlib import Path
 from typing import Any
 
+import numpy as np
+
 from tacmae_jax.benchmark.machine import CpuMeter, cpu_info
 from tacmae_jax.errors import TacMAEError
 
@@ -290,30 +292,81 @@ def data_throughput(script: Path, config: str) -> dict | None:
         return json.loads(out.read_text())
 
 
+@dataclasses.dataclass(frozen=True)
+class Dot:
+    """One `dot_general` of a program: operand shapes and dtypes, dimension numbers
+    `((lhs_contract, rhs_contract), (lhs_batch, rhs_batch))`, accumulation dtype or None."""
+
+    lhs: tuple[int, ...]
+    rhs: tuple[int, ...]
+    dims: tuple
+    lhs_dtype: str
+    rhs_dtype: str
+    accumulate: str | None = None
+
+    @property
+    def flops(self) -> int:
+        (_, rc), (_, rb) = self.dims
+        free_rhs = [d for i, d in enumerate(self.rhs) if i not in (*rc, *rb)]
+        return 2 * int(np.prod(self.lhs)) * int(np.prod(free_rhs, dtype=np.int64))
+
+    def einsum(self) -> str:
+        """The same contraction as an einsum string, output in dot_general's order (batch,
+        lhs free, rhs free)."""
+        (lc, rc), (lb, rb) = self.dims
+        letters = iter("abcdefghijklmnopqrstuvwxyz")
+        lhs = [next(letters) for _ in self.lhs]
+        rhs = [""] * len(self.rhs)
+        for i, j in zip(lc, rc, strict=True):
+            rhs[j] = lhs[i]
+        for i, j in zip(lb, rb, strict=True):
+            rhs[j] = lhs[i]
+        rhs = [c or next(letters) for c in rhs]
+        out = [lhs[i] for i in lb]
+        out += [c for i, c in enumerate(lhs) if i not in (*lc, *lb)]
+        out += [c for j, c in enumerate(rhs) if j not in (*rc, *rb)]
+        return f"{''.join(lhs)},{''.join(rhs)}->{''.join(out)}"
+
+    def describe(self) -> str:
+        return f"{self.einsum()} {list(self.lhs)}x{list(self.rhs)}"
+
+
+def jaxpr_dots(closed_jaxpr) -> dict[Dot, int]:
+    """Every `dot_general` of a jaxpr and the jaxprs nested in it (jit, custom gradients,
+    custom vmap rules), with how many times each occurs. A loop's body counts once."""
+    found: dict[Dot, int] = {}
+
+    def walk(jaxpr) -> None:
+        for eqn in jaxpr.eqns:
+            if eqn.primitive.name == "dot_general":
+                lhs, rhs = (v.aval for v in eqn.invars[:2])
+                pet = eqn.params.get("preferred_element_type")
+                dims = tuple(
+                    tuple(tuple(int(i) for i in d) for d in p)
+                    for p in eqn.params["dimension_numbers"]
+                )
+                d = Dot(
+                    tuple(lhs.shape),
+                    tuple(rhs.shape),
+                    dims,
+                    str(lhs.dtype),
+                    str(rhs.dtype),
+                    None if pet is None else str(np.dtype(pet)),
+                )
+                found[d] = found.get(d, 0) + 1
+            for v in eqn.params.values():
+                for sub in v if isinstance(v, (list, tuple)) else (v,):
+                    inner = getattr(sub, "jaxpr", sub)
+                    if hasattr(inner, "eqns"):
+                        walk(inner)
+
+    walk(closed_jaxpr.jaxpr)
+    return found
+
+
 def matmul_flops(fn, *args) -> int:
     """FLOPs of the matmuls (`dot_general`) in `jax.make_jaxpr(fn)(*args)`, nested jaxprs
     (jit, custom gradients) included; 2 per multiply-add. Loops are not unrolled."""
     import jax
 
-    def prod(xs) -> int:
-        out = 1
-        for x in xs:
-            out *= int(x)
-        return out
-
-    def walk(jaxpr) -> int:
-        total = 0
-        for eqn in jaxpr.eqns:
-            if eqn.primitive.name == "dot_general":
-                lhs, rhs = (v.aval.shape for v in eqn.invars[:2])
-                (_, rc), (_, rb) = eqn.params["dimension_numbers"]
-                free_rhs = [d for i, d in enumerate(rhs) if i not in (*rc, *rb)]
-                total += 2 * prod(lhs) * prod(free_rhs)
-            for v in eqn.params.values():
-                for sub in v if isinstance(v, (list, tuple)) else (v,):
-                    inner = getattr(sub, "jaxpr", sub)
-                    if hasattr(inner, "eqns"):
-                        total += walk(inner)
-        return total
-
-    return walk(jax.make_jaxpr(fn)(*args).jaxpr)
+    return sum(d.flops * n for d, n in jaxpr_dots(jax.make_jaxpr(fn)(*args)).items())
