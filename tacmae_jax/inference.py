@@ -17,9 +17,12 @@ The model runs jitted: one program for single frames, one for padded batches.
 
 `predict(..., input="contact")` shows the model only the detected contact region (a robot's
 touch is a partial contact), as the evaluator's `contact` mode does (`evaluation.inputs`):
-the contact mask is detected on the model-size frame against its reference; a ViT sees the
-patches it covers as its visible set, a CNN the frame with untouched pixels set to the
-no-contact background.
+the contact mask is detected on the field at the resolution the frame is given in (the
+detector's working resolution: give the sensor's native frames) and resized to the model's
+size, as data preparation stores it (`contact/` of a data set); a ViT sees the patches it
+covers as its visible set, a CNN the frame with untouched pixels set to the no-contact
+background. Masks already at hand (a data set's `Dataset.contact_masks()`) can be passed as
+`masks=` instead.
 
 The detector measures contact in units of the sensor's noise floor (`data.contact`). By
 default each frame's floor is estimated on the frame itself, from its untouched field; a
@@ -240,8 +243,8 @@ class Classifier:
         x, r = self._model_size(frames, references)
         return normalize_images(x, r, self.normalize)
 
-    def _model_size(self, frames: np.ndarray, references: np.ndarray):
-        """uint8 frames and references at the model's size, both `[B, H, W, C]`."""
+    def _checked(self, frames: np.ndarray, references: np.ndarray):
+        """uint8 frames `[B, h, w, C]` and one reference per frame, as given."""
         frames, references = np.asarray(frames), np.asarray(references)
         for what, a in (("frame", frames), ("reference", references)):
             if a.dtype != np.uint8:
@@ -252,13 +255,49 @@ class Classifier:
             raise TacMAEError(
                 f"reference of shape {references.shape} does not match frame {frames.shape}"
             )
+        return frames, references
+
+    def _model_size(self, frames: np.ndarray, references: np.ndarray):
+        """uint8 frames and references at the model's size, both `[B, H, W, C]`."""
+        frames, references = self._checked(frames, references)
         x = np.stack([self._to_model_size(f, "frame") for f in frames])
         r = np.stack([self._to_model_size(f, "reference") for f in references])
         return x, r
 
+    def _fields(self, frames: np.ndarray, references: np.ndarray):
+        """uint8 frames and references cropped to the field at the resolution given (what
+        the detector sees; the model's size passes as is), `[B, h', w', C]`."""
+        from tacmae_jax.data.writer import field_window
+
+        frames, references = self._checked(frames, references)
+        if frames.shape[1:] == tuple(self.image_shape):
+            return frames, references
+        self._to_model_size(frames[0], "frame")  # the shape check
+        win = field_window(frames.shape[1:3], self.image_shape[:2], self.fit)
+        crop = (slice(None), *win)
+        return np.ascontiguousarray(frames[crop]), np.ascontiguousarray(references[crop])
+
+    def _model_masks(self, masks: np.ndarray, shape: tuple) -> np.ndarray:
+        """bool masks `[B, h, w]` of the frames as given (or of their field, or at the
+        model's size) -> the model's size, as the data-set writer resizes them."""
+        from tacmae_jax.data.contact import resize_mask
+        from tacmae_jax.data.writer import field_window
+
+        masks = np.asarray(masks)
+        h, w = self.image_shape[:2]
+        if masks.ndim == 2:
+            masks = masks[None]
+        if masks.ndim != 3 or len(masks) != shape[0]:
+            raise TacMAEError(f"masks of shape {masks.shape}: expected one [H, W] per frame")
+        if masks.shape[1:] == (h, w):
+            return masks.astype(bool)
+        if masks.shape[1:] == tuple(shape[1:3]):
+            masks = masks[(slice(None), *field_window(shape[1:3], (h, w), self.fit))]
+        return np.stack([resize_mask(m, (h, w)) for m in masks])
+
     def noise_floor(self, frames: np.ndarray, reference: np.ndarray, contact=None) -> float:
         """The detector's noise floor of a sensor (0-1 scale), measured on uint8 frames `[B, H,
-        W, 3]` of it against `reference` at the model's size, as `predict` sees them: the
+        W, 3]` of it against `reference` on the field as `predict` detects it: the
         lowest of the frames' own floors (`data.contact.event_floor`). Give no-contact frames
         (or a whole press, which starts with little contact) and pass the result to
         `predict(..., floor=...)`."""
@@ -266,7 +305,7 @@ class Classifier:
 
         frames = np.asarray(frames)
         frames = frames[None] if frames.ndim == 3 else frames
-        x, r = self._model_size(frames, np.asarray(reference))
+        x, r = self._fields(frames, np.asarray(reference))
         return event_floor(list(x), r[0], contact)
 
     def model_inputs(
@@ -276,10 +315,12 @@ class Classifier:
         input: str = "all",
         contact=None,
         floor: float | str | None = None,
+        masks: np.ndarray | None = None,
     ) -> tuple[np.ndarray, np.ndarray | None]:
         """(images, keep or None) of uint8 frames in input mode `all` or `contact`
         (`contact`: a `ContactConfig` for the detector; None: the calibrated defaults;
-        `floor`: the detector's noise floor, module docstring)."""
+        `floor`: the detector's noise floor, module docstring; `masks`: contact masks of the
+        frames, bool `[B, H, W]` at their size or the model's, instead of detecting them)."""
         from tacmae_jax.data.dataset import normalize_images
         from tacmae_jax.evaluation import inputs
 
@@ -289,23 +330,27 @@ class Classifier:
         images = normalize_images(x, r, self.normalize)
         if input == "all":
             return images, None
+        patch = self.net.model.cfg.patch_size if isinstance(self.net, ViTClassifier) else None
+        back = inputs.background(r, self.normalize)
+        if masks is not None:
+            found = self._model_masks(masks, np.shape(frames))
+            return inputs.model_inputs(input, images, found, back, patch)
+        fx, fr = self._fields(frames, references)
         events, given = None, None
         if isinstance(floor, str):
             if floor != "press":
                 raise TacMAEError(f"floor: '{floor}' is not 'press', a number or None")
-            if not all(np.array_equal(r[0], ri) for ri in r[1:]):
+            if not all(np.array_equal(fr[0], ri) for ri in fr[1:]):
                 raise TacMAEError("floor='press': the frames of a press share one reference")
-            events = ["press"] * len(x)
+            events = ["press"] * len(fx)
         elif floor is not None:
             given = floor
         try:  # the detector checks a given floor
-            masks = inputs.contact_masks(x, r, contact, events=events, floor=given)
+            found = inputs.contact_masks(fx, fr, contact, events=events, floor=given)
         except (TypeError, ValueError) as e:
             raise TacMAEError(f"floor: {e}") from None
-        patch = self.net.model.cfg.patch_size if isinstance(self.net, ViTClassifier) else None
-        return inputs.model_inputs(
-            input, images, masks, inputs.background(r, self.normalize), patch
-        )
+        found = self._model_masks(found, fx.shape)
+        return inputs.model_inputs(input, images, found, back, patch)
 
     # -- prediction ---------------------------------------------------------------------------
     def logits(self, images: np.ndarray, keep: np.ndarray | None = None) -> np.ndarray:
@@ -325,17 +370,20 @@ class Classifier:
         input: str = "all",
         contact=None,
         floor: float | str | None = None,
+        masks: np.ndarray | None = None,
     ) -> Prediction:
         """Label and probabilities of one uint8 frame `[H, W, 3]` (or a batch `[B, H, W, 3]`),
         seen whole (`input="all"`) or only where it touches (`"contact"`; `floor`: None, each
         frame's own noise floor; a number, the sensor's from `noise_floor`; "press", the batch
-        is one press against one reference: module docstring)."""
+        is one press against one reference: module docstring; `masks`: the frames' contact
+        masks, bool `[H, W]` or `[B, H, W]`, at their size or the model's, instead of
+        detecting them)."""
         frame = np.asarray(frame)
         single = frame.ndim == 3
         frames = frame[None] if single else frame
         ref = np.asarray(reference)
         refs = ref[None] if single and ref.ndim == 3 else ref
-        logits = self.logits(*self.model_inputs(frames, refs, input, contact, floor))
+        logits = self.logits(*self.model_inputs(frames, refs, input, contact, floor, masks))
         z = logits - logits.max(axis=-1, keepdims=True)
         probs = np.exp(z) / np.exp(z).sum(axis=-1, keepdims=True)
         labels = probs.argmax(axis=-1)

@@ -496,3 +496,28 @@ def test_small_balls_on_a_sensor_that_shades_4x_more():
     assert r["no_contact_max"] <= 0.002, r
     assert r["sphere"] >= 0.8, r
     assert r["sphere"] > off["sphere"] + 0.2, (r, off)
+
+
+def test_resize_mask_is_the_area_share_of_each_block():
+    rng = np.random.default_rng(3)
+    mask = rng.random((48, 64)) < 0.4
+    share = mask.reshape(12, 4, 16, 4).mean(axis=(1, 3))  # NumPy: each 4x4 block's share
+    np.testing.assert_array_equal(contact.resize_mask(mask, (12, 16)), share >= 0.5)
+    np.testing.assert_array_equal(contact.resize_mask(mask, (48, 64)), mask)
+
+
+def test_event_contact_is_event_fractions_and_their_masks_at_the_stored_size():
+    """What data preparation stores: the fractions of `event_fractions` bit for bit, and the
+    same detection's masks resized to the stored size (close to the frame-size masks of
+    `event_masks`, resized alike)."""
+    ref = _background(120, 160)
+    frames = [_textured(ref, _disk(120, 160, r), seed=r) for r in (20, 35, 50)]
+    fractions, masks = contact.event_contact(frames, ref, (30, 40))
+    assert fractions == contact.event_fractions(frames, ref)
+    assert masks.shape == (3, 30, 40) and masks.dtype == bool
+    np.testing.assert_allclose(masks.mean(axis=(1, 2)), fractions, atol=0.02)
+    full = contact.event_masks(frames, ref)
+    for m, f in zip(masks, full, strict=True):
+        want = contact.resize_mask(f, (30, 40))
+        assert (m & want).sum() / (m | want).sum() > 0.95
+    assert contact.event_contact([], ref, (30, 40))[1].shape == (0, 30, 40)

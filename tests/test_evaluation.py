@@ -279,14 +279,15 @@ def test_protocol_refuses_mismatched_data(tiny_cfg, tiny_run):
         protocol.evaluate_export(run, _toy_evdata(n=8, hw=(16, 16)), tiny_cfg.eval)
 
 
-def test_eval_masks_measure_each_press_on_its_own_floor(tiny_data_dir):
+def test_eval_masks_measure_each_press_on_its_own_floor(tiny_data_dir, monkeypatch):
     """Adequate frames (> 50% contact) have no untouched field to measure a noise floor on:
     the protocol's masks use the press's floor over all its stored frames, so they cover
     more of an adequate frame than of a partial one (per frame, the floor of a full contact
     is overestimated and its mask shrinks below the partial frames')."""
     from tacmae_jax import data
-    from tacmae_jax.evaluation import protocol
+    from tacmae_jax.evaluation import inputs, protocol
 
+    monkeypatch.setattr(inputs, "stored_masks_match", lambda ds, cfg=None: False)  # detect
     ds = data.load_dataset(tiny_data_dir)
     ev = protocol.load_eval_data(ds, "diff")
     for split in ("train", "test"):
@@ -295,3 +296,61 @@ def test_eval_masks_measure_each_press_on_its_own_floor(tiny_data_dir):
         true = ds.select(role="adequate", split=split).true_masks()
         iou = (adequate & true).sum() / (adequate | true).sum()
         assert iou > 0.7, (split, iou)
+
+
+def test_eval_uses_the_masks_stored_with_the_data_set_when_their_settings_match(
+    tiny_data_dir, tmp_path, monkeypatch
+):
+    """A synthesized data set keeps the detection that chose its frames, made at the render
+    size (`contact/`): the protocol reads those masks instead of detecting again on the small
+    stored frames, unless it is asked for other detector settings; a data set written before
+    the masks were kept (no `contact_mask` column) loads and is detected as before."""
+    import dataclasses
+    import shutil
+
+    from tacmae_jax import data
+    from tacmae_jax.config import ContactConfig
+    from tacmae_jax.errors import TacMAEError
+    from tacmae_jax.evaluation import inputs, protocol
+
+    ds = data.load_dataset(tiny_data_dir)
+    assert ds.has_contact_masks and inputs.stored_masks_match(ds)
+    stored = ds.contact_masks()
+    # the stored masks are the manifest's fractions, to the resize's rounding
+    assert np.abs(stored.mean(axis=(1, 2)) - ds.contact_fractions).mean() < 0.03
+    true = ds.true_masks()
+    assert (stored & true).sum() / (stored | true).sum() > 0.8
+    calls = []
+    real = inputs.contact_masks
+    monkeypatch.setattr(inputs, "contact_masks", lambda *a, **k: calls.append(1) or real(*a, **k))
+    ev = protocol.load_eval_data(ds, "diff")
+    assert not calls
+    for name in ev.masks:
+        role, split = name.split("/")
+        np.testing.assert_array_equal(ev.masks[name], ds.select(role, split).contact_masks())
+    other = dataclasses.replace(ContactConfig(), threshold=ContactConfig().threshold + 1)
+    protocol.load_eval_data(ds, "diff", contact=other, names=("partial/test",))
+    assert calls  # other settings than the data set's: detected again
+    # an older data set: the manifest without the column, no contact/ folder
+    old = tmp_path / "old"
+    shutil.copytree(tiny_data_dir, old)
+    shutil.rmtree(old / "contact")
+    lines = (old / "manifest.csv").read_text().splitlines()
+    col = lines[0].split(",").index("contact_mask")
+    (old / "manifest.csv").write_text(
+        "".join(",".join(c for i, c in enumerate(x.split(",")) if i != col) + "\n" for x in lines)
+    )
+    older = data.load_dataset(old)
+    assert not older.has_contact_masks and not inputs.stored_masks_match(older)
+    with pytest.raises(TacMAEError, match="stores no detected contact masks"):
+        older.contact_masks()
+    calls.clear()
+    sub = older.select("partial", "test")
+    np.testing.assert_array_equal(
+        inputs.dataset_masks(sub), real(sub.images(), sub.references(), events=sub.event_ids)
+    )
+    assert calls == [1]
+    # a manifest that names a mask file that is not there does not load
+    (old / "manifest.csv").write_text((tiny_data_dir / "manifest.csv").read_text())
+    with pytest.raises(TacMAEError, match="names missing file"):
+        data.load_dataset(old)

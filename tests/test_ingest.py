@@ -89,6 +89,9 @@ def test_folder_layout(tmp_path, tiny_cfg):
     assert len(ds.select(role="adequate")) > 0 and len(ds.select(role="partial")) > 0
     events = set(ds.event_ids)
     assert len(events) == 6 and "cotton__press0" in events
+    # the detection that chose the frames is stored with them, at the stored size
+    assert ds.has_contact_masks and ds.contact_masks().shape == (len(ds), 32, 32)
+    assert np.abs(ds.contact_masks().mean(axis=(1, 2)) - ds.contact_fractions).max() < 0.05
     info = json.loads((out / "dataset.json").read_text())
     assert info["source"] == "prepare" and info["skipped"] == []
     # contact grows with the square: fractions follow frame order within an event

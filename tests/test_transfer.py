@@ -192,10 +192,20 @@ def test_classifier_round_trip_matches_the_evaluator(tiny_study, tiny_cfg):
         np.testing.assert_allclose(one.probs, pred.probs[4], rtol=1e-4, atol=1e-6)
         # the touched region only: the evaluator's `contact` mode, frame for frame
         assert seed["modes"]["all"]["predictions"] == seed["predictions"]
-        part = clf.predict(frames, refs, input="contact", contact=tiny_cfg.data.contact)
+        # (the evaluator reads the masks the data set stores: its detection at render size)
+        from tacmae_jax.evaluation import inputs
+
+        stored = att.contact_masks()
+        part = clf.predict(frames, refs, input="contact", masks=stored)
         np.testing.assert_array_equal(part.label, seed["modes"]["contact"]["predictions"])
-        one = clf.predict(frames[4], refs[4], input="contact", contact=tiny_cfg.data.contact)
+        one = clf.predict(frames[4], refs[4], input="contact", masks=stored[4])
         np.testing.assert_allclose(one.probs, part.probs[4], rtol=1e-4, atol=1e-6)
+        # detected here: on the model-size frames, as an old data set's evaluation did
+        here = inputs.contact_masks(frames, refs, tiny_cfg.data.contact)
+        detected = clf.predict(frames, refs, input="contact", contact=tiny_cfg.data.contact)
+        np.testing.assert_array_equal(
+            detected.label, clf.predict(frames, refs, input="contact", masks=here).label
+        )
 
 
 def test_classifier_contact_floor_of_a_press(tiny_study, tiny_data_dir):
@@ -277,3 +287,35 @@ def test_latency_benchmark_runs_at_a_tiny_size(tiny_study, tmp_path, capsys, ben
     row = json.loads(res_file.read_text())["rows"][0]
     assert row["kind"] == "vit" and row["predict_raw_frame"]["median_ms"] > 0
     assert "model only ms" in capsys.readouterr().out
+
+
+def test_classifier_detects_contact_at_the_resolution_it_is_given(tiny_study, monkeypatch):
+    """A robot's frame at the sensor's size: the field is cropped and the contact detected on
+    it at that size, then resized to the model's as the data-set writer stores masks."""
+    from tacmae_jax.data.contact import resize_mask
+    from tacmae_jax.evaluation import inputs
+
+    out, _ = tiny_study
+    clf = tm.Classifier.load(out / "models" / "tacmae" / "seed0")
+    h, w = clf.image_shape[:2]
+    yy, xx = np.mgrid[: 4 * h, : 6 * w]  # wider than the model's field: cropped to 4h x 4w
+    rng = np.random.default_rng(0)
+    ref = np.clip(120 + rng.normal(0, 2, (4 * h, 6 * w, 3)), 0, 255).astype(np.uint8)
+    frame = np.clip(ref + rng.normal(0, 2, ref.shape), 0, 255).astype(np.uint8)
+    disk = (yy - 2 * h) ** 2 + (xx - 3.4 * w) ** 2 <= (1.2 * h) ** 2
+    frame[disk] = np.clip(rng.normal((200, 90, 60), 20, (disk.sum(), 3)), 0, 255)
+    seen = []
+    real = inputs.contact_masks
+    monkeypatch.setattr(
+        inputs, "contact_masks", lambda f, *a, **k: seen.append(f.shape) or real(f, *a, **k)
+    )
+    _, keep = clf.model_inputs(frame[None], ref[None], "contact")
+    assert seen == [(1, 4 * h, 4 * w, 3)]
+    field = disk[:, w : 5 * w]
+    want = inputs.visible_patches(resize_mask(field, (h, w))[None], clf.net.model.cfg.patch_size)
+    assert (keep == want).mean() > 0.9 and keep.sum() > 0
+    _, given = clf.model_inputs(frame[None], ref[None], "contact", masks=disk[None])
+    np.testing.assert_array_equal(given, want)
+    with pytest.raises(tm.TacMAEError, match="one \\[H, W\\] per frame"):
+        clf.model_inputs(frame[None], ref[None], "contact", masks=disk[None, None])
+

@@ -451,15 +451,19 @@ def event_floor(frames, reference: np.ndarray, cfg: ContactConfig | None = None)
     return min(noise_floor(evidence_maps(f, reference, cfg)[0], cfg) for f in frames)
 
 
-def event_fractions(frames, reference: np.ndarray, cfg: ContactConfig | None = None) -> list[float]:
-    """Contact fraction of each frame of one press, all against the press's `event_floor`."""
+def _press_masks(frames, reference, cfg: ContactConfig | None, floor: float | None) -> list:
+    """`_frame_mask` of each frame of one press against one floor: the press's `event_floor`
+    (its frames' maps are made once for both), or a given one."""
     cfg, reference = cfg or ContactConfig(), prepare_reference(reference)
     maps = [evidence_maps(f, reference, cfg) for f in frames]
-    floor = min(noise_floor(tex, cfg) for tex, _ in maps)
-    return [
-        float(_frame_mask(f, reference, m, floor, cfg).mean())
-        for f, m in zip(frames, maps, strict=True)
-    ]
+    if floor is None and maps:
+        floor = min(noise_floor(tex, cfg) for tex, _ in maps)
+    return [_frame_mask(f, reference, m, floor, cfg) for f, m in zip(frames, maps, strict=True)]
+
+
+def event_fractions(frames, reference: np.ndarray, cfg: ContactConfig | None = None) -> list[float]:
+    """Contact fraction of each frame of one press, all against the press's `event_floor`."""
+    return [float(m.mean()) for m in _press_masks(frames, reference, cfg, None)]
 
 
 def event_masks(
@@ -468,19 +472,32 @@ def event_masks(
     """Contact mask of each frame of one press at the frames' size, bool `[n, H, W]`, all
     against the press's `event_floor` (as `event_fractions` measures them), or against a
     given `floor` (a sensor's, measured once on no-contact frames)."""
-    cfg, reference = cfg or ContactConfig(), prepare_reference(reference)
-    maps = [evidence_maps(f, reference, cfg) for f in frames]
-    if floor is None:
-        floor = min(noise_floor(tex, cfg) for tex, _ in maps)
     h, w = np.asarray(frames[0]).shape[:2]
     return np.stack(
         [
-            cv2.resize(
-                _frame_mask(f, reference, m, floor, cfg), (w, h), interpolation=cv2.INTER_NEAREST
-            )
-            for f, m in zip(frames, maps, strict=True)
+            cv2.resize(m, (w, h), interpolation=cv2.INTER_NEAREST)
+            for m in _press_masks(frames, reference, cfg, floor)
         ]
     ).astype(bool)
+
+
+def resize_mask(mask: np.ndarray, hw: tuple[int, int]) -> np.ndarray:
+    """A 0/1 mask at any size -> bool `[H, W]`: a pixel is contact where at least half of
+    its area is (`cv2.INTER_AREA` of the mask)."""
+    m = cv2.resize(np.asarray(mask, np.float32), (hw[1], hw[0]), interpolation=cv2.INTER_AREA)
+    return m >= 0.5
+
+
+def event_contact(
+    frames, reference: np.ndarray, hw: tuple[int, int], cfg: ContactConfig | None = None
+) -> tuple[list[float], np.ndarray]:
+    """One detection of a press, both ways data preparation keeps it: each frame's contact
+    fraction (`event_fractions`, the same numbers) and its mask resized to the stored size
+    `hw` (`resize_mask`), bool `[n, H, W]`. Detecting at the frames' own resolution and
+    resizing the mask is what a stored data set's `contact/` masks are."""
+    found = _press_masks(frames, reference, cfg, None)
+    masks = np.stack([resize_mask(m, hw) for m in found]) if found else np.zeros((0, *hw), bool)
+    return [float(m.mean()) for m in found], masks
 
 
 def _filled_contours(binary: np.ndarray, min_area: float) -> tuple[np.ndarray, list]:

@@ -7,6 +7,8 @@ A data set is a folder::
     images/<event>/<frame>.png      lossless frames at the configured size
     references/<event>.png          the event's no-contact reference frame
     masks/<event>/<frame>.png       true contact masks (simulated data only)
+    contact/<event>/<frame>.png     detected contact masks: the detection that chose the
+                                    frame, made at the frames' own resolution, resized
 
 `dataset.json` is written last into a temporary folder that is then renamed, so a folder
 that loads is complete. `load_dataset` validates the manifest; `TrainLoader` delivers
@@ -33,6 +35,7 @@ COLUMNS = (
     "path",
     "reference",
     "mask",
+    "contact_mask",
     "label",
     "class_name",
     "event_id",
@@ -43,6 +46,7 @@ COLUMNS = (
     "role",
     "split",
 )
+OPTIONAL_COLUMNS = ("contact_mask",)  # data sets written before it load without it
 ROLES = ("adequate", "partial")
 SPLITS = ("train", "val", "test")
 NORMALIZE = ("raw", "diff")
@@ -170,6 +174,24 @@ class Dataset:
         names = [str(m) for m in self.column("mask")]
         if any(not m for m in names):
             raise TacMAEError(f"{self.root}: has no true contact masks (simulated data only)")
+        return self._masks(names)
+
+    @property
+    def has_contact_masks(self) -> bool:
+        """Whether every row has its detected contact mask stored (`contact/`)."""
+        return all(str(m) for m in self.column("contact_mask"))
+
+    def contact_masks(self) -> np.ndarray:
+        """The detected contact masks stored with the rows, bool `[n, H, W]`: the detection
+        at the frames' recorded resolution that measured `contact_fractions`, with the data
+        set's contact settings (`info["settings"]["contact"]`)."""
+        if not self.has_contact_masks:
+            raise TacMAEError(
+                f"{self.root}: stores no detected contact masks (written before they were kept)"
+            )
+        return self._masks([str(m) for m in self.column("contact_mask")])
+
+    def _masks(self, names: list[str]) -> np.ndarray:
         out = np.empty((len(names), *self.image_shape[:2]), bool)
         for i, name in enumerate(names):
             out[i] = read_png(self.root / name, (*self.image_shape[:2], 1))[..., 0] > 127
@@ -251,15 +273,16 @@ def read_manifest(root: Path, num_classes: int) -> dict[str, np.ndarray]:
         raise TacMAEError(f"{root}: no manifest.csv")
     with path.open(newline="") as f:
         reader = csv.DictReader(f)
-        missing = [c for c in COLUMNS if c not in (reader.fieldnames or [])]
+        have = reader.fieldnames or []
+        missing = [c for c in COLUMNS if c not in have and c not in OPTIONAL_COLUMNS]
         if missing:
             raise TacMAEError(f"{path}: missing column(s) {', '.join(missing)}")
         rows = [_parse_row(r, i + 2, path, num_classes) for i, r in enumerate(reader)]
     for r in rows:
-        for key in ("path", "reference"):
-            if not (root / r[key]).is_file():
+        for key in ("path", "reference", "contact_mask"):
+            if r.get(key) and not (root / r[key]).is_file():
                 raise TacMAEError(f"{path}: names missing file {root / r[key]}")
-    cols = {c: np.array([r[c] for r in rows]) for c in COLUMNS}
+    cols = {c: np.array([r.get(c, "") for r in rows]) for c in COLUMNS}
     cols["label"] = cols["label"].astype(np.int32).reshape(-1)
     cols["contact_fraction"] = cols["contact_fraction"].astype(np.float32).reshape(-1)
     cols["true_fraction"] = cols["true_fraction"].astype(np.float32).reshape(-1)

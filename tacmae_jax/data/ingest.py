@@ -28,7 +28,7 @@ import numpy as np
 from tqdm import tqdm
 
 from tacmae_jax.config import Config
-from tacmae_jax.data.contact import event_fractions
+from tacmae_jax.data.contact import event_contact
 from tacmae_jax.data.writer import DatasetWriter, field_window
 from tacmae_jax.errors import TacMAEError
 
@@ -279,10 +279,12 @@ def _store_event(
     ref = ref[window]
     frames = [f[window] for f in frames]
     try:
-        fractions = event_fractions(frames, ref, cfg.data.contact)
+        fractions, found = event_contact(frames, ref, cfg.data.image_size, cfg.data.contact)
     except TacMAEError as e:
         raise TacMAEError(f"{ev.source}: {e}") from e
-    w.add_event(eid, label, ev.placement, ref, frames, fractions, frame_indices=indices)
+    w.add_event(
+        eid, label, ev.placement, ref, frames, fractions, frame_indices=indices, contact_masks=found
+    )
     return fractions
 
 

@@ -21,6 +21,7 @@ import cv2
 import numpy as np
 
 from tacmae_jax.config import Config
+from tacmae_jax.data.contact import resize_mask
 from tacmae_jax.data.dataset import COLUMNS, FORMAT, ROLES, SPLITS, VERSION, read_info
 from tacmae_jax.data.select import assign_splits, select_frames
 from tacmae_jax.errors import TacMAEError
@@ -55,9 +56,8 @@ def to_stored(img: np.ndarray, hw: tuple[int, int], channels: int) -> np.ndarray
 
 
 def mask_to_stored(mask: np.ndarray, hw: tuple[int, int]) -> np.ndarray:
-    """A bool mask -> stored size (area share >= 0.5), uint8 0/255 `[H, W]`."""
-    m = cv2.resize(mask.astype(np.float32), (hw[1], hw[0]), interpolation=cv2.INTER_AREA)
-    return np.where(m >= 0.5, 255, 0).astype(np.uint8)
+    """A bool mask -> stored size (area share >= 0.5: `contact.resize_mask`), uint8 0/255."""
+    return np.where(resize_mask(mask, hw), 255, 0).astype(np.uint8)
 
 
 def _write_png(path: Path, img: np.ndarray) -> None:
@@ -198,11 +198,15 @@ class DatasetWriter:
         frame_indices: Sequence[int] | None = None,
         true_fractions: Sequence[float] | None = None,
         true_masks: Sequence[np.ndarray] | None = None,
+        contact_masks: Sequence[np.ndarray] | None = None,
         group: str = "",
     ) -> int:
         """Select frames of one event and write them; frames are cropped RGB uint8 at any size.
 
-        Returns the number of frames kept. The reference is written even if none is kept.
+        `contact_masks` are the detected contact of the frames (the detection `fractions` came
+        from, at any size: `contact.event_contact`), stored beside them for evaluation's
+        `contact` input mode; `true_masks` a simulator's true contact. Returns the number of
+        frames kept. The reference is written even if none is kept.
         """
         if event_id in self.groups:
             raise TacMAEError(f"event id '{event_id}' occurs twice")
@@ -221,16 +225,21 @@ class DatasetWriter:
             rel = f"images/{event_id}/{indices[i]:04d}.png"
             (self.tmp / rel).parent.mkdir(parents=True, exist_ok=True)
             _write_png(self.tmp / rel, to_stored(frames[i], hw, ch))
-            mask_rel = ""
+            mask_rel = contact_rel = ""
             if true_masks is not None:
                 mask_rel = f"masks/{event_id}/{indices[i]:04d}.png"
                 (self.tmp / mask_rel).parent.mkdir(parents=True, exist_ok=True)
                 _write_png(self.tmp / mask_rel, mask_to_stored(true_masks[i], hw))
+            if contact_masks is not None:
+                contact_rel = f"contact/{event_id}/{indices[i]:04d}.png"
+                (self.tmp / contact_rel).parent.mkdir(parents=True, exist_ok=True)
+                _write_png(self.tmp / contact_rel, mask_to_stored(contact_masks[i], hw))
             self.rows.append(
                 {
                     "path": rel,
                     "reference": ref_rel,
                     "mask": mask_rel,
+                    "contact_mask": contact_rel,
                     "label": label,
                     "class_name": self.class_names[label],
                     "event_id": event_id,

@@ -101,6 +101,31 @@ def contact_masks(
     return out
 
 
+def stored_masks_match(ds, cfg: ContactConfig | None = None) -> bool:
+    """Whether data-set view `ds` stores a detected contact mask for every row (`contact/`,
+    `Dataset.contact_masks`), made with the detector settings `cfg` (None: the defaults)."""
+    import dataclasses
+    import json
+
+    made = ds.info.get("settings", {}).get("contact")
+    want = json.loads(json.dumps(dataclasses.asdict(cfg or ContactConfig())))
+    return ds.has_contact_masks and made == want
+
+
+def dataset_masks(
+    ds, cfg: ContactConfig | None = None, workers: int = 1, per_press: bool = True
+) -> np.ndarray:
+    """Contact masks of the frames of data-set view `ds`, bool `[n, H, W]`: the masks stored
+    with it where they were detected with the settings `cfg` (`stored_masks_match`: the
+    detection that chose the frames, made at their recorded resolution), else detected now
+    on the stored frames (`contact_masks`; `per_press`: each press against its floor over
+    its stored frames, else each frame against its own)."""
+    if stored_masks_match(ds, cfg):
+        return ds.contact_masks()
+    events = ds.event_ids if per_press else None
+    return contact_masks(ds.images(), ds.references(), cfg, workers, events=events)
+
+
 def _detect(frames, reference, cfg, one_press: bool, floor: float | None = None) -> np.ndarray:
     """Masks of frames sharing `reference`: one press's (its floor), or each on its own, or
     all against a given `floor`."""

@@ -76,10 +76,12 @@ def load_eval_data(
     workers: int = 1,
     names: tuple[str, ...] | None = None,
 ) -> EvalData:
-    """Arrays of the protocol splits of a loaded `data.Dataset`, with contact masks detected
-    on the stored frames (`contact`: the detector's settings; `workers` processes, 0: one per
-    CPU core) and no-contact backgrounds. `names` (e.g. `("adequate/test", "partial/test")`)
-    loads only those role/split views; by default the protocol's, `IN_DISTRIBUTION` if any."""
+    """Arrays of the protocol splits of a loaded `data.Dataset`, with contact masks
+    (`inputs.dataset_masks`: those stored with the data set where they were made with the
+    detector settings `contact`, else detected on the stored frames in `workers` processes,
+    0: one per CPU core) and no-contact backgrounds. `names` (e.g. `("adequate/test",
+    "partial/test")`) loads only those role/split views; by default the protocol's,
+    `IN_DISTRIBUTION` if any."""
     splits, masks, backs = {}, {}, {}
     optional = () if names is not None else (IN_DISTRIBUTION,)
     for name in (*SPLITS, IN_DISTRIBUTION) if names is None else names:
@@ -91,13 +93,13 @@ def load_eval_data(
             raise TacMAEError(f"{source} has no {role}-contact frames in its {split} split")
         splits[name] = (sub.arrays(normalize), np.asarray(sub.labels, np.int32))
         backs[name] = inputs.background(sub.references(), normalize)
-    # Each press against its own noise floor, measured over all its stored frames (a press's
-    # frames share a split; its partial frames have the untouched field its full ones lack).
+    # The masks stored with the data set where they match `contact` (the detection that chose
+    # the frames), else each press against its own noise floor, measured over all its stored
+    # frames (a press's frames share a split; its partial frames have the untouched field its
+    # full ones lack).
     for split in sorted({name.split("/")[1] for name in splits}):
         sub = ds.select(split=split)
-        found = inputs.contact_masks(
-            sub.images(), sub.references(), contact, workers, events=sub.event_ids
-        )
+        found = inputs.dataset_masks(sub, contact, workers)
         roles = np.asarray(sub.column("role")).astype(str)
         for role in ("adequate", "partial"):
             if f"{role}/{split}" in splits:

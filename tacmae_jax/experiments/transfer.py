@@ -163,7 +163,7 @@ def _evaluate(
 def _attempt_inputs(net, att, normalize: str, cfg: Config) -> dict:
     """The attempts as each input mode shows them to `net`: `{mode: (images, keep)}`."""
     images, refs = att.arrays(normalize), att.references()
-    masks = inputs.contact_masks(att.images(), refs, cfg.data.contact)
+    masks = inputs.dataset_masks(att, cfg.data.contact, per_press=False)
     patch = net.model.cfg.patch_size if isinstance(net, finetune.ViTClassifier) else None
     back = inputs.background(refs, normalize)
     return {m: inputs.model_inputs(m, images, masks, back, patch) for m in inputs.MODES}

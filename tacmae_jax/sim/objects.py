@@ -36,7 +36,7 @@ from tqdm import tqdm
 
 from tacmae_jax import config as config_lib
 from tacmae_jax.config import Config, TransferConfig
-from tacmae_jax.data.contact import event_fractions
+from tacmae_jax.data.contact import event_contact
 from tacmae_jax.data.dataset import read_info
 from tacmae_jax.data.writer import DatasetWriter, field_window
 from tacmae_jax.errors import TacMAEError
@@ -345,14 +345,16 @@ def _write(w: DatasetWriter, ev: synth.SimEvent, cfg: Config, window, keep: list
     frames = ev.frames[(slice(None), *window)][keep]
     masks = ev.true_masks[(slice(None), *window)][keep]
     ref = ev.reference[window]
+    fractions, found = event_contact(frames, ref, cfg.data.image_size, cfg.data.contact)
     w.add_event(
         ev.spec.name,
         ev.spec.label,
         ev.spec.reach,
         ref,
         frames,
-        event_fractions(frames, ref, cfg.data.contact),
+        fractions,
         frame_indices=keep,
         true_fractions=masks.mean(axis=(1, 2)).tolist(),
         true_masks=masks,
+        contact_masks=found,
     )

@@ -18,7 +18,7 @@ from tqdm import tqdm
 
 from tacmae_jax import hardware
 from tacmae_jax.config import Config, SynthConfig
-from tacmae_jax.data.contact import event_fractions
+from tacmae_jax.data.contact import event_contact
 from tacmae_jax.data.dataset import load_dataset
 from tacmae_jax.data.writer import DatasetWriter, check_compatible, field_window, settings_match
 from tacmae_jax.errors import TacMAEError
@@ -34,6 +34,7 @@ def _measure_chunk(cfg: Config, chunk: list[synth.EventSpec], r: synth.Renderer)
         frames = ev.frames[(slice(None), *window)]
         masks = ev.true_masks[(slice(None), *window)]
         ref = ev.reference[window]
+        fractions, found = event_contact(frames, ref, cfg.data.image_size, cfg.data.contact)
         out.append(
             {
                 "event_id": ev.spec.name,
@@ -41,7 +42,8 @@ def _measure_chunk(cfg: Config, chunk: list[synth.EventSpec], r: synth.Renderer)
                 "placement": ev.spec.placement,
                 "reference": ref,
                 "frames": frames,
-                "fractions": event_fractions(frames, ref, cfg.data.contact),
+                "fractions": fractions,
+                "contact_masks": found,
                 "true_fractions": masks.mean(axis=(1, 2)).tolist(),
                 "true_masks": masks,
                 "group": "full" if ev.spec.reach == "full" else "partial",
