@@ -285,9 +285,9 @@ def test_eval_masks_measure_each_press_on_its_own_floor(tiny_data_dir, monkeypat
     more of an adequate frame than of a partial one (per frame, the floor of a full contact
     is overestimated and its mask shrinks below the partial frames')."""
     from tacmae_jax import data
-    from tacmae_jax.evaluation import inputs, protocol
+    from tacmae_jax.evaluation import protocol
 
-    monkeypatch.setattr(inputs, "stored_masks_match", lambda ds, cfg=None: False)  # detect
+    monkeypatch.setattr(data.Dataset, "contact_masks_match", lambda self, cfg=None: False)
     ds = data.load_dataset(tiny_data_dir)
     ev = protocol.load_eval_data(ds, "diff")
     for split in ("train", "test"):
@@ -314,7 +314,7 @@ def test_eval_uses_the_masks_stored_with_the_data_set_when_their_settings_match(
     from tacmae_jax.evaluation import inputs, protocol
 
     ds = data.load_dataset(tiny_data_dir)
-    assert ds.has_contact_masks and inputs.stored_masks_match(ds)
+    assert ds.has_contact_masks and ds.contact_masks_match()
     stored = ds.contact_masks()
     # the stored masks are the manifest's fractions, to the resize's rounding
     assert np.abs(stored.mean(axis=(1, 2)) - ds.contact_fractions).mean() < 0.03
@@ -341,7 +341,7 @@ def test_eval_uses_the_masks_stored_with_the_data_set_when_their_settings_match(
         "".join(",".join(c for i, c in enumerate(x.split(",")) if i != col) + "\n" for x in lines)
     )
     older = data.load_dataset(old)
-    assert not older.has_contact_masks and not inputs.stored_masks_match(older)
+    assert not older.has_contact_masks and not older.contact_masks_match()
     with pytest.raises(TacMAEError, match="stores no detected contact masks"):
         older.contact_masks()
     calls.clear()

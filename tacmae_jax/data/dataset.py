@@ -18,6 +18,7 @@ batches that are a pure function of `(seed, step)`.
 from __future__ import annotations
 
 import csv
+import dataclasses
 import json
 import queue
 import threading
@@ -27,6 +28,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from tacmae_jax.config import ContactConfig
 from tacmae_jax.errors import TacMAEError
 
 FORMAT = "tacmae-dataset"
@@ -181,15 +183,25 @@ class Dataset:
         """Whether every row has its detected contact mask stored (`contact/`)."""
         return all(str(m) for m in self.column("contact_mask"))
 
-    def contact_masks(self) -> np.ndarray:
-        """The detected contact masks stored with the rows, bool `[n, H, W]`: the detection
-        at the frames' recorded resolution that measured `contact_fractions`, with the data
-        set's contact settings (`info["settings"]["contact"]`)."""
+    def contact_masks_match(self, cfg: ContactConfig | None = None) -> bool:
+        """Whether every row has its detected mask stored and the data set was made with the
+        detector settings `cfg` (None: the defaults), so the stored masks are what `cfg`
+        finds at the recorded resolution."""
+        made = self.info.get("settings", {}).get("contact")
+        want = json.loads(json.dumps(dataclasses.asdict(cfg or ContactConfig())))
+        return self.has_contact_masks and made == want
+
+    def contact_masks(self, rows=None) -> np.ndarray:
+        """The detected contact masks stored with the rows (or with the view's `rows`, an
+        index array), bool `[n, H, W]`: the detection at the frames' recorded resolution that
+        measured `contact_fractions`, with the data set's contact settings
+        (`info["settings"]["contact"]`)."""
         if not self.has_contact_masks:
             raise TacMAEError(
                 f"{self.root}: stores no detected contact masks (written before they were kept)"
             )
-        return self._masks([str(m) for m in self.column("contact_mask")])
+        names = self.column("contact_mask")
+        return self._masks([str(m) for m in (names if rows is None else names[rows])])
 
     def _masks(self, names: list[str]) -> np.ndarray:
         out = np.empty((len(names), *self.image_shape[:2]), bool)

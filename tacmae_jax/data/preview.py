@@ -1,6 +1,8 @@
 """A contact sheet of a data set: adequate and partial frames, flat/fold/random, with the
-detected contact contour drawn (blue adequate, red partial, as in the paper's figure); each
-frame is detected on the noise floor of its press's stored frames, as prepare/synth measure."""
+detected contact contour drawn (blue adequate, red partial, as in the paper's figure): the
+mask the data set stores (the detection that measured the frame's fraction, at the recorded
+size) where it was made with the settings drawn, else detected on the stored frame against
+the noise floor of its press's stored frames."""
 
 from __future__ import annotations
 
@@ -18,18 +20,15 @@ _TILE = 192
 _LABEL_H = 18
 
 
-def _tile(img: np.ndarray, ref: np.ndarray, role: str, text: str, cfg: ContactConfig, floor):
-    """One frame upscaled to `_TILE` with its contact contour and a caption, RGB uint8."""
+def _tile(img: np.ndarray, role: str, text: str, contours: list):
+    """One frame upscaled to `_TILE` with its contact `contours` and a caption, RGB uint8."""
     h, w = img.shape[:2]
     scale = _TILE / max(h, w)
     big = cv2.resize(img, (round(w * scale), round(h * scale)), interpolation=cv2.INTER_NEAREST)
     if big.ndim == 2 or big.shape[2] == 1:
         big = cv2.cvtColor(big.reshape(big.shape[:2]), cv2.COLOR_GRAY2RGB)
     big = np.ascontiguousarray(big)
-    contours = [
-        np.round((c + 0.5) * scale - 0.5).astype(np.int32)
-        for c in contact_contours(img, ref, cfg, floor)
-    ]
+    contours = [np.round((c + 0.5) * scale - 0.5).astype(np.int32) for c in contours]
     cv2.drawContours(big, contours, -1, _COLORS[role], thickness=2, lineType=cv2.LINE_AA)
     tile = np.full((_TILE + _LABEL_H, _TILE, 3), 255, np.uint8)
     tile[_LABEL_H : _LABEL_H + big.shape[0], : big.shape[1]] = big
@@ -47,6 +46,7 @@ def write_preview(
     cfg = cfg or ContactConfig()
     ds = dataset if isinstance(dataset, Dataset) else load_dataset(dataset)
     rng = np.random.default_rng(seed)
+    stored = ds.contact_masks_match(cfg)
     has_placements = any(ds.placements)
     columns = ("flat", "fold", "random") if has_placements else (None, None, None)
     rows = []
@@ -59,11 +59,15 @@ def write_preview(
                 continue
             i = int(rng.integers(len(sub)))
             img, ref = sub.images()[i], sub.references()[i]
-            same = np.array(ds.event_ids) == sub.event_ids[i]  # the press's stored frames
-            floor = event_floor(ds.images()[same], ref, cfg)
+            if stored:
+                found = sub.contact_masks([i])[0].astype(np.uint8)
+                contours = cv2.findContours(found, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_SIMPLE)[0]
+            else:
+                same = np.array(ds.event_ids) == sub.event_ids[i]  # the press's stored frames
+                contours = contact_contours(img, ref, cfg, event_floor(ds.images()[same], ref, cfg))
             frac = float(sub.contact_fractions[i])
             text = f"{role} {placement or ''} {sub.class_names[sub.labels[i]]} {100 * frac:.0f}%"
-            tiles.append(_tile(img, ref, role, text, cfg, floor))
+            tiles.append(_tile(img, role, text, list(contours)))
         rows.append(np.concatenate(tiles, axis=1))
     sheet = np.concatenate(rows, axis=0)
     png = Path(png)

@@ -2,7 +2,8 @@
 
 - `all`: every patch / pixel (the paper's "uncorrupted images").
 - `contact`: the detected contact region only (`data.contact.contact_mask` of the frame
-  against its no-contact reference, at the stored image size). A ViT-family model sees the
+  against its no-contact reference: the mask a data set stores, detected at the recorded
+  size, or one detected on the stored frame). A ViT-family model sees the
   patches at least `COVERAGE` covered by the mask as its visible set (the best-covered patch
   when none is), which is how masked pretraining showed it adequate frames; a CNN sees the
   frame with every untouched pixel set to the no-contact background (the reference frame for
@@ -101,26 +102,15 @@ def contact_masks(
     return out
 
 
-def stored_masks_match(ds, cfg: ContactConfig | None = None) -> bool:
-    """Whether data-set view `ds` stores a detected contact mask for every row (`contact/`,
-    `Dataset.contact_masks`), made with the detector settings `cfg` (None: the defaults)."""
-    import dataclasses
-    import json
-
-    made = ds.info.get("settings", {}).get("contact")
-    want = json.loads(json.dumps(dataclasses.asdict(cfg or ContactConfig())))
-    return ds.has_contact_masks and made == want
-
-
 def dataset_masks(
     ds, cfg: ContactConfig | None = None, workers: int = 1, per_press: bool = True
 ) -> np.ndarray:
     """Contact masks of the frames of data-set view `ds`, bool `[n, H, W]`: the masks stored
-    with it where they were detected with the settings `cfg` (`stored_masks_match`: the
-    detection that chose the frames, made at their recorded resolution), else detected now
+    with it where they were detected with the settings `cfg` (`Dataset.contact_masks_match`:
+    the detection that chose the frames, made at their recorded resolution), else detected now
     on the stored frames (`contact_masks`; `per_press`: each press against its floor over
     its stored frames, else each frame against its own)."""
-    if stored_masks_match(ds, cfg):
+    if ds.contact_masks_match(cfg):
         return ds.contact_masks()
     events = ds.event_ids if per_press else None
     return contact_masks(ds.images(), ds.references(), cfg, workers, events=events)
