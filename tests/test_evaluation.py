@@ -1,5 +1,7 @@
 """The linear probe, the CNN baselines and vmapped seed replicas (no data files needed)."""
 
+import json
+
 import jax
 import numpy as np
 import pytest
@@ -354,3 +356,22 @@ def test_eval_uses_the_masks_stored_with_the_data_set_when_their_settings_match(
     (old / "manifest.csv").write_text((tiny_data_dir / "manifest.csv").read_text())
     with pytest.raises(TacMAEError, match="names missing file"):
         data.load_dataset(old)
+
+
+def test_eval_masks_bench_scores_both_ways_against_the_truth(tiny_data_dir, bench_script, tmp_path):
+    from tacmae_jax import data
+
+    out = tmp_path / "masks.json"
+    args = ["--data", str(tiny_data_dir), "--split", "all", "--workers", "1", "--out", str(out)]
+    assert bench_script("eval_masks").main(args) == 0
+    rows = json.loads(out.read_text())["rows"]
+    assert [(r["role"], r["masks"]) for r in rows] == [
+        (role, way) for role in data.ROLES for way in ("stored", "detected again")
+    ]
+    ds = data.load_dataset(tiny_data_dir)
+    k = ds.column("role") == "partial"
+    m, t = ds.contact_masks()[k], ds.true_masks()[k]
+    ious = [(a & b).sum() / (a | b).sum() for a, b in zip(m, t, strict=True)]
+    row = rows[2]
+    assert row["frames"] == k.sum() and abs(row["iou"] - np.mean(ious)) < 1e-9
+    assert abs(row["detected"] - m.mean()) < 1e-9 and 0.0 < rows[3]["iou"] <= 1.0
