@@ -291,8 +291,15 @@ class Classifier:
             raise TacMAEError(f"masks of shape {masks.shape}: expected one [H, W] per frame")
         if masks.shape[1:] == (h, w):
             return masks.astype(bool)
+        win = field_window(shape[1:3], (h, w), self.fit)
+        field = tuple(s.stop - s.start for s in win)
         if masks.shape[1:] == tuple(shape[1:3]):
-            masks = masks[(slice(None), *field_window(shape[1:3], (h, w), self.fit))]
+            masks = masks[(slice(None), *win)]
+        elif masks.shape[1:] != field:
+            raise TacMAEError(
+                f"masks of shape {masks.shape}: expected the frames' {tuple(shape[1:3])}, their "
+                f"field's {field} or the model's {(h, w)} size"
+            )
         return np.stack([resize_mask(m, (h, w)) for m in masks])
 
     def noise_floor(self, frames: np.ndarray, reference: np.ndarray, contact=None) -> float:

@@ -316,6 +316,10 @@ def test_classifier_detects_contact_at_the_resolution_it_is_given(tiny_study, mo
     assert (keep == want).mean() > 0.9 and keep.sum() > 0
     _, given = clf.model_inputs(frame[None], ref[None], "contact", masks=disk[None])
     np.testing.assert_array_equal(given, want)
+    _, cropped = clf.model_inputs(frame[None], ref[None], "contact", masks=field[None])
+    np.testing.assert_array_equal(cropped, want)
     with pytest.raises(tm.TacMAEError, match="one \\[H, W\\] per frame"):
         clf.model_inputs(frame[None], ref[None], "contact", masks=disk[None, None])
+    with pytest.raises(tm.TacMAEError, match="the model's"):
+        clf.model_inputs(frame[None], ref[None], "contact", masks=disk[None, :-3])
 
