@@ -289,7 +289,7 @@ def test_eval_masks_measure_each_press_on_its_own_floor(tiny_data_dir, monkeypat
     from tacmae_jax import data
     from tacmae_jax.evaluation import protocol
 
-    monkeypatch.setattr(data.Dataset, "contact_masks_match", lambda self, cfg=None: False)
+    monkeypatch.setattr(data.Dataset, "has_contact_masks", False)  # detect them
     ds = data.load_dataset(tiny_data_dir)
     ev = protocol.load_eval_data(ds, "diff")
     for split in ("train", "test"):
@@ -300,13 +300,12 @@ def test_eval_masks_measure_each_press_on_its_own_floor(tiny_data_dir, monkeypat
         assert iou > 0.7, (split, iou)
 
 
-def test_eval_uses_the_masks_stored_with_the_data_set_when_their_settings_match(
-    tiny_data_dir, tmp_path, monkeypatch
-):
+def test_eval_uses_the_masks_stored_with_the_data_set(tiny_data_dir, tmp_path, monkeypatch):
     """A synthesized data set keeps the detection that chose its frames, made at the render
     size (`contact/`): the protocol reads those masks instead of detecting again on the small
-    stored frames, unless it is asked for other detector settings; a data set written before
-    the masks were kept (no `contact_mask` column) loads and is detected as before."""
+    stored frames, whatever detector settings it is given (the stored masks define the data
+    set's contact, a calibration's included); a data set written before the masks were kept
+    (no `contact_mask` column) loads and is detected as before, with the given settings."""
     import dataclasses
     import shutil
 
@@ -316,7 +315,7 @@ def test_eval_uses_the_masks_stored_with_the_data_set_when_their_settings_match(
     from tacmae_jax.evaluation import inputs, protocol
 
     ds = data.load_dataset(tiny_data_dir)
-    assert ds.has_contact_masks and ds.contact_masks_match()
+    assert ds.has_contact_masks
     stored = ds.contact_masks()
     # the stored masks are the manifest's fractions, to the resize's rounding
     assert np.abs(stored.mean(axis=(1, 2)) - ds.contact_fractions).mean() < 0.03
@@ -331,8 +330,10 @@ def test_eval_uses_the_masks_stored_with_the_data_set_when_their_settings_match(
         role, split = name.split("/")
         np.testing.assert_array_equal(ev.masks[name], ds.select(role, split).contact_masks())
     other = dataclasses.replace(ContactConfig(), threshold=ContactConfig().threshold + 1)
-    protocol.load_eval_data(ds, "diff", contact=other, names=("partial/test",))
-    assert calls  # other settings than the data set's: detected again
+    ev = protocol.load_eval_data(ds, "diff", contact=other, names=("partial/test",))
+    assert not calls
+    want = ds.select("partial", "test").contact_masks()
+    np.testing.assert_array_equal(ev.masks["partial/test"], want)
     # an older data set: the manifest without the column, no contact/ folder
     old = tmp_path / "old"
     shutil.copytree(tiny_data_dir, old)
@@ -343,7 +344,7 @@ def test_eval_uses_the_masks_stored_with_the_data_set_when_their_settings_match(
         "".join(",".join(c for i, c in enumerate(x.split(",")) if i != col) + "\n" for x in lines)
     )
     older = data.load_dataset(old)
-    assert not older.has_contact_masks and not older.contact_masks_match()
+    assert not older.has_contact_masks
     with pytest.raises(TacMAEError, match="stores no detected contact masks"):
         older.contact_masks()
     calls.clear()
@@ -352,6 +353,10 @@ def test_eval_uses_the_masks_stored_with_the_data_set_when_their_settings_match(
         inputs.dataset_masks(sub), real(sub.images(), sub.references(), events=sub.event_ids)
     )
     assert calls == [1]
+    fewer = inputs.dataset_masks(sub, other)  # an older data set: the given settings
+    np.testing.assert_array_equal(
+        fewer, real(sub.images(), sub.references(), other, events=sub.event_ids)
+    )
     # a manifest that names a mask file that is not there does not load
     (old / "manifest.csv").write_text((tiny_data_dir / "manifest.csv").read_text())
     with pytest.raises(TacMAEError, match="names missing file"):
@@ -375,3 +380,21 @@ def test_eval_masks_bench_scores_both_ways_against_the_truth(tiny_data_dir, benc
     row = rows[2]
     assert row["frames"] == k.sum() and abs(row["iou"] - np.mean(ious)) < 1e-9
     assert abs(row["detected"] - m.mean()) < 1e-9 and 0.0 < rows[3]["iou"] <= 1.0
+
+
+def test_contact_masks_in_workers_stop_them_on_an_error(tiny_data_dir, monkeypatch):
+    """A chunk that fails in its worker (here: a constant reference) ends the detection with
+    that error and leaves no worker process behind (and no hang on the way out)."""
+    import multiprocessing
+
+    from tacmae_jax import data
+    from tacmae_jax.errors import TacMAEError
+    from tacmae_jax.evaluation import inputs
+
+    sub = data.load_dataset(tiny_data_dir).select(role="partial")
+    refs = sub.references()[:24].copy()
+    refs[-1] = 128  # the last chunk's reference: one value
+    monkeypatch.setattr(inputs, "PARALLEL_MIN", 8)
+    with pytest.raises(TacMAEError, match="constant"):
+        inputs.contact_masks(sub.images()[:24], refs, workers=2)
+    assert multiprocessing.active_children() == []

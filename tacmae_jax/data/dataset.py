@@ -18,7 +18,6 @@ batches that are a pure function of `(seed, step)`.
 from __future__ import annotations
 
 import csv
-import dataclasses
 import json
 import queue
 import threading
@@ -28,7 +27,6 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from tacmae_jax.config import ContactConfig
 from tacmae_jax.errors import TacMAEError
 
 FORMAT = "tacmae-dataset"
@@ -182,14 +180,6 @@ class Dataset:
     def has_contact_masks(self) -> bool:
         """Whether every row has its detected contact mask stored (`contact/`)."""
         return all(str(m) for m in self.column("contact_mask"))
-
-    def contact_masks_match(self, cfg: ContactConfig | None = None) -> bool:
-        """Whether every row has its detected mask stored and the data set was made with the
-        detector settings `cfg` (None: the defaults), so the stored masks are what `cfg`
-        finds at the recorded resolution."""
-        made = self.info.get("settings", {}).get("contact")
-        want = json.loads(json.dumps(dataclasses.asdict(cfg or ContactConfig())))
-        return self.has_contact_masks and made == want
 
     def contact_masks(self, rows=None) -> np.ndarray:
         """The detected contact masks stored with the rows (or with the view's `rows`, an

@@ -1,8 +1,8 @@
 """A contact sheet of a data set: adequate and partial frames, flat/fold/random, with the
 detected contact contour drawn (blue adequate, red partial, as in the paper's figure): the
 mask the data set stores (the detection that measured the frame's fraction, at the recorded
-size) where it was made with the settings drawn, else detected on the stored frame against
-the noise floor of its press's stored frames."""
+size), or for an older data set the contour `cfg` detects on the stored frame against the
+noise floor of its press's stored frames."""
 
 from __future__ import annotations
 
@@ -46,7 +46,7 @@ def write_preview(
     cfg = cfg or ContactConfig()
     ds = dataset if isinstance(dataset, Dataset) else load_dataset(dataset)
     rng = np.random.default_rng(seed)
-    stored = ds.contact_masks_match(cfg)
+    stored = ds.has_contact_masks
     has_placements = any(ds.placements)
     columns = ("flat", "fold", "random") if has_placements else (None, None, None)
     rows = []

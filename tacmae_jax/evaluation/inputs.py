@@ -3,7 +3,7 @@
 - `all`: every patch / pixel (the paper's "uncorrupted images").
 - `contact`: the detected contact region only (`data.contact.contact_mask` of the frame
   against its no-contact reference: the mask a data set stores, detected at the recorded
-  size, or one detected on the stored frame). A ViT-family model sees the
+  size, or for an older data set one detected on the stored frame). A ViT-family model sees the
   patches at least `COVERAGE` covered by the mask as its visible set (the best-covered patch
   when none is), which is how masked pretraining showed it adequate frames; a CNN sees the
   frame with every untouched pixel set to the no-contact background (the reference frame for
@@ -69,36 +69,36 @@ def contact_masks(
     import multiprocessing
     from concurrent.futures import ProcessPoolExecutor
 
-    from tacmae_jax.sim.pipeline import worker_init  # no Ctrl-C of their own, die with us
+    from tacmae_jax.sim.pipeline import stop_workers, worker_init  # no Ctrl-C of their own
 
     per = -(-len(jobs) // (4 * workers))  # a few chunks per worker, none waits long at the end
     chunks = [jobs[i : i + per] for i in range(0, len(jobs), per)]
     ctx = multiprocessing.get_context("spawn")  # JAX (imported here) is not fork-safe
-    pool = ProcessPoolExecutor(
+    ex = ProcessPoolExecutor(
         workers, mp_context=ctx, initializer=worker_init, initargs=(os.getpid(),)
     )
-    with pool as ex:
-        try:
-            futures = [
-                (
-                    chunk,
-                    ex.submit(
-                        _detect_chunk,
-                        [frames[rows] for rows in chunk],
-                        [references[rows[0]] for rows in chunk],
-                        cfg,
-                        events is not None,
-                        floor,
-                    ),
-                )
-                for chunk in chunks
-            ]
-            for chunk, fut in futures:
-                for rows, masks in zip(chunk, fut.result(), strict=True):
-                    out[rows] = masks
-        except BaseException:
-            ex.shutdown(wait=False, cancel_futures=True)
-            raise
+    try:
+        futures = [
+            (
+                chunk,
+                ex.submit(
+                    _detect_chunk,
+                    [frames[rows] for rows in chunk],
+                    [references[rows[0]] for rows in chunk],
+                    cfg,
+                    events is not None,
+                    floor,
+                ),
+            )
+            for chunk in chunks
+        ]
+        for chunk, fut in futures:
+            for rows, masks in zip(chunk, fut.result(), strict=True):
+                out[rows] = masks
+    except BaseException:  # an error or Ctrl-C: stop the workers now
+        stop_workers(ex)
+        raise
+    ex.shutdown(wait=True)
     return out
 
 
@@ -106,11 +106,12 @@ def dataset_masks(
     ds, cfg: ContactConfig | None = None, workers: int = 1, per_press: bool = True
 ) -> np.ndarray:
     """Contact masks of the frames of data-set view `ds`, bool `[n, H, W]`: the masks stored
-    with it where they were detected with the settings `cfg` (`Dataset.contact_masks_match`:
-    the detection that chose the frames, made at their recorded resolution), else detected now
-    on the stored frames (`contact_masks`; `per_press`: each press against its floor over
-    its stored frames, else each frame against its own)."""
-    if ds.contact_masks_match(cfg):
+    with it (`Dataset.contact_masks`: the detection that chose the frames, made at their
+    recorded resolution with the data set's own settings, a calibration included: they define
+    its contact, whatever `cfg` says), else, for a data set written before masks were kept,
+    detected now with the settings `cfg` on the stored frames (`contact_masks`; `per_press`:
+    each press against its floor over its stored frames, else each frame against its own)."""
+    if ds.has_contact_masks:
         return ds.contact_masks()
     events = ds.event_ids if per_press else None
     return contact_masks(ds.images(), ds.references(), cfg, workers, events=events)

@@ -77,9 +77,9 @@ def load_eval_data(
     names: tuple[str, ...] | None = None,
 ) -> EvalData:
     """Arrays of the protocol splits of a loaded `data.Dataset`, with contact masks
-    (`inputs.dataset_masks`: those stored with the data set where they were made with the
-    detector settings `contact`, else detected on the stored frames in `workers` processes,
-    0: one per CPU core) and no-contact backgrounds. `names` (e.g. `("adequate/test",
+    (`inputs.dataset_masks`: those stored with the data set, else, for an older data set,
+    detected on the stored frames with the detector settings `contact` in `workers`
+    processes, 0: one per CPU core) and no-contact backgrounds. `names` (e.g. `("adequate/test",
     "partial/test")`) loads only those role/split views; by default the protocol's,
     `IN_DISTRIBUTION` if any."""
     splits, masks, backs = {}, {}, {}
@@ -93,10 +93,9 @@ def load_eval_data(
             raise TacMAEError(f"{source} has no {role}-contact frames in its {split} split")
         splits[name] = (sub.arrays(normalize), np.asarray(sub.labels, np.int32))
         backs[name] = inputs.background(sub.references(), normalize)
-    # The masks stored with the data set where they match `contact` (the detection that chose
-    # the frames), else each press against its own noise floor, measured over all its stored
-    # frames (a press's frames share a split; its partial frames have the untouched field its
-    # full ones lack).
+    # The masks stored with the data set (the detection that chose the frames), else each
+    # press against its own noise floor, measured over all its stored frames (a press's frames
+    # share a split; its partial frames have the untouched field its full ones lack).
     for split in sorted({name.split("/")[1] for name in splits}):
         sub = ds.select(split=split)
         found = inputs.dataset_masks(sub, contact, workers)

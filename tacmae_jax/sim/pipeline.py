@@ -77,6 +77,19 @@ def worker_init(parent_pid: int, xla_cache: str | None = None) -> None:
     threading.Thread(target=watch, daemon=True).start()
 
 
+def stop_workers(pool: ProcessPoolExecutor, timeout_s: float = 10.0) -> None:
+    """Stop a pool's worker processes now (an error or Ctrl-C in the parent): cancel what is
+    queued, terminate the workers and reap them. `shutdown(wait=True)` after a terminate can
+    block for good on Python 3.11 (the pool's manager thread waits on a queue whose reader
+    was killed), so the pool is shut down without waiting and each worker is joined itself."""
+    processes = list((getattr(pool, "_processes", None) or {}).values())  # 3.14: terminate_workers
+    pool.shutdown(wait=False, cancel_futures=True)
+    for proc in processes:
+        proc.terminate()
+    for proc in processes:
+        proc.join(timeout_s)
+
+
 @functools.lru_cache(maxsize=2)
 def _worker_renderer(s: SynthConfig) -> synth.Renderer:
     return synth.Renderer(s)
@@ -104,25 +117,21 @@ def _measured_chunks(
         return
     ctx = multiprocessing.get_context("spawn")
     init = (os.getpid(), _parent_xla_cache())
-    pool = ProcessPoolExecutor(workers, mp_context=ctx, initializer=worker_init, initargs=init)
-    with pool as ex:
-        try:
-            todo = iter(chunks)
-            running = collections.deque(
-                ex.submit(_worker_chunk, cfg, c) for c in itertools.islice(todo, 2 * workers)
-            )
-            while running:
-                done = running.popleft().result()
-                for c in itertools.islice(todo, 1):
-                    running.append(ex.submit(_worker_chunk, cfg, c))
-                yield done
-        except BaseException:  # an error or Ctrl-C here: stop the workers now
-            processes = getattr(ex, "_processes", None) or {}  # Python 3.14: terminate_workers()
-            for proc in list(processes.values()):
-                proc.terminate()
-            raise
-        finally:
-            ex.shutdown(wait=True, cancel_futures=True)
+    ex = ProcessPoolExecutor(workers, mp_context=ctx, initializer=worker_init, initargs=init)
+    try:
+        todo = iter(chunks)
+        running = collections.deque(
+            ex.submit(_worker_chunk, cfg, c) for c in itertools.islice(todo, 2 * workers)
+        )
+        while running:
+            done = running.popleft().result()
+            for c in itertools.islice(todo, 1):
+                running.append(ex.submit(_worker_chunk, cfg, c))
+            yield done
+    except BaseException:  # an error, Ctrl-C or the consumer's close(): stop the workers now
+        stop_workers(ex)
+        raise
+    ex.shutdown(wait=True)
 
 
 def synthesize(
