@@ -228,11 +228,7 @@ class Classifier:
         h, w, c = self.image_shape
         if img.shape == (h, w, c):
             return img
-        if img.ndim != 3 or img.shape[-1] != 3:
-            raise TacMAEError(
-                f"{what} of shape {img.shape}: expected an RGB frame [H, W, 3] or the model's "
-                f"size {self.image_shape}"
-            )
+        self._check_rgb(img.shape, what)
         win = field_window(img.shape[:2], (h, w), self.fit)
         return to_stored(np.ascontiguousarray(img[win]), (h, w), c)
 
@@ -242,6 +238,14 @@ class Classifier:
 
         x, r = self._model_size(frames, references)
         return normalize_images(x, r, self.normalize)
+
+    def _check_rgb(self, shape: tuple, what: str) -> None:
+        """A frame not at the model's size must be an RGB frame `[H, W, 3]`."""
+        if len(shape) != 3 or shape[-1] != 3:
+            raise TacMAEError(
+                f"{what} of shape {shape}: expected an RGB frame [H, W, 3] or the model's "
+                f"size {self.image_shape}"
+            )
 
     def _checked(self, frames: np.ndarray, references: np.ndarray):
         """uint8 frames `[B, h, w, C]` and one reference per frame, as given."""
@@ -272,7 +276,7 @@ class Classifier:
         frames, references = self._checked(frames, references)
         if frames.shape[1:] == tuple(self.image_shape):
             return frames, references
-        self._to_model_size(frames[0], "frame")  # the shape check
+        self._check_rgb(frames.shape[1:], "frame")
         win = field_window(frames.shape[1:3], self.image_shape[:2], self.fit)
         crop = (slice(None), *win)
         return np.ascontiguousarray(frames[crop]), np.ascontiguousarray(references[crop])

@@ -508,16 +508,18 @@ def test_resize_mask_is_the_area_share_of_each_block():
 
 def test_event_contact_is_event_fractions_and_their_masks_at_the_stored_size():
     """What data preparation stores: the fractions of `event_fractions` bit for bit, and the
-    same detection's masks resized to the stored size (close to the frame-size masks of
-    `event_masks`, resized alike)."""
+    same detection's masks, which resized to the stored size are close to the frame-size
+    masks of `event_masks`, resized alike."""
     ref = _background(120, 160)
     frames = [_textured(ref, _disk(120, 160, r), seed=r) for r in (20, 35, 50)]
-    fractions, masks = contact.event_contact(frames, ref, (30, 40))
+    fractions, found = contact.event_contact(frames, ref)
     assert fractions == contact.event_fractions(frames, ref)
+    assert fractions == [float(m.mean()) for m in found]
+    masks = np.stack([contact.resize_mask(m, (30, 40)) for m in found])
     assert masks.shape == (3, 30, 40) and masks.dtype == bool
     np.testing.assert_allclose(masks.mean(axis=(1, 2)), fractions, atol=0.02)
     full = contact.event_masks(frames, ref)
     for m, f in zip(masks, full, strict=True):
         want = contact.resize_mask(f, (30, 40))
         assert (m & want).sum() / (m | want).sum() > 0.95
-    assert contact.event_contact([], ref, (30, 40))[1].shape == (0, 30, 40)
+    assert contact.event_contact([], ref) == ([], [])

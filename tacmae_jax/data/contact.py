@@ -489,15 +489,14 @@ def resize_mask(mask: np.ndarray, hw: tuple[int, int]) -> np.ndarray:
 
 
 def event_contact(
-    frames, reference: np.ndarray, hw: tuple[int, int], cfg: ContactConfig | None = None
-) -> tuple[list[float], np.ndarray]:
+    frames, reference: np.ndarray, cfg: ContactConfig | None = None
+) -> tuple[list[float], list[np.ndarray]]:
     """One detection of a press, both ways data preparation keeps it: each frame's contact
-    fraction (`event_fractions`, the same numbers) and its mask resized to the stored size
-    `hw` (`resize_mask`), bool `[n, H, W]`. Detecting at the frames' own resolution and
-    resizing the mask is what a stored data set's `contact/` masks are."""
+    fraction (`event_fractions`, the same numbers) and its mask as the detector made it
+    (uint8 0/1 at the working or the edge map's size), which the data-set writer resizes to
+    the stored size (`resize_mask`) as a stored data set's `contact/` masks."""
     found = _press_masks(frames, reference, cfg, None)
-    masks = np.stack([resize_mask(m, hw) for m in found]) if found else np.zeros((0, *hw), bool)
-    return [float(m.mean()) for m in found], masks
+    return [float(m.mean()) for m in found], found
 
 
 def _filled_contours(binary: np.ndarray, min_area: float) -> tuple[np.ndarray, list]:

@@ -279,7 +279,7 @@ def _store_event(
     ref = ref[window]
     frames = [f[window] for f in frames]
     try:
-        fractions, found = event_contact(frames, ref, cfg.data.image_size, cfg.data.contact)
+        fractions, found = event_contact(frames, ref, cfg.data.contact)
     except TacMAEError as e:
         raise TacMAEError(f"{ev.source}: {e}") from e
     w.add_event(

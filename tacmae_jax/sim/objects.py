@@ -345,7 +345,7 @@ def _write(w: DatasetWriter, ev: synth.SimEvent, cfg: Config, window, keep: list
     frames = ev.frames[(slice(None), *window)][keep]
     masks = ev.true_masks[(slice(None), *window)][keep]
     ref = ev.reference[window]
-    fractions, found = event_contact(frames, ref, cfg.data.image_size, cfg.data.contact)
+    fractions, found = event_contact(frames, ref, cfg.data.contact)
     w.add_event(
         ev.spec.name,
         ev.spec.label,

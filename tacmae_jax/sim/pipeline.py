@@ -34,7 +34,7 @@ def _measure_chunk(cfg: Config, chunk: list[synth.EventSpec], r: synth.Renderer)
         frames = ev.frames[(slice(None), *window)]
         masks = ev.true_masks[(slice(None), *window)]
         ref = ev.reference[window]
-        fractions, found = event_contact(frames, ref, cfg.data.image_size, cfg.data.contact)
+        fractions, found = event_contact(frames, ref, cfg.data.contact)
         out.append(
             {
                 "event_id": ev.spec.name,
