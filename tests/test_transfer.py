@@ -322,4 +322,6 @@ def test_classifier_detects_contact_at_the_resolution_it_is_given(tiny_study, mo
         clf.model_inputs(frame[None], ref[None], "contact", masks=disk[None, None])
     with pytest.raises(tm.TacMAEError, match="the model's"):
         clf.model_inputs(frame[None], ref[None], "contact", masks=disk[None, :-3])
+    with pytest.raises(tm.TacMAEError, match="expected an RGB frame"):
+        clf.noise_floor(frame[None, ..., :2], ref[..., :2])
 
