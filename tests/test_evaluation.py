@@ -3,6 +3,7 @@
 import json
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 import pytest
 from arrays import ArrayLoader, pretrain_fns, toy_images
@@ -12,6 +13,7 @@ from tacmae_jax.evaluation import (
     accuracy,
     confusion_matrix,
     extract_batched,
+    extract_visible,
     fit_linear_probe,
     reconstruct_images,
 )
@@ -61,6 +63,34 @@ def test_confusion_and_batched_extraction():
     np.testing.assert_allclose(extract_batched(f, x, 3), x.sum(axis=(1, 2)))
     np.testing.assert_allclose(extract_batched(f, x[:2], 3), x[:2].sum(axis=(1, 2)))
     assert calls == [(3, 2, 2)]  # one shape, one trace, padding included
+
+
+def test_extract_visible_computes_the_visible_tokens_only_and_keeps_the_order():
+    """Rows sorted by visible count, K rounded up to a quarter of N, at most four shapes,
+    results back in input order and equal to a NumPy sum over each row's visible set; tuple
+    results with a None entry pass through, as `extract_batched`'s do."""
+    rng = np.random.default_rng(4)
+    n, num = 23, 12
+    x = rng.normal(size=(n, num)).astype(np.float32)
+    keep = rng.random((n, num)) < rng.choice([0.1, 0.3, 0.9], n)[:, None]
+    keep[0] = False  # an empty set gives the empty sum
+    shapes = []
+
+    @jax.jit
+    def f(x, ids, valid):
+        shapes.append(ids.shape)
+        return jnp.sum(jnp.take_along_axis(x, ids, axis=1) * valid, axis=1), None
+
+    got, none = extract_visible(f, x, keep, 5)
+    assert none is None
+    np.testing.assert_allclose(got, np.where(keep, x, 0).sum(1), rtol=1e-6, atol=1e-6)
+    ks = {k for _, k in shapes}
+    assert all(b == 5 for b, _ in shapes) and ks <= {3, 6, 9, 12} and len(ks) > 1
+    counts = np.sort(keep.sum(1))  # each batch's K covers its largest set, and no more
+    need = {min(12, max(3, -(-int(counts[i : i + 5].max()) // 3) * 3)) for i in range(0, n, 5)}
+    assert ks == need
+    both = extract_batched(lambda a: (a.sum(1), None), x, 7)
+    assert both[1] is None and both[0].shape == (n,)
 
 
 def test_reconstruct_images_pastes_visible_patches_and_unnormalises(tiny_cfg):

@@ -1,5 +1,8 @@
 """Model invariants: the encoder sees visible patches only; the head pools visible latents."""
 
+import dataclasses
+import functools
+
 import chex
 import jax
 import jax.numpy as jnp
@@ -8,6 +11,7 @@ import pytest
 
 import tacmae_jax
 from tacmae_jax import config
+from tacmae_jax.evaluation import extract_visible
 from tacmae_jax.models import tacmae as tacmae_mod
 from tacmae_jax.models.tacmae import TacMAE, count_params
 from tacmae_jax.patches import random_masking
@@ -102,6 +106,43 @@ def test_keep_mask_matches_running_on_the_visible_patches_alone(model_and_params
     np.testing.assert_array_equal(
         logits, np.asarray(tacmae_jax.predict_logits(model, params, y, keep))
     )
+
+
+def test_embed_on_visible_tokens_matches_the_keep_mask_path(model_and_params):
+    """`embed` (one pass: pooled features and the head's logits) on each image's visible
+    tokens, batched by `extract_visible` with padding tokens, gives what `encode_features` /
+    `predict_logits` give with the full-length `keep` mask, row by row; on all patches, the
+    same; the variants and mask ratios of one encoder share its compiled program."""
+    model, params = model_and_params
+    rng = np.random.default_rng(5)
+    x = rng.random((9, 32, 32, 3), dtype=np.float32)
+    keep = rng.random((9, model.num_patches)) < rng.choice([0.2, 0.5, 1.0], 9)[:, None]
+    want_f = np.asarray(tacmae_jax.encode_features(model, params["encoder"], x, keep))
+    want_l = np.asarray(tacmae_jax.predict_logits(model, params, x, keep))
+    fn = functools.partial(tacmae_mod.embed, model, params)
+    feats, logits = extract_visible(fn, x, keep, 4)
+    np.testing.assert_allclose(feats, want_f, rtol=1e-5, atol=1e-5)
+    np.testing.assert_allclose(logits, want_l, rtol=1e-5, atol=1e-5)
+    f_all, l_all = fn(x)
+    np.testing.assert_allclose(
+        f_all, tacmae_jax.encode_features(model, params["encoder"], x), rtol=1e-6, atol=1e-6
+    )
+    np.testing.assert_allclose(
+        l_all, tacmae_jax.predict_logits(model, params, x), rtol=1e-6, atol=1e-6
+    )
+
+    def variant(**kw):
+        return dataclasses.replace(model, cfg=dataclasses.replace(model.cfg, **kw))
+
+    no_head = tacmae_mod.embed(variant(variant="mae"), {"encoder": params["encoder"]}, x)
+    assert no_head[1] is None
+    np.testing.assert_allclose(no_head[0], f_all, rtol=1e-6, atol=1e-6)
+    twins = {
+        tacmae_mod.encoding_twin(variant(**kw))
+        for kw in ({}, {"variant": "vit"}, {"variant": "mae", "mask_ratio": 0.9})
+    }
+    assert len(twins) == 1
+    assert tacmae_mod.encoding_twin(variant(head_hidden=7)) not in twins
 
 
 def test_decoder_unshuffles_to_patch_order(model_and_params):

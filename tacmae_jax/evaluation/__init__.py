@@ -2,7 +2,7 @@
 masked reconstructions in pixel space; the input modes (`inputs`: every patch, or the
 detected contact region only) and bootstrap intervals with ordering verdicts (`stats`)."""
 
-from tacmae_jax.evaluation.features import extract_batched
+from tacmae_jax.evaluation.features import extract_batched, extract_visible
 from tacmae_jax.evaluation.linear import LinearProbe, accuracy, confusion_matrix, fit_linear_probe
 from tacmae_jax.evaluation.reconstruction import reconstruct_images
 
@@ -11,6 +11,7 @@ __all__ = [
     "accuracy",
     "confusion_matrix",
     "extract_batched",
+    "extract_visible",
     "fit_linear_probe",
     "reconstruct_images",
 ]

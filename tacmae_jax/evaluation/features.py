@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 from collections.abc import Callable
 
 import jax
@@ -10,8 +11,9 @@ import numpy as np
 
 def extract_batched(
     fn: Callable[..., jax.Array], images: np.ndarray, batch_size: int, *extra: np.ndarray
-) -> np.ndarray:
-    """Apply a jitted `fn` ([B, ...] -> [B, ...]) over `images` in fixed-size batches.
+):
+    """Apply a jitted `fn` ([B, ...] -> [B, ...], or a tuple of such; None entries pass
+    through) over `images` in fixed-size batches.
 
     Every call uses `batch_size` rows (the last batch, or a small array, is padded by
     repeating its last row), so `fn` compiles once whatever the array sizes. Arrays in
@@ -29,5 +31,60 @@ def extract_batched(
         pad = b - len(chunks[0])
         if pad:
             chunks = [np.concatenate([c, np.repeat(c[-1:], pad, axis=0)]) for c in chunks]
-        outs.append(np.asarray(jax.device_get(fn(*chunks)))[: b - pad])
-    return np.concatenate(outs)
+        outs.append(_head(fn(*chunks), b - pad))
+    return _concat(outs)
+
+
+def visible_buckets(num_patches: int) -> int:
+    """The step of the token counts `extract_visible` compiles for: a quarter of the patches
+    (at most four programs per model), at least one."""
+    return max(1, math.ceil(num_patches / 4))
+
+
+def extract_visible(
+    fn: Callable[..., jax.Array], images: np.ndarray, keep: np.ndarray, batch_size: int
+):
+    """Apply a jitted patch model `fn(images [B, H, W, C], ids_keep [B, K], valid [B, K])` to
+    each image's visible set `keep` [n, N] (bool), computing only about as many tokens as the
+    sets hold, not all N.
+
+    Images are taken in order of their visible count, so that a batch holds sets of similar
+    size; each batch runs with K = its largest set rounded up to a multiple of
+    `visible_buckets(N)` (at most four shapes compile), the visible patches first in patch
+    order, padded with hidden ones marked invalid. Results come back in the input order; a
+    row's result does not depend on the rows it was batched with, up to float rounding."""
+    n, num = keep.shape
+    if len(images) != n:
+        raise ValueError("extract_visible: one visible set per image")
+    if n == 0:
+        raise ValueError("extract_visible got no images")
+    keep = np.asarray(keep, bool)
+    counts = keep.sum(axis=1)
+    order = np.argsort(counts, kind="stable")
+    step = visible_buckets(num)
+    b = batch_size
+    outs = []
+    for start in range(0, n, b):
+        rows = order[start : start + b]
+        k = min(num, max(step, math.ceil(int(counts[rows].max()) / step) * step))
+        ids = np.argsort(~keep[rows], axis=1, kind="stable")[:, :k].astype(np.int32)
+        valid = np.take_along_axis(keep[rows], ids, axis=1)
+        x = images[rows]
+        pad = b - len(rows)
+        if pad:
+            x, ids, valid = (
+                np.concatenate([a, np.repeat(a[-1:], pad, 0)]) for a in (x, ids, valid)
+            )
+        outs.append(_head(fn(x, ids, valid), len(rows)))
+    inverse = np.empty(n, np.int64)
+    inverse[order] = np.arange(n)
+    return jax.tree_util.tree_map(lambda a: a[inverse], _concat(outs))
+
+
+def _head(out, rows: int):
+    """The first `rows` rows of every array of a (possibly tuple) result, on the host."""
+    return jax.tree_util.tree_map(lambda o: np.asarray(o)[:rows], jax.device_get(out))
+
+
+def _concat(outs: list):
+    return jax.tree_util.tree_map(lambda *parts: np.concatenate(parts), *outs)

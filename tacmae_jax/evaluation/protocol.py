@@ -23,16 +23,15 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
-import jax
 import numpy as np
 
 from tacmae_jax import fs
 from tacmae_jax.config import ContactConfig, EvalConfig
 from tacmae_jax.errors import TacMAEError
 from tacmae_jax.evaluation import inputs
-from tacmae_jax.evaluation.features import extract_batched
+from tacmae_jax.evaluation.features import extract_batched, extract_visible
 from tacmae_jax.evaluation.linear import accuracy, confusion_matrix, fit_linear_probe
-from tacmae_jax.models.tacmae import TacMAE, encode_features, predict_logits
+from tacmae_jax.models.tacmae import TacMAE, embed
 
 Split = tuple[np.ndarray, np.ndarray]  # (images [n, H, W, C] float32, labels [n] int32)
 SPLITS = ("adequate/train", "adequate/val", "partial/train", "partial/val", "partial/test")
@@ -176,8 +175,7 @@ def upgrade(obj: Any) -> Any:
 
 
 def evaluate(
-    feature_fn: Callable[..., jax.Array],
-    logits_fn: Callable[..., jax.Array] | None,
+    embed_fn: Callable[..., tuple[np.ndarray, np.ndarray | None]],
     data: EvalData,
     ecfg: EvalConfig,
     seed: int = 0,
@@ -185,35 +183,40 @@ def evaluate(
 ) -> dict:
     """Zero-shot, linear-probe and in-distribution accuracy in every input mode.
 
-    `feature_fn` / `logits_fn` take `(images)`, or `(images, keep)` for a patch model
-    (`patch_size` given) in `contact` mode. Returns `{"modes": {mode: ...}, "input": mode}`
-    and the headline mode's numbers at the top level (the keys of `HEADLINE`)."""
+    `embed_fn(images) -> (features, logits)` gives a model's pooled features and its own
+    classifier's logits in one pass (logits None for a model without one, plain MAE); a patch
+    model (`patch_size` given) is called in `contact` mode as `embed_fn(images, ids_keep,
+    valid)` on the visible tokens only (`features.extract_visible`; `models.tacmae.embed`).
+    Every split is run through the model once per mode. Returns `{"modes": {mode: ...},
+    "input": mode}` and the headline mode's numbers at the top level (the keys of
+    `HEADLINE`)."""
     if ecfg.input not in data.modes:
         raise TacMAEError(f"eval.input '{ecfg.input}' needs contact masks this data lacks")
-    modes = {
-        m: _evaluate_mode(m, feature_fn, logits_fn, data, ecfg, seed, patch_size)
-        for m in data.modes
-    }
+    modes = {m: _evaluate_mode(m, embed_fn, data, ecfg, seed, patch_size) for m in data.modes}
     head = modes[ecfg.input]
     return {**{k: head[k] for k in HEADLINE}, "input": ecfg.input, "modes": modes}
 
 
-def _evaluate_mode(mode, feature_fn, logits_fn, data, ecfg, seed, patch_size) -> dict:
-    def run(fn, name):
+def _evaluate_mode(mode, embed_fn, data, ecfg, seed, patch_size) -> dict:
+    def run(name):
         x, keep = data.model_inputs(mode, name, patch_size)
-        return extract_batched(fn, x, ecfg.batch_size, *(() if keep is None else (keep,)))
+        if keep is None:
+            return extract_batched(embed_fn, x, ecfg.batch_size)
+        return extract_visible(embed_fn, x, keep, ecfg.batch_size)
 
     ind = IN_DISTRIBUTION in data.splits
-    need = ["partial/train", "partial/val", "partial/test"]
-    if logits_fn is None:
-        need += ["adequate/train", "adequate/val"] + ([IN_DISTRIBUTION] if ind else [])
-    feats = {k: run(feature_fn, k) for k in need}
+    need = ["partial/train", "partial/val", "partial/test"] + ([IN_DISTRIBUTION] if ind else [])
+    out = {k: run(k) for k in need}
+    has_head = out["partial/test"][1] is not None
+    if not has_head:
+        out.update({k: run(k) for k in ("adequate/train", "adequate/val")})
+    feats = {k: f for k, (f, _) in out.items()}
     test_y = data["partial/test"][1]
     ind_pred = None
-    if logits_fn is not None:
-        zs_pred = np.argmax(run(logits_fn, "partial/test"), axis=-1)
+    if has_head:
+        zs_pred = np.argmax(out["partial/test"][1], axis=-1)
         if ind:
-            ind_pred = np.argmax(run(logits_fn, IN_DISTRIBUTION), axis=-1)
+            ind_pred = np.argmax(out[IN_DISTRIBUTION][1], axis=-1)
         zs_how = "head"
     else:
         lin = probe(feats, data, "adequate/train", "adequate/val", ecfg, seed)
@@ -257,9 +260,7 @@ def evaluate_tacmae(
 ) -> dict:
     """The protocol for a TacMAE / MAE / ViT model (`params` holds encoder and maybe head)."""
     check_compatible(model.image_shape, model.num_classes, data, where)
-    feature_fn = functools.partial(encode_features, model, params["encoder"])
-    logits_fn = functools.partial(predict_logits, model, params) if "head" in params else None
-    return evaluate(feature_fn, logits_fn, data, ecfg, seed, model.cfg.patch_size)
+    return evaluate(functools.partial(embed, model, params), data, ecfg, seed, model.cfg.patch_size)
 
 
 def evaluate_export(run_dir: str | Path, data: EvalData, ecfg: EvalConfig) -> dict:

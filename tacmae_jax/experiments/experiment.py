@@ -70,8 +70,7 @@ def _reusable(job: Job, done: dict[str, dict]) -> dict | None:
 
 
 def _evaluate_baseline(name: str, cfg: Config, ds, params: dict, data, seed: int) -> dict:
-    feats, logits = groups.baseline_fns(name, cfg, ds, params)
-    return protocol.evaluate(feats, logits, data, cfg.eval, seed)
+    return protocol.evaluate(groups.baseline_embed(name, cfg, ds, params), data, cfg.eval, seed)
 
 
 def _with_kept_run(job: Job, ds, out: Path, g, kept: Path | None, tuned: dict | None):

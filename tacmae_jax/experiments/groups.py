@@ -8,6 +8,7 @@ Each seed gets a folder like the one `tacmae pretrain` writes: `config.json`, `m
 from __future__ import annotations
 
 import dataclasses
+import functools
 import json
 import shutil
 from pathlib import Path
@@ -16,6 +17,7 @@ from tacmae_jax import config as config_lib
 from tacmae_jax import fs
 from tacmae_jax.config import Config
 from tacmae_jax.models.cnn import Baseline
+from tacmae_jax.models.cnn import embed as cnn_embed
 from tacmae_jax.models.tacmae import TacMAE
 from tacmae_jax.train import checkpoint, loop, replicas, supervised
 from tacmae_jax.train import state as state_lib
@@ -53,21 +55,11 @@ def train_role(kind: str) -> str:
     return "partial" if kind == "oracle" else "adequate"
 
 
-def baseline_fns(name: str, cfg: Config, ds, params: dict):
-    """Jitted `(features(x), logits(x))` of a trained CNN baseline."""
-    import jax
-
+def baseline_embed(name: str, cfg: Config, ds, params: dict):
+    """`images -> (features, logits)` of a trained CNN baseline (`models.cnn.embed`: jitted,
+    one pass, compiled once per architecture)."""
     model = Baseline(name, cfg.baseline, tuple(ds.image_shape), ds.num_classes)
-
-    @jax.jit
-    def feats(x):
-        return model.apply(params, x)[1]
-
-    @jax.jit
-    def logits(x):
-        return model.apply(params, x)[0]
-
-    return feats, logits
+    return functools.partial(cnn_embed, model, params)
 
 
 def restore_baseline_params(name: str, cfg: Config, ds, run_dir: Path) -> dict:

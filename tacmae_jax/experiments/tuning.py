@@ -40,7 +40,7 @@ from tacmae_jax.config import Config
 from tacmae_jax.evaluation import protocol
 from tacmae_jax.evaluation.features import extract_batched
 from tacmae_jax.experiments import groups
-from tacmae_jax.models.tacmae import TacMAE, encode_features, predict_logits
+from tacmae_jax.models.tacmae import TacMAE, embed
 
 TUNE_DIR = "tuning"  # under the job folder while it tunes; removed with the job's checkpoints
 
@@ -63,27 +63,27 @@ def _val_split(kind: str) -> str:
     return f"{groups.train_role(kind)}/val"
 
 
-def _head_accuracy(logits_fn, data: protocol.EvalData, split: str, batch: int) -> float:
+def _head_accuracy(embed_fn, data: protocol.EvalData, split: str, batch: int) -> float:
     x, y = data[split]
-    return float(np.mean(np.argmax(extract_batched(logits_fn, x, batch), -1) == y))
+    logits = extract_batched(embed_fn, x, batch)[1]
+    return float(np.mean(np.argmax(logits, -1) == y))
 
 
 def score_tacmae(model: TacMAE, params: dict, data: protocol.EvalData, kind: str, ecfg) -> float:
     """Validation accuracy of a ViT-family model: its head, or a linear probe for MAE."""
     split = _val_split(kind)
+    fn = functools.partial(embed, model, params)  # the programs evaluation uses
     if "head" in params:
-        fn = functools.partial(predict_logits, model, params)
         return _head_accuracy(fn, data, split, ecfg.batch_size)
-    feat = functools.partial(encode_features, model, params["encoder"])
     train = split.replace("val", "train")
-    feats = {s: extract_batched(feat, data[s][0], ecfg.batch_size) for s in (train, split)}
+    feats = {s: extract_batched(fn, data[s][0], ecfg.batch_size)[0] for s in (train, split)}
     return protocol.probe(feats, data, train, split, ecfg).val_accuracy
 
 
 def score_baseline(name: str, cfg: Config, ds, params: dict, data: protocol.EvalData) -> float:
     """Validation accuracy of a CNN baseline's own classifier."""
-    _, logits = groups.baseline_fns(name, cfg, ds, params)
-    return _head_accuracy(logits, data, _val_split("baseline"), cfg.eval.batch_size)
+    fn = groups.baseline_embed(name, cfg, ds, params)
+    return _head_accuracy(fn, data, _val_split("baseline"), cfg.eval.batch_size)
 
 
 def tune(

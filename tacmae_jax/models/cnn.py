@@ -127,6 +127,24 @@ class Baseline:
         return logits.reshape(*lead, -1), feats.reshape(*lead, -1)
 
 
+_TRAINING_ONLY = ("lr", "weight_decay", "steps")  # fields of BaselineConfig apply never reads
+
+
+def embed(model: Baseline, params: dict, images: jax.Array) -> tuple[jax.Array, jax.Array]:
+    """Jitted (features [B, hidden], logits [B, classes]) of one pass, compiled once per
+    architecture whatever the training settings (learning rate, steps) of the run."""
+    default = BaselineConfig()
+    reset = {f: getattr(default, f) for f in _TRAINING_ONLY}
+    twin = dataclasses.replace(model, cfg=dataclasses.replace(model.cfg, **reset))
+    return _embed(twin, params, images)
+
+
+@functools.partial(jax.jit, static_argnums=0)
+def _embed(model: Baseline, params: dict, images: jax.Array) -> tuple[jax.Array, jax.Array]:
+    logits, feats = model.apply(params, images)
+    return feats, logits
+
+
 @functools.partial(jax.jit, static_argnums=0)
 def _init(model: Baseline, key: jax.Array) -> dict:
     return model.module.init(key, jnp.zeros((1, *model.image_shape), jnp.float32))["params"]

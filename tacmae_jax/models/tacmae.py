@@ -285,6 +285,56 @@ def predict_logits(
     return model.classify(params["head"], latents, keep)
 
 
+# Fields of `ModelConfig` that encoding and classifying never read (training and the decoder):
+# `embed` resets them, so the variants and the sweep points of one encoder share its programs.
+_TRAINING_ONLY = (
+    "variant",
+    "dec_dim",
+    "dec_depth",
+    "dec_heads",
+    "mask_ratio",
+    "norm_pix_loss",
+    "lambda_rec",
+    "lambda_ce",
+    "param_init",
+)
+_DEFAULT_MODEL = ModelConfig()
+
+
+def encoding_twin(model: TacMAE) -> TacMAE:
+    """`model` with every training-only field at its default: the same encoder and head, and
+    one jit cache entry for all the variants and mask ratios that share them."""
+    reset = {f: getattr(_DEFAULT_MODEL, f) for f in _TRAINING_ONLY}
+    return dataclasses.replace(model, cfg=dataclasses.replace(model.cfg, **reset))
+
+
+def embed(
+    model: TacMAE,
+    params: Params,
+    images: jax.Array,
+    ids_keep: jax.Array | None = None,
+    valid: jax.Array | None = None,
+) -> tuple[jax.Array, jax.Array | None]:
+    """Pooled features and, when `params` holds a head, its logits, from one encoder pass:
+    [B, H, W, C] -> (features [B, enc_dim], logits [B, classes] or None). Jitted.
+
+    On all patches, or on the tokens `ids_keep` [B, K] (any K <= N) of which those where
+    `valid` [B, K] is True are the visible set (the rest pad a batch of unequal sets to one
+    K: they get zero attention weight and are left out of the pool). The logits are the
+    head on the pooled features, as `predict_logits` computes them."""
+    used = {k: params[k] for k in ("encoder", "head") if k in params}  # one cache entry
+    return _embed(encoding_twin(model), used, images, ids_keep, valid)
+
+
+@functools.partial(jax.jit, static_argnums=0)
+def _embed(model, params, images, ids_keep, valid):
+    latents = model.encode(params["encoder"], images, ids_keep, valid)
+    feats = masked_mean(latents, valid)
+    if "head" not in params:
+        return feats, None
+    return feats, model.classify(params["head"], feats[..., None, :])  # a pool of one: exact
+
+
 @functools.partial(jax.jit, static_argnums=(0, 4))
 def reconstruct(
     model: TacMAE, params: Params, images: jax.Array, key: jax.Array, mask_ratio: float
