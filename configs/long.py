@@ -9,8 +9,8 @@ scored on its own validation split (`experiments.tuning`), then trains its seeds
 best. The issue asked for 10x the default's budget within 90 minutes on 2 cores; measured
 throughput on this project's 2-vCPU machines (bench/RESULTS.md: about 640 training images/s
 for TacMAE, 420 for the ViT, 260-270 for the CNNs) put 10x with 3 seeds near 3 hours, so
-this is 5x. Measured (README, "The long run"): 57.0 min wall on a 2-vCPU AMD EPYC (Zen 3)
-on data already simulated (5044 s user, 71 s system CPU time).
+this is 5x. Measured (README, "The long run"): 35.8 min wall on a 2-vCPU AMD EPYC (Zen 3)
+on data already simulated (3344 s user, 33 s system CPU time; 57.0 min on a loaded host).
 """
 
 import pathlib
