@@ -170,6 +170,20 @@ def test_tiny_experiment_end_to_end_and_resume(
         assert "random 0.5" in got["partial/test"]["minus_all"]
     assert "| tacmae (" in out.with_suffix(".md").read_text()
     assert bench.main(argv_b + ["--jobs", "nothing"]) == 2  # one line, no traceback
+    # bench/eval_speed.py: the protocol's one pass on visible tokens against the two passes
+    # under a keep mask it replaced: the same features and classes, both input modes
+    speed = bench_script("eval_speed")
+    out_s = tmp_path / "speed.json"
+    argv_s = ["--run", str(work), "--data", str(tiny_data), "--repeats", "1", "--out", str(out_s)]
+    assert speed.main(argv_s + ["--jobs", "tacmae", "mae"]) == 0
+    timed = json.loads(out_s.read_text())["jobs"]
+    for job in ("tacmae", "mae"):
+        for mode in ("all", "contact"):
+            row = timed[job]["modes"][mode]
+            assert row["max_feature_diff"] < 1e-4 and row["speedup"] > 0, (job, mode)
+            assert row["same_class_share"] == (1.0 if job == "tacmae" else None), (job, mode)
+    assert 0 < timed["tacmae"]["modes"]["contact"]["visible_share"] < 1
+    assert speed.main(argv_s + ["--jobs", "nothing"]) == 2
     # resume: a finished job is kept, a removed one is redone
     keep = (work / "runs" / "tacmae" / "result.json").read_text()
     (work / "runs" / "cao" / "result.json").unlink()
