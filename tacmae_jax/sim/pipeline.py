@@ -10,6 +10,7 @@ import itertools
 import multiprocessing
 import os
 import sys
+import time
 from collections.abc import Iterator
 from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
@@ -81,13 +82,18 @@ def stop_workers(pool: ProcessPoolExecutor, timeout_s: float = 10.0) -> None:
     """Stop a pool's worker processes now (an error or Ctrl-C in the parent): cancel what is
     queued, terminate the workers and reap them. `shutdown(wait=True)` after a terminate can
     block for good on Python 3.11 (the pool's manager thread waits on a queue whose reader
-    was killed), so the pool is shut down without waiting and each worker is joined itself."""
+    was killed), so the pool is shut down without waiting and each worker is joined itself.
+    The pool's own thread may reap a worker first; its exit code is then recorded a moment
+    later, which is awaited too (until then the worker still counts as a live child)."""
     processes = list((getattr(pool, "_processes", None) or {}).values())  # 3.14: terminate_workers
     pool.shutdown(wait=False, cancel_futures=True)
     for proc in processes:
         proc.terminate()
+    deadline = time.monotonic() + timeout_s
     for proc in processes:
-        proc.join(timeout_s)
+        proc.join(max(0.0, deadline - time.monotonic()))
+        while proc.exitcode is None and time.monotonic() < deadline:
+            time.sleep(0.01)
 
 
 @functools.lru_cache(maxsize=2)
