@@ -11,11 +11,10 @@ Writes nothing unless --out is given (then the JSON and a markdown table beside 
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 import time
-from pathlib import Path
 
+from tacmae_jax.benchmark.report import write_json
 from tacmae_jax.data import signal
 
 
@@ -48,10 +47,7 @@ def main(argv: list[str] | None = None) -> int:
     print(markdown(report), end="")
     print(f"({report['seconds']} s)")
     if args.out:
-        out = Path(args.out)
-        out.parent.mkdir(parents=True, exist_ok=True)
-        out.write_text(json.dumps(report, indent=1) + "\n")
-        out.with_suffix(".md").write_text(markdown(report))
+        write_json(args.out, report, markdown=markdown(report))
     return 0
 
 

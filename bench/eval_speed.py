@@ -28,6 +28,7 @@ from pathlib import Path
 import numpy as np
 
 from tacmae_jax.benchmark.machine import machine_info
+from tacmae_jax.benchmark.report import write_json
 from tacmae_jax.data.dataset import load_dataset
 from tacmae_jax.errors import TacMAEError
 from tacmae_jax.evaluation.features import extract_batched, extract_visible
@@ -171,10 +172,7 @@ def main(argv: list[str] | None = None) -> int:
     text = markdown(report)
     print(text, end="")
     if a.out:
-        out = Path(a.out)
-        out.parent.mkdir(parents=True, exist_ok=True)
-        out.write_text(json.dumps(report, indent=1) + "\n")
-        out.with_suffix(".md").write_text(text)
+        write_json(a.out, report, markdown=text)
     return 0
 
 

@@ -25,6 +25,7 @@ from pathlib import Path
 
 import numpy as np
 
+from tacmae_jax.benchmark.report import write_json
 from tacmae_jax.data.dataset import load_dataset
 from tacmae_jax.errors import TacMAEError
 from tacmae_jax.evaluation import inputs, stats
@@ -152,10 +153,7 @@ def main(argv: list[str] | None = None) -> int:
     md = markdown(report)
     print(md, end="")
     if a.out:
-        out = Path(a.out)
-        out.parent.mkdir(parents=True, exist_ok=True)
-        out.write_text(json.dumps(report, indent=1) + "\n")
-        out.with_suffix(".md").write_text(md)
+        write_json(a.out, report, markdown=md)
     return 0
 
 

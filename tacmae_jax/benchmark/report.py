@@ -26,11 +26,14 @@ def row_line(row: dict[str, Any]) -> str:
     return "  ".join(f"{k} {v:.3f}" if isinstance(v, float) else f"{k} {v}" for k, v in row.items())
 
 
-def write_json(path: str | Path, obj: Any) -> Path:
-    """`obj` as indented JSON at `path` (its folder made first), for the bench scripts' `--out`."""
+def write_json(path: str | Path, obj: Any, markdown: str | None = None) -> Path:
+    """`obj` as indented JSON at `path` (its folder made first), for the bench scripts' `--out`;
+    `markdown`, if given, beside it as `path` with the suffix `.md`."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     path.write_text(json.dumps(obj, indent=1) + "\n")
+    if markdown is not None:
+        path.with_suffix(".md").write_text(markdown)
     return path
 
 
