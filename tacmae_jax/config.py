@@ -672,6 +672,13 @@ def replace(cfg: Config, **groups: dict[str, Any]) -> Config:
     return validate(new)
 
 
+def at_defaults(group: Any, fields: tuple[str, ...]) -> Any:
+    """A config group (e.g. a `ModelConfig`) with `fields` at their defaults: a model's
+    description without the settings of its training, for a jit cache shared across them."""
+    default = type(group)()
+    return dataclasses.replace(group, **{f: getattr(default, f) for f in fields})
+
+
 def default_configdict() -> ml_collections.ConfigDict:
     """A ConfigDict holding every field at its dataclass default (tuples stay tuples): what
     `configs/default.py` returns, and what the other configs start from."""

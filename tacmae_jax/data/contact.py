@@ -463,7 +463,7 @@ def _press_masks(frames, reference, cfg: ContactConfig | None, floor: float | No
 
 def event_fractions(frames, reference: np.ndarray, cfg: ContactConfig | None = None) -> list[float]:
     """Contact fraction of each frame of one press, all against the press's `event_floor`."""
-    return [float(m.mean()) for m in _press_masks(frames, reference, cfg, None)]
+    return event_contact(frames, reference, cfg)[0]
 
 
 def event_masks(

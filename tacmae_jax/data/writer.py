@@ -225,21 +225,19 @@ class DatasetWriter:
             rel = f"images/{event_id}/{indices[i]:04d}.png"
             (self.tmp / rel).parent.mkdir(parents=True, exist_ok=True)
             _write_png(self.tmp / rel, to_stored(frames[i], hw, ch))
-            mask_rel = contact_rel = ""
-            if true_masks is not None:
-                mask_rel = f"masks/{event_id}/{indices[i]:04d}.png"
-                (self.tmp / mask_rel).parent.mkdir(parents=True, exist_ok=True)
-                _write_png(self.tmp / mask_rel, mask_to_stored(true_masks[i], hw))
-            if contact_masks is not None:
-                contact_rel = f"contact/{event_id}/{indices[i]:04d}.png"
-                (self.tmp / contact_rel).parent.mkdir(parents=True, exist_ok=True)
-                _write_png(self.tmp / contact_rel, mask_to_stored(contact_masks[i], hw))
+            name = f"{event_id}/{indices[i]:04d}.png"
+            masks = {  # the frame's mask files of each kind given (manifest columns)
+                column: "" if given is None else self._write_mask(f"{folder}/{name}", given[i], hw)
+                for column, folder, given in (
+                    ("mask", "masks", true_masks),
+                    ("contact_mask", "contact", contact_masks),
+                )
+            }
             self.rows.append(
                 {
                     "path": rel,
                     "reference": ref_rel,
-                    "mask": mask_rel,
-                    "contact_mask": contact_rel,
+                    **masks,
                     "label": label,
                     "class_name": self.class_names[label],
                     "event_id": event_id,
@@ -253,6 +251,11 @@ class DatasetWriter:
             )
             kept += 1
         return kept
+
+    def _write_mask(self, rel: str, mask: np.ndarray, hw: tuple[int, int]) -> str:
+        (self.tmp / rel).parent.mkdir(parents=True, exist_ok=True)
+        _write_png(self.tmp / rel, mask_to_stored(mask, hw))
+        return rel
 
     def summary(self) -> dict:
         """`dataset.json` content for the rows so far (splits assigned)."""

@@ -13,7 +13,7 @@ import flax.linen as nn
 import jax
 import jax.numpy as jnp
 
-from tacmae_jax.config import BaselineConfig
+from tacmae_jax.config import BaselineConfig, at_defaults
 from tacmae_jax.errors import TacMAEError
 
 conv_init = nn.initializers.kaiming_normal()
@@ -133,9 +133,7 @@ _TRAINING_ONLY = ("lr", "weight_decay", "steps")  # fields of BaselineConfig app
 def embed(model: Baseline, params: dict, images: jax.Array) -> tuple[jax.Array, jax.Array]:
     """Jitted (features [B, hidden], logits [B, classes]) of one pass, compiled once per
     architecture whatever the training settings (learning rate, steps) of the run."""
-    default = BaselineConfig()
-    reset = {f: getattr(default, f) for f in _TRAINING_ONLY}
-    twin = dataclasses.replace(model, cfg=dataclasses.replace(model.cfg, **reset))
+    twin = dataclasses.replace(model, cfg=at_defaults(model.cfg, _TRAINING_ONLY))
     return _embed(twin, params, images)
 
 

@@ -22,7 +22,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from tacmae_jax.config import ModelConfig
+from tacmae_jax.config import ModelConfig, at_defaults
 from tacmae_jax.errors import TacMAEError
 from tacmae_jax.hardware import resolve_compute_dtype
 from tacmae_jax.models.vit import MASK_TOKEN_INIT, Decoder, Encoder, Head, masked_mean
@@ -298,14 +298,12 @@ _TRAINING_ONLY = (
     "lambda_ce",
     "param_init",
 )
-_DEFAULT_MODEL = ModelConfig()
 
 
 def encoding_twin(model: TacMAE) -> TacMAE:
     """`model` with every training-only field at its default: the same encoder and head, and
     one jit cache entry for all the variants and mask ratios that share them."""
-    reset = {f: getattr(_DEFAULT_MODEL, f) for f in _TRAINING_ONLY}
-    return dataclasses.replace(model, cfg=dataclasses.replace(model.cfg, **reset))
+    return dataclasses.replace(model, cfg=at_defaults(model.cfg, _TRAINING_ONLY))
 
 
 def embed(
