@@ -101,3 +101,42 @@ def test_calibrate_contact_on_real_presses(tmp_path):
 def test_an_unknown_sensor_is_named():
     with pytest.raises(TacMAEError, match="sensor 'digit' is not one of gelsight, gelsight_mini"):
         real_presses.load("digit")
+
+
+def test_prepare_on_the_issues_layout_of_real_presses(tmp_path, capsys):
+    # The issue's trial: real presses laid out as SRC/<sensor>/<press>/<frame>.png beside one
+    # no-contact reference per sensor (SRC/<sensor>/reference.png). Every frame is a frame (the
+    # reference is shared), the contacts cover 1-4% of the field, so with the paper's bands no
+    # frame is kept: exit 2, the detected range in one line, nothing written. With bands that
+    # hold such contacts the same presses make a data set.
+    import cv2
+
+    from tacmae_jax import data
+    from tacmae_jax.cli import main
+
+    src = tmp_path / "src"
+    for sensor in real_presses.SENSORS:
+        p = real_presses.load(sensor)
+        (src / sensor).mkdir(parents=True)
+        cv2.imwrite(
+            str(src / sensor / "reference.png"), cv2.cvtColor(p.reference, cv2.COLOR_RGB2BGR)
+        )
+        for k in range(6):
+            ev = src / sensor / f"press{k}"
+            ev.mkdir()
+            for j in range(2):
+                i = (2 * k + j) % len(p)
+                cv2.imwrite(str(ev / f"{j}.png"), cv2.cvtColor(p.frames[i], cv2.COLOR_RGB2BGR))
+    args = ["prepare", "--src", str(src), "--quiet", "--set", "data.image_size=[48,64]"]
+    assert main([*args, "--out", str(tmp_path / "ds")]) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and "no frame kept" in err, err
+    lo, hi = (float(v) for v in err.split("(detected ")[1].split("%")[0].split("-"))
+    assert 0.8 <= lo and hi <= 5.0, err  # the annotated circles: 1.3-4.3% of the field
+    assert not (tmp_path / "ds").exists()
+    bands = ["--set", "data.select.partial_min=0.005", "--set", "data.select.partial_max=0.06"]
+    assert main([*args, *bands, "--out", str(tmp_path / "ds")]) == 0
+    out = capsys.readouterr().out
+    assert "no-contact reference: 12 their class folder's" in out, out
+    ds = data.load_dataset(tmp_path / "ds")
+    assert ds.class_names == list(real_presses.SENSORS) and len(ds) >= 12

@@ -116,6 +116,64 @@ def test_natural_frame_order_and_explicit_reference(tmp_path, tiny_cfg):
     assert all(np.array_equal(a, b) for a, b in zip(loaded, frames, strict=True))
 
 
+def test_one_reference_per_sensor_is_shared_by_its_presses(tmp_path, capsys):
+    # SRC/<sensor>/reference.png beside the press folders (one no-contact frame per sensor):
+    # every frame of a press is a frame, none is taken as its reference
+    src = tmp_path / "src"
+    ref, frames = _press()
+    for cls in ("mini", "domed"):
+        _imwrite(src / cls / "reference.png", ref)
+        for e in range(2):
+            for k, f in enumerate(frames):
+                _imwrite(src / cls / f"press{e}" / f"{k}.png", f)
+    _video(src / "mini" / "take.avi", frames, "MJPG")  # a video of the same sensor
+    events = ingest.scan(src)
+    assert [ev.reference for ev in events] == ["class"] * 5
+    for ev in events:
+        loaded_ref, loaded, idx = ev.load()
+        assert np.array_equal(loaded_ref, ref) and len(loaded) == len(frames), ev.name
+        assert idx == list(range(len(frames)))
+    # the first frame (a press already touching) is not the reference: it is kept as a frame
+    assert np.array_equal(events[0].load()[1][0], frames[0])
+    assert _prepare(src, tmp_path / "ds") == 0
+    out = capsys.readouterr().out
+    assert "no-contact reference: 5 their class folder's" in out, out
+    info = json.loads((tmp_path / "ds" / "dataset.json").read_text())
+    assert info["references"] == {"event": 0, "class": 5, "source": 0, "first frame": 0}
+
+
+def test_reference_nearest_the_event_wins(tmp_path):
+    src = tmp_path / "src"
+    ref, frames = _press()
+    own = np.clip(ref.astype(int) + 3, 0, 255).astype(np.uint8)
+    _imwrite(src / "background.png", ref)  # the whole source's
+    for name in ("a", "b"):
+        for k, f in enumerate(frames):
+            _imwrite(src / "cotton" / name / f"{k}.png", f)
+    _imwrite(src / "cotton" / "a" / "ref.png", own)
+    events = ingest.scan(src)
+    assert [ev.reference for ev in events] == ["event", "source"]
+    assert np.array_equal(events[0].load()[0], own)
+    assert np.array_equal(events[1].load()[0], ref)
+
+
+def test_two_references_in_one_folder_is_an_error(tmp_path, capsys):
+    src = _folders(tmp_path / "src", events=2)
+    ref = _press()[0]
+    _imwrite(src / "cotton" / "reference.png", ref)
+    _imwrite(src / "cotton" / "reference.jpg", ref)
+    err = _assert_failed(tmp_path, capsys, _prepare(src, tmp_path / "ds"), "cotton")
+    assert "more than one reference image (reference.jpg, reference.png)" in err
+
+
+def test_shared_reference_of_another_size_names_both_files(tmp_path, capsys):
+    src = _folders(tmp_path / "src", events=2)
+    ref = _press()[0]
+    _imwrite(src / "denim" / "reference.png", cv2.resize(ref, (64, 48)))
+    err = _assert_failed(tmp_path, capsys, _prepare(src, tmp_path / "ds"), "reference.png")
+    assert "differ in size" in err
+
+
 def test_video_layout(tmp_path):
     src = tmp_path / "src"
     for c, cls in enumerate(("silk", "wool")):

@@ -2,12 +2,16 @@
 
 Three layouts, detected automatically (`layout="auto"`):
 
-* folders: `SRC/<class>/<event>/<frame>.png|jpg`, frames in natural name order; the event's
-  `reference.png|jpg` is its no-contact frame, else the first frame is;
-* videos: `SRC/<class>/<event>.mp4|avi|mov|mkv`, read with OpenCV; the first frame is the
-  reference (folders and videos may be mixed within a class);
+* folders: `SRC/<class>/<event>/<frame>.png|jpg`, frames in natural name order;
+* videos: `SRC/<class>/<event>.mp4|avi|mov|mkv`, read with OpenCV (folders and videos may be
+  mixed within a class);
 * gelfabric: the paper's fabric data set, files `F<fabric>_<flat|fold|rand2>_<frame>_<date>.jpg`
   anywhere under SRC; one event per (fabric, date), frames by number, the first as reference.
+
+The no-contact reference of a folder or video event is the nearest of: a `reference.png|jpg`
+(or `ref`, `background`, `no_contact`) in the event's folder, in its class folder (one
+reference per sensor, shared by the class's events), in SRC itself; else the event's first
+frame. Each event records which (`RawEvent.reference`; `prepare` counts them).
 
 Frames are cropped to the configured aspect, measured for contact against the reference,
 selected (adequate/partial) and stored at the configured size. Bad input raises a
@@ -33,6 +37,7 @@ from tacmae_jax.data.writer import DatasetWriter, field_window
 from tacmae_jax.errors import TacMAEError
 
 IMAGE_EXT = (".png", ".jpg", ".jpeg", ".bmp")
+REFERENCE_STEMS = ("reference", "ref", "background", "no_contact", "nocontact")
 VIDEO_EXT = (".mp4", ".avi", ".mov", ".mkv")
 LAYOUTS = ("auto", "folders", "gelfabric")
 GELFABRIC = re.compile(
@@ -51,6 +56,7 @@ class RawEvent:
     placement: str
     source: Path
     load: Callable[[], tuple[np.ndarray, list[np.ndarray], list[int]]]
+    reference: str = "first frame"  # where its reference is: event | class | source | first frame
 
 
 def natural_key(name: str) -> list:
@@ -119,37 +125,56 @@ def _images_in(folder: Path) -> list[Path]:
     return sorted(files, key=lambda p: natural_key(p.name))
 
 
-def _folder_loader(folder: Path):
+def _is_reference(p: Path) -> bool:
+    return p.stem.lower() in REFERENCE_STEMS
+
+
+def find_reference(folder: Path) -> Path | None:
+    """The no-contact reference image directly in `folder` (`REFERENCE_STEMS`), or None; two
+    of them are an error (which one is meant cannot be told)."""
+    refs = [p for p in _images_in(folder) if _is_reference(p)]
+    if len(refs) > 1:
+        names = ", ".join(p.name for p in refs)
+        raise TacMAEError(f"{folder}: more than one reference image ({names}); keep one")
+    return refs[0] if refs else None
+
+
+def _with_reference(
+    ref_path: Path | None, frames: list[np.ndarray], names: list[str], where: Path, what: str
+) -> tuple[np.ndarray, list[np.ndarray], list[int]]:
+    """(reference, frames, frame indices): the shared reference if given, else the first frame."""
+    if ref_path is not None:
+        if not frames:
+            raise TacMAEError(f"{where}: event has a reference but no frames")
+        ref = read_image(ref_path)
+        _same_size([ref, *frames], [str(ref_path), *names], where)
+        return ref, frames, list(range(len(frames)))
+    if len(frames) < 2:
+        raise TacMAEError(
+            f"{where}: event has no usable reference ({what}; add reference.png to the event, "
+            "its class folder or the source folder)"
+        )
+    _same_size(frames, names, where)
+    return frames[0], frames[1:], list(range(1, len(frames)))
+
+
+def _folder_loader(folder: Path, shared: Path | None):
     def load():
         files = _images_in(folder)
-        refs = [p for p in files if p.stem.lower() == "reference"]
-        frames = [p for p in files if p.stem.lower() != "reference"]
-        if refs:
-            ref_path, indices = refs[0], list(range(len(frames)))
-        elif len(frames) >= 2:
-            ref_path, frames, indices = frames[0], frames[1:], list(range(1, len(frames)))
-        else:
-            raise TacMAEError(
-                f"{folder}: event has no usable reference (needs reference.png "
-                "or at least two frames)"
-            )
-        if not frames:
-            raise TacMAEError(f"{folder}: event has a reference but no frames")
-        ref = read_image(ref_path)
+        own = find_reference(folder)
+        frames = [p for p in files if not _is_reference(p)]
         images = [read_image(p) for p in frames]
-        _same_size([ref, *images], [ref_path.name, *[p.name for p in frames]], folder)
-        return ref, images, indices
+        what = "a single frame" if frames else "no frames"
+        return _with_reference(own or shared, images, [p.name for p in frames], folder, what)
 
     return load
 
 
-def _video_loader(path: Path):
+def _video_loader(path: Path, shared: Path | None):
     def load():
         frames = read_video(path)
-        if len(frames) < 2:
-            raise TacMAEError(f"{path}: event has no usable reference (a single frame)")
-        _same_size(frames, [f"frame {i}" for i in range(len(frames))], path)
-        return frames[0], frames[1:], list(range(1, len(frames)))
+        names = [f"frame {i}" for i in range(len(frames))]
+        return _with_reference(shared, frames, names, path, "a single frame")
 
     return load
 
@@ -162,16 +187,26 @@ def scan_folders(src: Path, skipped: list | None = None) -> list[RawEvent]:
     )
     if not classes:
         raise TacMAEError(f"{src}: empty source (no class folders and no GelFabric frames)")
+    src_ref = find_reference(src)
     events = []
     for cdir in classes:
+        class_ref = find_reference(cdir)
+        shared, level = (class_ref, "class") if class_ref else (src_ref, "source")
         found = []
         for entry in sorted(cdir.iterdir(), key=lambda p: natural_key(p.name)):
             if entry.name.startswith("."):
                 continue
             if entry.is_dir():
-                found.append(RawEvent(cdir.name, entry.name, "", entry, _folder_loader(entry)))
+                own = _quiet_ref(entry)
+                where = "event" if own else (level if shared else "first frame")
+                found.append(
+                    RawEvent(cdir.name, entry.name, "", entry, _folder_loader(entry, shared), where)
+                )
             elif entry.suffix.lower() in VIDEO_EXT:
-                found.append(RawEvent(cdir.name, entry.stem, "", entry, _video_loader(entry)))
+                where = level if shared else "first frame"
+                found.append(
+                    RawEvent(cdir.name, entry.stem, "", entry, _video_loader(entry, shared), where)
+                )
         if not found:
             _bad(
                 f"{cdir}: class folder contains no events (sub-folders of frames or videos)",
@@ -180,6 +215,15 @@ def scan_folders(src: Path, skipped: list | None = None) -> list[RawEvent]:
             )
         events += found
     return events
+
+
+def _quiet_ref(folder: Path) -> Path | None:
+    """`find_reference` for the scan's bookkeeping; an ambiguous event folder is reported
+    when its event loads (and, with `skip_bad`, skipped alone)."""
+    try:
+        return find_reference(folder)
+    except TacMAEError:
+        return None
 
 
 def _gelfabric_loader(items: list[tuple[int, Path]], where: Path):
@@ -270,9 +314,7 @@ def _event_ids(events: list[RawEvent], layout_gelfabric: bool) -> list[str]:
     return ids
 
 
-def _store_event(
-    w: DatasetWriter, cfg: Config, eid: str, label: int, ev: RawEvent
-) -> list[float]:
+def _store_event(w: DatasetWriter, cfg: Config, eid: str, label: int, ev: RawEvent) -> list[float]:
     """Measure and write one event; returns its detected contact fractions."""
     ref, frames, indices = ev.load()
     window = field_window(ref.shape[:2], cfg.data.image_size, cfg.data.fit)
@@ -327,6 +369,27 @@ def summary_lines(summary: dict, cfg: Config) -> list[str]:
     return lines
 
 
+def reference_counts(events: list[RawEvent]) -> dict[str, int]:
+    """How many events take their reference from their own folder, their class folder, the
+    source folder, or their first frame."""
+    counts = {k: 0 for k in ("event", "class", "source", "first frame")}
+    for ev in events:
+        counts[ev.reference] += 1
+    return counts
+
+
+def reference_line(counts: dict[str, int]) -> str:
+    """The reference counts as one line of `prepare`'s output."""
+    words = {
+        "event": "their own folder's",
+        "class": "their class folder's",
+        "source": "the source folder's",
+        "first frame": "their first frame as",
+    }
+    parts = [f"{n} {words[k]}" for k, n in counts.items() if n]
+    return "no-contact reference: " + ", ".join(parts)
+
+
 def no_frame_kept(fractions: list[float], cfg: Config) -> str:
     """One sentence naming the likely cause when no frame reaches either band."""
     sel = cfg.data.select
@@ -367,23 +430,24 @@ def prepare(
     with DatasetWriter(
         out_dir, cfg, source="prepare", class_names=classes, overwrite=overwrite, extra=extra
     ) as w:
-        stored = 0
+        used: list[RawEvent] = []
         fractions: dict[str, list[float]] = {c: [] for c in classes}
         for eid, ev in tqdm(
             list(zip(ids, events, strict=True)), desc="prepare", unit="event", disable=not progress
         ):
             try:
                 fractions[ev.class_name] += _store_event(w, cfg, eid, label[ev.class_name], ev)
-                stored += 1
+                used.append(ev)
             except TacMAEError as e:
                 if skipped is None:
                     raise
                 skipped.append({"source": str(ev.source), "reason": str(e)})
-        if stored == 0:
+        if not used:
             raise TacMAEError(f"{src}: no usable events (all {len(events)} were bad)")
         if not w.rows:
             every = [f for fr in fractions.values() for f in fr]
             raise TacMAEError(f"{src}: no frame kept; {no_frame_kept(every, cfg)}")
         w.extra["skipped"] = skipped or []
+        w.extra["references"] = reference_counts(used)
         w.extra["contact_summary"] = contact_summary(fractions, cfg)
         return w.commit()
