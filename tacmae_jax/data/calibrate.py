@@ -1,7 +1,8 @@
 """Calibrate contact detection from labelled presses (`tacmae calibrate-contact`).
 
 A calibration folder holds what a GelSight user records: `reference.png` (a no-contact
-frame), press frames (`*.png|jpg`), and labels, either `circles.csv` (columns `file, x, y, r`
+frame; `ref`, `background` or `no_contact` as `prepare` takes them), press frames
+(`*.png|jpg`), and labels, either `circles.csv` (columns `file, x, y, r`
 in pixels), `circles.json` (`{"press_0.png": [x, y, r], ...}`), or one mask per frame
 (`<frame>_mask.png`, white = contact). The fit searches a small grid of the detector's
 sensor-dependent constants (the texture threshold and the smooth-contact peak in noise
@@ -34,7 +35,7 @@ from tacmae_jax.data.contact import (
     prepare_reference,
     refine_edges,
 )
-from tacmae_jax.data.ingest import IMAGE_EXT, natural_key, read_image
+from tacmae_jax.data.ingest import IMAGE_EXT, find_reference, is_reference, natural_key, read_image
 from tacmae_jax.errors import TacMAEError
 
 # The constants that depend on a sensor's gain, optics and gel; the rest stay as configured.
@@ -60,7 +61,7 @@ EDGE_GRID = {
 
 def _frames(src: Path) -> list[Path]:
     files = [p for p in src.iterdir() if p.is_file() and p.suffix.lower() in IMAGE_EXT]
-    files = [p for p in files if p.stem.lower() != "reference" and not p.stem.endswith("_mask")]
+    files = [p for p in files if not is_reference(p) and not p.stem.endswith("_mask")]
     return sorted(files, key=lambda p: natural_key(p.name))
 
 
@@ -100,11 +101,10 @@ def read_folder(src: str | Path) -> tuple[list[np.ndarray], np.ndarray, list[np.
     src = Path(src)
     if not src.is_dir():
         raise TacMAEError(f"{src}: calibration folder does not exist")
-    refs = [p for p in src.iterdir() if p.stem.lower() == "reference"]
-    refs = [p for p in refs if p.suffix.lower() in IMAGE_EXT]
-    if not refs:
+    ref_path = find_reference(src)
+    if ref_path is None:
         raise TacMAEError(f"{src}: no reference.png (a no-contact frame of the sensor)")
-    ref = read_image(refs[0])
+    ref = read_image(ref_path)
     circles = _circles(src)
     frames, masks = [], []
     for p in _frames(src):

@@ -125,14 +125,14 @@ def _images_in(folder: Path) -> list[Path]:
     return sorted(files, key=lambda p: natural_key(p.name))
 
 
-def _is_reference(p: Path) -> bool:
+def is_reference(p: Path) -> bool:
     return p.stem.lower() in REFERENCE_STEMS
 
 
 def find_reference(folder: Path) -> Path | None:
     """The no-contact reference image directly in `folder` (`REFERENCE_STEMS`), or None; two
     of them are an error (which one is meant cannot be told)."""
-    refs = [p for p in _images_in(folder) if _is_reference(p)]
+    refs = [p for p in _images_in(folder) if is_reference(p)]
     if len(refs) > 1:
         names = ", ".join(p.name for p in refs)
         raise TacMAEError(f"{folder}: more than one reference image ({names}); keep one")
@@ -162,7 +162,7 @@ def _folder_loader(folder: Path, shared: Path | None):
     def load():
         files = _images_in(folder)
         own = find_reference(folder)
-        frames = [p for p in files if not _is_reference(p)]
+        frames = [p for p in files if not is_reference(p)]
         images = [read_image(p) for p in frames]
         what = "a single frame" if frames else "no frames"
         return _with_reference(own or shared, images, [p.name for p in frames], folder, what)
