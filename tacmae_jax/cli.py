@@ -6,6 +6,7 @@ All logic lives in importable modules; every subcommand here is a few lines of w
 from __future__ import annotations
 
 import argparse
+import logging
 import sys
 from collections.abc import Callable
 
@@ -340,10 +341,26 @@ def _enable_compilation_cache() -> None:
     jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
 
 
+class _OrbaxWriteErrors(logging.Filter):
+    """Drops the logs of a failed checkpoint write's background work: orbax's record of each
+    failed writer thread and asyncio's of each failed write task (a traceback each, hundreds
+    of lines on a full disk). The save raises as well, and the command reports that in one
+    line naming the checkpoint and the reason (`checkpoint.save`)."""
+
+    def filter(self, record: logging.LogRecord) -> bool:
+        text = str(record.msg)
+        if "orbax" in record.pathname and "raised an exception" in text:
+            return False
+        lost_task = record.name == "asyncio" and "never retrieved" in text
+        return not (lost_task and "orbax" in record.getMessage())
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
     _enable_compilation_cache()
+    for name in ("absl", "asyncio"):
+        logging.getLogger(name).addFilter(_OrbaxWriteErrors())
     from tacmae_jax.train import preemption
 
     try:

@@ -14,6 +14,7 @@ import ast
 import dataclasses
 import importlib.util
 import json
+import math
 import types
 import typing
 from pathlib import Path
@@ -427,6 +428,21 @@ def _validate_data(d: DataConfig) -> None:
         raise TacMAEError("data.select.partial_per_event must be >= 1")
 
 
+def _validate_opt(o: OptConfig) -> None:
+    """Finite learning rates and decays in their ranges (a NaN or negative rate trains to
+    garbage, or compares unequal to itself when a run resumes)."""
+    for name in ("base_lr", "min_lr", "weight_decay", "clip_norm"):
+        v = getattr(o, name)
+        if not math.isfinite(v) or v < 0:
+            raise TacMAEError(f"opt.{name} must be finite and >= 0, got {v}")
+    if o.base_lr <= 0:
+        raise TacMAEError(f"opt.base_lr must be positive, got {o.base_lr}")
+    if not (0 <= o.b1 < 1 and 0 <= o.b2 < 1):
+        raise TacMAEError(f"opt.b1 and opt.b2 must be in [0, 1), got {o.b1}, {o.b2}")
+    if o.warmup_steps < 0:
+        raise TacMAEError(f"opt.warmup_steps must be >= 0, got {o.warmup_steps}")
+
+
 def _validate_transfer(t: TransferConfig) -> None:
     for o in t.objects:
         if o not in OBJECTS:
@@ -488,6 +504,16 @@ def validate(cfg: Config) -> Config:
         raise TacMAEError(f"data.synth.calibration: unknown '{d.synth.calibration}'")
     if cfg.train.batch_size < 1 or cfg.train.steps < 1:
         raise TacMAEError("train.batch_size and train.steps must be positive")
+    for name in ("log_every", "ckpt_every", "keep_checkpoints"):
+        if getattr(cfg.train, name) < 1:
+            raise TacMAEError(f"train.{name} must be at least 1, got {getattr(cfg.train, name)}")
+    _validate_opt(cfg.opt)
+    b = cfg.baseline
+    ok = math.isfinite(b.lr) and b.lr > 0 and math.isfinite(b.weight_decay) and b.weight_decay >= 0
+    if not ok:
+        raise TacMAEError(
+            f"baseline.lr must be positive and weight_decay >= 0, got {b.lr}, {b.weight_decay}"
+        )
     ex = cfg.experiment
     for v in ex.variants:
         if v not in VARIANTS:
@@ -635,12 +661,17 @@ def resolve_config(config: str | Path) -> Path:
             f"config '{name}' is neither a file nor a shipped config "
             f"(one of {', '.join(shipped_configs())})"
         )
+    if path.is_dir():
+        raise TacMAEError(f"config {path} is a folder, not a config file (configs/<name>.py)")
     raise TacMAEError(f"config file {path} does not exist")
 
 
 def load_configdict(config: str | Path) -> ml_collections.ConfigDict:
     """Run a config file's `get_config()`: a path, or a shipped config's name."""
     path = resolve_config(config)
+    if path.suffix != ".py":
+        hint = " (a run's config.json is a record, not a config file)" * (path.suffix == ".json")
+        raise TacMAEError(f"config file {path} is not a Python file (configs/<name>.py){hint}")
     spec = importlib.util.spec_from_file_location(f"_tacmae_cfg_{path.stem}", path)
     module = importlib.util.module_from_spec(spec)
     try:
@@ -649,7 +680,17 @@ def load_configdict(config: str | Path) -> ml_collections.ConfigDict:
         raise TacMAEError(f"config file {path} failed to load: {e}") from e
     if not hasattr(module, "get_config"):
         raise TacMAEError(f"config file {path} defines no get_config()")
-    return module.get_config()
+    try:
+        cd = module.get_config()
+    except Exception as e:  # noqa: BLE001 - same: the user's code
+        raise TacMAEError(
+            f"config file {path}: get_config() failed: {type(e).__name__}: {e}"
+        ) from e
+    if not isinstance(cd, (ml_collections.ConfigDict, dict)):
+        raise TacMAEError(
+            f"config file {path}: get_config() returned {type(cd).__name__}, not a ConfigDict"
+        )
+    return cd if isinstance(cd, ml_collections.ConfigDict) else ml_collections.ConfigDict(cd)
 
 
 def load_config(config: str | Path, overrides: list[str] | None = None) -> Config:

@@ -89,6 +89,27 @@ def write_figure(fig: Any, path: str | Path) -> Path:
 # --- checksummed folders --------------------------------------------------------------------
 
 
+def read_cached_json(path: str | Path, redo: str) -> Any | None:
+    """A JSON file that a resumable command wrote as a record of finished work, or None when
+    it is absent or unreadable. An unreadable one (truncated, hand-edited, not a JSON object)
+    is moved aside to `<name>.damaged-<time>`, never deleted, with one line on stderr saying
+    `redo` (what the command does instead)."""
+    path = Path(path)
+    if not path.is_file():
+        return None
+    try:
+        obj = json.loads(path.read_text())
+        if not isinstance(obj, dict):
+            raise ValueError(f"a JSON {type(obj).__name__}, not an object")
+        return obj
+    except (OSError, UnicodeDecodeError, ValueError) as e:
+        why = reason(e)
+    dest = path.with_name(f"{path.name}.damaged-{time.strftime('%Y%m%dT%H%M%S')}")
+    os.replace(path, dest)
+    print(f"tacmae: {path} is unreadable ({why}); moved to {dest.name}, {redo}", file=sys.stderr)
+    return None
+
+
 def _sha256(path: Path) -> str:
     h = hashlib.sha256()
     with open(path, "rb") as f:

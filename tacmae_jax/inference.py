@@ -149,13 +149,13 @@ def _read_json(path: Path) -> dict:
 
 
 def _run_fit(run_dir: Path) -> str:
-    cfg_file = run_dir / "config.json"
-    if cfg_file.is_file():
-        try:
-            return json.loads(cfg_file.read_text())["data"]["fit"]
-        except (KeyError, ValueError):
-            pass
-    return "crop"
+    """How the run cropped its frames (`data.fit`): from its config record, which must be
+    readable when it exists (a silent guess could preprocess frames unlike training)."""
+    from tacmae_jax.train.checkpoint import read_config
+
+    if not (run_dir / "config.json").is_file():
+        return "crop"  # an export copied without its run folder: the default it had
+    return read_config(run_dir).data.fit
 
 
 class Classifier:

@@ -58,12 +58,44 @@ def test_overrides_parse_by_field_type(configs_dir):
         ("data.contact.tex_rel=1.0", "data.contact.tex_rel must be in [0, 1)"),
         ("data.contact.edge_rel=0", "data.contact: edge_rel in (0, 1), edge_convex in [0, 1]"),
         ("data.contact.edge_width=8", "data.contact: edge_width 0 (off) or >= 16"),
+        ("train.ckpt_every=0", "train.ckpt_every must be at least 1, got 0"),
+        ("train.log_every=0", "train.log_every must be at least 1, got 0"),
+        ("train.keep_checkpoints=0", "train.keep_checkpoints must be at least 1"),
+        ("opt.base_lr=nan", "opt.base_lr must be finite and >= 0, got nan"),
+        ("opt.base_lr=-1.0", "opt.base_lr must be finite and >= 0, got -1.0"),
+        ("opt.base_lr=0.0", "opt.base_lr must be positive"),
+        ("opt.b2=1.0", "opt.b1 and opt.b2 must be in [0, 1)"),
+        ("baseline.lr=inf", "baseline.lr must be positive"),
     ],
 )
 def test_bad_override_is_one_line(configs_dir, override, needle):
     with pytest.raises(TacMAEError) as e:
         config.load_config(configs_dir / "tiny.py", [override])
     assert needle in str(e.value) and "\n" not in str(e.value)
+
+
+@pytest.mark.parametrize(
+    "body,needle",
+    [
+        ("def get_config():\n    raise ValueError('boom')\n", "get_config() failed: ValueError"),
+        ("def get_config():\n    return 3\n", "get_config() returned int, not a ConfigDict"),
+    ],
+)
+def test_broken_config_file_is_one_line(tmp_path, body, needle):
+    path = tmp_path / "mine.py"
+    path.write_text(body)
+    with pytest.raises(TacMAEError) as e:
+        config.load_config(path)
+    assert needle in str(e.value) and str(path) in str(e.value) and "\n" not in str(e.value)
+
+
+def test_a_record_or_a_folder_is_not_a_config_file(tmp_path, tiny_cfg):
+    record = tmp_path / "config.json"
+    record.write_text(tiny_cfg.to_json())
+    with pytest.raises(TacMAEError, match=r"not a Python file .*a run's config.json is a record"):
+        config.load_config(record)
+    with pytest.raises(TacMAEError, match="is a folder, not a config file"):
+        config.load_config(tmp_path)
 
 
 def test_shipped_config_by_name(configs_dir):

@@ -88,7 +88,7 @@ def test_damaged_newest_checkpoint_falls_back_bit_identical(
     assert resumed.resumed_from == 3
     err = capsys.readouterr().err
     line = next(ln for ln in err.splitlines() if "checkpoint 6" in ln)
-    assert victim.name in line and "trying the previous one" in line
+    assert victim.name in line and "restored checkpoint 3 instead" in line
     assert len(list((tmp_path / "run" / "damaged").iterdir())) == 1  # moved aside, not lost
     _leaves_equal(uninterrupted.state, resumed.state)
 
@@ -111,7 +111,15 @@ def test_all_checkpoints_damaged_is_one_line_error(fit_cfg, toy, tmp_path):
             p.write_bytes(b"\0" * p.stat().st_size)
     with pytest.raises(TacMAEError, match=r"none of the 2 checkpoints .* restores") as e:
         loop.fit(fit_cfg, tmp_path / "run", ArrayLoader(*toy, 16), **KW)
-    assert "\n" not in str(e.value)
+    assert "\n" not in str(e.value) and "--fresh" in str(e.value)
+    assert len(list((tmp_path / "run" / "damaged").iterdir())) == 2  # kept, not deleted
+    # the same command again must not retrain from step 0 over the run's metrics unasked
+    metrics = (tmp_path / "run" / "metrics.jsonl").read_text()
+    with pytest.raises(TacMAEError, match="every checkpoint of this run was damaged"):
+        loop.fit(fit_cfg, tmp_path / "run", ArrayLoader(*toy, 16), **KW)
+    assert (tmp_path / "run" / "metrics.jsonl").read_text() == metrics
+    fresh = loop.fit(fit_cfg, tmp_path / "run", ArrayLoader(*toy, 16), **{**KW, "resume": False})
+    assert fresh.resumed_from is None and int(fresh.state.step) == fit_cfg.train.steps
 
 
 def test_damaged_export_names_the_file(uninterrupted, tmp_path):
@@ -416,3 +424,87 @@ def test_library_callers_get_missing_parents_created(tmp_path):
     (tmp_path / "afile").write_text("x")
     with pytest.raises(TacMAEError, match="is not a folder"):
         fs.check_run_dir(tmp_path / "afile" / "a" / "b", parents=True)
+
+
+# --- damaged records and bookkeeping --------------------------------------------------------
+
+
+@pytest.mark.parametrize("text", ["{garb", "[1, 2]", "\udcff"])
+def test_a_damaged_record_of_finished_work_is_moved_aside_and_redone(tmp_path, capsys, text):
+    path = tmp_path / "result.json"
+    path.write_text(text, errors="surrogateescape")
+    assert fs.read_cached_json(path, "redoing job vit") is None
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and "result.json is unreadable" in err, err
+    assert err.endswith("redoing job vit")
+    kept = list(tmp_path.glob("result.json.damaged-*"))  # kept for the user, not deleted
+    assert not path.exists() and len(kept) == 1
+    assert kept[0].read_bytes() == text.encode(errors="surrogateescape")
+    path.write_text('{"job": "vit"}')
+    assert fs.read_cached_json(path, "x") == {"job": "vit"}
+    assert fs.read_cached_json(tmp_path / "absent.json", "x") is None
+
+
+@pytest.mark.parametrize("text,needle", [("{garb", "unreadable"), ("[]", "not a config record")])
+def test_a_damaged_run_config_is_one_line(tmp_path, tiny_cfg, text, needle):
+    from tacmae_jax.inference import Classifier
+
+    run = tmp_path / "run"
+    run.mkdir()
+    (run / "config.json").write_text(text)
+    with pytest.raises(TacMAEError, match=needle) as e:
+        checkpoint.write_config(run, tiny_cfg)
+    assert "\n" not in str(e.value) and "new --workdir" in str(e.value)
+    with pytest.raises(TacMAEError, match=needle):
+        checkpoint.read_config(run)
+    with pytest.raises(TacMAEError):  # never a silent guess at the run's preprocessing
+        Classifier.load(run)
+
+
+def test_a_full_disk_names_the_data_set_file(tmp_path, monkeypatch):
+    from tacmae_jax.data import writer
+
+    def full(self, data):
+        raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))
+
+    monkeypatch.setattr(Path, "write_bytes", full)
+    monkeypatch.setattr(Path, "write_text", full)
+    target = tmp_path / "frames" / "0001.png"
+    with pytest.raises(TacMAEError, match=r"frames/0001.png: could not be written \(No space"):
+        writer._write_png(target, np.zeros((8, 8, 3), np.uint8))
+    with pytest.raises(TacMAEError, match=r"manifest.csv: could not be written"):
+        writer._write_text(tmp_path / "manifest.csv", "x")
+
+
+def test_orbax_background_write_errors_are_left_to_the_one_line_report():
+    import logging
+
+    f = cli._OrbaxWriteErrors()
+
+    def record(name, path, msg, *args):
+        return logging.LogRecord(name, logging.ERROR, path, 1, msg, args, None)
+
+    orbax_py = "/x/site-packages/orbax/checkpoint/_src/futures/future.py"
+    assert not f.filter(
+        record("absl", orbax_py, "%s _SignalingThread.run() raised an exception: %s", "t", "ENOSPC")
+    )
+    task = "<Task finished coro=<async_serialize() defined at /x/orbax/checkpoint/s.py:1>>"
+    assert not f.filter(
+        record(
+            "asyncio",
+            "/py/asyncio/base_events.py",
+            "Task exception was never retrieved\nfuture: %s",
+            task,
+        )
+    )
+    # everything else still reaches the log
+    assert f.filter(record("absl", orbax_py, "Saving checkpoint at step %d", 3))
+    assert f.filter(
+        record(
+            "asyncio",
+            "/py/asyncio/base_events.py",
+            "Task exception was never retrieved\nfuture: %s",
+            "<Task mine>",
+        )
+    )
+    assert f.filter(record("absl", "/x/tacmae_jax/train/loop.py", "raised an exception"))

@@ -312,6 +312,49 @@ def test_broken_manifest_is_reported_by_file(tmp_path, tiny_cfg, capsys):
         data.load_dataset(out2)
 
 
+@pytest.mark.parametrize(
+    "damage,needle",
+    [
+        ("bytes", "not UTF-8 text"),
+        ("huge_field", "not a readable CSV row (field larger than field limit"),
+        ("short_row", "fields, the header has"),
+        ("long_row", "fields, the header has"),
+        ("no_class_names", "class_names must be a non-empty list of names"),
+        ("bad_image_size", "image_size must be [height, width] in pixels"),
+        ("json_list", "not a complete tacmae-dataset summary"),
+        ("missing_mask", "names missing file"),
+    ],
+)
+def test_damaged_dataset_files_are_one_line_errors(tmp_path, tiny_data_dir, damage, needle):
+    import shutil
+
+    ds = shutil.copytree(tiny_data_dir, tmp_path / "ds")
+    manifest, summary = ds / "manifest.csv", ds / "dataset.json"
+    info = json.loads(summary.read_text())
+    lines = manifest.read_text().splitlines()
+    if damage == "bytes":
+        manifest.write_bytes(manifest.read_bytes() + b"\xff\xfe garbage\n")
+    elif damage == "huge_field":
+        manifest.write_text(manifest.read_text() + '"' + "0" * 200_000 + "\n")
+    elif damage in ("short_row", "long_row"):
+        row = lines[3].rsplit(",", 1)[0] if damage == "short_row" else lines[3] + ",extra"
+        manifest.write_text("\n".join([*lines[:3], row, *lines[4:]]) + "\n")
+    elif damage == "missing_mask":
+        first = next(csv.DictReader(manifest.open()))
+        (ds / first["mask"]).unlink()
+    else:
+        if damage == "no_class_names":
+            del info["class_names"]
+        elif damage == "bad_image_size":
+            info["image_size"] = "64x64"
+        else:
+            info = [1, 2]
+        summary.write_text(json.dumps(info))
+    with pytest.raises(TacMAEError) as e:
+        data.load_dataset(ds)
+    assert needle in str(e.value) and "\n" not in str(e.value), str(e.value)
+
+
 def test_prepare_reports_what_the_detector_saw(tmp_path, capsys):
     src = _folders(tmp_path / "src", events=2)
     preview = tmp_path / "preview.png"

@@ -222,13 +222,35 @@ def read_info(root: Path) -> dict:
         raise TacMAEError(f"{root}: not a complete data set (no dataset.json)")
     try:
         info = json.loads(path.read_text())
-    except (OSError, json.JSONDecodeError) as e:
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as e:
         raise TacMAEError(f"{path}: unreadable ({e})") from e
-    if info.get("format") != FORMAT or not info.get("complete"):
+    if not isinstance(info, dict) or info.get("format") != FORMAT or not info.get("complete"):
         raise TacMAEError(f"{path}: not a complete {FORMAT} summary")
     if info.get("version") != VERSION:
         raise TacMAEError(f"{path}: format version {info.get('version')}, expected {VERSION}")
+    _check_info(info, path)
     return info
+
+
+def _check_info(info: dict, path: Path) -> None:
+    """The fields a reader relies on, with their types: a hand-edited or foreign summary is a
+    one-line error here rather than a KeyError later."""
+    names = info.get("class_names")
+    if not isinstance(names, list) or not names or not all(isinstance(n, str) for n in names):
+        raise TacMAEError(f"{path}: class_names must be a non-empty list of names")
+    size = info.get("image_size")
+    if not (
+        isinstance(size, list)
+        and len(size) == 2
+        and all(isinstance(v, int) and not isinstance(v, bool) and v > 0 for v in size)
+    ):
+        raise TacMAEError(f"{path}: image_size must be [height, width] in pixels, not {size!r}")
+    ch = info.get("channels")
+    if not isinstance(ch, int) or isinstance(ch, bool) or ch < 1:
+        raise TacMAEError(f"{path}: channels must be a positive integer, not {ch!r}")
+    counts = info.get("counts")
+    if not isinstance(counts, dict) or not isinstance(counts.get("by_role_split"), dict):
+        raise TacMAEError(f"{path}: counts.by_role_split missing")
 
 
 def describe(path: str | Path) -> str:
@@ -268,20 +290,38 @@ def _parse_row(row: dict, line: int, path: Path, num_classes: int) -> dict:
     }
 
 
+def _check_width(row: dict, width: int, where: str) -> None:
+    """A row with fewer or more fields than the header (csv.DictReader fills the missing
+    ones with None and files the extra ones under the key None)."""
+    if None in row:
+        raise TacMAEError(f"{where}: {width + len(row[None])} fields, the header has {width}")
+    if None in row.values():
+        n = sum(v is not None for v in row.values())
+        raise TacMAEError(f"{where}: {n} fields, the header has {width}")
+
+
 def read_manifest(root: Path, num_classes: int) -> dict[str, np.ndarray]:
     """`manifest.csv` as column arrays; every file it names must exist."""
     path = root / "manifest.csv"
     if not path.is_file():
         raise TacMAEError(f"{root}: no manifest.csv")
-    with path.open(newline="") as f:
-        reader = csv.DictReader(f)
-        have = reader.fieldnames or []
-        missing = [c for c in COLUMNS if c not in have and c not in OPTIONAL_COLUMNS]
-        if missing:
-            raise TacMAEError(f"{path}: missing column(s) {', '.join(missing)}")
-        rows = [_parse_row(r, i + 2, path, num_classes) for i, r in enumerate(reader)]
+    try:
+        with path.open(newline="", encoding="utf-8") as f:
+            reader = csv.DictReader(f)
+            have = reader.fieldnames or []
+            missing = [c for c in COLUMNS if c not in have and c not in OPTIONAL_COLUMNS]
+            if missing:
+                raise TacMAEError(f"{path}: missing column(s) {', '.join(missing)}")
+            rows = []
+            for r in reader:
+                _check_width(r, len(have), f"{path} line {reader.line_num}")
+                rows.append(_parse_row(r, reader.line_num, path, num_classes))
+    except UnicodeDecodeError as e:
+        raise TacMAEError(f"{path}: not UTF-8 text ({e.reason} at byte {e.start})") from e
+    except csv.Error as e:
+        raise TacMAEError(f"{path} line {reader.line_num}: not a readable CSV row ({e})") from e
     for r in rows:
-        for key in ("path", "reference", "contact_mask"):
+        for key in ("path", "reference", "mask", "contact_mask"):
             if r.get(key) and not (root / r[key]).is_file():
                 raise TacMAEError(f"{path}: names missing file {root / r[key]}")
     cols = {c: np.array([r.get(c, "") for r in rows]) for c in COLUMNS}

@@ -63,8 +63,20 @@ def mask_to_stored(mask: np.ndarray, hw: tuple[int, int]) -> np.ndarray:
 def _write_png(path: Path, img: np.ndarray) -> None:
     if img.ndim == 3 and img.shape[2] == 3:
         img = cv2.cvtColor(img, cv2.COLOR_RGB2BGR)
-    if not cv2.imwrite(str(path), img):
-        raise TacMAEError(f"{path}: could not be written")
+    ok, buf = cv2.imencode(".png", img)
+    if not ok:
+        raise TacMAEError(f"{path}: could not be encoded as PNG")
+    try:
+        path.write_bytes(buf.tobytes())
+    except OSError as e:  # a full disk: named here, the partial folder is removed by the writer
+        raise TacMAEError(f"{path}: could not be written ({e.strerror or e})") from e
+
+
+def _write_text(path: Path, text: str) -> None:
+    try:
+        path.write_text(text)
+    except OSError as e:
+        raise TacMAEError(f"{path}: could not be written ({e.strerror or e})") from e
 
 
 # --- the writer ---------------------------------------------------------------------------
@@ -295,8 +307,8 @@ class DatasetWriter:
         writer = csv.DictWriter(buf, fieldnames=COLUMNS, lineterminator="\n")
         writer.writeheader()
         writer.writerows(self.rows)
-        (self.tmp / "manifest.csv").write_text(buf.getvalue())
-        (self.tmp / "dataset.json").write_text(json.dumps(self.summary(), indent=1) + "\n")
+        _write_text(self.tmp / "manifest.csv", buf.getvalue())
+        _write_text(self.tmp / "dataset.json", json.dumps(self.summary(), indent=1) + "\n")
         self._swap_in()
         self.committed = True
         return self.out

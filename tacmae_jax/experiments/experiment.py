@@ -15,7 +15,6 @@ experiment keeps every job whose `result.json` exists and redoes only the others
 from __future__ import annotations
 
 import dataclasses
-import json
 import shutil
 import time
 from pathlib import Path
@@ -210,14 +209,15 @@ def _run_experiment(
     jobs = [j for j in plan(cfg) if not only or j.name in only or j.kind in only]
     done: dict[str, dict] = {}
     timeline_file = workdir / "timing.json"
-    timing = json.loads(timeline_file.read_text()) if timeline_file.exists() else {}
+    timing = fs.read_cached_json(timeline_file, "timing starts again") or {}
     bar = tqdm(jobs, desc="experiment", unit="job", disable=not progress, dynamic_ncols=True)
     for job in bar:
         preemption.check()
         bar.set_postfix(job=job.label)
         out = workdir / "runs" / job.name
-        if (out / RESULT_FILE).is_file():
-            done[job.name] = protocol.upgrade(json.loads((out / RESULT_FILE).read_text()))
+        kept = fs.read_cached_json(out / RESULT_FILE, f"redoing job {job.name}")
+        if kept is not None:
+            done[job.name] = protocol.upgrade(kept)
             continue
         reused = _reusable(job, done)
         if reused is not None:

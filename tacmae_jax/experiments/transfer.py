@@ -356,8 +356,9 @@ def _run_transfer(
     for name in ("tacmae", *cfg.transfer.baselines):
         preemption.check()
         out = workdir / "models" / name
-        if (out / RESULT_FILE).is_file():
-            done[name] = json.loads((out / RESULT_FILE).read_text())
+        kept = fs.read_cached_json(out / RESULT_FILE, f"redoing {name}")
+        if kept is not None:
+            done[name] = kept
             continue
         out.mkdir(parents=True, exist_ok=True)
         done[name] = _train_model(name, src, cfg, sets, out, progress)

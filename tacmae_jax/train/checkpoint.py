@@ -124,23 +124,31 @@ def restore_latest(
     steps = sorted(mngr.all_steps(), reverse=True)
     if not steps:
         return None
-    failures = []
+    failures: list[tuple[int, str]] = []
+    why = ""
     for step in steps:
         try:
-            return restore(mngr, abstract, step)
+            restored = restore(mngr, abstract, step)
         except Exception as e:
-            why = fs.reason(e)
-            failures.append(step)
+            why = why or fs.reason(e)
             moved = _move_damaged(mngr, step, Path(workdir))
-            print(
-                f"tacmae: checkpoint {step} cannot be restored ({why}); moved to {moved}, "
-                "trying the previous one",
-                file=sys.stderr,
-            )
+            note = f"checkpoint {step} cannot be restored ({fs.reason(e)}); moved to {moved}"
+            failures.append((step, note))
+            continue
+        for _, notes in failures:  # said only when an older one restores: the run goes on
+            print(f"tacmae: {notes}; restored checkpoint {step} instead", file=sys.stderr)
+        return restored
     raise TacMAEError(
-        f"none of the {len(failures)} checkpoints in {mngr.directory} restores "
-        f"(steps {', '.join(map(str, failures))}; moved to {Path(workdir) / DAMAGED_DIR})"
+        f"none of the {len(failures)} checkpoints in {mngr.directory} restores (steps "
+        f"{', '.join(str(s) for s, _ in failures)}; newest: {why}); they are kept in "
+        f"{Path(workdir) / DAMAGED_DIR}; --fresh starts the run over"
     )
+
+
+def damaged_checkpoints(workdir: str | Path) -> list[Path]:
+    """Checkpoints of this run moved aside as damaged (`restore_latest`)."""
+    d = Path(workdir) / DAMAGED_DIR
+    return sorted(d.glob("checkpoint-*")) if d.is_dir() else []
 
 
 def _move_damaged(mngr: ocp.CheckpointManager, step: int, workdir: Path) -> Path:
@@ -160,7 +168,7 @@ def write_config(workdir: Path, cfg: Config) -> None:
     """Record the run's config, or check that an existing workdir holds the same one."""
     path = workdir / CONFIG_FILE
     if path.exists():
-        old = json.loads(path.read_text())
+        old = _read_record(path, "use a new --workdir")
         try:  # a record from before a field existed compares at the value it ran with
             old = from_record(old).to_dict()
         except TacMAEError:
@@ -192,11 +200,19 @@ def read_config(workdir: str | Path) -> Config:
     path = Path(workdir) / CONFIG_FILE
     if not path.is_file():
         raise TacMAEError(f"{workdir} is not a run folder: it has no {CONFIG_FILE}")
+    return from_record(_read_record(path))
+
+
+def _read_record(path: Path, advice: str = "") -> dict:
+    """A run's config record (a JSON object), or one line saying why it cannot be read."""
+    tail = f"; {advice}" if advice else ""
     try:
         cd = json.loads(path.read_text())
     except (OSError, ValueError) as e:
-        raise TacMAEError(f"{path}: unreadable ({fs.reason(e)})") from e
-    return from_record(cd)
+        raise TacMAEError(f"{path}: unreadable ({fs.reason(e)}){tail}") from e
+    if not isinstance(cd, dict):
+        raise TacMAEError(f"{path}: not a config record (a JSON object){tail}")
+    return cd
 
 
 # -- the exported model (encoder for probes, head for zero-shot) ---------------------------

@@ -172,6 +172,13 @@ def _fit(cfg, workdir, loader, image_shape, num_classes, resume, progress, extra
     par = _parallel(cfg, model, tx)
     mngr = checkpoint.manager(workdir, cfg.train.keep_checkpoints)
     start, resumed_from, restored = 0, None, None
+    if mngr.latest_step() is None and resume and checkpoint.damaged_checkpoints(workdir):
+        # every checkpoint failed to restore on an earlier start: never retrain from step 0
+        # (and overwrite the metrics) without being asked
+        raise TacMAEError(
+            f"{workdir}: every checkpoint of this run was damaged and moved to "
+            f"{workdir / checkpoint.DAMAGED_DIR}; --fresh starts the run over"
+        )
     if mngr.latest_step() is not None:
         if not resume:
             raise TacMAEError(f"{workdir} already holds checkpoints; drop --fresh to resume")
