@@ -6,9 +6,10 @@ All logic lives in importable modules; every subcommand here is a few lines of w
 from __future__ import annotations
 
 import argparse
+import contextlib
 import logging
 import sys
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 
 from tacmae_jax import fs
 from tacmae_jax.errors import PREEMPTED_EXIT, Preempted, TacMAEError
@@ -175,6 +176,21 @@ def _add_contact_arg(p: argparse.ArgumentParser) -> None:
                    help="contact-detector settings from tacmae calibrate-contact")
 
 
+@contextlib.contextmanager
+def _whole_data_set(out: str) -> Iterator[None]:
+    """A data set is written whole or not at all: an interrupted `synth` / `prepare` keeps
+    nothing of its own (the writer removes its partial folder; an older set it was to
+    replace stays), so the message says to start again rather than to continue."""
+    try:
+        yield
+    except Preempted as e:
+        raise Preempted(
+            f"stopped by {e.signal_name}: no data set written to {out} (a data set is written "
+            "whole); run the same command to start again",
+            signal_name=e.signal_name,
+        ) from e
+
+
 def _cmd_synth(args: argparse.Namespace) -> int:
     from tacmae_jax import data, sim
     from tacmae_jax.data import signal
@@ -184,9 +200,10 @@ def _cmd_synth(args: argparse.Namespace) -> int:
     fs.check_run_dir(args.out, "--out")
     cfg = _contact_config(args)
     workers = cfg.data.workers if args.workers is None else args.workers
-    out = sim.synthesize(
-        cfg, args.out, progress=not args.quiet, workers=workers, overwrite=args.overwrite
-    )
+    with _whole_data_set(args.out):
+        out = sim.synthesize(
+            cfg, args.out, progress=not args.quiet, workers=workers, overwrite=args.overwrite
+        )
     if args.preview:
         data.write_preview(out, args.preview, cfg.data.contact)
     print(data.describe(out))
@@ -216,8 +233,9 @@ def _cmd_prepare(args: argparse.Namespace) -> int:
 
     fs.check_run_dir(args.out, "--out")
     cfg = _contact_config(args)
-    out = data.prepare(cfg, args.src, args.out, progress=not args.quiet,
-                       skip_bad=args.skip_bad, layout=args.layout, overwrite=args.overwrite)
+    with _whole_data_set(args.out):
+        out = data.prepare(cfg, args.src, args.out, progress=not args.quiet,
+                           skip_bad=args.skip_bad, layout=args.layout, overwrite=args.overwrite)
     if args.preview:
         data.write_preview(out, args.preview, cfg.data.contact)
     info = read_info(out)

@@ -20,4 +20,9 @@ class Preempted(KeyboardInterrupt):
     """The run was stopped by a signal after saving its progress; start it again to continue.
 
     A `KeyboardInterrupt`, so that code cleaning up after Ctrl-C (temporary folders, worker
-    processes) treats it alike, and no `except Exception` swallows it."""
+    processes) treats it alike, and no `except Exception` swallows it. `signal_name` names
+    the signal ("SIGTERM", "SIGINT")."""
+
+    def __init__(self, message: str, signal_name: str = "SIGTERM"):
+        super().__init__(message)
+        self.signal_name = signal_name

@@ -52,6 +52,8 @@ def test_probe_without_finished_run_is_exit_2(tmp_path, capsys):
     assert cli.main(["probe", "--workdir", str(tmp_path / "empty")]) == 2
     err = capsys.readouterr().err
     assert "holds no exported model" in err and len(err.strip().splitlines()) == 1
+    assert cli.main(["probe", "--workdir", str(tmp_path / "missing")]) == 2
+    assert "missing: no such run or export folder" in capsys.readouterr().err
 
 
 def test_experiment_rejects_unknown_variant(tmp_path, configs_dir, capsys):

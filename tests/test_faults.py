@@ -508,3 +508,21 @@ def test_orbax_background_write_errors_are_left_to_the_one_line_report():
         )
     )
     assert f.filter(record("absl", "/x/tacmae_jax/train/loop.py", "raised an exception"))
+
+
+def test_an_interrupted_synth_says_to_start_again(monkeypatch, tmp_path, capsys, configs_dir):
+    # a data set is written whole or not at all, so "continue" would promise what it cannot
+    from tacmae_jax import sim
+
+    def stopped(*args, **kwargs):
+        raise Preempted(preemption._AT_ONCE.format("SIGINT"), signal_name="SIGINT")
+
+    monkeypatch.setattr(sim, "synthesize", stopped)
+    out = tmp_path / "ds"
+    argv = ["synth", "--config", str(configs_dir / "tiny.py"), "--out", str(out), "--quiet"]
+    assert cli.main(argv) == PREEMPTED_EXIT
+    err = capsys.readouterr().err.strip()
+    assert err == (
+        f"tacmae synth: stopped by SIGINT: no data set written to {out} (a data set is "
+        "written whole); run the same command to start again"
+    )

@@ -290,6 +290,8 @@ def load_export(
     if (path / EXPORT_DIR / MODEL_FILE).is_file():
         path = path / EXPORT_DIR
     meta_file = path / MODEL_FILE
+    if not path.is_dir():
+        raise TacMAEError(f"{path}: no such run or export folder")
     if not meta_file.is_file():
         raise TacMAEError(
             f"{path} holds no exported model (no {MODEL_FILE}); has training finished?"

@@ -40,7 +40,8 @@ _AT_ONCE = "stopped by {} (what was finished is saved; run the same command to c
 def _handler(signum: int, frame) -> None:
     again = _State.signum is not None
     if _State.loops == 0 or (again and signum == signal.SIGINT):
-        raise Preempted(_AT_ONCE.format(signal.Signals(signum).name))
+        name = signal.Signals(signum).name
+        raise Preempted(_AT_ONCE.format(name), signal_name=name)
     if not again:
         _State.signum = signum
 
@@ -102,11 +103,12 @@ def saved(step: int, directory: str | Path, what: str = "") -> Preempted:
     where = f" of {what}" if what else ""
     return Preempted(
         f"stopped by {signal_name()} after step {step}{where}: checkpoint written in "
-        f"{directory}; run the same command to continue"
+        f"{directory}; run the same command to continue",
+        signal_name=signal_name(),
     )
 
 
 def check() -> None:
     """Between pieces of work (jobs of an experiment): stop now if a signal came."""
     if _State.signum is not None:
-        raise Preempted(_AT_ONCE.format(signal_name()))
+        raise Preempted(_AT_ONCE.format(signal_name()), signal_name=signal_name())
