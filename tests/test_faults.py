@@ -304,9 +304,8 @@ def test_failed_file_write_keeps_previous(tmp_path, monkeypatch):
 
 
 def test_failed_dataset_write_keeps_previous(tiny_cfg, tiny_data_dir, tmp_path, monkeypatch):
+    import pathlib
     import shutil
-
-    import cv2
 
     from tacmae_jax import data, sim
 
@@ -314,14 +313,17 @@ def test_failed_dataset_write_keeps_previous(tiny_cfg, tiny_data_dir, tmp_path, 
     shutil.copytree(tiny_data_dir, out)
     before = sorted(p.relative_to(out) for p in out.rglob("*"))
     calls = {"n": 0}
-    real = cv2.imwrite
+    real = pathlib.Path.write_bytes
 
-    def imwrite(*a, **k):
+    def write_bytes(self, content):  # the disk fills after five images
         calls["n"] += 1
-        return False if calls["n"] > 5 else real(*a, **k)
+        if calls["n"] > 5:
+            raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC), str(self))
+        return real(self, content)
 
-    monkeypatch.setattr(cv2, "imwrite", imwrite)
-    with pytest.raises(TacMAEError, match="could not be written"):
+    monkeypatch.setattr(pathlib.Path, "write_bytes", write_bytes)
+    full = r"\.png: could not be written \(No space left on device\)"
+    with pytest.raises(TacMAEError, match=full):
         sim.synthesize(tiny_cfg, out, progress=False, overwrite=True)
     assert sorted(p.relative_to(out) for p in out.rglob("*")) == before
     assert not [p for p in tmp_path.iterdir() if p.name.startswith(".")]
