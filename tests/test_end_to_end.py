@@ -1,6 +1,7 @@
 """End to end through the CLI on simulated data: pretrain + probe, and the tiny experiment."""
 
 import json
+import shutil
 
 import numpy as np
 import pytest
@@ -192,3 +193,14 @@ def test_tiny_experiment_end_to_end_and_resume(
     assert cli.main(argv + ["--only", "cao"]) == 0
     assert (work / "runs" / "tacmae" / "result.json").read_text() == keep
     assert (work / "runs" / "cao" / "result.json").is_file()
+    # the finished jobs were trained on tiny_data: a data set with one frame fewer is refused
+    other = tmp_path / "other"
+    shutil.copytree(tiny_data, other)
+    rows = (other / "manifest.csv").read_text().splitlines(keepends=True)
+    (other / "manifest.csv").write_text("".join(rows[:-1]))
+    capsys.readouterr()
+    argv[argv.index(str(tiny_data))] = str(other)
+    assert cli.main(argv) == 2
+    err = capsys.readouterr().err.strip()
+    assert "trained on another data set" in err and len(err.splitlines()) == 1, err
+    assert (work / "runs" / "tacmae" / "result.json").read_text() == keep

@@ -206,6 +206,38 @@ def test_sigterm_saves_current_step_and_resumes_bit_identical(
     _leaves_equal(full.state, resumed.state)
 
 
+def test_a_run_continues_only_on_the_data_set_it_started_on(
+    configs_dir, tiny_data_dir, tmp_path
+):
+    import csv
+    import shutil
+
+    from tacmae_jax import data
+
+    cfg = config.load_config(configs_dir / "tiny.py", ["train.steps=2", "train.ckpt_every=1"])
+    moved, other = tmp_path / "moved", tmp_path / "other"
+    shutil.copytree(tiny_data_dir, moved)
+    shutil.copytree(tiny_data_dir, other)
+    with (other / "manifest.csv").open(newline="") as f:
+        rows = list(csv.DictReader(f))
+    i = next(i for i, r in enumerate(rows) if (r["role"], r["split"]) == ("adequate", "train"))
+    rows[i]["split"] = "val"  # one frame moved out of the training split
+    with (other / "manifest.csv").open("w", newline="") as f:
+        writer = csv.DictWriter(f, fieldnames=list(rows[0]))
+        writer.writeheader()
+        writer.writerows(rows)
+    work = tmp_path / "run"
+    loop.pretrain(cfg, work, data_dir=str(tiny_data_dir), progress=False)
+    record = json.loads((work / checkpoint.DATA_FILE).read_text())
+    assert record["path"] == str(tiny_data_dir.absolute())
+    assert record["fingerprint"] == data.fingerprint(moved) != data.fingerprint(other)
+    with pytest.raises(TacMAEError, match=r"trained on another data set .* use a new --workdir"):
+        loop.pretrain(cfg, work, data_dir=str(other), progress=False)
+    resumed = loop.pretrain(cfg, work, data_dir=str(moved), progress=False)  # moved: the same
+    assert resumed.resumed_from == 2
+    assert json.loads((work / checkpoint.DATA_FILE).read_text())["path"] == str(moved.absolute())
+
+
 class SignalAt(ArrayLoader):
     """Sends this process SIGTERM while it prepares the batch of `at`."""
 

@@ -16,6 +16,7 @@ from tacmae_jax.data.dataset import (
     Dataset,
     TrainLoader,
     describe,
+    fingerprint,
     load_dataset,
     normalize_images,
 )
@@ -34,6 +35,7 @@ __all__ = [
     "contact_fraction",
     "contact_mask",
     "describe",
+    "fingerprint",
     "load_dataset",
     "mask_iou",
     "normalize_images",

@@ -18,6 +18,7 @@ batches that are a pure function of `(seed, step)`.
 from __future__ import annotations
 
 import csv
+import hashlib
 import json
 import queue
 import threading
@@ -340,6 +341,19 @@ def load_dataset(path: str | Path) -> Dataset:
     shape = (int(h), int(w), int(info["channels"]))
     store = _Store(root, [str(p) for p in rows["path"]], [str(p) for p in rows["reference"]], shape)
     return Dataset(root, info, rows, store, np.arange(len(rows["path"])))
+
+
+def fingerprint(path: str | Path) -> str:
+    """SHA-256 of what a data set holds: its class names and `manifest.csv` (every frame, its
+    label, split, role and contact). A data set written again from the same settings has the
+    same fingerprint, and so does one moved or copied elsewhere; a run checks it on resuming."""
+    root = Path(path)
+    h = hashlib.sha256(json.dumps(read_info(root)["class_names"]).encode())
+    try:
+        h.update((root / "manifest.csv").read_bytes())
+    except OSError as e:
+        raise TacMAEError(f"{root / 'manifest.csv'}: unreadable ({e.strerror or e})") from e
+    return h.hexdigest()
 
 
 # --- the loader ---------------------------------------------------------------------------

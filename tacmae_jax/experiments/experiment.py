@@ -25,8 +25,8 @@ from tacmae_jax.config import Config
 from tacmae_jax.errors import TacMAEError
 from tacmae_jax.evaluation import protocol
 from tacmae_jax.experiments import groups, report, tuning
+from tacmae_jax.train import checkpoint, preemption
 from tacmae_jax.train import jit as jit_lib
-from tacmae_jax.train import preemption
 
 RESULT_FILE = "result.json"
 
@@ -197,6 +197,7 @@ def _run_experiment(
     t_start = time.perf_counter()
     _check_experiment_workdir(workdir, cfg)
     path = sim.ensure_dataset(cfg, workdir, data_dir, progress=progress)
+    checkpoint.write_data_record(workdir, path)  # finished jobs are never mixed with other data
     ds = data.load_dataset(path)
     evdata = protocol.load_eval_data(
         ds, cfg.data.normalize, source=path, contact=cfg.data.contact, workers=cfg.data.workers

@@ -2,6 +2,7 @@
 
 Layout of a workdir:
     config.json            the run's full config (a resumed run must match it)
+    data.json              the data set it trains on: path and fingerprint (likewise)
     checkpoints/<step>/    orbax CheckpointManager: {"state": TrainState, "meta": JSON}
     export/                written when training ends: model.json and the encoder, head and
                            decoder params as separate orbax items (restore only what you use)
@@ -35,6 +36,7 @@ from tacmae_jax.models.tacmae import Params, TacMAE
 from tacmae_jax.train.state import TrainState
 
 CONFIG_FILE = "config.json"
+DATA_FILE = "data.json"
 EXPORT_DIR = "export"
 MODEL_FILE = "model.json"
 DAMAGED_DIR = "damaged"
@@ -182,6 +184,33 @@ def write_config(workdir: Path, cfg: Config) -> None:
         return
     workdir.mkdir(parents=True, exist_ok=True)
     fs.write_text(path, cfg.to_json())
+
+
+def write_data_record(workdir: Path, data_path: str | Path) -> None:
+    """Record which data set the run trains on, or check that it is the one recorded.
+
+    A run continued on other data (another `--data`, or the folder written again from other
+    settings or recordings) would mix two data sets in one set of checkpoints and results;
+    it is refused. The data set may move: the fingerprint is of its content
+    (`data.fingerprint`), and the record follows it to its new path."""
+    from tacmae_jax.data import fingerprint
+
+    path = workdir / DATA_FILE
+    new = {"path": str(Path(data_path).absolute()), "fingerprint": fingerprint(data_path)}
+    if path.exists():
+        old = _read_record(path, "use a new --workdir")
+        if old.get("fingerprint") == new["fingerprint"]:
+            if old.get("path") != new["path"]:
+                fs.write_json(path, new)
+            return
+        was = old.get("fingerprint")
+        raise TacMAEError(
+            f"{workdir} was trained on another data set ({old.get('path')}, fingerprint "
+            f"{str(was)[:12]}) than {new['path']} ({new['fingerprint'][:12]}); use a new "
+            "--workdir, or the data set it was trained on"
+        )
+    workdir.mkdir(parents=True, exist_ok=True)
+    fs.write_json(path, new)
 
 
 def _first_difference(old: dict, new: dict, prefix: str = "") -> str:

@@ -332,6 +332,7 @@ def _pretrain(cfg: Config, workdir: Path, data_dir, resume: bool, progress: bool
     if main:
         checkpoint.write_config(workdir, cfg)  # refuse a workdir of another run before any work
         path = sim.ensure_dataset(cfg, workdir, data_dir, progress=progress)
+        checkpoint.write_data_record(workdir, path)  # refuse to continue on other data
     checkpoint.barrier("tacmae_data_ready")  # other processes then find the finished data set
     if not main:
         path = sim.ensure_dataset(cfg, workdir, data_dir, progress=False)
