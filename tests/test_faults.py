@@ -279,6 +279,77 @@ def test_replicas_preempted_resume_bit_identical(tiny_cfg, toy, tmp_path):
     _leaves_equal(full, done)
 
 
+class InterruptAt(ArrayLoader):
+    """Ctrl-C (SIGINT) while it prepares the batch of `at`."""
+
+    def __init__(self, *a, at: int, **k):
+        super().__init__(*a, **k)
+        self.at = at
+
+    def batch(self, step):
+        if step == self.at:
+            os.kill(os.getpid(), signal.SIGINT)
+        return super().batch(step)
+
+
+def _interrupting(real, again: bool = False):
+    """`real`, with a Ctrl-C arriving as it starts (mid-write); with `again`, only a second
+    one (while a first is pending: the stop's own save, not a scheduled one before it)."""
+
+    def write(*a, **k):
+        if not again or preemption.requested(0):
+            os.kill(os.getpid(), signal.SIGINT)
+            time.sleep(0.01)  # the handler runs here, inside the write
+        return real(*a, **k)
+
+    return write
+
+
+def test_ctrl_c_twice_does_not_cut_a_checkpoint_short(fit_cfg, toy, tmp_path, monkeypatch):
+    """The second Ctrl-C lands in the stop's own save: the save completes and the run stops
+    with it (orbax's writer threads do not survive an interrupt between them)."""
+    monkeypatch.setattr(checkpoint, "_save", _interrupting(checkpoint._save, again=True))
+    work = tmp_path / "run"
+    with pytest.raises(Preempted, match="SIGINT after step 4"):
+        loop.fit(fit_cfg, work, InterruptAt(*toy, 16, at=3), **KW)
+    assert sorted(p.name for p in (work / "checkpoints").iterdir()) == ["3", "4"]  # no tmp
+    assert fs.verify_manifest(work / "checkpoints" / "4") is None
+    monkeypatch.undo()
+    assert loop.fit(fit_cfg, work, ArrayLoader(*toy, 16), **KW).resumed_from == 4
+
+
+def test_a_signal_during_an_export_waits_for_it(uninterrupted, tmp_path, monkeypatch):
+    """Outside a training loop a signal stops at once, but not in the middle of a write."""
+    run = tmp_path / "run"
+    monkeypatch.setattr(checkpoint, "_write_export", _interrupting(checkpoint._write_export))
+    with preemption.handle_signals(), pytest.raises(Preempted, match="stopped by SIGINT"):
+        checkpoint.export_model(run, uninterrupted.model, uninterrupted.state.params)
+    _, params, meta = checkpoint.load_export(run)  # complete: it loads
+    assert meta["num_classes"] == KW["num_classes"]
+    _leaves_equal(params["encoder"], uninterrupted.state.params["encoder"])
+
+
+def test_a_loop_stopping_closes_its_batches_whatever_the_signals():
+    closed = []
+
+    def batches():
+        try:
+            yield 1
+        finally:  # a prefetch thread's join, with Ctrl-C pressed again meanwhile
+            os.kill(os.getpid(), signal.SIGINT)
+            time.sleep(0.01)
+            closed.append(True)
+
+    with preemption.steps(), pytest.raises(Preempted, match="after step 1"):
+        with preemption.closing(batches()) as it:
+            next(it)
+            os.kill(os.getpid(), signal.SIGINT)  # the first: stop after this step
+            time.sleep(0.01)
+            assert preemption.requested(1)
+            raise preemption.saved(1, "somewhere")
+    assert closed == [True]
+
+
 def test_signal_outside_a_training_loop_stops_at_once():
     with preemption.handle_signals(), pytest.raises(Preempted, match="SIGTERM"):
         os.kill(os.getpid(), signal.SIGTERM)

@@ -33,6 +33,7 @@ from tacmae_jax import fs
 from tacmae_jax.config import Config, ModelConfig, build_group, from_record
 from tacmae_jax.errors import TacMAEError
 from tacmae_jax.models.tacmae import Params, TacMAE
+from tacmae_jax.train import preemption
 from tacmae_jax.train.state import TrainState
 
 CONFIG_FILE = "config.json"
@@ -60,6 +61,11 @@ def save(mngr: ocp.CheckpointManager, state: TrainState, meta: dict[str, Any]) -
     A failed write (a full disk, no permission) removes what it wrote and raises a one-line
     `TacMAEError`; the checkpoints already there stay as they were."""
     step = int(meta["step"])
+    with preemption.shielded():  # a signal waits for the write (see train.preemption)
+        _save(mngr, step, state, meta)
+
+
+def _save(mngr: ocp.CheckpointManager, step: int, state: TrainState, meta: dict) -> None:
     try:
         mngr.save(
             step,
@@ -270,6 +276,13 @@ def export_model(
         "parts": sorted(parts),
         **(extra or {}),
     }
+    with preemption.shielded():
+        _write_export(tmp, out, parts, meta, main)
+    barrier("tacmae_export_done")
+    return out
+
+
+def _write_export(tmp: Path, out: Path, parts: dict, meta: dict, main: bool) -> None:
     try:
         ckptr = ocp.StandardCheckpointer()
         for name, tree in parts.items():
@@ -286,8 +299,6 @@ def export_model(
         raise TacMAEError(
             f"could not write the export {out}: {fs.reason(e)} (any previous export is intact)"
         ) from e
-    barrier("tacmae_export_done")
-    return out
 
 
 def swap_in(tmp: Path, out: Path) -> None:
@@ -350,6 +361,12 @@ def save_params(path: str | Path, tree: Any) -> Path:
     path = Path(path).absolute()
     tmp = path.with_name(path.name + ".partial")
     shutil.rmtree(tmp, ignore_errors=True)
+    with preemption.shielded():
+        _write_params(tmp, path, tree)
+    return path
+
+
+def _write_params(tmp: Path, path: Path, tree: Any) -> None:
     try:
         ckptr = ocp.StandardCheckpointer()
         ckptr.save(tmp, jax.device_get(tree))
@@ -359,7 +376,6 @@ def save_params(path: str | Path, tree: Any) -> Path:
     except Exception as e:
         shutil.rmtree(tmp, ignore_errors=True)
         raise TacMAEError(f"could not write {path}: {fs.reason(e)}") from e
-    return path
 
 
 def restore_params(path: str | Path, abstract: Any) -> Any:

@@ -246,8 +246,8 @@ def _run(cfg, workdir, model, tx, mngr, state, loader, start, progress, par=None
     tb = tblog.open_writer(workdir, start, t.tensorboard) if path is not None else None
     log = _MetricsLog(path, t.log_every, t.batch_size, t.steps, bar, tb)
     t0 = t_steady = time.perf_counter()
-    with preemption.steps():
-        for step, batch in loader.iterate(start, t.steps - start):
+    with preemption.steps(), preemption.closing(loader.iterate(start, t.steps - start)) as it:
+        for step, batch in it:
             state, metrics = step_fn(state, batch, mask_key)
             done = step + 1
             if done == start + 1:  # the first step compiles: the steady state starts after it

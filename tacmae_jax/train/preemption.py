@@ -8,6 +8,12 @@ SIGINT stops at once (Ctrl-C twice); a repeated SIGTERM does not cut the save sh
 writer renames complete files into place, so stopping anywhere else leaves nothing
 half-written either.
 
+Inside `shielded()` (an orbax write: a checkpoint, an export; a loop closing its data
+prefetch on its way out) no signal raises: orbax's writer threads and its event loop do not
+survive a `KeyboardInterrupt` between them (each thread then prints a traceback), and the
+write would be lost. In a training loop the signal waits for the step's save (the loop stops
+after it); outside one it raises when the block is done.
+
 In a run of several processes the signal goes to JAX's preemption service instead (it owns
 SIGTERM there) and `requested` asks `multihost_utils.reached_preemption_sync_point`, so
 every process stops after the same step and takes part in the same save.
@@ -31,7 +37,9 @@ _SIGNALS = (signal.SIGTERM, signal.SIGINT)
 class _State:
     installed = 0  # nesting depth of handle_signals()
     loops = 0  # nesting depth of steps()
+    shielded = 0  # nesting depth of shielded()
     signum: int | None = None
+    held: int | None = None  # a signal that stops at once, held until shielded() ends
 
 
 _AT_ONCE = "stopped by {} (what was finished is saved; run the same command to continue)"
@@ -40,10 +48,18 @@ _AT_ONCE = "stopped by {} (what was finished is saved; run the same command to c
 def _handler(signum: int, frame) -> None:
     again = _State.signum is not None
     if _State.loops == 0 or (again and signum == signal.SIGINT):
-        name = signal.Signals(signum).name
-        raise Preempted(_AT_ONCE.format(name), signal_name=name)
+        if _State.shielded:  # in a loop the save under way is followed by the stop anyway
+            if _State.loops == 0:
+                _State.held = signum
+            return
+        _raise_at_once(signum)
     if not again:
         _State.signum = signum
+
+
+def _raise_at_once(signum: int) -> None:
+    name = signal.Signals(signum).name
+    raise Preempted(_AT_ONCE.format(name), signal_name=name)
 
 
 def _multi_process() -> bool:
@@ -83,6 +99,32 @@ def steps() -> Iterator[None]:
             yield
         finally:
             _State.loops -= 1
+
+
+@contextlib.contextmanager
+def shielded() -> Iterator[None]:
+    """A block no signal cuts short (see the module's docstring); nestable."""
+    _State.shielded += 1
+    try:
+        yield
+    finally:
+        _State.shielded -= 1
+        held = _State.held if _State.shielded == 0 else None
+        if _State.shielded == 0:
+            _State.held = None
+    if held is not None:
+        _raise_at_once(held)
+
+
+@contextlib.contextmanager
+def closing(batches: Iterator) -> Iterator[Iterator]:
+    """`contextlib.closing` for a loop's batch generator, closed (its prefetch thread joined)
+    inside `shielded()`: a repeated Ctrl-C while the loop stops does not interrupt the join."""
+    try:
+        yield batches
+    finally:
+        with shielded():
+            batches.close()
 
 
 def requested(step: int) -> bool:

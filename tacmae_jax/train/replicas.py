@@ -107,7 +107,11 @@ def run_replicas(
         meta = {"step": done, "history": history, "seconds": seconds_so_far(done - start)}
         checkpoint.save(mngr, state, meta)
 
-    with preemption.steps() if mngr is not None else contextlib.nullcontext():
+    with contextlib.ExitStack() as stack:
+        if mngr is not None:
+            stack.enter_context(preemption.steps())
+        for it in iters:  # closed first on the way out, still inside steps()
+            stack.enter_context(preemption.closing(it))
         for i in range(start, steps):
             batch = stack_batches([next(it)[1] for it in iters])
             state, metrics = vstep(state, batch, mask_keys)
