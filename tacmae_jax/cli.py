@@ -229,7 +229,7 @@ def _add_synth(sub: argparse._SubParsersAction) -> None:
 def _cmd_prepare(args: argparse.Namespace) -> int:
     from tacmae_jax import data
     from tacmae_jax.data.dataset import read_info
-    from tacmae_jax.data.ingest import reference_line, summary_lines
+    from tacmae_jax.data.ingest import depth_line, reference_line, summary_lines
 
     fs.check_run_dir(args.out, "--out")
     cfg = _contact_config(args)
@@ -240,6 +240,9 @@ def _cmd_prepare(args: argparse.Namespace) -> int:
         data.write_preview(out, args.preview, cfg.data.contact)
     info = read_info(out)
     print(reference_line(info["references"]))
+    depths = depth_line(info.get("bit_depths", {}))
+    if depths:
+        print(depths)
     print("\n".join(summary_lines(info["contact_summary"], cfg)))
     print(data.describe(out))
     return 0

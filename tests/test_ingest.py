@@ -142,6 +142,52 @@ def test_one_reference_per_sensor_is_shared_by_its_presses(tmp_path, capsys):
     assert info["references"] == {"event": 0, "class": 5, "source": 0, "first frame": 0}
 
 
+def test_to_8bit_scales_a_press_by_its_sensor_depth():
+    rng = np.random.default_rng(0)
+    twelve = [rng.integers(0, 4096, (4, 5, 3)).astype(np.uint16) for _ in range(3)]
+    twelve[1][0, 0, 0] = 4095
+    out, depth = ingest.to_8bit(twelve, "p")
+    assert depth == 12 and all(o.dtype == np.uint8 for o in out)
+    for o, i in zip(out, twelve, strict=True):  # one shift for the whole press: // 2**(12-8)
+        np.testing.assert_array_equal(o, (i.astype(np.int64) // 16).astype(np.uint8))
+    dim = [(i // 4).astype(np.uint16) for i in twelve]  # a dim 12-bit press (max 1023): 10-bit
+    assert ingest.to_8bit(dim, "p")[1] == 10
+    full = [np.full((2, 2, 3), 65535, np.uint16)]
+    assert ingest.to_8bit(full, "p")[0][0].max() == 255 and ingest.to_8bit(full, "p")[1] == 16
+    eight = [np.zeros((2, 2, 3), np.uint8)]
+    assert ingest.to_8bit(eight, "p") == (eight, 8)
+    with pytest.raises(TacMAEError, match="p: the press mixes 8-bit and 16-bit"):
+        ingest.to_8bit([eight[0], full[0]], "p")
+
+
+def test_16_bit_recordings_give_the_8_bit_data_set(tmp_path, capsys):
+    """A 12-bit camera's PNGs (values 0-4095 in 16-bit files) store what its 8-bit frames
+    store: the frames and their detected contact, file for file."""
+    rng = np.random.default_rng(3)
+    for depth, folder in ((8, "src8"), (12, "src12")):
+        for c, cls in enumerate(("cotton", "denim")):
+            for e in range(2):
+                ref, frames = _press(seed=10 * c + e)
+                for k, f in enumerate([ref, *frames]):
+                    img = f
+                    if depth == 12:  # the same image, with the 4 bits below it filled
+                        img = (f.astype(np.uint16) << 4) + rng.integers(0, 16, f.shape, np.uint16)
+                    name = "reference.png" if k == 0 else f"{k}.png"
+                    _imwrite(tmp_path / folder / cls / f"press{e}" / name, img)
+    assert cv2.imread(str(tmp_path / "src12/cotton/press0/1.png"), -1).dtype == np.uint16
+    assert _prepare(tmp_path / "src8", tmp_path / "ds8") == 0
+    assert "16-bit" not in capsys.readouterr().out
+    assert _prepare(tmp_path / "src12", tmp_path / "ds12") == 0
+    assert "16-bit images, scaled to 8 bits press by press: 4 with 12-bit values" in (
+        capsys.readouterr().out
+    )
+    a, b = tmp_path / "ds8", tmp_path / "ds12"
+    assert (a / "manifest.csv").read_text() == (b / "manifest.csv").read_text()
+    for png in sorted(a.rglob("*.png")):
+        assert png.read_bytes() == (b / png.relative_to(a)).read_bytes(), png
+    assert json.loads((b / "dataset.json").read_text())["bit_depths"] == {"12": 4}
+
+
 def test_reference_nearest_the_event_wins(tmp_path):
     src = tmp_path / "src"
     ref, frames = _press()

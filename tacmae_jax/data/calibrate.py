@@ -35,7 +35,14 @@ from tacmae_jax.data.contact import (
     prepare_reference,
     refine_edges,
 )
-from tacmae_jax.data.ingest import IMAGE_EXT, find_reference, is_reference, natural_key, read_image
+from tacmae_jax.data.ingest import (
+    IMAGE_EXT,
+    find_reference,
+    is_reference,
+    natural_key,
+    read_image,
+    to_8bit,
+)
 from tacmae_jax.errors import TacMAEError
 
 # The constants that depend on a sensor's gain, optics and gel; the rest stay as configured.
@@ -129,6 +136,7 @@ def read_folder(src: str | Path) -> tuple[list[np.ndarray], np.ndarray, list[np.
         raise TacMAEError(
             f"{src}: no labelled frames (circles.csv, circles.json or <frame>_mask.png)"
         )
+    (ref, *frames), _ = to_8bit([ref, *frames], src)  # as `prepare` stores them
     return frames, ref, masks
 
 

@@ -36,7 +36,7 @@ from tacmae_jax.data.contact import event_contact
 from tacmae_jax.data.writer import DatasetWriter, field_window
 from tacmae_jax.errors import TacMAEError
 
-IMAGE_EXT = (".png", ".jpg", ".jpeg", ".bmp")
+IMAGE_EXT = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff")
 REFERENCE_STEMS = ("reference", "ref", "background", "no_contact", "nocontact")
 VIDEO_EXT = (".mp4", ".avi", ".mov", ".mkv")
 LAYOUTS = ("auto", "folders", "gelfabric")
@@ -57,6 +57,7 @@ class RawEvent:
     source: Path
     load: Callable[[], tuple[np.ndarray, list[np.ndarray], list[int]]]
     reference: str = "first frame"  # where its reference is: event | class | source | first frame
+    depth: int = 8  # the bit depth its images held, once stored (`to_8bit`)
 
 
 def natural_key(name: str) -> list:
@@ -68,7 +69,9 @@ def natural_key(name: str) -> list:
 
 
 def read_image(path: Path) -> np.ndarray:
-    """An image file as RGB uint8 `[H, W, 3]`; unreadable or truncated files raise."""
+    """An image file as RGB `[H, W, 3]`, uint8 or (a 16-bit PNG / TIFF) uint16, a grayscale
+    one repeated to three channels; unreadable or truncated files raise. `to_8bit` brings a
+    press's 16-bit images to 8 bits."""
     try:
         data = path.read_bytes()
     except OSError as e:
@@ -78,10 +81,32 @@ def read_image(path: Path) -> np.ndarray:
         raise TacMAEError(f"{path}: truncated or not a JPEG file")
     if ext == ".png" and (data[:8] != b"\x89PNG\r\n\x1a\n" or not data.endswith(_PNG_END)):
         raise TacMAEError(f"{path}: truncated or not a PNG file")
-    img = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR)
+    img = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR | cv2.IMREAD_ANYDEPTH)
     if img is None:
         raise TacMAEError(f"{path}: cannot be decoded as an image")
+    if img.dtype not in (np.uint8, np.uint16):
+        raise TacMAEError(f"{path}: {img.dtype} pixels; expected 8- or 16-bit integers")
     return cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
+
+
+SENSOR_DEPTHS = (10, 12, 14, 16)  # the bit depths cameras deliver in 16-bit files
+
+
+def to_8bit(images: list[np.ndarray], where: Path) -> tuple[list[np.ndarray], int]:
+    """One press's images (its reference and frames) as uint8, and the bit depth they held.
+
+    A 16-bit file holds a camera's 10-, 12-, 14- or 16-bit values (12-bit data is 0-4095: a
+    plain `>> 8`, OpenCV's conversion, would leave 16 grey levels). The depth is the smallest
+    of those that holds the press's largest value, and every image of the press is shifted
+    by the same amount, so that the differences to the reference keep one scale."""
+    kinds = {im.dtype for im in images}
+    if kinds == {np.dtype(np.uint8)}:
+        return images, 8
+    if len(kinds) > 1:
+        raise TacMAEError(f"{where}: the press mixes 8-bit and 16-bit images; keep one depth")
+    peak = max(int(im.max()) for im in images)
+    depth = next(d for d in SENSOR_DEPTHS if peak < 2**d)
+    return [(im >> (depth - 8)).astype(np.uint8) for im in images], depth
 
 
 def read_video(path: Path) -> list[np.ndarray]:
@@ -317,6 +342,7 @@ def _event_ids(events: list[RawEvent], layout_gelfabric: bool) -> list[str]:
 def _store_event(w: DatasetWriter, cfg: Config, eid: str, label: int, ev: RawEvent) -> list[float]:
     """Measure and write one event; returns its detected contact fractions."""
     ref, frames, indices = ev.load()
+    (ref, *frames), ev.depth = to_8bit([ref, *frames], ev.source)
     window = field_window(ref.shape[:2], cfg.data.image_size, cfg.data.fit)
     ref = ref[window]
     frames = [f[window] for f in frames]
@@ -390,6 +416,23 @@ def reference_line(counts: dict[str, int]) -> str:
     return "no-contact reference: " + ", ".join(parts)
 
 
+def depth_counts(events: list[RawEvent]) -> dict[str, int]:
+    """How many events held 8-bit images, and how many 16-bit files of each sensor depth."""
+    counts: dict[str, int] = {}
+    for ev in events:
+        counts[str(ev.depth)] = counts.get(str(ev.depth), 0) + 1
+    return dict(sorted(counts.items(), key=lambda kv: int(kv[0])))
+
+
+def depth_line(counts: dict[str, int]) -> str | None:
+    """The 16-bit events as one line of `prepare`'s output (None when every event is 8-bit)."""
+    wide = {d: n for d, n in counts.items() if d != "8"}
+    if not wide:
+        return None
+    parts = ", ".join(f"{n} with {d}-bit values" for d, n in wide.items())
+    return f"16-bit images, scaled to 8 bits press by press: {parts}"
+
+
 def no_frame_kept(fractions: list[float], cfg: Config) -> str:
     """One sentence naming the likely cause when no frame reaches either band."""
     sel = cfg.data.select
@@ -449,5 +492,6 @@ def prepare(
             raise TacMAEError(f"{src}: no frame kept; {no_frame_kept(every, cfg)}")
         w.extra["skipped"] = skipped or []
         w.extra["references"] = reference_counts(used)
+        w.extra["bit_depths"] = depth_counts(used)
         w.extra["contact_summary"] = contact_summary(fractions, cfg)
         return w.commit()
