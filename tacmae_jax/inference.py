@@ -251,6 +251,11 @@ class Classifier:
         """uint8 frames `[B, h, w, C]` and one reference per frame, as given."""
         frames, references = np.asarray(frames), np.asarray(references)
         for what, a in (("frame", frames), ("reference", references)):
+            if a.dtype == np.uint16:
+                raise TacMAEError(
+                    f"{what}: uint16 pixels; convert the frame and its reference together "
+                    "(tacmae_jax.data.ingest.to_8bit([reference, frame], name)), as prepare does"
+                )
             if a.dtype != np.uint8:
                 raise TacMAEError(f"{what}: expected uint8 pixels, got {a.dtype}")
         if references.ndim == frames.ndim - 1:

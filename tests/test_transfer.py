@@ -238,6 +238,15 @@ def test_classifier_contact_floor_of_a_press(tiny_study, tiny_data_dir):
     for bad, msg in ((0.0, "positive"), ("sensor", "not 'press'")):
         with pytest.raises(tm.TacMAEError, match=msg):
             clf.predict(frames[full], ref, input="contact", floor=bad)
+    # a 16-bit camera's frame is refused with the conversion prepare uses; converted, it is
+    # the frame it came from
+    from tacmae_jax.data import ingest
+
+    wide = [x.astype(np.uint16) << 4 for x in (ref, frames[full])]
+    with pytest.raises(tm.TacMAEError, match=r"frame: uint16 pixels; .*to_8bit"):
+        clf.predict(wide[1], ref)
+    (ref8, frame8), depth = ingest.to_8bit(wide, "press")
+    assert depth == 12 and clf.predict(frame8, ref8).label == clf.predict(frames[full], ref).label
 
 
 def test_classifier_preprocesses_raw_sensor_frames(tiny_study, tiny_run):
