@@ -239,15 +239,16 @@ def test_a_run_continues_only_on_the_data_set_it_started_on(
 
 
 class SignalAt(ArrayLoader):
-    """Sends this process SIGTERM while it prepares the batch of `at`."""
+    """Sends this process `signum` (SIGTERM, or Ctrl-C's SIGINT) while it prepares the batch
+    of `at`."""
 
-    def __init__(self, *a, at: int, **k):
+    def __init__(self, *a, at: int, signum: int = signal.SIGTERM, **k):
         super().__init__(*a, **k)
-        self.at = at
+        self.at, self.signum = at, signum
 
     def batch(self, step):
         if step == self.at:
-            os.kill(os.getpid(), signal.SIGTERM)
+            os.kill(os.getpid(), self.signum)
         return super().batch(step)
 
 
@@ -279,19 +280,6 @@ def test_replicas_preempted_resume_bit_identical(tiny_cfg, toy, tmp_path):
     _leaves_equal(full, done)
 
 
-class InterruptAt(ArrayLoader):
-    """Ctrl-C (SIGINT) while it prepares the batch of `at`."""
-
-    def __init__(self, *a, at: int, **k):
-        super().__init__(*a, **k)
-        self.at = at
-
-    def batch(self, step):
-        if step == self.at:
-            os.kill(os.getpid(), signal.SIGINT)
-        return super().batch(step)
-
-
 def _interrupting(real, again: bool = False):
     """`real`, with a Ctrl-C arriving as it starts (mid-write); with `again`, only a second
     one (while a first is pending: the stop's own save, not a scheduled one before it)."""
@@ -311,7 +299,7 @@ def test_ctrl_c_twice_does_not_cut_a_checkpoint_short(fit_cfg, toy, tmp_path, mo
     monkeypatch.setattr(checkpoint, "_save", _interrupting(checkpoint._save, again=True))
     work = tmp_path / "run"
     with pytest.raises(Preempted, match="SIGINT after step 4"):
-        loop.fit(fit_cfg, work, InterruptAt(*toy, 16, at=3), **KW)
+        loop.fit(fit_cfg, work, SignalAt(*toy, 16, at=3, signum=signal.SIGINT), **KW)
     assert sorted(p.name for p in (work / "checkpoints").iterdir()) == ["3", "4"]  # no tmp
     assert fs.verify_manifest(work / "checkpoints" / "4") is None
     monkeypatch.undo()
