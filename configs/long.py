@@ -7,8 +7,8 @@ Same data, models and evaluation as configs/default.py; what changes is the budg
 of the default's 300 steps that the benchmark issue asked for (within 90 minutes on 2 cores).
 Each job first trains its first seed for 300 steps at 0.5x, 1x, 2.5x and 6.25x its configured
 rate, scored on its own validation split (`experiments.tuning`), then trains its seeds with
-the best. The 5x run before it (1500 steps) took 35.8 min wall on a 2-vCPU AMD EPYC (Zen 3)
-on data already simulated, 70% of it training (README, "The long run").
+the best. On a 2-vCPU AMD EPYC (Zen 3) it took 89.3 min wall on data already simulated, 82%
+of it training, the two CNN baselines 39% (README, "The long run").
 """
 
 import pathlib
