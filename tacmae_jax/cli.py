@@ -376,12 +376,32 @@ class _OrbaxWriteErrors(logging.Filter):
         return not (lost_task and "orbax" in record.getMessage())
 
 
+def _closed_loop_reports(previous):
+    """`sys.unraisablehook` without the reports of I/O threads that finish after the event
+    loop of a failed orbax read or write has closed. When a checkpoint fails to restore
+    (damaged data behind no manifest) each of tensorstore's pending reads then tries to post
+    its result to that loop and is reported: 150-250 tracebacks, interleaved, before and
+    after the command's own one line (`checkpoint.restore_latest` names the checkpoint and
+    the reason). Every other unraisable exception reaches `previous`."""
+
+    def hook(unraisable) -> None:
+        exc = unraisable.exc_value
+        if isinstance(exc, RuntimeError) and str(exc) == "Event loop is closed":
+            return
+        previous(unraisable)
+
+    hook.tacmae = True
+    return hook
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
     _enable_compilation_cache()
     for name in ("absl", "asyncio"):
         logging.getLogger(name).addFilter(_OrbaxWriteErrors())
+    if not getattr(sys.unraisablehook, "tacmae", False):
+        sys.unraisablehook = _closed_loop_reports(sys.unraisablehook)
     from tacmae_jax.train import preemption
 
     try:

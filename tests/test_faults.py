@@ -4,12 +4,14 @@ failed writes, two runs on one folder, and unusable --workdir / --out paths."""
 import errno
 import json
 import os
+import shutil
 import signal
 import subprocess
 import sys
 import textwrap
 import time
 from pathlib import Path
+from types import SimpleNamespace
 
 import jax
 import numpy as np
@@ -601,6 +603,35 @@ def test_orbax_background_write_errors_are_left_to_the_one_line_report():
         )
     )
     assert f.filter(record("absl", "/x/tacmae_jax/train/loop.py", "raised an exception"))
+
+
+def test_unreadable_checkpoints_behind_no_manifest_are_one_line(
+    configs_dir, tiny_data_dir, tmp_path
+):
+    """Damaged data that no manifest guards (a checkpoint from before manifests): orbax's
+    failed reads leave tensorstore's threads posting to a closed event loop, each reported
+    as a traceback, unless the CLI drops those reports (`cli._closed_loop_reports`)."""
+    work = tmp_path / "run"
+    argv = ["-m", "tacmae_jax.cli", "pretrain", "--config", str(configs_dir / "tiny.py"),
+            "--workdir", str(work), "--data", str(tiny_data_dir), "--quiet",
+            "--set", "train.steps=4", "--set", "train.ckpt_every=2"]
+    subprocess.run([sys.executable, *argv], check=True, capture_output=True, timeout=300)
+    for ckpt in (work / "checkpoints").iterdir():
+        (ckpt / fs.MANIFEST_FILE).unlink()
+        for p in (ckpt / "state").rglob("*"):
+            if p.is_file() and p.parent.name == "d":
+                p.write_bytes(b"\0" * p.stat().st_size)
+    shutil.rmtree(work / "export")  # not finished: the run restores to continue
+    done = subprocess.run([sys.executable, *argv], capture_output=True, text=True, timeout=300)
+    assert done.returncode == 2, done.stderr
+    assert done.stderr.count("\n") == 1 and "none of the 2 checkpoints" in done.stderr, (
+        done.stderr[:2000]
+    )
+    passed = []  # only those reports are dropped
+    hook = cli._closed_loop_reports(passed.append)
+    for exc in (RuntimeError("Event loop is closed"), RuntimeError("other"), ValueError("x")):
+        hook(SimpleNamespace(exc_value=exc))
+    assert [str(u.exc_value) for u in passed] == ["other", "x"]
 
 
 def test_an_interrupted_synth_says_to_start_again(monkeypatch, tmp_path, capsys, configs_dir):
