@@ -394,14 +394,23 @@ def _closed_loop_reports(previous):
     return hook
 
 
+_ORBAX_WRITE_ERRORS = _OrbaxWriteErrors()
+
+
+def _quiet_orbax_background() -> None:
+    """Install both filters once per process (`main` runs many times in a notebook or a test
+    session; `addFilter` skips a filter it holds, the hook is marked)."""
+    for name in ("absl", "asyncio"):
+        logging.getLogger(name).addFilter(_ORBAX_WRITE_ERRORS)
+    if not getattr(sys.unraisablehook, "tacmae", False):
+        sys.unraisablehook = _closed_loop_reports(sys.unraisablehook)
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
     _enable_compilation_cache()
-    for name in ("absl", "asyncio"):
-        logging.getLogger(name).addFilter(_OrbaxWriteErrors())
-    if not getattr(sys.unraisablehook, "tacmae", False):
-        sys.unraisablehook = _closed_loop_reports(sys.unraisablehook)
+    _quiet_orbax_background()
     from tacmae_jax.train import preemption
 
     try:

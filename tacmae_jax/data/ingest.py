@@ -23,7 +23,7 @@ from __future__ import annotations
 import dataclasses
 import os
 import re
-from collections import defaultdict
+from collections import Counter, defaultdict
 from collections.abc import Callable
 from pathlib import Path
 
@@ -57,7 +57,6 @@ class RawEvent:
     source: Path
     load: Callable[[], tuple[np.ndarray, list[np.ndarray], list[int]]]
     reference: str = "first frame"  # where its reference is: event | class | source | first frame
-    depth: int = 8  # the bit depth its images held, once stored (`to_8bit`)
 
 
 def natural_key(name: str) -> list:
@@ -157,7 +156,11 @@ def is_reference(p: Path) -> bool:
 def find_reference(folder: Path) -> Path | None:
     """The no-contact reference image directly in `folder` (`REFERENCE_STEMS`), or None; two
     of them are an error (which one is meant cannot be told)."""
-    refs = [p for p in _images_in(folder) if is_reference(p)]
+    return _reference_among(_images_in(folder), folder)
+
+
+def _reference_among(files: list[Path], folder: Path) -> Path | None:
+    refs = [p for p in files if is_reference(p)]
     if len(refs) > 1:
         names = ", ".join(p.name for p in refs)
         raise TacMAEError(f"{folder}: more than one reference image ({names}); keep one")
@@ -186,7 +189,7 @@ def _with_reference(
 def _folder_loader(folder: Path, shared: Path | None):
     def load():
         files = _images_in(folder)
-        own = find_reference(folder)
+        own = _reference_among(files, folder)
         frames = [p for p in files if not is_reference(p)]
         images = [read_image(p) for p in frames]
         what = "a single frame" if frames else "no frames"
@@ -339,10 +342,13 @@ def _event_ids(events: list[RawEvent], layout_gelfabric: bool) -> list[str]:
     return ids
 
 
-def _store_event(w: DatasetWriter, cfg: Config, eid: str, label: int, ev: RawEvent) -> list[float]:
-    """Measure and write one event; returns its detected contact fractions."""
+def _store_event(
+    w: DatasetWriter, cfg: Config, eid: str, label: int, ev: RawEvent
+) -> tuple[list[float], int]:
+    """Measure and write one event: its detected contact fractions and the bit depth its
+    images held (`to_8bit`)."""
     ref, frames, indices = ev.load()
-    (ref, *frames), ev.depth = to_8bit([ref, *frames], ev.source)
+    (ref, *frames), depth = to_8bit([ref, *frames], ev.source)
     window = field_window(ref.shape[:2], cfg.data.image_size, cfg.data.fit)
     ref = ref[window]
     frames = [f[window] for f in frames]
@@ -353,7 +359,7 @@ def _store_event(w: DatasetWriter, cfg: Config, eid: str, label: int, ev: RawEve
     w.add_event(
         eid, label, ev.placement, ref, frames, fractions, frame_indices=indices, contact_masks=found
     )
-    return fractions
+    return fractions, depth
 
 
 HIST_EDGES = (0.0, 0.01, 0.05, 0.1, 0.2, 0.3, 0.4, 0.5, 0.75, 1.0001)
@@ -416,12 +422,9 @@ def reference_line(counts: dict[str, int]) -> str:
     return "no-contact reference: " + ", ".join(parts)
 
 
-def depth_counts(events: list[RawEvent]) -> dict[str, int]:
+def depth_counts(depths: list[int]) -> dict[str, int]:
     """How many events held 8-bit images, and how many 16-bit files of each sensor depth."""
-    counts: dict[str, int] = {}
-    for ev in events:
-        counts[str(ev.depth)] = counts.get(str(ev.depth), 0) + 1
-    return dict(sorted(counts.items(), key=lambda kv: int(kv[0])))
+    return {str(d): n for d, n in sorted(Counter(depths).items())}
 
 
 def depth_line(counts: dict[str, int]) -> str | None:
@@ -474,13 +477,16 @@ def prepare(
         out_dir, cfg, source="prepare", class_names=classes, overwrite=overwrite, extra=extra
     ) as w:
         used: list[RawEvent] = []
+        depths: list[int] = []
         fractions: dict[str, list[float]] = {c: [] for c in classes}
         for eid, ev in tqdm(
             list(zip(ids, events, strict=True)), desc="prepare", unit="event", disable=not progress
         ):
             try:
-                fractions[ev.class_name] += _store_event(w, cfg, eid, label[ev.class_name], ev)
+                found, depth = _store_event(w, cfg, eid, label[ev.class_name], ev)
+                fractions[ev.class_name] += found
                 used.append(ev)
+                depths.append(depth)
             except TacMAEError as e:
                 if skipped is None:
                     raise
@@ -492,6 +498,6 @@ def prepare(
             raise TacMAEError(f"{src}: no frame kept; {no_frame_kept(every, cfg)}")
         w.extra["skipped"] = skipped or []
         w.extra["references"] = reference_counts(used)
-        w.extra["bit_depths"] = depth_counts(used)
+        w.extra["bit_depths"] = depth_counts(depths)
         w.extra["contact_summary"] = contact_summary(fractions, cfg)
         return w.commit()

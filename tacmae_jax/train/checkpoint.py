@@ -138,9 +138,10 @@ def restore_latest(
         try:
             restored = restore(mngr, abstract, step)
         except Exception as e:
-            why = why or fs.reason(e)
+            reason = fs.reason(e)
+            why = why or reason
             moved = _move_damaged(mngr, step, Path(workdir))
-            note = f"checkpoint {step} cannot be restored ({fs.reason(e)}); moved to {moved}"
+            note = f"checkpoint {step} cannot be restored ({reason}); moved to {moved}"
             failures.append((step, note))
             continue
         for _, notes in failures:  # said only when an older one restores: the run goes on

@@ -109,9 +109,9 @@ def shielded() -> Iterator[None]:
         yield
     finally:
         _State.shielded -= 1
-        held = _State.held if _State.shielded == 0 else None
+        held = None
         if _State.shielded == 0:
-            _State.held = None
+            held, _State.held = _State.held, None
     if held is not None:
         _raise_at_once(held)
 
@@ -153,4 +153,4 @@ def saved(step: int, directory: str | Path, what: str = "") -> Preempted:
 def check() -> None:
     """Between pieces of work (jobs of an experiment): stop now if a signal came."""
     if _State.signum is not None:
-        raise Preempted(_AT_ONCE.format(signal_name()), signal_name=signal_name())
+        _raise_at_once(_State.signum)
