@@ -229,7 +229,7 @@ def _add_synth(sub: argparse._SubParsersAction) -> None:
 def _cmd_prepare(args: argparse.Namespace) -> int:
     from tacmae_jax import data
     from tacmae_jax.data.dataset import read_info
-    from tacmae_jax.data.ingest import depth_line, reference_line, summary_lines
+    from tacmae_jax.data.ingest import depth_line, loose_line, reference_line, summary_lines
 
     fs.check_run_dir(args.out, "--out")
     cfg = _contact_config(args)
@@ -240,9 +240,9 @@ def _cmd_prepare(args: argparse.Namespace) -> int:
         data.write_preview(out, args.preview, cfg.data.contact)
     info = read_info(out)
     print(reference_line(info["references"]))
-    depths = depth_line(info.get("bit_depths", {}))
-    if depths:
-        print(depths)
+    for line in (loose_line(info.get("loose_frames", 0)), depth_line(info.get("bit_depths", {}))):
+        if line:
+            print(line)
     print("\n".join(summary_lines(info["contact_summary"], cfg)))
     print(data.describe(out))
     return 0
@@ -252,8 +252,9 @@ def _add_prepare(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("prepare", help="turn real tactile recordings into a data set")
     _add_config_args(p, required=False)
     p.add_argument("--src", required=True, help="SRC/<class>/<event>/ frames, "
-                   "SRC/<class>/<event>.mp4, or GelFabric F<n>_<type>_<frame>_<date>.jpg; "
-                   "reference.png in the event, class or SRC folder")
+                   "SRC/<class>/<event>.mp4, SRC/<class>/<frame>.png (loose frames, one event "
+                   "each), or GelFabric F<n>_<type>_<frame>_<date>.jpg; reference.png in the "
+                   "event, class or SRC folder")
     p.add_argument("--out", required=True, help="data-set folder to write")
     p.add_argument("--layout", default="auto", choices=("auto", "folders", "gelfabric"))
     p.add_argument("--skip-bad", action="store_true",

@@ -1,4 +1,4 @@
-"""Real-data ingest: the three layouts on small files written here, and every kind of bad
+"""Real-data ingest: the four layouts on small files written here, and every kind of bad
 input as a one-line error with exit code 2 and no output folder left behind."""
 
 import csv
@@ -10,7 +10,7 @@ import pytest
 
 from tacmae_jax import data
 from tacmae_jax.cli import main
-from tacmae_jax.data import ingest
+from tacmae_jax.data import contact, ingest
 from tacmae_jax.errors import TacMAEError
 
 HW = (96, 128)
@@ -140,6 +140,41 @@ def test_one_reference_per_sensor_is_shared_by_its_presses(tmp_path, capsys):
     assert "no-contact reference: 5 their class folder's" in out, out
     info = json.loads((tmp_path / "ds" / "dataset.json").read_text())
     assert info["references"] == {"event": 0, "class": 5, "source": 0, "first frame": 0}
+
+
+def test_loose_frames_in_class_folders(tmp_path, capsys, tiny_cfg):
+    """SRC/<class>/<frame>.png beside one reference (an image-classification layout): each
+    frame an event of its own, all measured on their class folder's noise floor, so that the
+    frames of a press detect what they detect as the press's folder."""
+    ref, frames = _press(seed=4)
+    for cls in ("cotton", "denim"):  # cotton's reference in its folder, denim's the source's
+        _imwrite(tmp_path / "loose" / (cls if cls == "cotton" else "") / "reference.png", ref)
+        _imwrite(tmp_path / "press" / cls / "p" / "reference.png", ref)
+        for k, f in enumerate(frames):
+            _imwrite(tmp_path / "loose" / cls / f"touch{k}.png", f)
+            _imwrite(tmp_path / "press" / cls / "p" / f"{k}.png", f)
+    events = ingest.scan(tmp_path / "loose")
+    assert len(events) == 2 * len(frames) and events[1].name == "touch1"
+    assert [ev.reference for ev in events] == ["class"] * 8 + ["source"] * 8
+    assert {ev.floor_group for ev in events[:8]} == {str(tmp_path / "loose" / "cotton")}
+    loaded_ref, loaded, idx = events[3].load()
+    assert np.array_equal(loaded_ref, ref) and np.array_equal(loaded[0], frames[3]) and idx == [0]
+    assert _prepare(tmp_path / "loose", tmp_path / "ds") == 0
+    assert "16 loose frames (directly in class folders)" in capsys.readouterr().out
+    assert _prepare(tmp_path / "press", tmp_path / "ds_press") == 0
+
+    def fractions(out):
+        rows = csv.DictReader((out / "manifest.csv").open())
+        return sorted((r["class_name"], float(r["contact_fraction"])) for r in rows)
+
+    assert fractions(tmp_path / "ds") == fractions(tmp_path / "ds_press")
+    ds = data.load_dataset(tmp_path / "ds")
+    assert "denim__touch7" in ds.event_ids and len(set(ds.event_ids)) == len(ds)
+    assert json.loads((tmp_path / "ds" / "dataset.json").read_text())["loose_frames"] == 16
+    # the reason for the shared floor: a frame in full contact has no untouched field, and
+    # on a floor of its own it detects nothing
+    alone = contact.event_fractions([frames[-1]], ref, tiny_cfg.data.contact)[0]
+    assert alone < 0.1 < 0.9 < contact.event_fractions(frames, ref, tiny_cfg.data.contact)[-1]
 
 
 def test_to_8bit_scales_a_press_by_its_sensor_depth():
@@ -273,6 +308,7 @@ def _truncate(path, keep=0.5):
         "truncated_video",
         "sizes",
         "no_reference",
+        "loose_without_reference",
         "empty_class",
     ],
 )
@@ -302,6 +338,9 @@ def test_bad_input_is_a_one_line_error(tmp_path, capsys, case):
         ev = src / "cotton" / "lonely"
         _imwrite(ev / "0.png", _press()[0])
         name = "lonely"
+    elif case == "loose_without_reference":  # frames beside press folders, no reference
+        _imwrite(src / "cotton" / "stray.png", _press()[0])
+        name = "frames lie directly in the class folder"
     else:
         (src / "silk").mkdir()
         name = "silk"

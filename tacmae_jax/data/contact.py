@@ -489,13 +489,14 @@ def resize_mask(mask: np.ndarray, hw: tuple[int, int]) -> np.ndarray:
 
 
 def event_contact(
-    frames, reference: np.ndarray, cfg: ContactConfig | None = None
+    frames, reference: np.ndarray, cfg: ContactConfig | None = None, floor: float | None = None
 ) -> tuple[list[float], list[np.ndarray]]:
     """One detection of a press, both ways data preparation keeps it: each frame's contact
     fraction (`event_fractions`, the same numbers) and its mask as the detector made it
     (uint8 0/1 at the working or the edge map's size), which the data-set writer resizes to
-    the stored size (`resize_mask`) as a stored data set's `contact/` masks."""
-    found = _press_masks(frames, reference, cfg, None)
+    the stored size (`resize_mask`) as a stored data set's `contact/` masks. `floor`: a
+    noise floor measured elsewhere (a group of frames'), instead of the press's own."""
+    found = _press_masks(frames, reference, cfg, floor)
     return [float(m.mean()) for m in found], found
 
 

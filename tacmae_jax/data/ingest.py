@@ -1,10 +1,14 @@
 """Real tactile recordings -> the data-set format (`tacmae prepare --src DIR --out DIR`).
 
-Three layouts, detected automatically (`layout="auto"`):
+Four layouts, detected automatically (`layout="auto"`):
 
 * folders: `SRC/<class>/<event>/<frame>.png|jpg`, frames in natural name order;
 * videos: `SRC/<class>/<event>.mp4|avi|mov|mkv`, read with OpenCV (folders and videos may be
   mixed within a class);
+* loose frames: `SRC/<class>/<frame>.png|jpg` (an image-classification layout), each frame a
+  touch of its own, an event of one frame; they need a no-contact reference in the class
+  folder or in SRC, and their noise floor is measured over the class folder's loose frames
+  together (a lone frame in full contact has no untouched field to measure it on);
 * gelfabric: the paper's fabric data set, files `F<fabric>_<flat|fold|rand2>_<frame>_<date>.jpg`
   anywhere under SRC; one event per (fabric, date), frames by number, the first as reference.
 
@@ -32,7 +36,7 @@ import numpy as np
 from tqdm import tqdm
 
 from tacmae_jax.config import Config
-from tacmae_jax.data.contact import event_contact
+from tacmae_jax.data.contact import event_contact, evidence_maps, noise_floor, prepare_reference
 from tacmae_jax.data.writer import DatasetWriter, field_window
 from tacmae_jax.errors import TacMAEError
 
@@ -57,6 +61,7 @@ class RawEvent:
     source: Path
     load: Callable[[], tuple[np.ndarray, list[np.ndarray], list[int]]]
     reference: str = "first frame"  # where its reference is: event | class | source | first frame
+    floor_group: str = ""  # events measured against one noise floor (loose frames of a folder)
 
 
 def natural_key(name: str) -> list:
@@ -198,6 +203,13 @@ def _folder_loader(folder: Path, shared: Path | None):
     return load
 
 
+def _frame_loader(path: Path, shared: Path):
+    def load():
+        return _with_reference(shared, [read_image(path)], [path.name], path, "a loose frame")
+
+    return load
+
+
 def _video_loader(path: Path, shared: Path | None):
     def load():
         frames = read_video(path)
@@ -235,9 +247,24 @@ def scan_folders(src: Path, skipped: list | None = None) -> list[RawEvent]:
                 found.append(
                     RawEvent(cdir.name, entry.stem, "", entry, _video_loader(entry, shared), where)
                 )
-        if not found:
+        loose = [p for p in _images_in(cdir) if not is_reference(p)]
+        if loose and shared is None:
             _bad(
-                f"{cdir}: class folder contains no events (sub-folders of frames or videos)",
+                f"{cdir}: {len(loose)} frames lie directly in the class folder and there is no "
+                f"no-contact reference for them (add reference.png to {cdir} or to {src}, or "
+                "put each press's frames in a folder of its own)",
+                cdir,
+                skipped,
+            )
+        elif loose:
+            found += [
+                RawEvent(cdir.name, p.stem, "", p, _frame_loader(p, shared), level, str(cdir))
+                for p in loose
+            ]
+        if not found and not loose:
+            _bad(
+                f"{cdir}: class folder contains no events (sub-folders of frames, videos or "
+                "frames beside a reference)",
                 cdir,
                 skipped,
             )
@@ -342,18 +369,43 @@ def _event_ids(events: list[RawEvent], layout_gelfabric: bool) -> list[str]:
     return ids
 
 
-def _store_event(
-    w: DatasetWriter, cfg: Config, eid: str, label: int, ev: RawEvent
-) -> tuple[list[float], int]:
-    """Measure and write one event: its detected contact fractions and the bit depth its
-    images held (`to_8bit`)."""
+def _load_field(ev: RawEvent, cfg: Config) -> tuple[np.ndarray, list, list[int], int]:
+    """An event's reference and frames as uint8, cropped to the field; and its bit depth."""
     ref, frames, indices = ev.load()
     (ref, *frames), depth = to_8bit([ref, *frames], ev.source)
     window = field_window(ref.shape[:2], cfg.data.image_size, cfg.data.fit)
-    ref = ref[window]
-    frames = [f[window] for f in frames]
+    return ref[window], [f[window] for f in frames], indices, depth
+
+
+def group_floors(events: list[RawEvent], cfg: Config) -> dict[str, float]:
+    """The noise floor of each `floor_group`: the lowest of its frames' (`noise_floor`), as a
+    press's is the lowest of its frames'. A frame that does not load is left out here (the
+    event is reported, or skipped, when it is stored)."""
+    ccfg = cfg.data.contact
+    floors: dict[str, float] = {}
+    for ev in events:
+        if not ev.floor_group:
+            continue
+        try:
+            ref, frames, _, _ = _load_field(ev, cfg)
+            reference = prepare_reference(ref)
+            for f in frames:
+                floor = noise_floor(evidence_maps(f, reference, ccfg)[0], ccfg)
+                floors[ev.floor_group] = min(floors.get(ev.floor_group, floor), floor)
+        except TacMAEError:
+            continue
+    return floors
+
+
+def _store_event(
+    w: DatasetWriter, cfg: Config, eid: str, label: int, ev: RawEvent, floor: float | None = None
+) -> tuple[list[float], int]:
+    """Measure and write one event: its detected contact fractions and the bit depth its
+    images held (`to_8bit`). `floor`: its group's noise floor (`group_floors`), else the
+    event's own."""
+    ref, frames, indices, depth = _load_field(ev, cfg)
     try:
-        fractions, found = event_contact(frames, ref, cfg.data.contact)
+        fractions, found = event_contact(frames, ref, cfg.data.contact, floor)
     except TacMAEError as e:
         raise TacMAEError(f"{ev.source}: {e}") from e
     w.add_event(
@@ -422,6 +474,16 @@ def reference_line(counts: dict[str, int]) -> str:
     return "no-contact reference: " + ", ".join(parts)
 
 
+def loose_line(n: int) -> str | None:
+    """The loose frames as one line of `prepare`'s output (None when there are none)."""
+    if not n:
+        return None
+    return (
+        f"{n} loose frames (directly in class folders): each an event of one frame, measured "
+        "on its class folder's noise floor"
+    )
+
+
 def depth_counts(depths: list[int]) -> dict[str, int]:
     """How many events held 8-bit images, and how many 16-bit files of each sensor depth."""
     return {str(d): n for d, n in sorted(Counter(depths).items())}
@@ -479,11 +541,13 @@ def prepare(
         used: list[RawEvent] = []
         depths: list[int] = []
         fractions: dict[str, list[float]] = {c: [] for c in classes}
+        floors = group_floors(events, cfg)
         for eid, ev in tqdm(
             list(zip(ids, events, strict=True)), desc="prepare", unit="event", disable=not progress
         ):
             try:
-                found, depth = _store_event(w, cfg, eid, label[ev.class_name], ev)
+                floor = floors.get(ev.floor_group)
+                found, depth = _store_event(w, cfg, eid, label[ev.class_name], ev, floor)
                 fractions[ev.class_name] += found
                 used.append(ev)
                 depths.append(depth)
@@ -499,5 +563,6 @@ def prepare(
         w.extra["skipped"] = skipped or []
         w.extra["references"] = reference_counts(used)
         w.extra["bit_depths"] = depth_counts(depths)
+        w.extra["loose_frames"] = sum(1 for ev in used if ev.floor_group)
         w.extra["contact_summary"] = contact_summary(fractions, cfg)
         return w.commit()
