@@ -267,6 +267,72 @@ def test_video_layout(tmp_path):
     assert len(ds.select(role="adequate")) > 0
 
 
+def test_array_file_layout(tmp_path, capsys):
+    """Presses stored as NumPy arrays: an .npy of frames beside the class folder's reference,
+    an .npz holding its own reference (taxim's data packs: `imgs` and `f0`), a grayscale
+    uint16 .npz; they detect what the same presses detect as folders of PNGs."""
+    src, png = tmp_path / "src", tmp_path / "png"
+    ref, frames = _press(seed=5)
+    _imwrite(src / "cotton" / "reference.png", ref)
+    (src / "denim").mkdir()
+    np.save(src / "cotton" / "take.npy", np.stack(frames))
+    np.savez(src / "denim" / "pack.npz", imgs=np.stack(frames), f0=ref)
+    for cls, name in (("cotton", "take"), ("denim", "pack")):
+        _imwrite(png / cls / name / "reference.png", ref)
+        for k, f in enumerate(frames):
+            _imwrite(png / cls / name / f"{k}.png", f)
+    events = ingest.scan(src)
+    assert [(ev.name, ev.reference) for ev in events] == [("take", "class"), ("pack", "event")]
+    for ev in events:
+        loaded_ref, loaded, idx = ev.load()
+        assert np.array_equal(loaded_ref, ref) and idx == list(range(len(frames)))
+        assert all(np.array_equal(a, b) for a, b in zip(loaded, frames, strict=True))
+    assert _prepare(src, tmp_path / "ds") == 0
+    assert _prepare(png, tmp_path / "ds_png") == 0
+    a, b = (tmp_path / d / "manifest.csv" for d in ("ds", "ds_png"))
+    assert a.read_text() == b.read_text()
+    # grayscale, 16-bit, the frames under their own name beside other arrays
+    gray = np.stack([f[..., 1].astype(np.uint16) << 4 for f in frames])
+    np.savez(tmp_path / "g.npz", frames=gray, reference=ref[..., 1].astype(np.uint16) << 4, t=[0])
+    loaded, own = ingest.read_array(tmp_path / "g.npz")
+    assert own.shape == (*HW, 3) and own.dtype == np.uint16 and len(loaded) == len(frames)
+    assert np.array_equal(loaded[2][..., 0], gray[2]) and np.array_equal(loaded[2][..., 2], gray[2])
+
+
+@pytest.mark.parametrize(
+    "case, message",
+    [
+        ("truncated", "cannot be read as a NumPy array file"),
+        ("pickled", "cannot be read as a NumPy array file"),
+        ("float", "float32 frames; expected uint8 or uint16"),
+        ("unnamed", "holds arrays ['a', 'b']; name the frames one of"),
+        ("shape", "frames of shape (8, 96)"),
+        ("reference", "differ in size"),
+    ],
+)
+def test_bad_array_files_are_one_line_errors(tmp_path, capsys, case, message):
+    src = tmp_path / "src"
+    ref, frames = _press()
+    stack = np.stack(frames)
+    path = src / "cotton" / ("take.npy" if case in ("pickled", "float", "shape") else "take.npz")
+    path.parent.mkdir(parents=True)
+    if case == "truncated":
+        np.savez_compressed(path, frames=stack, ref=ref)
+        _truncate(path)
+    elif case == "pickled":
+        np.save(path, np.array([{"frame": 1}], dtype=object), allow_pickle=True)
+    elif case == "float":
+        np.save(path, stack.astype(np.float32) / 255)
+    elif case == "unnamed":
+        np.savez(path, a=stack, b=stack)
+    elif case == "shape":
+        np.save(path, stack[:, :, 0, 0])
+    else:
+        np.savez(path, frames=stack, ref=ref[:48])
+    err = _assert_failed(tmp_path, capsys, _prepare(src, tmp_path / "ds"), "take.np")
+    assert message in err, err
+
+
 def test_gelfabric_layout(tmp_path):
     src = tmp_path / "src" / "nested"
     kinds = ["flat", "fold", "rand2"]

@@ -1,7 +1,7 @@
 """Calibrate contact detection from labelled presses (`tacmae calibrate-contact`).
 
 A calibration folder holds what a GelSight user records: `reference.png` (a no-contact
-frame; `ref`, `background` or `no_contact` as `prepare` takes them), press frames
+frame; `ref`, `background`, `bg` or `no_contact` as `prepare` takes them), press frames
 (`*.png|jpg`), and labels, either `circles.csv` (columns `file, x, y, r`
 in pixels), `circles.json` (`{"press_0.png": [x, y, r], ...}`), or one mask per frame
 (`<frame>_mask.png`, white = contact). The fit searches a small grid of the detector's

@@ -3,8 +3,9 @@
 Four layouts, detected automatically (`layout="auto"`):
 
 * folders: `SRC/<class>/<event>/<frame>.png|jpg`, frames in natural name order;
-* videos: `SRC/<class>/<event>.mp4|avi|mov|mkv`, read with OpenCV (folders and videos may be
-  mixed within a class);
+* videos: `SRC/<class>/<event>.mp4|avi|mov|mkv`, read with OpenCV, and NumPy array files
+  `SRC/<class>/<event>.npy|npz` (`read_array`; an .npz file may hold its own reference);
+  folders, videos and array files may be mixed within a class;
 * loose frames: `SRC/<class>/<frame>.png|jpg` (an image-classification layout), each frame a
   touch of its own, an event of one frame; they need a no-contact reference in the class
   folder or in SRC, and their noise floor is measured over the class folder's loose frames
@@ -13,7 +14,7 @@ Four layouts, detected automatically (`layout="auto"`):
   anywhere under SRC; one event per (fabric, date), frames by number, the first as reference.
 
 The no-contact reference of a folder or video event is the nearest of: a `reference.png|jpg`
-(or `ref`, `background`, `no_contact`) in the event's folder, in its class folder (one
+(or `ref`, `background`, `bg`, `no_contact`) in the event's folder, in its class folder (one
 reference per sensor, shared by the class's events), in SRC itself; else the event's first
 frame. Each event records which (`RawEvent.reference`; `prepare` counts them).
 
@@ -41,8 +42,11 @@ from tacmae_jax.data.writer import DatasetWriter, field_window
 from tacmae_jax.errors import TacMAEError
 
 IMAGE_EXT = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff")
-REFERENCE_STEMS = ("reference", "ref", "background", "no_contact", "nocontact")
+REFERENCE_STEMS = ("reference", "ref", "background", "bg", "no_contact", "nocontact")
 VIDEO_EXT = (".mp4", ".avi", ".mov", ".mkv")
+ARRAY_EXT = (".npy", ".npz")
+ARRAY_FRAMES = ("frames", "images", "imgs")  # names of an .npz file's frames
+ARRAY_REFERENCES = ("reference", "ref", "background", "bg", "f0")  # ... and of its reference
 LAYOUTS = ("auto", "folders", "gelfabric")
 GELFABRIC = re.compile(
     r"^F(?P<fabric>\d+)_(?P<kind>flat|fold|rand2)_(?P<frame>\d+)_(?P<date>.+)\.jpe?g$", re.I
@@ -136,6 +140,74 @@ def read_video(path: Path) -> list[np.ndarray]:
     return frames
 
 
+def _as_rgb(a: np.ndarray, what: str) -> np.ndarray:
+    """One image of an array file as `[H, W, 3]` uint8/uint16 (grayscale repeated)."""
+    if a.ndim == 3 and a.shape[-1] == 1:
+        a = a[..., 0]
+    if a.ndim == 2:
+        a = np.repeat(a[..., None], 3, axis=-1)
+    if a.ndim != 3 or a.shape[-1] != 3:
+        raise TacMAEError(f"{what}: shape {a.shape}; expected [H, W], [H, W, 1] or [H, W, 3]")
+    return np.ascontiguousarray(a)
+
+
+def read_array(path: Path) -> tuple[list[np.ndarray], np.ndarray | None]:
+    """A press stored as a NumPy array file: its frames (RGB `[H, W, 3]`, uint8 or uint16,
+    grayscale repeated) and its reference if the file holds one (else None).
+
+    `.npy`: one array `[T, H, W]`, `[T, H, W, 1]` or `[T, H, W, 3]`. `.npz`: the frames are
+    the array named `frames`, `images` or `imgs`, or the file's only array; the reference the
+    array named `reference`, `ref`, `background`, `bg` or `f0` (taxim's data packs), `[H, W]`
+    or `[H, W, C]`. No pickled objects are read."""
+    try:
+        if path.suffix.lower() == ".npy":
+            arrays = {"frames": np.load(path, allow_pickle=False)}
+        else:
+            with np.load(path, allow_pickle=False) as z:
+                arrays = {k: z[k] for k in z.files}
+    except Exception as e:  # OSError, ValueError (pickled, truncated), BadZipFile, zlib.error
+        reason = str(e).splitlines()[0] if str(e) else type(e).__name__
+        raise TacMAEError(f"{path}: cannot be read as a NumPy array file ({reason})") from e
+    named = [k for k in ARRAY_FRAMES if k in arrays]
+    refs = [k for k in ARRAY_REFERENCES if k in arrays]
+    if named:
+        frames = arrays[named[0]]
+    elif len(arrays) - len(refs) == 1:
+        frames = next(v for k, v in arrays.items() if k not in refs)
+    else:
+        raise TacMAEError(
+            f"{path}: holds arrays {sorted(arrays)}; name the frames one of {ARRAY_FRAMES}"
+        )
+    if frames.dtype not in (np.uint8, np.uint16):
+        raise TacMAEError(
+            f"{path}: {frames.dtype} frames; expected uint8 or uint16 pixels (a camera's values, "
+            "not floats: scale them to uint8 first)"
+        )
+    if frames.ndim not in (3, 4) or len(frames) == 0:
+        raise TacMAEError(
+            f"{path}: frames of shape {frames.shape}; expected [T, H, W] or [T, H, W, C]"
+        )
+    images = [_as_rgb(f, f"{path}: frame {i}") for i, f in enumerate(frames)]
+    ref = None
+    if refs:
+        ref = arrays[refs[0]]
+        if ref.dtype != frames.dtype:
+            raise TacMAEError(f"{path}: reference is {ref.dtype}, frames {frames.dtype}")
+        ref = _as_rgb(ref, f"{path}: {refs[0]}")
+    return images, ref
+
+
+def _array_reference(path: Path) -> bool:
+    """Whether an .npz file holds a reference (read lazily: only the zip's directory)."""
+    if path.suffix.lower() != ".npz":
+        return False
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            return any(k in z.files for k in ARRAY_REFERENCES)
+    except Exception:  # reported when the event loads
+        return False
+
+
 def _same_size(images: list[np.ndarray], names: list, where: Path) -> None:
     first = images[0].shape[:2]
     for img, name in zip(images, names, strict=True):
@@ -210,6 +282,18 @@ def _frame_loader(path: Path, shared: Path):
     return load
 
 
+def _array_loader(path: Path, shared: Path | None):
+    def load():
+        frames, own = read_array(path)
+        names = [f"frame {i}" for i in range(len(frames))]
+        if own is not None:
+            _same_size([own, *frames], ["its reference", *names], path)
+            return own, frames, list(range(len(frames)))
+        return _with_reference(shared, frames, names, path, "a single frame")
+
+    return load
+
+
 def _video_loader(path: Path, shared: Path | None):
     def load():
         frames = read_video(path)
@@ -246,6 +330,12 @@ def scan_folders(src: Path, skipped: list | None = None) -> list[RawEvent]:
                 where = level if shared else "first frame"
                 found.append(
                     RawEvent(cdir.name, entry.stem, "", entry, _video_loader(entry, shared), where)
+                )
+            elif entry.suffix.lower() in ARRAY_EXT:
+                own = _array_reference(entry)
+                where = "event" if own else (level if shared else "first frame")
+                found.append(
+                    RawEvent(cdir.name, entry.stem, "", entry, _array_loader(entry, shared), where)
                 )
         loose = [p for p in _images_in(cdir) if not is_reference(p)]
         if loose and shared is None:
