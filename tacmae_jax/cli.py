@@ -7,7 +7,6 @@ from __future__ import annotations
 
 import argparse
 import contextlib
-import logging
 import sys
 from collections.abc import Callable, Iterator
 
@@ -363,55 +362,10 @@ def _enable_compilation_cache() -> None:
     jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
 
 
-class _OrbaxWriteErrors(logging.Filter):
-    """Drops the logs of a failed checkpoint write's background work: orbax's record of each
-    failed writer thread and asyncio's of each failed write task (a traceback each, hundreds
-    of lines on a full disk). The save raises as well, and the command reports that in one
-    line naming the checkpoint and the reason (`checkpoint.save`)."""
-
-    def filter(self, record: logging.LogRecord) -> bool:
-        text = str(record.msg)
-        if "orbax" in record.pathname and "raised an exception" in text:
-            return False
-        lost_task = record.name == "asyncio" and "never retrieved" in text
-        return not (lost_task and "orbax" in record.getMessage())
-
-
-def _closed_loop_reports(previous):
-    """`sys.unraisablehook` without the reports of I/O threads that finish after the event
-    loop of a failed orbax read or write has closed. When a checkpoint fails to restore
-    (damaged data behind no manifest) each of tensorstore's pending reads then tries to post
-    its result to that loop and is reported: 150-250 tracebacks, interleaved, before and
-    after the command's own one line (`checkpoint.restore_latest` names the checkpoint and
-    the reason). Every other unraisable exception reaches `previous`."""
-
-    def hook(unraisable) -> None:
-        exc = unraisable.exc_value
-        if isinstance(exc, RuntimeError) and str(exc) == "Event loop is closed":
-            return
-        previous(unraisable)
-
-    hook.tacmae = True
-    return hook
-
-
-_ORBAX_WRITE_ERRORS = _OrbaxWriteErrors()
-
-
-def _quiet_orbax_background() -> None:
-    """Install both filters once per process (`main` runs many times in a notebook or a test
-    session; `addFilter` skips a filter it holds, the hook is marked)."""
-    for name in ("absl", "asyncio"):
-        logging.getLogger(name).addFilter(_ORBAX_WRITE_ERRORS)
-    if not getattr(sys.unraisablehook, "tacmae", False):
-        sys.unraisablehook = _closed_loop_reports(sys.unraisablehook)
-
-
 def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
     _enable_compilation_cache()
-    _quiet_orbax_background()
     from tacmae_jax.train import preemption
 
     try:

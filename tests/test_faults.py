@@ -574,7 +574,7 @@ def test_a_full_disk_names_the_data_set_file(tmp_path, monkeypatch):
 def test_orbax_background_write_errors_are_left_to_the_one_line_report():
     import logging
 
-    f = cli._OrbaxWriteErrors()
+    f = checkpoint.OrbaxWriteErrors()
 
     def record(name, path, msg, *args):
         return logging.LogRecord(name, logging.ERROR, path, 1, msg, args, None)
@@ -610,7 +610,8 @@ def test_unreadable_checkpoints_behind_no_manifest_are_one_line(
 ):
     """Damaged data that no manifest guards (a checkpoint from before manifests): orbax's
     failed reads leave tensorstore's threads posting to a closed event loop, each reported
-    as a traceback, unless the CLI drops those reports (`cli._closed_loop_reports`)."""
+    as a traceback, unless those reports are dropped (`checkpoint.closed_loop_reports`, in
+    place from the first checkpoint the library opens: the CLI and a library caller alike)."""
     work = tmp_path / "run"
     argv = ["-m", "tacmae_jax.cli", "pretrain", "--config", str(configs_dir / "tiny.py"),
             "--workdir", str(work), "--data", str(tiny_data_dir), "--quiet",
@@ -622,13 +623,29 @@ def test_unreadable_checkpoints_behind_no_manifest_are_one_line(
             if p.is_file() and p.parent.name == "d":
                 p.write_bytes(b"\0" * p.stat().st_size)
     shutil.rmtree(work / "export")  # not finished: the run restores to continue
+    shutil.copytree(work, tmp_path / "run_lib")  # the CLI moves its damaged checkpoints aside
     done = subprocess.run([sys.executable, *argv], capture_output=True, text=True, timeout=300)
     assert done.returncode == 2, done.stderr
     assert done.stderr.count("\n") == 1 and "none of the 2 checkpoints" in done.stderr, (
         done.stderr[:2000]
     )
+    # the same from Python: the library's own call, its one error, no background reports
+    code = (
+        "import sys\n"
+        "from tacmae_jax import load_config\n"
+        "from tacmae_jax.errors import TacMAEError\n"
+        "from tacmae_jax.train.loop import pretrain\n"
+        f"cfg = load_config({str(configs_dir / 'tiny.py')!r}, [{argv[-3]!r}, {argv[-1]!r}])\n"
+        f"try: pretrain(cfg, {str(tmp_path / 'run_lib')!r}, data_dir={str(tiny_data_dir)!r},"
+        " progress=False)\n"
+        "except TacMAEError as e: print('error:', e, file=sys.stderr)\n"
+    )
+    lib = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300)
+    assert lib.stderr.count("\n") == 1 and "none of the 2 checkpoints" in lib.stderr, (
+        lib.stderr[:2000]
+    )
     passed = []  # only those reports are dropped
-    hook = cli._closed_loop_reports(passed.append)
+    hook = checkpoint.closed_loop_reports(passed.append)
     for exc in (RuntimeError("Event loop is closed"), RuntimeError("other"), ValueError("x")):
         hook(SimpleNamespace(exc_value=exc))
     assert [str(u.exc_value) for u in passed] == ["other", "x"]

@@ -19,6 +19,7 @@ intact. The data position and the PRNG position are both pure functions of the s
 from __future__ import annotations
 
 import json
+import logging
 import os
 import shutil
 import sys
@@ -43,7 +44,59 @@ MODEL_FILE = "model.json"
 DAMAGED_DIR = "damaged"
 
 
+class OrbaxWriteErrors(logging.Filter):
+    """Drops the logs of a failed checkpoint write's background work: orbax's record of each
+    failed writer thread and asyncio's of each failed write task (a traceback each, hundreds
+    of lines on a full disk). The save raises as well, in one line naming the checkpoint and
+    the reason (`save`, `export_model`, `save_params`)."""
+
+    def filter(self, record: logging.LogRecord) -> bool:
+        text = str(record.msg)
+        if "orbax" in record.pathname and "raised an exception" in text:
+            return False
+        lost_task = record.name == "asyncio" and "never retrieved" in text
+        return not (lost_task and "orbax" in record.getMessage())
+
+
+def closed_loop_reports(previous):
+    """`sys.unraisablehook` without the reports of I/O threads that finish after the event
+    loop of a failed orbax read or write has closed. When a checkpoint fails to restore
+    (damaged data behind no manifest) each of tensorstore's pending reads then tries to post
+    its result to that loop and is reported: 150-250 tracebacks, interleaved, before and
+    after the one-line error (`restore_latest` names the checkpoint and the reason). Every
+    other unraisable exception reaches `previous`."""
+
+    def hook(unraisable) -> None:
+        exc = unraisable.exc_value
+        if isinstance(exc, RuntimeError) and str(exc) == "Event loop is closed":
+            return
+        previous(unraisable)
+
+    hook.tacmae = True
+    return hook
+
+
+_ORBAX_WRITE_ERRORS = OrbaxWriteErrors()
+
+
+def quiet_orbax_background() -> None:
+    """Install both filters, once per process, before orbax first reads or writes for this
+    library (`manager`, `_checkpointer`), so that the CLI and library callers alike see a
+    failed read or write as one error, not as hundreds of background tracebacks. Idempotent:
+    `addFilter` skips a filter it holds, and the hook is marked."""
+    for name in ("absl", "asyncio"):
+        logging.getLogger(name).addFilter(_ORBAX_WRITE_ERRORS)
+    if not getattr(sys.unraisablehook, "tacmae", False):
+        sys.unraisablehook = closed_loop_reports(sys.unraisablehook)
+
+
+def _checkpointer() -> ocp.StandardCheckpointer:
+    quiet_orbax_background()
+    return ocp.StandardCheckpointer()
+
+
 def manager(workdir: str | Path, keep: int = 3) -> ocp.CheckpointManager:
+    quiet_orbax_background()
     options = ocp.CheckpointManagerOptions(
         max_to_keep=keep,
         create=True,
@@ -285,7 +338,7 @@ def export_model(
 
 def _write_export(tmp: Path, out: Path, parts: dict, meta: dict, main: bool) -> None:
     try:
-        ckptr = ocp.StandardCheckpointer()
+        ckptr = _checkpointer()
         for name, tree in parts.items():
             ckptr.save(tmp / name, tree)  # orbax: temporary folder, then rename
         ckptr.wait_until_finished()
@@ -369,7 +422,7 @@ def save_params(path: str | Path, tree: Any) -> Path:
 
 def _write_params(tmp: Path, path: Path, tree: Any) -> None:
     try:
-        ckptr = ocp.StandardCheckpointer()
+        ckptr = _checkpointer()
         ckptr.save(tmp, jax.device_get(tree))
         ckptr.wait_until_finished()
         fs.write_manifest(tmp)
@@ -386,6 +439,6 @@ def restore_params(path: str | Path, abstract: Any) -> Any:
     if problem:
         raise TacMAEError(f"damaged parameters: {problem}")
     try:
-        return ocp.StandardCheckpointer().restore(path, abstract)
+        return _checkpointer().restore(path, abstract)
     except Exception as e:
         raise TacMAEError(f"{path} cannot be restored: {fs.reason(e)}") from e
