@@ -174,6 +174,9 @@ class DataConfig:
     augment: bool = True  # flips and small crops, pretraining only
     prefetch: int = 2  # batches prepared ahead in a background thread
     workers: int = 0  # processes simulating data and detecting contact (0: one per CPU core)
+    # bits a camera delivers in 16-bit files `prepare` reads (10, 12, 14, 16); 0: the smallest
+    # that holds the source's largest value, one shift for every press of the source
+    bit_depth: int = 0
     synth: SynthConfig = SynthConfig()
     contact: ContactConfig = ContactConfig()
     select: SelectConfig = SelectConfig()
@@ -382,6 +385,8 @@ def _validate_data(d: DataConfig) -> None:
         raise TacMAEError(f"data.fit: '{d.fit}' is not crop or stretch")
     if d.workers < 0:
         raise TacMAEError(f"data.workers must be 0 (one per CPU core) or more, got {d.workers}")
+    if d.bit_depth not in (0, 10, 12, 14, 16):
+        raise TacMAEError(f"data.bit_depth must be 0 (auto), 10, 12, 14 or 16, got {d.bit_depth}")
     s = d.synth
     if s.num_classes < 1 or s.events_per_class < 1 or s.frames_per_event < 2:
         raise TacMAEError("data.synth: num_classes, events_per_class >= 1, frames_per_event >= 2")

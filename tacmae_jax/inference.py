@@ -254,7 +254,8 @@ class Classifier:
             if a.dtype == np.uint16:
                 raise TacMAEError(
                     f"{what}: uint16 pixels; convert the frame and its reference together "
-                    "(tacmae_jax.data.ingest.to_8bit([reference, frame], name)), as prepare does"
+                    "at the camera's bit depth (tacmae_jax.data.ingest.to_8bit([reference, "
+                    "frame], name, depth)), as prepare did for the training data"
                 )
             if a.dtype != np.uint8:
                 raise TacMAEError(f"{what}: expected uint8 pixels, got {a.dtype}")

@@ -2,6 +2,7 @@
 input as a one-line error with exit code 2 and no output folder left behind."""
 
 import csv
+import dataclasses
 import json
 
 import cv2
@@ -213,7 +214,7 @@ def test_16_bit_recordings_give_the_8_bit_data_set(tmp_path, capsys):
     assert _prepare(tmp_path / "src8", tmp_path / "ds8") == 0
     assert "16-bit" not in capsys.readouterr().out
     assert _prepare(tmp_path / "src12", tmp_path / "ds12") == 0
-    assert "16-bit images, scaled to 8 bits press by press: 4 with 12-bit values" in (
+    assert "16-bit images, scaled to 8 bits by one shift for the source: 4 as 12-bit data" in (
         capsys.readouterr().out
     )
     a, b = tmp_path / "ds8", tmp_path / "ds12"
@@ -221,6 +222,36 @@ def test_16_bit_recordings_give_the_8_bit_data_set(tmp_path, capsys):
     for png in sorted(a.rglob("*.png")):
         assert png.read_bytes() == (b / png.relative_to(a)).read_bytes(), png
     assert json.loads((b / "dataset.json").read_text())["bit_depths"] == {"12": 4}
+
+
+def test_one_bit_depth_for_the_whole_source(tmp_path, capsys, tiny_cfg):
+    """A 12-bit camera's dim press (every value under 1024) is scaled as its bright presses
+    are (by 4 bits), not as 10-bit data: its frames keep the scale the model is trained on.
+    `data.bit_depth` states the depth; a value beyond it is a one-line error."""
+    ref, frames = _press(seed=2)
+    bright = [f.astype(np.uint16) << 4 for f in (ref, *frames)]  # 12-bit values
+    dim = [f.astype(np.uint16) << 2 for f in (ref, *frames)]  # the same scene, 4x darker
+    for name, images in (("bright", bright), ("dim", dim)):
+        for k, img in enumerate(images):
+            _imwrite(tmp_path / "src" / "cotton" / name / f"{k}.png", img)
+    events = ingest.scan(tmp_path / "src")
+    assert ingest.source_depth(events, tiny_cfg) == 12
+    assert ingest.to_8bit(dim, "p")[1] == 10  # alone, the dim press would read as 10-bit
+    _, loaded, _ = ingest._load_field(events[1], tiny_cfg, 12)[:3]
+    assert all(f.max() <= 63 for f in loaded)  # 12-bit data: 4 bits shifted out, as bright's
+    assert _prepare(tmp_path / "src", tmp_path / "ds") == 0
+    assert "2 as 12-bit data" in capsys.readouterr().out
+    sixteen = dataclasses.replace(tiny_cfg, data=dataclasses.replace(tiny_cfg.data, bit_depth=16))
+    assert all(f.max() <= 15 for f in ingest._load_field(events[0], sixteen, 16)[1])
+    assert ingest.source_depth(events, sixteen) == 16
+    rc = _prepare(tmp_path / "src", tmp_path / "ds10", "--set", "data.bit_depth=10")
+    err = capsys.readouterr().err.strip()
+    assert rc == 2 and len(err.splitlines()) == 1, err
+    peak = max(int(im.max()) for im in bright)
+    assert f"bright: holds the value {peak}, beyond 10-bit data (data.bit_depth)" in err, err
+    assert not (tmp_path / "ds10").exists()
+    assert _prepare(tmp_path / "src", tmp_path / "ds11", "--set", "data.bit_depth=11") == 2
+    assert "data.bit_depth must be 0 (auto), 10, 12, 14 or 16, got 11" in capsys.readouterr().err
 
 
 def test_reference_nearest_the_event_wins(tmp_path):

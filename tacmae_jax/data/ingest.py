@@ -100,21 +100,34 @@ def read_image(path: Path) -> np.ndarray:
 SENSOR_DEPTHS = (10, 12, 14, 16)  # the bit depths cameras deliver in 16-bit files
 
 
-def to_8bit(images: list[np.ndarray], where: Path) -> tuple[list[np.ndarray], int]:
+def to_8bit(
+    images: list[np.ndarray], where: Path, depth: int | None = None
+) -> tuple[list[np.ndarray], int]:
     """One press's images (its reference and frames) as uint8, and the bit depth they held.
 
     A 16-bit file holds a camera's 10-, 12-, 14- or 16-bit values (12-bit data is 0-4095: a
-    plain `>> 8`, OpenCV's conversion, would leave 16 grey levels). The depth is the smallest
-    of those that holds the press's largest value, and every image of the press is shifted
-    by the same amount, so that the differences to the reference keep one scale."""
+    plain `>> 8`, OpenCV's conversion, would leave 16 grey levels). Every image is shifted by
+    `depth - 8`: the given `depth` (a whole source's, `source_depth`, or the configured
+    `data.bit_depth`), else the smallest of those depths that holds the press's largest
+    value, so that the differences to the reference keep one scale."""
     kinds = {im.dtype for im in images}
     if kinds == {np.dtype(np.uint8)}:
         return images, 8
     if len(kinds) > 1:
         raise TacMAEError(f"{where}: the press mixes 8-bit and 16-bit images; keep one depth")
     peak = max(int(im.max()) for im in images)
-    depth = next(d for d in SENSOR_DEPTHS if peak < 2**d)
+    if depth is None:
+        depth = depth_of(peak)
+    elif peak >= 2**depth:
+        raise TacMAEError(
+            f"{where}: holds the value {peak}, beyond {depth}-bit data (data.bit_depth)"
+        )
     return [(im >> (depth - 8)).astype(np.uint8) for im in images], depth
+
+
+def depth_of(peak: int) -> int:
+    """The smallest camera bit depth (`SENSOR_DEPTHS`) that holds the value `peak`."""
+    return next(d for d in SENSOR_DEPTHS if peak < 2**d)
 
 
 def read_video(path: Path) -> list[np.ndarray]:
@@ -459,15 +472,42 @@ def _event_ids(events: list[RawEvent], layout_gelfabric: bool) -> list[str]:
     return ids
 
 
-def _load_field(ev: RawEvent, cfg: Config) -> tuple[np.ndarray, list, list[int], int]:
-    """An event's reference and frames as uint8, cropped to the field; and its bit depth."""
+def source_depth(events: list[RawEvent], cfg: Config) -> int | None:
+    """The bit depth of a source's 16-bit images, one for all its presses: the configured
+    `data.bit_depth`, else the smallest camera depth that holds the largest value of any of
+    them (a dim press of a 12-bit camera holds 12-bit data too, and must be scaled as its
+    bright ones are). None when the first event holds 8-bit images (no second pass is made).
+    Events that do not load are left to `prepare` to report."""
+    if cfg.data.bit_depth:
+        return cfg.data.bit_depth
+    peak, first = -1, True
+    for ev in events:
+        try:
+            ref, frames, _ = ev.load()
+        except TacMAEError:
+            continue
+        wide = [im for im in (ref, *frames) if im.dtype == np.uint16]
+        if first and not wide:
+            return None
+        first = False
+        peak = max([peak, *(int(im.max()) for im in wide)])
+    return depth_of(peak) if peak >= 0 else None
+
+
+def _load_field(
+    ev: RawEvent, cfg: Config, depth: int | None = None
+) -> tuple[np.ndarray, list, list[int], int]:
+    """An event's reference and frames as uint8 (`to_8bit` at `depth`), cropped to the field;
+    and the bit depth they held."""
     ref, frames, indices = ev.load()
-    (ref, *frames), depth = to_8bit([ref, *frames], ev.source)
+    (ref, *frames), depth = to_8bit([ref, *frames], ev.source, depth)
     window = field_window(ref.shape[:2], cfg.data.image_size, cfg.data.fit)
     return ref[window], [f[window] for f in frames], indices, depth
 
 
-def group_floors(events: list[RawEvent], cfg: Config) -> dict[str, float]:
+def group_floors(
+    events: list[RawEvent], cfg: Config, depth: int | None = None
+) -> dict[str, float]:
     """The noise floor of each `floor_group`: the lowest of its frames' (`noise_floor`), as a
     press's is the lowest of its frames'. A frame that does not load is left out here (the
     event is reported, or skipped, when it is stored)."""
@@ -477,7 +517,7 @@ def group_floors(events: list[RawEvent], cfg: Config) -> dict[str, float]:
         if not ev.floor_group:
             continue
         try:
-            ref, frames, _, _ = _load_field(ev, cfg)
+            ref, frames, _, _ = _load_field(ev, cfg, depth)
             reference = prepare_reference(ref)
             for f in frames:
                 floor = noise_floor(evidence_maps(f, reference, ccfg)[0], ccfg)
@@ -488,12 +528,18 @@ def group_floors(events: list[RawEvent], cfg: Config) -> dict[str, float]:
 
 
 def _store_event(
-    w: DatasetWriter, cfg: Config, eid: str, label: int, ev: RawEvent, floor: float | None = None
+    w: DatasetWriter,
+    cfg: Config,
+    eid: str,
+    label: int,
+    ev: RawEvent,
+    floor: float | None = None,
+    depth: int | None = None,
 ) -> tuple[list[float], int]:
     """Measure and write one event: its detected contact fractions and the bit depth its
-    images held (`to_8bit`). `floor`: its group's noise floor (`group_floors`), else the
-    event's own."""
-    ref, frames, indices, depth = _load_field(ev, cfg)
+    images held (`to_8bit` at the source's `depth`). `floor`: its group's noise floor
+    (`group_floors`), else the event's own."""
+    ref, frames, indices, depth = _load_field(ev, cfg, depth)
     try:
         fractions, found = event_contact(frames, ref, cfg.data.contact, floor)
     except TacMAEError as e:
@@ -584,8 +630,8 @@ def depth_line(counts: dict[str, int]) -> str | None:
     wide = {d: n for d, n in counts.items() if d != "8"}
     if not wide:
         return None
-    parts = ", ".join(f"{n} with {d}-bit values" for d, n in wide.items())
-    return f"16-bit images, scaled to 8 bits press by press: {parts}"
+    parts = ", ".join(f"{n} as {d}-bit data" for d, n in wide.items())
+    return f"16-bit images, scaled to 8 bits by one shift for the source: {parts}"
 
 
 def no_frame_kept(fractions: list[float], cfg: Config) -> str:
@@ -631,16 +677,17 @@ def prepare(
         used: list[RawEvent] = []
         depths: list[int] = []
         fractions: dict[str, list[float]] = {c: [] for c in classes}
-        floors = group_floors(events, cfg)
+        depth = source_depth(events, cfg)
+        floors = group_floors(events, cfg, depth)
         for eid, ev in tqdm(
             list(zip(ids, events, strict=True)), desc="prepare", unit="event", disable=not progress
         ):
             try:
                 floor = floors.get(ev.floor_group)
-                found, depth = _store_event(w, cfg, eid, label[ev.class_name], ev, floor)
+                found, held = _store_event(w, cfg, eid, label[ev.class_name], ev, floor, depth)
                 fractions[ev.class_name] += found
                 used.append(ev)
-                depths.append(depth)
+                depths.append(held)
             except TacMAEError as e:
                 if skipped is None:
                     raise
