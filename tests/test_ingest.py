@@ -364,6 +364,41 @@ def test_bad_array_files_are_one_line_errors(tmp_path, capsys, case, message):
     assert message in err, err
 
 
+def test_prepared_recordings_run_the_protocol(tmp_path, capsys, configs_dir):
+    """Real recordings, not simulated ones, through the whole protocol: presses as PNG
+    folders, NumPy arrays and loose frames, prepared and then trained and evaluated by the
+    experiment (TacMAE only, the tiny config) in both input modes, on the stored detected
+    contact masks (a prepared data set has no true masks)."""
+    src = tmp_path / "src"
+    for c, cls in enumerate(("cotton", "denim", "silk", "wool")):
+        for e in range(6):
+            ref, frames = _press(n=10, seed=100 * c + e)
+            if e < 3:
+                for k, f in enumerate([ref, *frames]):
+                    _imwrite(src / cls / f"press{e}" / f"{k}.png", f)
+            elif e < 5:
+                (src / cls).mkdir(parents=True, exist_ok=True)
+                np.savez(src / cls / f"take{e}.npz", frames=np.stack(frames), reference=ref)
+            else:
+                _imwrite(src / cls / "reference.png", ref)
+                for k, f in enumerate(frames):
+                    _imwrite(src / cls / f"touch{k}.png", f)
+    assert _prepare(src, tmp_path / "ds") == 0
+    work = tmp_path / "run"
+    argv = ["experiment", "--config", str(configs_dir / "tiny.py"), "--data",
+            str(tmp_path / "ds"), "--workdir", str(work), "--quiet", "--only", "tacmae"]
+    assert main(argv) == 0, capsys.readouterr().err
+    res = json.loads((work / "results.json").read_text())
+    assert res["counts"]["partial/test"] > 0 and res["num_classes"] == 4
+    modes = res["rows"]["tacmae"]["modes"]
+    for mode in ("all", "contact"):
+        for column in ("zero_shot", "probe", "adequate"):
+            cell = modes[mode][column]
+            assert 0 <= cell["lo"] <= cell["mean"] <= cell["hi"] <= 100, (mode, column, cell)
+    assert 0 < modes["contact"]["visible_share"] < 1
+    assert json.loads((work / "data.json").read_text())["path"] == str((tmp_path / "ds").absolute())
+
+
 def test_gelfabric_layout(tmp_path):
     src = tmp_path / "src" / "nested"
     kinds = ["flat", "fold", "rand2"]
