@@ -74,6 +74,66 @@ def test_mask_labels_read_like_circles(folder, tmp_path):
     assert np.mean([contact.mask_iou(a, b) for a, b in zip(masks, masks2, strict=True)]) > 0.8
 
 
+@pytest.mark.parametrize(
+    "kind", ["aliases", "no_header", "json_list", "paths_and_stems", "json_map"]
+)
+def test_circle_labels_in_the_forms_tools_write(folder, tmp_path, kind):
+    """The same circles as a labelling tool may write them read as the same masks."""
+    import csv
+    import shutil
+
+    src = tmp_path / "src"
+    shutil.copytree(folder, src)
+    _, _, masks = calibrate.read_folder(folder)
+    rows = list(csv.DictReader((src / "circles.csv").open()))
+    (src / "circles.csv").unlink()
+    if kind == "aliases":  # other column names and order, a BOM, a blank line
+        lines = ["radius,center_y,center_x,filename", ""]
+        lines += [f"{r['r']},{r['y']},{r['x']},{r['file']}" for r in rows]
+        (src / "circles.csv").write_text("\ufeff" + "\n".join(lines) + "\n", encoding="utf-8")
+    elif kind == "no_header":
+        lines = [f"{r['file']}, {r['x']}, {r['y']}, {r['r']}" for r in rows]
+        (src / "circles.csv").write_text("\n".join(lines) + "\n")
+    elif kind == "json_list":
+        doc = [
+            {"file": r["file"], "x": float(r["x"]), "y": float(r["y"]), "radius": float(r["r"])}
+            for r in rows
+        ]
+        (src / "circles.json").write_text(json.dumps(doc))
+    elif kind == "paths_and_stems":  # a path ending in the name, or the stem alone
+        names = [
+            "CAL/" + r["file"] if i % 2 else r["file"].rsplit(".", 1)[0] for i, r in enumerate(rows)
+        ]
+        lines = ["image,x,y,r"] + [
+            f"{n},{r['x']},{r['y']},{r['r']}" for n, r in zip(names, rows, strict=True)
+        ]
+        (src / "circles.csv").write_text("\n".join(lines) + "\n")
+    else:
+        doc = {r["file"]: [float(r["x"]), float(r["y"]), float(r["r"])] for r in rows}
+        (src / "circles.json").write_text(json.dumps(doc))
+    _, _, again = calibrate.read_folder(src)
+    assert len(again) == len(masks)
+    assert all(np.array_equal(a, b) for a, b in zip(again, masks, strict=True))
+
+
+@pytest.mark.parametrize(
+    "text, word",
+    [
+        ("file,x,y\np.png,1,2\n", "no column for r"),
+        ("file,x,y,r\npress_0.png,1,two,3\n", "line 2: expected file, x, y, r"),
+        ("file,x,y,r\nghost.png,10,10,3\n", "labels name frames that do not exist"),
+    ],
+)
+def test_bad_circle_labels_name_the_line(folder, tmp_path, text, word):
+    import shutil
+
+    src = tmp_path / "src"
+    shutil.copytree(folder, src)
+    (src / "circles.csv").write_text(text)
+    with pytest.raises(calibrate.TacMAEError, match=word):
+        calibrate.read_folder(src)
+
+
 @pytest.mark.parametrize("case", ["no_labels", "outside", "no_reference", "bad_contact_file"])
 def test_bad_calibration_input_is_a_one_line_error(folder, tmp_path, capsys, case):
     import shutil

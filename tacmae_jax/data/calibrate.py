@@ -2,8 +2,9 @@
 
 A calibration folder holds what a GelSight user records: `reference.png` (a no-contact
 frame; `ref`, `background`, `bg` or `no_contact` as `prepare` takes them), press frames
-(`*.png|jpg`), and labels, either `circles.csv` (columns `file, x, y, r`
-in pixels), `circles.json` (`{"press_0.png": [x, y, r], ...}`), or one mask per frame
+(`*.png|jpg`), and labels, either `circles.csv` (columns `file, x, y, r` in pixels; also
+`filename` / `image`, `cx` / `center_x`, `radius`, ..., or no header), `circles.json`
+(`{"press_0.png": [x, y, r], ...}` or `[{"file", "x", "y", "r"}, ...]`), or one mask per frame
 (`<frame>_mask.png`, white = contact). The fit searches a small grid of the detector's
 sensor-dependent constants (the texture threshold and the smooth-contact peak in noise
 floors, the rim share, the two erosions and the texture's share of its peak, which depends on
@@ -72,22 +73,90 @@ def _frames(src: Path) -> list[Path]:
     return sorted(files, key=lambda p: natural_key(p.name))
 
 
+# Column names a labelling tool may give the circles (the first of each is the documented one).
+_CSV_COLUMNS = {
+    "file": ("file", "filename", "image", "frame", "name", "path"),
+    "x": ("x", "cx", "center_x", "x_center"),
+    "y": ("y", "cy", "center_y", "y_center"),
+    "r": ("r", "radius"),
+}
+
+
+def _csv_circles(path: Path) -> dict[str, tuple[float, float, float]]:
+    """circles.csv: a header naming `file, x, y, r` (or `filename` / `image`, `cx` /
+    `center_x`, `radius`, ...), or no header and those four columns in that order."""
+    try:
+        with open(path, newline="", encoding="utf-8-sig") as fh:
+            rows = [r for r in csv.reader(fh) if any(c.strip() for c in r)]
+    except (OSError, UnicodeDecodeError, csv.Error) as e:
+        raise TacMAEError(f"{path}: cannot be read ({e})") from e
+    if not rows:
+        raise TacMAEError(f"{path}: holds no circles")
+    head = [c.strip().lower() for c in rows[0]]
+    try:
+        float(head[1])
+        cols, body = (0, 1, 2, 3), rows  # no header: file, x, y, r
+    except (IndexError, ValueError):
+        found = {
+            k: next((head.index(a) for a in names if a in head), None)
+            for k, names in _CSV_COLUMNS.items()
+        }
+        if None in found.values():
+            missing = [k for k, i in found.items() if i is None]
+            raise TacMAEError(
+                f"{path}: needs columns file, x, y, r (no column for {', '.join(missing)})"
+            ) from None
+        cols, body = tuple(found[k] for k in ("file", "x", "y", "r")), rows[1:]
+    out = {}
+    for n, row in enumerate(body, start=len(rows) - len(body) + 1):
+        try:
+            f, x, y, r = (row[i].strip() for i in cols)
+            out[f] = (float(x), float(y), float(r))
+        except (IndexError, ValueError):
+            raise TacMAEError(f"{path}: line {n}: expected file, x, y, r, got {row}") from None
+    return out
+
+
+def _json_circles(path: Path) -> dict[str, tuple[float, float, float]]:
+    """circles.json: `{"press_0.png": [x, y, r], ...}`, or a list of `{"file", "x", "y",
+    "r"}` objects (`radius` for `r` too)."""
+    try:
+        data = json.loads(path.read_text())
+        if isinstance(data, list):
+            return {
+                str(d["file"]): (float(d["x"]), float(d["y"]), float(d.get("r", d.get("radius"))))
+                for d in data
+            }
+        return {k: tuple(float(v) for v in xyr) for k, (*xyr,) in data.items()}
+    except (ValueError, TypeError, AttributeError, KeyError, UnicodeDecodeError) as e:
+        raise TacMAEError(
+            f"{path}: needs {{file: [x, y, r]}} or [{{file, x, y, r}}] ({type(e).__name__}: {e})"
+        ) from e
+
+
 def _circles(src: Path) -> dict[str, tuple[float, float, float]] | None:
-    """`file -> (x, y, r)` from circles.csv or circles.json, or None if neither exists."""
+    """`file -> (x, y, r)` from circles.csv or circles.json, or None if neither exists. A
+    file may be named by its name, its stem or a path ending in it (`_label_for`)."""
     if (src / "circles.csv").exists():
-        with open(src / "circles.csv", newline="") as fh:
-            rows = list(csv.DictReader(fh))
-        try:
-            return {r["file"]: (float(r["x"]), float(r["y"]), float(r["r"])) for r in rows}
-        except (KeyError, TypeError, ValueError) as e:
-            raise TacMAEError(f"{src / 'circles.csv'}: needs columns file, x, y, r ({e})") from e
-    if (src / "circles.json").exists():
-        try:
-            data = json.loads((src / "circles.json").read_text())
-            return {k: tuple(float(v) for v in xyr) for k, (*xyr,) in data.items()}
-        except (ValueError, TypeError, AttributeError) as e:
-            raise TacMAEError(f"{src / 'circles.json'}: needs {{file: [x, y, r]}} ({e})") from e
-    return None
+        circles = _csv_circles(src / "circles.csv")
+    elif (src / "circles.json").exists():
+        circles = _json_circles(src / "circles.json")
+    else:
+        return None
+    bad = [xyr for xyr in circles.values() if len(xyr) != 3]
+    if bad:
+        raise TacMAEError(f"{src}: a circle needs x, y and r, got {list(bad[0])}")
+    return circles
+
+
+def _label_for(name: str, circles: dict) -> str | None:
+    """The key of `circles` that names frame `name`: the name itself, its stem, or a path
+    whose last part is the name."""
+    if name in circles:
+        return name
+    stem = Path(name).stem
+    hits = [k for k in circles if Path(k).name == name or k == stem]
+    return hits[0] if len(hits) == 1 else None
 
 
 def _disk_mask(hw: tuple[int, int], xyr: tuple[float, float, float], where: str) -> np.ndarray:
@@ -114,11 +183,14 @@ def read_folder(src: str | Path) -> tuple[list[np.ndarray], np.ndarray, list[np.
     ref = read_image(ref_path)
     circles = _circles(src)
     frames, masks = [], []
+    used = set()
     for p in _frames(src):
         mask_file = p.with_name(f"{p.stem}_mask.png")
-        if circles is not None and p.name in circles:
+        key = _label_for(p.name, circles) if circles is not None else None
+        if key is not None:
             img = read_image(p)
-            masks.append(_disk_mask(img.shape[:2], circles[p.name], f"{src}/{p.name}"))
+            masks.append(_disk_mask(img.shape[:2], circles[key], f"{src}/{p.name}"))
+            used.add(key)
         elif mask_file.exists():
             img = read_image(p)
             m = cv2.imread(str(mask_file), cv2.IMREAD_GRAYSCALE)
@@ -129,7 +201,7 @@ def read_folder(src: str | Path) -> tuple[list[np.ndarray], np.ndarray, list[np.
             continue
         frames.append(img)
     if circles is not None:
-        missing = sorted(set(circles) - {p.name for p in _frames(src)})
+        missing = sorted(set(circles) - used)
         if missing:
             raise TacMAEError(f"{src}: labels name frames that do not exist ({missing[0]})")
     if not frames:
