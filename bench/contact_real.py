@@ -2,6 +2,7 @@
 
     python bench/contact_real.py                      # both sensors, defaults and calibrated
     python bench/contact_real.py --no-calibrate --contact contact.json --out real.json
+    python bench/contact_real.py --no-calibrate --sizes 240x320,120x160   # smaller recordings
 
 The frames are the real recordings taxim's two calibrations were fitted on
 (`tacmae_jax.data.real_presses`): the domed GelSight (48 presses of a ball, contact 3.5-4.3%
@@ -97,19 +98,56 @@ def bench_sensor(sensor: str, cfg, calibrated: bool) -> list[dict]:
     return rows
 
 
+def bench_sizes(sensor: str, cfg, sizes: list[tuple[int, int]]) -> list[dict]:
+    """The defaults on the same presses recorded smaller: frames and reference resized to
+    each `(h, w)` by area averaging (as a camera binning its pixels), the annotated disks
+    resized as masks (`contact.resize_mask`)."""
+    p = real_presses.load(sensor)
+    truth = p.masks()
+    rows = []
+    for h, w in sizes:
+        ref = cv2.resize(p.reference, (w, h), interpolation=cv2.INTER_AREA)
+        det = [
+            contact.contact_mask(cv2.resize(f, (w, h), interpolation=cv2.INTER_AREA), ref, cfg)
+            for f in p.frames
+        ]
+        small = [contact.resize_mask(t.astype(np.uint8), (h, w)) for t in truth]
+        every = np.arange(len(p))
+        rows.append(
+            {
+                "sensor": sensor,
+                "detector": "tacmae_jax",
+                "presses": "all",
+                "size": f"{h}x{w}",
+                **score(det, small, every),
+            }
+        )
+    return rows
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--sensors", default=",".join(real_presses.SENSORS))
     ap.add_argument("--contact", default=None, help="calibration JSON (default: built-in)")
     ap.add_argument("--no-calibrate", action="store_true", help="skip the even/odd calibration")
     ap.add_argument("--out", default=None, help="write the rows as JSON here")
+    ap.add_argument(
+        "--sizes",
+        default="",
+        help="also score the defaults on the presses resized to these HxW (e.g. 240x320,120x160)",
+    )
     args = ap.parse_args(argv)
+    try:
+        sizes = [tuple(int(v) for v in s.split("x")) for s in args.sizes.split(",") if s]
+    except ValueError:
+        ap.error(f"--sizes: '{args.sizes}' is not a list of HxW sizes such as 240x320,120x160")
     cfg = Config()
     if args.contact:
         cfg = calibrate.with_contact(cfg, args.contact)
     rows = []
     for sensor in args.sensors.split(","):
-        for row in bench_sensor(sensor, cfg.data.contact, not args.no_calibrate):
+        found = bench_sensor(sensor, cfg.data.contact, not args.no_calibrate)
+        for row in found + bench_sizes(sensor, cfg.data.contact, sizes):
             rows.append(row)
             print(row_line(row), flush=True)
     if args.out:

@@ -50,6 +50,16 @@ def test_defaults_find_the_real_contacts(presses, bench_script):
     assert got["fraction_error"] < 0.012
 
 
+def test_defaults_hold_on_smaller_recordings(presses, bench_script):
+    # The same presses as a camera binning its pixels records them, at 240x320 and 120x160:
+    # the detector works in the frame's own noise floors and at a fixed working width, so
+    # the score holds (measured: 0.80-0.81 domed, 0.67-0.69 flat at all three sizes).
+    bench = bench_script("contact_real")
+    bar = {"gelsight": 0.75, "gelsight_mini": 0.62}[presses.sensor]
+    for row in bench.bench_sizes(presses.sensor, ContactConfig(), [(240, 320), (120, 160)]):
+        assert row["iou"] >= bar and row["fraction_error"] < 0.012, row
+
+
 def test_no_contact_on_the_real_reference(presses):
     # The sensor's own no-contact frame with fresh camera noise and a brightness drift: the
     # thresholds sit in units of the noise floor measured on the frame, so nothing is found.
