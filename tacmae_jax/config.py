@@ -148,6 +148,11 @@ class ContactConfig:
     # edge_floors floors, if that lies further out; 0 disables
     edge_blob: float = 0.6
     edge_floors: float = 18.0
+    # weights of the R, G, B differences in the evidence and fine maps (their mean is what
+    # counts): a GelSight lights the gel from each side in one colour, so a sensor whose LEDs
+    # or camera gains leave the slope of one direction in one weak channel shades a contact
+    # anisotropically; calibration can weight that channel up. Ignored for other channel counts
+    channel_weights: tuple[float, float, float] = (1.0, 1.0, 1.0)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -418,6 +423,11 @@ def _validate_data(d: DataConfig) -> None:
         raise TacMAEError(
             f"data.contact: edge_blob in [0, 1] (0: off), edge_floors > 0; got {c.edge_blob}, "
             f"{c.edge_floors}"
+        )
+    w = tuple(c.channel_weights)
+    if len(w) != 3 or min(w) < 0 or sum(w) <= 0:
+        raise TacMAEError(
+            f"data.contact.channel_weights: three weights >= 0 (R, G, B), not all 0; got {w}"
         )
     if not 0 < c.floor_quantile < 1 or c.min_floor <= 0:
         raise TacMAEError("data.contact: floor_quantile in (0, 1), min_floor > 0")

@@ -56,7 +56,8 @@ def test_round_trip_recovers_the_best_grid_point(folder, tmp_path):
     from tacmae_jax.config import Config
 
     cfg = calibrate.with_contact(Config(), out)
-    assert dataclasses.asdict(cfg.data.contact) == doc["contact"]
+    assert json.loads(json.dumps(dataclasses.asdict(cfg.data.contact))) == doc["contact"]
+    assert isinstance(cfg.data.contact.channel_weights, tuple)
     # a file written before tex_rel existed was fitted on a detector without it
     del doc["contact"]["tex_rel"], doc["contact"]["edge_width"]
     out.write_text(json.dumps(doc))

@@ -108,6 +108,26 @@ def test_calibrate_contact_on_real_presses(tmp_path):
     assert score(fitted) > score(ContactConfig()) - 0.03  # six presses do not overfit it away
 
 
+def test_calibration_finds_the_channel_that_carries_the_minis_shading():
+    # The GelSight Mini shades slopes along the image's horizontal in green alone (its red and
+    # blue carry the vertical), so in the plain channel mean a ball's contact comes out taller
+    # than wide. Fitted on the even presses, the channel stage alone weights green up, and
+    # the odd presses, held out, fit their circles better (measured: (1, 3, 1), 0.656 -> 0.695).
+    p = real_presses.load("gelsight_mini")
+    even, odd = p.halves()
+    truth = p.masks()
+    frames, masks = [p.frames[i] for i in even], [truth[i] for i in even]
+    fitted, fit_iou, base_iou = calibrate.fit(frames, p.reference, masks, grid={}, edge_grid={})
+    w = fitted.channel_weights
+    assert w[1] > max(w[0], w[2]) and fit_iou > base_iou + 0.02, (w, fit_iou, base_iou)
+
+    def score(cfg):
+        masks = [contact.contact_mask(p.frames[i], p.reference, cfg) for i in odd]
+        return np.mean([contact.mask_iou(m, truth[i]) for m, i in zip(masks, odd, strict=True)])
+
+    assert score(fitted) > score(ContactConfig()) + 0.015
+
+
 def test_an_unknown_sensor_is_named():
     with pytest.raises(TacMAEError, match="sensor 'digit' is not one of gelsight, gelsight_mini"):
         real_presses.load("digit")

@@ -6,11 +6,12 @@ frame; `ref`, `background`, `bg` or `no_contact` as `prepare` takes them), press
 `filename` / `image`, `cx` / `center_x`, `radius`, ..., or no header), `circles.json`
 (`{"press_0.png": [x, y, r], ...}` or `[{"file", "x", "y", "r"}, ...]`), or one mask per frame
 (`<frame>_mask.png`, white = contact). The fit searches a small grid of the detector's
-sensor-dependent constants (the texture threshold and the smooth-contact peak in noise
-floors, the rim share, the two erosions and the texture's share of its peak, which depends on
-how strongly the sensor shades a contact) for the best mean IoU against the labels, then at
-that point the edge refinement's share, step and convexity, or none (`EDGE_GRID`); the
-evidence maps are computed once.
+sensor-dependent constants for the best mean IoU against the labels: first which colour
+channels carry the sensor's shading (`CHANNEL_GRID`), then the texture threshold and the
+smooth-contact peak in noise floors, the rim share, the two erosions and the texture's share
+of its peak, which depends on how strongly the sensor shades a contact (`GRID`), then at that
+point the edge refinement's share, step and convexity, or none (`EDGE_GRID`); the evidence
+maps are computed once per channel weighting.
 The result is a JSON file that `prepare` and `synth` take with `--contact FILE`.
 """
 
@@ -65,6 +66,12 @@ EDGE_GRID = {
     "edge_convex": (0.8, 0.9),
     "edge_floors": (12.0, 18.0, 26.0),
 }
+
+# Searched first, at the configured settings: which colour channels carry the sensor's shading
+# (`ContactConfig.channel_weights`): equal, or one channel weighted 2x or 3x.
+CHANNEL_GRID = ((1.0, 1.0, 1.0),) + tuple(
+    tuple(k if c == i else 1.0 for c in range(3)) for k in (2.0, 3.0) for i in range(3)
+)
 
 
 def _frames(src: Path) -> list[Path]:
@@ -219,23 +226,35 @@ def fit(
     base: ContactConfig | None = None,
     grid: dict | None = None,
     edge_grid: dict | None = None,
+    channel_grid: tuple | None = None,
 ) -> tuple[ContactConfig, float, float]:
-    """Best settings for mean IoU against `masks`: the best point of `grid` (default `GRID`),
-    then of `edge_grid` (default `EDGE_GRID`; {}: none) around it. Returns (settings, their
-    IoU, IoU of `base`)."""
+    """Best settings for mean IoU against `masks`: the channel weights of `channel_grid`
+    (default `CHANNEL_GRID`; (): keep `base`'s) at `base`, then the best point of `grid`
+    (default `GRID`), then of `edge_grid` (default `EDGE_GRID`; {}: none) around it. Returns
+    (settings, their IoU, IoU of `base`)."""
     base = base or ContactConfig()
     grid = GRID if grid is None else grid
     edge_grid = EDGE_GRID if edge_grid is None else edge_grid
+    channel_grid = CHANNEL_GRID if channel_grid is None else channel_grid
     reference = prepare_reference(reference)
-    maps = [evidence_maps(f, reference, base) for f in frames]
-    floor = min(noise_floor(tex, base) for tex, _ in maps)
-    fine: dict[int, list] = {}  # the fine maps depend on the width alone of the searched settings
+    # the maps depend on the channel weights, the fine maps on those and the width alone
+    evidence: dict[tuple, tuple[list, float]] = {}
+    fine: dict[tuple[tuple, int], list] = {}
 
-    def fine_maps(width: int) -> list:
-        if width not in fine:
-            cfg = dataclasses.replace(base, edge_width=width)
-            fine[width] = [edge_map(f, reference, cfg) for f in frames]
-        return fine[width]
+    def maps_of(cfg: ContactConfig) -> tuple[list, float]:
+        w = cfg.channel_weights
+        if w not in evidence:
+            at = dataclasses.replace(base, channel_weights=w)
+            maps = [evidence_maps(f, reference, at) for f in frames]
+            evidence[w] = maps, min(noise_floor(tex, at) for tex, _ in maps)
+        return evidence[w]
+
+    def fine_maps(cfg: ContactConfig) -> list:
+        key = (cfg.channel_weights, cfg.edge_width)
+        if key not in fine:
+            at = dataclasses.replace(base, edge_width=key[1], channel_weights=key[0])
+            fine[key] = [edge_map(f, reference, at) for f in frames]
+        return fine[key]
 
     labels: dict[tuple[int, int], list[np.ndarray]] = {}
 
@@ -248,11 +267,12 @@ def fit(
         return labels[shape][i]
 
     def score(cfg: ContactConfig) -> float:
+        maps, floor = maps_of(cfg)
         ious = []
         for i, (t, s) in enumerate(maps):
             m = detect(t, s, floor, cfg)[0]
             if cfg.edge_width > 0:
-                m = refine_edges(m, fine_maps(cfg.edge_width)[i], cfg)
+                m = refine_edges(m, fine_maps(cfg)[i], cfg)
             ious.append(mask_iou(m > 0, label(i, m.shape)))
         return float(np.mean(ious))
 
@@ -278,7 +298,10 @@ def fit(
         return best, best_iou
 
     base_iou = score(base)
-    best, best_iou = search(base, base_iou, grid)
+    best, best_iou = base, base_iou
+    if channel_grid:
+        best, best_iou = search(base, base_iou, {"channel_weights": tuple(channel_grid)})
+    best, best_iou = search(best, best_iou, grid)
     if edge_grid:
         best, best_iou = search(best, best_iou, edge_grid)
     return best, best_iou, base_iou

@@ -71,6 +71,16 @@ def _channel_mean(x: np.ndarray) -> np.ndarray:
     return s
 
 
+def _weighted_mean(x: np.ndarray, cfg: ContactConfig) -> np.ndarray:
+    """`_channel_mean` of `x [..., C]` with the channels weighted by `cfg.channel_weights`
+    (scaled to mean 1, so that the map keeps its units); the plain mean for equal weights or
+    another channel count than 3."""
+    w = cfg.channel_weights
+    if x.shape[-1] != 3 or w[0] == w[1] == w[2]:
+        return _channel_mean(x)
+    return _channel_mean(x * (np.asarray(w, np.float32) * np.float32(3.0 / sum(w))))
+
+
 class _Reference:
     """A no-contact reference prepared once for all the frames of a press: float32, and at
     each working size resized, with its marker dots (the work every frame would redo)."""
@@ -199,8 +209,8 @@ def evidence_maps(
     if cfg.highpass > 0:
         low = cv2.GaussianBlur(d, (0, 0), cfg.highpass, borderType=cv2.BORDER_REFLECT)
         low = low.reshape(d.shape)
-    tex = _marker_free_blur(_channel_mean(np.abs(d - low)), keep, cfg.blur)
-    smooth = _channel_mean(np.abs(low))
+    tex = _marker_free_blur(_weighted_mean(np.abs(d - low), cfg), keep, cfg.blur)
+    smooth = _weighted_mean(np.abs(low), cfg)
     return tex, smooth
 
 
@@ -220,7 +230,7 @@ def edge_map(
         return None
     width = min(cfg.edge_width, np.asarray(frame).shape[1])
     d, keep = _residual(frame, reference, cfg, width)
-    a = _marker_free_blur(_channel_mean(np.abs(d)), keep, max(1, round(_EDGE_BOX * width)))
+    a = _marker_free_blur(_weighted_mean(np.abs(d), cfg), keep, max(1, round(_EDGE_BOX * width)))
     return a, max(float(np.quantile(a, cfg.floor_quantile)), cfg.min_floor)
 
 
