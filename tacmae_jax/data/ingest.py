@@ -472,26 +472,30 @@ def _event_ids(events: list[RawEvent], layout_gelfabric: bool) -> list[str]:
     return ids
 
 
-def source_depth(events: list[RawEvent], cfg: Config) -> int | None:
+def source_depth(events: list[RawEvent], cfg: Config, progress: bool = False) -> int | None:
     """The bit depth of a source's 16-bit images, one for all its presses: the configured
     `data.bit_depth`, else the smallest camera depth that holds the largest value of any of
     them (a dim press of a 12-bit camera holds 12-bit data too, and must be scaled as its
-    bright ones are). None when the first event holds 8-bit images (no second pass is made).
-    Events that do not load are left to `prepare` to report."""
+    bright ones are). None when the first event that loads holds 8-bit images (no second
+    pass is made). Events that do not load are left to `prepare` to report."""
     if cfg.data.bit_depth:
         return cfg.data.bit_depth
-    peak, first = -1, True
-    for ev in events:
+
+    def wide(ev: RawEvent) -> list[np.ndarray] | None:
         try:
             ref, frames, _ = ev.load()
         except TacMAEError:
-            continue
-        wide = [im for im in (ref, *frames) if im.dtype == np.uint16]
-        if first and not wide:
             return None
-        first = False
-        peak = max([peak, *(int(im.max()) for im in wide)])
-    return depth_of(peak) if peak >= 0 else None
+        return [im for im in (ref, *frames) if im.dtype == np.uint16]
+
+    rest = iter(events)
+    first = next((w for w in map(wide, rest) if w is not None), None)
+    if not first:
+        return None
+    peak = max(int(im.max()) for im in first)
+    for ev in tqdm(list(rest), desc="bit depth", unit="event", disable=not progress):
+        peak = max([peak, *(int(im.max()) for im in wide(ev) or [])])
+    return depth_of(peak)
 
 
 def _load_field(
@@ -506,16 +510,15 @@ def _load_field(
 
 
 def group_floors(
-    events: list[RawEvent], cfg: Config, depth: int | None = None
+    events: list[RawEvent], cfg: Config, depth: int | None = None, progress: bool = False
 ) -> dict[str, float]:
     """The noise floor of each `floor_group`: the lowest of its frames' (`noise_floor`), as a
     press's is the lowest of its frames'. A frame that does not load is left out here (the
     event is reported, or skipped, when it is stored)."""
     ccfg = cfg.data.contact
     floors: dict[str, float] = {}
-    for ev in events:
-        if not ev.floor_group:
-            continue
+    loose = [ev for ev in events if ev.floor_group]
+    for ev in tqdm(loose, desc="noise floor", unit="frame", disable=not progress or not loose):
         try:
             ref, frames, _, _ = _load_field(ev, cfg, depth)
             reference = prepare_reference(ref)
@@ -677,8 +680,8 @@ def prepare(
         used: list[RawEvent] = []
         depths: list[int] = []
         fractions: dict[str, list[float]] = {c: [] for c in classes}
-        depth = source_depth(events, cfg)
-        floors = group_floors(events, cfg, depth)
+        depth = source_depth(events, cfg, progress)
+        floors = group_floors(events, cfg, depth, progress)
         for eid, ev in tqdm(
             list(zip(ids, events, strict=True)), desc="prepare", unit="event", disable=not progress
         ):
