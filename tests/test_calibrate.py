@@ -122,6 +122,7 @@ def test_circle_labels_in_the_forms_tools_write(folder, tmp_path, kind):
     [
         ("file,x,y\np.png,1,2\n", "no column for r"),
         ("file,x,y,r\npress_0.png,1,two,3\n", "line 2: expected file, x, y, r"),
+        ("file,x,y,r\n\npress_0.png,1,2\n", "line 3: expected file, x, y, r"),  # a blank line
         ("file,x,y,r\nghost.png,10,10,3\n", "labels name frames that do not exist"),
     ],
 )

@@ -94,12 +94,13 @@ def _csv_circles(path: Path) -> dict[str, tuple[float, float, float]]:
     `center_x`, `radius`, ...), or no header and those four columns in that order."""
     try:
         with open(path, newline="", encoding="utf-8-sig") as fh:
-            rows = [r for r in csv.reader(fh) if any(c.strip() for c in r)]
+            reader = csv.reader(fh)  # rows with their line numbers, blank lines left out
+            rows = [(reader.line_num, r) for r in reader if any(c.strip() for c in r)]
     except (OSError, UnicodeDecodeError, csv.Error) as e:
         raise TacMAEError(f"{path}: cannot be read ({e})") from e
     if not rows:
         raise TacMAEError(f"{path}: holds no circles")
-    head = [c.strip().lower() for c in rows[0]]
+    head = [c.strip().lower() for c in rows[0][1]]
     try:
         float(head[1])
         cols, body = (0, 1, 2, 3), rows  # no header: file, x, y, r
@@ -115,7 +116,7 @@ def _csv_circles(path: Path) -> dict[str, tuple[float, float, float]]:
             ) from None
         cols, body = tuple(found[k] for k in ("file", "x", "y", "r")), rows[1:]
     out = {}
-    for n, row in enumerate(body, start=len(rows) - len(body) + 1):
+    for n, row in body:
         try:
             f, x, y, r = (row[i].strip() for i in cols)
             out[f] = (float(x), float(y), float(r))

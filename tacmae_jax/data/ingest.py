@@ -258,14 +258,22 @@ def _reference_among(files: list[Path], folder: Path) -> Path | None:
 
 
 def _with_reference(
-    ref_path: Path | None, frames: list[np.ndarray], names: list[str], where: Path, what: str
+    reference: Path | np.ndarray | None,
+    frames: list[np.ndarray],
+    names: list[str],
+    where: Path,
+    what: str,
 ) -> tuple[np.ndarray, list[np.ndarray], list[int]]:
-    """(reference, frames, frame indices): the shared reference if given, else the first frame."""
-    if ref_path is not None:
+    """(reference, frames, frame indices): the given reference (an image file, or an array
+    the event's own file held) if any, else the first frame."""
+    if reference is not None:
         if not frames:
             raise TacMAEError(f"{where}: event has a reference but no frames")
-        ref = read_image(ref_path)
-        _same_size([ref, *frames], [str(ref_path), *names], where)
+        if isinstance(reference, np.ndarray):
+            ref, name = reference, "its reference"
+        else:
+            ref, name = read_image(reference), str(reference)
+        _same_size([ref, *frames], [name, *names], where)
         return ref, frames, list(range(len(frames)))
     if len(frames) < 2:
         raise TacMAEError(
@@ -299,10 +307,9 @@ def _array_loader(path: Path, shared: Path | None):
     def load():
         frames, own = read_array(path)
         names = [f"frame {i}" for i in range(len(frames))]
-        if own is not None:
-            _same_size([own, *frames], ["its reference", *names], path)
-            return own, frames, list(range(len(frames)))
-        return _with_reference(shared, frames, names, path, "a single frame")
+        return _with_reference(
+            shared if own is None else own, frames, names, path, "a single frame"
+        )
 
     return load
 
@@ -327,7 +334,8 @@ def scan_folders(src: Path, skipped: list | None = None) -> list[RawEvent]:
     src_ref = find_reference(src)
     events = []
     for cdir in classes:
-        class_ref = find_reference(cdir)
+        files = _images_in(cdir)  # its reference and its loose frames, listed once
+        class_ref = _reference_among(files, cdir)
         shared, level = (class_ref, "class") if class_ref else (src_ref, "source")
         found = []
         for entry in sorted(cdir.iterdir(), key=lambda p: natural_key(p.name)):
@@ -350,7 +358,7 @@ def scan_folders(src: Path, skipped: list | None = None) -> list[RawEvent]:
                 found.append(
                     RawEvent(cdir.name, entry.stem, "", entry, _array_loader(entry, shared), where)
                 )
-        loose = [p for p in _images_in(cdir) if not is_reference(p)]
+        loose = [p for p in files if not is_reference(p)]
         if loose and shared is None:
             _bad(
                 f"{cdir}: {len(loose)} frames lie directly in the class folder and there is no "
@@ -360,8 +368,11 @@ def scan_folders(src: Path, skipped: list | None = None) -> list[RawEvent]:
                 skipped,
             )
         elif loose:
+            group = str(cdir)
             found += [
-                RawEvent(cdir.name, p.stem, "", p, _frame_loader(p, shared), level, str(cdir))
+                RawEvent(
+                    cdir.name, p.stem, "", p, _frame_loader(p, shared), level, floor_group=group
+                )
                 for p in loose
             ]
         if not found and not loose:
