@@ -162,6 +162,47 @@ def test_vmapped_replicas_match_sequential_and_fit(tiny_cfg, tmp_path):
         np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-4, atol=1e-5)
 
 
+def test_one_program_per_model_and_optimizer_whatever_the_rate(tiny_cfg):
+    """The groups of a job (its rates, its seeds) get the same init and step functions, and
+    `run_replicas` traces a function it was given once; the rate stays data: the same program
+    at another peak trains as a fresh one would."""
+    from tacmae_jax.experiments import groups, tuning
+
+    cfg = config.replace(tiny_cfg, train={"steps": 4})
+    model = TacMAE.from_config(cfg.model, (32, 32, 3), 4)
+    init, step = groups.tacmae_functions(model, cfg)
+    assert groups.tacmae_functions(model, tuning.scaled(cfg, "variant", 2.5)) == (init, step)
+    assert groups.tacmae_functions(model, config.replace(cfg, opt={"warmup_steps": 1}))[1] != step
+    cnn = Baseline("yuan", cfg.baseline, (32, 32, 3), 4)
+    fast = Baseline("yuan", tuning.scaled(cfg, "baseline", 3.0).baseline, (32, 32, 3), 4)
+    assert groups.baseline_functions(cnn, 4) == groups.baseline_functions(fast, 4)
+    assert groups.baseline_functions(cnn, 5) != groups.baseline_functions(cnn, 4)
+
+    traced = []
+
+    def counted(state, batch, key):
+        traced.append(1)
+        return step(state, batch, key)
+
+    x, y = toy_images(32, seed=6)
+    runs = [
+        replicas.run_replicas(
+            init, counted, [0], [ArrayLoader(x, y, 16, seed=0)], 4, progress=False, peaks=[p]
+        )[0]
+        for p in (1e-3, 5e-3)
+    ]
+    assert len(traced) == 1
+    fresh_init, fresh_step = pretrain_fns(cfg)  # new functions: traced and compiled anew
+    fresh = replicas.run_replicas(
+        fresh_init, fresh_step, [0], [ArrayLoader(x, y, 16, seed=0)], 4, progress=False,
+        peaks=[5e-3],
+    )[0]
+    leaves = [jax.tree_util.tree_leaves(s.params) for s in (*runs, fresh)]
+    assert any(not np.array_equal(a, b) for a, b in zip(leaves[0], leaves[1]))
+    for a, b in zip(leaves[1], leaves[2]):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+
+
 def _toy_evdata(n=96, seed=0, hw=(32, 32), contact=False):
     """Toy splits; with `contact`, an adequate-test split and per-frame contact masks (a
     random rectangle) with a constant 0.5 background, as `diff` input has."""

@@ -7,10 +7,12 @@ Each seed gets a folder like the one `tacmae pretrain` writes: `config.json`, `m
 
 from __future__ import annotations
 
+import collections
 import dataclasses
 import functools
 import json
 import shutil
+from collections.abc import Callable
 from pathlib import Path
 
 from tacmae_jax import config as config_lib
@@ -79,6 +81,59 @@ def complete_run(run_dir: Path) -> bool:
 
 
 CHECKPOINTS = "checkpoints"  # under the job folder while it trains; removed once it is done
+
+# The init and step functions of each model and optimizer setting, the newest last. The peak
+# learning rate is data of the optimizer state (`train.optim`), and every group passes its
+# runs' rates (`peaks`, which replace the one an init was built with), so the rates of a
+# learning-rate search, a job's seeds and two jobs of one model (the ViT and the oracle) get
+# the same functions, whose programs `replicas.run_replicas` then traces and compiles once.
+_FUNCTIONS: collections.OrderedDict = collections.OrderedDict()
+_FUNCTIONS_KEPT = 16
+
+
+def _functions(key: tuple, build: Callable[[], tuple[Callable, Callable]]):
+    fns = _FUNCTIONS.pop(key, None) or build()
+    _FUNCTIONS[key] = fns
+    while len(_FUNCTIONS) > _FUNCTIONS_KEPT:
+        _FUNCTIONS.popitem(last=False)
+    return fns
+
+
+def tacmae_functions(model: TacMAE, cfg: Config) -> tuple[Callable, Callable]:
+    """(init, step) of pretraining `model` with `cfg.opt` / `cfg.train`'s optimizer, the same
+    functions for every peak learning rate."""
+
+    def build():
+        tx = state_lib.make_optimizer(cfg.opt, cfg.train)
+
+        def init(key):
+            return state_lib.create_state(model, tx, key)
+
+        def step(state, batch, key):
+            return step_lib.train_step(model, tx, state, batch, key)
+
+        return init, step
+
+    return _functions(("tacmae", model, state_lib.optimizer_key(cfg.opt, cfg.train)), build)
+
+
+def baseline_functions(model: Baseline, steps: int) -> tuple[Callable, Callable]:
+    """(init, step) of training the CNN `model` for `steps` steps, the same functions for every
+    `baseline.lr` (its peak learning rate)."""
+
+    def build():
+        tx = supervised.baseline_optimizer(model.cfg, steps)
+
+        def init(key):
+            return supervised.init_state(model, tx, key)
+
+        def step(state, batch, key):
+            return supervised.train_step(model, tx, state, batch, key)
+
+        return init, step
+
+    rateless = dataclasses.replace(model, cfg=dataclasses.replace(model.cfg, lr=0.0))
+    return _functions(("baseline", rateless, steps), build)
 
 
 def _runs(cfg: Config, out: Path, seeds, run_cfgs, run_dirs) -> tuple[list, list, list[str]]:
@@ -160,14 +215,7 @@ def train_tacmae_group(
     them all, see `optim`), and its own folder."""
     train_sub = ds.select(role=role, split="train")
     model = TacMAE.from_config(cfg.model, tuple(ds.image_shape), ds.num_classes)
-    tx = state_lib.make_optimizer(cfg.opt, cfg.train)
-
-    def init(key):
-        return state_lib.create_state(model, tx, key)
-
-    def step(state, batch, key):
-        return step_lib.train_step(model, tx, state, batch, key)
-
+    init, step = tacmae_functions(model, cfg)
     cfgs, dirs, tags = _runs(cfg, out, seeds, run_cfgs, run_dirs)
     peaks = [state_lib.peak_lr(c.opt, c.train.batch_size) for c in cfgs]
     params, hist, sec = _train(
@@ -206,14 +254,7 @@ def train_baseline_group(
     train_sub = ds.select(role="adequate", split="train")
     model = Baseline(name, cfg.baseline, tuple(ds.image_shape), ds.num_classes)
     steps = baseline_steps(cfg)
-    tx = supervised.baseline_optimizer(cfg.baseline, steps)
-
-    def init(key):
-        return supervised.init_state(model, tx, key)
-
-    def step(state, batch, key):
-        return supervised.train_step(model, tx, state, batch, key)
-
+    init, step = baseline_functions(model, steps)
     # Convolutions vmapped over seeds lower to grouped convolutions, which XLA:CPU runs 3-7x
     # slower than the seeds one after another (bench/RESULTS.md, "Seeds"), so the baselines
     # always train their seeds sequentially.

@@ -11,6 +11,7 @@ result, bit for bit (the data order and the mask keys are pure functions of the 
 
 from __future__ import annotations
 
+import collections
 import contextlib
 import time
 from collections.abc import Callable, Sequence
@@ -23,7 +24,26 @@ import numpy as np
 
 from tacmae_jax.errors import TacMAEError
 from tacmae_jax.train import checkpoint, optim, preemption
-from tacmae_jax.train.jit import jit
+from tacmae_jax.train.jit import compiler_options, jit
+
+# Jitted, vmapped programs of the init and step functions `run_replicas` was given, newest
+# last: a caller that passes the same function again (`experiments.groups` does, for every
+# group of one model and optimizer setting) reuses its traced and compiled program.
+_PROGRAMS: collections.OrderedDict = collections.OrderedDict()
+PROGRAMS_KEPT = 8
+
+
+def replica_program(fun: Callable, donate: bool = False) -> Any:
+    """`fun` vmapped over stacked replicas and jitted (state donated if `donate`), one
+    program per function object and compiler setting, the last `PROGRAMS_KEPT` kept."""
+    key = (fun, donate, repr(compiler_options()))
+    program = _PROGRAMS.pop(key, None)
+    if program is None:
+        program = jit(jax.vmap(fun), donate_argnums=0) if donate else jit(jax.vmap(fun))
+    _PROGRAMS[key] = program
+    while len(_PROGRAMS) > PROGRAMS_KEPT:
+        _PROGRAMS.popitem(last=False)
+    return program
 
 
 def stack_batches(batches: Sequence[dict[str, np.ndarray]]) -> dict[str, np.ndarray]:
@@ -56,7 +76,9 @@ def run_replicas(
     key `fold_in(key(seeds[i]), 1)`, its data comes from `loaders[i]`. `states`, if given, is
     the stacked initial state (e.g. fine-tuning from pretrained params) instead of `init`'s.
     `peaks`, if given, is each replica's peak learning rate (`optim.with_peak`: the replicas
-    of one program may train at different rates), else the optimizer's own.
+    of one program may train at different rates), else the optimizer's own. The programs of
+    `init` and `step` are kept per function (`replica_program`): pass the same functions again
+    and they are not traced or compiled again.
     `checkpoint_dir` (see the module docstring) also keeps the final state, so that a group
     already done is not trained again; the caller removes it when it no longer needs it.
     """
@@ -68,7 +90,7 @@ def run_replicas(
     mngr, restored = None, None
     if checkpoint_dir is not None:
         mngr = checkpoint.manager(checkpoint_dir, keep=1)
-        abstract = jax.eval_shape(jax.vmap(init), keys) if states is None else states
+        abstract = replica_program(init).eval_shape(keys) if states is None else states
         abstract = jax.tree_util.tree_map(
             lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype), abstract
         )
@@ -77,14 +99,14 @@ def run_replicas(
         state, meta = restored
         start, history, prior = int(meta["step"]), meta["history"], float(meta["seconds"])
     else:
-        state = jit(jax.vmap(init))(keys) if states is None else states
+        state = replica_program(init)(keys) if states is None else states
         if peaks is not None:
             if len(peaks) != len(seeds):
                 raise ValueError("run_replicas: one peak learning rate per replica")
             opt_state = optim.with_peak(state.opt_state, jnp.asarray(peaks, jnp.float32))
             state = state.replace(opt_state=opt_state)
         start, history, prior = 0, [[] for _ in seeds], 0.0
-    vstep = jit(jax.vmap(step), donate_argnums=0)
+    vstep = replica_program(step, donate=True)
     iters = [ld.iterate(start, steps - start) for ld in loaders]
     bar = tqdm(
         total=steps,

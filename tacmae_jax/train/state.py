@@ -54,6 +54,13 @@ def make_optimizer(opt: OptConfig, train: TrainConfig) -> optax.GradientTransfor
     )
 
 
+def optimizer_key(opt: OptConfig, train: TrainConfig) -> tuple:
+    """What `make_optimizer`'s update computes with, less the peak learning rate (data of
+    its state, `optim.with_peak`): optimizers of equal keys run the same update, so one
+    compiled train step serves them all (`experiments.groups`)."""
+    return (schedule(opt, train), opt.weight_decay, opt.b1, opt.b2, opt.clip_norm)
+
+
 def init_state(params: Params, tx: optax.GradientTransformation) -> TrainState:
     """Step 0 of training `params` with `tx`."""
     return TrainState(step=jnp.zeros((), jnp.int32), params=params, opt_state=tx.init(params))
