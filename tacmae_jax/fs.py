@@ -20,6 +20,7 @@ import fcntl
 import hashlib
 import json
 import os
+import re
 import socket
 import sys
 import time
@@ -33,10 +34,17 @@ MANIFEST_FILE = "tacmae_sha256.json"
 LOCK_FILE = ".tacmae.lock"
 
 
+_OS_ERROR_CODE = re.compile(r"os_error_code='?(\d+)")  # in tensorstore's I/O errors (orbax)
+
+
 def reason(exc: BaseException, limit: int = 160) -> str:
-    """One line for an exception: `strerror` for OS errors, else the first line of the text."""
+    """One line for an exception: `strerror` for OS errors and for the errors of tensorstore
+    (orbax's storage) that carry an OS error code, else the first line of the text."""
     if isinstance(exc, OSError) and exc.strerror:
         return exc.strerror
+    code = _OS_ERROR_CODE.search(str(exc))
+    if code:
+        return os.strerror(int(code.group(1)))
     text = str(exc).strip().splitlines()
     line = text[0] if text else type(exc).__name__
     return line if len(line) <= limit else line[: limit - 3] + "..."

@@ -386,6 +386,20 @@ def test_failed_export_keeps_previous(uninterrupted, tmp_path, monkeypatch):
     assert sorted(p.name for p in run.iterdir() if p.name.startswith("export")) == ["export"]
 
 
+def test_storage_errors_read_as_their_os_error():
+    """orbax's storage (tensorstore) reports a full disk as a ValueError whose text carries
+    the OS error code; the one-line errors name the OS error, as for a plain OSError."""
+    full = ValueError(
+        'RESOURCE_EXHAUSTED: Error writing local file "/run/export.partial/head.orbax-'
+        'checkpoint-tmp/_sharding": Failed writing: "/run/export.partial/head.orbax-checkpoint-'
+        "tmp/_sharding.__lock\": Failed to write 2957 bytes to file 8: No space left on device "
+        "[os_error_code='28']"
+    )
+    assert fs.reason(full) == os.strerror(errno.ENOSPC)
+    assert fs.reason(OSError(errno.EACCES, os.strerror(errno.EACCES))) == os.strerror(errno.EACCES)
+    assert fs.reason(ValueError("bad shape\nmore")) == "bad shape"
+
+
 def test_failed_file_write_keeps_previous(tmp_path, monkeypatch):
     path = tmp_path / "report.md"
     fs.write_text(path, "old, complete")
@@ -582,6 +596,19 @@ def test_orbax_background_write_errors_are_left_to_the_one_line_report():
     orbax_py = "/x/site-packages/orbax/checkpoint/_src/futures/future.py"
     assert not f.filter(
         record("absl", orbax_py, "%s _SignalingThread.run() raised an exception: %s", "t", "ENOSPC")
+    )
+    # an async save's failed commit (a real full disk under `export_model`: 91 lines)
+    commit = "/x/site-packages/orbax/checkpoint/_src/checkpointers/async_checkpointer.py"
+    assert not f.filter(
+        record(
+            "absl",
+            commit,
+            "[process=0] Failed to run 2 Handler Commit operations or the Commit callback in "
+            "background save thread, directory: /run/export.partial/encoder",
+        )
+    )
+    assert f.filter(
+        record("absl", commit, "[process=0] Background save thread was cancelled cleanly.")
     )
     task = "<Task finished coro=<async_serialize() defined at /x/orbax/checkpoint/s.py:1>>"
     assert not f.filter(

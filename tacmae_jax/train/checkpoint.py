@@ -46,13 +46,16 @@ DAMAGED_DIR = "damaged"
 
 class OrbaxWriteErrors(logging.Filter):
     """Drops the logs of a failed checkpoint write's background work: orbax's record of each
-    failed writer thread and asyncio's of each failed write task (a traceback each, hundreds
-    of lines on a full disk). The save raises as well, in one line naming the checkpoint and
-    the reason (`save`, `export_model`, `save_params`)."""
+    failed writer thread, of its failed background commit (an async save's; it keeps the
+    exception for the waiting caller) and asyncio's of each failed write task (a traceback
+    each, hundreds of lines on a full disk). The save raises as well, in one line naming the
+    checkpoint and the reason (`save`, `export_model`, `save_params`)."""
 
     def filter(self, record: logging.LogRecord) -> bool:
         text = str(record.msg)
-        if "orbax" in record.pathname and "raised an exception" in text:
+        if "orbax" in record.pathname and (
+            "raised an exception" in text or "in background save thread" in text
+        ):
             return False
         lost_task = record.name == "asyncio" and "never retrieved" in text
         return not (lost_task and "orbax" in record.getMessage())
