@@ -34,19 +34,28 @@ MANIFEST_FILE = "tacmae_sha256.json"
 LOCK_FILE = ".tacmae.lock"
 
 
-_OS_ERROR_CODE = re.compile(r"os_error_code='?(\d+)")  # in tensorstore's I/O errors (orbax)
+# tensorstore's I/O errors (orbax): 'Error writing local file "PATH": ... [os_error_code=N]'
+_OS_ERROR_CODE = re.compile(r"os_error_code='?(\d+)")
+_LOCAL_FILE = re.compile(r'local file "([^"]+)"')
 
 
 def reason(exc: BaseException, limit: int = 160) -> str:
-    """One line for an exception: `strerror` for OS errors and for the errors of tensorstore
-    (orbax's storage) that carry an OS error code, else the first line of the text."""
+    """One line for an exception: `strerror` for OS errors, and for the errors of tensorstore
+    (orbax's storage) that carry an OS error code, with the file they name (except a full
+    disk's: any file fails there), else the first line of the text."""
     if isinstance(exc, OSError) and exc.strerror:
         return exc.strerror
-    code = _OS_ERROR_CODE.search(str(exc))
+    text = str(exc)
+    code = _OS_ERROR_CODE.search(text)
     if code:
-        return os.strerror(int(code.group(1)))
-    text = str(exc).strip().splitlines()
-    line = text[0] if text else type(exc).__name__
+        errnum = int(code.group(1))
+        line = os.strerror(errnum)
+        where = _LOCAL_FILE.search(text)
+        if where and errnum not in (errno.ENOSPC, errno.EDQUOT):
+            line += f": {where.group(1)}"
+    else:
+        lines = text.strip().splitlines()
+        line = lines[0] if lines else type(exc).__name__
     return line if len(line) <= limit else line[: limit - 3] + "..."
 
 

@@ -396,6 +396,11 @@ def test_storage_errors_read_as_their_os_error():
         "[os_error_code='28']"
     )
     assert fs.reason(full) == os.strerror(errno.ENOSPC)
+    gone = ValueError(
+        'NOT_FOUND: Error reading local file "/run/checkpoints/3/state/d/ab12": '
+        "[os_error_code=2]"
+    )
+    assert fs.reason(gone) == f"{os.strerror(errno.ENOENT)}: /run/checkpoints/3/state/d/ab12"
     assert fs.reason(OSError(errno.EACCES, os.strerror(errno.EACCES))) == os.strerror(errno.EACCES)
     assert fs.reason(ValueError("bad shape\nmore")) == "bad shape"
 
