@@ -2,6 +2,7 @@
 with taxim ground truth on held-out simulated presses of both calibrations."""
 
 import dataclasses
+import warnings
 
 import cv2
 import numpy as np
@@ -262,6 +263,38 @@ def test_channel_mean_is_numpys_mean_to_the_bit(channels):
         np.testing.assert_array_equal(contact._channel_mean(x), x.mean(axis=-1))
     x64 = rng.normal(size=(5, 6, 3))  # not float32: NumPy's own mean
     np.testing.assert_array_equal(contact._channel_mean(x64), x64.mean(axis=-1))
+
+
+def test_median_is_numpys_median_to_the_bit():
+    rng = np.random.default_rng(7)
+    cases = [
+        rng.normal(size=n).astype(np.float32) for n in (1, 2, 3, 4, 5, 64, 127, 12288, 12289)
+    ]
+    cases += [
+        (rng.integers(0, 256, size=n) / 255.0).astype(np.float32) for n in (10, 11, 5000)
+    ]  # 8-bit levels: many ties at the middle
+    cases += [
+        np.full(6, 0.25, np.float32),
+        np.array([1.0, np.inf, -np.inf, 2.0], np.float32),
+        np.array([np.inf, np.inf, 1.0, 2.0], np.float32),
+        np.array([1.0, np.nan, 2.0], np.float32),  # NaN: NumPy's NaN
+        np.zeros(0, np.float32),  # empty: NumPy's (nan, with its warning)
+        rng.normal(size=(9, 14)).astype(np.float32),  # flattened, as np.median
+        rng.normal(size=101),  # float64: NumPy's own
+    ]
+    for x in cases:
+        with np.errstate(invalid="ignore"), warnings.catch_warnings():
+            warnings.simplefilter("ignore", RuntimeWarning)
+            got, want = contact._median(x), np.median(x)
+        assert np.asarray(got).dtype == np.asarray(want).dtype
+        np.testing.assert_array_equal(got, want)
+    cols = rng.normal(size=(1001, 3)).astype(np.float32)
+    for x in (cols, cols[::2], cols[:0], (cols * 255).round() / 255):
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", RuntimeWarning)
+            got, want = contact._column_medians(x), np.median(x, axis=0)
+        assert got.dtype == want.dtype and got.shape == want.shape
+        np.testing.assert_array_equal(got, want)
 
 
 def test_a_prepared_reference_gives_the_same_masks():

@@ -71,6 +71,29 @@ def _channel_mean(x: np.ndarray) -> np.ndarray:
     return s
 
 
+def _median(x: np.ndarray) -> np.floating:
+    """`np.median(x)` of a float32 array, the same value, about 5x faster on a frame: one
+    partition at the upper middle, the lower middle the largest value below it, their sum
+    halved in float32 (NumPy's mean of the two), where NumPy's median also partitions for the
+    lower middle and the largest value (its NaN check) and then reduces. Other dtypes, empty
+    arrays and any NaN go to NumPy."""
+    x = np.ravel(x)
+    if x.dtype != np.float32 or x.size == 0 or np.isnan(x).any():
+        return np.median(x)
+    k = x.size // 2
+    p = np.partition(x, k)
+    if x.size % 2:
+        return p[k]
+    return (p[:k].max() + p[k]) / np.float32(2)
+
+
+def _column_medians(x: np.ndarray) -> np.ndarray:
+    """`np.median(x, axis=0)` of a float32 `[N, C]` array, by `_median` of each column."""
+    if x.dtype != np.float32 or x.shape[0] == 0:
+        return np.median(x, axis=0)
+    return np.array([_median(x[:, j]) for j in range(x.shape[1])], dtype=x.dtype)
+
+
 def _weighted_mean(x: np.ndarray, cfg: ContactConfig) -> np.ndarray:
     """`_channel_mean` of `x [..., C]` with the channels weighted by `cfg.channel_weights`
     (scaled to mean 1, so that the map keeps its units); the plain mean for equal weights or
@@ -177,7 +200,7 @@ def _residual(
     f = _resize(f, hw)
     r, r_markers = ref.at(hw, cfg.marker_contrast)
     d = f - r
-    d = d - np.median(d.reshape(-1, d.shape[-1]), axis=0)
+    d = d - _column_medians(d.reshape(-1, d.shape[-1]))
     keep = None
     if cfg.marker_contrast > 0:
         markers = marker_mask(f, cfg.marker_contrast) | r_markers
@@ -185,13 +208,13 @@ def _residual(
         keep = keep.astype(np.float32)
     if cfg.drift_fit:  # gain and gradient from the field the first pass calls untouched
         a = _blur(_channel_mean(np.abs(d)), max(1, round(cfg.blur * width / cfg.work_width)))
-        clear = a <= 2.0 * np.median(a)
+        clear = a <= 2.0 * _median(a)
         if keep is not None:
             clear &= keep > 0
         sel, c = clear.reshape(-1), f.shape[-1]
         f_clear = np.compress(sel, f.reshape(-1, c), axis=0)
         r_clear = np.compress(sel, r.reshape(-1, c), axis=0)
-        gain = np.median(f_clear, axis=0) / np.maximum(np.median(r_clear, axis=0), 1e-3)
+        gain = _column_medians(f_clear) / np.maximum(_column_medians(r_clear), 1e-3)
         d = f / gain - r
         d = d - _plane(d, clear)
     return d, keep
@@ -302,7 +325,7 @@ def _stepped(a, inside, near, outer, level: float, min_step: float, edge) -> np.
     band_out = (cv2.dilate(new, ring) > 0) & (new == 0) & outer
     if band_in.sum() < 3 or band_out.sum() < 3:
         return None
-    step = float(np.median(a[band_in]) - np.median(a[band_out]))
+    step = float(_median(a[band_in]) - _median(a[band_out]))
     return new if step >= min_step and _solidity(new) >= convex else None
 
 
@@ -318,7 +341,7 @@ def _is_blob(a: np.ndarray, region: np.ndarray, peak: float, cfg: ContactConfig)
         return False
     depth = cv2.distanceTransform(np.pad(region, 1), cv2.DIST_L2, 3)[1:-1, 1:-1]
     core = depth >= 0.6 * depth.max()
-    return bool(np.median(a[core]) >= cfg.edge_blob * peak)
+    return bool(_median(a[core]) >= cfg.edge_blob * peak)
 
 
 def _solidity(mask: np.ndarray) -> float:
