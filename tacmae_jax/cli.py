@@ -350,16 +350,16 @@ _SUBCOMMANDS: list[Callable[[argparse._SubParsersAction], None]] = [
 
 
 def _enable_compilation_cache() -> None:
-    """Reuse compiled XLA programs across runs (resumed runs, repeated experiments)."""
+    """Reuse compiled XLA programs across runs (resumed runs, repeated experiments), in
+    ~/.cache/tacmae_jax/xla unless JAX_COMPILATION_CACHE_DIR names another folder."""
     import os
 
-    if "JAX_COMPILATION_CACHE_DIR" in os.environ:
-        return
-    import jax
+    from tacmae_jax import xla_cache
 
-    path = os.path.join(os.path.expanduser("~"), ".cache", "tacmae_jax", "xla")
-    jax.config.update("jax_compilation_cache_dir", path)
-    jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
+    path = None
+    if "JAX_COMPILATION_CACHE_DIR" not in os.environ:
+        path = os.path.join(os.path.expanduser("~"), ".cache", "tacmae_jax", "xla")
+    xla_cache.enable(path, 1.0)
 
 
 def main(argv: list[str] | None = None) -> int:

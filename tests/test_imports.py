@@ -12,7 +12,8 @@ DESIGN.md's flow (config -> sim -> data -> models -> ...) is the way data moves;
 against it, except between sim and data: sim writes through data's writer and data knows no
 simulator, so sim ranks above data here.
 
-  0 errors, fs, hardware  the user-facing exception; atomic files and locks; CPU flags
+  0 errors, fs,          the user-facing exception; atomic files and locks; CPU flags;
+    hardware, xla_cache   the compilation cache, written whole
   1 config                typed configs, validation, the shipped defaults
   2 patches               pure patchify, masking, sin-cos embeddings
   3 data                  format, writer, contact, selection, ingest, loading (no simulator)
@@ -37,7 +38,7 @@ PKG = "tacmae_jax"
 ROOT = Path(__file__).resolve().parents[1] / PKG
 
 LAYERS = [
-    ["errors", "fs", "hardware"],
+    ["errors", "fs", "hardware", "xla_cache"],
     ["config"],
     ["patches"],
     ["data"],

@@ -65,10 +65,9 @@ def worker_init(parent_pid: int, xla_cache: str | None = None) -> None:
 
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     if xla_cache:  # every compilation cached: taxim's setup alone is 64 small ones (4 s)
-        import jax
+        from tacmae_jax import xla_cache as cache
 
-        jax.config.update("jax_compilation_cache_dir", xla_cache)
-        jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
+        cache.enable(xla_cache, 0.0)  # written whole: the workers compile the same at once
 
     def watch() -> None:
         while os.getppid() == parent_pid:

@@ -1,0 +1,68 @@
+"""JAX's persistent compilation cache, as the CLI and its worker processes use it.
+
+JAX (0.10) writes a cache entry in place: `Path.write_bytes` straight to `KEY-cache`. Two
+processes that compile the same program at once (the synth workers, which all compile
+taxim's setup at start) can then read each other's half-written entry, which JAX reports as
+"Error reading persistent compilation cache entry ... incomplete or truncated stream"; and a
+process killed or out of disk space while writing leaves a truncated entry for good (JAX
+never writes a key again once its file exists), which then warns and recompiles on every
+run. `enable` turns the cache on with whole-file writes: each entry is written to a hidden
+temporary file beside it and renamed over its name, so a reader sees no entry or the whole
+of it, and an interrupted write leaves no entry.
+"""
+
+from __future__ import annotations
+
+import os
+import threading
+
+import jax
+
+
+def enable(path: str | None, min_compile_time_s: float) -> None:
+    """Cache every compilation that takes at least `min_compile_time_s` in `path` (None: the
+    directory JAX already has, e.g. from JAX_COMPILATION_CACHE_DIR), written whole."""
+    if path is not None:
+        jax.config.update("jax_compilation_cache_dir", path)
+        jax.config.update("jax_persistent_cache_min_compile_time_secs", min_compile_time_s)
+    whole_file_writes()
+
+
+def whole_file_writes() -> bool:
+    """Make JAX's file cache write each entry whole (temporary file, then rename). Returns
+    whether it does: False where this JAX has no such cache class to adjust, and then JAX's
+    own writes stand. A size-capped cache (`jax_compilation_cache_max_size`, whose writes
+    hold a lock and evict) and one on a remote file system keep JAX's own writes too."""
+    try:
+        from jax._src import lru_cache
+    except ImportError:
+        return False
+    cls = getattr(lru_cache, "LRUCache", None)
+    suffix = getattr(lru_cache, "_CACHE_SUFFIX", None)
+    if cls is None or not isinstance(suffix, str) or not callable(getattr(cls, "put", None)):
+        return False
+    if getattr(cls.put, "whole_file", False):
+        return True
+    jax_put = cls.put
+
+    def put(self, key: str, value: bytes) -> None:
+        folder = str(getattr(self, "path", ""))
+        if not key or getattr(self, "eviction_enabled", True) or "://" in folder:
+            return jax_put(self, key, value)
+        final = os.path.join(folder, f"{key}{suffix}")
+        if os.path.exists(final):
+            return None
+        part = os.path.join(folder, f".{key}.{os.getpid()}.{threading.get_ident()}.part")
+        try:
+            with open(part, "wb") as f:
+                f.write(value)
+            os.replace(part, final)
+        finally:
+            if os.path.exists(part):  # the write failed (a full disk): no entry, no scrap
+                os.unlink(part)
+        return None
+
+    put.whole_file = True
+    put.__doc__ = jax_put.__doc__
+    cls.put = put
+    return True

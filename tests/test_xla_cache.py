@@ -1,0 +1,101 @@
+"""The persistent compilation cache writes each entry whole: no reader sees part of one, and
+an interrupted write leaves neither an entry nor a scrap."""
+
+import os
+import subprocess
+import sys
+import textwrap
+
+import pytest
+
+from tacmae_jax import xla_cache
+
+lru_cache = pytest.importorskip("jax._src.lru_cache")
+
+
+@pytest.fixture
+def cache(tmp_path):
+    assert xla_cache.whole_file_writes()
+    return lru_cache.LRUCache(str(tmp_path), max_size=-1)
+
+
+def _names(folder) -> list[str]:
+    return sorted(os.listdir(folder))
+
+
+def test_an_entry_appears_only_when_whole(cache, tmp_path, monkeypatch):
+    value = os.urandom(1 << 16)
+    seen = {}
+    replace = os.replace
+
+    def watching_replace(src, dst):  # the moment before the entry gets its name
+        seen["entry"] = cache.get("k1")
+        seen["names"] = _names(tmp_path)
+        seen["part"] = open(src, "rb").read()
+        replace(src, dst)
+
+    monkeypatch.setattr(os, "replace", watching_replace)
+    cache.put("k1", value)
+    assert seen["entry"] is None  # a reader finds no entry, not a part of one
+    assert len(seen["names"]) == 1 and seen["names"][0].startswith(".k1.")
+    assert seen["part"] == value
+    assert _names(tmp_path) == ["k1-cache"] and cache.get("k1") == value
+    cache.put("k1", b"other")  # an entry is written once, as JAX's own cache does
+    assert cache.get("k1") == value
+
+
+FULL_DISK = """
+import os, resource, signal, sys
+signal.signal(signal.SIGXFSZ, signal.SIG_IGN)  # a write past the limit fails with EFBIG
+from tacmae_jax import xla_cache
+if sys.argv[2] == "whole":
+    xla_cache.whole_file_writes()
+from jax._src import lru_cache
+cache = lru_cache.LRUCache(sys.argv[1], max_size=-1)
+resource.setrlimit(resource.RLIMIT_FSIZE, (8192, resource.getrlimit(resource.RLIMIT_FSIZE)[1]))
+try:
+    cache.put("k2", os.urandom(1 << 16))  # 8 KiB of it written, then the disk is "full"
+except OSError as e:
+    print("failed", e.errno)
+print(sorted(os.listdir(sys.argv[1])))
+"""
+
+
+def test_a_write_cut_short_leaves_no_entry_and_no_scrap(tmp_path):
+    """The file-size limit cuts the write off after 8 KiB, as a full disk does: JAX's own
+    write leaves `k2-cache` holding those 8 KiB (read back on every later run as a damaged
+    entry); written whole, nothing is left and the next run can store it."""
+    out = subprocess.run(
+        [sys.executable, "-c", FULL_DISK, str(tmp_path), "whole"],
+        capture_output=True, text=True, timeout=120,
+    )
+    assert out.returncode == 0, out.stderr
+    assert out.stdout.split("\n")[:2] == ["failed 27", "[]"], out.stdout  # EFBIG, no file
+    cache = lru_cache.LRUCache(str(tmp_path), max_size=-1)
+    cache.put("k2", b"whole")
+    assert cache.get("k2") == b"whole"
+
+
+def test_enable_once_and_jax_writes_through_it(tmp_path):
+    """In a fresh process (JAX sets its cache up once): compiled programs land whole."""
+    folder = tmp_path / "xla"
+    code = textwrap.dedent(
+        f"""
+        import jax, jax.numpy as jnp
+        from tacmae_jax import xla_cache
+        xla_cache.enable({str(folder)!r}, 0.0)
+        xla_cache.enable({str(folder)!r}, 0.0)  # twice: one adjustment
+        from jax._src import lru_cache
+        assert lru_cache.LRUCache.put.whole_file
+        print(float(jax.jit(lambda x: jnp.sin(x) * 2.0)(jnp.float32(1.0))))
+        """
+    )
+    out = subprocess.run(
+        [sys.executable, "-c", code], capture_output=True, text=True, timeout=120,
+        env={k: v for k, v in os.environ.items() if k != "JAX_COMPILATION_CACHE_DIR"},
+    )
+    assert out.returncode == 0, out.stderr
+    assert abs(float(out.stdout.split()[-1]) - 1.682942) < 1e-5
+    names = _names(folder)
+    assert any(n.endswith("-cache") for n in names), names
+    assert not [n for n in names if n.endswith(".part")]
