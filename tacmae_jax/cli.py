@@ -359,7 +359,9 @@ def _enable_compilation_cache() -> None:
     path = None
     if "JAX_COMPILATION_CACHE_DIR" not in os.environ:
         path = os.path.join(os.path.expanduser("~"), ".cache", "tacmae_jax", "xla")
-    xla_cache.enable(path, 1.0)
+    why = xla_cache.enable(path, 1.0)
+    if why:
+        print(f"tacmae: note: compiled programs are not cached ({why})", file=sys.stderr)
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -99,3 +99,27 @@ def test_enable_once_and_jax_writes_through_it(tmp_path):
     names = _names(folder)
     assert any(n.endswith("-cache") for n in names), names
     assert not [n for n in names if n.endswith(".part")]
+
+
+def test_a_folder_that_cannot_hold_the_cache_leaves_it_off(tmp_path):
+    import jax
+
+    (tmp_path / "file").write_text("not a folder")
+    before = jax.config.jax_compilation_cache_dir
+    why = xla_cache.enable(str(tmp_path / "file" / "xla"), 1.0)
+    assert why and "Not a directory" in why and str(tmp_path / "file") in why
+    assert jax.config.jax_compilation_cache_dir == before
+
+
+def test_cli_says_so_in_one_line_and_runs(tmp_path):
+    (tmp_path / ".cache").write_text("a file where ~/.cache should be")
+    env = {k: v for k, v in os.environ.items() if k != "JAX_COMPILATION_CACHE_DIR"}
+    env.update(HOME=str(tmp_path), MPLCONFIGDIR=str(tmp_path / "mpl"))
+    out = subprocess.run(
+        [sys.executable, "-m", "tacmae_jax.cli", "config", "--config", "tiny"],
+        capture_output=True, text=True, timeout=120, env=env,
+    )
+    assert out.returncode == 0, out.stderr
+    lines = out.stderr.splitlines()
+    assert len(lines) == 1 and lines[0].startswith("tacmae: note: compiled programs are not cached")
+    assert f"({tmp_path / '.cache'}" in lines[0] and lines[0].endswith(": Not a directory)")
