@@ -42,19 +42,9 @@ class ArrayLoader:
 
 
 def pretrain_fns(cfg, image_shape=(32, 32, 3), num_classes=4):
-    """`(init(key) -> state, step(state, batch, key))` of `cfg.model`'s pretraining, the pair
-    `replicas.run_replicas` takes (the experiment's vmapped-seed trainer)."""
+    """New `(init(key) -> state, step(state, batch, key))` of `cfg.model`'s pretraining, the
+    pair `replicas.run_replicas` takes (the experiment's vmapped-seed trainer)."""
+    from tacmae_jax.experiments.groups import pretrain_functions
     from tacmae_jax.models.tacmae import TacMAE
-    from tacmae_jax.train import state as state_lib
-    from tacmae_jax.train import step as step_lib
 
-    model = TacMAE.from_config(cfg.model, image_shape, num_classes)
-    tx = state_lib.make_optimizer(cfg.opt, cfg.train)
-
-    def init(key):
-        return state_lib.create_state(model, tx, key)
-
-    def step(state, batch, key):
-        return step_lib.train_step(model, tx, state, batch, key)
-
-    return init, step
+    return pretrain_functions(TacMAE.from_config(cfg.model, image_shape, num_classes), cfg)

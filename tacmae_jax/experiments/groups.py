@@ -99,22 +99,24 @@ def _functions(key: tuple, build: Callable[[], tuple[Callable, Callable]]):
     return fns
 
 
+def pretrain_functions(model: TacMAE, cfg: Config) -> tuple[Callable, Callable]:
+    """New (init(key) -> state, step(state, batch, key)) of pretraining `model` with `cfg.opt`
+    / `cfg.train`'s optimizer: the pair `replicas.run_replicas` takes (traced anew)."""
+    tx = state_lib.make_optimizer(cfg.opt, cfg.train)
+
+    def init(key):
+        return state_lib.create_state(model, tx, key)
+
+    def step(state, batch, key):
+        return step_lib.train_step(model, tx, state, batch, key)
+
+    return init, step
+
+
 def tacmae_functions(model: TacMAE, cfg: Config) -> tuple[Callable, Callable]:
-    """(init, step) of pretraining `model` with `cfg.opt` / `cfg.train`'s optimizer, the same
-    functions for every peak learning rate."""
-
-    def build():
-        tx = state_lib.make_optimizer(cfg.opt, cfg.train)
-
-        def init(key):
-            return state_lib.create_state(model, tx, key)
-
-        def step(state, batch, key):
-            return step_lib.train_step(model, tx, state, batch, key)
-
-        return init, step
-
-    return _functions(("tacmae", model, state_lib.optimizer_key(cfg.opt, cfg.train)), build)
+    """`pretrain_functions` of `model`, the same functions for every peak learning rate."""
+    key = ("tacmae", model, state_lib.optimizer_key(cfg.opt, cfg.train))
+    return _functions(key, lambda: pretrain_functions(model, cfg))
 
 
 def baseline_functions(model: Baseline, steps: int) -> tuple[Callable, Callable]:
