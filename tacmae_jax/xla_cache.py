@@ -14,6 +14,7 @@ of it, and an interrupted write leaves no entry.
 from __future__ import annotations
 
 import os
+import secrets
 import threading
 
 import jax
@@ -62,9 +63,12 @@ def whole_file_writes() -> bool:
         final = os.path.join(folder, f"{key}{suffix}")
         if os.path.exists(final):
             return None
-        part = os.path.join(folder, f".{key}.{os.getpid()}.{threading.get_ident()}.part")
+        # a short name of its own (a key near the 255-byte limit still fits), not an entry's
+        part = os.path.join(
+            folder, f".{os.getpid()}-{threading.get_ident()}-{secrets.token_hex(4)}.part"
+        )
         try:
-            with open(part, "wb") as f:
+            with open(part, "xb") as f:
                 f.write(value)
             os.replace(part, final)
         finally:

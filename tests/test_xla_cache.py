@@ -37,11 +37,14 @@ def test_an_entry_appears_only_when_whole(cache, tmp_path, monkeypatch):
     monkeypatch.setattr(os, "replace", watching_replace)
     cache.put("k1", value)
     assert seen["entry"] is None  # a reader finds no entry, not a part of one
-    assert len(seen["names"]) == 1 and seen["names"][0].startswith(".k1.")
+    assert len(seen["names"]) == 1 and seen["names"][0].endswith(".part")
     assert seen["part"] == value
     assert _names(tmp_path) == ["k1-cache"] and cache.get("k1") == value
     cache.put("k1", b"other")  # an entry is written once, as JAX's own cache does
     assert cache.get("k1") == value
+    long_key = "jit_" + "x" * 200 + "-" + "0" * 40  # 251 bytes with its suffix: fits
+    cache.put(long_key, b"long")
+    assert cache.get(long_key) == b"long"
 
 
 FULL_DISK = """
