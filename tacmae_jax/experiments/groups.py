@@ -92,11 +92,7 @@ _FUNCTIONS_KEPT = 16
 
 
 def _functions(key: tuple, build: Callable[[], tuple[Callable, Callable]]):
-    fns = _FUNCTIONS.pop(key, None) or build()
-    _FUNCTIONS[key] = fns
-    while len(_FUNCTIONS) > _FUNCTIONS_KEPT:
-        _FUNCTIONS.popitem(last=False)
-    return fns
+    return replicas.keep_newest(_FUNCTIONS, key, build, _FUNCTIONS_KEPT)
 
 
 def pretrain_functions(model: TacMAE, cfg: Config) -> tuple[Callable, Callable]:

@@ -33,17 +33,24 @@ _PROGRAMS: collections.OrderedDict = collections.OrderedDict()
 PROGRAMS_KEPT = 8
 
 
+def keep_newest(store: collections.OrderedDict, key, build: Callable[[], Any], kept: int) -> Any:
+    """`store[key]`, built by `build()` if missing, moved to the newest end; the oldest
+    entries beyond `kept` are dropped."""
+    value = store.pop(key) if key in store else build()
+    store[key] = value
+    while len(store) > kept:
+        store.popitem(last=False)
+    return value
+
+
 def replica_program(fun: Callable, donate: bool = False) -> Any:
     """`fun` vmapped over stacked replicas and jitted (state donated if `donate`), one
     program per function object and compiler setting, the last `PROGRAMS_KEPT` kept."""
-    key = (fun, donate, repr(compiler_options()))
-    program = _PROGRAMS.pop(key, None)
-    if program is None:
-        program = jit(jax.vmap(fun), donate_argnums=0) if donate else jit(jax.vmap(fun))
-    _PROGRAMS[key] = program
-    while len(_PROGRAMS) > PROGRAMS_KEPT:
-        _PROGRAMS.popitem(last=False)
-    return program
+
+    def build():
+        return jit(jax.vmap(fun), donate_argnums=0) if donate else jit(jax.vmap(fun))
+
+    return keep_newest(_PROGRAMS, (fun, donate, repr(compiler_options())), build, PROGRAMS_KEPT)
 
 
 def stack_batches(batches: Sequence[dict[str, np.ndarray]]) -> dict[str, np.ndarray]:

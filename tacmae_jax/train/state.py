@@ -41,24 +41,28 @@ def lr_schedule(opt: OptConfig, train: TrainConfig) -> optax.Schedule:
     return schedule(opt, train).at(peak_lr(opt, train.batch_size))
 
 
+def _update_settings(opt: OptConfig, train: TrainConfig) -> dict:
+    """What `make_optimizer`'s update computes with, less the peak learning rate."""
+    return {
+        "schedule": schedule(opt, train),
+        "weight_decay": opt.weight_decay,
+        "b1": opt.b1,
+        "b2": opt.b2,
+        "clip_norm": opt.clip_norm,
+    }
+
+
 def make_optimizer(opt: OptConfig, train: TrainConfig) -> optax.GradientTransformation:
     """AdamW (betas b1/b2, decay masked off biases/norms/tokens), optional global-norm clip;
     its peak learning rate `peak_lr` is in its state (`optim.with_peak`)."""
-    return optim.adamw(
-        schedule(opt, train),
-        peak=peak_lr(opt, train.batch_size),
-        weight_decay=opt.weight_decay,
-        b1=opt.b1,
-        b2=opt.b2,
-        clip_norm=opt.clip_norm,
-    )
+    return optim.adamw(peak=peak_lr(opt, train.batch_size), **_update_settings(opt, train))
 
 
 def optimizer_key(opt: OptConfig, train: TrainConfig) -> tuple:
-    """What `make_optimizer`'s update computes with, less the peak learning rate (data of
-    its state, `optim.with_peak`): optimizers of equal keys run the same update, so one
-    compiled train step serves them all (`experiments.groups`)."""
-    return (schedule(opt, train), opt.weight_decay, opt.b1, opt.b2, opt.clip_norm)
+    """`make_optimizer`'s settings less the peak learning rate (data of its state,
+    `optim.with_peak`): optimizers of equal keys run the same update, so one compiled train
+    step serves them all (`experiments.groups`)."""
+    return tuple(sorted(_update_settings(opt, train).items()))
 
 
 def init_state(params: Params, tx: optax.GradientTransformation) -> TrainState:
