@@ -250,6 +250,10 @@ class ExperimentConfig:
     baselines: tuple[str, ...] = ("yuan", "cao")  # Table II: the CNN baselines
     seeds: int = 3  # replicates per job (the paper used 3); with tune_lr, the first is tuning's
     vmap_seeds: bool = True  # train the replicates in one compiled program where possible
+    # runs that would train one after another (the CNNs' seeds and learning rates; every
+    # run without vmap_seeds) train this many at once, each on a thread: 0 one per usable
+    # CPU core, 1 one after another; the same results bit for bit either way
+    concurrent_runs: int = 0
     sweep_ratios: tuple[float, ...] = (0.1, 0.5, 0.7, 0.9)  # mask-ratio sweep (0.7: main run)
     sweep_seeds: int = 1  # replicates per sweep point
     recon_ratios: tuple[float, ...] = (0.1, 0.7, 0.9)  # reconstruction figure
@@ -541,6 +545,11 @@ def validate(cfg: Config) -> Config:
             raise TacMAEError(f"experiment: mask ratio {r} is outside [0, 1) or keeps no patch")
     if ex.seeds < 1 or ex.sweep_seeds < 1:
         raise TacMAEError("experiment.seeds and experiment.sweep_seeds must be at least 1")
+    if ex.concurrent_runs < 0:
+        raise TacMAEError(
+            f"experiment.concurrent_runs must be 0 (one per CPU core) or more, got "
+            f"{ex.concurrent_runs}"
+        )
     if any(v <= 0 for v in ex.tune_lr) or ex.tune_steps < 0:
         raise TacMAEError("experiment.tune_lr: positive multipliers; experiment.tune_steps >= 0")
     if cfg.baseline.pixel_std <= 0 or m.pixel_std <= 0:

@@ -282,6 +282,63 @@ def test_replicas_preempted_resume_bit_identical(tiny_cfg, toy, tmp_path):
     _leaves_equal(full, done)
 
 
+
+class HeldAt(ArrayLoader):
+    """Holds its batch of `at` until a stop is requested (a run on another thread sends the
+    signal): this run cannot finish before it."""
+
+    def __init__(self, *a, at: int, **k):
+        super().__init__(*a, **k)
+        self.at = at
+
+    def batch(self, step):
+        if step == self.at:
+            t0 = time.monotonic()
+            while not preemption.requested(0) and time.monotonic() - t0 < 60:
+                time.sleep(0.005)
+        return super().batch(step)
+
+
+def test_concurrent_runs_are_the_sequential_runs_and_stop_together(tiny_cfg, toy, tmp_path):
+    """Runs that train one after another (`vmap=False`: the CNNs' seeds and rates) trained
+    two at once on threads (`concurrent`): the same params and metrics bit for bit; a SIGTERM
+    stops both loops after their current step, each checkpointed, and the same call then
+    finishes both to the uninterrupted result; an error on one thread is raised as itself."""
+    cfg = config.replace(tiny_cfg, train={"steps": 6})
+    init, step = pretrain_fns(cfg)
+
+    def loaders(cls=ArrayLoader, **kw):  # the special loader for the second run only
+        return [ArrayLoader(*toy, 16, seed=0), cls(*toy, 16, seed=1, **kw)]
+
+    kw = dict(vmap=False, log_every=2, progress=False)
+    one_by_one, hist, _ = replicas.train_groups(init, step, [0, 1], loaders(), 6, **kw)
+    both, both_hist, sec = replicas.train_groups(
+        init, step, [0, 1], loaders(), 6, concurrent=2, **kw
+    )
+    _leaves_equal(one_by_one, both)
+    assert both_hist == hist and sec > 0
+    ckpt = tmp_path / "groups"
+    held = [HeldAt(*toy, 16, seed=0, at=3), SignalAt(*toy, 16, seed=1, at=2)]
+    with pytest.raises(Preempted, match="after step [1-5]"):
+        replicas.train_groups(
+            init, step, [0, 1], held, 6, concurrent=2, checkpoint_dir=ckpt, **kw
+        )
+    stopped = {d.name: checkpoint.manager(d).latest_step() for d in sorted(ckpt.iterdir())}
+    assert set(stopped) == {"seeds-0", "seeds-1"}, stopped
+    assert all(s is not None and 1 <= s < 6 for s in stopped.values()), stopped
+    assert not preemption.requested(0)  # the flag went with the loops
+    again, hist_again, _ = replicas.train_groups(
+        init, step, [0, 1], loaders(), 6, concurrent=2, checkpoint_dir=ckpt, **kw
+    )
+    _leaves_equal(one_by_one, again)
+    assert hist_again == hist
+    with pytest.raises(RuntimeError, match="simulated crash"):
+        replicas.train_groups(
+            init, step, [0, 1], loaders(CrashAt, crash=3), 6, concurrent=2, **kw
+        )
+    with pytest.raises(ValueError, match="concurrent"):
+        replicas.train_groups(init, step, [0, 1], loaders(), 6, concurrent=0, **kw)
+
 def _interrupting(real, again: bool = False):
     """`real`, with a Ctrl-C arriving as it starts (mid-write); with `again`, only a second
     one (while a first is pending: the stop's own save, not a scheduled one before it)."""

@@ -16,7 +16,7 @@ from collections.abc import Callable
 from pathlib import Path
 
 from tacmae_jax import config as config_lib
-from tacmae_jax import fs
+from tacmae_jax import fs, hardware
 from tacmae_jax.config import Config
 from tacmae_jax.models.cnn import Baseline
 from tacmae_jax.models.cnn import embed as cnn_embed
@@ -164,8 +164,9 @@ def _train(
     peaks=None,
     tags=None,
 ):
-    """Stacked (vmap) or one-by-one training; returns (per-seed params, histories, seconds).
-    Preemption checkpoints go to `out/checkpoints/` (see `replicas.run_replicas`)."""
+    """Stacked (vmap) or one-by-one training, `concurrent_runs(cfg)` of those at once;
+    returns (per-seed params, histories, seconds). Preemption checkpoints go to
+    `out/checkpoints/` (see `replicas.run_replicas`)."""
     loaders = _loaders(cfg, train_sub, seeds, cfg.train.batch_size)
     return replicas.train_groups(
         init,
@@ -180,7 +181,14 @@ def _train(
         checkpoint_dir=out / CHECKPOINTS,
         peaks=peaks,
         tags=tags,
+        concurrent=concurrent_runs(cfg),
     )
+
+
+def concurrent_runs(cfg: Config) -> int:
+    """How many runs that train one after another train at once (`experiment.concurrent_runs`;
+    0: one per usable CPU core)."""
+    return cfg.experiment.concurrent_runs or hardware.usable_cores()
 
 
 def _write_run(run_dir: Path, cfg: Config, history: list[dict]) -> None:
@@ -255,7 +263,7 @@ def train_baseline_group(
     init, step = baseline_functions(model, steps)
     # Convolutions vmapped over seeds lower to grouped convolutions, which XLA:CPU runs 3-7x
     # slower than the seeds one after another (bench/RESULTS.md, "Seeds"), so the baselines
-    # always train their seeds sequentially.
+    # never vmap their seeds: they train them side by side on threads (`concurrent_runs`).
     cfgs, dirs, tags = _runs(cfg, out, seeds, run_cfgs, run_dirs)
     peaks = [c.baseline.lr for c in cfgs]
     params, hist, sec = _train(

@@ -38,7 +38,7 @@ from tacmae_jax.config import Config
 from tacmae_jax.errors import TacMAEError
 from tacmae_jax.evaluation import inputs, stats
 from tacmae_jax.evaluation.features import extract_batched
-from tacmae_jax.experiments.groups import CHECKPOINTS
+from tacmae_jax.experiments.groups import CHECKPOINTS, concurrent_runs
 from tacmae_jax.experiments.paper import TABLE3 as PAPER
 from tacmae_jax.experiments.paper import TABLE3_AVERAGE as PAPER_AVERAGE
 from tacmae_jax.models.cnn import Baseline
@@ -147,6 +147,7 @@ def _fit(
         desc=desc,
         initial=lambda idx: _stack([finetune.init_state(net, tx, init_params[i]) for i in idx]),
         checkpoint_dir=out / CHECKPOINTS,
+        concurrent=concurrent_runs(cfg),
     )
 
 

@@ -17,6 +17,10 @@ after it); outside one it raises when the block is done.
 In a run of several processes the signal goes to JAX's preemption service instead (it owns
 SIGTERM there) and `requested` asks `multihost_utils.reached_preemption_sync_point`, so
 every process stops after the same step and takes part in the same save.
+
+Training loops may run on threads of their own (`replicas.train_groups` with `concurrent`):
+the handlers live in the main thread, the nesting counts are shared under a lock, and each
+loop stops after its own current step.
 """
 
 from __future__ import annotations
@@ -40,6 +44,15 @@ class _State:
     shielded = 0  # nesting depth of shielded()
     signum: int | None = None
     held: int | None = None  # a signal that stops at once, held until shielded() ends
+    lock = threading.Lock()  # the counts above change on the training threads too
+
+
+def _count(name: str, delta: int) -> int:
+    """Add `delta` to the `_State` count `name` (atomically: loops run on several threads)."""
+    with _State.lock:
+        value = getattr(_State, name) + delta
+        setattr(_State, name, value)
+        return value
 
 
 _AT_ONCE = "stopped by {} (what was finished is saved; run the same command to continue)"
@@ -94,24 +107,25 @@ def handle_signals() -> Iterator[None]:
 def steps() -> Iterator[None]:
     """A training loop: signals set a flag that `requested` reports after the current step."""
     with handle_signals():
-        _State.loops += 1
+        _count("loops", 1)
         try:
             yield
         finally:
-            _State.loops -= 1
+            _count("loops", -1)
 
 
 @contextlib.contextmanager
 def shielded() -> Iterator[None]:
     """A block no signal cuts short (see the module's docstring); nestable."""
-    _State.shielded += 1
+    _count("shielded", 1)
     try:
         yield
     finally:
-        _State.shielded -= 1
         held = None
-        if _State.shielded == 0:
-            held, _State.held = _State.held, None
+        with _State.lock:
+            _State.shielded -= 1
+            if _State.shielded == 0:
+                held, _State.held = _State.held, None
     if held is not None:
         _raise_at_once(held)
 

@@ -7,14 +7,21 @@ the sequential path (the experiment runner uses either, by `experiment.vmap_seed
 With a `checkpoint_dir`, SIGTERM / SIGINT save the stacked state after the current step and
 raise `Preempted`; called again with the same arguments, it continues from there to the same
 result, bit for bit (the data order and the mask keys are pure functions of the step).
+
+`train_groups` trains groups of seeds one after another, or (`concurrent`) several groups
+at once, each on a thread of its own: a small model's step does not keep every core busy
+(the CNN baselines' ran at 1.4 of 2 cores), and two such streams fill the gaps. Each run is
+the same computation either way, so the results are the same bit for bit.
 """
 
 from __future__ import annotations
 
 import collections
 import contextlib
+import threading
 import time
 from collections.abc import Callable, Sequence
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 from typing import Any
 
@@ -31,16 +38,18 @@ from tacmae_jax.train.jit import compiler_options, jit
 # group of one model and optimizer setting) reuses its traced and compiled program.
 _PROGRAMS: collections.OrderedDict = collections.OrderedDict()
 PROGRAMS_KEPT = 8
+_STORE_LOCK = threading.RLock()  # concurrent runs look up their programs at the same time
 
 
 def keep_newest(store: collections.OrderedDict, key, build: Callable[[], Any], kept: int) -> Any:
     """`store[key]`, built by `build()` if missing, moved to the newest end; the oldest
-    entries beyond `kept` are dropped."""
-    value = store.pop(key) if key in store else build()
-    store[key] = value
-    while len(store) > kept:
-        store.popitem(last=False)
-    return value
+    entries beyond `kept` are dropped. Thread-safe: one `build()` per missing key."""
+    with _STORE_LOCK:
+        value = store.pop(key) if key in store else build()
+        store[key] = value
+        while len(store) > kept:
+            store.popitem(last=False)
+        return value
 
 
 def replica_program(fun: Callable, donate: bool = False) -> Any:
@@ -156,6 +165,8 @@ def run_replicas(
                 save(i + 1)
                 bar.close()
                 raise preemption.saved(i + 1, mngr.directory, desc)
+            if mngr is None:  # on a thread of `train_groups`, a signal flags: stop now
+                preemption.check()
     if pending is not None:
         _record(history, *pending, log_every, steps)
     jax.block_until_ready(state)
@@ -193,20 +204,32 @@ def train_groups(
     checkpoint_dir: str | Path | None = None,
     peaks: Sequence[float] | None = None,
     tags: Sequence[str] | None = None,
+    concurrent: int = 1,
 ) -> tuple[list[Any], list[list[dict[str, float]]], float]:
     """All seeds stacked in one program (`vmap`) or one after another; returns per-seed
     params (on the host), per-seed metric rows and the wall seconds of the step loops.
     `initial(indices)`, if given, builds the stacked initial state of those seeds; `peaks`
     (one per seed) their peak learning rates (`run_replicas`). `checkpoint_dir`: each group's
     `run_replicas` checkpoints in a folder of it, named by the `tags` of its runs (default:
-    their seeds; give tags where one seed trains more than once, e.g. at several rates)."""
+    their seeds; give tags where one seed trains more than once, e.g. at several rates).
+
+    `concurrent` > 1 trains that many groups at once (in waves), each on a thread of its own,
+    to the same results bit for bit (the seconds are then each wave's longest loop). A signal
+    stops every thread's loop after its current step (each checkpointed with a
+    `checkpoint_dir`), and an error on one thread is raised once the others of its wave end.
+    One process of a multi-process run trains its groups one after another."""
     tags = [str(s) for s in seeds] if tags is None else [str(t) for t in tags]
     if len(set(tags)) != len(tags) or len(tags) != len(seeds):
         raise ValueError("train_groups: one distinct tag per run")
+    if concurrent < 1:
+        raise ValueError(f"train_groups: concurrent must be >= 1, got {concurrent}")
     groups = [list(range(len(seeds)))] if vmap else [[i] for i in range(len(seeds))]
-    params, hist, seconds = [None] * len(seeds), [None] * len(seeds), 0.0
-    for idx in groups:
-        state, h, sec = run_replicas(
+    if jax.process_count() > 1:  # the preemption sync points are the process's, not a thread's
+        concurrent = 1
+    wave_size = min(concurrent, len(groups))
+
+    def train(idx: list[int]):
+        return run_replicas(
             init,
             step,
             [seeds[i] for i in idx],
@@ -214,15 +237,35 @@ def train_groups(
             steps,
             log_every=log_every,
             progress=progress,
-            desc=desc,
+            desc=desc if wave_size == 1 else f"{desc} [{'-'.join(tags[i] for i in idx)}]",
             states=None if initial is None else initial(idx),
             checkpoint_dir=None
             if checkpoint_dir is None
             else Path(checkpoint_dir) / ("seeds-" + "-".join(tags[i] for i in idx)),
             peaks=None if peaks is None else [peaks[i] for i in idx],
         )
-        seconds += sec
-        for j, i in enumerate(idx):
-            params[i] = jax.device_get(unstack(state.params, j))
-            hist[i] = h[j]
+
+    params, hist, seconds = [None] * len(seeds), [None] * len(seeds), 0.0
+    for w in range(0, len(groups), max(1, wave_size)):
+        wave = groups[w : w + wave_size]
+        done = [train(wave[0])] if len(wave) == 1 else _on_threads(train, wave)
+        seconds += max(sec for _, _, sec in done)
+        for idx, (state, h, _) in zip(wave, done):
+            for j, i in enumerate(idx):
+                params[i] = jax.device_get(unstack(state.params, j))
+                hist[i] = h[j]
     return params, hist, seconds
+
+
+def _on_threads(fn: Callable[[Any], Any], items: list) -> list:
+    """`[fn(x) for x in items]`, each on a thread of its own; the first error (in `items`
+    order) is raised once every thread has ended. The main thread keeps the signal handlers
+    and counts as a training loop meanwhile (`preemption.steps`): a SIGTERM or Ctrl-C sets the
+    flag that each thread's loop reads after its step."""
+    with preemption.steps(), ThreadPoolExecutor(len(items), "tacmae-run") as pool:
+        futures = [pool.submit(fn, x) for x in items]
+        errors = [f.exception() for f in futures]  # waits for all of them
+    for e in errors:
+        if e is not None:
+            raise e
+    return [f.result() for f in futures]
