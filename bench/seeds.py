@@ -1,22 +1,27 @@
-"""Seeds in one vmapped program vs one after another, for the protocol's replicas.
+"""Seeds in one vmapped program, one after another, or side by side on threads, for the
+protocol's replicas.
 
-    python bench/seeds.py --config configs/default.py --seeds 2 --steps 40
+    python bench/seeds.py --config configs/default.py --seeds 2 --steps 40 [--repeats 2]
 
 Prints images/s (all replicas together; a first pass compiles into a persistent cache, the
-second pass is timed) of
-`run_replicas` with every seed stacked and with one seed at a time, for a TacMAE variant and
-a CNN baseline, on in-memory random images of the configured size.
+later passes are timed, alternating the three ways) of `run_replicas` with every seed
+stacked, with one seed at a time, and with one seed a thread at once
+(`replicas.train_groups(concurrent=...)`), and the process's CPU seconds over wall seconds
+(the cores it kept busy), for a TacMAE variant and a CNN baseline, on in-memory random
+images of the configured size; the CPU model and flags first.
 """
 
 from __future__ import annotations
 
 import argparse
+import resource
 import time
 
 import jax
 import numpy as np
 
 from tacmae_jax import config as config_lib
+from tacmae_jax.benchmark.machine import machine_info, machine_key
 from tacmae_jax.models.cnn import Baseline
 from tacmae_jax.models.tacmae import TacMAE
 from tacmae_jax.train import replicas, supervised
@@ -37,17 +42,29 @@ class RandomLoader:
             yield s, self.batch
 
 
-def _time(init, step, seeds, shape, batch, steps, classes, vmap):
-    groups = [list(seeds)] if vmap else [[s] for s in seeds]
-    total = 0.0
-    for _ in range(2):  # pass 1 compiles, pass 2 is timed
-        total = 0.0
+def _cpu() -> float:
+    r = resource.getrusage(resource.RUSAGE_SELF)
+    return r.ru_utime + r.ru_stime
+
+
+def _time(init, step, seeds, shape, batch, steps, classes, how):
+    """One timed pass of `how` ("vmap" | "sequential" | "threads"): (img/s, busy cores)."""
+    loaders = [RandomLoader(shape, batch, classes, s) for s in seeds]
+    t, c = time.perf_counter(), _cpu()
+    if how == "threads":
+        replicas.train_groups(
+            init, step, seeds, loaders, steps, vmap=False, progress=False,
+            concurrent=len(seeds),
+        )
+    else:
+        groups = [list(range(len(seeds)))] if how == "vmap" else [[i] for i in range(len(seeds))]
         for g in groups:
-            loaders = [RandomLoader(shape, batch, classes, s) for s in g]
-            t = time.perf_counter()
-            replicas.run_replicas(init, step, g, loaders, steps, progress=False)
-            total += time.perf_counter() - t
-    return len(seeds) * steps * batch / total
+            replicas.run_replicas(
+                init, step, [seeds[i] for i in g], [loaders[i] for i in g], steps,
+                progress=False,
+            )
+    wall = time.perf_counter() - t
+    return len(seeds) * steps * batch / wall, (_cpu() - c) / wall
 
 
 def main() -> None:
@@ -60,6 +77,7 @@ def main() -> None:
     ap.add_argument("--config", default="configs/default.py")
     ap.add_argument("--seeds", type=int, default=2)
     ap.add_argument("--steps", type=int, default=40)
+    ap.add_argument("--repeats", type=int, default=1, help="timed passes of each way")
     args = ap.parse_args()
     cfg = config_lib.load_config(args.config)
     shape, b, k = (*cfg.data.image_size, cfg.data.channels), cfg.train.batch_size, 20
@@ -78,12 +96,25 @@ def main() -> None:
             lambda s, bt, key: supervised.train_step(cnn, ctx, s, bt, key),
         ),
     }
-    print(f"{jax.device_count()} device(s), batch {b}, {args.seeds} seeds, {args.steps} steps")
-    print("| model | vmapped seeds, img/s | sequential seeds, img/s |\n|---|---|---|")
+    m = machine_info()
+    print(f"{machine_key(m)}, {m['cores']} cores, flags {' '.join(m.get('isa') or [])}, "
+          f"jax {m['jax']}, load average {m['load_avg_1m']}")
+    print(f"batch {b}, {args.seeds} seeds, {args.steps} steps, {args.repeats} timed pass(es)")
+    ways = ("vmap", "sequential", "threads")
+    print("| model | vmapped seeds | sequential seeds | seeds side by side on threads |")
+    print("|---|---|---|---|")
     for name, (init, step) in cases.items():
-        v = _time(init, step, seeds, shape, b, args.steps, k, True)
-        s = _time(init, step, seeds, shape, b, args.steps, k, False)
-        print(f"| {name} | {v:.0f} | {s:.0f} |")
+        for how in ways:  # pass 1 compiles
+            _time(init, step, seeds, shape, b, args.steps, k, how)
+        runs = {how: [] for how in ways}
+        for _ in range(args.repeats):
+            for how in ways:
+                runs[how].append(_time(init, step, seeds, shape, b, args.steps, k, how))
+        cells = [
+            ", ".join(f"{ips:.0f} img/s ({cores:.2f} cores)" for ips, cores in runs[how])
+            for how in ways
+        ]
+        print(f"| {name} | " + " | ".join(cells) + " |")
 
 
 if __name__ == "__main__":
