@@ -285,13 +285,15 @@ def test_replicas_preempted_resume_bit_identical(tiny_cfg, toy, tmp_path):
 
 class HeldAt(ArrayLoader):
     """Holds its batch of `at` until a stop is requested (a run on another thread sends the
-    signal): this run cannot finish before it."""
+    signal, or this one, at `signal_at`): this run cannot finish before it."""
 
-    def __init__(self, *a, at: int, **k):
+    def __init__(self, *a, at: int, signal_at: int | None = None, **k):
         super().__init__(*a, **k)
-        self.at = at
+        self.at, self.signal_at = at, signal_at
 
     def batch(self, step):
+        if step == self.signal_at:
+            os.kill(os.getpid(), signal.SIGTERM)
         if step == self.at:
             t0 = time.monotonic()
             while not preemption.requested(0) and time.monotonic() - t0 < 60:
@@ -336,6 +338,13 @@ def test_concurrent_runs_are_the_sequential_runs_and_stop_together(tiny_cfg, toy
         replicas.train_groups(
             init, step, [0, 1], loaders(CrashAt, crash=3), 6, concurrent=2, **kw
         )
+    # a failure wins over a stop: the stopped run is saved, the failed one would fail again
+    failing = [HeldAt(*toy, 16, seed=0, at=2, signal_at=1), CrashAt(*toy, 16, seed=1, crash=0)]
+    with pytest.raises(RuntimeError, match="simulated crash"):
+        replicas.train_groups(
+            init, step, [0, 1], failing, 6, concurrent=2, checkpoint_dir=tmp_path / "f", **kw
+        )
+    assert checkpoint.manager(tmp_path / "f" / "seeds-0").latest_step() in (2, 3)
     with pytest.raises(ValueError, match="concurrent"):
         replicas.train_groups(init, step, [0, 1], loaders(), 6, concurrent=0, **kw)
 

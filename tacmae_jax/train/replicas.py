@@ -29,7 +29,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from tacmae_jax.errors import TacMAEError
+from tacmae_jax.errors import Preempted, TacMAEError
 from tacmae_jax.train import checkpoint, optim, preemption
 from tacmae_jax.train.jit import compiler_options, jit
 
@@ -258,14 +258,14 @@ def train_groups(
 
 
 def _on_threads(fn: Callable[[Any], Any], items: list) -> list:
-    """`[fn(x) for x in items]`, each on a thread of its own; the first error (in `items`
-    order) is raised once every thread has ended. The main thread keeps the signal handlers
+    """`[fn(x) for x in items]`, each on a thread of its own; once every thread has ended,
+    the first error (in `items` order) is raised, a failure before a stop (`Preempted`: that
+    run is saved, the failed one would fail again). The main thread keeps the signal handlers
     and counts as a training loop meanwhile (`preemption.steps`): a SIGTERM or Ctrl-C sets the
     flag that each thread's loop reads after its step."""
     with preemption.steps(), ThreadPoolExecutor(len(items), "tacmae-run") as pool:
         futures = [pool.submit(fn, x) for x in items]
-        errors = [f.exception() for f in futures]  # waits for all of them
-    for e in errors:
-        if e is not None:
-            raise e
+        errors = [e for e in (f.exception() for f in futures) if e is not None]  # waits
+    if errors:
+        raise next((e for e in errors if not isinstance(e, Preempted)), errors[0])
     return [f.result() for f in futures]
