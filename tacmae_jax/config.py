@@ -251,8 +251,9 @@ class ExperimentConfig:
     seeds: int = 3  # replicates per job (the paper used 3); with tune_lr, the first is tuning's
     vmap_seeds: bool = True  # train the replicates in one compiled program where possible
     # runs that would train one after another (the CNNs' seeds and learning rates; every
-    # run without vmap_seeds) train this many at once, each on a thread: 0 one per usable
-    # CPU core, 1 one after another; the same results bit for bit either way
+    # run without vmap_seeds) train this many at once, each on a thread: 0 all of them, at
+    # most two per usable CPU core; 1 one after another (least memory); the same results
+    # bit for bit either way
     concurrent_runs: int = 0
     sweep_ratios: tuple[float, ...] = (0.1, 0.5, 0.7, 0.9)  # mask-ratio sweep (0.7: main run)
     sweep_seeds: int = 1  # replicates per sweep point

@@ -186,9 +186,11 @@ def _train(
 
 
 def concurrent_runs(cfg: Config) -> int:
-    """How many runs that train one after another train at once (`experiment.concurrent_runs`;
-    0: one per usable CPU core)."""
-    return cfg.experiment.concurrent_runs or hardware.usable_cores()
+    """How many runs that would train one after another train at once
+    (`experiment.concurrent_runs`; 0: all of a call's runs, at most two per usable CPU core).
+    Two CNN runs keep 2 cores busy; three at once instead of two and then one alone took
+    14.4 s instead of 16.5 (bench/RESULTS.md, "Side by side on threads")."""
+    return cfg.experiment.concurrent_runs or 2 * hardware.usable_cores()
 
 
 def _write_run(run_dir: Path, cfg: Config, history: list[dict]) -> None:
