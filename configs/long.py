@@ -8,7 +8,9 @@ of the default's 300 steps that the benchmark issue asked for (within 90 minutes
 Each job first trains its first seed for 300 steps at 0.5x, 1x, 2.5x and 6.25x its configured
 rate, scored on its own validation split (`experiments.tuning`), then trains its seeds with
 the best. On a 2-vCPU AMD EPYC (Zen 3) it took 89.3 min wall on data already simulated, 82%
-of it training, the two CNN baselines 39% (README, "The long run").
+of it training, the two CNN baselines 39% (README, "The long run"); with the CNNs' runs side
+by side on threads (`experiment.concurrent_runs`) those two jobs took 17.1 min instead of
+35.2 on a second host of that kind.
 """
 
 import pathlib
