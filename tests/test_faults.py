@@ -4,6 +4,7 @@ failed writes, two runs on one folder, and unusable --workdir / --out paths."""
 import errno
 import json
 import os
+import re
 import shutil
 import signal
 import subprocess
@@ -321,7 +322,8 @@ def test_concurrent_runs_are_the_sequential_runs_and_stop_together(tiny_cfg, toy
     assert both_hist == hist and sec > 0
     ckpt = tmp_path / "groups"
     held = [HeldAt(*toy, 16, seed=0, at=3), SignalAt(*toy, 16, seed=1, at=2)]
-    with pytest.raises(Preempted, match="after step [1-5]"):
+    stop = r"after step [1-5] of train \[0\], step [1-5] of train \[1\]: checkpoints written in "
+    with pytest.raises(Preempted, match=stop + re.escape(str(ckpt)) + ";"):
         replicas.train_groups(
             init, step, [0, 1], held, 6, concurrent=2, checkpoint_dir=ckpt, **kw
         )

@@ -26,6 +26,7 @@ loop stops after its own current step.
 from __future__ import annotations
 
 import contextlib
+import os
 import signal
 import threading
 from collections.abc import Iterator
@@ -155,12 +156,28 @@ def signal_name() -> str:
 
 
 def saved(step: int, directory: str | Path, what: str = "") -> Preempted:
-    """The `Preempted` a loop raises once it has checkpointed `step` in `directory`."""
+    """The `Preempted` a loop raises once it has checkpointed `step` in `directory` (kept on
+    it as `.saved`, for `saved_together`)."""
     where = f" of {what}" if what else ""
-    return Preempted(
+    stop = Preempted(
         f"stopped by {signal_name()} after step {step}{where}: checkpoint written in "
         f"{directory}; run the same command to continue",
         signal_name=signal_name(),
+    )
+    stop.saved = (step, what, Path(directory))
+    return stop
+
+
+def saved_together(stops: list[Preempted]) -> Preempted:
+    """One `Preempted` for loops that stopped side by side (`saved` of each): every run's
+    step, and the folder that holds their checkpoints."""
+    records = [s.saved for s in stops]
+    steps = ", ".join(f"step {n}" + (f" of {what}" if what else "") for n, what, _ in records)
+    common = os.path.commonpath([str(d) for _, _, d in records])
+    return Preempted(
+        f"stopped by {stops[0].signal_name} after {steps}: checkpoints written in {common}; "
+        "run the same command to continue",
+        signal_name=stops[0].signal_name,
     )
 
 

@@ -266,6 +266,11 @@ def _on_threads(fn: Callable[[Any], Any], items: list) -> list:
     with preemption.steps(), ThreadPoolExecutor(len(items), "tacmae-run") as pool:
         futures = [pool.submit(fn, x) for x in items]
         errors = [e for e in (f.exception() for f in futures) if e is not None]  # waits
+    failed = [e for e in errors if not isinstance(e, Preempted)]
+    if failed:
+        raise failed[0]
+    if len(errors) > 1 and all(hasattr(e, "saved") for e in errors):
+        raise preemption.saved_together(errors)  # one line for every run that stopped
     if errors:
-        raise next((e for e in errors if not isinstance(e, Preempted)), errors[0])
+        raise errors[0]
     return [f.result() for f in futures]
