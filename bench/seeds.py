@@ -4,11 +4,11 @@ protocol's replicas.
     python bench/seeds.py --config configs/default.py --seeds 2 --steps 40 [--repeats 2]
 
 Prints images/s (all replicas together; a first pass compiles into a persistent cache, the
-later passes are timed, alternating the three ways) of `run_replicas` with every seed
-stacked, with one seed at a time, and with one seed a thread at once
-(`replicas.train_groups(concurrent=...)`), and the process's CPU seconds over wall seconds
-(the cores it kept busy), for a TacMAE variant and a CNN baseline, on in-memory random
-images of the configured size; the CPU model and flags first.
+later passes are timed, alternating the three ways) of `replicas.train_groups` with every
+seed stacked (`vmap`), with one seed at a time, and with one seed a thread at once
+(`concurrent`), and the process's CPU seconds over wall seconds (the cores it kept busy), for
+a TacMAE variant and a CNN baseline, on in-memory random images of the configured size; the
+CPU model and flags first.
 """
 
 from __future__ import annotations
@@ -51,18 +51,10 @@ def _time(init, step, seeds, shape, batch, steps, classes, how):
     """One timed pass of `how` ("vmap" | "sequential" | "threads"): (img/s, busy cores)."""
     loaders = [RandomLoader(shape, batch, classes, s) for s in seeds]
     t, c = time.perf_counter(), _cpu()
-    if how == "threads":
-        replicas.train_groups(
-            init, step, seeds, loaders, steps, vmap=False, progress=False,
-            concurrent=len(seeds),
-        )
-    else:
-        groups = [list(range(len(seeds)))] if how == "vmap" else [[i] for i in range(len(seeds))]
-        for g in groups:
-            replicas.run_replicas(
-                init, step, [seeds[i] for i in g], [loaders[i] for i in g], steps,
-                progress=False,
-            )
+    replicas.train_groups(
+        init, step, seeds, loaders, steps, vmap=how == "vmap", progress=False,
+        concurrent=len(seeds) if how == "threads" else 1,
+    )
     wall = time.perf_counter() - t
     return len(seeds) * steps * batch / wall, (_cpu() - c) / wall
 

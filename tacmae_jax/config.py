@@ -548,8 +548,8 @@ def validate(cfg: Config) -> Config:
         raise TacMAEError("experiment.seeds and experiment.sweep_seeds must be at least 1")
     if ex.concurrent_runs < 0:
         raise TacMAEError(
-            f"experiment.concurrent_runs must be 0 (one per CPU core) or more, got "
-            f"{ex.concurrent_runs}"
+            "experiment.concurrent_runs must be 0 (every run at once, up to two per CPU "
+            f"core) or more, got {ex.concurrent_runs}"
         )
     if any(v <= 0 for v in ex.tune_lr) or ex.tune_steps < 0:
         raise TacMAEError("experiment.tune_lr: positive multipliers; experiment.tune_steps >= 0")

@@ -66,7 +66,7 @@ def test_overrides_parse_by_field_type(configs_dir):
         ("opt.base_lr=0.0", "opt.base_lr must be positive"),
         ("opt.b2=1.0", "opt.b1 and opt.b2 must be in [0, 1)"),
         ("baseline.lr=inf", "baseline.lr must be positive"),
-        ("experiment.concurrent_runs=-1", "experiment.concurrent_runs must be 0 (one per CPU"),
+        ("experiment.concurrent_runs=-1", "experiment.concurrent_runs must be 0 (every run at"),
     ],
 )
 def test_bad_override_is_one_line(configs_dir, override, needle):

@@ -283,7 +283,6 @@ def test_replicas_preempted_resume_bit_identical(tiny_cfg, toy, tmp_path):
     _leaves_equal(full, done)
 
 
-
 class HeldAt(ArrayLoader):
     """Holds its batch of `at` until a stop is requested (a run on another thread sends the
     signal, or this one, at `signal_at`): this run cannot finish before it."""
@@ -349,6 +348,7 @@ def test_concurrent_runs_are_the_sequential_runs_and_stop_together(tiny_cfg, toy
     assert checkpoint.manager(tmp_path / "f" / "seeds-0").latest_step() in (2, 3)
     with pytest.raises(ValueError, match="concurrent"):
         replicas.train_groups(init, step, [0, 1], loaders(), 6, concurrent=0, **kw)
+
 
 def _interrupting(real, again: bool = False):
     """`real`, with a Ctrl-C arriving as it starts (mid-write); with `again`, only a second

@@ -48,12 +48,10 @@ class _State:
     lock = threading.Lock()  # the counts above change on the training threads too
 
 
-def _count(name: str, delta: int) -> int:
+def _count(name: str, delta: int) -> None:
     """Add `delta` to the `_State` count `name` (atomically: loops run on several threads)."""
     with _State.lock:
-        value = getattr(_State, name) + delta
-        setattr(_State, name, value)
-        return value
+        setattr(_State, name, getattr(_State, name) + delta)
 
 
 _AT_ONCE = "stopped by {} (what was finished is saved; run the same command to continue)"
