@@ -69,6 +69,8 @@ def test_mask_labels_read_like_circles(folder, tmp_path):
     frames, _, masks = calibrate.read_folder(folder)
     r = synth.Renderer(SynthConfig(calibration="gelsight", render_hw=(120, 160), render_batch=6))
     other = indenters.write_calibration_folder(tmp_path / "m", r, n=6, seed=3, masks=True)
+    for f in list(other.iterdir()):  # a copy through macOS: a resource fork beside each file
+        (other / f"._{f.name}").write_bytes(b"\x00\x05\x16\x07")
     frames2, _, masks2 = calibrate.read_folder(other)
     assert len(frames2) == 6
     # circles of the same area and centroid as the true masks: close, not equal

@@ -415,6 +415,42 @@ def test_gelfabric_layout(tmp_path):
     assert len(set(ds.event_ids)) == 6 and "F10_2017-03-01" in ds.event_ids
 
 
+
+def _system_files(src, resource_fork=b"\x00\x05\x16\x07\x00\x02\x00\x00Mac OS X        "):
+    """What copying a source through macOS or Windows leaves in it: a `._name` resource fork
+    beside every file, `.DS_Store`, a zip's `__MACOSX/` tree, `Thumbs.db`, `$RECYCLE.BIN`."""
+    for p in [p for p in src.rglob("*") if p.is_file()]:
+        (p.parent / f"._{p.name}").write_bytes(resource_fork)
+        fork = src / "__MACOSX" / p.relative_to(src).parent / f"._{p.name}"
+        fork.parent.mkdir(parents=True, exist_ok=True)
+        fork.write_bytes(resource_fork)
+    for d in [src, *[p for p in src.rglob("*") if p.is_dir()]]:
+        (d / ".DS_Store").write_bytes(b"\x00\x00\x00\x01Bud1")
+    (src / "$RECYCLE.BIN").mkdir()
+    (src / "$RECYCLE.BIN" / "frame.png").write_bytes(b"deleted")
+    (src / ".thumbnails" / "x").mkdir(parents=True)
+    (src / ".thumbnails" / "x" / "F1_flat_0_2017.jpg").write_bytes(b"a cached preview")
+
+
+@pytest.mark.parametrize("layout", ["folders", "gelfabric"])
+def test_files_an_operating_system_adds_are_not_recordings(tmp_path, layout):
+    """A source copied through macOS (resource forks, `__MACOSX`) gives the same data set."""
+    clean, copied = tmp_path / "clean", tmp_path / "copied"
+    for src in (clean, copied):
+        if layout == "folders":
+            _folders(src, events=2)
+        else:
+            for fabric in (1, 2):
+                ref, frames = _press(seed=fabric)
+                for k, f in enumerate([ref, *frames]):
+                    _imwrite(src / f"F{fabric}_flat_{k}_2017-01-01.jpg", f)
+    _system_files(copied)
+    assert ingest.detect_layout(copied) == layout
+    for src in (clean, copied):
+        assert _prepare(src, tmp_path / f"ds_{src.name}") == 0
+    manifest = [(tmp_path / f"ds_{n}" / "manifest.csv").read_bytes() for n in ("clean", "copied")]
+    assert manifest[0] == manifest[1]
+
 # --- bad input ----------------------------------------------------------------------------
 
 

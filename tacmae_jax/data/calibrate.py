@@ -40,6 +40,7 @@ from tacmae_jax.data.contact import (
 from tacmae_jax.data.ingest import (
     IMAGE_EXT,
     find_reference,
+    is_recording,
     is_reference,
     natural_key,
     read_image,
@@ -75,7 +76,11 @@ CHANNEL_GRID = ((1.0, 1.0, 1.0),) + tuple(
 
 
 def _frames(src: Path) -> list[Path]:
-    files = [p for p in src.iterdir() if p.is_file() and p.suffix.lower() in IMAGE_EXT]
+    files = [
+        p
+        for p in src.iterdir()
+        if is_recording(p) and p.is_file() and p.suffix.lower() in IMAGE_EXT
+    ]
     files = [p for p in files if not is_reference(p) and not p.stem.endswith("_mask")]
     return sorted(files, key=lambda p: natural_key(p.name))
 

@@ -53,6 +53,9 @@ GELFABRIC = re.compile(
 )
 _PLACEMENT = {"flat": "flat", "fold": "fold", "rand2": "random"}
 _PNG_END = b"\x00\x00\x00\x00IEND\xaeB`\x82"
+# folders an operating system or archiver adds beside recordings (a zip made on macOS holds a
+# `__MACOSX/` tree of `._name` resource forks)
+_SYSTEM_DIRS = ("__macosx", "$recycle.bin", "system volume information")
 
 
 @dataclasses.dataclass
@@ -234,8 +237,19 @@ def _same_size(images: list[np.ndarray], names: list, where: Path) -> None:
 # --- layouts ------------------------------------------------------------------------------
 
 
+def is_recording(p: Path) -> bool:
+    """Whether a file or folder can hold recordings: not hidden (`.DS_Store`, the `._frame.png`
+    resource forks macOS writes beside every file on a foreign disk, `.git`) and not a folder an
+    operating system adds (`__MACOSX`, `$RECYCLE.BIN`, ...)."""
+    return not p.name.startswith(".") and p.name.lower() not in _SYSTEM_DIRS
+
+
 def _images_in(folder: Path) -> list[Path]:
-    files = [p for p in folder.iterdir() if p.is_file() and p.suffix.lower() in IMAGE_EXT]
+    files = [
+        p
+        for p in folder.iterdir()
+        if is_recording(p) and p.is_file() and p.suffix.lower() in IMAGE_EXT
+    ]
     return sorted(files, key=lambda p: natural_key(p.name))
 
 
@@ -326,7 +340,7 @@ def _video_loader(path: Path, shared: Path | None):
 def scan_folders(src: Path, skipped: list | None = None) -> list[RawEvent]:
     """Events of the folder/video layout, class folders in natural order."""
     classes = sorted(
-        (p for p in src.iterdir() if p.is_dir() and not p.name.startswith(".")),
+        (p for p in src.iterdir() if is_recording(p) and p.is_dir()),
         key=lambda p: natural_key(p.name),
     )
     if not classes:
@@ -339,7 +353,7 @@ def scan_folders(src: Path, skipped: list | None = None) -> list[RawEvent]:
         shared, level = (class_ref, "class") if class_ref else (src_ref, "source")
         found = []
         for entry in sorted(cdir.iterdir(), key=lambda p: natural_key(p.name)):
-            if entry.name.startswith("."):
+            if not is_recording(entry):
                 continue
             if entry.is_dir():
                 own = _quiet_ref(entry)
@@ -413,9 +427,9 @@ def _gelfabric_loader(items: list[tuple[int, Path]], where: Path):
 def scan_gelfabric(src: Path, skipped: list | None = None) -> list[RawEvent]:
     """Events of the GelFabric naming, one per (fabric, date)."""
     groups: dict[tuple[int, str], list[tuple[int, Path, str]]] = defaultdict(list)
-    for p in src.rglob("*"):
+    for p in _files_under(src):
         m = GELFABRIC.match(p.name)
-        if m and p.is_file():
+        if m:
             key = (int(m["fabric"]), m["date"])
             groups[key].append((int(m["frame"]), p, _PLACEMENT[m["kind"].lower()]))
     if not groups:
@@ -448,7 +462,17 @@ def _bad(message: str, where: Path, skipped: list | None) -> None:
 
 def detect_layout(src: Path) -> str:
     """'gelfabric' if any file under SRC follows that naming, else 'folders'."""
-    return "gelfabric" if any(GELFABRIC.match(p.name) for p in src.rglob("*.[jJ]*")) else "folders"
+    return "gelfabric" if any(GELFABRIC.match(p.name) for p in _files_under(src)) else "folders"
+
+
+def _files_under(src: Path):
+    """Every recording file below `src` (`is_recording`: hidden and system entries, and all
+    below them, left out)."""
+    for root, dirs, files in os.walk(src, followlinks=True):
+        dirs[:] = sorted(d for d in dirs if is_recording(Path(d)))
+        for name in sorted(files):
+            if is_recording(Path(name)):
+                yield Path(root) / name
 
 
 def scan(src: str | Path, layout: str = "auto", skipped: list | None = None) -> list[RawEvent]:
