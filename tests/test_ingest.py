@@ -289,13 +289,40 @@ def test_shared_reference_of_another_size_names_both_files(tmp_path, capsys):
 def test_video_layout(tmp_path):
     src = tmp_path / "src"
     for c, cls in enumerate(("silk", "wool")):
-        for e, (ext, cc) in enumerate((("avi", "MJPG"), ("mp4", "mp4v"))):
+        for e, (ext, cc) in enumerate((("avi", "MJPG"), ("mp4", "mp4v"), ("mkv", "XVID"))):
             ref, frames = _press(seed=c * 2 + e)
             _video(src / cls / f"take{e}.{ext}", [ref, *frames], cc)
     assert _prepare(src, tmp_path / "ds") == 0
     ds = data.load_dataset(tmp_path / "ds")
-    assert ds.class_names == ["silk", "wool"] and len(set(ds.event_ids)) == 4
+    assert ds.class_names == ["silk", "wool"] and len(set(ds.event_ids)) == 6
     assert len(ds.select(role="adequate")) > 0
+
+
+def test_a_video_short_of_its_estimated_frame_count_is_whole(tmp_path, monkeypatch):
+    """A variable-rate recording's stated count is duration x mean rate, an estimate that can
+    overshoot by a frame or two; a video cut short loses far more and stays an error."""
+    ref, frames = _press(n=40)
+    _video(tmp_path / "take.avi", [ref, *frames], "MJPG")
+    real = cv2.VideoCapture
+
+    class Overstated:  # a container that states more frames than it holds
+        def __init__(self, path, extra):
+            self.cap, self.extra = real(path), extra
+
+        def get(self, prop):
+            v = self.cap.get(prop)
+            return v + self.extra if prop == cv2.CAP_PROP_FRAME_COUNT else v
+
+        def __getattr__(self, name):
+            return getattr(self.cap, name)
+
+    for extra, whole in ((0, True), (2, True), (3, False), (20, False)):
+        monkeypatch.setattr(ingest.cv2, "VideoCapture", lambda p, e=extra: Overstated(p, e))
+        if whole:
+            assert len(ingest.read_video(tmp_path / "take.avi")) == 41
+        else:
+            with pytest.raises(TacMAEError, match="truncated video"):
+                ingest.read_video(tmp_path / "take.avi")
 
 
 def test_array_file_layout(tmp_path, capsys):

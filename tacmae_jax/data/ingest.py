@@ -3,7 +3,7 @@
 Four layouts, detected automatically (`layout="auto"`):
 
 * folders: `SRC/<class>/<event>/<frame>.png|jpg`, frames in natural name order;
-* videos: `SRC/<class>/<event>.mp4|avi|mov|mkv`, read with OpenCV, and NumPy array files
+* videos: `SRC/<class>/<event>.mp4|avi|mkv|...` (`VIDEO_EXT`), read with OpenCV; NumPy array files
   `SRC/<class>/<event>.npy|npz` (`read_array`; an .npz file may hold its own reference);
   folders, videos and array files may be mixed within a class;
 * loose frames: `SRC/<class>/<frame>.png|jpg` (an image-classification layout), each frame a
@@ -43,7 +43,7 @@ from tacmae_jax.errors import TacMAEError
 
 IMAGE_EXT = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff")
 REFERENCE_STEMS = ("reference", "ref", "background", "bg", "no_contact", "nocontact")
-VIDEO_EXT = (".mp4", ".avi", ".mov", ".mkv")
+VIDEO_EXT = (".mp4", ".avi", ".mov", ".mkv", ".m4v", ".webm", ".mpg", ".mpeg")
 ARRAY_EXT = (".npy", ".npz")
 ARRAY_FRAMES = ("frames", "images", "imgs")  # names of an .npz file's frames
 ARRAY_REFERENCES = ("reference", "ref", "background", "bg", "f0")  # ... and of its reference
@@ -151,9 +151,17 @@ def read_video(path: Path) -> list[np.ndarray]:
         cap.release()
     if not frames:
         raise TacMAEError(f"{path}: contains no readable frames")
-    if expected > 0 and len(frames) < expected:
+    if expected > 0 and len(frames) < expected - video_count_slack(expected):
         raise TacMAEError(f"{path}: truncated video ({len(frames)} of {expected} frames read)")
     return frames
+
+
+def video_count_slack(expected: int) -> int:
+    """Frames a complete video may fall short of its stated count. OpenCV's count is the
+    container's where it stores one, else the duration times the mean frame rate: an estimate
+    that a variable-rate recording (a USB sensor such as the GelSight Mini, recorded as a
+    webcam) can overshoot by a frame or two. A truncated file loses its tail, far more."""
+    return max(2, expected // 50)
 
 
 def _as_rgb(a: np.ndarray, what: str) -> np.ndarray:
