@@ -140,7 +140,45 @@ def test_one_reference_per_sensor_is_shared_by_its_presses(tmp_path, capsys):
     out = capsys.readouterr().out
     assert "no-contact reference: 5 their class folder's" in out, out
     info = json.loads((tmp_path / "ds" / "dataset.json").read_text())
-    assert info["references"] == {"event": 0, "class": 5, "source": 0, "first frame": 0}
+    assert info["references"] == {
+        "event": 0,
+        "group": 0,
+        "class": 5,
+        "source": 0,
+        "first frame": 0,
+    }
+
+
+def test_events_grouped_in_folders_below_their_class(tmp_path, capsys):
+    # SRC/<class>/<session>/<event>/...: a session folder holds events, not frames, and its
+    # reference (one no-contact frame per session) is the nearest for the events below it
+    src = tmp_path / "src"
+    ref, frames = _press()
+    other_ref = np.clip(ref.astype(int) + 9, 0, 255).astype(np.uint8)
+    _imwrite(src / "reference.png", other_ref)
+    for cls in ("cotton", "denim"):
+        _imwrite(src / cls / "day1" / "reference.png", ref)
+        for e in range(2):
+            for k, f in enumerate(frames):
+                _imwrite(src / cls / "day1" / f"press{e}" / f"{k}.png", f)
+        _video(src / cls / "day2" / "robot" / "take.avi", [ref, *frames], "MJPG")
+    events = ingest.scan(src)
+    names = [(ev.class_name, ev.name, ev.reference) for ev in events]
+    assert names[:3] == [
+        ("cotton", "day1/press0", "group"),
+        ("cotton", "day1/press1", "group"),
+        ("cotton", "day2/robot/take", "source"),
+    ]
+    for ev in events:
+        loaded_ref, loaded, _ = ev.load()
+        want = ref if ev.reference == "group" else other_ref
+        assert np.array_equal(loaded_ref, want) and len(loaded) == len(frames) + (
+            ev.reference == "source"
+        )
+    assert _prepare(src, tmp_path / "ds") == 0
+    assert "4 their group folder's, 2 the source folder's" in capsys.readouterr().out
+    ids = set(data.load_dataset(tmp_path / "ds").event_ids)
+    assert {"cotton__day1_press0", "denim__day2_robot_take"} <= ids
 
 
 def test_loose_frames_in_class_folders(tmp_path, capsys, tiny_cfg):

@@ -5,7 +5,8 @@ Four layouts, detected automatically (`layout="auto"`):
 * folders: `SRC/<class>/<event>/<frame>.png|jpg`, frames in natural name order;
 * videos: `SRC/<class>/<event>.mp4|avi|mkv|...` (`VIDEO_EXT`), read with OpenCV; NumPy array files
   `SRC/<class>/<event>.npy|npz` (`read_array`; an .npz file may hold its own reference);
-  folders, videos and array files may be mixed within a class;
+  folders, videos and array files may be mixed within a class, and grouped in folders below
+  it (`SRC/<class>/<session>/<event>/...`; an event is named by its path below its class);
 * loose frames: `SRC/<class>/<frame>.png|jpg` (an image-classification layout), each frame a
   touch of its own, an event of one frame; they need a no-contact reference in the class
   folder or in SRC, and their noise floor is measured over the class folder's loose frames
@@ -14,9 +15,10 @@ Four layouts, detected automatically (`layout="auto"`):
   anywhere under SRC; one event per (fabric, date), frames by number, the first as reference.
 
 The no-contact reference of a folder or video event is the nearest of: a `reference.png|jpg`
-(or `ref`, `background`, `bg`, `no_contact`) in the event's folder, in its class folder (one
-reference per sensor, shared by the class's events), in SRC itself; else the event's first
-frame. Each event records which (`RawEvent.reference`; `prepare` counts them).
+(or `ref`, `background`, `bg`, `no_contact`) in the event's folder, in a group folder above it,
+in its class folder (one reference per sensor, shared by the class's events), in SRC itself;
+else the event's first frame. Each event records which (`RawEvent.reference`; `prepare`
+counts them).
 
 Frames are cropped to the configured aspect, measured for contact against the reference,
 selected (adequate/partial) and stored at the configured size. Bad input raises a
@@ -359,27 +361,7 @@ def scan_folders(src: Path, skipped: list | None = None) -> list[RawEvent]:
         files = _images_in(cdir)  # its reference and its loose frames, listed once
         class_ref = _reference_among(files, cdir)
         shared, level = (class_ref, "class") if class_ref else (src_ref, "source")
-        found = []
-        for entry in sorted(cdir.iterdir(), key=lambda p: natural_key(p.name)):
-            if not is_recording(entry):
-                continue
-            if entry.is_dir():
-                own = _quiet_ref(entry)
-                where = "event" if own else (level if shared else "first frame")
-                found.append(
-                    RawEvent(cdir.name, entry.name, "", entry, _folder_loader(entry, shared), where)
-                )
-            elif entry.suffix.lower() in VIDEO_EXT:
-                where = level if shared else "first frame"
-                found.append(
-                    RawEvent(cdir.name, entry.stem, "", entry, _video_loader(entry, shared), where)
-                )
-            elif entry.suffix.lower() in ARRAY_EXT:
-                own = _array_reference(entry)
-                where = "event" if own else (level if shared else "first frame")
-                found.append(
-                    RawEvent(cdir.name, entry.stem, "", entry, _array_loader(entry, shared), where)
-                )
+        found = _events_below(cdir, cdir, shared, level)
         loose = [p for p in files if not is_reference(p)]
         if loose and shared is None:
             _bad(
@@ -406,6 +388,47 @@ def scan_folders(src: Path, skipped: list | None = None) -> list[RawEvent]:
             )
         events += found
     return events
+
+
+def _holds_events(folder: Path) -> bool:
+    """Whether a folder is a group of events (a session, a sensor, a day) rather than an event:
+    it holds no frames of its own, but folders, videos or array files."""
+    entries = [e for e in folder.iterdir() if is_recording(e)]
+    if any(e.is_file() and e.suffix.lower() in IMAGE_EXT and not is_reference(e) for e in entries):
+        return False
+    return any(e.is_dir() or e.suffix.lower() in VIDEO_EXT + ARRAY_EXT for e in entries)
+
+
+def _events_below(cdir: Path, folder: Path, shared: Path | None, level: str) -> list[RawEvent]:
+    """The events in `folder` (the class folder or a group below it): folders of frames,
+    videos and array files. A folder of groups is searched in turn, its reference (if any)
+    shared by the events below it; an event is named by its path below the class folder."""
+    found = []
+    for entry in sorted(folder.iterdir(), key=lambda p: natural_key(p.name)):
+        if not is_recording(entry):
+            continue
+        name = entry.relative_to(cdir).as_posix()
+        if entry.is_dir():
+            if _holds_events(entry):
+                group_ref = _quiet_ref(entry)
+                level_below = "group" if group_ref else level
+                found += _events_below(cdir, entry, group_ref or shared, level_below)
+                continue
+            own = _quiet_ref(entry)
+            where = "event" if own else (level if shared else "first frame")
+            found.append(
+                RawEvent(cdir.name, name, "", entry, _folder_loader(entry, shared), where)
+            )
+        elif entry.suffix.lower() in VIDEO_EXT:
+            where = level if shared else "first frame"
+            name = name[: -len(entry.suffix)]
+            found.append(RawEvent(cdir.name, name, "", entry, _video_loader(entry, shared), where))
+        elif entry.suffix.lower() in ARRAY_EXT:
+            own = _array_reference(entry)
+            where = "event" if own else (level if shared else "first frame")
+            name = name[: -len(entry.suffix)]
+            found.append(RawEvent(cdir.name, name, "", entry, _array_loader(entry, shared), where))
+    return found
 
 
 def _quiet_ref(folder: Path) -> Path | None:
@@ -638,7 +661,7 @@ def summary_lines(summary: dict, cfg: Config) -> list[str]:
 def reference_counts(events: list[RawEvent]) -> dict[str, int]:
     """How many events take their reference from their own folder, their class folder, the
     source folder, or their first frame."""
-    counts = {k: 0 for k in ("event", "class", "source", "first frame")}
+    counts = {k: 0 for k in ("event", "group", "class", "source", "first frame")}
     for ev in events:
         counts[ev.reference] += 1
     return counts
@@ -648,6 +671,7 @@ def reference_line(counts: dict[str, int]) -> str:
     """The reference counts as one line of `prepare`'s output."""
     words = {
         "event": "their own folder's",
+        "group": "their group folder's",
         "class": "their class folder's",
         "source": "the source folder's",
         "first frame": "their first frame as",
