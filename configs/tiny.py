@@ -41,6 +41,7 @@ def get_config():
     c.experiment.seeds = 2
     c.experiment.sweep_ratios = (0.5, 0.7)  # 0.7 reuses the main TacMAE run
     c.experiment.tune_lr = ()  # the configured rates (tests/test_tuning.py runs the tuning)
+    c.experiment.tune_extend = 0  # tiny runs sit near chance: keep a given grid as given
     c.transfer.events_per_object = 4
     c.transfer.frames_per_event = 6
     c.transfer.attempts = 3

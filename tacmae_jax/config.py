@@ -264,6 +264,10 @@ class ExperimentConfig:
     # (experiments.tuning; empty: the configured rates); tune_steps 0: the job's own steps
     tune_lr: tuple[float, ...] = (1.0, 2.5)
     tune_steps: int = 0
+    # where every multiplier leaves a job at chance on validation (a rate too high for the
+    # budget collapses a model to one class), the search goes on below the smallest, by the
+    # ratio of the two smallest (x1, x2.5: x0.4, then x0.16), at most this many more; 0 never
+    tune_extend: int = 2
 
 
 OBJECTS = (
@@ -553,6 +557,8 @@ def validate(cfg: Config) -> Config:
         )
     if any(v <= 0 for v in ex.tune_lr) or ex.tune_steps < 0:
         raise TacMAEError("experiment.tune_lr: positive multipliers; experiment.tune_steps >= 0")
+    if ex.tune_extend < 0:
+        raise TacMAEError(f"experiment.tune_extend must be 0 (never) or more, got {ex.tune_extend}")
     if cfg.baseline.pixel_std <= 0 or m.pixel_std <= 0:
         raise TacMAEError("model.pixel_std and baseline.pixel_std must be positive")
     _validate_transfer(cfg.transfer)
@@ -574,7 +580,7 @@ def from_configdict(cd: ml_collections.ConfigDict | dict) -> Config:
 RECORD_FALLBACKS: dict[str, dict[str, Any]] = {
     "model": {"pixel_mean": 0.0, "pixel_std": 1.0},  # unstandardised encoder input
     "baseline": {"pixel_mean": 0.0, "pixel_std": 1.0},  # unstandardised CNN input
-    "experiment": {"tune_lr": ()},  # the configured learning rates, untuned
+    "experiment": {"tune_lr": (), "tune_extend": 0},  # the configured learning rates, untuned
     "data.contact": {"tex_rel": 0.0, "edge_width": 0},  # texture above the threshold alone,
     # edges at the work width
 }

@@ -2,6 +2,7 @@
 
 import json
 
+import numpy as np
 import pytest
 
 from tacmae_jax import cli, config
@@ -82,3 +83,50 @@ def test_first_seed_is_the_chosen_tuning_run_when_tuning_has_the_seeds_budget(
         assert kept == (again / "runs" / job / "seed0" / "metrics.jsonl").read_text()
         r = json.loads((again / "runs" / job / "result.json").read_text())
         assert r["seeds"][0]["zero_shot"] == fresh[job]["seeds"][0]["zero_shot"]
+
+
+def test_chance_and_the_next_multiplier_below_the_grid():
+    labels = np.repeat(np.arange(20), 48)  # 960 frames, 5% each
+    edge = 0.05 + 2 * np.sqrt(0.05 * 0.95 / 960)  # 0.06407
+    assert tuning.at_chance(0.05, labels) and tuning.at_chance(edge - 1e-4, labels)
+    assert not tuning.at_chance(edge + 1e-4, labels)
+    skewed = np.array([0] * 90 + [1] * 10)  # a constant guess scores 90%
+    assert tuning.at_chance(0.9, skewed) and not tuning.at_chance(0.97, skewed)
+    assert tuning.next_scale([1.0, 2.5]) == 0.4 and tuning.next_scale([1.0, 2.5, 0.4]) == 0.16
+    assert tuning.next_scale([6.25, 0.5, 1.0, 2.5]) == 0.25 and tuning.next_scale([3.0]) == 1.2
+
+
+def test_a_grid_that_leaves_the_job_at_chance_goes_on_below_it(
+    tmp_path, configs_dir, tiny_data_dir, monkeypatch
+):
+    """Both multipliers score at chance (a collapsed model), so x0.03 is tried next; it
+    learns, is chosen, and its run is the first seed's; the second seed trains at it."""
+    calls = []
+    real = tuning.score_tacmae
+
+    def score(*args):
+        calls.append(real(*args))
+        return 0.0 if len(calls) <= 2 else 0.9  # the grid's two runs collapse; x0.03 learns
+
+    monkeypatch.setattr(tuning, "score_tacmae", score)
+    work = tmp_path / "exp"
+    argv = ["experiment", "--config", str(configs_dir / "tiny.py"), "--workdir", str(work),
+            "--data", str(tiny_data_dir), "--quiet", "--only", "vit",
+            "--set", "experiment.seeds=2", "--set", "train.steps=8",
+            "--set", "experiment.tune_lr=[0.3,3.0]", "--set", "experiment.tune_extend=2"]
+    assert cli.main(argv) == 0
+    assert len(calls) == 3
+    r = json.loads((work / "runs" / "vit" / "result.json").read_text())
+    t = r["tuning"]
+    assert t["scales"] == [0.3, 3.0, 0.03] and t["val"] == [0.0, 0.0, 0.9]
+    assert t["chosen"] == 0.03 and t["extended"] == 1
+    assert t["run"] == str(work / "runs" / "vit" / "seed0")
+    cfg = config.load_config(configs_dir / "tiny.py")
+    for seed in (0, 1):
+        seed_cfg = json.loads((work / "runs" / "vit" / f"seed{seed}" / "config.json").read_text())
+        assert seed_cfg["opt"]["base_lr"] == pytest.approx(0.03 * cfg.opt.base_lr)
+    report = (work / "report.md").read_text()
+    assert "| job | split | x0.03 | x0.3 | x3 | chosen | lr |" in report
+    assert "| vit | adequate/val | 90.0 | 0.0 | 0.0 | x0.03 |" in report
+    with pytest.raises(config.TacMAEError, match="tune_extend"):
+        config.replace(cfg, experiment={"tune_extend": -1})

@@ -611,21 +611,24 @@ def markdown(res: dict) -> str:
             )
     tuned = {k: r for k, r in rows.items() if r.get("tuning")}
     if tuned:
-        scales = next(iter(tuned.values()))["tuning"]["scales"]  # one grid per experiment
+        # one grid per experiment, but a job whose grid left it at chance tried more below
+        scales = sorted({v for r in tuned.values() for v in r["tuning"]["scales"]})
         out += [
             "",
             "## Learning rates",
             "",
             "Chosen per job on its validation split (`experiments.tuning`): the first seed "
             "trained once per multiplier of the configured rate, scored by the model's own "
-            "classifier on every patch.",
+            "classifier on every patch; a job that stayed at chance at every multiplier tried "
+            "more below them (`experiment.tune_extend`).",
             "",
             "| job | split | " + " | ".join(f"x{v:g}" for v in scales) + " | chosen | lr |",
             "|---|---|" + "---|" * len(scales) + "---|---|",
         ]
         for name, r in tuned.items():
             t = r["tuning"]
-            vals = " | ".join(f"{100 * v:.1f}" for v in t["val"])
+            got = dict(zip(t["scales"], t["val"], strict=True))
+            vals = " | ".join(f"{100 * got[v]:.1f}" if v in got else "-" for v in scales)
             split = f"{t['reused_from']}'s" if t.get("reused_from") else t["split"]
             out.append(f"| {name} | {split} | {vals} | x{t['chosen']:g} | {t['lr']:.2e} |")
     if res.get("train_share") is not None:

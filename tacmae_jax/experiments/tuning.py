@@ -6,7 +6,10 @@ first seed once per multiplier for `experiment.tune_steps` steps (0: the job's o
 scores each on the validation split of the contact it trains on (adequate;
 the oracle: partial), and trains its seeds with the best. The score is the model's own
 classifier on every patch: the head (TacMAE, ViT, the CNNs), or for MAE, which has none, a
-linear probe fitted on its adequate-train features. Ties go to the first listed. Each
+linear probe fitted on its adequate-train features. Ties go to the first listed. Where every
+multiplier leaves the job at chance on validation (no better than its commonest class, within
+two binomial standard errors: a rate too high for the budget collapses a model to one class),
+the search goes on below the smallest (`next_scale`; at most `experiment.tune_extend` more). Each
 multiplier's score is kept in the job folder, so a resumed job does not train it again. The
 test splits and the partial-contact numbers of adequate-trained models are never read.
 
@@ -86,12 +89,29 @@ def score_baseline(name: str, cfg: Config, ds, params: dict, data: protocol.Eval
     return _head_accuracy(fn, data, _val_split("baseline"), cfg.eval.batch_size)
 
 
+def at_chance(accuracy: float, labels: np.ndarray) -> bool:
+    """Whether a validation accuracy is no better than predicting the split's commonest
+    class, within two binomial standard errors (the failure of a collapsed model)."""
+    n = len(labels)
+    p = float(np.bincount(labels).max()) / n
+    return accuracy <= p + 2.0 * np.sqrt(p * (1.0 - p) / n)
+
+
+def next_scale(scales: list[float]) -> float:
+    """The multiplier below the smallest tried, by the ratio of the two smallest (x1, x2.5:
+    x0.4; a grid of one multiplier steps down by 2.5)."""
+    lo = sorted(set(scales))
+    return float(f"{lo[0] * (lo[0] / lo[1] if len(lo) > 1 else 0.4):.6g}")
+
+
 def tune(
     job, ds, data: protocol.EvalData, out: Path, *, progress: bool, data_dir: str, vmap: bool
 ) -> dict:
     """Train `job`'s first seed at each multiplier of `experiment.tune_lr`; return
-    `{"scales", "val", "chosen", "lr", "steps", "split", "run", "run_seconds"}` (`chosen`:
-    the best multiplier; `run`: its first-seed run folder, kept when `tune_steps` is 0).
+    `{"scales", "val", "chosen", "lr", "steps", "split", "run", "run_seconds", "extended"}`
+    (`chosen`: the best multiplier; `run`: its first-seed run folder, kept when `tune_steps`
+    is 0; `extended`: how many multipliers `experiment.tune_extend` added below the grid
+    because every one before left the job at chance on validation).
 
     The rates train as the replicas of one program (the rate is in the optimizer state), side
     by side for the ViT family when `vmap` (as its seeds do), one after another for the CNNs;
@@ -100,9 +120,14 @@ def tune(
     seed = job.seeds[0]
     keep = not ex.tune_steps  # a tuning run is the first seed's own run at that rate
     where = out / TUNE_DIR
-    done = {s: where / f"x{s:g}.json" for s in ex.tune_lr}
-    todo = [s for s in ex.tune_lr if not done[s].is_file()]
-    if todo:
+
+    def record(s: float) -> Path:
+        return where / f"x{s:g}.json"
+
+    def train(scales: list[float]) -> None:
+        todo = [s for s in scales if not record(s).is_file()]
+        if not todo:
+            return
         cfgs = [scaled(job.cfg, job.kind, s) for s in todo]
         if ex.tune_steps:
             cfgs = [
@@ -130,22 +155,34 @@ def tune(
             vals = [score_tacmae(model, p, data, job.kind, cfgs[0].eval) for p in g.params]
         for s, v in zip(todo, vals):
             rec = {"scale": s, "val": v, "train_seconds": g.train_seconds / len(todo)}
-            fs.write_json(done[s], rec)
+            fs.write_json(record(s), rec)
         shutil.rmtree(where / groups.CHECKPOINTS, ignore_errors=True)
-    recs = [json.loads(done[s].read_text()) for s in ex.tune_lr]
+
+    def val(s: float) -> float:
+        return float(json.loads(record(s).read_text())["val"])
+
+    scales = list(ex.tune_lr)
+    train(scales)
+    labels = data[_val_split(job.kind)][1]
+    extended = 0
+    while extended < ex.tune_extend and all(at_chance(val(s), labels) for s in scales):
+        scales.append(next_scale(scales))
+        extended += 1
+        train(scales)
+    recs = [json.loads(record(s).read_text()) for s in scales]
     vals = [float(r["val"]) for r in recs]
     secs = [float(r.get("train_seconds", 0.0)) for r in recs]
-    best = int(np.argmax(vals))  # the first (smallest listed) of equal scores
-    chosen = ex.tune_lr[best]
+    best = int(np.argmax(vals))  # the first listed of equal scores (the grid before additions)
+    chosen = scales[best]
     run = None
-    for scale in ex.tune_lr:
+    for scale in scales:
         if not keep or scale != chosen:
             shutil.rmtree(where / f"x{scale:g}", ignore_errors=True)
     if keep:
         kept = where / f"x{chosen:g}" / f"seed{seed}"
         run = str(kept) if groups.complete_run(kept) else None
     return {
-        "scales": list(ex.tune_lr),
+        "scales": scales,
         "val": vals,
         "chosen": chosen,
         "lr": learning_rate(scaled(job.cfg, job.kind, chosen), job.kind),
@@ -153,4 +190,5 @@ def tune(
         "split": _val_split(job.kind),
         "run": run,  # the chosen rate's run of the first seed, kept for it (or None)
         "run_seconds": secs[best] if run else None,
+        "extended": extended,
     }
