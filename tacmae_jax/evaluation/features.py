@@ -25,14 +25,14 @@ def extract_batched(
     if any(len(e) != n for e in extra):
         raise ValueError("extract_batched: extra arrays must have one row per image")
     b = batch_size
-    outs = []
+    outs = _Fetched()
     for start in range(0, n, b):
         chunks = [a[start : start + b] for a in (images, *extra)]
         pad = b - len(chunks[0])
         if pad:
             chunks = [np.concatenate([c, np.repeat(c[-1:], pad, axis=0)]) for c in chunks]
-        outs.append(_head(fn(*chunks), b - pad))
-    return _concat(outs)
+        outs.add(fn(*chunks), b - pad)
+    return _concat(outs.done())
 
 
 def visible_buckets(num_patches: int) -> int:
@@ -63,7 +63,7 @@ def extract_visible(
     order = np.argsort(counts, kind="stable")
     step = visible_buckets(num)
     b = batch_size
-    outs = []
+    outs = _Fetched()
     for start in range(0, n, b):
         rows = order[start : start + b]
         k = min(num, max(step, math.ceil(int(counts[rows].max()) / step) * step))
@@ -75,10 +75,31 @@ def extract_visible(
             x, ids, valid = (
                 np.concatenate([a, np.repeat(a[-1:], pad, 0)]) for a in (x, ids, valid)
             )
-        outs.append(_head(fn(x, ids, valid), len(rows)))
+        outs.add(fn(x, ids, valid), len(rows))
     inverse = np.empty(n, np.int64)
     inverse[order] = np.arange(n)
-    return jax.tree_util.tree_map(lambda a: a[inverse], _concat(outs))
+    return jax.tree_util.tree_map(lambda a: a[inverse], _concat(outs.done()))
+
+
+class _Fetched:
+    """Results of batches brought to the host one batch behind: a batch is fetched after the
+    next one is dispatched, so that the host cuts and pads batch i + 1 while the device runs
+    batch i (JAX dispatches asynchronously), and at most two are in flight."""
+
+    def __init__(self):
+        self.outs: list = []
+        self.pending = None
+
+    def add(self, out, rows: int) -> None:
+        if self.pending is not None:
+            self.outs.append(_head(*self.pending))
+        self.pending = (out, rows)
+
+    def done(self) -> list:
+        if self.pending is not None:
+            self.outs.append(_head(*self.pending))
+            self.pending = None
+        return self.outs
 
 
 def _head(out, rows: int):
