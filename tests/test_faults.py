@@ -10,6 +10,7 @@ import signal
 import subprocess
 import sys
 import textwrap
+import threading
 import time
 from pathlib import Path
 from types import SimpleNamespace
@@ -348,6 +349,50 @@ def test_concurrent_runs_are_the_sequential_runs_and_stop_together(tiny_cfg, toy
     assert checkpoint.manager(tmp_path / "f" / "seeds-0").latest_step() in (2, 3)
     with pytest.raises(ValueError, match="concurrent"):
         replicas.train_groups(init, step, [0, 1], loaders(), 6, concurrent=0, **kw)
+
+
+def test_runs_evaluated_side_by_side_stop_together_and_resume(
+    configs_dir, tiny_data_dir, tmp_path, monkeypatch, capsys
+):
+    """A job's runs after its first are evaluated two at a time on threads: the same numbers
+    as one after another; a SIGTERM while they run stops both after their current batch
+    (exit 75, one line, no result written), and the same command finishes the job."""
+    from tacmae_jax.evaluation import protocol
+    from tacmae_jax.experiments import groups
+
+    def argv(work, *extra):
+        return ["experiment", "--config", str(configs_dir / "tiny.py"), "--workdir",
+                str(work), "--data", str(tiny_data_dir), "--quiet", "--only", "vit",
+                "--set", "experiment.seeds=3", "--set", "train.steps=6", *extra]
+
+    assert cli.main(argv(tmp_path / "seq", "--set", "experiment.concurrent_runs=1")) == 0
+    monkeypatch.setattr(groups, "concurrent_evaluations", lambda cfg: 2)
+    real, threads = protocol.evaluate_loaded, set()
+
+    def stopping(model, params, data, ecfg, where):
+        threads.add(threading.current_thread().name)
+        if where.endswith("seed2"):  # the second of the pair asks for the stop, then works
+            os.kill(os.getpid(), signal.SIGTERM)
+            t0 = time.monotonic()
+            while not preemption.requested(0) and time.monotonic() - t0 < 60:
+                time.sleep(0.005)
+        return real(model, params, data, ecfg, where)
+
+    monkeypatch.setattr(protocol, "evaluate_loaded", stopping)
+    capsys.readouterr()
+    work = tmp_path / "side"
+    assert cli.main(argv(work)) == PREEMPTED_EXIT
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "SIGTERM" in err[0] and "run the same command" in err[0], err
+    assert len(threads) == 3 and not (work / "runs" / "vit" / "result.json").exists()
+    monkeypatch.setattr(protocol, "evaluate_loaded", real)
+    assert cli.main(argv(work)) == 0
+    side, seq = (
+        json.loads((w / "runs" / "vit" / "result.json").read_text())["seeds"]
+        for w in (work, tmp_path / "seq")
+    )
+    for a, b in zip(side, seq, strict=True):
+        assert a["modes"] == b["modes"] and a["seed"] == b["seed"]
 
 
 def _interrupting(real, again: bool = False):

@@ -8,6 +8,8 @@ from collections.abc import Callable
 import jax
 import numpy as np
 
+from tacmae_jax.train import preemption
+
 
 def extract_batched(
     fn: Callable[..., jax.Array], images: np.ndarray, batch_size: int, *extra: np.ndarray
@@ -91,6 +93,7 @@ class _Fetched:
         self.pending = None
 
     def add(self, out, rows: int) -> None:
+        preemption.check()  # on a thread of `replicas.on_threads`: a stop asked for meanwhile
         if self.pending is not None:
             self.outs.append(_head(*self.pending))
         self.pending = (out, rows)

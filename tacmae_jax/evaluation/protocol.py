@@ -265,12 +265,26 @@ def evaluate_tacmae(
 
 def evaluate_export(run_dir: str | Path, data: EvalData, ecfg: EvalConfig) -> dict:
     """Restore a run's exported encoder (and head) and run the protocol on it."""
+    model, params = load_for_eval(run_dir)
+    return evaluate_loaded(model, params, data, ecfg, where=str(run_dir))
+
+
+def load_for_eval(run_dir: str | Path) -> tuple[TacMAE, dict]:
+    """A run's exported model and the parts the protocol uses (encoder, head, decoder)."""
     from tacmae_jax.train.checkpoint import load_export
 
     model, _, meta = load_export(run_dir, parts=())
     parts = tuple(p for p in ("encoder", "head", "decoder") if p in meta["parts"])
-    model, params, meta = load_export(run_dir, parts=parts)
-    out = evaluate_tacmae(model, params, data, ecfg, where=str(run_dir))
+    model, params, _ = load_export(run_dir, parts=parts)
+    return model, params
+
+
+def evaluate_loaded(
+    model: TacMAE, params: dict, data: EvalData, ecfg: EvalConfig, where: str = "the model"
+) -> dict:
+    """`evaluate_export` of a model already restored (`load_for_eval`): the protocol, and
+    the reconstruction loss by contact where the model has a decoder."""
+    out = evaluate_tacmae(model, params, data, ecfg, where=where)
     if "decoder" in params and data.masks is not None and IN_DISTRIBUTION in data.splits:
         out["reconstruction"] = reconstruction_by_contact(model, params, data, ecfg)
     return out

@@ -139,11 +139,18 @@ def run_job(
     if kept is not None:
         tuned = {**tuned, "run": str(g.run_dirs[0])}  # where it lives now
     if job.kind == "baseline":
-        evals = [
-            _evaluate_baseline(job.name, job.cfg, ds, p, data, s) for p, s in zip(g.params, g.seeds)
-        ]
+
+        def evaluate(i: int) -> dict:
+            return _evaluate_baseline(job.name, job.cfg, ds, g.params[i], data, g.seeds[i])
+
     else:  # the protocol restores the encoder (and head) from each run's orbax export on disk
-        evals = [protocol.evaluate_export(d, data, job.cfg.eval) for d in g.run_dirs]
+        loaded = [protocol.load_for_eval(d) for d in g.run_dirs]  # orbax reads, on this thread
+
+        def evaluate(i: int) -> dict:
+            model, params = loaded[i]
+            return protocol.evaluate_loaded(model, params, data, job.cfg.eval, str(g.run_dirs[i]))
+
+    evals = groups.side_by_side(evaluate, len(g.run_dirs), groups.concurrent_evaluations(job.cfg))
     for e, s, d in zip(evals, g.seeds, g.run_dirs):
         e.update(seed=s, run_dir=str(d))
         fs.write_json(d / "eval.json", e)

@@ -248,7 +248,7 @@ def train_groups(
     params, hist, seconds = [None] * len(seeds), [None] * len(seeds), 0.0
     for w in range(0, len(groups), max(1, wave_size)):
         wave = groups[w : w + wave_size]
-        done = [train(wave[0])] if len(wave) == 1 else _on_threads(train, wave)
+        done = [train(wave[0])] if len(wave) == 1 else on_threads(train, wave)
         seconds += max(sec for _, _, sec in done)
         for idx, (state, h, _) in zip(wave, done):
             for j, i in enumerate(idx):
@@ -257,12 +257,13 @@ def train_groups(
     return params, hist, seconds
 
 
-def _on_threads(fn: Callable[[Any], Any], items: list) -> list:
+def on_threads(fn: Callable[[Any], Any], items: list) -> list:
     """`[fn(x) for x in items]`, each on a thread of its own; once every thread has ended,
     the first error (in `items` order) is raised, a failure before a stop (`Preempted`: that
     run is saved, the failed one would fail again). The main thread keeps the signal handlers
     and counts as a training loop meanwhile (`preemption.steps`): a SIGTERM or Ctrl-C sets the
-    flag that each thread's loop reads after its step."""
+    flag that each thread reads between pieces of its work (a training loop after its step,
+    feature extraction after each batch: `preemption.requested`, `preemption.check`)."""
     with preemption.steps(), ThreadPoolExecutor(len(items), "tacmae-run") as pool:
         futures = [pool.submit(fn, x) for x in items]
         errors = [e for e in (f.exception() for f in futures) if e is not None]  # waits
