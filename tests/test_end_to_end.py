@@ -187,6 +187,13 @@ def test_tiny_experiment_end_to_end_and_resume(
             assert row["same_class_share"] == (1.0 if job == "tacmae" else None), (job, mode)
     assert 0 < timed["tacmae"]["modes"]["contact"]["visible_share"] < 1
     assert speed.main(argv_s + ["--jobs", "nothing"]) == 2
+    # bench/eval_threads.py: a job's later runs evaluated side by side give the same numbers
+    threads = bench_script("eval_threads")
+    out_t = tmp_path / "threads.json"
+    assert threads.main(["--run", str(work), "--jobs", "mae", "--repeats", "1",
+                         "--out", str(out_t)]) == 0
+    assert json.loads(out_t.read_text())["jobs"][0]["same"] is True
+    assert threads.main(["--run", str(work), "--jobs", "nothing"]) == 2
     # resume: a finished job is kept, a removed one is redone
     keep = (work / "runs" / "tacmae" / "result.json").read_text()
     (work / "runs" / "cao" / "result.json").unlink()
