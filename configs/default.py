@@ -1,7 +1,8 @@
 """The CPU default: simulated fabrics, a small TacMAE, sized so that the whole protocol
 (`tacmae experiment`) finishes in about 15-30 minutes on 2 CPU cores, by the machine (4-8 of
-them simulate the data; learning rates are chosen per job on validation, x1 or x2.5, and the
-chosen run is the job's first seed).
+them simulate the data; learning rates are chosen per job on validation, x1 or x2.5, or
+x0.4 and x0.16 below them where both leave a job at chance, and the chosen run is the job's
+first seed).
 
     tacmae experiment --config default --workdir runs/default
     tacmae pretrain --config configs/default.py --workdir runs/pretrain

@@ -251,9 +251,10 @@ def _add_prepare(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("prepare", help="turn real tactile recordings into a data set")
     _add_config_args(p, required=False)
     p.add_argument("--src", required=True, help="SRC/<class>/<event>/ frames, "
-                   "SRC/<class>/<event>.mp4|npy|npz, SRC/<class>/<frame>.png (loose frames, "
-                   "one event each), or GelFabric F<n>_<type>_<frame>_<date>.jpg; "
-                   "reference.png in the event, class or SRC folder")
+                   "SRC/<class>/<event>.mp4|npy|npz, events grouped below a class "
+                   "(SRC/<class>/<session>/<event>/...), SRC/<class>/<frame>.png (loose "
+                   "frames, one event each), or GelFabric F<n>_<type>_<frame>_<date>.jpg; "
+                   "reference.png in the event, group, class or SRC folder")
     p.add_argument("--out", required=True, help="data-set folder to write")
     p.add_argument("--layout", default="auto", choices=("auto", "folders", "gelfabric"))
     p.add_argument("--skip-bad", action="store_true",

@@ -8,7 +8,10 @@ process killed or out of disk space while writing leaves a truncated entry for g
 never writes a key again once its file exists), which then warns and recompiles on every
 run. `enable` turns the cache on with whole-file writes: each entry is written to a hidden
 temporary file beside it and renamed over its name, so a reader sees no entry or the whole
-of it, and an interrupted write leaves no entry.
+of it, and an interrupted write leaves no entry. A key JAX writes replaces the file of that
+name (JAX writes one only after compiling, when it found none or could not read it), so an
+entry cut short before this (by JAX's own writes, a cache folder from an older install) is
+healed the first time it fails to load.
 """
 
 from __future__ import annotations
@@ -60,9 +63,10 @@ def whole_file_writes() -> bool:
         folder = str(getattr(self, "path", ""))
         if not key or getattr(self, "eviction_enabled", True) or "://" in folder:
             return jax_put(self, key, value)
+        # JAX writes a key only after it compiled the program: the entry was missing, or it
+        # could not read it (cut short by an older JAX's in-place write). Replacing it heals
+        # the latter; two processes that compiled the same program leave one whole copy.
         final = os.path.join(folder, f"{key}{suffix}")
-        if os.path.exists(final):
-            return None
         # a short name of its own (a key near the 255-byte limit still fits), not an entry's
         part = os.path.join(
             folder, f".{os.getpid()}-{threading.get_ident()}-{secrets.token_hex(4)}.part"

@@ -40,8 +40,8 @@ def test_an_entry_appears_only_when_whole(cache, tmp_path, monkeypatch):
     assert len(seen["names"]) == 1 and seen["names"][0].endswith(".part")
     assert seen["part"] == value
     assert _names(tmp_path) == ["k1-cache"] and cache.get("k1") == value
-    cache.put("k1", b"other")  # an entry is written once, as JAX's own cache does
-    assert cache.get("k1") == value
+    cache.put("k1", b"other")  # JAX writes a key after compiling it: it found none it could read
+    assert cache.get("k1") == b"other" and _names(tmp_path) == ["k1-cache"]
     long_key = "jit_" + "x" * 200 + "-" + "0" * 40  # 251 bytes with its suffix: fits
     cache.put(long_key, b"long")
     assert cache.get(long_key) == b"long"
@@ -126,3 +126,40 @@ def test_cli_says_so_in_one_line_and_runs(tmp_path):
     lines = out.stderr.splitlines()
     assert len(lines) == 1 and lines[0].startswith("tacmae: note: compiled programs are not cached")
     assert f"({tmp_path / '.cache'}" in lines[0] and lines[0].endswith(": Not a directory)")
+
+
+HEAL = """
+import warnings, jax, jax.numpy as jnp
+from tacmae_jax import xla_cache
+xla_cache.enable({folder!r}, 0.0)
+with warnings.catch_warnings(record=True) as seen:
+    warnings.simplefilter("always")
+    print(float(jax.jit(lambda x: jnp.cos(x) * 3.0)(jnp.float32(1.0))))
+print("damaged" if any("Error reading persistent" in str(w.message) for w in seen) else "read")
+"""
+
+
+def test_an_entry_cut_short_before_is_healed_by_the_next_compile(tmp_path):
+    """A truncated entry (an older JAX's in-place write, killed): the next run warns once,
+    compiles, and writes the entry whole over it; the run after it reads it."""
+    folder = tmp_path / "xla"
+    env = {k: v for k, v in os.environ.items() if k != "JAX_COMPILATION_CACHE_DIR"}
+
+    def run() -> list[str]:
+        out = subprocess.run(
+            [sys.executable, "-c", HEAL.format(folder=str(folder))],
+            capture_output=True, text=True, timeout=120, env=env,
+        )
+        assert out.returncode == 0, out.stderr
+        return out.stdout.split()
+
+    assert run()[-1] == "read"  # compiled and written
+    entries = [folder / n for n in _names(folder) if n.endswith("-cache")]
+    assert entries
+    whole = {p: p.read_bytes() for p in entries}
+    for p, data in whole.items():
+        p.write_bytes(data[: len(data) // 2])  # cut short
+    first = run()
+    assert abs(float(first[0]) - 3.0 * 0.5403023) < 1e-5 and first[-1] == "damaged"
+    assert all(len(p.read_bytes()) > len(data) // 2 for p, data in whole.items())  # rewritten
+    assert run()[-1] == "read"
