@@ -16,6 +16,8 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
+import jax
+
 from tacmae_jax import config as config_lib
 from tacmae_jax import fs, hardware
 from tacmae_jax.config import Config
@@ -196,9 +198,12 @@ def concurrent_runs(cfg: Config) -> int:
 
 def concurrent_evaluations(cfg: Config) -> int:
     """How many of a job's runs are evaluated at once: one per usable CPU core (one run's
-    evaluation keeps 1.65 of 2 cores busy, two side by side 1.95: bench/RESULTS.md), or one
-    at a time with `experiment.concurrent_runs` 1."""
-    return 1 if cfg.experiment.concurrent_runs == 1 else hardware.usable_cores()
+    evaluation keeps 1.65 of 2 cores busy, two side by side 1.84-1.95: bench/RESULTS.md), or
+    one at a time with `experiment.concurrent_runs` 1 and in a multi-process run (as its
+    training is)."""
+    if cfg.experiment.concurrent_runs == 1 or jax.process_count() > 1:
+        return 1
+    return hardware.usable_cores()
 
 
 def side_by_side(fn: Callable[[int], Any], n: int, width: int) -> list:
