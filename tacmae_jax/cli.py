@@ -234,7 +234,8 @@ def _cmd_prepare(args: argparse.Namespace) -> int:
     cfg = _contact_config(args)
     with _whole_data_set(args.out):
         out = data.prepare(cfg, args.src, args.out, progress=not args.quiet,
-                           skip_bad=args.skip_bad, layout=args.layout, overwrite=args.overwrite)
+                           skip_bad=args.skip_bad, layout=args.layout, overwrite=args.overwrite,
+                           labels=args.labels)
     if args.preview:
         data.write_preview(out, args.preview, cfg.data.contact)
     info = read_info(out)
@@ -257,6 +258,9 @@ def _add_prepare(sub: argparse._SubParsersAction) -> None:
                    "reference.png in the event, group, class or SRC folder")
     p.add_argument("--out", required=True, help="data-set folder to write")
     p.add_argument("--layout", default="auto", choices=("auto", "folders", "gelfabric"))
+    p.add_argument("--labels", default=None, metavar="CSV",
+                   help="a file of 'event,class' rows (event: a folder of frames, a video, an "
+                   "array file or an image, as a path below SRC) instead of class folders")
     p.add_argument("--skip-bad", action="store_true",
                    help="skip unreadable events (counted and reported) instead of failing")
     p.add_argument("--preview", default=None, metavar="PNG",

@@ -199,7 +199,7 @@ def test_loose_frames_in_class_folders(tmp_path, capsys, tiny_cfg):
     loaded_ref, loaded, idx = events[3].load()
     assert np.array_equal(loaded_ref, ref) and np.array_equal(loaded[0], frames[3]) and idx == [0]
     assert _prepare(tmp_path / "loose", tmp_path / "ds") == 0
-    assert "16 loose frames (directly in class folders)" in capsys.readouterr().out
+    assert "16 loose frames (single frames, not in a press's folder)" in capsys.readouterr().out
     assert _prepare(tmp_path / "press", tmp_path / "ds_press") == 0
 
     def fractions(out):
@@ -479,6 +479,68 @@ def test_gelfabric_layout(tmp_path):
     assert sorted(set(ds.placements)) == ["flat", "fold", "random"]
     assert len(set(ds.event_ids)) == 6 and "F10_2017-03-01" in ds.event_ids
 
+
+
+def test_a_labels_file_names_the_events_and_their_classes(tmp_path, capsys):
+    """SRC/<recording>... with a CSV of event,class rows (as many data sets ship): folders,
+    videos and single images; the data set is the one class folders of the same presses give."""
+    src, folders = tmp_path / "src", tmp_path / "by_class"
+    ref, _ = _press()
+    rows = ["path,label"]
+    for e, cls in enumerate(["denim", "cotton", "denim", "cotton"]):
+        for k, f in enumerate(_press(seed=e)[1]):
+            _imwrite(src / "day1" / f"take{e}" / f"{k}.png", f)
+            _imwrite(folders / cls / f"take{e}" / f"{k}.png", f)
+        rows.append(f"day1/take{e},{cls}")
+    _imwrite(src / "day1" / "reference.png", ref)  # one no-contact frame for the session
+    _imwrite(folders / "reference.png", ref)
+    (src / "day1" / "unlabelled").mkdir()  # not named: not read
+    labels = tmp_path / "labels.csv"
+    labels.write_text("\n".join(rows) + "\n")
+    events = ingest.scan(src, labels=labels)
+    assert [(ev.class_name, ev.name, ev.reference) for ev in events][:2] == [
+        ("denim", "day1/take0", "group"),
+        ("cotton", "day1/take1", "group"),
+    ]
+    assert _prepare(src, tmp_path / "ds", "--labels", str(labels)) == 0
+    assert _prepare(folders, tmp_path / "ds_folders") == 0
+    a, b = data.load_dataset(tmp_path / "ds"), data.load_dataset(tmp_path / "ds_folders")
+    assert a.class_names == b.class_names == ["cotton", "denim"]
+    assert sorted(a.contact_fractions) == sorted(b.contact_fractions) and len(a) == len(b)
+    assert {e.split("__")[1].removeprefix("day1_") for e in a.event_ids} == {
+        e.split("__")[1] for e in b.event_ids
+    }
+    # no header, a video and one image beside a reference
+    _video(src / "robot" / "slide.avi", [ref, *_press(seed=9)[1]], "MJPG")
+    _imwrite(src / "touches" / "reference.png", ref)
+    _imwrite(src / "touches" / "t1.png", _press(seed=3)[1][-1])
+    plain = tmp_path / "plain.csv"
+    plain.write_text("robot/slide.avi,silk\ntouches/t1.png,silk\n")
+    got = [(ev.class_name, ev.name, ev.reference) for ev in ingest.scan(src, labels=plain)]
+    assert got == [("silk", "robot/slide", "first frame"), ("silk", "touches/t1", "group")]
+
+
+@pytest.mark.parametrize(
+    "text, needle",
+    [
+        ("event,class\nday1/none,denim\n", "labels.csv:2: "),
+        ("event,class\n../outside,denim\n", "lies outside"),
+        ("event,class\nday1/take0,denim\nday1/take0,silk\n", "labelled again (line 2)"),
+        ("folder,colour\nday1/take0,denim\n", "a header needs"),
+        ("day1/take0\n", "expected an event and a class"),
+        ("", "holds no labels"),
+    ],
+)
+def test_bad_labels_files_are_one_line_errors(tmp_path, capsys, text, needle):
+    src = tmp_path / "src"
+    for k, f in enumerate(_press()[1]):
+        _imwrite(src / "day1" / "take0" / f"{k}.png", f)
+    (tmp_path / "outside").mkdir()
+    labels = tmp_path / "labels.csv"
+    labels.write_text(text)
+    err = _assert_failed(tmp_path, capsys, _prepare(src, tmp_path / "ds", "--labels", str(labels)),
+                         needle)
+    assert err.startswith("tacmae prepare: error:")
 
 
 def _system_files(src, resource_fork=b"\x00\x05\x16\x07\x00\x02\x00\x00Mac OS X        "):

@@ -27,6 +27,7 @@ selected (adequate/partial) and stored at the configured size. Bad input raises 
 
 from __future__ import annotations
 
+import csv
 import dataclasses
 import os
 import re
@@ -506,13 +507,122 @@ def _files_under(src: Path):
                 yield Path(root) / name
 
 
-def scan(src: str | Path, layout: str = "auto", skipped: list | None = None) -> list[RawEvent]:
-    """All events under `src` (not yet read). `skipped`: collect instead of raising."""
+# Column names a labels file may give (the first of each is the documented one).
+_LABEL_COLUMNS = {
+    "event": ("event", "path", "file", "folder", "video", "recording", "name"),
+    "class": ("class", "label", "class_name", "material", "category", "object"),
+}
+
+
+def read_labels(path: Path) -> list[tuple[int, str, str]]:
+    """`(line, event path, class)` rows of a labels file: CSV with a header naming `event`
+    and `class` (or `path` / `file` / `folder`, `label` / `material` / ...), or no header and
+    those two columns in that order; blank lines left out."""
+    try:
+        with open(path, newline="", encoding="utf-8-sig") as fh:
+            reader = csv.reader(fh)
+            rows = [(reader.line_num, r) for r in reader if any(c.strip() for c in r)]
+    except (OSError, UnicodeDecodeError, csv.Error) as e:
+        raise TacMAEError(f"{path}: cannot be read ({e})") from e
+    if not rows:
+        raise TacMAEError(f"{path}: holds no labels")
+    head = [c.strip().lower() for c in rows[0][1]]
+    cols = {k: next((head.index(n) for n in names if n in head), None)
+            for k, names in _LABEL_COLUMNS.items()}
+    if all(v is not None for v in cols.values()):
+        rows = rows[1:]
+    elif any(v is not None for v in cols.values()):
+        raise TacMAEError(
+            f"{path}:{rows[0][0]}: a header needs an event column ({_LABEL_COLUMNS['event'][0]}, "
+            f"path, file, ...) and a class column ({_LABEL_COLUMNS['class'][0]}, label, ...)"
+        )
+    else:
+        cols = {"event": 0, "class": 1}
+    out, seen = [], {}
+    for line, r in rows:
+        if len(r) <= max(cols.values()):
+            raise TacMAEError(f"{path}:{line}: expected an event and a class, got {r}")
+        event, cls = r[cols["event"]].strip(), r[cols["class"]].strip()
+        if not event or not cls:
+            raise TacMAEError(f"{path}:{line}: an empty event or class")
+        if event in seen:
+            raise TacMAEError(f"{path}:{line}: {event} is labelled again (line {seen[event]})")
+        seen[event] = line
+        out.append((line, event, cls))
+    return out
+
+
+def _nearest_reference(folder: Path, src: Path) -> tuple[Path | None, str]:
+    """The reference nearest `folder` among it and its parents up to `src`, and its level."""
+    for d in [folder, *folder.parents]:
+        ref = find_reference(d)
+        if ref is not None:
+            return ref, "source" if d == src else "group"
+        if d == src:
+            break
+    return None, "source"
+
+
+def scan_labelled(src: Path, labels: Path, skipped: list | None = None) -> list[RawEvent]:
+    """Events named by a labels file (`read_labels`): each row a path below `src` (a folder of
+    frames, a video, an array file, or one image: an event of one frame) and its class. The
+    reference is the nearest, as in the folder layout: the event's own, one in a folder above
+    it, one in `src`; recordings under `src` that no row names are not read."""
+    events = []
+    src_abs = src.resolve()
+    for line, rel, cls in read_labels(labels):
+        path = src / rel
+        where = f"{labels}:{line}"
+        if not path.exists():
+            _bad(f"{where}: {path} does not exist", path, skipped)
+            continue
+        if not path.resolve().is_relative_to(src_abs):
+            _bad(f"{where}: {rel} lies outside {src}", path, skipped)
+            continue
+        name = Path(rel).as_posix().removesuffix(path.suffix if path.is_file() else "")
+        shared, level = _nearest_reference(path.parent, src)
+        if path.is_dir():
+            own = _quiet_ref(path)
+            at = "event" if own else (level if shared else "first frame")
+            events.append(RawEvent(cls, name, "", path, _folder_loader(path, shared), at))
+        elif path.suffix.lower() in VIDEO_EXT:
+            at = level if shared else "first frame"
+            events.append(RawEvent(cls, name, "", path, _video_loader(path, shared), at))
+        elif path.suffix.lower() in ARRAY_EXT:
+            at = "event" if _array_reference(path) else (level if shared else "first frame")
+            events.append(RawEvent(cls, name, "", path, _array_loader(path, shared), at))
+        elif path.suffix.lower() in IMAGE_EXT and shared is not None:
+            events.append(
+                RawEvent(cls, name, "", path, _frame_loader(path, shared), level,
+                         floor_group=str(path.parent))
+            )
+        elif path.suffix.lower() in IMAGE_EXT:
+            _bad(f"{where}: {rel} is a single frame and has no no-contact reference beside it or "
+                 f"above it (add reference.png to its folder or to {src})", path, skipped)
+        else:
+            _bad(f"{where}: {rel} is not a folder of frames, a video, an array file or an "
+                 "image", path, skipped)
+    return events
+
+
+def scan(
+    src: str | Path,
+    layout: str = "auto",
+    skipped: list | None = None,
+    labels: str | Path | None = None,
+) -> list[RawEvent]:
+    """All events under `src` (not yet read). `skipped`: collect instead of raising.
+    `labels`: a labels file naming the events and their classes (`scan_labelled`) instead of
+    class folders."""
     src = Path(src)
     if not src.is_dir():
         raise TacMAEError(f"{src}: source folder does not exist")
     if layout not in LAYOUTS:
         raise TacMAEError(f"layout '{layout}' is not one of {LAYOUTS}")
+    if labels is not None:
+        if not Path(labels).is_file():
+            raise TacMAEError(f"{labels}: labels file does not exist")
+        return scan_labelled(src, Path(labels), skipped)
     if layout == "auto":
         layout = detect_layout(src)
     return scan_gelfabric(src, skipped) if layout == "gelfabric" else scan_folders(src, skipped)
@@ -685,8 +795,8 @@ def loose_line(n: int) -> str | None:
     if not n:
         return None
     return (
-        f"{n} loose frames (directly in class folders): each an event of one frame, measured "
-        "on its class folder's noise floor"
+        f"{n} loose frames (single frames, not in a press's folder): each an event of one "
+        "frame, measured on the noise floor of its folder's frames together"
     )
 
 
@@ -731,10 +841,12 @@ def prepare(
     skip_bad: bool = False,
     layout: str = "auto",
     overwrite: bool = False,
+    labels: str | Path | None = None,
 ) -> Path:
-    """Ingest real recordings under `src` into a data set at `out_dir` (written atomically)."""
+    """Ingest real recordings under `src` into a data set at `out_dir` (written atomically);
+    `labels`: a labels file naming the events and their classes (`scan_labelled`)."""
     skipped: list | None = [] if skip_bad else None
-    events = scan(src, layout, skipped)
+    events = scan(src, layout, skipped, labels)
     classes = sorted({ev.class_name for ev in events}, key=natural_key)
     if not events:
         raise TacMAEError(f"{src}: no usable events")
