@@ -12,7 +12,9 @@ Four layouts, detected automatically (`layout="auto"`):
   folder or in SRC, and their noise floor is measured over the class folder's loose frames
   together (a lone frame in full contact has no untouched field to measure it on);
 * gelfabric: the paper's fabric data set, files `F<fabric>_<flat|fold|rand2>_<frame>_<date>.jpg`
-  anywhere under SRC; one event per (fabric, date), frames by number, the first as reference.
+  anywhere under SRC; one event per (fabric, date), frames by number, the first as reference;
+* or any arrangement with a labels file (`scan_labelled`, `prepare --labels`): `event,class`
+  rows naming folders, videos, array files or single images below SRC.
 
 The no-contact reference of a folder or video event is the nearest of: a `reference.png|jpg`
 (or `ref`, `background`, `bg`, `no_contact`) in the event's folder, in a group folder above it,
