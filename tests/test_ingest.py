@@ -543,6 +543,21 @@ def test_bad_labels_files_are_one_line_errors(tmp_path, capsys, text, needle):
     assert err.startswith("tacmae prepare: error:")
 
 
+def test_skip_bad_skips_the_labels_rows_it_cannot_use(tmp_path, capsys):
+    src = tmp_path / "src"
+    for e in range(2):
+        for k, f in enumerate(_press(seed=e)[1]):
+            _imwrite(src / f"take{e}" / f"{k}.png", f)
+    _imwrite(src / "reference.png", _press()[0])
+    labels = tmp_path / "labels.csv"
+    labels.write_text("event,class\ntake0,denim\ngone,denim\ntake1,silk\n")
+    assert _prepare(src, tmp_path / "ds", "--labels", str(labels), "--skip-bad") == 0
+    assert "skipped 1 bad input" in capsys.readouterr().out
+    info = json.loads((tmp_path / "ds" / "dataset.json").read_text())
+    assert [r["reason"].split(": ")[0] for r in info["skipped"]] == [f"{labels}:3"]
+    assert data.load_dataset(tmp_path / "ds").class_names == ["denim", "silk"]
+
+
 def _system_files(src, resource_fork=b"\x00\x05\x16\x07\x00\x02\x00\x00Mac OS X        "):
     """What copying a source through macOS or Windows leaves in it: a `._name` resource fork
     beside every file, `.DS_Store`, a zip's `__MACOSX/` tree, `Thumbs.db`, `$RECYCLE.BIN`."""
