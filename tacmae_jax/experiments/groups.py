@@ -16,8 +16,6 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
-import jax
-
 from tacmae_jax import config as config_lib
 from tacmae_jax import fs, hardware
 from tacmae_jax.config import Config
@@ -199,24 +197,20 @@ def concurrent_runs(cfg: Config) -> int:
 def concurrent_evaluations(cfg: Config) -> int:
     """How many of a job's runs are evaluated at once: one per usable CPU core (one run's
     evaluation keeps 1.65 of 2 cores busy, two side by side 1.84-1.95: bench/RESULTS.md), or
-    one at a time with `experiment.concurrent_runs` 1 and in a multi-process run (as its
-    training is)."""
-    if cfg.experiment.concurrent_runs == 1 or jax.process_count() > 1:
-        return 1
-    return hardware.usable_cores()
+    one at a time with `experiment.concurrent_runs` 1 (and in a multi-process run, as its
+    training: `replicas.wave_width`)."""
+    return 1 if cfg.experiment.concurrent_runs == 1 else hardware.usable_cores()
 
 
 def side_by_side(fn: Callable[[int], Any], n: int, width: int) -> list:
     """`[fn(i) for i in range(n)]`, the first alone (it compiles the programs the others
-    reuse), the rest `width` at a time on threads (`replicas.on_threads`: a signal stops each
+    reuse), the rest `width` at a time on threads (`replicas.in_waves`: a signal stops each
     after its current batch); the same results as one after another."""
     if n == 0:
         return []
-    out = [fn(0)]
-    for start in range(1, n, max(1, width)):
-        wave = list(range(start, min(n, start + max(1, width))))
-        out += [fn(wave[0])] if len(wave) == 1 else replicas.on_threads(fn, wave)
-    return out
+    first = fn(0)
+    rest = replicas.in_waves(fn, list(range(1, n)), width)[1]
+    return [first, *(r for wave in rest for r in wave)]
 
 
 def _write_run(run_dir: Path, cfg: Config, history: list[dict]) -> None:

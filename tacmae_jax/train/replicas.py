@@ -224,9 +224,7 @@ def train_groups(
     if concurrent < 1:
         raise ValueError(f"train_groups: concurrent must be >= 1, got {concurrent}")
     groups = [list(range(len(seeds)))] if vmap else [[i] for i in range(len(seeds))]
-    if jax.process_count() > 1:  # the preemption sync points are the process's, not a thread's
-        concurrent = 1
-    wave_size = min(concurrent, len(groups))
+    wave_size = wave_width(concurrent, len(groups))
 
     def train(idx: list[int]):
         return run_replicas(
@@ -246,15 +244,28 @@ def train_groups(
         )
 
     params, hist, seconds = [None] * len(seeds), [None] * len(seeds), 0.0
-    for w in range(0, len(groups), max(1, wave_size)):
-        wave = groups[w : w + wave_size]
-        done = [train(wave[0])] if len(wave) == 1 else on_threads(train, wave)
+    for wave, done in zip(*in_waves(train, groups, concurrent)):
         seconds += max(sec for _, _, sec in done)
         for idx, (state, h, _) in zip(wave, done):
             for j, i in enumerate(idx):
                 params[i] = jax.device_get(unstack(state.params, j))
                 hist[i] = h[j]
     return params, hist, seconds
+
+
+def wave_width(width: int, n: int) -> int:
+    """How many of `n` items `in_waves` runs at once: `width`, at most `n`; one in a run of
+    several processes (the preemption sync points are the process's, not a thread's)."""
+    return 1 if jax.process_count() > 1 else max(1, min(width, n))
+
+
+def in_waves(fn: Callable[[Any], Any], items: list, width: int) -> tuple[list, list]:
+    """`fn` over `items`, `wave_width(width)` at a time (a wave of several on threads,
+    `on_threads`; of one on this thread): `(waves, results)`, the items and their results
+    wave by wave, in order."""
+    size = wave_width(width, len(items))
+    waves = [items[w : w + size] for w in range(0, len(items), size)]
+    return waves, [[fn(w[0])] if len(w) == 1 else on_threads(fn, w) for w in waves]
 
 
 def on_threads(fn: Callable[[Any], Any], items: list) -> list:
