@@ -17,7 +17,6 @@ The result is a JSON file that `prepare` and `synth` take with `--contact FILE`.
 
 from __future__ import annotations
 
-import csv
 import dataclasses
 import itertools
 import json
@@ -40,9 +39,11 @@ from tacmae_jax.data.contact import (
 from tacmae_jax.data.ingest import (
     IMAGE_EXT,
     find_reference,
+    header_columns,
     is_recording,
     is_reference,
     natural_key,
+    read_csv,
     read_image,
     to_8bit,
 )
@@ -97,23 +98,12 @@ _CSV_COLUMNS = {
 def _csv_circles(path: Path) -> dict[str, tuple[float, float, float]]:
     """circles.csv: a header naming `file, x, y, r` (or `filename` / `image`, `cx` /
     `center_x`, `radius`, ...), or no header and those four columns in that order."""
+    rows = read_csv(path, "circles")
     try:
-        with open(path, newline="", encoding="utf-8-sig") as fh:
-            reader = csv.reader(fh)  # rows with their line numbers, blank lines left out
-            rows = [(reader.line_num, r) for r in reader if any(c.strip() for c in r)]
-    except (OSError, UnicodeDecodeError, csv.Error) as e:
-        raise TacMAEError(f"{path}: cannot be read ({e})") from e
-    if not rows:
-        raise TacMAEError(f"{path}: holds no circles")
-    head = [c.strip().lower() for c in rows[0][1]]
-    try:
-        float(head[1])
+        float(rows[0][1][1])
         cols, body = (0, 1, 2, 3), rows  # no header: file, x, y, r
     except (IndexError, ValueError):
-        found = {
-            k: next((head.index(a) for a in names if a in head), None)
-            for k, names in _CSV_COLUMNS.items()
-        }
+        found = header_columns(rows[0][1], _CSV_COLUMNS)
         if None in found.values():
             missing = [k for k, i in found.items() if i is None]
             raise TacMAEError(

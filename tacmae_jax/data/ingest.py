@@ -516,10 +516,9 @@ _LABEL_COLUMNS = {
 }
 
 
-def read_labels(path: Path) -> list[tuple[int, str, str]]:
-    """`(line, event path, class)` rows of a labels file: CSV with a header naming `event`
-    and `class` (or `path` / `file` / `folder`, `label` / `material` / ...), or no header and
-    those two columns in that order; blank lines left out."""
+def read_csv(path: Path, what: str) -> list[tuple[int, list[str]]]:
+    """A CSV file's rows with their line numbers, blank lines left out (a BOM too); an
+    unreadable or empty file raises, naming `what` it should hold."""
     try:
         with open(path, newline="", encoding="utf-8-sig") as fh:
             reader = csv.reader(fh)
@@ -527,10 +526,25 @@ def read_labels(path: Path) -> list[tuple[int, str, str]]:
     except (OSError, UnicodeDecodeError, csv.Error) as e:
         raise TacMAEError(f"{path}: cannot be read ({e})") from e
     if not rows:
-        raise TacMAEError(f"{path}: holds no labels")
-    head = [c.strip().lower() for c in rows[0][1]]
-    cols = {k: next((head.index(n) for n in names if n in head), None)
-            for k, names in _LABEL_COLUMNS.items()}
+        raise TacMAEError(f"{path}: holds no {what}")
+    return rows
+
+
+def header_columns(row: list[str], aliases: dict[str, tuple[str, ...]]) -> dict[str, int | None]:
+    """Which column of a header row holds each field: the first of its `aliases` the row
+    names (case and spaces ignored), else None."""
+    head = [c.strip().lower() for c in row]
+    return {
+        k: next((head.index(a) for a in names if a in head), None) for k, names in aliases.items()
+    }
+
+
+def read_labels(path: Path) -> list[tuple[int, str, str]]:
+    """`(line, event path, class)` rows of a labels file: CSV with a header naming `event`
+    and `class` (or `path` / `file` / `folder`, `label` / `material` / ...), or no header and
+    those two columns in that order; blank lines left out."""
+    rows = read_csv(path, "labels")
+    cols = header_columns(rows[0][1], _LABEL_COLUMNS)
     if all(v is not None for v in cols.values()):
         rows = rows[1:]
     elif any(v is not None for v in cols.values()):
