@@ -158,18 +158,19 @@ def tune(
             fs.write_json(record(s), rec)
         shutil.rmtree(where / groups.CHECKPOINTS, ignore_errors=True)
 
-    def val(s: float) -> float:
-        return float(json.loads(record(s).read_text())["val"])
+    def read(scales: list[float]) -> list[dict]:
+        return [json.loads(record(s).read_text()) for s in scales]
 
     scales = list(ex.tune_lr)
     train(scales)
+    recs = read(scales)
     labels = data[_val_split(job.kind)][1]
     extended = 0
-    while extended < ex.tune_extend and all(at_chance(val(s), labels) for s in scales):
+    while extended < ex.tune_extend and all(at_chance(float(r["val"]), labels) for r in recs):
         scales.append(next_scale(scales))
         extended += 1
         train(scales)
-    recs = [json.loads(record(s).read_text()) for s in scales]
+        recs += read(scales[-1:])
     vals = [float(r["val"]) for r in recs]
     secs = [float(r.get("train_seconds", 0.0)) for r in recs]
     best = int(np.argmax(vals))  # the first listed of equal scores (the grid before additions)
