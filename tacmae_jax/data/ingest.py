@@ -402,6 +402,25 @@ def _holds_events(folder: Path) -> bool:
     return any(e.is_dir() or e.suffix.lower() in VIDEO_EXT + ARRAY_EXT for e in entries)
 
 
+def _recording_event(
+    cls: str, name: str, path: Path, shared: Path | None, level: str
+) -> RawEvent | None:
+    """The event of a folder of frames, a video or an array file (None for anything else),
+    named `name`, its reference its own (a folder's or an array file's), else `shared` (found
+    at `level`), else its first frame."""
+    ext = path.suffix.lower()
+    if path.is_dir():
+        own, load = _quiet_ref(path) is not None, _folder_loader(path, shared)
+    elif ext in VIDEO_EXT:
+        own, load = False, _video_loader(path, shared)
+    elif ext in ARRAY_EXT:
+        own, load = _array_reference(path), _array_loader(path, shared)
+    else:
+        return None
+    where = "event" if own else (level if shared else "first frame")
+    return RawEvent(cls, name, "", path, load, where)
+
+
 def _events_below(cdir: Path, folder: Path, shared: Path | None, level: str) -> list[RawEvent]:
     """The events in `folder` (the class folder or a group below it): folders of frames,
     videos and array files. A folder of groups is searched in turn, its reference (if any)
@@ -410,27 +429,16 @@ def _events_below(cdir: Path, folder: Path, shared: Path | None, level: str) -> 
     for entry in sorted(folder.iterdir(), key=lambda p: natural_key(p.name)):
         if not is_recording(entry):
             continue
+        if entry.is_dir() and _holds_events(entry):
+            group_ref = _quiet_ref(entry)
+            level_below = "group" if group_ref else level
+            found += _events_below(cdir, entry, group_ref or shared, level_below)
+            continue
         name = entry.relative_to(cdir).as_posix()
-        if entry.is_dir():
-            if _holds_events(entry):
-                group_ref = _quiet_ref(entry)
-                level_below = "group" if group_ref else level
-                found += _events_below(cdir, entry, group_ref or shared, level_below)
-                continue
-            own = _quiet_ref(entry)
-            where = "event" if own else (level if shared else "first frame")
-            found.append(
-                RawEvent(cdir.name, name, "", entry, _folder_loader(entry, shared), where)
-            )
-        elif entry.suffix.lower() in VIDEO_EXT:
-            where = level if shared else "first frame"
-            name = name[: -len(entry.suffix)]
-            found.append(RawEvent(cdir.name, name, "", entry, _video_loader(entry, shared), where))
-        elif entry.suffix.lower() in ARRAY_EXT:
-            own = _array_reference(entry)
-            where = "event" if own else (level if shared else "first frame")
-            name = name[: -len(entry.suffix)]
-            found.append(RawEvent(cdir.name, name, "", entry, _array_loader(entry, shared), where))
+        name = name if entry.is_dir() else name.removesuffix(entry.suffix)
+        ev = _recording_event(cdir.name, name, entry, shared, level)
+        if ev is not None:
+            found.append(ev)
     return found
 
 
@@ -597,16 +605,9 @@ def scan_labelled(src: Path, labels: Path, skipped: list | None = None) -> list[
             continue
         name = Path(rel).as_posix().removesuffix(path.suffix if path.is_file() else "")
         shared, level = _nearest_reference(path.parent, src)
-        if path.is_dir():
-            own = _quiet_ref(path)
-            at = "event" if own else (level if shared else "first frame")
-            events.append(RawEvent(cls, name, "", path, _folder_loader(path, shared), at))
-        elif path.suffix.lower() in VIDEO_EXT:
-            at = level if shared else "first frame"
-            events.append(RawEvent(cls, name, "", path, _video_loader(path, shared), at))
-        elif path.suffix.lower() in ARRAY_EXT:
-            at = "event" if _array_reference(path) else (level if shared else "first frame")
-            events.append(RawEvent(cls, name, "", path, _array_loader(path, shared), at))
+        ev = _recording_event(cls, name, path, shared, level)
+        if ev is not None:
+            events.append(ev)
         elif path.suffix.lower() in IMAGE_EXT and shared is not None:
             events.append(
                 RawEvent(cls, name, "", path, _frame_loader(path, shared), level,
