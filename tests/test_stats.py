@@ -75,3 +75,51 @@ def test_unequal_seed_counts_and_bad_shapes():
         stats.paired_difference(a, _bernoulli(0.1, 40, 3))
     with pytest.raises(ValueError):
         stats.accuracy_interval(np.zeros((0,)))
+
+
+def test_mean_interval_matches_the_normal_approximation():
+    # 400 independent scores, half 0 and half 1: mean 0.5, standard error 0.025, so the 95%
+    # interval is 0.5 +- 1.96 x 0.025 = [0.451, 0.549] to within the bootstrap's own noise.
+    x = np.tile([0.0, 1.0], 200)
+    r = stats.mean_interval(x)
+    assert r["mean"] == 0.5 and r["n"] == 400 and r["clusters"] == 400
+    assert abs(r["lo"] - 0.451) < 0.008 and abs(r["hi"] - 0.549) < 0.008
+    assert stats.mean_interval(x) == r  # one fixed generator: reproducible
+    assert stats.mean_interval(np.full(7, 0.3))["lo"] == pytest.approx(0.3)
+
+
+def test_clustered_frames_count_as_one_press_each():
+    rng = np.random.default_rng(3)
+    press = rng.uniform(0.6, 0.95, size=30)  # one IoU per press
+    frames = np.repeat(press, 8)  # eight identical frames a press
+    ids = np.repeat(np.arange(30), 8)
+    by_press = stats.mean_interval(press)
+    clustered = stats.mean_interval(frames, ids)
+    naive = stats.mean_interval(frames)
+    # the same draws of 30 presses, and each press's frames weigh as one press: equal
+    assert clustered["lo"] == pytest.approx(by_press["lo"])
+    assert clustered["hi"] == pytest.approx(by_press["hi"])
+    assert clustered["clusters"] == 30 and clustered["n"] == 240
+    # frames taken as independent would claim an interval about sqrt(8) times narrower
+    width = lambda r: r["hi"] - r["lo"]  # noqa: E731
+    assert width(naive) < 0.5 * width(clustered)
+
+
+def test_paired_mean_difference_and_target_verdicts():
+    rng = np.random.default_rng(5)
+    b = rng.uniform(0.5, 0.9, size=60)
+    ahead = stats.paired_mean_difference(b + 0.05 + rng.normal(0, 0.01, 60), b)
+    assert ahead["verdict"] == "holds" and 0.04 < ahead["lo"] < ahead["diff"] < ahead["hi"]
+    level = stats.paired_mean_difference(b + rng.normal(0, 0.05, 60), b)
+    assert level["verdict"] == "unresolved"
+    assert stats.paired_mean_difference(b - 0.05, b)["verdict"] == "reversed"
+    assert stats.against_target(0.86, 0.90, 0.85) == "meets"
+    assert stats.against_target(0.80, 0.84, 0.85) == "misses"
+    assert stats.against_target(0.83, 0.87, 0.85) == "unresolved"
+    # lower is better (a fraction error at most 0.05)
+    assert stats.against_target(0.02, 0.04, 0.05, higher_is_better=False) == "meets"
+    assert stats.against_target(0.06, 0.08, 0.05, higher_is_better=False) == "misses"
+    with pytest.raises(ValueError, match="one id per value"):
+        stats.mean_interval([0.1, 0.2], [0])
+    with pytest.raises(ValueError, match="no values"):
+        stats.mean_interval([])

@@ -97,3 +97,82 @@ def paired_difference(
         "verdict": verdict(lo, hi),
         "paired_seeds": paired,
     }
+
+
+# -- means of per-item scores (a detector's IoU per press) ---------------------------------
+TARGET_VERDICTS = ("meets", "misses", "unresolved")
+
+
+def _cluster_ids(n: int, clusters) -> np.ndarray:
+    if clusters is None:
+        return np.arange(n)
+    c = np.asarray(clusters)
+    if c.shape != (n,):
+        raise ValueError(f"clusters must hold one id per value ({n}), got shape {c.shape}")
+    return np.unique(c, return_inverse=True)[1].reshape(n)
+
+
+def mean_interval(
+    values,
+    clusters=None,
+    *,
+    resamples: int = RESAMPLES,
+    seed: int = RNG_SEED,
+    level: float = LEVEL,
+) -> dict:
+    """The mean of per-item scores (e.g. a detector's IoU per frame) and its percentile
+    bootstrap interval, in the scores' own units: `{"mean", "lo", "hi", "n", "clusters"}`.
+
+    Items that share a `clusters` id (the frames of one press: one reference, one noise
+    floor, one fabric) are resampled together, whole clusters with replacement, so that
+    correlated frames do not count as independent evidence; each item is its own cluster
+    when `clusters` is None. A resample's mean is over the items its drawn clusters hold."""
+    v = np.asarray(values, np.float64).reshape(-1)
+    if v.size == 0:
+        raise ValueError("mean_interval got no values")
+    if not np.all(np.isfinite(v)):
+        raise ValueError("mean_interval got a value that is not finite")
+    ids = _cluster_ids(v.size, clusters)
+    sums = np.bincount(ids, weights=v)
+    counts = np.bincount(ids).astype(np.float64)
+    draws = _counts(np.random.default_rng(seed), sums.size, resamples).astype(np.float64)
+    lo, hi = _interval(draws @ sums / (draws @ counts), level)
+    return {"mean": float(v.mean()), "lo": lo, "hi": hi, "n": int(v.size), "clusters": sums.size}
+
+
+def paired_mean_difference(
+    a,
+    b,
+    clusters=None,
+    *,
+    resamples: int = RESAMPLES,
+    seed: int = RNG_SEED,
+    level: float = LEVEL,
+) -> dict:
+    """Mean of `a - b` over the same items (two detectors on the same frames), its interval
+    (`mean_interval`, clusters resampled together) and the verdict on `a > b`:
+    `{"diff", "lo", "hi", "verdict", "n"}`."""
+    a, b = (np.asarray(x, np.float64).reshape(-1) for x in (a, b))
+    if a.shape != b.shape:
+        raise ValueError(f"the two were scored on {a.size} and {b.size} items")
+    r = mean_interval(a - b, clusters, resamples=resamples, seed=seed, level=level)
+    return {
+        "diff": r["mean"],
+        "lo": r["lo"],
+        "hi": r["hi"],
+        "verdict": verdict(r["lo"], r["hi"]),
+        "n": r["n"],
+    }
+
+
+def against_target(lo: float, hi: float, target: float, higher_is_better: bool = True) -> str:
+    """'meets' when the interval `[lo, hi]` lies on the good side of `target` (at or above
+    it, or at or below it where lower is better), 'misses' when it lies wholly on the other
+    side, else 'unresolved'."""
+    if not higher_is_better:
+        lo, hi, target = -hi, -lo, -target
+    if lo >= target:
+        return "meets"
+    if hi < target:
+        return "misses"
+    return "unresolved"
