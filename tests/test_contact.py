@@ -556,3 +556,29 @@ def test_event_contact_is_event_fractions_and_their_masks_at_the_stored_size():
         want = contact.resize_mask(f, (30, 40))
         assert (m & want).sum() / (m | want).sum() > 0.95
     assert contact.event_contact([], ref) == ([], [])
+
+
+def test_frame_scores_are_the_values_behind_evaluate():
+    # Two presses (two references), three frames each, one frame with no true contact: the
+    # per-frame scores keep input order, name each frame's press, skip frames under
+    # `min_true`, and average to `evaluate`'s numbers.
+    rng = np.random.default_rng(4)
+    refs, frames, truth = [], [], []
+    yy, xx = np.mgrid[:96, :128]
+    for press in range(2):
+        ref = np.clip(rng.normal(128, 2, (96, 128, 3)), 0, 255).astype(np.uint8)
+        for r in (0, 16, 22):
+            disk = (yy - 48) ** 2 + (xx - 40 - 20 * press) ** 2 < r * r
+            f = ref.astype(np.float32) + 60 * disk[..., None]
+            frames.append(np.clip(f + rng.normal(0, 2, f.shape), 0, 255).astype(np.uint8))
+            refs.append(ref)
+            truth.append(disk)
+    frames, refs, truth = np.array(frames), np.array(refs), np.array(truth)
+    s = contact.frame_scores(frames, refs, truth, min_true=0.05)
+    assert list(s["index"]) == [1, 2, 4, 5] and list(s["press"]) == [0, 0, 1, 1]
+    assert s["iou"].shape == s["error"].shape == (4,)
+    assert np.all((s["iou"] >= 0) & (s["iou"] <= 1)) and s["iou"].mean() > 0.5  # found
+    r = contact.evaluate(frames, refs, truth, min_true=0.05)
+    assert r["frames"] == 4
+    assert r["iou"] == pytest.approx(s["iou"].mean())
+    assert r["mae"] == pytest.approx(s["error"].mean())

@@ -659,13 +659,33 @@ def evaluate(
 
     `frames [N, H, W, C]`, `references [N, H, W, C]` (one per frame; frames sharing a
     reference are one press, measured against its `event_floor`), `true_masks [N, H, W]`.
+    `frame_scores` gives the per-frame values behind the means.
     """
+    s = frame_scores(frames, references, true_masks, cfg, min_true)
+    if not len(s["iou"]):
+        return {"iou": float("nan"), "mae": float("nan"), "frames": 0}
+    iou, err = s["iou"], s["error"]
+    return {"iou": float(np.mean(iou)), "mae": float(np.mean(err)), "frames": len(iou)}
+
+
+def frame_scores(
+    frames: np.ndarray,
+    references: np.ndarray,
+    true_masks: np.ndarray,
+    cfg: ContactConfig | None = None,
+    min_true: float = 0.05,
+) -> dict[str, np.ndarray]:
+    """Per frame with true contact >= `min_true` (in input order): `{"iou", "error" (|detected
+    - true| fraction), "press" (the index of the frame's press, for intervals that resample
+    presses, not frames: `evaluation.stats.mean_interval`), "index" (the frame's)}`. The
+    inputs and the detection are `evaluate`'s."""
     cfg = cfg or ContactConfig()
     presses: dict[bytes, list[int]] = {}
     for i, r in enumerate(references):
         presses.setdefault(np.asarray(r).tobytes(), []).append(i)
     masks = [None] * len(frames)
-    for idx in presses.values():
+    press_of = np.zeros(len(frames), np.int64)
+    for p, idx in enumerate(presses.values()):
         ref = prepare_reference(references[idx[0]])
         maps = [evidence_maps(frames[i], ref, cfg) for i in idx]
         floor = min(noise_floor(tex, cfg) for tex, _ in maps)
@@ -673,12 +693,13 @@ def evaluate(
             work = _frame_mask(frames[i], ref, m, floor, cfg)
             h, w = true_masks[i].shape
             masks[i] = cv2.resize(work, (w, h), interpolation=cv2.INTER_NEAREST).astype(bool)
-    ious, errs = [], []
-    for m, t in zip(masks, true_masks, strict=True):
-        if t.mean() < min_true:
-            continue
-        ious.append(mask_iou(m, t))
-        errs.append(abs(m.mean() - t.mean()))
-    if not ious:
-        return {"iou": float("nan"), "mae": float("nan"), "frames": 0}
-    return {"iou": float(np.mean(ious)), "mae": float(np.mean(errs)), "frames": len(ious)}
+            press_of[i] = p
+    keep = [i for i, t in enumerate(true_masks) if t.mean() >= min_true]
+    return {
+        "iou": np.array([mask_iou(masks[i], true_masks[i]) for i in keep], np.float64),
+        "error": np.array(
+            [abs(masks[i].mean() - true_masks[i].mean()) for i in keep], np.float64
+        ),
+        "press": press_of[keep],
+        "index": np.array(keep, np.int64),
+    }

@@ -268,18 +268,27 @@ def scene(
 def measure(presses, frames, reference, truth, cfg=None, min_true: float = 0.02) -> dict:
     """Per kind: mean IoU of `contact.contact_mask` (each frame on its own noise floor) over
     presses with true contact >= `min_true` (a scene of smaller contacts passes less), and the
-    largest fraction detected on a no-contact frame."""
+    largest fraction detected on a no-contact frame (`press_scores` holds the values)."""
+    ious, false = press_scores(presses, frames, reference, truth, cfg, min_true)
+    out = {k: float(np.mean(v)) for k, v in ious.items()}
+    out["all"] = float(np.mean([x for v in ious.values() for x in v]))
+    out["no_contact_max"] = max([0.0, *false])
+    return out
+
+
+def press_scores(
+    presses, frames, reference, truth, cfg=None, min_true: float = 0.02
+) -> tuple[dict[str, list[float]], list[float]]:
+    """`measure`'s values, one per press: the IoU of each press with true contact >=
+    `min_true`, by kind in scene order, and the fraction detected on each no-contact frame."""
     from tacmae_jax.data import contact
 
     ious: dict[str, list[float]] = {}
-    false = [0.0]
+    false: list[float] = []
     for p, f, t in zip(presses, frames, truth, strict=True):
         m = contact.contact_mask(f, reference, cfg)
         if p.fraction == 0:
             false.append(float(m.mean()))
         elif t.mean() >= min_true:
             ious.setdefault(p.kind, []).append(contact.mask_iou(m, t))
-    out = {k: float(np.mean(v)) for k, v in ious.items()}
-    out["all"] = float(np.mean([x for v in ious.values() for x in v]))
-    out["no_contact_max"] = max(false)
-    return out
+    return ious, false
