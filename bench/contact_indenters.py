@@ -13,6 +13,11 @@ frame is detected on its own noise floor with the default settings (or `--contac
 presses with true contact >= half its low end); `--jpeg`, `--gradient`, `--vignette` and
 `--stale` add recording conditions, `--contrast` a sensor that shades more strongly than taxim's
 calibration (`sim.indenters.Conditions`).
+
+Each mean IoU (per kind, and `all` over every press) comes with its 95% bootstrap interval
+over the presses (`<kind>_ci`, `evaluation.stats.mean_interval`), the number of presses it
+holds (`<kind>_n`) and its verdict against the issue's target (`--target`, IoU 0.85): `meets`
+when the interval lies at or above it, `misses` when below, `unresolved` otherwise.
 """
 
 from __future__ import annotations
@@ -23,7 +28,22 @@ import time
 
 from tacmae_jax.benchmark.report import row_line, write_json
 from tacmae_jax.config import Config
+from tacmae_jax.evaluation import stats
 from tacmae_jax.sim import indenters
+
+
+def summarise(ious: dict[str, list[float]], false: list[float], target: float) -> dict:
+    """Mean IoU per kind and over all presses, each with its interval, count and verdict
+    against `target`; the largest fraction detected on a no-contact frame."""
+    row: dict = {}
+    for kind, values in [*ious.items(), ("all", [x for v in ious.values() for x in v])]:
+        ci = stats.mean_interval(values)
+        row[kind] = round(ci["mean"], 3)
+        row[f"{kind}_ci"] = [round(ci["lo"], 3), round(ci["hi"], 3)]
+        row[f"{kind}_n"] = ci["n"]
+        row[f"{kind}_vs_target"] = stats.against_target(ci["lo"], ci["hi"], target)
+    row["no_contact_max"] = max([0.0, *false])
+    return row
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -39,6 +59,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--vignette", type=float, default=0.0, help="radial gain fall-off")
     p.add_argument("--stale", type=float, default=0.0, help="reference's own noise (x 1 grey)")
     p.add_argument("--contrast", type=float, default=1.0, help="x taxim's shading (a real sensor)")
+    p.add_argument("--target", type=float, default=0.85, help="IoU the verdicts compare with")
     p.add_argument("--out", default=None, help="write the rows as JSON here")
     args = p.parse_args(argv)
     kinds = tuple(args.kinds.split(","))
@@ -57,12 +78,13 @@ def main(argv: list[str] | None = None) -> int:
             scene = indenters.scene(
                 cal, hw, args.per_kind, args.seed, kinds=kinds, fractions=(lo, hi), cond=cond
             )
-            r = indenters.measure(*scene, cfg.data.contact, min_true=min_true)
+            ious, false = indenters.press_scores(*scene, cfg.data.contact, min_true=min_true)
             rows.append(
                 {
                     "calibration": cal,
                     "size": f"{hw[0]}x{hw[1]}",
-                    **r,
+                    "contrast": args.contrast,
+                    **summarise(ious, false, args.target),
                     "seconds": round(time.time() - t, 1),
                 }
             )

@@ -14,6 +14,10 @@ references: a fixed-threshold detector (grey |frame - reference|, Gaussian blur,
 grey levels, opening, the largest contour filled: the simplest thing a user would write,
 threshold 15 grey levels) and, unless `--no-calibrate`, the detector calibrated on the even
 half (`data.calibrate.fit`, as `tacmae calibrate-contact` does) and scored on the odd half.
+Each mean IoU comes with its 95% bootstrap interval over the presses (`iou_ci`,
+`evaluation.stats.mean_interval`), and a row per sensor gives the paired difference of the
+defaults against the fixed threshold on the same presses, with its verdict (`holds` when the
+interval lies above 0).
 """
 
 from __future__ import annotations
@@ -29,6 +33,7 @@ import numpy as np
 from tacmae_jax.benchmark.report import row_line, write_json
 from tacmae_jax.config import Config
 from tacmae_jax.data import calibrate, contact, real_presses
+from tacmae_jax.evaluation import stats
 
 
 def fixed_threshold(frame: np.ndarray, reference: np.ndarray, grey: float = 15.0) -> np.ndarray:
@@ -44,11 +49,34 @@ def fixed_threshold(frame: np.ndarray, reference: np.ndarray, grey: float = 15.0
     return out > 0
 
 
-def score(masks: list[np.ndarray], truth: np.ndarray, idx: np.ndarray) -> dict[str, float]:
-    """Mean IoU and fraction error of `masks[idx]` against `truth[idx]`."""
-    iou = [contact.mask_iou(masks[i], truth[i]) for i in idx]
+def ious(masks, truth: np.ndarray, idx: np.ndarray) -> np.ndarray:
+    """IoU of `masks[i]` with `truth[i]` for each `i` of `idx`."""
+    return np.array([contact.mask_iou(masks[i], truth[i]) for i in idx], np.float64)
+
+
+def score(masks, truth: np.ndarray, idx: np.ndarray) -> dict:
+    """Mean IoU of `masks[idx]` against `truth[idx]` with its interval over the presses, and
+    the mean fraction error."""
+    ci = stats.mean_interval(ious(masks, truth, idx))
     err = [abs(float(masks[i].mean() - truth[i].mean())) for i in idx]
-    return {"iou": float(np.mean(iou)), "fraction_error": float(np.mean(err)), "frames": len(idx)}
+    return {
+        "iou": ci["mean"],
+        "iou_ci": [round(ci["lo"], 3), round(ci["hi"], 3)],
+        "fraction_error": float(np.mean(err)),
+        "frames": len(idx),
+    }
+
+
+def versus(masks_a, masks_b, truth: np.ndarray, idx: np.ndarray) -> dict:
+    """IoU of `masks_a` minus that of `masks_b` on the same presses: the paired difference,
+    its interval and verdict (`stats.paired_mean_difference`)."""
+    d = stats.paired_mean_difference(ious(masks_a, truth, idx), ious(masks_b, truth, idx))
+    return {
+        "iou_diff": round(d["diff"], 3),
+        "iou_diff_ci": [round(d["lo"], 3), round(d["hi"], 3)],
+        "verdict": d["verdict"],
+        "frames": d["n"],
+    }
 
 
 def bench_sensor(sensor: str, cfg, calibrated: bool) -> list[dict]:
@@ -75,6 +103,14 @@ def bench_sensor(sensor: str, cfg, calibrated: bool) -> list[dict]:
                     **extra,
                 }
             )
+    rows.append(
+        {
+            "sensor": sensor,
+            "detector": "tacmae_jax - fixed threshold 15",
+            "presses": "all",
+            **versus(det, plain, truth, every),
+        }
+    )
     if calibrated:
         t = time.perf_counter()
         fitted, fit_iou, _ = calibrate.fit(

@@ -3,10 +3,15 @@
 
     python bench/data_throughput.py                      # taxim + loader, default config
     python bench/data_throughput.py --contact            # + IoU / fraction MAE, both gels
+    python bench/data_throughput.py --contact --no-synth --contrast 1,4 --events 8
     python bench/data_throughput.py --data data/fabrics  # loader on an existing data set
     python bench/data_throughput.py --out bench/results/data.json
 
 Writes nothing into the repository unless --out is given (temporary data go to /tmp).
+The contact rows give each mean with its 95% bootstrap interval over presses (a press's
+frames share its reference, noise floor and fabric, so they are resampled together:
+`evaluation.stats.mean_interval`) and its verdict against the issue's fabric targets, IoU
+>= 0.85 and fraction error <= 0.05 (`meets`, `misses` or `unresolved`).
 """
 
 from __future__ import annotations
@@ -25,6 +30,7 @@ from tacmae_jax import config as config_lib
 from tacmae_jax import data, sim
 from tacmae_jax.benchmark.report import write_json
 from tacmae_jax.data.writer import DatasetWriter, field_window
+from tacmae_jax.evaluation import stats
 from tacmae_jax.sim import synth
 
 
@@ -122,7 +128,8 @@ def bench_contact(
     cfg, seed: int = 7, classes: int = 20, events: int = 4, contrasts=(1.0,)
 ) -> list[dict]:
     """Mean IoU / fraction MAE against taxim truth (frames with true contact >= 5%), per gel
-    and per `contrasts` (x taxim's shading: `data.synth.contrast`)."""
+    and per `contrasts` (x taxim's shading: `data.synth.contrast`), each with its interval
+    over presses and its verdict against the targets (IoU 0.85, error 0.05)."""
     out = []
     for calibration, contrast in itertools.product(("gelsight", "gelsight_mini"), contrasts):
         s = dataclasses.replace(
@@ -142,9 +149,26 @@ def bench_contact(
             frames += list(ev.frames[(slice(None), *win)])
             refs += [ev.reference[win]] * len(ev.frames)
             truth += list(ev.true_masks[(slice(None), *win)])
-        r = data.contact.evaluate(np.array(frames), np.array(refs), np.array(truth), c.data.contact)
+        r = data.contact.frame_scores(
+            np.array(frames), np.array(refs), np.array(truth), c.data.contact
+        )
+        iou = stats.mean_interval(r["iou"], r["press"])
+        err = stats.mean_interval(r["error"], r["press"])
         row = {"calibration": calibration, "contrast": float(contrast)}
-        out.append({**row, "events": classes * events, **r})
+        out.append(
+            {
+                **row,
+                "events": classes * events,
+                "iou": iou["mean"],
+                "iou_ci": [round(iou["lo"], 3), round(iou["hi"], 3)],
+                "iou_vs_0.85": stats.against_target(iou["lo"], iou["hi"], 0.85),
+                "mae": err["mean"],
+                "mae_ci": [round(err["lo"], 3), round(err["hi"], 3)],
+                "mae_vs_0.05": stats.against_target(err["lo"], err["hi"], 0.05, False),
+                "frames": iou["n"],
+                "presses": iou["clusters"],
+            }
+        )
     return out
 
 
@@ -167,6 +191,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument(
         "--contrast", default="1", help="contact rows at these x taxim's shading (e.g. 1,4)"
     )
+    p.add_argument("--events", type=int, default=4, help="contact rows: presses per class")
     p.add_argument("--out", default=None, help="write the results as JSON here")
     args = p.parse_args(argv)
     cfg = (
@@ -185,7 +210,7 @@ def main(argv: list[str] | None = None) -> int:
     print(_table("\nTrainLoader", results["loader"]), flush=True)
     if args.contact:
         contrasts = tuple(float(v) for v in args.contrast.split(","))
-        results["contact"] = bench_contact(cfg, contrasts=contrasts)
+        results["contact"] = bench_contact(cfg, events=args.events, contrasts=contrasts)
         print(
             _table("\ncontact area vs taxim truth (held-out, markers + noise)", results["contact"]),
             flush=True,

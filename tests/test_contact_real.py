@@ -46,6 +46,10 @@ def test_defaults_find_the_real_contacts(presses, bench_script):
     bar = {"gelsight": 0.75, "gelsight_mini": 0.62}[presses.sensor]
     assert got["iou"] >= bar, got
     assert got["iou"] > base["iou"] + 0.01, (got, base)
+    # ahead on the same presses beyond the press-to-press spread (measured: +0.226 [+0.194,
+    # +0.255] domed, +0.024 [+0.016, +0.032] flat)
+    assert bench.versus(ours, plain, truth, idx)["verdict"] == "holds"
+    assert got["iou_ci"][0] < got["iou"] < got["iou_ci"][1]
     assert min(contact.mask_iou(m, t) for m, t in zip(ours, truth, strict=True)) > 0.4
     assert got["fraction_error"] < 0.012
 
