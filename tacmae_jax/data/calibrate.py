@@ -26,6 +26,7 @@ import cv2
 import numpy as np
 
 from tacmae_jax import config as config_lib
+from tacmae_jax import fs
 from tacmae_jax.config import Config, ContactConfig
 from tacmae_jax.data.contact import (
     detect,
@@ -228,51 +229,112 @@ def fit(
     (default `CHANNEL_GRID`; (): keep `base`'s) at `base`, then the best point of `grid`
     (default `GRID`), then of `edge_grid` (default `EDGE_GRID`; {}: none) around it. Returns
     (settings, their IoU, IoU of `base`)."""
-    base = base or ContactConfig()
+    c = calibrate(frames, reference, masks, base, grid, edge_grid, channel_grid, folds=0)
+    return c.settings, c.iou, c.base_iou
+
+
+@dataclasses.dataclass(frozen=True)
+class Calibration:
+    """What `calibrate` found. `settings` were fitted on every press and score `iou` on them
+    (`base_iou`: the configured settings). With `folds` >= 2, `held_out[i]` is press i's IoU
+    under the settings fitted on the other folds' presses alone (press i in fold i % folds),
+    and `base[i]` its IoU under the configured settings: the held-out mean estimates what the
+    calibration gives on presses it did not see, which a few presses can overfit."""
+
+    settings: ContactConfig
+    iou: float
+    base_iou: float
+    base: np.ndarray
+    held_out: np.ndarray | None = None
+    folds: int = 0
+
+
+def calibrate(
+    frames: list[np.ndarray],
+    reference: np.ndarray,
+    masks: list[np.ndarray],
+    base: ContactConfig | None = None,
+    grid: dict | None = None,
+    edge_grid: dict | None = None,
+    channel_grid: tuple | None = None,
+    folds: int = 5,
+) -> Calibration:
+    """`fit` on every press, and (`folds` >= 2, at most one fold a press) the same search
+    again without each fold, scored on the fold it left out. Every setting is scored once on
+    every press and the scores are shared by the searches, so the folds cost only the
+    settings the full search did not visit."""
+    s = _Search(frames, reference, masks, base or ContactConfig())
     grid = GRID if grid is None else grid
     edge_grid = EDGE_GRID if edge_grid is None else edge_grid
     channel_grid = CHANNEL_GRID if channel_grid is None else channel_grid
-    reference = prepare_reference(reference)
-    # the maps depend on the channel weights, the fine maps on those and the width alone
-    evidence: dict[tuple, tuple[list, float]] = {}
-    fine: dict[tuple[tuple, int], list] = {}
+    every = np.arange(len(frames))
+    best, best_iou = s.fit(every, grid, edge_grid, channel_grid)
+    k = min(folds, len(frames))
+    held = None
+    if k >= 2:
+        held = np.zeros(len(frames))
+        for f in range(k):
+            out = every % k == f
+            chosen, _ = s.fit(every[~out], grid, edge_grid, channel_grid)
+            held[out] = s.ious(chosen)[out]
+    base_ious = s.ious(s.base)
+    return Calibration(
+        best, best_iou, float(np.mean(base_ious)), base_ious, held, k if held is not None else 0
+    )
 
-    def maps_of(cfg: ContactConfig) -> tuple[list, float]:
+
+class _Search:
+    """The grid search of `calibrate`: IoU per press of any settings, memoised, and the staged
+    search for the best mean over a subset of the presses."""
+
+    def __init__(self, frames, reference, masks, base: ContactConfig):
+        self.frames, self.masks, self.base = frames, masks, base
+        self.reference = prepare_reference(reference)
+        # the maps depend on the channel weights, the fine maps on those and the width alone
+        self.evidence: dict[tuple, tuple[list, float]] = {}
+        self.fine: dict[tuple[tuple, int], list] = {}
+        self.labels: dict[tuple[int, int], list[np.ndarray]] = {}
+        self.memo: dict[ContactConfig, np.ndarray] = {}
+
+    def maps_of(self, cfg: ContactConfig) -> tuple[list, float]:
         w = cfg.channel_weights
-        if w not in evidence:
-            at = dataclasses.replace(base, channel_weights=w)
-            maps = [evidence_maps(f, reference, at) for f in frames]
-            evidence[w] = maps, min(noise_floor(tex, at) for tex, _ in maps)
-        return evidence[w]
+        if w not in self.evidence:
+            at = dataclasses.replace(self.base, channel_weights=w)
+            maps = [evidence_maps(f, self.reference, at) for f in self.frames]
+            self.evidence[w] = maps, min(noise_floor(tex, at) for tex, _ in maps)
+        return self.evidence[w]
 
-    def fine_maps(cfg: ContactConfig) -> list:
+    def fine_maps(self, cfg: ContactConfig) -> list:
         key = (cfg.channel_weights, cfg.edge_width)
-        if key not in fine:
-            at = dataclasses.replace(base, edge_width=key[1], channel_weights=key[0])
-            fine[key] = [edge_map(f, reference, at) for f in frames]
-        return fine[key]
+        if key not in self.fine:
+            at = dataclasses.replace(self.base, edge_width=key[1], channel_weights=key[0])
+            self.fine[key] = [edge_map(f, self.reference, at) for f in self.frames]
+        return self.fine[key]
 
-    labels: dict[tuple[int, int], list[np.ndarray]] = {}
-
-    def label(i: int, shape: tuple[int, int]) -> np.ndarray:
-        if shape not in labels:
-            labels[shape] = [
+    def label(self, i: int, shape: tuple[int, int]) -> np.ndarray:
+        if shape not in self.labels:
+            self.labels[shape] = [
                 cv2.resize(m.astype(np.uint8), shape[::-1], interpolation=cv2.INTER_AREA) > 0
-                for m in masks
+                for m in self.masks
             ]
-        return labels[shape][i]
+        return self.labels[shape][i]
 
-    def score(cfg: ContactConfig) -> float:
-        maps, floor = maps_of(cfg)
-        ious = []
-        for i, (t, s) in enumerate(maps):
-            m = detect(t, s, floor, cfg)[0]
-            if cfg.edge_width > 0:
-                m = refine_edges(m, fine_maps(cfg)[i], cfg)
-            ious.append(mask_iou(m > 0, label(i, m.shape)))
-        return float(np.mean(ious))
+    def ious(self, cfg: ContactConfig) -> np.ndarray:
+        if cfg not in self.memo:
+            maps, floor = self.maps_of(cfg)
+            out = []
+            for i, (t, sm) in enumerate(maps):
+                m = detect(t, sm, floor, cfg)[0]
+                if cfg.edge_width > 0:
+                    m = refine_edges(m, self.fine_maps(cfg)[i], cfg)
+                out.append(mask_iou(m > 0, self.label(i, m.shape)))
+            self.memo[cfg] = np.array(out, np.float64)
+        return self.memo[cfg]
 
-    def search(start: ContactConfig, start_iou: float, g: dict) -> tuple[ContactConfig, float]:
+    def score(self, cfg: ContactConfig, idx: np.ndarray) -> float:
+        return float(np.mean(self.ious(cfg)[idx]))
+
+    def search(self, start, start_iou, g: dict, idx) -> tuple[ContactConfig, float]:
         best, best_iou, seen = start, start_iou, set()
         keys = list(g)
         for values in itertools.product(*(g[k] for k in keys)):
@@ -288,28 +350,43 @@ def fit(
             if cfg in seen:
                 continue
             seen.add(cfg)
-            iou = score(cfg)
+            iou = self.score(cfg, idx)
             if iou > best_iou + 1e-9:
                 best, best_iou = cfg, iou
         return best, best_iou
 
-    base_iou = score(base)
-    best, best_iou = base, base_iou
-    if channel_grid:
-        best, best_iou = search(base, base_iou, {"channel_weights": tuple(channel_grid)})
-    best, best_iou = search(best, best_iou, grid)
-    if edge_grid:
-        best, best_iou = search(best, best_iou, edge_grid)
-    return best, best_iou, base_iou
+    def fit(self, idx, grid, edge_grid, channel_grid) -> tuple[ContactConfig, float]:
+        best, best_iou = self.base, self.score(self.base, idx)
+        if channel_grid:
+            best, best_iou = self.search(
+                best, best_iou, {"channel_weights": tuple(channel_grid)}, idx
+            )
+        best, best_iou = self.search(best, best_iou, grid, idx)
+        if edge_grid:
+            best, best_iou = self.search(best, best_iou, edge_grid, idx)
+        return best, best_iou
 
 
-def save(path: str | Path, cfg: ContactConfig, iou: float, base_iou: float, src: str) -> Path:
-    """The calibration file: `{"contact": {...}, "iou": ..., "default_iou": ..., "src": ...}`."""
+def save(
+    path: str | Path,
+    cfg: ContactConfig,
+    iou: float,
+    base_iou: float,
+    src: str,
+    held_out: dict | None = None,
+) -> Path:
+    """The calibration file, written atomically: `{"contact": {...}, "iou": ..., "default_iou":
+    ..., "src": ...}` and, where the presses were cross-validated, `"held_out": {...}` (the
+    held-out IoU and its comparison with the configured settings)."""
     path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+    except OSError as e:
+        raise TacMAEError(f"could not write {path}: {fs.reason(e)}") from e
     doc = {"contact": dataclasses.asdict(cfg), "iou": iou, "default_iou": base_iou, "src": src}
-    path.write_text(json.dumps(doc, indent=1) + "\n")
-    return path
+    if held_out is not None:
+        doc["held_out"] = held_out
+    return fs.write_text(path, json.dumps(doc, indent=1) + "\n")
 
 
 def with_contact(cfg: Config, path: str | Path) -> Config:
