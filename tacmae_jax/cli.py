@@ -273,15 +273,41 @@ def _add_prepare(sub: argparse._SubParsersAction) -> None:
 
 def _cmd_calibrate_contact(args: argparse.Namespace) -> int:
     from tacmae_jax.data import calibrate
+    from tacmae_jax.evaluation import stats
 
+    if args.folds < 0:
+        raise TacMAEError(f"--folds {args.folds}: give 0 (no cross-validation) or more")
     cfg = _data_config(args)
     frames, ref, masks = calibrate.read_folder(args.src)
-    best, iou, base_iou = calibrate.fit(frames, ref, masks, cfg.data.contact)
-    calibrate.save(args.out, best, iou, base_iou, str(args.src))
+    c = calibrate.calibrate(frames, ref, masks, cfg.data.contact, folds=args.folds)
+    held = None
+    if c.held_out is not None:
+        got, was = stats.mean_interval(c.held_out), stats.mean_interval(c.base)
+        d = stats.paired_mean_difference(c.held_out, c.base)
+        held = {
+            "folds": c.folds,
+            "iou": got["mean"],
+            "iou_ci": [got["lo"], got["hi"]],
+            "default_iou_ci": [was["lo"], was["hi"]],
+            "difference": d["diff"],
+            "difference_ci": [d["lo"], d["hi"]],
+            "verdict": d["verdict"],
+        }
+    calibrate.save(args.out, c.settings, c.iou, c.base_iou, str(args.src), held)
     changed = {
-        k: v for k, v in vars(best).items() if getattr(cfg.data.contact, k) != v
+        k: v for k, v in vars(c.settings).items() if getattr(cfg.data.contact, k) != v
     }
-    print(f"{len(frames)} labelled frames: mean IoU {iou:.3f} (configured settings {base_iou:.3f})")
+    print(f"{len(frames)} labelled frames: mean IoU {c.iou:.3f} "
+          f"(configured settings {c.base_iou:.3f})")
+    if held is not None:
+        print(f"held out ({c.folds} folds, each press scored by settings fitted without it): "
+              f"{got['mean']:.3f} [{got['lo']:.3f}, {got['hi']:.3f}] against "
+              f"{was['mean']:.3f} [{was['lo']:.3f}, {was['hi']:.3f}]: "
+              f"{d['diff']:+.3f} [{d['lo']:+.3f}, {d['hi']:+.3f}], {d['verdict']}")
+        if d["verdict"] != "holds":
+            how = "behind them" if d["verdict"] == "reversed" else "not resolved ahead of them"
+            print(f"tacmae: note: on presses it was not fitted on, the calibration is {how}: "
+                  "label more presses, or keep the configured settings", file=sys.stderr)
     print(f"changed: {changed or 'nothing'}; written to {args.out} (use: --contact {args.out})")
     return 0
 
@@ -293,6 +319,9 @@ def _add_calibrate_contact(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--src", required=True, help="folder: reference.png, frames, and circles.csv "
                    "(file,x,y,r px), circles.json or <frame>_mask.png")
     p.add_argument("--out", required=True, help="calibration JSON to write")
+    p.add_argument("--folds", type=int, default=5,
+                   help="cross-validate on this many folds of the presses (0 or 1: off; at most "
+                        "as many folds as presses)")
     p.set_defaults(func=_cmd_calibrate_contact)
 
 

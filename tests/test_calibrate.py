@@ -65,6 +65,50 @@ def test_round_trip_recovers_the_best_grid_point(folder, tmp_path):
     assert old.tex_rel == 0.0 and old.edge_width == 0  # ... and without the edge refinement
 
 
+def test_held_out_scores_are_fits_without_each_fold(folder):
+    # Each press's held-out IoU is its IoU under the settings fitted on the other folds alone:
+    # recomputed here fold by fold with the plain `fit` on the remaining presses (which
+    # measures their noise floor without the held-out ones: the same choice here) and the
+    # public per-frame detector at full size (hence the tolerance).
+    frames, ref, masks = calibrate.read_folder(folder)
+    c = calibrate.calibrate(frames, ref, masks, grid=GRID, edge_grid={}, channel_grid=(), folds=3)
+    assert c.folds == 3 and c.held_out.shape == c.base.shape == (6,)
+    assert (c.settings, c.iou, c.base_iou) == calibrate.fit(
+        frames, ref, masks, grid=GRID, edge_grid={}, channel_grid=()
+    )
+    floor = contact.event_floor(frames, ref, ContactConfig())
+    for f in range(3):
+        rest = [i for i in range(6) if i % 3 != f]
+        chosen, _, _ = calibrate.fit(
+            [frames[i] for i in rest], ref, [masks[i] for i in rest],
+            grid=GRID, edge_grid={}, channel_grid=(),
+        )
+        for i in (i for i in range(6) if i % 3 == f):
+            # the search measures every press against the floor of all of them (labels
+            # unused), so the held-out press is scored as the full search scores it
+            got = contact.mask_iou(contact.contact_mask(frames[i], ref, chosen, floor), masks[i])
+            assert c.held_out[i] == pytest.approx(got, abs=0.02), (f, i)
+    assert np.mean(c.base) == pytest.approx(c.base_iou)
+    # one press cannot be cross-validated
+    assert calibrate.calibrate(frames[:1], ref, masks[:1], grid=GRID, folds=5).held_out is None
+
+
+def test_cli_reports_the_held_out_iou(folder, tmp_path, capsys):
+    out = tmp_path / "contact.json"
+    assert main(["calibrate-contact", "--src", str(folder), "--out", str(out), "--folds", "3"]) == 0
+    printed = capsys.readouterr()
+    assert "held out (3 folds" in printed.out
+    held = json.loads(out.read_text())["held_out"]
+    assert held["folds"] == 3 and held["verdict"] in ("holds", "reversed", "unresolved")
+    lo, hi = held["iou_ci"]
+    assert lo <= held["iou"] <= hi and held["difference_ci"][0] <= held["difference"]
+    if held["verdict"] != "holds":
+        assert "label more presses" in printed.err
+    bad = ["calibrate-contact", "--src", str(folder), "--out", str(out), "--folds", "-1"]
+    assert main(bad) == 2
+    assert "--folds -1" in capsys.readouterr().err
+
+
 def test_mask_labels_read_like_circles(folder, tmp_path):
     frames, _, masks = calibrate.read_folder(folder)
     r = synth.Renderer(SynthConfig(calibration="gelsight", render_hw=(120, 160), render_batch=6))
