@@ -24,7 +24,7 @@ def folder(tmp_path_factory):
     return indenters.write_calibration_folder(tmp_path_factory.mktemp("cal"), r, n=6, seed=3)
 
 
-def test_round_trip_recovers_the_best_grid_point(folder, tmp_path):
+def test_round_trip_recovers_the_best_grid_point(folder, tmp_path, capsys):
     frames, ref, masks = calibrate.read_folder(folder)
     assert len(frames) == 6 and all(m.shape == frames[0].shape[:2] for m in masks)
     best, iou, base_iou = calibrate.fit(frames, ref, masks, grid=GRID)
@@ -46,10 +46,17 @@ def test_round_trip_recovers_the_best_grid_point(folder, tmp_path):
     ]
     assert score(best) >= max(scores) - 0.02, (score(best), max(scores))
 
-    # the CLI writes a file that prepare/synth read back
+    # the CLI writes a file that prepare/synth read back, with the held-out IoU
     out = tmp_path / "contact.json"
-    assert main(["calibrate-contact", "--src", str(folder), "--out", str(out)]) == 0
+    assert main(["calibrate-contact", "--src", str(folder), "--out", str(out), "--folds", "3"]) == 0
+    printed = capsys.readouterr()
+    assert "held out (3 folds" in printed.out
     doc = json.loads(out.read_text())
+    held = doc["held_out"]
+    assert held["folds"] == 3 and held["verdict"] in ("holds", "reversed", "unresolved")
+    assert held["iou_ci"][0] <= held["iou"] <= held["iou_ci"][1]
+    assert held["difference_ci"][0] <= held["difference"] <= held["difference_ci"][1]
+    assert ("label more presses" in printed.err) == (held["verdict"] != "holds")
     assert doc["iou"] >= doc["default_iou"] and set(doc["contact"]) == set(
         dataclasses.asdict(ContactConfig())
     )
@@ -93,20 +100,10 @@ def test_held_out_scores_are_fits_without_each_fold(folder):
     assert calibrate.calibrate(frames[:1], ref, masks[:1], grid=GRID, folds=5).held_out is None
 
 
-def test_cli_reports_the_held_out_iou(folder, tmp_path, capsys):
-    out = tmp_path / "contact.json"
-    assert main(["calibrate-contact", "--src", str(folder), "--out", str(out), "--folds", "3"]) == 0
-    printed = capsys.readouterr()
-    assert "held out (3 folds" in printed.out
-    held = json.loads(out.read_text())["held_out"]
-    assert held["folds"] == 3 and held["verdict"] in ("holds", "reversed", "unresolved")
-    lo, hi = held["iou_ci"]
-    assert lo <= held["iou"] <= hi and held["difference_ci"][0] <= held["difference"]
-    if held["verdict"] != "holds":
-        assert "label more presses" in printed.err
-    bad = ["calibrate-contact", "--src", str(folder), "--out", str(out), "--folds", "-1"]
-    assert main(bad) == 2
-    assert "--folds -1" in capsys.readouterr().err
+def test_cli_rejects_negative_folds(folder, tmp_path, capsys):
+    bad = ["calibrate-contact", "--src", str(folder), "--out", str(tmp_path / "c.json")]
+    assert main([*bad, "--folds", "-1"]) == 2
+    assert "--folds -1" in capsys.readouterr().err and not (tmp_path / "c.json").exists()
 
 
 def test_mask_labels_read_like_circles(folder, tmp_path):
