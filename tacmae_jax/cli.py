@@ -273,26 +273,13 @@ def _add_prepare(sub: argparse._SubParsersAction) -> None:
 
 def _cmd_calibrate_contact(args: argparse.Namespace) -> int:
     from tacmae_jax.data import calibrate
-    from tacmae_jax.evaluation import stats
 
     if args.folds < 0:
         raise TacMAEError(f"--folds {args.folds}: give 0 (no cross-validation) or more")
     cfg = _data_config(args)
     frames, ref, masks = calibrate.read_folder(args.src)
     c = calibrate.calibrate(frames, ref, masks, cfg.data.contact, folds=args.folds)
-    held = None
-    if c.held_out is not None:
-        got, was = stats.mean_interval(c.held_out), stats.mean_interval(c.base)
-        d = stats.paired_mean_difference(c.held_out, c.base)
-        held = {
-            "folds": c.folds,
-            "iou": got["mean"],
-            "iou_ci": [got["lo"], got["hi"]],
-            "default_iou_ci": [was["lo"], was["hi"]],
-            "difference": d["diff"],
-            "difference_ci": [d["lo"], d["hi"]],
-            "verdict": d["verdict"],
-        }
+    held = c.held_out_summary()
     calibrate.save(args.out, c.settings, c.iou, c.base_iou, str(args.src), held)
     changed = {
         k: v for k, v in vars(c.settings).items() if getattr(cfg.data.contact, k) != v
@@ -300,12 +287,13 @@ def _cmd_calibrate_contact(args: argparse.Namespace) -> int:
     print(f"{len(frames)} labelled frames: mean IoU {c.iou:.3f} "
           f"(configured settings {c.base_iou:.3f})")
     if held is not None:
+        ci, base, d = held["iou_ci"], held["default_iou_ci"], held["difference_ci"]
         print(f"held out ({c.folds} folds, each press scored by settings fitted without it): "
-              f"{got['mean']:.3f} [{got['lo']:.3f}, {got['hi']:.3f}] against "
-              f"{was['mean']:.3f} [{was['lo']:.3f}, {was['hi']:.3f}]: "
-              f"{d['diff']:+.3f} [{d['lo']:+.3f}, {d['hi']:+.3f}], {d['verdict']}")
-        if d["verdict"] != "holds":
-            how = "behind them" if d["verdict"] == "reversed" else "not resolved ahead of them"
+              f"{held['iou']:.3f} [{ci[0]:.3f}, {ci[1]:.3f}] against "
+              f"{held['default_iou']:.3f} [{base[0]:.3f}, {base[1]:.3f}]: "
+              f"{held['difference']:+.3f} [{d[0]:+.3f}, {d[1]:+.3f}], {held['verdict']}")
+        if held["verdict"] != "holds":
+            how = "behind them" if held["verdict"] == "reversed" else "not resolved ahead of them"
             print(f"tacmae: note: on presses it was not fitted on, the calibration is {how}: "
                   "label more presses, or keep the configured settings", file=sys.stderr)
     print(f"changed: {changed or 'nothing'}; written to {args.out} (use: --contact {args.out})")

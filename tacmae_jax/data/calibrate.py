@@ -26,7 +26,7 @@ import cv2
 import numpy as np
 
 from tacmae_jax import config as config_lib
-from tacmae_jax import fs
+from tacmae_jax import fs, intervals
 from tacmae_jax.config import Config, ContactConfig
 from tacmae_jax.data.contact import (
     detect,
@@ -247,6 +247,26 @@ class Calibration:
     base: np.ndarray
     held_out: np.ndarray | None = None
     folds: int = 0
+
+    def held_out_summary(self) -> dict | None:
+        """The held-out IoU and the configured settings' on the same presses, each with its
+        95% bootstrap interval over the presses, and their paired difference with its verdict
+        (`holds`: ahead on presses the fit did not see; `tacmae_jax.intervals`). None without
+        folds."""
+        if self.held_out is None:
+            return None
+        got, was = intervals.mean_interval(self.held_out), intervals.mean_interval(self.base)
+        d = intervals.paired_mean_difference(self.held_out, self.base)
+        return {
+            "folds": self.folds,
+            "iou": got["mean"],
+            "iou_ci": [got["lo"], got["hi"]],
+            "default_iou": was["mean"],
+            "default_iou_ci": [was["lo"], was["hi"]],
+            "difference": d["diff"],
+            "difference_ci": [d["lo"], d["hi"]],
+            "verdict": d["verdict"],
+        }
 
 
 def calibrate(
