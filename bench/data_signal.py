@@ -25,11 +25,13 @@ def markdown(report: dict) -> str:
         f"(chance {100 * report['chance']:.1f}%).",
         f"Features: {report['features']}; classifier: {report['classifier']}.",
         "",
-        "| trained on | tested on | accuracy | train frames | test frames |",
-        "|---|---|---|---|---|",
+        "| trained on | tested on | accuracy | 95% interval (test presses) | train frames "
+        "| test frames |",
+        "|---|---|---|---|---|---|",
     ]
     lines += [
         f"| {p['train']}-train | {p['test']}-test | {100 * p['accuracy']:.1f}% "
+        f"| [{100 * p['accuracy_ci'][0]:.1f}, {100 * p['accuracy_ci'][1]:.1f}] "
         f"| {p['n_train']} | {p['n_test']} |"
         for p in report["pairs"]
     ]

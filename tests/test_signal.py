@@ -82,6 +82,8 @@ def test_report_on_the_tiny_data_set(tiny_data_dir, tmp_path):
     for p in r["pairs"]:
         assert p["n_train"] > 0 and p["n_test"] > 0
         assert 0.0 <= p["accuracy"] <= 1.0
+        lo, hi = p["accuracy_ci"]  # over the test presses, whose frames are drawn together
+        assert lo <= p["accuracy"] <= hi
     line = signal.describe_signal(r)
     assert line.startswith("signal") and line.count("%") == 4
     json.dumps(r)  # the bench script writes it as JSON

@@ -18,6 +18,7 @@ from pathlib import Path
 
 import numpy as np
 
+from tacmae_jax import intervals
 from tacmae_jax.data.dataset import Dataset, load_dataset
 
 RADIAL_BINS = 12  # equal-width rings from DC (excluded) to the Nyquist frequency
@@ -111,11 +112,11 @@ def accuracy(clf: LinearClassifier, x: np.ndarray, y: np.ndarray) -> float:
     return float(np.mean(clf.predict(x) == np.asarray(y))) if len(y) else float("nan")
 
 
-def _features(ds: Dataset) -> tuple[np.ndarray, np.ndarray]:
+def _features(ds: Dataset) -> tuple[np.ndarray, np.ndarray, list[str]]:
     if len(ds) == 0:
-        return np.zeros((0, RADIAL_BINS * ANGULAR_BINS)), np.zeros(0, np.int64)
+        return np.zeros((0, RADIAL_BINS * ANGULAR_BINS)), np.zeros(0, np.int64), []
     diff = ds.images().astype(np.float32) - ds.references().astype(np.float32)
-    return texture_features(diff / 255.0), ds.labels
+    return texture_features(diff / 255.0), ds.labels, ds.event_ids
 
 
 # (train role, test role) pairs of the report, in its order
@@ -124,7 +125,9 @@ PAIRS = (("adequate", "adequate"), ("adequate", "partial"), ("partial", "partial
 
 def signal_report(path: str | Path) -> dict:
     """Accuracy of the fixed classifier, trained on each train split and tested on each test
-    split of `PAIRS`: `{"pairs": [{"train", "test", "accuracy", "n_train", "n_test"}], ...}`."""
+    split of `PAIRS`: `{"pairs": [{"train", "test", "accuracy", "accuracy_ci", "n_train",
+    "n_test"}], ...}`; `accuracy_ci` is its 95% bootstrap interval over the test presses (a
+    press's frames drawn together: `intervals.mean_interval`)."""
     ds = load_dataset(path)
     feats = {
         (role, split): _features(ds.select(role=role, split=split))
@@ -133,19 +136,21 @@ def signal_report(path: str | Path) -> dict:
     }
     pairs, fitted = [], {}
     for train_role, test_role in PAIRS:
-        xtr, ytr = feats[(train_role, "train")]
-        xte, yte = feats[(test_role, "test")]
-        if len(ytr) == 0 or len(yte) == 0:
-            acc = float("nan")
-        else:
+        xtr, ytr, _ = feats[(train_role, "train")]
+        xte, yte, events = feats[(test_role, "test")]
+        acc, ci = float("nan"), [float("nan"), float("nan")]
+        if len(ytr) and len(yte):
             if train_role not in fitted:
                 fitted[train_role] = fit_linear(xtr, ytr, ds.num_classes)
-            acc = accuracy(fitted[train_role], xte, yte)
+            correct = fitted[train_role].predict(xte) == np.asarray(yte)
+            r = intervals.mean_interval(correct, events)
+            acc, ci = float(np.mean(correct)), [r["lo"], r["hi"]]
         pairs.append(
             {
                 "train": train_role,
                 "test": test_role,
                 "accuracy": acc,
+                "accuracy_ci": ci,
                 "n_train": len(ytr),
                 "n_test": len(yte),
             }
@@ -162,8 +167,12 @@ def signal_report(path: str | Path) -> dict:
 
 def describe_signal(report: dict) -> str:
     """One line: the report's accuracies (for `tacmae synth`)."""
+    def interval(p: dict) -> str:
+        lo, hi = p.get("accuracy_ci", (float("nan"),) * 2)
+        return "" if np.isnan(lo) else f" [{100 * lo:.1f}, {100 * hi:.1f}]"
+
     parts = [
-        f"{p['train']}-train -> {p['test']}-test {100 * p['accuracy']:.1f}%"
+        f"{p['train']}-train -> {p['test']}-test {100 * p['accuracy']:.1f}%{interval(p)}"
         for p in report["pairs"]
     ]
     return (
