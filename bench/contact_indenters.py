@@ -15,7 +15,7 @@ presses with true contact >= half its low end); `--jpeg`, `--gradient`, `--vigne
 calibration (`sim.indenters.Conditions`).
 
 Each mean IoU (per kind, and `all` over every press) comes with its 95% bootstrap interval
-over the presses (`<kind>_ci`, `evaluation.stats.mean_interval`), the number of presses it
+over the presses (`<kind>_ci`, `intervals.mean_interval`), the number of presses it
 holds (`<kind>_n`) and its verdict against the issue's target (`--target`, IoU 0.85): `meets`
 when the interval lies at or above it, `misses` when below, `unresolved` otherwise.
 """
@@ -26,9 +26,9 @@ import argparse
 import sys
 import time
 
+from tacmae_jax import intervals
 from tacmae_jax.benchmark.report import row_line, write_json
 from tacmae_jax.config import Config
-from tacmae_jax.evaluation import stats
 from tacmae_jax.sim import indenters
 
 
@@ -37,11 +37,11 @@ def summarise(ious: dict[str, list[float]], false: list[float], target: float) -
     against `target`; the largest fraction detected on a no-contact frame."""
     row: dict = {}
     for kind, values in [*ious.items(), ("all", [x for v in ious.values() for x in v])]:
-        ci = stats.mean_interval(values)
+        ci = intervals.mean_interval(values)
         row[kind] = round(ci["mean"], 3)
         row[f"{kind}_ci"] = [round(ci["lo"], 3), round(ci["hi"], 3)]
         row[f"{kind}_n"] = ci["n"]
-        row[f"{kind}_vs_target"] = stats.against_target(ci["lo"], ci["hi"], target)
+        row[f"{kind}_vs_target"] = intervals.against_target(ci["lo"], ci["hi"], target)
     row["no_contact_max"] = max([0.0, *false])
     return row
 

@@ -15,7 +15,7 @@ grey levels, opening, the largest contour filled: the simplest thing a user woul
 threshold 15 grey levels) and, unless `--no-calibrate`, the detector calibrated on the even
 half (`data.calibrate.fit`, as `tacmae calibrate-contact` does) and scored on the odd half.
 Each mean IoU comes with its 95% bootstrap interval over the presses (`iou_ci`,
-`evaluation.stats.mean_interval`), and a row per sensor gives the paired difference of the
+`intervals.mean_interval`), and a row per sensor gives the paired difference of the
 defaults against the fixed threshold on the same presses, with its verdict (`holds` when the
 interval lies above 0).
 """
@@ -30,10 +30,10 @@ import time
 import cv2
 import numpy as np
 
+from tacmae_jax import intervals
 from tacmae_jax.benchmark.report import row_line, write_json
 from tacmae_jax.config import Config
 from tacmae_jax.data import calibrate, contact, real_presses
-from tacmae_jax.evaluation import stats
 
 
 def fixed_threshold(frame: np.ndarray, reference: np.ndarray, grey: float = 15.0) -> np.ndarray:
@@ -57,7 +57,7 @@ def ious(masks, truth: np.ndarray, idx: np.ndarray) -> np.ndarray:
 def score(masks, truth: np.ndarray, idx: np.ndarray) -> dict:
     """Mean IoU of `masks[idx]` against `truth[idx]` with its interval over the presses, and
     the mean fraction error."""
-    ci = stats.mean_interval(ious(masks, truth, idx))
+    ci = intervals.mean_interval(ious(masks, truth, idx))
     err = [abs(float(masks[i].mean() - truth[i].mean())) for i in idx]
     return {
         "iou": ci["mean"],
@@ -69,8 +69,8 @@ def score(masks, truth: np.ndarray, idx: np.ndarray) -> dict:
 
 def versus(masks_a, masks_b, truth: np.ndarray, idx: np.ndarray) -> dict:
     """IoU of `masks_a` minus that of `masks_b` on the same presses: the paired difference,
-    its interval and verdict (`stats.paired_mean_difference`)."""
-    d = stats.paired_mean_difference(ious(masks_a, truth, idx), ious(masks_b, truth, idx))
+    its interval and verdict (`intervals.paired_mean_difference`)."""
+    d = intervals.paired_mean_difference(ious(masks_a, truth, idx), ious(masks_b, truth, idx))
     return {
         "iou_diff": round(d["diff"], 3),
         "iou_diff_ci": [round(d["lo"], 3), round(d["hi"], 3)],

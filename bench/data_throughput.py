@@ -10,7 +10,7 @@
 Writes nothing into the repository unless --out is given (temporary data go to /tmp).
 The contact rows give each mean with its 95% bootstrap interval over presses (a press's
 frames share its reference, noise floor and fabric, so they are resampled together:
-`evaluation.stats.mean_interval`) and its verdict against the issue's fabric targets, IoU
+`intervals.mean_interval`) and its verdict against the issue's fabric targets, IoU
 >= 0.85 and fraction error <= 0.05 (`meets`, `misses` or `unresolved`).
 """
 
@@ -27,10 +27,9 @@ from pathlib import Path
 import numpy as np
 
 from tacmae_jax import config as config_lib
-from tacmae_jax import data, sim
+from tacmae_jax import data, intervals, sim
 from tacmae_jax.benchmark.report import write_json
 from tacmae_jax.data.writer import DatasetWriter, field_window
-from tacmae_jax.evaluation import stats
 from tacmae_jax.sim import synth
 
 
@@ -152,8 +151,8 @@ def bench_contact(
         r = data.contact.frame_scores(
             np.array(frames), np.array(refs), np.array(truth), c.data.contact
         )
-        iou = stats.mean_interval(r["iou"], r["press"])
-        err = stats.mean_interval(r["error"], r["press"])
+        iou = intervals.mean_interval(r["iou"], r["press"])
+        err = intervals.mean_interval(r["error"], r["press"])
         row = {"calibration": calibration, "contrast": float(contrast)}
         out.append(
             {
@@ -161,10 +160,10 @@ def bench_contact(
                 "events": classes * events,
                 "iou": iou["mean"],
                 "iou_ci": [round(iou["lo"], 3), round(iou["hi"], 3)],
-                "iou_vs_0.85": stats.against_target(iou["lo"], iou["hi"], 0.85),
+                "iou_vs_0.85": intervals.against_target(iou["lo"], iou["hi"], 0.85),
                 "mae": err["mean"],
                 "mae_ci": [round(err["lo"], 3), round(err["hi"], 3)],
-                "mae_vs_0.05": stats.against_target(err["lo"], err["hi"], 0.05, False),
+                "mae_vs_0.05": intervals.against_target(err["lo"], err["hi"], 0.05, False),
                 "frames": iou["n"],
                 "presses": iou["clusters"],
             }

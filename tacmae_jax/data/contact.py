@@ -677,7 +677,7 @@ def frame_scores(
 ) -> dict[str, np.ndarray]:
     """Per frame with true contact >= `min_true` (in input order): `{"iou", "error" (|detected
     - true| fraction), "press" (the index of the frame's press, for intervals that resample
-    presses, not frames: `evaluation.stats.mean_interval`), "index" (the frame's)}`. The
+    presses, not frames: `intervals.mean_interval`), "index" (the frame's)}`. The
     inputs and the detection are `evaluate`'s."""
     cfg = cfg or ContactConfig()
     presses: dict[bytes, list[int]] = {}
