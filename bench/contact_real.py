@@ -17,7 +17,8 @@ half (`data.calibrate.fit`, as `tacmae calibrate-contact` does) and scored on th
 Each mean IoU comes with its 95% bootstrap interval over the presses (`iou_ci`,
 `intervals.mean_interval`), and a row per sensor gives the paired difference of the
 defaults against the fixed threshold on the same presses, with its verdict (`holds` when the
-interval lies above 0).
+interval lies above 0), and, where it calibrates, one of the calibrated settings against the
+defaults on the odd presses.
 """
 
 from __future__ import annotations
@@ -129,6 +130,14 @@ def bench_sensor(sensor: str, cfg, calibrated: bool) -> list[dict]:
                 "changed": {
                     k: v for k, v in dataclasses.asdict(fitted).items() if getattr(cfg, k) != v
                 },
+            }
+        )
+        rows.append(
+            {
+                "sensor": sensor,
+                "detector": "calibrated on even - defaults",
+                "presses": "odd",
+                **versus(cal, det, truth, odd),
             }
         )
     return rows
