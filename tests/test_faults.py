@@ -737,6 +737,32 @@ def test_orbax_background_write_errors_are_left_to_the_one_line_report():
             task,
         )
     )
+    # a failed restore's read task: asyncio's own wrapper around a tensorstore future, whose
+    # exception alone names tensorstore (seen in CI: one such record broke the one-line error)
+    read = (
+        "<Task finished name='Task-278' coro=<_wrap_awaitable() defined at /py/asyncio/tasks.py"
+        ":687> exception=ValueError('DATA_LOSS: Error opening \"zarr\" driver: ... "
+        "[tensorstore_spec=\\'{...}\\']')>"
+    )
+    lost = "Task exception was never retrieved\nfuture: %s"
+    assert not f.filter(record("asyncio", "/py/asyncio/base_events.py", lost, read))
+    # ... or whose traceback passes through orbax's code
+    def raised_in(filename):
+        namespace = {}
+        code = compile("def read():\n    raise ValueError('DATA_LOSS')\n", filename, "exec")
+        exec(code, namespace)
+        try:
+            namespace["read"]()
+        except ValueError as e:
+            return e
+    exc = raised_in("/x/site-packages/orbax/checkpoint/_src/serialization/serialization.py")
+    r = record("asyncio", "/py/asyncio/base_events.py", lost, "<Task wrapped>")
+    r.exc_info = (type(exc), exc, exc.__traceback__)
+    assert not f.filter(r)
+    mine = raised_in("/x/my_robot/driver.py")
+    r = record("asyncio", "/py/asyncio/base_events.py", lost, "<Task wrapped>")
+    r.exc_info = (type(mine), mine, mine.__traceback__)
+    assert f.filter(r)
     # everything else still reaches the log
     assert f.filter(record("absl", orbax_py, "Saving checkpoint at step %d", 3))
     assert f.filter(

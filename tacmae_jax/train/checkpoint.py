@@ -58,7 +58,28 @@ class OrbaxWriteErrors(logging.Filter):
         ):
             return False
         lost_task = record.name == "asyncio" and "never retrieved" in text
-        return not (lost_task and "orbax" in record.getMessage())
+        return not (lost_task and _from_checkpoint_io(record))
+
+
+_CHECKPOINT_IO = ("orbax", "tensorstore")
+
+
+def _from_checkpoint_io(record: logging.LogRecord) -> bool:
+    """Whether a lost asyncio task's record is orbax's: its task or exception names orbax or
+    tensorstore, or the exception's traceback passes through their code. A failed restore's
+    read task is asyncio's own `_wrap_awaitable` around a tensorstore future, so only its
+    exception (`DATA_LOSS: Error opening "zarr" driver ... tensorstore_spec=...`) or its
+    traceback tells whose it is."""
+    message = record.getMessage()
+    if any(name in message for name in _CHECKPOINT_IO):
+        return True
+    exc = record.exc_info[1] if record.exc_info else None
+    tb = exc.__traceback__ if exc is not None else None
+    while tb is not None:
+        if any(name in tb.tb_frame.f_code.co_filename for name in _CHECKPOINT_IO):
+            return True
+        tb = tb.tb_next
+    return False
 
 
 def closed_loop_reports(previous):
