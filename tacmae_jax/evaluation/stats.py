@@ -87,4 +87,3 @@ def paired_difference(
         "verdict": verdict(lo, hi),
         "paired_seeds": paired,
     }
-
