@@ -785,3 +785,21 @@ def test_constant_frame_is_a_one_line_error(tmp_path, capsys):
     _imwrite(src / "denim" / "press1" / "003.png", np.zeros((*HW, 3), np.uint8))
     err = _assert_failed(tmp_path, capsys, _prepare(src, tmp_path / "ds"), "press1")
     assert "black" in err
+
+
+def test_a_cut_image_of_a_data_set_is_one_line_and_opencv_stays_quiet(
+    tmp_path, tiny_data_dir, capfd
+):
+    # A frame cut short (a copy interrupted) is refused by name before OpenCV decodes it:
+    # OpenCV would log its own "[ERROR] ... IHDR" line on the process's stderr beside ours.
+    import shutil
+
+    ds = shutil.copytree(tiny_data_dir, tmp_path / "ds")
+    first = next(csv.DictReader((ds / "manifest.csv").open()))
+    frame = ds / first["path"]
+    frame.write_bytes(frame.read_bytes()[:40])
+    capfd.readouterr()
+    with pytest.raises(TacMAEError, match=r"\.png: truncated or not a PNG file") as e:
+        data.load_dataset(ds).images()
+    assert first["path"] in str(e.value) and "\n" not in str(e.value)
+    assert capfd.readouterr().err == ""

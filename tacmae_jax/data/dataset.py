@@ -53,10 +53,26 @@ SPLITS = ("train", "val", "test")
 NORMALIZE = ("raw", "diff")
 
 
+PNG_START = b"\x89PNG\r\n\x1a\n"
+PNG_END = b"\x00\x00\x00\x00IEND\xaeB`\x82"  # every PNG ends with this empty IEND chunk
+
+
+def png_whole(data: bytes) -> bool:
+    """Whether `data` starts and ends as a PNG file does (a cut one lacks its IEND chunk)."""
+    return data[:8] == PNG_START and data.endswith(PNG_END)
+
+
 def read_png(path: Path, shape: tuple[int, int, int]) -> np.ndarray:
-    """A stored image as uint8 `[H, W, C]` (RGB or gray), checked against `shape`."""
+    """A stored image as uint8 `[H, W, C]` (RGB or gray), checked against `shape`. A cut or
+    foreign file is refused before OpenCV decodes it (it would log its own error too)."""
     flag = cv2.IMREAD_GRAYSCALE if shape[2] == 1 else cv2.IMREAD_COLOR
-    img = cv2.imread(str(path), flag)
+    try:
+        data = path.read_bytes()
+    except OSError as e:
+        raise TacMAEError(f"{path}: cannot be read ({e.strerror})") from e
+    if not png_whole(data):
+        raise TacMAEError(f"{path}: truncated or not a PNG file")
+    img = cv2.imdecode(np.frombuffer(data, np.uint8), flag)
     if img is None:
         raise TacMAEError(f"{path}: cannot be read as an image")
     img = img[..., None] if img.ndim == 2 else cv2.cvtColor(img, cv2.COLOR_BGR2RGB)

@@ -43,6 +43,7 @@ from tqdm import tqdm
 
 from tacmae_jax.config import Config
 from tacmae_jax.data.contact import event_contact, evidence_maps, noise_floor, prepare_reference
+from tacmae_jax.data.dataset import png_whole
 from tacmae_jax.data.writer import DatasetWriter, field_window
 from tacmae_jax.errors import TacMAEError
 
@@ -57,7 +58,6 @@ GELFABRIC = re.compile(
     r"^F(?P<fabric>\d+)_(?P<kind>flat|fold|rand2)_(?P<frame>\d+)_(?P<date>.+)\.jpe?g$", re.I
 )
 _PLACEMENT = {"flat": "flat", "fold": "fold", "rand2": "random"}
-_PNG_END = b"\x00\x00\x00\x00IEND\xaeB`\x82"
 # folders an operating system or archiver adds beside recordings (a zip made on macOS holds a
 # `__MACOSX/` tree of `._name` resource forks)
 _SYSTEM_DIRS = ("__macosx", "$recycle.bin", "system volume information")
@@ -95,7 +95,7 @@ def read_image(path: Path) -> np.ndarray:
     ext = path.suffix.lower()
     if ext in (".jpg", ".jpeg") and (data[:2] != b"\xff\xd8" or b"\xff\xd9" not in data[-64:]):
         raise TacMAEError(f"{path}: truncated or not a JPEG file")
-    if ext == ".png" and (data[:8] != b"\x89PNG\r\n\x1a\n" or not data.endswith(_PNG_END)):
+    if ext == ".png" and not png_whole(data):
         raise TacMAEError(f"{path}: truncated or not a PNG file")
     img = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR | cv2.IMREAD_ANYDEPTH)
     if img is None:
