@@ -272,6 +272,8 @@ def _add_prepare(sub: argparse._SubParsersAction) -> None:
 
 
 def _cmd_calibrate_contact(args: argparse.Namespace) -> int:
+    import numpy as np
+
     from tacmae_jax.data import calibrate
 
     if args.folds < 0:
@@ -286,6 +288,11 @@ def _cmd_calibrate_contact(args: argparse.Namespace) -> int:
     }
     print(f"{len(frames)} labelled frames: mean IoU {c.iou:.3f} "
           f"(configured settings {c.base_iou:.3f})")
+    if "slope_balance" in changed:
+        gain = float(np.linalg.eigvalsh(np.reshape(c.settings.slope_balance, (3, 3))).max())
+        print(f"slope balance: the sensor shades slopes along its weak direction {gain:.2f}x "
+              "weaker than along its strong one; evened out (data.contact.slope_balance)")
+        changed["slope_balance"] = "3x3 matrix (in the file)"
     if held is not None:
         ci, base, d = held["iou_ci"], held["default_iou_ci"], held["difference_ci"]
         print(f"held out ({c.folds} folds, each press scored by settings fitted without it): "

@@ -153,6 +153,12 @@ class ContactConfig:
     # or camera gains leave the slope of one direction in one weak channel shades a contact
     # anisotropically; calibration can weight that channel up. Ignored for other channel counts
     channel_weights: tuple[float, float, float] = (1.0, 1.0, 1.0)
+    # the sensor's colour response evened out across slope directions: a 3x3 matrix (9 floats,
+    # row-major) applied to each pixel's RGB difference before any map is made. A GelSight
+    # whose LEDs shade slopes facing one way weakly (the Mini's left and right) reads a ball's
+    # contact as a peanut; `tacmae calibrate-contact` estimates the matrix from its ball presses
+    # (`contact.slope_balance`). Empty: none (the frames' own colours). RGB frames only
+    slope_balance: tuple[float, ...] = ()
 
 
 @dataclasses.dataclass(frozen=True)
@@ -437,6 +443,12 @@ def _validate_data(d: DataConfig) -> None:
     if len(w) != 3 or min(w) < 0 or sum(w) <= 0:
         raise TacMAEError(
             f"data.contact.channel_weights: three weights >= 0 (R, G, B), not all 0; got {w}"
+        )
+    b = tuple(c.slope_balance)
+    if b and (len(b) != 9 or not all(math.isfinite(v) for v in b)):
+        raise TacMAEError(
+            "data.contact.slope_balance: empty (none) or a 3x3 matrix as 9 finite numbers "
+            f"(row-major, as tacmae calibrate-contact writes it); got {len(b)} values"
         )
     if not 0 < c.floor_quantile < 1 or c.min_floor <= 0:
         raise TacMAEError("data.contact: floor_quantile in (0, 1), min_floor > 0")

@@ -76,23 +76,26 @@ def test_held_out_scores_are_fits_without_each_fold(folder):
     # Each press's held-out IoU is its IoU under the settings fitted on the other folds alone:
     # recomputed here fold by fold with the plain `fit` on the remaining presses (which
     # measures their noise floor without the held-out ones: the same choice here) and the
-    # public per-frame detector at full size (hence the tolerance).
+    # public per-frame detector at full size (hence the tolerance). The slope balance, which
+    # reads no label, is estimated once from every frame; each fold chooses it or not.
     frames, ref, masks = calibrate.read_folder(folder)
     c = calibrate.calibrate(frames, ref, masks, grid=GRID, edge_grid={}, channel_grid=(), folds=3)
     assert c.folds == 3 and c.held_out.shape == c.base.shape == (6,)
     assert (c.settings, c.iou, c.base_iou) == calibrate.fit(
         frames, ref, masks, grid=GRID, edge_grid={}, channel_grid=()
     )
-    floor = contact.event_floor(frames, ref, ContactConfig())
+    balance = contact.slope_balance(frames, ref)
+    assert len(balance) == 9
     for f in range(3):
         rest = [i for i in range(6) if i % 3 != f]
         chosen, _, _ = calibrate.fit(
             [frames[i] for i in rest], ref, [masks[i] for i in rest],
-            grid=GRID, edge_grid={}, channel_grid=(),
+            grid=GRID, edge_grid={}, channel_grid=(), balance=balance,
         )
+        # the search measures every press against the floor of all of them (labels unused;
+        # on the maps of the chosen balance), so the held-out press is scored as it scores it
+        floor = contact.event_floor(frames, ref, chosen)
         for i in (i for i in range(6) if i % 3 == f):
-            # the search measures every press against the floor of all of them (labels
-            # unused), so the held-out press is scored as the full search scores it
             got = contact.mask_iou(contact.contact_mask(frames[i], ref, chosen, floor), masks[i])
             assert c.held_out[i] == pytest.approx(got, abs=0.02), (f, i)
     assert np.mean(c.base) == pytest.approx(c.base_iou)

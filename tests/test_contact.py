@@ -582,3 +582,67 @@ def test_frame_scores_are_the_values_behind_evaluate():
     assert r["frames"] == 4
     assert r["iou"] == pytest.approx(s["iou"].mean())
     assert r["mae"] == pytest.approx(s["error"].mean())
+
+
+def _ball_presses(gains, n=6, seed=0, hw=(120, 160)):
+    """A sensor whose colour change is `J @ slope`: slopes along x shade along `U1` with gain
+    `gains[0]`, slopes along y along `U2` with `gains[1]`; `n` presses of balls of radius 12-20
+    px on a lit, noisy reference (float frames in [0, 1]) and the sensor's matrix `J [3, 2]`."""
+    rng = np.random.default_rng(seed)
+    h, w = hw
+    j = np.stack([_U1 * gains[0], _U2 * gains[1]], 1)
+    ys, xs = np.mgrid[0:h, 0:w].astype(np.float64)
+    lit = 0.45 + 0.1 * (xs / w)[..., None] * np.array([1.0, 0.8, 0.6])
+    ref = (lit + rng.normal(0, 0.004, (h, w, 3))).astype(np.float32)
+    frames = []
+    for _ in range(n):
+        cx, cy, r = rng.uniform(50, 110), rng.uniform(40, 80), rng.uniform(12, 20)
+        z = np.sqrt(np.maximum(r * r - (xs - cx) ** 2 - (ys - cy) ** 2, 0))
+        gy, gx = (np.clip(g, -3, 3) for g in np.gradient(z))
+        f = ref + 0.05 * (np.stack([gx, gy], -1) @ j.T) + rng.normal(0, 0.004, (h, w, 3))
+        frames.append(np.clip(f, 0, 1).astype(np.float32))
+    return frames, ref, j
+
+
+_U1 = np.array([0.8, 0.0, -0.6])  # red against blue: a GelSight Mini's vertical slopes
+_U2 = np.array([0.0, 1.0, 0.0])  # green alone: its horizontal ones
+
+
+def test_slope_balance_evens_out_a_sensor_that_shades_one_way_weakly():
+    # Slopes along y shade 2.5x weaker than along x. Estimated from the ball presses alone (no
+    # labels), the matrix leaves the strong direction as it is and raises the weak one, so a
+    # unit slope shades alike either way (within the estimate's few percent: it reads the
+    # strongly shaded pixels, where the strong direction is over-represented).
+    frames, ref, j = _ball_presses((1.0, 0.4))
+    m = np.reshape(contact.slope_balance(frames, ref), (3, 3))
+    np.testing.assert_allclose(m, m.T, atol=1e-3)
+    np.testing.assert_allclose(m @ _U1, _U1, atol=0.02)
+    x, y = np.linalg.norm(m @ j, axis=0)
+    assert x == pytest.approx(1.0, abs=0.02) and y == pytest.approx(1.0, rel=0.1), (x, y)
+    # an even sensor is left (nearly) alone, and frames without contact give no estimate
+    frames, ref, _ = _ball_presses((1.0, 1.0), seed=1)
+    m = np.reshape(contact.slope_balance(frames, ref), (3, 3))
+    np.testing.assert_allclose(m, np.eye(3), atol=0.1)
+    assert contact.slope_balance([ref + np.float32(0.002)] * 3, ref) == ()
+
+
+def test_a_slope_balance_changes_only_what_it_maps():
+    # The identity leaves every map as it was, bit for bit; a real balance shades the weak
+    # direction up; grey frames have no colour to balance: a one-line error, as is a matrix
+    # of the wrong size.
+    frames, ref, _ = _ball_presses((1.0, 0.4), n=1)
+    eye = tuple(float(v) for v in np.eye(3).reshape(-1))
+    plain = contact.evidence_maps(frames[0], ref)
+    same = contact.evidence_maps(frames[0], ref, ContactConfig(slope_balance=eye))
+    for a, b in zip(plain, same, strict=True):
+        np.testing.assert_array_equal(a, b)
+    b = contact.slope_balance(*_ball_presses((1.0, 0.4))[:2])
+    up = contact.evidence_maps(frames[0], ref, ContactConfig(slope_balance=b))
+    assert up[1].max() > plain[1].max()
+    grey = frames[0][..., :1]
+    with pytest.raises(TacMAEError, match="slope_balance is a colour matrix for RGB frames"):
+        contact.contact_mask(grey, ref[..., :1], ContactConfig(slope_balance=b))
+    cd = config_lib.default_configdict()
+    cd.data.contact.slope_balance = (1.0,) * 8
+    with pytest.raises(TacMAEError, match="slope_balance: empty .* got 8 values"):
+        config_lib.from_configdict(cd)

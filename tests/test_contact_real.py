@@ -7,6 +7,7 @@ import dataclasses
 import numpy as np
 import pytest
 
+from tacmae_jax import intervals
 from tacmae_jax.config import ContactConfig
 from tacmae_jax.data import calibrate, contact, real_presses
 from tacmae_jax.errors import TacMAEError
@@ -86,6 +87,25 @@ def test_the_blob_edge_is_what_the_flat_gel_needs():
     iou = lambda ms: np.mean([contact.mask_iou(m, truth[i]) for m, i in zip(ms, idx)])  # noqa: E731
     assert iou(with_blob) > iou(without) + 0.05
     assert np.mean([m.mean() for m in with_blob]) > np.mean([m.mean() for m in without])
+
+
+def test_the_sensors_slope_balance_holds_on_presses_it_was_not_estimated_on(presses):
+    # Estimated from the even presses' frames (no labels), the balance lifts the odd presses'
+    # IoU beyond the press-to-press spread on both sensors: the Mini shades horizontal slopes
+    # in green alone, 2.3x weaker than vertical ones in red and blue; the domed gel's weak
+    # direction (1.3x) mixes green and blue (measured: +0.016 [+0.011, +0.022] domed,
+    # +0.039 [+0.019, +0.058] flat, with the rest of the settings at their defaults).
+    even, odd = presses.halves()
+    b = contact.slope_balance(presses.frames[even], presses.reference)
+    gain = np.linalg.eigvalsh(np.reshape(b, (3, 3))).max()
+    assert {"gelsight": 1.1, "gelsight_mini": 1.8}[presses.sensor] < gain < 3.0, gain
+    truth, ref = presses.masks(), contact.prepare_reference(presses.reference)
+    balanced = ContactConfig(slope_balance=b)
+    iou = lambda cfg: [  # noqa: E731
+        contact.mask_iou(contact.contact_mask(presses.frames[i], ref, cfg), truth[i]) for i in odd
+    ]
+    d = intervals.paired_mean_difference(iou(balanced), iou(ContactConfig()))
+    assert d["verdict"] == "holds", d
 
 
 def test_calibrate_contact_on_real_presses(tmp_path):

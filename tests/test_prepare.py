@@ -167,3 +167,14 @@ def test_ensure_dataset_reuses_given_and_synthesized(tiny_cfg, tiny_data_dir, tm
     other = config_lib.replace(small, data={"synth": dataclasses.replace(small.data.synth, seed=5)})
     sim.ensure_dataset(other, tmp_path / "run", progress=False)
     assert os.stat(path / "dataset.json").st_mtime_ns != stamp  # settings changed: remade
+
+
+def test_a_data_set_records_a_slope_balance_only_where_there_is_one(tiny_cfg):
+    # Without a balance the detector runs as before the setting existed: the recorded settings
+    # leave it out, so data sets written then are still reused. With one, it is recorded.
+    assert "slope_balance" not in writer.data_settings(tiny_cfg, "synth")["contact"]
+    b = tuple(float(v) for v in np.diag([1.0, 2.0, 1.0]).reshape(-1))
+    cfg = config_lib.replace(
+        tiny_cfg, data={"contact": dataclasses.replace(tiny_cfg.data.contact, slope_balance=b)}
+    )
+    assert writer.data_settings(cfg, "synth")["contact"]["slope_balance"] == b

@@ -11,7 +11,10 @@ channels carry the sensor's shading (`CHANNEL_GRID`), then the texture threshold
 smooth-contact peak in noise floors, the rim share, the two erosions and the texture's share
 of its peak, which depends on how strongly the sensor shades a contact (`GRID`), then at that
 point the edge refinement's share, step and convexity, or none (`EDGE_GRID`); the evidence
-maps are computed once per channel weighting.
+maps are computed once per channel weighting. Before all that, the sensor's slope balance
+(`contact.slope_balance`, estimated from the frames without their labels: a ball's slopes
+face every way alike, so the colour response's anisotropy is the sensor's) is kept where it
+raises the mean IoU.
 The result is a JSON file that `prepare` and `synth` take with `--contact FILE`.
 """
 
@@ -36,6 +39,7 @@ from tacmae_jax.data.contact import (
     noise_floor,
     prepare_reference,
     refine_edges,
+    slope_balance,
 )
 from tacmae_jax.data.ingest import (
     IMAGE_EXT,
@@ -224,12 +228,16 @@ def fit(
     grid: dict | None = None,
     edge_grid: dict | None = None,
     channel_grid: tuple | None = None,
+    balance: bool | tuple[float, ...] = True,
 ) -> tuple[ContactConfig, float, float]:
-    """Best settings for mean IoU against `masks`: the channel weights of `channel_grid`
-    (default `CHANNEL_GRID`; (): keep `base`'s) at `base`, then the best point of `grid`
-    (default `GRID`), then of `edge_grid` (default `EDGE_GRID`; {}: none) around it. Returns
-    (settings, their IoU, IoU of `base`)."""
-    c = calibrate(frames, reference, masks, base, grid, edge_grid, channel_grid, folds=0)
+    """Best settings for mean IoU against `masks`: the frames' slope balance or `base`'s
+    (`balance` False: `base`'s; a tuple: that balance or `base`'s), then the channel weights
+    of `channel_grid` (default `CHANNEL_GRID`; (): keep `base`'s), then the best point of
+    `grid` (default `GRID`), then of `edge_grid` (default `EDGE_GRID`; {}: none) around it.
+    Returns (settings, their IoU, IoU of `base`)."""
+    c = calibrate(
+        frames, reference, masks, base, grid, edge_grid, channel_grid, folds=0, balance=balance
+    )
     return c.settings, c.iou, c.base_iou
 
 
@@ -278,24 +286,31 @@ def calibrate(
     edge_grid: dict | None = None,
     channel_grid: tuple | None = None,
     folds: int = 5,
+    balance: bool | tuple[float, ...] = True,
 ) -> Calibration:
     """`fit` on every press, and (`folds` >= 2, at most one fold a press) the same search
     again without each fold, scored on the fold it left out. Every setting is scored once on
     every press and the scores are shared by the searches, so the folds cost only the
-    settings the full search did not visit."""
-    s = _Search(frames, reference, masks, base or ContactConfig())
+    settings the full search did not visit. The slope balance is estimated once, from every
+    frame: it reads no label, so each fold still chooses it on its own presses' labels."""
+    base = base or ContactConfig()
+    s = _Search(frames, reference, masks, base)
     grid = GRID if grid is None else grid
     edge_grid = EDGE_GRID if edge_grid is None else edge_grid
     channel_grid = CHANNEL_GRID if channel_grid is None else channel_grid
+    balances = (base.slope_balance,)
+    b = slope_balance(frames, s.reference, base) if balance is True else balance or ()
+    if b and tuple(b) != base.slope_balance:
+        balances += (tuple(b),)
     every = np.arange(len(frames))
-    best, best_iou = s.fit(every, grid, edge_grid, channel_grid)
+    best, best_iou = s.fit(every, grid, edge_grid, channel_grid, balances)
     k = min(folds, len(frames))
     held = None
     if k >= 2:
         held = np.zeros(len(frames))
         for f in range(k):
             out = every % k == f
-            chosen, _ = s.fit(every[~out], grid, edge_grid, channel_grid)
+            chosen, _ = s.fit(every[~out], grid, edge_grid, channel_grid, balances)
             held[out] = s.ious(chosen)[out]
     base_ious = s.ious(s.base)
     return Calibration(
@@ -310,24 +325,27 @@ class _Search:
     def __init__(self, frames, reference, masks, base: ContactConfig):
         self.frames, self.masks, self.base = frames, masks, base
         self.reference = prepare_reference(reference)
-        # the maps depend on the channel weights, the fine maps on those and the width alone
+        # the maps depend on the slope balance and the channel weights, the fine maps on those
+        # and the width alone
         self.evidence: dict[tuple, tuple[list, float]] = {}
         self.fine: dict[tuple[tuple, int], list] = {}
         self.labels: dict[tuple[int, int], list[np.ndarray]] = {}
         self.memo: dict[ContactConfig, np.ndarray] = {}
 
     def maps_of(self, cfg: ContactConfig) -> tuple[list, float]:
-        w = cfg.channel_weights
-        if w not in self.evidence:
-            at = dataclasses.replace(self.base, channel_weights=w)
+        key = (cfg.channel_weights, cfg.slope_balance)
+        if key not in self.evidence:
+            at = dataclasses.replace(self.base, channel_weights=key[0], slope_balance=key[1])
             maps = [evidence_maps(f, self.reference, at) for f in self.frames]
-            self.evidence[w] = maps, min(noise_floor(tex, at) for tex, _ in maps)
-        return self.evidence[w]
+            self.evidence[key] = maps, min(noise_floor(tex, at) for tex, _ in maps)
+        return self.evidence[key]
 
     def fine_maps(self, cfg: ContactConfig) -> list:
-        key = (cfg.channel_weights, cfg.edge_width)
+        key = (cfg.channel_weights, cfg.slope_balance, cfg.edge_width)
         if key not in self.fine:
-            at = dataclasses.replace(self.base, edge_width=key[1], channel_weights=key[0])
+            at = dataclasses.replace(
+                self.base, channel_weights=key[0], slope_balance=key[1], edge_width=key[2]
+            )
             self.fine[key] = [edge_map(f, self.reference, at) for f in self.frames]
         return self.fine[key]
 
@@ -375,8 +393,10 @@ class _Search:
                 best, best_iou = cfg, iou
         return best, best_iou
 
-    def fit(self, idx, grid, edge_grid, channel_grid) -> tuple[ContactConfig, float]:
+    def fit(self, idx, grid, edge_grid, channel_grid, balances=()) -> tuple[ContactConfig, float]:
         best, best_iou = self.base, self.score(self.base, idx)
+        if len(balances) > 1:
+            best, best_iou = self.search(best, best_iou, {"slope_balance": balances}, idx)
         if channel_grid:
             best, best_iou = self.search(
                 best, best_iou, {"channel_weights": tuple(channel_grid)}, idx

@@ -6,7 +6,9 @@ floor, measured on the data, so one setting holds across sensors, gains and fram
 1. frame and reference resized to `work_width` (all pixel sizes are at that width); marker
    dots (dark in frame or reference) left out of every average;
 2. the frame's gain drift (ratio of medians) and a slow illumination gradient (a plane) against
-   the reference removed, both fitted over the field a first pass calls untouched;
+   the reference removed, both fitted over the field a first pass calls untouched; where the
+   sensor is calibrated, each pixel's colour change mapped by its `slope_balance`, so that a
+   slope shades alike whichever way it faces (`slope_balance` estimates it from ball presses);
 3. the difference split by a Gaussian (`highpass`) into texture and smooth shading; the noise
    floor is the `floor_quantile` of the blurred mean |texture| (`noise_floor`), for a press
    the lowest over its frames (`event_floor`: a full-contact frame has no untouched field);
@@ -38,6 +40,7 @@ can be fitted to a sensor from labelled presses (`data.calibrate`).
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 
 import cv2
@@ -217,7 +220,67 @@ def _residual(
         gain = _column_medians(f_clear) / np.maximum(_column_medians(r_clear), 1e-3)
         d = f / gain - r
         d = d - _plane(d, clear)
-    return d, keep
+    return _balanced(d, cfg.slope_balance), keep
+
+
+def _balanced(d: np.ndarray, balance: tuple[float, ...]) -> np.ndarray:
+    """The residual `[h, w, C]` with each pixel's colour change mapped by the sensor's slope
+    balance (`ContactConfig.slope_balance`, a 3x3 matrix); unchanged where there is none."""
+    if not balance:
+        return d
+    if d.shape[-1] != 3:
+        raise TacMAEError(
+            "data.contact.slope_balance is a colour matrix for RGB frames; these frames have "
+            f"{d.shape[-1]} channel(s): leave it empty"
+        )
+    m = np.asarray(balance, np.float32).reshape(3, 3)
+    return (d.reshape(-1, 3) @ m).reshape(d.shape)
+
+
+BALANCE_GATE = 8.0  # slope_balance: pixels shading above this x the frame's median |residual|
+BALANCE_MIN_SHARE = 0.002  # ... on at least this share of the pixels, over all frames
+BALANCE_MAX_GAIN = 4.0  # ... and the weak direction raised by at most this factor
+
+
+def slope_balance(frames, reference, cfg: ContactConfig | None = None) -> tuple[float, ...]:
+    """The sensor's slope balance (`ContactConfig.slope_balance`: 9 floats, row-major), or
+    () where the frames say too little, from presses of a ball or other round indenters,
+    whose slopes face every way alike; no labels needed.
+
+    A GelSight codes a slope's direction in the colour of its shading. Over the strongly
+    shaded pixels of every frame (the mean |residual| above `BALANCE_GATE` x the frame's
+    median, markers left out) the RGB changes span a plane, one direction per slope axis;
+    their covariance, less the noise's (the pixels at most twice the median), has its two
+    largest eigenvalues in the ratio of how strongly the sensor shades a slope along either
+    axis. The matrix raises the weaker direction to the stronger (by at most
+    `BALANCE_MAX_GAIN`) and leaves the strongest and the third direction (brightness, noise)
+    as they are: a slope then shades alike whichever way it faces. From a fabric or an
+    elongated indenter the estimate would mix the object's anisotropy in: estimate it on
+    calibration presses."""
+    cfg = dataclasses.replace(cfg or ContactConfig(), slope_balance=())
+    reference = prepare_reference(reference)
+    strong, quiet, total = [], [], 0
+    for frame in frames:
+        d, keep = _residual(frame, reference, cfg, cfg.work_width)
+        if d.shape[-1] != 3:
+            return ()
+        a = _channel_mean(np.abs(d))
+        med = max(float(_median(a)), 1e-6)
+        usable = np.ones(a.shape, bool) if keep is None else keep > 0
+        strong.append(d[usable & (a > BALANCE_GATE * med)])
+        quiet.append(d[usable & (a <= 2.0 * med)])
+        total += a.size
+    xs, xn = np.concatenate(strong), np.concatenate(quiet)
+    if len(xs) < max(BALANCE_MIN_SHARE * total, 10) or len(xn) < 10:
+        return ()
+    cov = np.cov(xs.T.astype(np.float64)) - np.cov(xn.T.astype(np.float64))
+    lam, vec = np.linalg.eigh(cov)  # ascending
+    lam, vec = lam[::-1], vec[:, ::-1]
+    if lam[0] <= 0:
+        return ()
+    gain = BALANCE_MAX_GAIN if lam[1] <= 0 else min(np.sqrt(lam[0] / lam[1]), BALANCE_MAX_GAIN)
+    m = vec @ np.diag([1.0, gain, 1.0]) @ vec.T
+    return tuple(round(float(v), 4) for v in m.reshape(-1))
 
 
 def evidence_maps(

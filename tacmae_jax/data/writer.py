@@ -20,7 +20,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from tacmae_jax.config import Config
+from tacmae_jax.config import Config, ContactConfig
 from tacmae_jax.data.contact import resize_mask
 from tacmae_jax.data.dataset import COLUMNS, FORMAT, ROLES, SPLITS, VERSION, read_info
 from tacmae_jax.data.select import assign_splits, select_frames
@@ -82,6 +82,15 @@ def _write_text(path: Path, text: str) -> None:
 # --- the writer ---------------------------------------------------------------------------
 
 
+def contact_settings(contact: ContactConfig) -> dict:
+    """The contact settings a data set records; `slope_balance` left out where it is none,
+    the detection of every data set written before the setting existed, so those still match."""
+    out = dataclasses.asdict(contact)
+    if not out["slope_balance"]:
+        del out["slope_balance"]
+    return out
+
+
 def data_settings(cfg: Config, source: str) -> dict:
     """What a data set depends on; a folder is reused only if these match (`settings_match`)."""
     d = cfg.data
@@ -90,7 +99,7 @@ def data_settings(cfg: Config, source: str) -> dict:
         "image_size": list(d.image_size),
         "channels": d.channels,
         "fit": d.fit,
-        "contact": dataclasses.asdict(d.contact),
+        "contact": contact_settings(d.contact),
         "select": {
             k: list(v) if isinstance(v, tuple) else v
             for k, v in dataclasses.asdict(d.select).items()

@@ -38,7 +38,7 @@ from tacmae_jax import config as config_lib
 from tacmae_jax.config import Config, TransferConfig
 from tacmae_jax.data.contact import event_contact
 from tacmae_jax.data.dataset import read_info
-from tacmae_jax.data.writer import DatasetWriter, field_window
+from tacmae_jax.data.writer import DatasetWriter, contact_settings, field_window
 from tacmae_jax.errors import TacMAEError
 from tacmae_jax.sim import synth
 from tacmae_jax.sim.textures import _rotate, grid_mm, smooth_noise
@@ -271,7 +271,7 @@ def object_settings(cfg: Config) -> dict:
     out["sensor"] = {k: list(v) if isinstance(v, tuple) else v for k, v in sim.items()}
     out["image_size"] = list(cfg.data.image_size)
     out["channels"], out["fit"] = cfg.data.channels, cfg.data.fit
-    out["contact"] = dataclasses.asdict(cfg.data.contact)
+    out["contact"] = contact_settings(cfg.data.contact)
     return json.loads(json.dumps(out))
 
 
