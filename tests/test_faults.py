@@ -484,6 +484,22 @@ def test_full_disk_while_checkpointing_keeps_previous(fit_cfg, toy, tmp_path, mo
     assert fs.verify_manifest(ckpts / "3") is None
 
 
+def test_a_file_where_the_checkpoints_go_stops_the_run_before_it_trains(
+    fit_cfg, toy, tmp_path
+):
+    # A crashed run whose checkpoints folder was replaced by a file (a user's mistake, a sync
+    # tool): resuming names the path at once, instead of training to the first save.
+    ckpts = _crashed_run(fit_cfg, toy, tmp_path / "run")
+    shutil.rmtree(ckpts)
+    ckpts.write_text("not checkpoints")
+    lines = (tmp_path / "run" / "metrics.jsonl").read_text().splitlines()
+    with pytest.raises(TacMAEError, match="checkpoints: not a folder, where the run keeps") as e:
+        loop.fit(fit_cfg, tmp_path / "run", ArrayLoader(*toy, 16), **KW)
+    assert "\n" not in str(e.value)
+    assert (tmp_path / "run" / "metrics.jsonl").read_text().splitlines() == lines
+    assert ckpts.read_text() == "not checkpoints"
+
+
 def test_failed_export_keeps_previous(uninterrupted, tmp_path, monkeypatch):
     import shutil
 

@@ -120,16 +120,23 @@ def _checkpointer() -> ocp.StandardCheckpointer:
 
 
 def manager(workdir: str | Path, keep: int = 3) -> ocp.CheckpointManager:
+    """The run's checkpoint manager over `<workdir>/checkpoints`, created if missing. A path
+    there that is not a folder is a one-line error before any step trains (orbax would fail
+    only at the first save)."""
     quiet_orbax_background()
+    root = Path(workdir).absolute() / "checkpoints"
+    if root.exists() and not root.is_dir():
+        raise TacMAEError(
+            f"{root}: not a folder, where the run keeps its checkpoints; move it away or use "
+            "a new --workdir"
+        )
     options = ocp.CheckpointManagerOptions(
         max_to_keep=keep,
         create=True,
         enable_async_checkpointing=False,
         cleanup_tmp_directories=True,
     )
-    return ocp.CheckpointManager(
-        Path(workdir).absolute() / "checkpoints", options=options, item_names=("state", "meta")
-    )
+    return ocp.CheckpointManager(root, options=options, item_names=("state", "meta"))
 
 
 def save(mngr: ocp.CheckpointManager, state: TrainState, meta: dict[str, Any]) -> None:
