@@ -11,10 +11,10 @@ channels carry the sensor's shading (`CHANNEL_GRID`), then the texture threshold
 smooth-contact peak in noise floors, the rim share, the two erosions and the texture's share
 of its peak, which depends on how strongly the sensor shades a contact (`GRID`), then at that
 point the edge refinement's share, step and convexity, or none (`EDGE_GRID`); the evidence
-maps are computed once per channel weighting. Before all that, the sensor's slope balance
-(`contact.slope_balance`, estimated from the frames without their labels: a ball's slopes
-face every way alike, so the colour response's anisotropy is the sensor's) is kept where it
-raises the mean IoU.
+maps are computed once per channel weighting. Last, at the best point, the sensor's slope
+balance (`contact.slope_balance`, estimated from the frames without their labels: a ball's
+slopes face every way alike, so the colour response's anisotropy is the sensor's) is kept
+where it raises the mean IoU.
 The result is a JSON file that `prepare` and `synth` take with `--contact FILE`.
 """
 
@@ -230,11 +230,11 @@ def fit(
     channel_grid: tuple | None = None,
     balance: bool | tuple[float, ...] = True,
 ) -> tuple[ContactConfig, float, float]:
-    """Best settings for mean IoU against `masks`: the frames' slope balance or `base`'s
-    (`balance` False: `base`'s; a tuple: that balance or `base`'s), then the channel weights
-    of `channel_grid` (default `CHANNEL_GRID`; (): keep `base`'s), then the best point of
-    `grid` (default `GRID`), then of `edge_grid` (default `EDGE_GRID`; {}: none) around it.
-    Returns (settings, their IoU, IoU of `base`)."""
+    """Best settings for mean IoU against `masks`: the channel weights of `channel_grid`
+    (default `CHANNEL_GRID`; (): keep `base`'s) at `base`, then the best point of `grid`
+    (default `GRID`), then of `edge_grid` (default `EDGE_GRID`; {}: none) around it, then
+    the frames' slope balance or `base`'s there (`balance` False: `base`'s; a tuple: that
+    balance or `base`'s). Returns (settings, their IoU, IoU of `base`)."""
     c = calibrate(
         frames, reference, masks, base, grid, edge_grid, channel_grid, folds=0, balance=balance
     )
@@ -395,8 +395,6 @@ class _Search:
 
     def fit(self, idx, grid, edge_grid, channel_grid, balances=()) -> tuple[ContactConfig, float]:
         best, best_iou = self.base, self.score(self.base, idx)
-        if len(balances) > 1:
-            best, best_iou = self.search(best, best_iou, {"slope_balance": balances}, idx)
         if channel_grid:
             best, best_iou = self.search(
                 best, best_iou, {"channel_weights": tuple(channel_grid)}, idx
@@ -404,6 +402,8 @@ class _Search:
         best, best_iou = self.search(best, best_iou, grid, idx)
         if edge_grid:
             best, best_iou = self.search(best, best_iou, edge_grid, idx)
+        if len(balances) > 1:  # last: the folds share the searches before it
+            best, best_iou = self.search(best, best_iou, {"slope_balance": balances}, idx)
         return best, best_iou
 
 
