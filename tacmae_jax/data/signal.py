@@ -108,8 +108,13 @@ def fit_linear(x: np.ndarray, y: np.ndarray, num_classes: int) -> LinearClassifi
     return clf
 
 
+def correct(clf: LinearClassifier, x: np.ndarray, y: np.ndarray) -> np.ndarray:
+    """Whether `clf` classifies each row of `x` as `y` says: bool `[n]`."""
+    return clf.predict(x) == np.asarray(y)
+
+
 def accuracy(clf: LinearClassifier, x: np.ndarray, y: np.ndarray) -> float:
-    return float(np.mean(clf.predict(x) == np.asarray(y))) if len(y) else float("nan")
+    return float(np.mean(correct(clf, x, y))) if len(y) else float("nan")
 
 
 def _features(ds: Dataset) -> tuple[np.ndarray, np.ndarray, list[str]]:
@@ -142,9 +147,8 @@ def signal_report(path: str | Path) -> dict:
         if len(ytr) and len(yte):
             if train_role not in fitted:
                 fitted[train_role] = fit_linear(xtr, ytr, ds.num_classes)
-            correct = fitted[train_role].predict(xte) == np.asarray(yte)
-            r = intervals.mean_interval(correct, events)
-            acc, ci = float(np.mean(correct)), [r["lo"], r["hi"]]
+            r = intervals.mean_interval(correct(fitted[train_role], xte, yte), events)
+            acc, ci = r["mean"], [r["lo"], r["hi"]]
         pairs.append(
             {
                 "train": train_role,
