@@ -33,6 +33,12 @@ CONFIG_DIR = Path(__file__).resolve().with_name("configs")
 
 VARIANTS = ("tacmae", "mae", "vit")
 BASELINES = ("yuan", "cao")
+# Training augmentations a loader can apply. Both change what a GelSight frame records, so
+# the default uses neither (`DataConfig.augment`): a crop resized back rescales the image,
+# where the sensor's pixel pitch is fixed and a weave's pitch tells classes apart; a flip
+# mirrors the surface but not the sensor's coloured lights, so its slopes shade in colours no
+# frame of that sensor shows.
+AUGMENTATIONS = ("flip", "crop")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -182,7 +188,11 @@ class DataConfig:
     channels: int = 3  # RGB tactile frames
     normalize: str = "diff"  # raw (RGB in [0, 1]) | diff (clip((frame - ref) + 0.5, 0, 1))
     fit: str = "crop"  # crop (centre-crop to the aspect of image_size, then resize) | stretch
-    augment: bool = True  # flips and small crops, pretraining only
+    # training augmentations, any of: flip (random mirror images), crop (a random 85-100% crop
+    # resized back). None by default: a crop rescales a frame whose pixel pitch the sensor
+    # fixes, and a flip shades slopes in colours the sensor's lights never give them
+    # (README, "Augmentation"); [flip, crop] is what `true` meant before names
+    augment: tuple[str, ...] = ()
     prefetch: int = 2  # batches prepared ahead in a background thread
     workers: int = 0  # processes simulating data and detecting contact (0: one per CPU core)
     # bits a camera delivers in 16-bit files `prepare` reads (10, 12, 14, 16); 0: the smallest
@@ -534,6 +544,12 @@ def validate(cfg: Config) -> Config:
         )
     if d.normalize not in ("raw", "diff"):
         raise TacMAEError(f"data.normalize: '{d.normalize}' is not raw or diff")
+    for name in d.augment:
+        if name not in AUGMENTATIONS:
+            raise TacMAEError(
+                f"data.augment: '{name}' is not one of {', '.join(AUGMENTATIONS)} (a list of "
+                "names such as ['flip','crop']; [] for none)"
+            )
     if cfg.eval.input not in ("all", "contact"):
         raise TacMAEError(f"eval.input: '{cfg.eval.input}' is not all or contact")
     if d.synth.calibration not in ("gelsight", "gelsight_mini"):
@@ -598,6 +614,21 @@ RECORD_FALLBACKS: dict[str, dict[str, Any]] = {
 }
 
 
+# Fields whose type changed: a stored record's old value -> the value the code then meant.
+RECORD_MIGRATIONS: dict[str, Any] = {
+    "data.augment": lambda v: AUGMENTATIONS if v is True else () if v is False else v,
+}
+
+
+def _migrate(d: dict) -> dict:
+    out = dict(d)
+    for path, convert in RECORD_MIGRATIONS.items():
+        group, _, key = path.partition(".")
+        if isinstance(out.get(group), dict) and key in out[group]:
+            out[group] = {**out[group], key: convert(out[group][key])}
+    return out
+
+
 def _fill_record(values: Any, where: str) -> Any:
     if not isinstance(values, dict) or where not in RECORD_FALLBACKS:
         return values
@@ -608,6 +639,7 @@ def from_record(d: dict) -> Config:
     """A stored run's config (its config.json as a dict), old records included."""
     if not isinstance(d, dict):
         raise TacMAEError(f"config: expected a group, got {d!r}")
+    d = _migrate(d)
     top = [g for g in RECORD_FALLBACKS if "." not in g]
     filled = {**d, **{g: _fill_record(d.get(g, {}), g) for g in top}}
     for g in RECORD_FALLBACKS:  # nested groups (data.contact) where the record has the parent

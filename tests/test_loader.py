@@ -90,6 +90,44 @@ def test_augmentation_only_when_asked(ds):
     assert 0.0 <= aug["image"].min() and aug["image"].max() <= 1.0
 
 
+def test_named_augmentations(ds):
+    """flip only mirrors (no pixel is resampled), crop only resamples (never a mirror), both
+    is what True meant, and an unknown name is a one-line error."""
+    sub = ds.select(role="adequate")
+    plain = data.TrainLoader(sub, 8, seed=1, prefetch=0).batch(2)["image"]
+    flip = data.TrainLoader(sub, 8, seed=1, augment=("flip",), prefetch=0).batch(2)["image"]
+    crop = data.TrainLoader(sub, 8, seed=1, augment=("crop",), prefetch=0).batch(2)["image"]
+    both = data.TrainLoader(sub, 8, seed=1, augment=True, prefetch=0).batch(2)["image"]
+    named = data.TrainLoader(sub, 8, seed=1, augment=("crop", "flip"), prefetch=0).batch(2)
+    np.testing.assert_array_equal(named["image"], both)
+    mirrored = 0
+    for p, f, c in zip(plain, flip, crop):
+        views = [p, p[:, ::-1], p[::-1], p[::-1, ::-1]]
+        match = [k for k, v in enumerate(views) if np.array_equal(f, v)]
+        assert match, "flip changed pixels beyond a mirror image"
+        mirrored += match[0] > 0
+        assert not any(np.array_equal(c, v) for v in views[1:]) or np.array_equal(c, p)
+        assert np.isclose(c.mean(), p.mean(), atol=0.05)
+    assert 0 < mirrored < 8  # some images of the batch mirrored, not all
+    assert not np.array_equal(crop, plain)
+    none = data.TrainLoader(sub, 8, seed=1, augment=(), prefetch=0).batch(2)["image"]
+    np.testing.assert_array_equal(none, plain)
+    with pytest.raises(TacMAEError, match="augment: 'rotate' is not one of flip, crop"):
+        data.TrainLoader(sub, 8, seed=1, augment=("rotate",))
+
+
+def test_config_augment_names_and_old_records():
+    assert config_lib.load_config("default").data.augment == ()
+    cfg = config_lib.load_config("tiny", ["data.augment=['flip','crop']"])
+    assert cfg.data.augment == ("flip", "crop")
+    with pytest.raises(TacMAEError, match="data.augment: 'true' is not one of flip, crop"):
+        config_lib.load_config("tiny", ["data.augment=true"])
+    record = config_lib.load_config("tiny").to_dict()
+    for old, meant in ((True, ("flip", "crop")), (False, ())):  # a record from bool days
+        record["data"]["augment"] = old
+        assert config_lib.from_record(record).data.augment == meant
+
+
 def test_loader_errors_and_early_stop(ds):
     sub = ds.select(role="adequate", split="test")
     with pytest.raises(TacMAEError, match="fewer than the batch size"):

@@ -28,6 +28,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from tacmae_jax.config import AUGMENTATIONS
 from tacmae_jax.errors import TacMAEError
 
 FORMAT = "tacmae-dataset"
@@ -375,12 +376,37 @@ def fingerprint(path: str | Path) -> str:
 # --- the loader ---------------------------------------------------------------------------
 
 
-def _augment(images: np.ndarray, rng: np.random.Generator, max_crop: float = 0.15) -> np.ndarray:
-    """Random flips and small crops (resized back), per image: `[B, H, W, C]` float32."""
+def augmentations(augment: bool | tuple[str, ...] | list[str] | None) -> tuple[str, ...]:
+    """The named augmentations of `augment`, checked: a sequence of `AUGMENTATIONS` names;
+    True is every one (flips and crops, what a bool meant before names), False or None none."""
+    if augment is True:
+        return AUGMENTATIONS
+    if augment is False or augment is None:
+        return ()
+    names = tuple(augment)
+    for n in names:
+        if n not in AUGMENTATIONS:
+            raise TacMAEError(f"augment: '{n}' is not one of {', '.join(AUGMENTATIONS)}")
+    return names
+
+
+def _augment(
+    images: np.ndarray,
+    rng: np.random.Generator,
+    ops: tuple[str, ...] = AUGMENTATIONS,
+    max_crop: float = 0.15,
+) -> np.ndarray:
+    """Per image: random horizontal and vertical flips ("flip"); a random crop of 85-100% of
+    the side, resized back ("crop"). `[B, H, W, C]` float32. The draws are the same whichever
+    `ops` are on, so one seed gives the same flips with or without crops."""
     b, h, w, c = images.shape
     flips = rng.random((b, 2)) < 0.5
     scales = 1.0 - max_crop * rng.random(b)
     offsets = rng.random((b, 2))
+    if "flip" not in ops:
+        flips[:] = False
+    if "crop" not in ops:
+        scales[:] = 1.0
     out = np.empty_like(images)
     for i in range(b):
         img = images[i]
@@ -404,9 +430,9 @@ class TrainLoader:
     """Shuffled batches `{"image": float32 [B, H, W, C], "label": int32 [B]}` of a view.
 
     The batch at step `s` is a pure function of `(seed, s)`: epoch `s // steps_per_epoch`
-    uses the permutation `default_rng([seed, epoch])`, augmentation uses
-    `default_rng([seed, epoch, s])`. Drops the remainder of each epoch. A background thread
-    keeps `prefetch` batches ready (0: none).
+    uses the permutation `default_rng([seed, epoch])`, augmentation (`augment`: names of
+    `AUGMENTATIONS`, True every one) uses `default_rng([seed, epoch, s])`. Drops the
+    remainder of each epoch. A background thread keeps `prefetch` batches ready (0: none).
     """
 
     def __init__(
@@ -416,7 +442,7 @@ class TrainLoader:
         *,
         seed: int = 0,
         normalize: str = "raw",
-        augment: bool = False,
+        augment: bool | tuple[str, ...] = (),
         prefetch: int = 2,
     ):
         if normalize not in NORMALIZE:
@@ -426,7 +452,7 @@ class TrainLoader:
                 f"the data subset has {len(ds)} images, fewer than the batch size {batch_size}"
             )
         self.batch_size, self.seed, self.normalize = batch_size, seed, normalize
-        self.augment, self.prefetch = augment, prefetch
+        self.augment, self.prefetch = augmentations(augment), prefetch
         self._frames, self._refs, self._index, self._ref_index = ds._source()
         self._labels = ds.labels
         self.steps_per_epoch = len(ds) // batch_size
@@ -445,7 +471,8 @@ class TrainLoader:
         images = normalize_images(self._frames[rows], refs, self.normalize)
         if self.augment:
             epoch = step // self.steps_per_epoch
-            images = _augment(images, np.random.default_rng([self.seed, epoch, step]))
+            rng = np.random.default_rng([self.seed, epoch, step])
+            images = _augment(images, rng, self.augment)
         return {"image": images, "label": self._labels[pos]}
 
     def iterate(

@@ -1,0 +1,67 @@
+"""Validation accuracy of trained ViT-family heads: the number a choice made on validation
+reads (the learning-rate search scores only a job's first seed; this scores any run).
+
+    python bench/val_accuracy.py --data runs/default/data --role adequate RUN [RUN ...]
+
+Each RUN is a run folder with an exported encoder and head (`runs/<job>/seed<i>`); its head
+classifies every frame of the data set's `<role>/val` split on every patch, and the script
+prints each run's accuracy and, per group of runs sharing a parent folder, their mean.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from collections import defaultdict
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from tacmae_jax.data.dataset import load_dataset
+from tacmae_jax.errors import TacMAEError
+from tacmae_jax.train.checkpoint import load_export
+
+
+def head_accuracy(run: Path, val, batch: int = 256) -> float:
+    """The run's head on `val` (a data-set view), normalised as the run trained."""
+    model, params, meta = load_export(run, parts=("encoder", "head"))
+    images, labels = val.arrays(meta.get("normalize", "raw")), np.asarray(val.labels)
+    predict = jax.jit(lambda enc, head, x: model.classify(head, model.encode(enc, x)).argmax(-1))
+    enc, head = params["encoder"], params["head"]
+    pred = np.concatenate(
+        [
+            np.asarray(predict(enc, head, jnp.asarray(images[i : i + batch])))
+            for i in range(0, len(images), batch)
+        ]
+    )
+    return float((pred == labels).mean())
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--data", type=Path, required=True, help="the data set the runs trained on")
+    ap.add_argument("--role", choices=("adequate", "partial"), required=True)
+    ap.add_argument("runs", type=Path, nargs="+")
+    args = ap.parse_args(argv)
+    try:
+        ds = load_dataset(args.data)
+        val = ds.select(role=args.role, split="val")
+        if len(val) == 0:
+            raise TacMAEError(f"{args.data}: no {args.role}/val frames")
+        groups = defaultdict(list)
+        for run in args.runs:
+            acc = head_accuracy(run, val)
+            groups[str(run.parent)].append(acc)
+            print(f"{run}  {args.role}/val {100 * acc:.1f}%")
+    except TacMAEError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    for group, accs in groups.items():
+        print(f"{group}: mean {100 * np.mean(accs):.1f}% over {len(accs)} run(s)")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
