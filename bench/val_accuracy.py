@@ -15,28 +15,30 @@ import sys
 from collections import defaultdict
 from pathlib import Path
 
-import jax
 import jax.numpy as jnp
 import numpy as np
 
 from tacmae_jax.data.dataset import load_dataset
 from tacmae_jax.errors import TacMAEError
+from tacmae_jax.models.tacmae import predict_logits
 from tacmae_jax.train.checkpoint import load_export
 
 
-def head_accuracy(run: Path, val, batch: int = 256) -> float:
-    """The run's head on `val` (a data-set view), normalised as the run trained."""
+def head_accuracy(run: Path, val, arrays: dict, batch: int = 256) -> float:
+    """The run's head on `val` (a data-set view), normalised as the run trained (`arrays`
+    caches the view's frames per normalisation across runs)."""
     model, params, meta = load_export(run, parts=("encoder", "head"))
-    images, labels = val.arrays(meta.get("normalize", "raw")), np.asarray(val.labels)
-    predict = jax.jit(lambda enc, head, x: model.classify(head, model.encode(enc, x)).argmax(-1))
-    enc, head = params["encoder"], params["head"]
+    normalize = meta.get("normalize", "raw")
+    if normalize not in arrays:
+        arrays[normalize] = val.arrays(normalize)
+    images = arrays[normalize]
     pred = np.concatenate(
         [
-            np.asarray(predict(enc, head, jnp.asarray(images[i : i + batch])))
+            np.asarray(predict_logits(model, params, jnp.asarray(images[i : i + batch])).argmax(-1))
             for i in range(0, len(images), batch)
         ]
     )
-    return float((pred == labels).mean())
+    return float((pred == np.asarray(val.labels)).mean())
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -50,9 +52,9 @@ def main(argv: list[str] | None = None) -> int:
         val = ds.select(role=args.role, split="val")
         if len(val) == 0:
             raise TacMAEError(f"{args.data}: no {args.role}/val frames")
-        groups = defaultdict(list)
+        groups, arrays = defaultdict(list), {}
         for run in args.runs:
-            acc = head_accuracy(run, val)
+            acc = head_accuracy(run, val, arrays)
             groups[str(run.parent)].append(acc)
             print(f"{run}  {args.role}/val {100 * acc:.1f}%")
     except TacMAEError as e:

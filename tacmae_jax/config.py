@@ -41,6 +41,24 @@ BASELINES = ("yuan", "cao")
 AUGMENTATIONS = ("flip", "crop")
 
 
+def augmentation_names(augment: Any, where: str = "augment") -> tuple[str, ...]:
+    """`augment` as checked `AUGMENTATIONS` names: a sequence of them; True every one (flips
+    and crops, what a bool meant before names), False or None none. `where` names the option
+    in the one-line error."""
+    if augment is True:
+        return AUGMENTATIONS
+    if augment is False or augment is None:
+        return ()
+    names = tuple(augment)
+    for name in names:
+        if name not in AUGMENTATIONS:
+            raise TacMAEError(
+                f"{where}: '{name}' is not one of {', '.join(AUGMENTATIONS)} (a list of names "
+                "such as ['flip','crop']; [] for none)"
+            )
+    return names
+
+
 @dataclasses.dataclass(frozen=True)
 class ModelConfig:
     """ViT encoder/decoder sizes, the head and the loss weights (the CPU default's sizes)."""
@@ -544,12 +562,7 @@ def validate(cfg: Config) -> Config:
         )
     if d.normalize not in ("raw", "diff"):
         raise TacMAEError(f"data.normalize: '{d.normalize}' is not raw or diff")
-    for name in d.augment:
-        if name not in AUGMENTATIONS:
-            raise TacMAEError(
-                f"data.augment: '{name}' is not one of {', '.join(AUGMENTATIONS)} (a list of "
-                "names such as ['flip','crop']; [] for none)"
-            )
+    augmentation_names(d.augment, "data.augment")
     if cfg.eval.input not in ("all", "contact"):
         raise TacMAEError(f"eval.input: '{cfg.eval.input}' is not all or contact")
     if d.synth.calibration not in ("gelsight", "gelsight_mini"):

@@ -28,7 +28,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from tacmae_jax.config import AUGMENTATIONS
+from tacmae_jax.config import AUGMENTATIONS, augmentation_names
 from tacmae_jax.errors import TacMAEError
 
 FORMAT = "tacmae-dataset"
@@ -376,20 +376,6 @@ def fingerprint(path: str | Path) -> str:
 # --- the loader ---------------------------------------------------------------------------
 
 
-def augmentations(augment: bool | tuple[str, ...] | list[str] | None) -> tuple[str, ...]:
-    """The named augmentations of `augment`, checked: a sequence of `AUGMENTATIONS` names;
-    True is every one (flips and crops, what a bool meant before names), False or None none."""
-    if augment is True:
-        return AUGMENTATIONS
-    if augment is False or augment is None:
-        return ()
-    names = tuple(augment)
-    for n in names:
-        if n not in AUGMENTATIONS:
-            raise TacMAEError(f"augment: '{n}' is not one of {', '.join(AUGMENTATIONS)}")
-    return names
-
-
 def _augment(
     images: np.ndarray,
     rng: np.random.Generator,
@@ -452,7 +438,7 @@ class TrainLoader:
                 f"the data subset has {len(ds)} images, fewer than the batch size {batch_size}"
             )
         self.batch_size, self.seed, self.normalize = batch_size, seed, normalize
-        self.augment, self.prefetch = augmentations(augment), prefetch
+        self.augment, self.prefetch = augmentation_names(augment), prefetch
         self._frames, self._refs, self._index, self._ref_index = ds._source()
         self._labels = ds.labels
         self.steps_per_epoch = len(ds) // batch_size
