@@ -286,14 +286,18 @@ def test_replicas_preempted_resume_bit_identical(tiny_cfg, toy, tmp_path):
 
 class HeldAt(ArrayLoader):
     """Holds its batch of `at` until a stop is requested (a run on another thread sends the
-    signal, or this one, at `signal_at`): this run cannot finish before it."""
+    signal, or this one, at `signal_at`): this run cannot finish before it. `own_thread`: the
+    signal is delivered to the thread that sends it, as the kernel may deliver a SIGTERM to
+    any thread of the process (the main thread runs the handler all the same)."""
 
-    def __init__(self, *a, at: int, signal_at: int | None = None, **k):
+    def __init__(self, *a, at: int, signal_at: int | None = None, own_thread=False, **k):
         super().__init__(*a, **k)
-        self.at, self.signal_at = at, signal_at
+        self.at, self.signal_at, self.own_thread = at, signal_at, own_thread
 
     def batch(self, step):
-        if step == self.signal_at:
+        if step == self.signal_at and self.own_thread:
+            signal.pthread_kill(threading.get_ident(), signal.SIGTERM)
+        elif step == self.signal_at:
             os.kill(os.getpid(), signal.SIGTERM)
         if step == self.at:
             t0 = time.monotonic()
@@ -340,8 +344,10 @@ def test_concurrent_runs_are_the_sequential_runs_and_stop_together(tiny_cfg, toy
         replicas.train_groups(
             init, step, [0, 1], loaders(CrashAt, crash=3), 6, concurrent=2, **kw
         )
-    # a failure wins over a stop: the stopped run is saved, the failed one would fail again
-    failing = [HeldAt(*toy, 16, seed=0, at=2, signal_at=1), CrashAt(*toy, 16, seed=1, crash=0)]
+    # a failure wins over a stop: the stopped run is saved, the failed one would fail again;
+    # the signal lands on the stopped run's thread, not on the main thread that handles it
+    signals = HeldAt(*toy, 16, seed=0, at=2, signal_at=1, own_thread=True)
+    failing = [signals, CrashAt(*toy, 16, seed=1, crash=0)]
     with pytest.raises(RuntimeError, match="simulated crash"):
         replicas.train_groups(
             init, step, [0, 1], failing, 6, concurrent=2, checkpoint_dir=tmp_path / "f", **kw
@@ -349,6 +355,33 @@ def test_concurrent_runs_are_the_sequential_runs_and_stop_together(tiny_cfg, toy
     assert checkpoint.manager(tmp_path / "f" / "seeds-0").latest_step() in (2, 3)
     with pytest.raises(ValueError, match="concurrent"):
         replicas.train_groups(init, step, [0, 1], loaders(), 6, concurrent=0, **kw)
+
+
+def test_waits_hear_signals_that_land_on_another_thread():
+    """A signal the kernel hands to a worker thread: the main thread, waiting on that worker,
+    runs the handler while the worker still runs (a plain `future.result()` would not wake
+    until the worker ends, here after 30 s)."""
+    from concurrent.futures import ThreadPoolExecutor
+
+    from tacmae_jax import waiting
+
+    heard = threading.Event()
+
+    def worker():
+        time.sleep(0.2)  # the main thread is waiting by now (else it would run the handler
+        signal.pthread_kill(threading.get_ident(), signal.SIGUSR1)  # before it waits)
+        return heard.wait(timeout=30)
+
+    previous = signal.signal(signal.SIGUSR1, lambda *_: heard.set())
+    try:
+        with ThreadPoolExecutor(1) as pool:
+            assert waiting.result(pool.submit(worker)) is True
+            heard.clear()
+            future = pool.submit(worker)
+            waiting.wait([future])
+            assert future.result() is True
+    finally:
+        signal.signal(signal.SIGUSR1, previous)
 
 
 def test_runs_evaluated_side_by_side_stop_together_and_resume(

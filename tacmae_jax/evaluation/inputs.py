@@ -20,6 +20,7 @@ from collections.abc import Sequence
 
 import numpy as np
 
+from tacmae_jax import waiting
 from tacmae_jax.config import ContactConfig
 
 MODES = ("all", "contact")
@@ -93,7 +94,7 @@ def contact_masks(
             for chunk in chunks
         ]
         for chunk, fut in futures:
-            for rows, masks in zip(chunk, fut.result(), strict=True):
+            for rows, masks in zip(chunk, waiting.result(fut), strict=True):
                 out[rows] = masks
     except BaseException:  # an error or Ctrl-C: stop the workers now
         stop_workers(ex)

@@ -17,7 +17,7 @@ from pathlib import Path
 
 from tqdm import tqdm
 
-from tacmae_jax import hardware
+from tacmae_jax import hardware, waiting
 from tacmae_jax.config import Config, SynthConfig
 from tacmae_jax.data.contact import event_contact
 from tacmae_jax.data.dataset import load_dataset
@@ -129,7 +129,7 @@ def _measured_chunks(
             ex.submit(_worker_chunk, cfg, c) for c in itertools.islice(todo, 2 * workers)
         )
         while running:
-            done = running.popleft().result()
+            done = waiting.result(running.popleft())  # Ctrl-C may land on a pool thread
             for c in itertools.islice(todo, 1):
                 running.append(ex.submit(_worker_chunk, cfg, c))
             yield done

@@ -29,6 +29,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from tacmae_jax import waiting
 from tacmae_jax.errors import Preempted, TacMAEError
 from tacmae_jax.train import checkpoint, optim, preemption
 from tacmae_jax.train.jit import compiler_options, jit
@@ -277,7 +278,8 @@ def on_threads(fn: Callable[[Any], Any], items: list) -> list:
     feature extraction after each batch: `preemption.requested`, `preemption.check`)."""
     with preemption.steps(), ThreadPoolExecutor(len(items), "tacmae-run") as pool:
         futures = [pool.submit(fn, x) for x in items]
-        errors = [e for e in (f.exception() for f in futures) if e is not None]  # waits
+        waiting.wait(futures)  # woken often: a signal may land on a run's thread
+        errors = [e for e in (f.exception() for f in futures) if e is not None]
     failed = [e for e in errors if not isinstance(e, Preempted)]
     if failed:
         raise failed[0]
