@@ -14,7 +14,8 @@ simulator, so sim ranks above data here.
 
   0 errors, fs,          the user-facing exception; atomic files and locks; CPU flags;
     hardware, xla_cache,  the compilation cache, written whole; bootstrap intervals of means
-    intervals             (pure NumPy: the data layer's calibration and signal report use them)
+    intervals, waiting    (pure NumPy: the data layer's calibration and signal report use
+                          them); waits on workers that keep the main thread hearing signals
   1 config                typed configs, validation, the shipped defaults
   2 patches               pure patchify, masking, sin-cos embeddings
   3 data                  format, writer, contact, selection, ingest, loading (no simulator)
@@ -39,7 +40,7 @@ PKG = "tacmae_jax"
 ROOT = Path(__file__).resolve().parents[1] / PKG
 
 LAYERS = [
-    ["errors", "fs", "hardware", "xla_cache", "intervals"],
+    ["errors", "fs", "hardware", "xla_cache", "intervals", "waiting"],
     ["config"],
     ["patches"],
     ["data"],
