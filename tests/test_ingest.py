@@ -803,3 +803,31 @@ def test_a_cut_image_of_a_data_set_is_one_line_and_opencv_stays_quiet(
         data.load_dataset(ds).images()
     assert first["path"] in str(e.value) and "\n" not in str(e.value)
     assert capfd.readouterr().err == ""
+
+
+@pytest.mark.parametrize(
+    "replace, kind",
+    [
+        (lambda im: im[..., 0], "8-bit gray"),  # one channel of it, saved as gray
+        (lambda im: im.astype(np.uint16) * 257, "16-bit RGB"),
+        (lambda im: np.concatenate([im, np.full_like(im[..., :1], 255)], -1), "8-bit RGBA"),
+    ],
+)
+def test_a_frame_of_another_png_kind_is_refused_not_converted(
+    tmp_path, tiny_data_dir, replace, kind
+):
+    # OpenCV would decode any of these into the 8-bit RGB the data set declares without a
+    # word (a gray frame copied in becomes three equal channels): refused by name instead.
+    import shutil
+
+    ds = shutil.copytree(tiny_data_dir, tmp_path / "ds")
+    first = next(csv.DictReader((ds / "manifest.csv").open()))
+    frame = ds / first["path"]
+    assert cv2.imwrite(str(frame), replace(cv2.imread(str(frame))))
+    said = "the data set's images are 8-bit"
+    with pytest.raises(TacMAEError, match=f"the PNG is {kind}, {said} RGB"):
+        data.load_dataset(ds).images()
+    mask = ds / first["mask"]  # a mask is 8-bit gray
+    assert cv2.imwrite(str(mask), cv2.cvtColor(cv2.imread(str(mask)), cv2.COLOR_BGR2RGB))
+    with pytest.raises(TacMAEError, match=f"the PNG is 8-bit RGB, {said} gray"):
+        data.load_dataset(ds).true_masks()

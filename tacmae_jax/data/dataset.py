@@ -63,6 +63,18 @@ def png_whole(data: bytes) -> bool:
     return data[:8] == PNG_START and data.endswith(PNG_END)
 
 
+_PNG_COLOURS = {0: "gray", 2: "RGB", 3: "palette", 4: "gray+alpha", 6: "RGBA"}  # IHDR types
+
+
+def png_kind(data: bytes) -> str:
+    """What a PNG's header says it holds, e.g. `8-bit RGB` (the data-set writer's frames),
+    `8-bit gray` (its masks), `16-bit RGB`."""
+    if len(data) < 26 or data[12:16] != b"IHDR":
+        return "headerless"
+    depth, colour = data[24], data[25]
+    return f"{depth}-bit {_PNG_COLOURS.get(colour, f'colour type {colour}')}"
+
+
 def read_png(path: Path, shape: tuple[int, int, int]) -> np.ndarray:
     """A stored image as uint8 `[H, W, C]` (RGB or gray), checked against `shape`. A cut or
     foreign file is refused before OpenCV decodes it (it would log its own error too)."""
@@ -73,6 +85,9 @@ def read_png(path: Path, shape: tuple[int, int, int]) -> np.ndarray:
         raise TacMAEError(f"{path}: cannot be read ({e.strerror})") from e
     if not png_whole(data):
         raise TacMAEError(f"{path}: truncated or not a PNG file")
+    kind, want = png_kind(data), "8-bit gray" if shape[2] == 1 else "8-bit RGB"
+    if kind != want:  # OpenCV would convert it without a word
+        raise TacMAEError(f"{path}: the PNG is {kind}, the data set's images are {want}")
     img = cv2.imdecode(np.frombuffer(data, np.uint8), flag)
     if img is None:
         raise TacMAEError(f"{path}: cannot be read as an image")
