@@ -707,6 +707,19 @@ def test_broken_manifest_is_reported_by_file(tmp_path, tiny_cfg, capsys):
         data.load_dataset(out2)
 
 
+FIRST_ROW_DAMAGE = {  # what each damage makes of the manifest's first row
+    "nan_fraction": lambda rows, info: {"contact_fraction": "nan"},
+    "true_fraction_above_one": lambda rows, info: {"true_fraction": "1.5"},
+    "negative_frame": lambda rows, info: {"frame_index": "-1"},
+    "class_name_of_another_label": lambda rows, info: {
+        "label": "0",
+        "class_name": info["class_names"][1],
+    },
+    "path_outside": lambda rows, info: {"path": "../x.png"},
+    "absolute_reference": lambda rows, info: {"reference": "/tmp/ref.png"},
+}
+
+
 @pytest.mark.parametrize(
     "damage,needle",
     [
@@ -718,6 +731,12 @@ def test_broken_manifest_is_reported_by_file(tmp_path, tiny_cfg, capsys):
         ("bad_image_size", "image_size must be [height, width] in pixels"),
         ("json_list", "not a complete tacmae-dataset summary"),
         ("missing_mask", "names missing file"),
+        ("nan_fraction", "line 2: contact_fraction nan is not a fraction in [0, 1]"),
+        ("true_fraction_above_one", "line 2: true_fraction 1.5 is not a fraction in [0, 1]"),
+        ("negative_frame", "line 2: frame_index -1 is negative"),
+        ("class_name_of_another_label", "is not label 0's class"),
+        ("path_outside", "line 2: path '../x.png' is not a path inside the data set"),
+        ("absolute_reference", "line 2: reference '/tmp/ref.png' is not a path inside"),
     ],
 )
 def test_damaged_dataset_files_are_one_line_errors(tmp_path, tiny_data_dir, damage, needle):
@@ -737,6 +756,13 @@ def test_damaged_dataset_files_are_one_line_errors(tmp_path, tiny_data_dir, dama
     elif damage == "missing_mask":
         first = next(csv.DictReader(manifest.open()))
         (ds / first["mask"]).unlink()
+    elif damage in FIRST_ROW_DAMAGE:
+        rows = list(csv.DictReader(manifest.open(newline="")))
+        rows[0] = {**rows[0], **FIRST_ROW_DAMAGE[damage](rows, info)}
+        with manifest.open("w", newline="") as f:
+            w = csv.DictWriter(f, fieldnames=list(rows[0]))
+            w.writeheader()
+            w.writerows(rows)
     else:
         if damage == "no_class_names":
             del info["class_names"]

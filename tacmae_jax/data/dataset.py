@@ -51,6 +51,7 @@ COLUMNS = (
 OPTIONAL_COLUMNS = ("contact_mask",)  # data sets written before it load without it
 ROLES = ("adequate", "partial")
 SPLITS = ("train", "val", "test")
+FILE_COLUMNS = ("path", "reference", "mask", "contact_mask")  # files, relative to the folder
 NORMALIZE = ("raw", "diff")
 
 
@@ -301,25 +302,39 @@ def describe(path: str | Path) -> str:
     )
 
 
-def _parse_row(row: dict, line: int, path: Path, num_classes: int) -> dict:
+def _parse_row(row: dict, line: int, path: Path, class_names: list[str]) -> dict:
     where = f"{path} line {line}"
     try:
         label = int(row["label"])
         frac = float(row["contact_fraction"])
         frame = int(row["frame_index"])
+        true = float(row["true_fraction"]) if row.get("true_fraction") else np.nan
     except (TypeError, ValueError) as e:
         raise TacMAEError(f"{where}: bad number ({e})") from e
-    if not 0 <= label < num_classes:
-        raise TacMAEError(f"{where}: label {label} is out of range 0..{num_classes - 1}")
+    if not 0 <= label < len(class_names):
+        raise TacMAEError(f"{where}: label {label} is out of range 0..{len(class_names) - 1}")
+    if row["class_name"] != class_names[label]:
+        raise TacMAEError(
+            f"{where}: class_name '{row['class_name']}' is not label {label}'s class, "
+            f"'{class_names[label]}' (dataset.json)"
+        )
     if row["role"] not in ROLES or row["split"] not in SPLITS:
         raise TacMAEError(f"{where}: role '{row['role']}' / split '{row['split']}' unknown")
-    true = row.get("true_fraction") or ""
+    for name, value in (("contact_fraction", frac), ("true_fraction", true)):
+        if not (0.0 <= value <= 1.0 or (name == "true_fraction" and np.isnan(value))):
+            raise TacMAEError(f"{where}: {name} {row[name]} is not a fraction in [0, 1]")
+    if frame < 0:
+        raise TacMAEError(f"{where}: frame_index {frame} is negative")
+    for key in FILE_COLUMNS:
+        name = row.get(key) or ""
+        if name and (Path(name).is_absolute() or ".." in Path(name).parts):
+            raise TacMAEError(f"{where}: {key} '{name}' is not a path inside the data set")
     return {
         **row,
         "label": label,
         "contact_fraction": frac,
         "frame_index": frame,
-        "true_fraction": float(true) if true else np.nan,
+        "true_fraction": true,
     }
 
 
@@ -333,8 +348,10 @@ def _check_width(row: dict, width: int, where: str) -> None:
         raise TacMAEError(f"{where}: {n} fields, the header has {width}")
 
 
-def read_manifest(root: Path, num_classes: int) -> dict[str, np.ndarray]:
-    """`manifest.csv` as column arrays; every file it names must exist."""
+def read_manifest(root: Path, class_names: list[str]) -> dict[str, np.ndarray]:
+    """`manifest.csv` as column arrays, every row checked: its label and class name agree
+    with `class_names` (dataset.json's), its fractions lie in [0, 1], and every file it names
+    exists inside `root`."""
     path = root / "manifest.csv"
     if not path.is_file():
         raise TacMAEError(f"{root}: no manifest.csv")
@@ -348,13 +365,13 @@ def read_manifest(root: Path, num_classes: int) -> dict[str, np.ndarray]:
             rows = []
             for r in reader:
                 _check_width(r, len(have), f"{path} line {reader.line_num}")
-                rows.append(_parse_row(r, reader.line_num, path, num_classes))
+                rows.append(_parse_row(r, reader.line_num, path, class_names))
     except UnicodeDecodeError as e:
         raise TacMAEError(f"{path}: not UTF-8 text ({e.reason} at byte {e.start})") from e
     except csv.Error as e:
         raise TacMAEError(f"{path} line {reader.line_num}: not a readable CSV row ({e})") from e
     for r in rows:
-        for key in ("path", "reference", "mask", "contact_mask"):
+        for key in FILE_COLUMNS:
             if r.get(key) and not (root / r[key]).is_file():
                 raise TacMAEError(f"{path}: names missing file {root / r[key]}")
     cols = {c: np.array([r.get(c, "") for r in rows]) for c in COLUMNS}
@@ -368,7 +385,7 @@ def load_dataset(path: str | Path) -> Dataset:
     """Open a data-set folder, validating its summary and manifest (pixels load lazily)."""
     root = Path(path)
     info = read_info(root)
-    rows = read_manifest(root, len(info["class_names"]))
+    rows = read_manifest(root, list(info["class_names"]))
     h, w = info["image_size"]
     shape = (int(h), int(w), int(info["channels"]))
     store = _Store(root, [str(p) for p in rows["path"]], [str(p) for p in rows["reference"]], shape)
