@@ -1,9 +1,9 @@
 """Waiting on worker threads and processes without deafening the main thread to signals.
 
 CPython runs a Python signal handler only in the main thread, and only when that thread
-runs Python code. The kernel may hand a process-directed SIGTERM or SIGINT to any of its
-threads (Linux prefers the main thread unless it is busy or has a signal pending; a thread
-that signals its own process may get the signal itself). A main thread blocked in a plain
+runs Python code, and the kernel hands a SIGTERM or SIGINT sent to the process to any one of
+its threads that does not block it (the C-level handler then runs on that thread and only
+flags the signal for the main thread). A main thread blocked in a plain
 `future.result()` is then not woken: the handler, and with it a preemption's save or a
 Ctrl-C, waits until the future is done, which may be a whole training run later. The waits
 here wake every `POLL_S` seconds, so a signal is handled within that time wherever it lands.
