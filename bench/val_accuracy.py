@@ -11,34 +11,30 @@ prints each run's accuracy and, per group of runs sharing a parent folder, their
 from __future__ import annotations
 
 import argparse
+import functools
 import sys
 from collections import defaultdict
 from pathlib import Path
 
-import jax.numpy as jnp
 import numpy as np
 
 from tacmae_jax.data.dataset import load_dataset
 from tacmae_jax.errors import TacMAEError
-from tacmae_jax.models.tacmae import predict_logits
+from tacmae_jax.evaluation.features import extract_batched
+from tacmae_jax.models.tacmae import embed
 from tacmae_jax.train.checkpoint import load_export
 
 
 def head_accuracy(run: Path, val, arrays: dict, batch: int = 256) -> float:
     """The run's head on `val` (a data-set view), normalised as the run trained (`arrays`
-    caches the view's frames per normalisation across runs)."""
+    caches the view's frames per normalisation across runs), through the programs the
+    learning-rate search scores with (`embed` over fixed-size batches: one compile a run)."""
     model, params, meta = load_export(run, parts=("encoder", "head"))
     normalize = meta.get("normalize", "raw")
     if normalize not in arrays:
         arrays[normalize] = val.arrays(normalize)
-    images = arrays[normalize]
-    pred = np.concatenate(
-        [
-            np.asarray(predict_logits(model, params, jnp.asarray(images[i : i + batch])).argmax(-1))
-            for i in range(0, len(images), batch)
-        ]
-    )
-    return float((pred == np.asarray(val.labels)).mean())
+    logits = extract_batched(functools.partial(embed, model, params), arrays[normalize], batch)[1]
+    return float((np.argmax(logits, -1) == np.asarray(val.labels)).mean())
 
 
 def main(argv: list[str] | None = None) -> int:

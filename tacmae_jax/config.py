@@ -629,7 +629,7 @@ RECORD_FALLBACKS: dict[str, dict[str, Any]] = {
 
 # Fields whose type changed: a stored record's old value -> the value the code then meant.
 RECORD_MIGRATIONS: dict[str, Any] = {
-    "data.augment": lambda v: AUGMENTATIONS if v is True else () if v is False else v,
+    "data.augment": lambda v: augmentation_names(v, "data.augment"),  # true, false: names
 }
 
 

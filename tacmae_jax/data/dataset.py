@@ -320,9 +320,10 @@ def _parse_row(row: dict, line: int, path: Path, class_names: list[str]) -> dict
         )
     if row["role"] not in ROLES or row["split"] not in SPLITS:
         raise TacMAEError(f"{where}: role '{row['role']}' / split '{row['split']}' unknown")
-    for name, value in (("contact_fraction", frac), ("true_fraction", true)):
-        if not (0.0 <= value <= 1.0 or (name == "true_fraction" and np.isnan(value))):
-            raise TacMAEError(f"{where}: {name} {row[name]} is not a fraction in [0, 1]")
+    if not 0.0 <= frac <= 1.0:  # nan fails too
+        raise TacMAEError(f"{where}: contact_fraction {frac} is not a fraction in [0, 1]")
+    if not (np.isnan(true) or 0.0 <= true <= 1.0):  # nan: not known (recorded data)
+        raise TacMAEError(f"{where}: true_fraction {true} is not a fraction in [0, 1]")
     if frame < 0:
         raise TacMAEError(f"{where}: frame_index {frame} is negative")
     for key in FILE_COLUMNS:
