@@ -8,7 +8,9 @@ by index when both ran as many (seed i of both shares its data order and init ke
 every job in both, every input mode and each of zero-shot, linear probe and adequate test,
 the table gives `after` and `after - before` in points with its interval and verdict
 (*holds*: after is ahead, *reversed*: behind, *unresolved*). Reads each job's
-`runs/<job>/result.json` only.
+`runs/<job>/result.json`, and the data set `after` records (`data.json`) for the test
+frames' presses, which the intervals draw whole, as the report does; where that data set is
+not there, the frames are drawn one by one (the table says which).
 """
 
 from __future__ import annotations
@@ -39,13 +41,32 @@ def _results(folder: Path) -> dict[str, dict]:
     return jobs
 
 
+def test_presses(folder: Path) -> dict | None:
+    """The press ids of the test frames each metric scores, from the data set `folder`
+    records (`experiments.report.test_presses`), or None where it is not there."""
+    from tacmae_jax.data.dataset import load_dataset
+    from tacmae_jax.experiments.report import test_presses as presses_of
+
+    try:
+        path = json.loads((folder / "data.json").read_text())["path"]
+        return presses_of(load_dataset(path))
+    except (OSError, ValueError, KeyError, TypeError, TacMAEError):
+        return None
+
+
+def _ids(presses: dict | None, metric: str, n: int):
+    ids = (presses or {}).get(metric)
+    return ids if ids is not None and len(ids) == n else None
+
+
 def _correct(job: dict, mode: str, metric: str) -> list[list[int]] | None:
     rows = [s.get("modes", {}).get(mode, {}).get(f"{metric}_correct") for s in job["seeds"]]
     return rows if rows and all(r is not None for r in rows) else None
 
 
-def compare(before: Path, after: Path) -> list[dict]:
-    """One row per job, input mode and metric both folders measured."""
+def compare(before: Path, after: Path, presses: dict | None = None) -> list[dict]:
+    """One row per job, input mode and metric both folders measured; with `presses`
+    (`test_presses`) each interval draws whole presses (`drawn`: presses or frames)."""
     a, b = _results(before), _results(after)
     rows = []
     for name in [j for j in b if j in a]:
@@ -61,23 +82,30 @@ def compare(before: Path, after: Path) -> list[dict]:
                         f"job {name}: {before} and {after} scored {len(old[0])} and "
                         f"{len(new[0])} frames: not the same test split"
                     )
+                ids = _ids(presses, metric, len(new[0]))
                 rows.append(
                     {
                         "job": name,
                         "input": mode,
                         "metric": label,
-                        "after": stats.accuracy_interval(new),
-                        "before": stats.accuracy_interval(old),
-                        "diff": stats.paired_difference(new, old),
+                        "after": stats.accuracy_interval(new, ids),
+                        "before": stats.accuracy_interval(old, ids),
+                        "diff": stats.paired_difference(new, old, ids),
+                        "drawn": "frames" if ids is None else "presses",
                     }
                 )
     return rows
 
 
 def markdown(rows: list[dict], before: Path, after: Path) -> str:
+    drawn = sorted({r.get("drawn", "frames") for r in rows})
+    unit = {
+        ("presses",): "test presses, each with all its frames",
+        ("frames",): "test frames, one by one (the data set is not there)",
+    }.get(tuple(drawn), "test presses where the data set has them, else frames")
     out = [
         f"Paired differences, `{after}` minus `{before}` (points, 95% bootstrap interval over "
-        "seeds and test frames):",
+        f"seeds and {unit}):",
         "",
         "| job | input | metric | before | after | after - before | verdict |",
         "|---|---|---|---|---|---|---|",
@@ -99,7 +127,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--out", type=Path, help="also write the table here")
     args = ap.parse_args(argv)
     try:
-        rows = compare(args.before, args.after)
+        rows = compare(args.before, args.after, test_presses(args.after))
     except TacMAEError as e:
         print(f"error: {e}", file=sys.stderr)
         return 2

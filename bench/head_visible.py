@@ -10,7 +10,8 @@ all of them (the paper's "uncorrupted images"); the supervised ViT trains and te
 If the head is tuned to the pooled statistics of a small visible set, its accuracy on a random
 visible set of its training size is above its accuracy on every patch. Each cell is the mean
 over the job's seeds and `--draws` random sets per frame (one mask draw per frame and draw,
-RNG seed 0), with the 95% bootstrap interval of `evaluation.stats` over seeds and frames;
+RNG seed 0), with the 95% bootstrap interval of `evaluation.stats` over seeds and test presses
+(each press's frames drawn together, as the experiment's report draws them);
 each difference is paired (same frames, same seeds). Reads the experiment's exports and data
 set; writes nothing unless --out is given (then the JSON and a markdown table beside it).
 """
@@ -91,9 +92,11 @@ def measure(run: Path, data: Path | None, jobs, ratios, draws: int, batch: int) 
                     per_view[name][view].append(np.mean(hits, axis=0))
         result = {}
         for name in SPLITS:
-            cells = {v: stats.accuracy_interval(per_view[name][v]) for v in views}
+            role, split = name.split("/")
+            press = np.asarray(ds.select(role=role, split=split).event_ids)  # drawn whole
+            cells = {v: stats.accuracy_interval(per_view[name][v], press) for v in views}
             diffs = {
-                v: stats.paired_difference(per_view[name][v], per_view[name]["all"])
+                v: stats.paired_difference(per_view[name][v], per_view[name]["all"], press)
                 for v in views
                 if v != "all"
             }

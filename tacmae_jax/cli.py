@@ -95,12 +95,18 @@ def _add_probe(sub: argparse._SubParsersAction) -> None:
 
 def _cmd_experiment(args: argparse.Namespace) -> int:
     from tacmae_jax import config as config_lib
-    from tacmae_jax.experiments.experiment import run_experiment
+    from tacmae_jax.experiments.experiment import rewrite_report, run_experiment
 
-    fs.check_run_dir(args.workdir)
     cfg = config_lib.load_config(args.config, args.overrides)
-    res = run_experiment(cfg, args.workdir, data_dir=args.data, progress=not args.quiet,
-                         only=tuple(args.only or ()))
+    if args.report_only:
+        if args.data or args.only:
+            raise TacMAEError("--report-only takes neither --data nor --only: it rewrites the "
+                              "report of the folder's finished jobs on their own data set")
+        res = rewrite_report(cfg, args.workdir)
+    else:
+        fs.check_run_dir(args.workdir)
+        res = run_experiment(cfg, args.workdir, data_dir=args.data, progress=not args.quiet,
+                             only=tuple(args.only or ()))
     print(f"report: {args.workdir}/report.md ({res['seconds'] / 60:.1f} min)")
     for c in res["checks"]:  # the headline input mode's verdicts (eval.input)
         print(f"  {c['verdict']:<10} {c['claim']} ({c['diff']:+.1f} points)")
@@ -116,6 +122,9 @@ def _add_experiment(sub: argparse._SubParsersAction) -> None:
                    help="run only these jobs or kinds (variant, baseline, sweep, oracle); "
                         "repeatable")
     p.add_argument("--quiet", action="store_true", help="no progress bars")
+    p.add_argument("--report-only", action="store_true",
+                   help="write results.json and report.md of a finished experiment again, "
+                        "with this version's statistics; trains nothing")
     p.set_defaults(func=_cmd_experiment)
 
 

@@ -194,9 +194,31 @@ def test_tiny_experiment_end_to_end_and_resume(
                          "--out", str(out_t)]) == 0
     assert json.loads(out_t.read_text())["jobs"][0]["same"] is True
     assert threads.main(["--run", str(work), "--jobs", "nothing"]) == 2
+    # the intervals draw whole test presses; --report-only writes the report again from the
+    # finished jobs (the same statistics here: the same report), training nothing
+    partial_test = ds.select(role="partial", split="test")
+    assert res["stats"]["resampled"] == "presses"
+    assert res["stats"]["test_presses"]["zero_shot"] == len(set(partial_test.event_ids))
+    report_before, timing_before = report, (work / "timing.json").read_text()
+    rewrite = [a for a in argv if a not in ("--data", str(tiny_data))] + ["--report-only"]
+    capsys.readouterr()
+    assert cli.main(rewrite) == 0
+    assert (work / "report.md").read_text() == report_before
+    assert (work / "timing.json").read_text() == timing_before  # no invocation added
+    assert json.loads((work / "results.json").read_text())["rows"] == res["rows"]
+    assert cli.main(rewrite + ["--data", str(tiny_data)]) == 2
+    assert "--report-only takes neither" in capsys.readouterr().err
+    nothing = rewrite.copy()
+    nothing[nothing.index(str(work))] = str(tmp_path / "nothing")
+    assert cli.main(nothing) == 2 and not (tmp_path / "nothing").exists()
+    assert "is not an experiment folder" in capsys.readouterr().err
     # resume: a finished job is kept, a removed one is redone
     keep = (work / "runs" / "tacmae" / "result.json").read_text()
     (work / "runs" / "cao" / "result.json").unlink()
+    assert cli.main(rewrite) == 0  # an unfinished job is left out, with one line saying so
+    err = capsys.readouterr().err.strip()
+    assert "leaves out the jobs that have not finished (cao)" in err, err
+    assert "cao" not in json.loads((work / "results.json").read_text())["rows"]
     assert cli.main(argv + ["--only", "cao"]) == 0
     assert (work / "runs" / "tacmae" / "result.json").read_text() == keep
     assert (work / "runs" / "cao" / "result.json").is_file()

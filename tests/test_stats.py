@@ -67,6 +67,32 @@ def test_pairing_over_frames_narrows_the_interval():
     assert d["hi"] - d["lo"] < 0.5 * ((ia["hi"] - ia["lo"]) + (ib["hi"] - ib["lo"]))
 
 
+def test_frames_of_one_press_are_drawn_together():
+    """Each press's frames all right or all wrong (as a press's frames of one fabric tend to
+    be): drawn by press, k copies of every frame give the interval of one frame a press, to the
+    last digit; drawn one by one, the copies narrow it by about sqrt(k) as if they were new
+    evidence."""
+    k, presses = 4, 60
+    one = [_bernoulli(0.4, presses, s) for s in (1, 2, 3)]
+    other = [_bernoulli(0.6, presses, s) for s in (4, 5, 6)]
+    many, many_other = np.repeat(one, k, axis=1), np.repeat(other, k, axis=1)
+    press = np.repeat([f"e{i:03d}" for i in range(presses)], k)
+    base = stats.accuracy_interval(one)
+    assert stats.accuracy_interval(many, press) == base
+    naive = stats.accuracy_interval(many)
+    ratio = (base["hi"] - base["lo"]) / (naive["hi"] - naive["lo"])
+    assert ratio == pytest.approx(np.sqrt(k), rel=0.2)
+    # the paired difference likewise; without clusters the frames count one by one as before
+    d1 = stats.paired_difference(one, other)
+    dk = stats.paired_difference(many, many_other, press)
+    assert (dk["lo"], dk["hi"], dk["verdict"]) == (d1["lo"], d1["hi"], d1["verdict"])
+    each = np.arange(presses)
+    assert stats.accuracy_interval(one, each) == stats.accuracy_interval(one)
+    assert stats.paired_difference(one, other, each) == d1
+    with pytest.raises(ValueError, match="one press id per frame"):
+        stats.accuracy_interval(many, press[:-1])
+
+
 def test_unequal_seed_counts_and_bad_shapes():
     a = [_bernoulli(0.9, 50, 1), _bernoulli(0.9, 50, 2)]
     d = stats.paired_difference(a, _bernoulli(0.1, 50, 3))

@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import dataclasses
 import shutil
+import sys
 import time
 from pathlib import Path
 
@@ -257,12 +258,78 @@ def _run_experiment(
     # wall time over every invocation, so a resumed experiment reports its whole cost
     timing["_invocations"] = [*timing.get("_invocations", []), time.perf_counter() - t_start]
     fs.write_json(timeline_file, timing)
+    return _write_results(cfg, workdir, done, ds, path, timing, figures, transfer_res)
+
+
+def rewrite_report(cfg: Config, workdir: str | Path) -> dict:
+    """Write `results.json` and `report.md` of a finished experiment again from its jobs'
+    `result.json` files, with this version's statistics (`tacmae experiment --report-only`):
+    nothing is trained or evaluated, and the figures, the timing and the transfer study's
+    results stay as they were. `cfg` must be the folder's own config."""
+    workdir = Path(workdir)
+    if not (workdir / checkpoint.CONFIG_FILE).is_file():
+        raise TacMAEError(f"{workdir} is not an experiment folder: it has no config.json")
+    with fs.use_run_dir(workdir):  # not while a run writes the folder
+        return _rewrite_report(cfg, workdir)
+
+
+def _rewrite_report(cfg: Config, workdir: Path) -> dict:
+    from tacmae_jax import data
+
+    _check_experiment_workdir(workdir, cfg)
+    cannot = "the report cannot be written again"
+    record = fs.read_cached_json(workdir / checkpoint.DATA_FILE, cannot) or {}
+    if not record.get("path"):
+        raise TacMAEError(f"{workdir} records no data set ({checkpoint.DATA_FILE})")
+    path = record["path"]
+    checkpoint.write_data_record(workdir, path)  # the data set the jobs were scored on
+    ds = data.load_dataset(path)
+    done, missing = {}, []
+    for job in plan(cfg):
+        kept = fs.read_cached_json(
+            workdir / "runs" / job.name / RESULT_FILE, f"`tacmae experiment` redoes job {job.name}"
+        )
+        reused = _reusable(job, done) if kept is None else None
+        if reused is not None:
+            done[job.name] = {**reused, "job": job.name, "kind": "sweep", "label": job.label}
+            continue
+        if kept is not None:
+            done[job.name] = protocol.upgrade(kept)
+        else:
+            missing.append(job.name)
+    if not done:
+        raise TacMAEError(f"{workdir}: no job has finished; `tacmae experiment` runs them")
+    if missing:  # as a run with --only reports the jobs it ran
+        print(
+            f"tacmae: note: {workdir}: the report leaves out the jobs that have not finished "
+            f"({', '.join(missing)}); `tacmae experiment` without --report-only runs them",
+            file=sys.stderr,
+        )
+    timing = fs.read_cached_json(workdir / "timing.json", cannot) or {}
+    if not timing.get("_invocations"):
+        raise TacMAEError(f"{workdir}: no timing.json of a finished experiment")
+    old = fs.read_cached_json(workdir / "results.json", "the figures are not listed") or {}
+    transfer_res = None
+    if cfg.experiment.transfer:
+        transfer_res = fs.read_cached_json(
+            workdir / "transfer" / "results.json", "the report leaves the transfer study out"
+        )
+    shown = old.get("data") or path  # the data set as the run named it
+    return _write_results(
+        cfg, workdir, done, ds, shown, timing, old.get("figures", {}), transfer_res
+    )
+
+
+def _write_results(cfg, workdir, done, ds, path, timing, figures, transfer_res) -> dict:
+    """results.json and report.md from the finished jobs `done` and the `timing` record."""
     jobs_timing = {k: v for k, v in timing.items() if not k.startswith("_")}
     results = report.summarize(cfg, done, ds, path, jobs_timing, sum(timing["_invocations"]))
     results["invocations"] = len(timing["_invocations"])
     results["figures"] = figures
     text = report.markdown(results)
     if transfer_res is not None:
+        from tacmae_jax.experiments import transfer
+
         results["transfer"] = {
             "report": str(workdir / "transfer" / "report.md"),
             "average_success": {

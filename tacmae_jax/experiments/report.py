@@ -219,9 +219,33 @@ def _mode_evals(result: dict, mode: str) -> list[dict] | None:
     return evals
 
 
-def _cell_stats(evals: list[dict], key: str) -> dict | None:
+# The test split each metric scores: zero-shot and the probe on partial contact, the model's
+# own head on adequate contact (in distribution).
+METRIC_SPLITS = {"zero_shot": "partial/test", "probe": "partial/test", "adequate": "adequate/test"}
+
+
+def test_presses(ds) -> dict[str, np.ndarray]:
+    """Each metric's test frames' press ids, in the order the protocol scores them
+    (`ds.select(role, split)`): the clusters the intervals resample (`evaluation.stats`)."""
+    out = {}
+    for metric, name in METRIC_SPLITS.items():
+        role, split = name.split("/")
+        out[metric] = np.asarray(ds.select(role=role, split=split).event_ids)
+    return out
+
+
+def _presses_of(presses: dict | None, metric: str, correct: list | None):
+    """The press ids of `metric`'s frames where they match the per-frame results, else None
+    (each frame drawn on its own: results scored on other frames than this data set's)."""
+    ids = (presses or {}).get(metric)
+    if ids is None or correct is None or len(ids) != len(correct[0]):
+        return None
+    return ids
+
+
+def _cell_stats(evals: list[dict], key: str, presses: dict | None = None) -> dict | None:
     """Mean and std over seeds (%), and the bootstrap interval when every seed kept its
-    per-frame results (`lo`, `hi` None otherwise)."""
+    per-frame results (`lo`, `hi` None otherwise), the frames drawn by press."""
     vals = [e.get(key) for e in evals]
     if not vals or any(v is None or not np.isfinite(v) for v in vals):
         return None
@@ -229,7 +253,7 @@ def _cell_stats(evals: list[dict], key: str) -> dict | None:
     out = {"mean": float(arr.mean()), "std": float(arr.std()), "lo": None, "hi": None}
     correct = _correct(evals, key)
     if correct is not None:
-        ci = stats.accuracy_interval(correct)
+        ci = stats.accuracy_interval(correct, _presses_of(presses, key, correct))
         out.update(lo=ci["lo"], hi=ci["hi"])
     return out
 
@@ -259,6 +283,7 @@ def summarize(cfg: Config, done: dict, ds, data_path, timing: dict, seconds: flo
     from tacmae_jax.experiments.paper import paper_numbers
 
     done = upgrade(done)  # jobs' result.json from before the probe's rename too
+    presses = test_presses(ds)
     rows, correct = {}, {}
     for name, r in done.items():
         modes, correct[name] = {}, {}
@@ -266,7 +291,7 @@ def summarize(cfg: Config, done: dict, ds, data_path, timing: dict, seconds: flo
             evals = _mode_evals(r, mode)
             if evals is None:
                 continue
-            modes[mode] = {k: _cell_stats(evals, k) for k in METRICS}
+            modes[mode] = {k: _cell_stats(evals, k, presses) for k in METRICS}
             correct[name][mode] = {k: _correct(evals, k) for k in METRICS}
             shares = [e.get("visible_share") for e in evals]
             if all(v is not None for v in shares):
@@ -307,9 +332,11 @@ def summarize(cfg: Config, done: dict, ds, data_path, timing: dict, seconds: flo
         "counts": counts,
         "rows": rows,
         "input": cfg.eval.input,
-        "checks": orderings(rows, correct, cfg.eval.input),
-        "checks_by_mode": {m: orderings(rows, correct, m) for m in MODES},
+        "checks": orderings(rows, correct, cfg.eval.input, presses),
+        "checks_by_mode": {m: orderings(rows, correct, m, presses) for m in MODES},
         "stats": {
+            "resampled": "presses",  # whole presses with replacement (before: single frames)
+            "test_presses": {k: int(len(np.unique(v))) for k, v in presses.items()},
             "resamples": stats.RESAMPLES,
             "rng_seed": stats.RNG_SEED,
             "level": stats.LEVEL,
@@ -344,9 +371,10 @@ def _settings(cfg: Config) -> dict:
 PAPER_BEST_RATIO = 0.7  # the paper's ratio figure peaks here
 
 
-def orderings(rows: dict, correct: dict, mode: str) -> list[dict]:
+def orderings(rows: dict, correct: dict, mode: str, presses: dict | None = None) -> list[dict]:
     """The paper's claims on our numbers in input `mode`: the paired difference (same test
-    frames, same seed indices) with its 95% bootstrap interval and a verdict (`stats`)."""
+    frames, same seed indices) with its 95% bootstrap interval and a verdict (`stats`), the
+    frames drawn by press where `presses` (`test_presses`) gives them."""
     checks = []
 
     def add(text, a, b, metric):
@@ -361,7 +389,7 @@ def orderings(rows: dict, correct: dict, mode: str) -> list[dict]:
             return
         check = {"claim": text, "mode": mode, "metric": metric, "values": [ma["mean"], mb["mean"]]}
         if ca is not None and cb is not None and len(ca[0]) == len(cb[0]):
-            check.update(stats.paired_difference(ca, cb))
+            check.update(stats.paired_difference(ca, cb, _presses_of(presses, metric, ca)))
         else:  # an old result without per-frame predictions: no interval, no verdict
             check.update(diff=ma["mean"] - mb["mean"], lo=None, hi=None, verdict="unresolved")
         checks.append(check)
@@ -453,6 +481,18 @@ def load_results(path: str | Path) -> dict:
     return upgrade(json.loads(Path(path).read_text()))
 
 
+def _resampled_unit(st: dict) -> str:
+    """What one interval draws: whole presses (their frames together), or, in a report from
+    before, single frames."""
+    if st.get("resampled") != "presses":
+        return "frames"
+    n = st.get("test_presses", {})
+    return (
+        f"presses, each with all its frames: {n.get('zero_shot', '?')} partial-contact and "
+        f"{n.get('adequate', '?')} adequate-contact test presses"
+    )
+
+
 def markdown(res: dict) -> str:
     res = upgrade(res)
     rows, paper = res["rows"], res["paper"]
@@ -476,10 +516,11 @@ def markdown(res: dict) -> str:
         share = res.get("contact_share_partial_test")
         out += [
             "Accuracies are the mean over seeds with a 95% bootstrap interval `[lo, hi]` "
-            f"({st['resamples']} resamples of seeds and test frames, RNG seed "
-            f"{st['rng_seed']}); *adequate test* is the zero-shot classifier on adequate-"
-            "contact test frames (in distribution). Input `all`: every patch, as the paper "
-            '("uncorrupted images"); `contact`: the detected contact region only (ViT '
+            f"({st['resamples']} resamples of seeds and of test "
+            + _resampled_unit(st)
+            + f", RNG seed {st['rng_seed']}); *adequate test* is the zero-shot classifier on "
+            "adequate-contact test frames (in distribution). Input `all`: every patch, as the "
+            'paper ("uncorrupted images"); `contact`: the detected contact region only (ViT '
             f"models see the patches at least {st['coverage']:.0%} covered by the detected "
             "mask, the CNNs the frame with untouched pixels set to the no-contact "
             "background)"
