@@ -41,11 +41,11 @@ def _results(folder: Path) -> dict[str, dict]:
     return jobs
 
 
-def test_presses(folder: Path) -> dict | None:
+def recorded_presses(folder: Path) -> dict | None:
     """The press ids of the test frames each metric scores, from the data set `folder`
-    records (`experiments.report.test_presses`), or None where it is not there."""
+    records (`evaluation.protocol.press_ids`), or None where it is not there."""
     from tacmae_jax.data.dataset import load_dataset
-    from tacmae_jax.experiments.report import test_presses as presses_of
+    from tacmae_jax.evaluation.protocol import press_ids as presses_of
 
     try:
         path = json.loads((folder / "data.json").read_text())["path"]
@@ -66,7 +66,7 @@ def _correct(job: dict, mode: str, metric: str) -> list[list[int]] | None:
 
 def compare(before: Path, after: Path, presses: dict | None = None) -> list[dict]:
     """One row per job, input mode and metric both folders measured; with `presses`
-    (`test_presses`) each interval draws whole presses (`drawn`: presses or frames)."""
+    (`recorded_presses`) each interval draws whole presses (`drawn`: presses or frames)."""
     a, b = _results(before), _results(after)
     rows = []
     for name in [j for j in b if j in a]:
@@ -127,7 +127,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--out", type=Path, help="also write the table here")
     args = ap.parse_args(argv)
     try:
-        rows = compare(args.before, args.after, test_presses(args.after))
+        rows = compare(args.before, args.after, recorded_presses(args.after))
     except TacMAEError as e:
         print(f"error: {e}", file=sys.stderr)
         return 2

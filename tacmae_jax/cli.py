@@ -78,10 +78,16 @@ def _cmd_probe(args: argparse.Namespace) -> int:
     from tacmae_jax.evaluation.protocol import probe_run
 
     r = probe_run(args.workdir, args.data)
-    print(f"zero-shot transfer to partial contact: {100 * r['zero_shot']:.1f}% "
-          f"({r['zero_shot_by']})")
-    print(f"linear probe on partial contact: {100 * r['probe']:.1f}% test "
+    head = r.get("intervals", {}).get(r.get("input"), {})  # the headline input mode's
+    ci = {m: f" [{v['lo']:.1f}, {v['hi']:.1f}]" for m, v in head.items()}
+    print(f"zero-shot transfer to partial contact: {100 * r['zero_shot']:.1f}%"
+          f"{ci.get('zero_shot', '')} ({r['zero_shot_by']})")
+    print(f"linear probe on partial contact: {100 * r['probe']:.1f}%{ci.get('probe', '')} test "
           f"({100 * r['probe_val']:.1f}% val, epoch {r['probe_best_epoch']})")
+    if "adequate" in ci:
+        print(f"adequate contact (in distribution): {100 * r['adequate']:.1f}%{ci['adequate']}")
+    if ci:
+        print("(95% bootstrap intervals over the test presses, each with all its frames)")
     print(f"written to {args.workdir}/probe.json")
     return 0
 

@@ -41,6 +41,12 @@ def test_pretrain_standalone_then_probe(tiny_run, easy_data_dir, capsys):
     m = res["modes"]["all"]  # the headline numbers are the per-frame results of the `all` mode
     assert res["zero_shot"] == pytest.approx(np.mean(m["zero_shot_correct"]))
     assert res["probe"] == pytest.approx(np.mean(m["probe_correct"]))
+    # each number with its interval over the test presses (printed for the headline mode)
+    ci = res["intervals"]["all"]["zero_shot"]
+    assert ci["lo"] <= 100 * res["zero_shot"] <= ci["hi"] and set(res["intervals"]) == set(
+        res["modes"]
+    )
+    assert f"{100 * res['zero_shot']:.1f}% [{ci['lo']:.1f}, {ci['hi']:.1f}]" in out
     # the same encoder, probed where learning is certain: well above chance (0.25)
     assert cli.main(["probe", "--workdir", str(run), "--data", str(easy_data_dir)]) == 0
     easy = json.loads((run / "probe.json").read_text())

@@ -28,7 +28,7 @@ import numpy as np
 from tacmae_jax import fs
 from tacmae_jax.config import ContactConfig, EvalConfig
 from tacmae_jax.errors import TacMAEError
-from tacmae_jax.evaluation import inputs
+from tacmae_jax.evaluation import inputs, stats
 from tacmae_jax.evaluation.features import extract_batched, extract_visible
 from tacmae_jax.evaluation.linear import accuracy, confusion_matrix, fit_linear_probe
 from tacmae_jax.models.tacmae import TacMAE, embed
@@ -36,6 +36,19 @@ from tacmae_jax.models.tacmae import TacMAE, embed
 Split = tuple[np.ndarray, np.ndarray]  # (images [n, H, W, C] float32, labels [n] int32)
 SPLITS = ("adequate/train", "adequate/val", "partial/train", "partial/val", "partial/test")
 IN_DISTRIBUTION = "adequate/test"  # optional: the in-distribution number needs it
+# The test split each metric scores: zero-shot and the probe on partial contact, the model's
+# own classifier on adequate contact (in distribution).
+METRIC_SPLITS = {"zero_shot": "partial/test", "probe": "partial/test", "adequate": IN_DISTRIBUTION}
+
+
+def press_ids(ds) -> dict[str, np.ndarray]:
+    """Each metric's test frames' press ids, in the order the protocol scores them
+    (`ds.select(role, split)`): the clusters its intervals draw whole (`evaluation.stats`)."""
+    out = {}
+    for metric, name in METRIC_SPLITS.items():
+        role, split = name.split("/")
+        out[metric] = np.asarray(ds.select(role=role, split=split).event_ids)
+    return out
 
 
 @dataclasses.dataclass
@@ -327,5 +340,14 @@ def probe_run(
     )
     result = evaluate_export(run_dir, evdata, ecfg)
     result["data_dir"] = str(path)
+    presses = press_ids(ds)
+    result["intervals"] = {  # %, 95%, the test presses drawn whole (one run: no seed spread)
+        mode: {
+            m: stats.accuracy_interval(r[f"{m}_correct"], presses[m])
+            for m in METRIC_SPLITS
+            if r.get(f"{m}_correct")
+        }
+        for mode, r in result["modes"].items()
+    }
     fs.write_json(run_dir / "probe.json", result)
     return result

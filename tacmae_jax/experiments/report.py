@@ -10,7 +10,7 @@ import numpy as np
 
 from tacmae_jax import fs, hardware
 from tacmae_jax.config import Config
-from tacmae_jax.evaluation import inputs, stats
+from tacmae_jax.evaluation import inputs, protocol, stats
 from tacmae_jax.evaluation.protocol import upgrade
 
 
@@ -219,21 +219,6 @@ def _mode_evals(result: dict, mode: str) -> list[dict] | None:
     return evals
 
 
-# The test split each metric scores: zero-shot and the probe on partial contact, the model's
-# own head on adequate contact (in distribution).
-METRIC_SPLITS = {"zero_shot": "partial/test", "probe": "partial/test", "adequate": "adequate/test"}
-
-
-def test_presses(ds) -> dict[str, np.ndarray]:
-    """Each metric's test frames' press ids, in the order the protocol scores them
-    (`ds.select(role, split)`): the clusters the intervals resample (`evaluation.stats`)."""
-    out = {}
-    for metric, name in METRIC_SPLITS.items():
-        role, split = name.split("/")
-        out[metric] = np.asarray(ds.select(role=role, split=split).event_ids)
-    return out
-
-
 def _presses_of(presses: dict | None, metric: str, correct: list | None):
     """The press ids of `metric`'s frames where they match the per-frame results, else None
     (each frame drawn on its own: results scored on other frames than this data set's)."""
@@ -283,7 +268,7 @@ def summarize(cfg: Config, done: dict, ds, data_path, timing: dict, seconds: flo
     from tacmae_jax.experiments.paper import paper_numbers
 
     done = upgrade(done)  # jobs' result.json from before the probe's rename too
-    presses = test_presses(ds)
+    presses = protocol.press_ids(ds)
     rows, correct = {}, {}
     for name, r in done.items():
         modes, correct[name] = {}, {}
@@ -374,7 +359,7 @@ PAPER_BEST_RATIO = 0.7  # the paper's ratio figure peaks here
 def orderings(rows: dict, correct: dict, mode: str, presses: dict | None = None) -> list[dict]:
     """The paper's claims on our numbers in input `mode`: the paired difference (same test
     frames, same seed indices) with its 95% bootstrap interval and a verdict (`stats`), the
-    frames drawn by press where `presses` (`test_presses`) gives them."""
+    frames drawn by press where `presses` (`protocol.press_ids`) gives them."""
     checks = []
 
     def add(text, a, b, metric):
