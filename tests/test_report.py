@@ -65,3 +65,20 @@ def test_old_job_result_summarises_as_probe():
     assert new["seeds"][0]["probe"] == 0.75 and new["seeds"][0]["probe_correct"] == [1, 1, 1, 0]
     assert new["seeds"][0]["probe_best_epoch"] == 3 and "finetune" not in new["seeds"][0]
     assert upgrade(new) == new and old["seeds"][0]["finetune"] == 0.75  # idempotent, a copy
+
+
+def test_a_ceiling_below_a_transfer_is_said_to_bound_nothing():
+    def row(kind, zero_shot):
+        return {"kind": kind, "modes": {"all": {"zero_shot": _cell(zero_shot)}}}
+
+    rows = {"vit": row("variant", 30.3), "tacmae": row("variant", 17.4),
+            "cao": row("baseline", 39.2), report.ORACLE: row("oracle", 20.1)}
+    note = report._ceiling_note(rows, "all")
+    assert "the supervised ViT trained on adequate contact (20.1% against 30.3%" in note
+    assert "bounds nothing" in note
+    # a CNN above the ceiling says nothing about the ceiling's training: no note
+    rows["vit"] = row("variant", 19.0)
+    assert report._ceiling_note(rows, "all") == ""
+    assert report._ceiling_note(rows, "contact") == ""  # a mode nobody evaluated
+    del rows[report.ORACLE]
+    assert report._ceiling_note(rows, "all") == ""

@@ -466,6 +466,37 @@ def load_results(path: str | Path) -> dict:
     return upgrade(json.loads(Path(path).read_text()))
 
 
+_VARIANT_NAMES = {"mae": "MAE", "vit": "the supervised ViT", "tacmae": "TacMAE"}
+
+
+def _ceiling_note(rows: dict, mode: str) -> str:
+    """A sentence when a model of the ceiling's own family (the ViT variants, trained on
+    adequate contact) transfers to partial contact better than the ceiling learns it (input
+    `mode`): then the ceiling bounds nothing at this budget. Empty otherwise. (A CNN above it
+    says something about the architectures, not about the ceiling's training.)"""
+
+    def zero_shot(name: str) -> float | None:
+        cell = rows.get(name, {}).get("modes", {}).get(mode, {}).get("zero_shot")
+        return None if cell is None else cell["mean"]
+
+    ceiling = zero_shot(ORACLE)
+    if ceiling is None:
+        return ""
+    above = [
+        (v, k)
+        for k, r in rows.items()
+        if r["kind"] == "variant" and (v := zero_shot(k)) is not None and v > ceiling
+    ]
+    if not above:
+        return ""
+    v, k = max(above)
+    return (
+        f" Here it reads below the zero-shot transfer of {_VARIANT_NAMES.get(k, k)} trained on "
+        f"adequate contact ({ceiling:.1f}% against {v:.1f}%, input `{mode}`): at this budget "
+        "it has not learnt partial contact from its own frames, so it bounds nothing."
+    )
+
+
 def _resampled_unit(st: dict) -> str:
     """What one interval draws: whole presses (their frames together), or, in a report from
     before, single frames."""
@@ -533,7 +564,7 @@ def markdown(res: dict) -> str:
             "",
             "The ceiling row is the same ViT trained on partial-contact train: its zero-shot "
             "column is its own head on partial-contact test (in distribution for it), its "
-            "adequate-test column the reverse transfer.",
+            "adequate-test column the reverse transfer." + _ceiling_note(rows, headline),
         ]
     sweep = sorted(
         (r for r in rows.values() if r["kind"] == "sweep"), key=lambda r: r["mask_ratio"]
