@@ -22,6 +22,7 @@ from pathlib import Path
 
 from tacmae_jax.errors import TacMAEError
 from tacmae_jax.evaluation import stats
+from tacmae_jax.evaluation.protocol import matching_presses, press_ids
 
 METRICS = (("zero_shot", "zero-shot"), ("probe", "linear probe"), ("adequate", "adequate test"))
 
@@ -45,18 +46,12 @@ def recorded_presses(folder: Path) -> dict | None:
     """The press ids of the test frames each metric scores, from the data set `folder`
     records (`evaluation.protocol.press_ids`), or None where it is not there."""
     from tacmae_jax.data.dataset import load_dataset
-    from tacmae_jax.evaluation.protocol import press_ids as presses_of
 
     try:
         path = json.loads((folder / "data.json").read_text())["path"]
-        return presses_of(load_dataset(path))
+        return press_ids(load_dataset(path))
     except (OSError, ValueError, KeyError, TypeError, TacMAEError):
         return None
-
-
-def _ids(presses: dict | None, metric: str, n: int):
-    ids = (presses or {}).get(metric)
-    return ids if ids is not None and len(ids) == n else None
 
 
 def _correct(job: dict, mode: str, metric: str) -> list[list[int]] | None:
@@ -82,7 +77,7 @@ def compare(before: Path, after: Path, presses: dict | None = None) -> list[dict
                         f"job {name}: {before} and {after} scored {len(old[0])} and "
                         f"{len(new[0])} frames: not the same test split"
                     )
-                ids = _ids(presses, metric, len(new[0]))
+                ids = matching_presses(presses, metric, len(new[0]))
                 rows.append(
                     {
                         "job": name,

@@ -31,7 +31,7 @@ from tacmae_jax.data.dataset import load_dataset
 from tacmae_jax.errors import TacMAEError
 from tacmae_jax.evaluation import inputs, stats
 from tacmae_jax.evaluation.features import extract_batched
-from tacmae_jax.evaluation.protocol import load_eval_data
+from tacmae_jax.evaluation.protocol import load_eval_data, split_presses
 from tacmae_jax.models.tacmae import predict_logits
 from tacmae_jax.patches import num_kept
 from tacmae_jax.train.checkpoint import load_export, read_config
@@ -92,8 +92,7 @@ def measure(run: Path, data: Path | None, jobs, ratios, draws: int, batch: int) 
                     per_view[name][view].append(np.mean(hits, axis=0))
         result = {}
         for name in SPLITS:
-            role, split = name.split("/")
-            press = np.asarray(ds.select(role=role, split=split).event_ids)  # drawn whole
+            press = split_presses(ds, name)  # each press's frames drawn together
             cells = {v: stats.accuracy_interval(per_view[name][v], press) for v in views}
             diffs = {
                 v: stats.paired_difference(per_view[name][v], per_view[name]["all"], press)

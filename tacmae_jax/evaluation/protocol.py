@@ -41,14 +41,26 @@ IN_DISTRIBUTION = "adequate/test"  # optional: the in-distribution number needs 
 METRIC_SPLITS = {"zero_shot": "partial/test", "probe": "partial/test", "adequate": IN_DISTRIBUTION}
 
 
+def split_presses(ds, name: str) -> np.ndarray:
+    """The press id of each frame of the view `name` ("role/split"), in the order the
+    protocol scores them (`ds.select(role, split)`): the clusters its intervals draw whole
+    (`evaluation.stats`)."""
+    role, split = name.split("/")
+    return np.asarray(ds.select(role=role, split=split).event_ids)
+
+
 def press_ids(ds) -> dict[str, np.ndarray]:
-    """Each metric's test frames' press ids, in the order the protocol scores them
-    (`ds.select(role, split)`): the clusters its intervals draw whole (`evaluation.stats`)."""
-    out = {}
-    for metric, name in METRIC_SPLITS.items():
-        role, split = name.split("/")
-        out[metric] = np.asarray(ds.select(role=role, split=split).event_ids)
-    return out
+    """Each metric's test frames' press ids (`split_presses` of its `METRIC_SPLITS` view)."""
+    views = {name: split_presses(ds, name) for name in set(METRIC_SPLITS.values())}
+    return {metric: views[name] for metric, name in METRIC_SPLITS.items()}
+
+
+def matching_presses(presses: dict | None, metric: str, n: int) -> np.ndarray | None:
+    """`presses[metric]` (`press_ids`) where it holds one id for each of `n` scored frames,
+    else None (results scored on other frames than this data set's: each frame is drawn on
+    its own)."""
+    ids = (presses or {}).get(metric)
+    return ids if ids is not None and len(ids) == n else None
 
 
 @dataclasses.dataclass

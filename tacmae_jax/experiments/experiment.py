@@ -69,6 +69,19 @@ def _reusable(job: Job, done: dict[str, dict]) -> dict | None:
     return {**main, "seeds": main["seeds"][: len(job.seeds)], "reused_from": "tacmae"}
 
 
+def _finished(job: Job, done: dict[str, dict], workdir: Path, redo: str) -> dict | None:
+    """The job's result if it has finished (its `result.json`; a damaged one is moved aside,
+    `redo` saying what happens instead), or the TacMAE job's for the sweep point it covers
+    (`_reusable`); None otherwise."""
+    kept = fs.read_cached_json(workdir / "runs" / job.name / RESULT_FILE, redo)
+    if kept is not None:
+        return protocol.upgrade(kept)
+    reused = _reusable(job, done)
+    if reused is None:
+        return None
+    return {**reused, "job": job.name, "kind": "sweep", "label": job.label}
+
+
 def _evaluate_baseline(name: str, cfg: Config, ds, params: dict, data, seed: int) -> dict:
     return protocol.evaluate(groups.baseline_embed(name, cfg, ds, params), data, cfg.eval, seed)
 
@@ -224,13 +237,9 @@ def _run_experiment(
         preemption.check()
         bar.set_postfix(job=job.label)
         out = workdir / "runs" / job.name
-        kept = fs.read_cached_json(out / RESULT_FILE, f"redoing job {job.name}")
-        if kept is not None:
-            done[job.name] = protocol.upgrade(kept)
-            continue
-        reused = _reusable(job, done)
-        if reused is not None:
-            done[job.name] = {**reused, "job": job.name, "kind": "sweep", "label": job.label}
+        finished = _finished(job, done, workdir, f"redoing job {job.name}")
+        if finished is not None:
+            done[job.name] = finished
             continue
         main_tuning = (done.get("tacmae") or {}).get("tuning")
         done[job.name] = run_job(
@@ -286,15 +295,9 @@ def _rewrite_report(cfg: Config, workdir: Path) -> dict:
     ds = data.load_dataset(path)
     done, missing = {}, []
     for job in plan(cfg):
-        kept = fs.read_cached_json(
-            workdir / "runs" / job.name / RESULT_FILE, f"`tacmae experiment` redoes job {job.name}"
-        )
-        reused = _reusable(job, done) if kept is None else None
-        if reused is not None:
-            done[job.name] = {**reused, "job": job.name, "kind": "sweep", "label": job.label}
-            continue
-        if kept is not None:
-            done[job.name] = protocol.upgrade(kept)
+        finished = _finished(job, done, workdir, f"`tacmae experiment` redoes job {job.name}")
+        if finished is not None:
+            done[job.name] = finished
         else:
             missing.append(job.name)
     if not done:

@@ -201,7 +201,7 @@ def make_figures(cfg: Config, workdir: Path, done: dict, ds, evdata) -> dict[str
 
 # -- numbers --------------------------------------------------------------------------------
 
-METRICS = ("zero_shot", "probe", "adequate")  # partial test twice, then adequate test
+METRICS = tuple(protocol.METRIC_SPLITS)  # partial test twice, then adequate test
 MODES = ("all", "contact")
 
 
@@ -219,15 +219,6 @@ def _mode_evals(result: dict, mode: str) -> list[dict] | None:
     return evals
 
 
-def _presses_of(presses: dict | None, metric: str, correct: list | None):
-    """The press ids of `metric`'s frames where they match the per-frame results, else None
-    (each frame drawn on its own: results scored on other frames than this data set's)."""
-    ids = (presses or {}).get(metric)
-    if ids is None or correct is None or len(ids) != len(correct[0]):
-        return None
-    return ids
-
-
 def _cell_stats(evals: list[dict], key: str, presses: dict | None = None) -> dict | None:
     """Mean and std over seeds (%), and the bootstrap interval when every seed kept its
     per-frame results (`lo`, `hi` None otherwise), the frames drawn by press."""
@@ -238,7 +229,8 @@ def _cell_stats(evals: list[dict], key: str, presses: dict | None = None) -> dic
     out = {"mean": float(arr.mean()), "std": float(arr.std()), "lo": None, "hi": None}
     correct = _correct(evals, key)
     if correct is not None:
-        ci = stats.accuracy_interval(correct, _presses_of(presses, key, correct))
+        ids = protocol.matching_presses(presses, key, len(correct[0]))
+        ci = stats.accuracy_interval(correct, ids)
         out.update(lo=ci["lo"], hi=ci["hi"])
     return out
 
@@ -374,7 +366,8 @@ def orderings(rows: dict, correct: dict, mode: str, presses: dict | None = None)
             return
         check = {"claim": text, "mode": mode, "metric": metric, "values": [ma["mean"], mb["mean"]]}
         if ca is not None and cb is not None and len(ca[0]) == len(cb[0]):
-            check.update(stats.paired_difference(ca, cb, _presses_of(presses, metric, ca)))
+            ids = protocol.matching_presses(presses, metric, len(ca[0]))
+            check.update(stats.paired_difference(ca, cb, ids))
         else:  # an old result without per-frame predictions: no interval, no verdict
             check.update(diff=ma["mean"] - mb["mean"], lo=None, hi=None, verdict="unresolved")
         checks.append(check)
