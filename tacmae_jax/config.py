@@ -158,6 +158,10 @@ class ContactConfig:
     seed_factor: float = 3.5  # a region must reach seed_factor * threshold somewhere
     open_kernel: int = 5  # morphological opening
     erode: int = 5  # erosion radius after opening (undoes the blur's spread)
+    # a convex ring of textured evidence whose hole is at least this deep (px) is filled before
+    # the erosion: a smooth indenter's edge shows in the texture map as a ring around its
+    # contact, which the erosion would break into arcs; 0 disables
+    ring_fill: float = 3.0
     close_radius: int = 9  # closing radius: gaps between touching threads belong to the contact
     min_area_fraction: float = 0.002  # contours smaller than this share of the field are dropped
     # A strong contact's edge, redrawn at a finer width (the frame's own if narrower; 0: off):
@@ -449,11 +453,12 @@ def _validate_data(d: DataConfig) -> None:
         raise TacMAEError("data.contact: work_width >= 16, blur >= 1, threshold > 0, open >= 0")
     signs = (c.erode, c.highpass, c.smooth_weight, c.seed_factor, c.bend, c.close_radius,
              c.smooth_erode, c.smooth_rel, c.smooth_peak, c.smooth_floor, c.smooth_local,
-             c.smooth_texture, c.smooth_gate, c.smooth_close, c.rim_hole, c.rim_grow)
+             c.smooth_texture, c.smooth_gate, c.smooth_close, c.rim_hole, c.rim_grow,
+             c.ring_fill)
     if min(signs) < 0 or not 0 <= c.marker_contrast < 1:
         raise TacMAEError(
             "data.contact: erode, highpass, smooth_weight, seed_factor, bend, close_radius and "
-            "the smooth_* and rim_* settings >= 0, marker_contrast < 1"
+            "the smooth_*, rim_* and ring_fill settings >= 0, marker_contrast < 1"
         )
     if not (c.edge_width == 0 or c.edge_width >= 16) or min(c.edge_strong, c.edge_step) < 0:
         raise TacMAEError("data.contact: edge_width 0 (off) or >= 16, edge_strong, edge_step >= 0")

@@ -255,6 +255,40 @@ def test_share_of_peak_against_numpy():
     assert contact._share_of_peak(a, np.zeros_like(binary), 0.1).sum() == 0
 
 
+def _ring(h, w, c, r_out, r_in):
+    yy, xx = np.mgrid[0:h, 0:w]
+    d2 = (yy - c[0]) ** 2 + (xx - c[1]) ** 2
+    return ((d2 <= r_out**2) & (d2 > r_in**2)).astype(np.uint8)
+
+
+def test_filled_rings_fills_a_convex_ring_and_nothing_else():
+    h, w = 96, 128
+    ring = _ring(h, w, (48, 40), 20, 12)  # a smooth indenter's edge in the texture map
+    thin = _ring(h, w, (48, 100), 14, 1)  # a hole 1-2 px deep: a gap between threads
+    got = contact._filled_rings(ring | thin, 3.0)
+    yy, xx = np.mgrid[0:h, 0:w]
+    disk = ((yy - 48) ** 2 + (xx - 40) ** 2 <= 20**2).astype(np.uint8)
+    np.testing.assert_array_equal(got, disk | thin)
+
+    # a blob whose hole is under _RING_SHARE of it, and a ring with a tail (not convex: a
+    # fabric region with a gap): left as they are
+    blob = _ring(h, w, (48, 48), 30, 6)
+    assert (np.pi * 6**2) / (np.pi * 30**2) < contact._RING_SHARE
+    np.testing.assert_array_equal(contact._filled_rings(blob, 3.0), blob)
+    tailed = ring.copy()
+    tailed[46:51, 59:110] = 1
+    np.testing.assert_array_equal(contact._filled_rings(tailed, 3.0), tailed)
+    # a square frame with a deep, large hole is convex: filled
+    frame = np.zeros((h, w), np.uint8)
+    frame[20:70, 30:80] = 1
+    frame[28:62, 38:72] = 0
+    want = np.zeros_like(frame)
+    want[20:70, 30:80] = 1
+    np.testing.assert_array_equal(contact._filled_rings(frame, 3.0), want)
+    # ... unless the hole must be deeper than it is (17 px to its nearest edge)
+    np.testing.assert_array_equal(contact._filled_rings(frame, 18.0), frame)
+
+
 @pytest.mark.parametrize("channels", [1, 3, 4])
 def test_channel_mean_is_numpys_mean_to_the_bit(channels):
     rng = np.random.default_rng(channels)
@@ -529,6 +563,28 @@ def test_small_balls_on_a_sensor_that_shades_4x_more():
     assert r["no_contact_max"] <= 0.002, r
     assert r["sphere"] >= 0.8, r
     assert r["sphere"] > off["sphere"] + 0.2, (r, off)
+
+
+# Drawn at random (secrets.randbelow) for this test alone; the ring fill's shares (0.2 of the
+# region, convexity 0.9, 3 px deep) were set beforehand and checked on indenters 11 and fabric
+# seeds 7 and 101.
+_RING_SEED = 674335
+
+
+def test_a_ring_of_texture_around_a_ball_is_its_contact():
+    # On the flat gel taxim shades a ball faintly: what the textured path sees is a ring at the
+    # contact's edge, which the erosion broke into arcs (IoU 0.2-0.4 on such presses). Filled,
+    # those presses read about 0.9; the rest do not move.
+    scene = indenters.scene("gelsight_mini", (120, 160), 16, _RING_SEED, kinds=("sphere",))
+    on, false_on = indenters.press_scores(*scene)
+    off, false_off = indenters.press_scores(
+        *scene, dataclasses.replace(ContactConfig(), ring_fill=0.0)
+    )
+    gain = np.array(on["sphere"]) - np.array(off["sphere"])
+    assert max(false_on) <= 0.002 and max(false_off) <= 0.002
+    assert gain.min() >= -0.01, gain
+    assert (gain > 0.3).sum() >= 1, gain
+    assert np.mean(on["sphere"]) >= np.mean(off["sphere"]) + 0.03, (on, off)
 
 
 def test_resize_mask_is_the_area_share_of_each_block():

@@ -634,19 +634,56 @@ def _share_of_peak(a: np.ndarray, binary: np.ndarray, rel: float) -> np.ndarray:
     return (binary.astype(bool) & (a >= rel * peak[labels])).astype(np.uint8)
 
 
+_RING_SHARE = 0.2  # a ring's holes are at least this share of the region it encloses
+_RING_CONVEX = 0.9  # ... and its outline is convex: area / hull area at least this
+
+
+def _filled_rings(binary: np.ndarray, depth: float) -> np.ndarray:
+    """`binary` (uint8) with each ring filled: a region whose holes are at least `_RING_SHARE`
+    of the area its outer contour encloses, at least `depth` px deep, and whose outline is
+    convex (`_RING_CONVEX`). A smooth indenter (a ball, a can, a punch) has no texture of its
+    own; its edge, where the shading changes fastest, lights the textured evidence as a ring
+    around the contact (on the flat gel, and where a strip runs off the field, that ring is
+    all the textured path sees), and the erosion that follows would break it into arcs. A
+    fabric's textured region is a blob: where it has holes they are small gaps between
+    threads, or it is not convex, and it is left as it is (the fabric presses of
+    `bench/data_throughput.py --contact` come out bit for bit the same)."""
+    contours, tree = cv2.findContours(binary, cv2.RETR_CCOMP, cv2.CHAIN_APPROX_SIMPLE)
+    if tree is None:
+        return binary
+    out = binary
+    for i, c in enumerate(contours):
+        if tree[0, i, 3] >= 0 or tree[0, i, 2] < 0:  # a hole's contour, or a region without one
+            continue
+        if cv2.contourArea(c) < _RING_CONVEX * cv2.contourArea(cv2.convexHull(c)):
+            continue
+        region = np.zeros_like(binary)
+        cv2.drawContours(region, [c], -1, 1, cv2.FILLED)
+        holes = ((region > 0) & (binary == 0)).astype(np.uint8)
+        if holes.sum() < _RING_SHARE * region.sum():
+            continue
+        if cv2.distanceTransform(np.pad(holes, 1), cv2.DIST_L2, 3).max() < depth:
+            continue
+        out = out | region
+    return out
+
+
 def segment(
     a: np.ndarray, cfg: ContactConfig, extra: np.ndarray | None = None
 ) -> tuple[np.ndarray, list]:
     """Textured evidence `[h, w]` (noise floors), plus an `extra` mask (uint8) of smooth
     contact, -> filled contact mask (uint8 0/1) and the kept contours. A textured region
     counts where it reaches `seed_factor` x `threshold` or touches the smooth contact; its
-    pixels count above `threshold` and above `tex_rel` x the region's peak."""
+    pixels count above `threshold` and above `tex_rel` x the region's peak; a convex ring of
+    them is filled before the erosion (`_filled_rings`)."""
     binary = (a > cfg.threshold).astype(np.uint8)
     if cfg.tex_rel > 0:
         binary = _share_of_peak(a, binary, cfg.tex_rel)
     if cfg.open_kernel > 1:
         kernel = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (cfg.open_kernel,) * 2)
         binary = cv2.morphologyEx(binary, cv2.MORPH_OPEN, kernel)
+    if cfg.ring_fill > 0:
+        binary = _filled_rings(binary, cfg.ring_fill)
     if cfg.erode > 0:
         binary = cv2.erode(binary, _disk(cfg.erode))
     if cfg.seed_factor > 1:
