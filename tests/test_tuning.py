@@ -96,6 +96,34 @@ def test_chance_and_the_next_multiplier_below_the_grid():
     assert tuning.next_scale([6.25, 0.5, 1.0, 2.5]) == 0.25 and tuning.next_scale([3.0]) == 1.2
 
 
+def test_chance_over_presses_counts_a_press_once():
+    labels = np.repeat(np.arange(20), 48)  # 960 frames, 5% each
+    # one frame a press: the binomial band, to float precision
+    single = np.arange(960)
+    for acc in (0.05, 0.0640, 0.0642, 0.2):
+        assert tuning.at_chance(acc, labels, single) == tuning.at_chance(acc, labels)
+    # presses of 4 frames of one class: a collapsed model gets 4 at once, so the band doubles
+    # (sqrt(4)): 0.05 + 2 x 2 x sqrt(0.05 x 0.95 / 960) = 0.07814
+    four = np.arange(960) // 4
+    edge = 0.05 + 4 * np.sqrt(0.05 * 0.95 / 960)
+    assert tuning.at_chance(edge - 1e-4, labels, four)
+    assert not tuning.at_chance(edge + 1e-4, labels, four)
+    assert tuning.at_chance(0.07, labels, four) and not tuning.at_chance(0.07, labels)
+    # the same by brute force over presses, with presses of unequal size
+    rng = np.random.default_rng(0)
+    sizes = rng.integers(1, 7, 300)
+    press = np.repeat(np.arange(300), sizes)
+    lab = np.repeat(rng.integers(0, 10, 300), sizes)
+    n, top = len(lab), np.bincount(lab).argmax()
+    p = np.mean(lab == top)
+    var = sum((np.sum(lab[press == g] == top) - p * np.sum(press == g)) ** 2 for g in range(300))
+    edge = p + 2 * np.sqrt(var) / n
+    assert tuning.at_chance(edge - 1e-6, lab, press)
+    assert not tuning.at_chance(edge + 1e-6, lab, press)
+    with pytest.raises(ValueError, match="press ids"):
+        tuning.at_chance(0.1, labels, four[:-1])
+
+
 def test_a_grid_that_leaves_the_job_at_chance_goes_on_below_it(
     tmp_path, configs_dir, tiny_data_dir, monkeypatch
 ):
@@ -109,6 +137,22 @@ def test_a_grid_that_leaves_the_job_at_chance_goes_on_below_it(
         return 0.0 if len(calls) <= 2 else 0.9  # the grid's two runs collapse; x0.03 learns
 
     monkeypatch.setattr(tuning, "score_tacmae", score)
+    # The tiny validation split holds 3 presses, too few to show any score above chance over
+    # presses (test_chance_over_presses_counts_a_press_once): here each frame is its own press,
+    # and the test checks that the search passes the split's press ids to at_chance.
+    def frames_as_presses(ds, name):
+        role, split = name.split("/")
+        return np.arange(len(ds.select(role=role, split=split)))
+
+    monkeypatch.setattr(tuning.protocol, "split_presses", frames_as_presses)
+    seen = []
+    real_chance = tuning.at_chance
+
+    def chance(accuracy, labels, presses=None):
+        seen.append(None if presses is None else len(presses))
+        return real_chance(accuracy, labels, presses)
+
+    monkeypatch.setattr(tuning, "at_chance", chance)
     work = tmp_path / "exp"
     argv = ["experiment", "--config", str(configs_dir / "tiny.py"), "--workdir", str(work),
             "--data", str(tiny_data_dir), "--quiet", "--only", "vit",
@@ -116,6 +160,7 @@ def test_a_grid_that_leaves_the_job_at_chance_goes_on_below_it(
             "--set", "experiment.tune_lr=[0.3,3.0]", "--set", "experiment.tune_extend=2"]
     assert cli.main(argv) == 0
     assert len(calls) == 3
+    assert seen and all(k is not None and k > 0 for k in seen), seen
     r = json.loads((work / "runs" / "vit" / "result.json").read_text())
     t = r["tuning"]
     assert t["scales"] == [0.3, 3.0, 0.03] and t["val"] == [0.0, 0.0, 0.9]

@@ -8,7 +8,8 @@ the oracle: partial), and trains its seeds with the best. The score is the model
 classifier on every patch: the head (TacMAE, ViT, the CNNs), or for MAE, which has none, a
 linear probe fitted on its adequate-train features. Ties go to the first listed. Where every
 multiplier leaves the job at chance on validation (no better than its commonest class, within
-two binomial standard errors: a rate too high for the budget collapses a model to one class),
+two standard errors of its share over the split's presses, whose frames share a class: a rate
+too high for the budget collapses a model to one class),
 the search goes on below the smallest (`next_scale`; at most `experiment.tune_extend` more). Each
 multiplier's score is kept in the job folder, so a resumed job does not train it again. The
 test splits and the partial-contact numbers of adequate-trained models are never read.
@@ -89,12 +90,30 @@ def score_baseline(name: str, cfg: Config, ds, params: dict, data: protocol.Eval
     return _head_accuracy(fn, data, _val_split("baseline"), cfg.eval.batch_size)
 
 
-def at_chance(accuracy: float, labels: np.ndarray) -> bool:
+def at_chance(accuracy: float, labels: np.ndarray, presses: np.ndarray | None = None) -> bool:
     """Whether a validation accuracy is no better than predicting the split's commonest
-    class, within two binomial standard errors (the failure of a collapsed model)."""
+    class, within two standard errors of that class's share (the failure of a collapsed
+    model). Without `presses` the error is the binomial one, every frame a draw of its own.
+    With each frame's press id it is the press-clustered one: a press's frames share its class,
+    so a model that predicts one class gets them right or wrong together, and the share's
+    error is sqrt(sum over presses of (its frames of that class - share x its frames)^2) / n,
+    the binomial error exactly when every press has one frame (as `evaluation.stats` draws
+    whole presses for the intervals)."""
+    labels = np.asarray(labels)
     n = len(labels)
-    p = float(np.bincount(labels).max()) / n
-    return accuracy <= p + 2.0 * np.sqrt(p * (1.0 - p) / n)
+    counts = np.bincount(labels)
+    top = int(np.argmax(counts))
+    p = float(counts[top]) / n
+    if presses is None:
+        se = np.sqrt(p * (1.0 - p) / n)
+    else:
+        if len(presses) != n:
+            raise ValueError(f"at_chance: {len(presses)} press ids for {n} labels")
+        _, press = np.unique(np.asarray(presses), return_inverse=True)
+        frames = np.bincount(press)
+        hits = np.bincount(press, weights=(labels == top).astype(np.float64))
+        se = np.sqrt(np.sum((hits - p * frames) ** 2)) / n
+    return accuracy <= p + 2.0 * se
 
 
 def next_scale(scales: list[float]) -> float:
@@ -165,8 +184,11 @@ def tune(
     train(scales)
     recs = read(scales)
     labels = data[_val_split(job.kind)][1]
+    presses = protocol.split_presses(ds, _val_split(job.kind))
     extended = 0
-    while extended < ex.tune_extend and all(at_chance(float(r["val"]), labels) for r in recs):
+    while extended < ex.tune_extend and all(
+        at_chance(float(r["val"]), labels, presses) for r in recs
+    ):
         scales.append(next_scale(scales))
         extended += 1
         train(scales)
