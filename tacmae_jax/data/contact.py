@@ -402,14 +402,25 @@ def _is_blob(a: np.ndarray, region: np.ndarray, peak: float, cfg: ContactConfig)
     shading fades out through the contact's edge instead of stepping down at it."""
     if cfg.edge_blob <= 0:
         return False
-    depth = cv2.distanceTransform(np.pad(region, 1), cv2.DIST_L2, 3)[1:-1, 1:-1]
+    depth = _inner_distance(region)
     core = depth >= 0.6 * depth.max()
     return bool(_median(a[core]) >= cfg.edge_blob * peak)
+
+
+def _inner_distance(mask: np.ndarray) -> np.ndarray:
+    """Each pixel's distance (px, float32) to the nearest pixel outside the uint8 `mask`, the
+    field's border counting as outside."""
+    return cv2.distanceTransform(np.pad(mask, 1), cv2.DIST_L2, 3)[1:-1, 1:-1]
 
 
 def _solidity(mask: np.ndarray) -> float:
     """Area over convex-hull area of a mask's outer contours (1 for a convex region)."""
     contours, _ = cv2.findContours(mask, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_SIMPLE)
+    return _contour_solidity(contours)
+
+
+def _contour_solidity(contours) -> float:
+    """Area over convex-hull area of OpenCV contours (0 for none)."""
     if not contours:
         return 0.0
     hull = cv2.contourArea(cv2.convexHull(np.concatenate(contours)))
@@ -499,7 +510,7 @@ def _face(s: np.ndarray, region: np.ndarray, contours: list, cfg: ContactConfig)
     _, holes, stats, _ = cv2.connectedComponentsWithStats(hole)
     j = 1 + int(np.argmax(stats[1:, cv2.CC_STAT_AREA]))
     one = (holes == j).astype(np.uint8)
-    depth = float(cv2.distanceTransform(np.pad(one, 1), cv2.DIST_L2, 3)[1:-1, 1:-1].max())
+    depth = float(_inner_distance(one).max())
     area = float(stats[j, cv2.CC_STAT_AREA])
     if depth < cfg.rim_hole or area > _HOLE_COMPACT * np.pi * depth**2:
         return None
@@ -655,14 +666,14 @@ def _filled_rings(binary: np.ndarray, depth: float) -> np.ndarray:
     for i, c in enumerate(contours):
         if tree[0, i, 3] >= 0 or tree[0, i, 2] < 0:  # a hole's contour, or a region without one
             continue
-        if cv2.contourArea(c) < _RING_CONVEX * cv2.contourArea(cv2.convexHull(c)):
+        if _contour_solidity([c]) < _RING_CONVEX:
             continue
         region = np.zeros_like(binary)
         cv2.drawContours(region, [c], -1, 1, cv2.FILLED)
         holes = ((region > 0) & (binary == 0)).astype(np.uint8)
         if holes.sum() < _RING_SHARE * region.sum():
             continue
-        if cv2.distanceTransform(np.pad(holes, 1), cv2.DIST_L2, 3).max() < depth:
+        if _inner_distance(holes).max() < depth:
             continue
         out = out | region
     return out

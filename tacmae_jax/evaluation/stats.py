@@ -60,12 +60,20 @@ def _frame_draws(rng: np.random.Generator, n: int, clusters, resamples: int) -> 
     there are presses, each frame drawn as often as its press."""
     if clusters is None:
         return _counts(rng, n, resamples)
+    press_of = press_index(clusters, n)
+    return _counts(rng, int(press_of.max()) + 1, resamples)[:, press_of]
+
+
+def press_index(clusters, n: int) -> np.ndarray:
+    """Each of `n` frames' press as an index in 0..P-1 (P presses), from `clusters`, one
+    press id per frame; a ValueError where there are not `n` of them."""
     ids = np.asarray(clusters)
     if ids.shape != (n,):
-        raise ValueError(f"clusters must hold one press id per frame ({n}), got shape {ids.shape}")
-    _, press_of = np.unique(ids, return_inverse=True)
-    press_of = press_of.reshape(n)
-    return _counts(rng, int(press_of.max()) + 1, resamples)[:, press_of]
+        raise ValueError(
+            f"clusters must hold one press id per frame ({n}), got {ids.size} press ids "
+            f"in shape {ids.shape}"
+        )
+    return np.unique(ids, return_inverse=True)[1].reshape(n)
 
 
 def accuracy_interval(

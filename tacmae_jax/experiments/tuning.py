@@ -41,7 +41,7 @@ import numpy as np
 from tacmae_jax import config as config_lib
 from tacmae_jax import fs
 from tacmae_jax.config import Config
-from tacmae_jax.evaluation import protocol
+from tacmae_jax.evaluation import protocol, stats
 from tacmae_jax.evaluation.features import extract_batched
 from tacmae_jax.experiments import groups
 from tacmae_jax.models.tacmae import TacMAE, embed
@@ -107,9 +107,7 @@ def at_chance(accuracy: float, labels: np.ndarray, presses: np.ndarray | None = 
     if presses is None:
         se = np.sqrt(p * (1.0 - p) / n)
     else:
-        if len(presses) != n:
-            raise ValueError(f"at_chance: {len(presses)} press ids for {n} labels")
-        _, press = np.unique(np.asarray(presses), return_inverse=True)
+        press = stats.press_index(presses, n)
         frames = np.bincount(press)
         hits = np.bincount(press, weights=(labels == top).astype(np.float64))
         se = np.sqrt(np.sum((hits - p * frames) ** 2)) / n
