@@ -18,7 +18,10 @@ Each mean IoU comes with its 95% bootstrap interval over the presses (`iou_ci`,
 `intervals.mean_interval`), and a row per sensor gives the paired difference of the
 defaults against the fixed threshold on the same presses, with its verdict (`holds` when the
 interval lies above 0), and, where it calibrates, one of the calibrated settings against the
-defaults on the odd presses.
+defaults on the odd presses. A last row per sensor says how well the annotations and the
+imprints agree before any detector (`annotation_offsets`): the offsets of the detected mask's
+centroid and of the shading's from the annotated centre, and the IoU of each annotated disk
+moved onto its press's shading centre.
 """
 
 from __future__ import annotations
@@ -80,6 +83,63 @@ def versus(masks_a, masks_b, truth: np.ndarray, idx: np.ndarray) -> dict:
     }
 
 
+def shading_centre(frame: np.ndarray, reference: np.ndarray, circle) -> tuple[float, float]:
+    """Centroid (x, y) of a press's shading: the blurred (3 px) mean |frame - reference| above
+    its 90th percentile, weighted by that excess, within three annotated radii of the
+    annotated centre (the imprint as the camera saw it, whatever a detector makes of it)."""
+    x0, y0, r = circle
+    d = np.abs(frame.astype(np.float32) - reference.astype(np.float32)).mean(axis=-1)
+    d = cv2.GaussianBlur(d, (0, 0), 3.0)
+    ys, xs = np.mgrid[: d.shape[0], : d.shape[1]]
+    w = np.maximum(d - np.quantile(d, 0.9), 0.0) * ((xs - x0) ** 2 + (ys - y0) ** 2 < (3 * r) ** 2)
+    return float((w * xs).sum() / w.sum()), float((w * ys).sum() / w.sum())
+
+
+def annotation_offsets(p, masks) -> dict:
+    """How far the detected mask's centroid and the shading's (`shading_centre`) lie from the
+    annotated centres (mean and sd of x and y, px), and the mean IoU of each annotated disk
+    with the same disk moved onto its press's shading centre: how well the annotations and
+    the imprints agree before any detector, an upper bound of sorts on what a detector that
+    follows the imprint can score against them; and the same for the disk moved onto the
+    detected mask's centroid (the detector's position without its shape)."""
+    det, shade, moved, on_mask = [], [], [], []
+    h, w = p.frames.shape[1:3]
+    gy, gx = np.mgrid[0:h, 0:w]
+    for frame, m, (x, y, r), t in zip(p.frames, masks, p.circles, p.masks(), strict=True):
+        ys, xs = np.nonzero(m)
+        det.append((xs.mean() - x, ys.mean() - y) if len(xs) else (np.nan, np.nan))
+        if len(xs):
+            cx, cy = xs.mean(), ys.mean()
+            on_mask.append(contact.mask_iou((gx - cx) ** 2 + (gy - cy) ** 2 <= r**2, t))
+        sx, sy = shading_centre(frame, p.reference, (x, y, r))
+        shade.append((sx - x, sy - y))
+        moved.append(contact.mask_iou((gx - sx) ** 2 + (gy - sy) ** 2 <= r**2, t))
+    det, shade = np.array(det), np.array(shade)
+
+    def spread(a):
+        return [round(float(np.nanmean(a[:, k])), 1) for k in (0, 1)], [
+            round(float(np.nanstd(a[:, k])), 1) for k in (0, 1)
+        ]
+
+    (dm, ds), (sm, ss) = spread(det), spread(shade)
+    ci = intervals.mean_interval(moved)
+    cm = intervals.mean_interval(on_mask)
+    return {
+        "sensor": p.sensor,
+        "detector": "annotation vs imprint",
+        "presses": "all",
+        "mask_offset_xy_mean": dm,
+        "mask_offset_xy_sd": ds,
+        "shading_offset_xy_mean": sm,
+        "shading_offset_xy_sd": ss,
+        "radius_mean": round(float(p.circles[:, 2].mean()), 1),
+        "disk_on_shading_iou": round(ci["mean"], 3),
+        "disk_on_shading_iou_ci": [round(ci["lo"], 3), round(ci["hi"], 3)],
+        "disk_on_mask_iou": round(cm["mean"], 3),
+        "disk_on_mask_iou_ci": [round(cm["lo"], 3), round(cm["hi"], 3)],
+    }
+
+
 def bench_sensor(sensor: str, cfg, calibrated: bool) -> list[dict]:
     p = real_presses.load(sensor)
     truth = p.masks()
@@ -112,6 +172,7 @@ def bench_sensor(sensor: str, cfg, calibrated: bool) -> list[dict]:
             **versus(det, plain, truth, every),
         }
     )
+    rows.append(annotation_offsets(p, det))
     if calibrated:
         t = time.perf_counter()
         fitted, fit_iou, _ = calibrate.fit(

@@ -194,3 +194,44 @@ def test_prepare_on_the_issues_layout_of_real_presses(tmp_path, capsys):
     assert "no-contact reference: 12 their class folder's" in out, out
     ds = data.load_dataset(tmp_path / "ds")
     assert ds.class_names == list(real_presses.SENSORS) and len(ds) >= 12
+
+
+def _pressed(centre, shading_centre, r=20.0, hw=(120, 160)):
+    """A synthetic press: a flat grey reference and a frame shaded as a disk around
+    `shading_centre`, annotated as the disk around `centre`."""
+    h, w = hw
+    ys, xs = np.mgrid[0:h, 0:w]
+    ref = np.full((h, w, 3), 100, np.uint8)
+    sx, sy = shading_centre
+    frame = ref.copy()
+    frame[(xs - sx) ** 2 + (ys - sy) ** 2 <= r**2] = 160
+    return frame, ref, (centre[0], centre[1], r)
+
+
+def test_the_shading_centre_is_where_the_imprint_is(bench_script):
+    bench = bench_script("contact_real")
+    frame, ref, circle = _pressed((70.0, 60.0), (78.0, 54.0))
+    x, y = bench.shading_centre(frame, ref, circle)
+    assert abs(x - 78.0) < 0.5 and abs(y - 54.0) < 0.5
+
+
+def test_annotation_offsets_measure_annotation_against_imprint(bench_script):
+    # Two presses whose imprints lie (+8, -6) px and (0, 0) from their annotated centres: the
+    # shading offsets come back as measured, and the annotated disk moved onto the imprint
+    # overlaps the annotation by the IoU of two equal disks that far apart.
+    bench = bench_script("contact_real")
+    a = _pressed((70.0, 60.0), (78.0, 54.0))
+    b = _pressed((80.0, 64.0), (80.0, 64.0))
+    p = real_presses.RealPresses(
+        "synthetic", np.stack([a[0], b[0]]), a[1], np.array([a[2], b[2]], np.float64)
+    )
+    masks = [f.mean(-1) > 120 for f in p.frames]  # a detector that follows the imprint
+    row = bench.annotation_offsets(p, masks)
+    assert row["shading_offset_xy_mean"] == pytest.approx([4.0, -3.0], abs=0.3)
+    assert row["shading_offset_xy_sd"] == pytest.approx([4.0, 3.0], abs=0.3)
+    assert row["mask_offset_xy_mean"] == pytest.approx([4.0, -3.0], abs=0.3)
+    d, r = 10.0, 20.0  # the first press: two disks of radius 20, 10 px apart
+    lens = 2 * r**2 * np.arccos(d / (2 * r)) - d / 2 * np.sqrt(4 * r**2 - d**2)
+    expected = (lens / (2 * np.pi * r**2 - lens) + 1.0) / 2
+    assert row["disk_on_shading_iou"] == pytest.approx(expected, abs=0.02)
+    assert row["disk_on_mask_iou"] == pytest.approx(expected, abs=0.02)
