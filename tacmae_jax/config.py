@@ -251,6 +251,10 @@ class TrainConfig:
     ckpt_every: int = 100  # steps between checkpoints
     keep_checkpoints: int = 3  # checkpoints kept
     cpu_compile: str = "o1"  # o1 (LLVM -O1 on CPUs: faster compiles) | o0 (toy runs) | stock
+    # the batch split into this many equal parts whose gradients are summed one after another
+    # (`lax.scan`) before the one optimizer step: the same update up to float rounding, the
+    # same masks, with about 1/microbatches of the step's activation memory (large images)
+    microbatches: int = 1
     tensorboard: bool = True  # TensorBoard events in <workdir>/tensorboard beside metrics.jsonl
 
 
@@ -574,6 +578,11 @@ def validate(cfg: Config) -> Config:
         raise TacMAEError(f"data.synth.calibration: unknown '{d.synth.calibration}'")
     if cfg.train.batch_size < 1 or cfg.train.steps < 1:
         raise TacMAEError("train.batch_size and train.steps must be positive")
+    if cfg.train.microbatches < 1 or cfg.train.batch_size % cfg.train.microbatches:
+        raise TacMAEError(
+            f"train.microbatches: {cfg.train.microbatches} does not split train.batch_size "
+            f"{cfg.train.batch_size} into equal parts"
+        )
     for name in ("log_every", "ckpt_every", "keep_checkpoints"):
         if getattr(cfg.train, name) < 1:
             raise TacMAEError(f"train.{name} must be at least 1, got {getattr(cfg.train, name)}")

@@ -5,6 +5,8 @@ Numbers are never checked here (benchmarks are not unit tests), only that they a
 
 import json
 
+import pytest
+
 from tacmae_jax import benchmark, cli
 from tacmae_jax.benchmark import measure
 
@@ -193,3 +195,19 @@ def test_dots_bench_on_the_tiny_config_writes_rows_and_its_block(
     text = md.read_text()
     assert dots.HEADING in text and "<!-- bench-dots:begin" in text
     assert text.count("\n| `") == 3  # the top 3 dots
+
+
+def test_microbatches_bench_measures_the_memory_of_each_split(bench_script, configs_dir, capsys):
+    # One tiny row a split, each in a fresh process (the benchmark's own rows): the same loss
+    # after the warm-up steps whatever the split, a table with one line per (size, m).
+    mb = bench_script("microbatches")
+    cfg = str(configs_dir / "tiny.py")
+    assert mb.main(["--config", cfg, "--sizes", "32", "--microbatches", "1", "2",
+                    "--repeats", "1", "--steps", "1", "--windows", "1"]) == 0  # fmt: skip
+    out = capsys.readouterr().out
+    rows = [line for line in out.splitlines() if line.startswith("repeat 0")]
+    losses = {line.split("loss_after_warmup ")[1] for line in rows}
+    assert len(rows) == 2 and len(losses) == 1, out
+    assert "| 32 | 1 |" in out and "| 32 | 2 |" in out
+    with pytest.raises(SystemExit):
+        mb.main(["--microbatches", "3"])  # does not split a batch of 32

@@ -79,6 +79,54 @@ def test_variants_train(tiny_cfg, batch, variant):
         assert float(m["rec"]) == 0.0 and float(m["loss"]) == pytest.approx(float(m["ce"]))
 
 
+@pytest.mark.parametrize("variant, m", [("tacmae", 4), ("vit", 2)])
+def test_microbatches_take_the_same_step(tiny_cfg, batch, variant, m):
+    # The batch cut into m parts whose gradients are summed one after another: the same
+    # losses and parameters as the whole batch at once, up to float rounding, over 3 steps
+    # (the masks are the same: every example keeps the key of its place in the batch).
+    cfg = config.replace(tiny_cfg, model={"variant": variant}, opt={"warmup_steps": 0})
+    model, tx = _setup(cfg)
+
+    def run(m):
+        step = step_lib.make_train_step(model, tx, m)
+        s = state_lib.create_state(model, tx, jax.random.key(0))
+        losses = []
+        for _ in range(3):
+            s, metrics = step(s, batch, jax.random.key(5))
+            losses.append({k: float(v) for k, v in metrics.items()})
+        return jax.tree_util.tree_leaves(s.params), losses
+
+    whole, whole_losses = run(1)
+    parts, part_losses = run(m)
+    for a, b in zip(whole_losses, part_losses, strict=True):
+        assert a.keys() == b.keys()
+        for k in a:
+            assert b[k] == pytest.approx(a[k], rel=1e-4, abs=1e-6), k
+    for x, y in zip(whole, parts, strict=True):
+        np.testing.assert_allclose(np.asarray(y), np.asarray(x), rtol=1e-4, atol=1e-5)
+    state = state_lib.create_state(model, tx, jax.random.key(0))
+    lowered = {
+        n: step_lib.make_train_step(model, tx, n).lower(state, batch, jax.random.key(5))
+        for n in (1, m)
+    }  # the parts run in a loop; the whole batch has none
+    loops = {n: low.as_text().count("stablehlo.while") for n, low in lowered.items()}
+    assert loops[m] > loops[1], loops
+    with pytest.raises(ValueError, match="does not split a batch of 16"):
+        step_lib.make_train_step(model, tx, 3)(state, batch, jax.random.key(5))
+
+
+def test_microbatches_must_split_the_batch(tiny_cfg):
+    cd = config.default_configdict()
+    cd.train.batch_size, cd.train.microbatches = 32, 3
+    with pytest.raises(config.TacMAEError, match="train.microbatches: 3 does not split"):
+        config.from_configdict(cd)
+    cd.train.microbatches = 0
+    with pytest.raises(config.TacMAEError, match="train.microbatches: 0"):
+        config.from_configdict(cd)
+    cd.train.microbatches = 4
+    assert config.from_configdict(cd).train.microbatches == 4
+
+
 def test_schedule_warmup_cosine_and_scaling():
     opt = config.OptConfig(base_lr=1e-3, min_lr=1e-5, warmup_steps=10)
     train = config.TrainConfig(batch_size=512, steps=110)

@@ -150,7 +150,7 @@ def measure_row(cd, spec: RowSpec, timing: Timing, encode: bool = True) -> dict[
     state = jax.block_until_ready(create_state(model, tx, jax.random.key(0)))
     init_s = time.perf_counter() - t0
 
-    step = make_train_step(model, tx)
+    step = make_train_step(model, tx, cfg.train.microbatches)
     key = jax.random.key(1)
     t0 = time.perf_counter()
     compiled = step.lower(state, batch, key).compile()

@@ -105,14 +105,15 @@ def pretrain_functions(model: TacMAE, cfg: Config) -> tuple[Callable, Callable]:
         return state_lib.create_state(model, tx, key)
 
     def step(state, batch, key):
-        return step_lib.train_step(model, tx, state, batch, key)
+        return step_lib.train_step(model, tx, state, batch, key, cfg.train.microbatches)
 
     return init, step
 
 
 def tacmae_functions(model: TacMAE, cfg: Config) -> tuple[Callable, Callable]:
     """`pretrain_functions` of `model`, the same functions for every peak learning rate."""
-    key = ("tacmae", model, state_lib.optimizer_key(cfg.opt, cfg.train))
+    opt = state_lib.optimizer_key(cfg.opt, cfg.train)
+    key = ("tacmae", model, opt, cfg.train.microbatches)
     return _functions(key, lambda: pretrain_functions(model, cfg))
 
 

@@ -230,9 +230,10 @@ def _run(cfg, workdir, model, tx, mngr, state, loader, start, progress, par=None
 
     t = cfg.train
     if par is None:
-        step_fn = make_train_step(model, tx)
+        step_fn = make_train_step(model, tx, t.microbatches)
     else:
-        step_fn = make_parallel_train_step(functools.partial(train_step, model, tx), par[1], par[0])
+        step = functools.partial(train_step, model, tx, microbatches=t.microbatches)
+        step_fn = make_parallel_train_step(step, par[1], par[0])
     mask_key = jax.random.fold_in(jax.random.key(t.seed), 1)  # purpose 1: masking
     bar = tqdm(
         total=t.steps,

@@ -79,19 +79,30 @@ def update(
     per_example_loss: ExampleLoss,
     batch: Batch,
     key: jax.Array,
+    microbatches: int = 1,
 ) -> tuple[TrainState, Metrics]:
     """One optimizer step on the batch mean of `per_example_loss`, vmapped over `batch`.
+
+    With `microbatches` m > 1 the batch is cut into m equal consecutive parts, each part's
+    mean loss is differentiated in turn (`lax.scan`, so one part's activations are alive at a
+    time) and the m gradients, losses and aux scalars are averaged: the batch mean, up to
+    float rounding. Every example keeps its key (its place in the whole batch), so the masks
+    are those of m = 1.
 
     Metrics: the mean loss, the mean of each aux scalar, the gradient's global norm, and the
     step's learning rate (`lr`) when the optimizer is `optim.adamw`, which keeps it."""
     keys = example_keys(key, state.step, batch["image"].shape[0])
 
-    def loss_fn(params: Any) -> tuple[jax.Array, Metrics]:
+    def loss_fn(params: Any, part: Batch, part_keys: jax.Array) -> tuple[jax.Array, Metrics]:
         with per_example_vmap():  # shared params: bf16 weight gradients batch over examples
-            per, aux = jax.vmap(per_example_loss, in_axes=(None, 0, 0))(params, batch, keys)
+            per, aux = jax.vmap(per_example_loss, in_axes=(None, 0, 0))(params, part, part_keys)
         return jnp.mean(per), jax.tree_util.tree_map(jnp.mean, aux)
 
-    (loss, aux), grads = jax.value_and_grad(loss_fn, has_aux=True)(state.params)
+    grad_fn = jax.value_and_grad(loss_fn, has_aux=True)
+    if microbatches == 1:
+        (loss, aux), grads = grad_fn(state.params, batch, keys)
+    else:
+        (loss, aux), grads = _accumulated(grad_fn, state.params, batch, keys, microbatches)
     updates, opt_state = tx.update(grads, state.opt_state, state.params)
     params = optax.apply_updates(state.params, updates)
     metrics = {"loss": loss, **aux, "grad_norm": optax.tree.norm(grads)}
@@ -101,26 +112,51 @@ def update(
     return TrainState(step=state.step + 1, params=params, opt_state=opt_state), metrics
 
 
+def _accumulated(grad_fn, params: Any, batch: Batch, keys: jax.Array, m: int):
+    """`grad_fn(params, part, part_keys)` -> `((loss, aux), grads)` over `m` equal parts of
+    `batch` and `keys`, one after another, averaged."""
+    n = keys.shape[0]
+    if n % m:
+        raise ValueError(f"microbatches: {m} does not split a batch of {n} into equal parts")
+
+    def split(x: jax.Array) -> jax.Array:
+        return x.reshape(m, n // m, *x.shape[1:])
+
+    parts, part_keys = jax.tree_util.tree_map(split, batch), split(keys)
+    first = jax.tree_util.tree_map(lambda x: x[0], parts)
+    shapes = jax.eval_shape(grad_fn, params, first, part_keys[0])
+    zeros = jax.tree_util.tree_map(lambda s: jnp.zeros(s.shape, s.dtype), shapes)
+
+    def add(total, xs):
+        part, k = xs
+        return jax.tree_util.tree_map(jnp.add, total, grad_fn(params, part, k)), None
+
+    total, _ = jax.lax.scan(add, zeros, (parts, part_keys))
+    return jax.tree_util.tree_map(lambda x: x / m, total)
+
+
 def train_step(
     model: TacMAE,
     tx: optax.GradientTransformation,
     state: TrainState,
     batch: Batch,
     key: jax.Array,
+    microbatches: int = 1,
 ) -> tuple[TrainState, Metrics]:
-    """One pretraining step on `batch`; `key` is the run's mask key (the step is folded in)."""
+    """One pretraining step on `batch`; `key` is the run's mask key (the step is folded in);
+    `microbatches`: `update`'s (`train.microbatches`)."""
 
     def loss(params: Params, ex: dict[str, jax.Array], k: jax.Array):
         return example_loss(model, params, ex["image"], ex["label"], k)
 
-    return update(tx, state, loss, batch, key)
+    return update(tx, state, loss, batch, key, microbatches)
 
 
-def make_train_step(model: TacMAE, tx: optax.GradientTransformation) -> Any:
+def make_train_step(model: TacMAE, tx: optax.GradientTransformation, microbatches: int = 1) -> Any:
     """`train_step` with the model and optimizer closed over, jitted once, state donated."""
 
     def step(state: TrainState, batch: Batch, key: jax.Array) -> tuple[TrainState, Metrics]:
-        return train_step(model, tx, state, batch, key)
+        return train_step(model, tx, state, batch, key, microbatches)
 
     return jit(step, donate_argnums=0)
 

@@ -1,0 +1,85 @@
+"""The train step's memory and speed with the batch cut into microbatches (`train.microbatches`).
+
+    python bench/microbatches.py                          # 224 px and 128 px, m = 1, 2, 4
+    python bench/microbatches.py --sizes 224 --microbatches 1 4 --repeats 3 --out mb.json
+
+Each row is the benchmark's own (`tacmae_jax.benchmark.measure`: a fresh process, a cold
+compile, random images, config B of `configs/bench.py`, batch 32, float32, mask 0.7) with
+`--set train.microbatches=m`; the rows alternate over m within each repeat, so that a slow
+drift of the machine falls on every m alike. It prints the process's peak RSS (the issue's
+memory target: <= 1.3 GB at 224 px), steady-state train images/s, the step's compile seconds
+and the loss after the warm-up steps (the same update whatever m is, up to float rounding),
+then the median of each per size and m, with the CPU model and flags.
+"""
+
+from __future__ import annotations
+
+import argparse
+import statistics
+import sys
+
+from tacmae_jax.benchmark import measure
+from tacmae_jax.benchmark.machine import cpu_info
+from tacmae_jax.benchmark.report import write_json
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--config", default="configs/bench.py")
+    p.add_argument("--sizes", type=int, nargs="+", default=[224, 128], help="image sizes, px")
+    p.add_argument("--microbatches", type=int, nargs="+", default=[1, 2, 4])
+    p.add_argument("--mask-ratio", type=float, default=0.7)
+    p.add_argument("--batch-size", type=int, default=32)
+    p.add_argument("--repeats", type=int, default=2, help="rows per size and m")
+    p.add_argument("--steps", type=int, default=3, help="train steps per timed window")
+    p.add_argument("--windows", type=int, default=2, help="timed windows per row")
+    p.add_argument("--out", default=None, help="write the rows as JSON here")
+    args = p.parse_args(argv)
+    bad = [m for m in args.microbatches if m < 1 or args.batch_size % m]
+    if bad:
+        p.error(f"--microbatches {bad[0]} does not split --batch-size {args.batch_size}")
+    timing = measure.Timing(
+        steps=args.steps, windows=args.windows, warmup=2, max_windows=args.windows + 1
+    )
+    cpu = cpu_info()
+    print(f"cpu: {cpu.get('cpu')} family {cpu.get('cpu_family')} model {cpu.get('cpu_model')}")
+    print(f"isa: {', '.join(cpu.get('isa', [])) or '-'}", flush=True)
+    rows = []
+    for repeat in range(args.repeats):
+        for size in args.sizes:
+            spec = measure.RowSpec("tacmae", args.mask_ratio, "float32", size, args.batch_size)
+            for m in args.microbatches:
+                r = measure.row_in_subprocess(
+                    args.config, [f"train.microbatches={m}"], spec, timing, encode=False
+                )
+                row = {
+                    "repeat": repeat,
+                    "image_size": size,
+                    "microbatches": m,
+                    "peak_rss_mb": r["peak_rss_mb"],
+                    "train_images_per_s": r["train_images_per_s"],
+                    "compile_s": r["compile_s"],
+                    "loss_after_warmup": round(r["loss_after_warmup"], 6),
+                }
+                rows.append(row)
+                print("  ".join(f"{k} {v}" for k, v in row.items()), flush=True)
+    print("\n| size | microbatches | peak RSS MB (median) | train img/s (median) | compile s |")
+    print("|---|---|---|---|---|")
+    for size in args.sizes:
+        for m in args.microbatches:
+            these = [r for r in rows if r["image_size"] == size and r["microbatches"] == m]
+            med = {
+                k: statistics.median(r[k] for r in these)
+                for k in ("peak_rss_mb", "train_images_per_s", "compile_s")
+            }
+            print(
+                f"| {size} | {m} | {med['peak_rss_mb']:.0f} | {med['train_images_per_s']:.1f} "
+                f"| {med['compile_s']:.1f} |"
+            )
+    if args.out:
+        write_json(args.out, {"cpu": cpu, "rows": rows})
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
