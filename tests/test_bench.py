@@ -197,17 +197,27 @@ def test_dots_bench_on_the_tiny_config_writes_rows_and_its_block(
     assert text.count("\n| `") == 3  # the top 3 dots
 
 
-def test_microbatches_bench_measures_the_memory_of_each_split(bench_script, configs_dir, capsys):
-    # One tiny row a split, each in a fresh process (the benchmark's own rows): the same loss
-    # after the warm-up steps whatever the split, a table with one line per (size, m).
+def test_microbatches_bench_alternates_splits_and_tabulates_medians(
+    bench_script, monkeypatch, capsys
+):
+    # The rows are the benchmark's own (`row_in_subprocess`, tested above); here they are
+    # stood in for, to check the order (m alternating within a repeat), the override each row
+    # gets and the medians of the table.
     mb = bench_script("microbatches")
-    cfg = str(configs_dir / "tiny.py")
-    assert mb.main(["--config", cfg, "--sizes", "32", "--microbatches", "1", "2",
-                    "--repeats", "1", "--steps", "1", "--windows", "1"]) == 0  # fmt: skip
+    calls = []
+
+    def fake_row(config, overrides, spec, timing, encode=True):
+        m = int(overrides[0].split("=")[1])
+        calls.append((spec.image_size, m))
+        rss = 1000.0 / m + len(calls)  # distinct per call: the median is of two rows
+        return {"peak_rss_mb": rss, "train_images_per_s": 10.0 * m, "compile_s": 1.0,
+                "loss_after_warmup": 1.25}  # fmt: skip
+
+    monkeypatch.setattr(mb.measure, "row_in_subprocess", fake_row)
+    assert mb.main(["--sizes", "64", "--microbatches", "1", "4", "--repeats", "2"]) == 0
+    assert calls == [(64, 1), (64, 4), (64, 1), (64, 4)]
     out = capsys.readouterr().out
-    rows = [line for line in out.splitlines() if line.startswith("repeat 0")]
-    losses = {line.split("loss_after_warmup ")[1] for line in rows}
-    assert len(rows) == 2 and len(losses) == 1, out
-    assert "| 32 | 1 |" in out and "| 32 | 2 |" in out
+    assert "| 64 | 1 | 1002 | 10.0 | 1.0 |" in out  # median of 1001 and 1003
+    assert "| 64 | 4 | 253 | 40.0 | 1.0 |" in out  # median of 252 and 254
     with pytest.raises(SystemExit):
         mb.main(["--microbatches", "3"])  # does not split a batch of 32

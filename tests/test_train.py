@@ -79,13 +79,13 @@ def test_variants_train(tiny_cfg, batch, variant):
         assert float(m["rec"]) == 0.0 and float(m["loss"]) == pytest.approx(float(m["ce"]))
 
 
-@pytest.mark.parametrize("variant, m", [("tacmae", 4), ("vit", 2)])
-def test_microbatches_take_the_same_step(tiny_cfg, batch, variant, m):
-    # The batch cut into m parts whose gradients are summed one after another: the same
+def test_microbatches_take_the_same_step(tiny_cfg, batch):
+    # The batch cut into 4 parts whose gradients are summed one after another: the same
     # losses and parameters as the whole batch at once, up to float rounding, over 3 steps
     # (the masks are the same: every example keeps the key of its place in the batch).
-    cfg = config.replace(tiny_cfg, model={"variant": variant}, opt={"warmup_steps": 0})
+    cfg = config.replace(tiny_cfg, opt={"warmup_steps": 0})  # encoder, decoder and head
     model, tx = _setup(cfg)
+    m = 4
 
     def run(m):
         step = step_lib.make_train_step(model, tx, m)
