@@ -31,34 +31,9 @@ from tacmae_jax import config as config_lib
 from tacmae_jax import intervals
 from tacmae_jax.benchmark.report import write_json
 from tacmae_jax.data import contact
-from tacmae_jax.data.writer import field_window
 from tacmae_jax.sim import synth, textures
 
 FRACTION_BINS = (0.05, 0.1, 0.2, 0.4, 0.5, 0.7, 1.0)
-
-
-def fabric_presses(cfg, calibration: str, contrast: float, seed: int, events: int):
-    """Frames, references, true masks and labels of the simulated presses, cropped to the
-    field the data set stores (as `bench/data_throughput.py --contact` makes them)."""
-    s = dataclasses.replace(
-        cfg.data.synth,
-        calibration=calibration,
-        seed=seed,
-        num_classes=20,
-        events_per_class=events,
-        markers=True,
-        noise=True,
-        contrast=float(contrast),
-    )
-    c = config_lib.replace(cfg, data={"synth": s})
-    win = field_window(s.render_hw, c.data.image_size, c.data.fit)
-    frames, refs, truth, labels = [], [], [], []
-    for ev in synth.simulate(c):
-        frames += list(ev.frames[(slice(None), *win)])
-        refs += [ev.reference[win]] * len(ev.frames)
-        truth += list(ev.true_masks[(slice(None), *win)])
-        labels += [ev.spec.label] * len(ev.frames)
-    return np.array(frames), np.array(refs), np.array(truth), np.array(labels)
 
 
 def detected_masks(frames, refs, truth, ccfg) -> tuple[dict, np.ndarray]:
@@ -171,8 +146,8 @@ def main(argv: list[str] | None = None) -> int:
         else config_lib.from_configdict(config_lib.default_configdict())
     )
     varied = [(v, _contact_override(cfg, v)) for v in args.vary]  # bad options fail first
-    frames, refs, truth, labels = fabric_presses(
-        cfg, args.calibration, args.contrast, args.seed, args.events
+    frames, refs, truth, labels = synth.held_out_presses(
+        cfg, args.calibration, args.contrast, args.seed, 20, args.events
     )
     scores, masks = detected_masks(frames, refs, truth, cfg.data.contact)
     head = {"calibration": args.calibration, "contrast": args.contrast, "seed": args.seed}

@@ -131,26 +131,10 @@ def bench_contact(
     over presses and its verdict against the targets (IoU 0.85, error 0.05)."""
     out = []
     for calibration, contrast in itertools.product(("gelsight", "gelsight_mini"), contrasts):
-        s = dataclasses.replace(
-            cfg.data.synth,
-            calibration=calibration,
-            seed=seed,
-            num_classes=classes,
-            events_per_class=events,
-            markers=True,
-            noise=True,
-            contrast=float(contrast),
+        frames, refs, truth, _ = synth.held_out_presses(
+            cfg, calibration, contrast, seed, classes, events
         )
-        c = config_lib.replace(cfg, data={"synth": s})
-        win = field_window(s.render_hw, c.data.image_size, c.data.fit)
-        frames, refs, truth = [], [], []
-        for ev in synth.simulate(c):
-            frames += list(ev.frames[(slice(None), *win)])
-            refs += [ev.reference[win]] * len(ev.frames)
-            truth += list(ev.true_masks[(slice(None), *win)])
-        r = data.contact.frame_scores(
-            np.array(frames), np.array(refs), np.array(truth), c.data.contact
-        )
+        r = data.contact.frame_scores(frames, refs, truth, cfg.data.contact)
         iou = intervals.mean_interval(r["iou"], r["press"])
         err = intervals.mean_interval(r["error"], r["press"])
         row = {"calibration": calibration, "contrast": float(contrast)}

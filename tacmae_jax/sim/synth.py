@@ -34,6 +34,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from tacmae_jax import config as config_lib
 from tacmae_jax.config import Config, SynthConfig
 from tacmae_jax.data.writer import field_window
 from tacmae_jax.sim import textures
@@ -366,3 +367,37 @@ def simulate(
     specs = event_specs(cfg.data.synth) if specs is None else specs
     for chunk in event_chunks(cfg.data.synth, specs):
         yield from render_chunk(cfg, chunk, r)
+
+
+def held_out_presses(
+    cfg: Config,
+    calibration: str,
+    contrast: float,
+    seed: int,
+    classes: int,
+    events: int,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Fabric presses for measuring the contact detector against taxim's truth: `cfg`'s
+    simulation at `calibration`, `contrast` and `seed` (one of its own, not the data set's),
+    `classes` x `events` presses, markers and noise on, each frame cropped to the field the
+    data set stores. Returns frames, references (one per frame, a press's repeated), true
+    masks and class labels, all stacked per frame."""
+    s = dataclasses.replace(
+        cfg.data.synth,
+        calibration=calibration,
+        seed=seed,
+        num_classes=classes,
+        events_per_class=events,
+        markers=True,
+        noise=True,
+        contrast=float(contrast),
+    )
+    c = config_lib.replace(cfg, data={"synth": s})
+    win = field_window(s.render_hw, c.data.image_size, c.data.fit)
+    frames, refs, truth, labels = [], [], [], []
+    for ev in simulate(c):
+        frames += list(ev.frames[(slice(None), *win)])
+        refs += [ev.reference[win]] * len(ev.frames)
+        truth += list(ev.true_masks[(slice(None), *win)])
+        labels += [ev.spec.label] * len(ev.frames)
+    return np.array(frames), np.array(refs), np.array(truth), np.array(labels)
