@@ -4,7 +4,8 @@
     python bench/microbatches.py --sizes 224 --microbatches 1 4 --repeats 3 --out mb.json
 
 Each row is the benchmark's own (`tacmae_jax.benchmark.measure`: a fresh process, a cold
-compile, random images, config B of `configs/bench.py`, batch 32, float32, mask 0.7) with
+compile, random images, config B of `configs/bench.py`, batch 32, mask 0.7, float32 unless
+`--dtype bfloat16`) with
 `--set train.microbatches=m`; the rows alternate over m within each repeat, so that a slow
 drift of the machine falls on every m alike. It prints the process's peak RSS (the issue's
 memory target: <= 1.3 GB at 224 px), steady-state train images/s, the step's compile seconds
@@ -29,6 +30,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--sizes", type=int, nargs="+", default=[224, 128], help="image sizes, px")
     p.add_argument("--microbatches", type=int, nargs="+", default=[1, 2, 4])
     p.add_argument("--mask-ratio", type=float, default=0.7)
+    p.add_argument("--dtype", default="float32", choices=("float32", "bfloat16"))
     p.add_argument("--batch-size", type=int, default=32)
     p.add_argument("--repeats", type=int, default=2, help="rows per size and m")
     p.add_argument("--steps", type=int, default=3, help="train steps per timed window")
@@ -47,7 +49,7 @@ def main(argv: list[str] | None = None) -> int:
     rows = []
     for repeat in range(args.repeats):
         for size in args.sizes:
-            spec = measure.RowSpec("tacmae", args.mask_ratio, "float32", size, args.batch_size)
+            spec = measure.RowSpec("tacmae", args.mask_ratio, args.dtype, size, args.batch_size)
             for m in args.microbatches:
                 r = measure.row_in_subprocess(
                     args.config, [f"train.microbatches={m}"], spec, timing, encode=False
