@@ -36,22 +36,11 @@ from tacmae_jax.sim import synth, textures
 FRACTION_BINS = (0.05, 0.1, 0.2, 0.4, 0.5, 0.7, 1.0)
 
 
-def detected_masks(frames, refs, truth, ccfg) -> tuple[dict, np.ndarray]:
-    """`contact.frame_scores` and every scored frame's detected mask at the truth's size."""
-    scores = contact.frame_scores(frames, refs, truth, ccfg)
-    masks = np.zeros(truth.shape, bool)
-    for p in np.unique(scores["press"]):
-        idx = scores["index"][scores["press"] == p]
-        ref = refs[idx[0]]
-        same = np.flatnonzero((refs == ref).all(axis=(1, 2, 3)))  # the whole press
-        found = contact.event_masks(frames[same], ref, ccfg)
-        masks[same] = found
-    return scores, masks
-
-
-def breakdown(scores: dict, masks: np.ndarray, truth: np.ndarray, labels: np.ndarray) -> dict:
+def breakdown(scores: dict, truth: np.ndarray, labels: np.ndarray) -> dict:
+    """Precision, recall, signed fraction error and the scores by true fraction and class, of
+    `contact.frame_scores(..., with_masks=True)` against `truth` (every frame's)."""
     idx = scores["index"]
-    t, m = truth[idx], masks[idx]
+    t, m = truth[idx], scores["masks"]
     true_f = t.mean(axis=(1, 2))
     inter = (t & m).sum(axis=(1, 2)).astype(np.float64)
     precision = inter / np.maximum(m.sum(axis=(1, 2)), 1)
@@ -149,9 +138,9 @@ def main(argv: list[str] | None = None) -> int:
     frames, refs, truth, labels = synth.held_out_presses(
         cfg, args.calibration, args.contrast, args.seed, 20, args.events
     )
-    scores, masks = detected_masks(frames, refs, truth, cfg.data.contact)
+    scores = contact.frame_scores(frames, refs, truth, cfg.data.contact, with_masks=True)
     head = {"calibration": args.calibration, "contrast": args.contrast, "seed": args.seed}
-    result = {**head, **summary(scores), **breakdown(scores, masks, truth, labels)}
+    result = {**head, **summary(scores), **breakdown(scores, truth, labels)}
     print(_table([{**head, **summary(scores)}]))
     print(
         f"\nprecision {result['precision']}, recall {result['recall']}, "

@@ -107,10 +107,12 @@ def annotation_offsets(p, masks) -> dict:
     gy, gx = np.mgrid[0:h, 0:w]
     for frame, m, (x, y, r), t in zip(p.frames, masks, p.circles, p.masks(), strict=True):
         ys, xs = np.nonzero(m)
-        det.append((xs.mean() - x, ys.mean() - y) if len(xs) else (np.nan, np.nan))
         if len(xs):
             cx, cy = xs.mean(), ys.mean()
+            det.append((cx - x, cy - y))
             on_mask.append(contact.mask_iou((gx - cx) ** 2 + (gy - cy) ** 2 <= r**2, t))
+        else:
+            det.append((np.nan, np.nan))
         sx, sy = shading_centre(frame, p.reference, (x, y, r))
         shade.append((sx - x, sy - y))
         moved.append(contact.mask_iou((gx - sx) ** 2 + (gy - sy) ** 2 <= r**2, t))

@@ -42,12 +42,18 @@ def verdict(lo: float, hi: float) -> str:
 # -- means of per-item scores (a detector's IoU per press) ---------------------------------
 
 
-def _cluster_ids(n: int, clusters) -> np.ndarray:
+def cluster_index(n: int, clusters, item: str = "value", what: str = "id") -> np.ndarray:
+    """Each of `n` items' cluster as an index in 0..C-1 (C clusters), from `clusters`, one id
+    per item (each item its own cluster where None); a ValueError, naming the `item` and
+    `what` an id is, where there are not `n` ids."""
     if clusters is None:
         return np.arange(n)
     c = np.asarray(clusters)
     if c.shape != (n,):
-        raise ValueError(f"clusters must hold one id per value ({n}), got shape {c.shape}")
+        raise ValueError(
+            f"clusters must hold one {what} per {item} ({n}), got {c.size} {what}s "
+            f"in shape {c.shape}"
+        )
     return np.unique(c, return_inverse=True)[1].reshape(n)
 
 
@@ -71,7 +77,7 @@ def mean_interval(
         raise ValueError("mean_interval got no values")
     if not np.all(np.isfinite(v)):
         raise ValueError("mean_interval got a value that is not finite")
-    ids = _cluster_ids(v.size, clusters)
+    ids = cluster_index(v.size, clusters)
     sums = np.bincount(ids, weights=v)
     counts = np.bincount(ids).astype(np.float64)
     draws = draw_counts(np.random.default_rng(seed), sums.size, resamples).astype(np.float64)

@@ -638,6 +638,13 @@ def test_frame_scores_are_the_values_behind_evaluate():
     assert r["frames"] == 4
     assert r["iou"] == pytest.approx(s["iou"].mean())
     assert r["mae"] == pytest.approx(s["error"].mean())
+    # with_masks: the masks those scores were computed on, one per kept frame
+    m = contact.frame_scores(frames, refs, truth, min_true=0.05, with_masks=True)
+    assert "masks" not in s and m["masks"].shape == (4, 96, 128) and m["masks"].dtype == bool
+    for k, i in enumerate(m["index"]):
+        assert contact.mask_iou(m["masks"][k], truth[i]) == m["iou"][k]
+        assert abs(m["masks"][k].mean() - truth[i].mean()) == m["error"][k]
+    np.testing.assert_array_equal(m["iou"], s["iou"])
 
 
 def _ball_presses(gains, n=6, seed=0, hw=(120, 160)):

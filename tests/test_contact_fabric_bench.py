@@ -22,9 +22,10 @@ def test_breakdown_counts_precision_recall_and_bins(bench_script):
         "error": np.array([0.2, 0.2]),
         "press": np.array([0, 1]),
         "index": np.array([0, 1]),
+        "masks": masks[:2],  # the kept frames' (frame_scores' with_masks)
     }
     labels = np.array([0, 1, 1])
-    out = bench.breakdown(scores, masks, truth, labels)
+    out = bench.breakdown(scores, truth, labels)
     assert out["precision"] == pytest.approx((1.0 + 0.6) / 2, abs=1e-3)
     assert out["recall"] == pytest.approx((2 / 3 + 1.0) / 2, abs=1e-3)
     assert out["signed_error"] == pytest.approx((-0.2 + 0.2) / 2, abs=1e-3)

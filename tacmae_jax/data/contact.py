@@ -785,10 +785,12 @@ def frame_scores(
     true_masks: np.ndarray,
     cfg: ContactConfig | None = None,
     min_true: float = 0.05,
+    with_masks: bool = False,
 ) -> dict[str, np.ndarray]:
     """Per frame with true contact >= `min_true` (in input order): `{"iou", "error" (|detected
     - true| fraction), "press" (the index of the frame's press, for intervals that resample
-    presses, not frames: `intervals.mean_interval`), "index" (the frame's)}`. The
+    presses, not frames: `intervals.mean_interval`), "index" (the frame's)}`, and with
+    `with_masks` "masks", the detected masks of those frames (bool, the truth's size). The
     inputs and the detection are `evaluate`'s."""
     cfg = cfg or ContactConfig()
     presses: dict[bytes, list[int]] = {}
@@ -806,7 +808,7 @@ def frame_scores(
             masks[i] = cv2.resize(work, (w, h), interpolation=cv2.INTER_NEAREST).astype(bool)
             press_of[i] = p
     keep = [i for i, t in enumerate(true_masks) if t.mean() >= min_true]
-    return {
+    out = {
         "iou": np.array([mask_iou(masks[i], true_masks[i]) for i in keep], np.float64),
         "error": np.array(
             [abs(masks[i].mean() - true_masks[i].mean()) for i in keep], np.float64
@@ -814,3 +816,6 @@ def frame_scores(
         "press": press_of[keep],
         "index": np.array(keep, np.int64),
     }
+    if with_masks:
+        out["masks"] = np.array([masks[i] for i in keep], bool).reshape(-1, *true_masks.shape[1:])
+    return out

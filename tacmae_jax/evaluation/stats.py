@@ -27,6 +27,7 @@ from tacmae_jax.intervals import (  # noqa: F401  (re-exported: the one place of
     TARGET_VERDICTS,
     VERDICTS,
     against_target,
+    cluster_index,
     mean_interval,
     paired_mean_difference,
     verdict,
@@ -66,14 +67,8 @@ def _frame_draws(rng: np.random.Generator, n: int, clusters, resamples: int) -> 
 
 def press_index(clusters, n: int) -> np.ndarray:
     """Each of `n` frames' press as an index in 0..P-1 (P presses), from `clusters`, one
-    press id per frame; a ValueError where there are not `n` of them."""
-    ids = np.asarray(clusters)
-    if ids.shape != (n,):
-        raise ValueError(
-            f"clusters must hold one press id per frame ({n}), got {ids.size} press ids "
-            f"in shape {ids.shape}"
-        )
-    return np.unique(ids, return_inverse=True)[1].reshape(n)
+    press id per frame (`intervals.cluster_index`); a ValueError where there are not `n`."""
+    return cluster_index(n, clusters, "frame", "press id")
 
 
 def accuracy_interval(
