@@ -103,6 +103,52 @@ def test_held_out_scores_are_fits_without_each_fold(folder):
     assert calibrate.calibrate(frames[:1], ref, masks[:1], grid=GRID, folds=5).held_out is None
 
 
+def _settings_read(fn, module) -> set[str]:
+    """The `cfg.<field>` names a function of `module` reads, with those of the module's
+    functions it passes `cfg` to (from the source: what the search's reuse relies on)."""
+    import ast
+    import inspect
+    import textwrap
+
+    tree = ast.parse(textwrap.dedent(inspect.getsource(fn)))
+    names = set()
+    for node in ast.walk(tree):
+        if isinstance(node, ast.Attribute) and getattr(node.value, "id", None) == "cfg":
+            names.add(node.attr)
+        if isinstance(node, ast.Call) and isinstance(node.func, ast.Name):
+            passes = any(getattr(a, "id", None) == "cfg" for a in node.args)
+            callee = getattr(module, node.func.id, None)
+            if passes and inspect.isfunction(callee) and callee is not fn:
+                names |= _settings_read(callee, module)
+    return names
+
+
+def test_the_stages_the_search_reuses_read_only_their_settings():
+    assert _settings_read(contact.smooth_contact, contact) == set(contact.SMOOTH_SETTINGS)
+    assert _settings_read(contact.refine_edges, contact) == set(contact.EDGE_SETTINGS)
+
+
+def test_search_reuse_gives_what_each_setting_detects_alone(folder):
+    # after a search has filled its stores of smooth contacts and redrawn edges from other
+    # settings, each setting's IoUs equal those of the detector run afresh on the same maps
+    frames, ref, masks = calibrate.read_folder(folder)
+    s = calibrate._Search(frames, ref, masks, ContactConfig())
+    s.fit(np.arange(6), GRID, {"edge_width": (0, 256), "edge_rel": (0.3, 0.5)}, ())
+    assert s.smooth and s.refined
+    rng = np.random.default_rng(0)
+    for _ in range(6):
+        pick = {k: v[rng.integers(len(v))] for k, v in calibrate.GRID.items()}
+        pick.update(edge_width=256, edge_rel=(0.3, 0.5)[rng.integers(2)])
+        cfg = dataclasses.replace(ContactConfig(), **pick)
+        maps, floor = s.maps_of(cfg)
+        fine = [contact.edge_map(f, ref, cfg) for f in frames]
+        want = []
+        for i, (t, sm) in enumerate(maps):
+            m = contact.refine_edges(contact.detect(t, sm, floor, cfg)[0], fine[i], cfg)
+            want.append(contact.mask_iou(m > 0, s.label(i, m.shape)))
+        np.testing.assert_array_equal(s.ious(cfg), want)
+
+
 def test_cli_rejects_negative_folds(folder, tmp_path, capsys):
     bad = ["calibrate-contact", "--src", str(folder), "--out", str(tmp_path / "c.json")]
     assert main([*bad, "--folds", "-1"]) == 2

@@ -532,12 +532,37 @@ def difference_map(
     return combine(tex, smooth, noise_floor(tex, cfg) if floor is None else floor, cfg)
 
 
+# The settings that `smooth_contact` and `refine_edges` read (with the helpers they pass
+# `cfg` to; tests/test_calibrate.py checks the lists against the code): a search over settings
+# reuses either stage's result wherever these agree (`calibrate`).
+SMOOTH_SETTINGS = (
+    "rim_grow",
+    "rim_hole",
+    "smooth_close",
+    "smooth_erode",
+    "smooth_floor",
+    "smooth_gate",
+    "smooth_local",
+    "smooth_peak",
+    "smooth_rel",
+    "smooth_texture",
+)
+EDGE_SETTINGS = ("edge_blob", "edge_convex", "edge_floors", "edge_rel", "edge_step", "edge_strong")
+
+
 def detect(
-    tex: np.ndarray, smooth: np.ndarray, floor: float, cfg: ContactConfig
+    tex: np.ndarray,
+    smooth: np.ndarray,
+    floor: float,
+    cfg: ContactConfig,
+    smooth_found: np.ndarray | None = None,
 ) -> tuple[np.ndarray, list]:
     """Evidence maps -> filled contact mask at the working size (uint8 0/1), kept contours:
-    textured contact and smooth-indenter contact together."""
-    return segment(combine(tex, smooth, floor, cfg), cfg, smooth_contact(smooth, floor, cfg, tex))
+    textured contact and smooth-indenter contact together. `smooth_found`: `smooth_contact`
+    of these maps at these settings, where it is already made."""
+    if smooth_found is None:
+        smooth_found = smooth_contact(smooth, floor, cfg, tex)
+    return segment(combine(tex, smooth, floor, cfg), cfg, smooth_found)
 
 
 def _refined(work: np.ndarray, frame, reference, cfg: ContactConfig) -> np.ndarray:
