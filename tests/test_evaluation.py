@@ -111,6 +111,14 @@ def test_reconstruct_images_pastes_visible_patches_and_unnormalises(tiny_cfg):
     mean = p_img.mean(-1, keepdims=True)
     std = np.sqrt(p_img.var(-1, ddof=1, keepdims=True) + 1e-6)
     np.testing.assert_allclose(p_recon[hid], (pred * std + mean)[hid], rtol=1e-4, atol=1e-5)
+    # run in a batch of 8 (the program of a larger batch, reused): each image keeps its mask
+    # and its reconstruction, whatever else the params hold
+    padded = reconstruct_images(
+        model, {**params, "head": {}}, images, key, 0.75, fill=0.25, batch_size=8
+    )
+    np.testing.assert_array_equal(padded[2], mask)
+    np.testing.assert_array_equal(padded[0], masked)
+    np.testing.assert_allclose(padded[1], recon, rtol=1e-5, atol=1e-6)
 
 
 @pytest.mark.parametrize("name", ["yuan", pytest.param("cao", marks=pytest.mark.slow)])

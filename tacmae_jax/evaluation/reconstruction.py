@@ -9,6 +9,12 @@ from tacmae_jax.losses import unnormalize_pred
 from tacmae_jax.models.tacmae import Params, TacMAE, reconstruct
 
 
+def _parts(params: Params) -> Params:
+    """The encoder and decoder alone: one params structure, so one compiled `reconstruct`,
+    whatever else a caller's params hold (a head)."""
+    return {k: params[k] for k in ("encoder", "decoder")}
+
+
 def reconstruct_images(
     model: TacMAE,
     params: Params,
@@ -16,15 +22,22 @@ def reconstruct_images(
     key: jax.Array,
     mask_ratio: float,
     fill: float = 0.5,
+    batch_size: int | None = None,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Images `[B, H, W, C]` -> (masked input, reconstruction, mask `[B, N]`), as NumPy.
 
     The masked input has its hidden patches set to `fill`; the reconstruction is the decoder's
     prediction on the hidden patches (mapped back to pixels with each patch's own mean and
     variance when `norm_pix_loss` is on) with the visible patches pasted from the input.
-    `params` needs "encoder" and "decoder".
+    `params` needs "encoder" and "decoder". `batch_size`: run a batch of that many rows (the
+    images, their last repeated), so that a few images reuse the program `loss_by_contact`
+    compiled at that batch size; each image keeps its mask (its key is its row's).
     """
-    pred, mask = reconstruct(model, params, images, key, mask_ratio)
+    n = len(images)
+    if batch_size is not None and n < batch_size:
+        images = np.concatenate([images, np.repeat(images[-1:], batch_size - n, axis=0)])
+    pred, mask = reconstruct(model, _parts(params), images, key, mask_ratio)
+    pred, mask, images = pred[:n], mask[:n], images[:n]
     target = model.patchify(images)
     if model.cfg.norm_pix_loss:
         pred = unnormalize_pred(pred, target)
@@ -43,7 +56,7 @@ def patch_errors(
 
     from tacmae_jax.losses import normalize_targets
 
-    pred, mask = reconstruct(model, params, images, key, mask_ratio)
+    pred, mask = reconstruct(model, _parts(params), images, key, mask_ratio)
     target = model.patchify(jnp.asarray(images))
     if model.cfg.norm_pix_loss:
         target = normalize_targets(target)

@@ -164,7 +164,9 @@ def reconstruction_figure(cfg: Config, done: dict, ds, out: Path) -> Path | None
         model, params = _recon_model(done, ratio)
         if model is None:
             return None
-        masked, pasted, _ = reconstruct_images(model, params, imgs, jax.random.key(c), ratio)
+        masked, pasted, _ = reconstruct_images(
+            model, params, imgs, jax.random.key(c), ratio, batch_size=cfg.eval.batch_size
+        )  # the program the job's reconstruction loss compiled
         for r in range(len(rows)):
             axes[r, 1 + 2 * c].imshow(np.clip(masked[r], 0, 1))
             axes[r, 2 + 2 * c].imshow(np.clip(pasted[r], 0, 1))
