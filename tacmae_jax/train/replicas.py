@@ -248,8 +248,9 @@ def train_groups(
     for wave, done in zip(*in_waves(train, groups, concurrent)):
         seconds += max(sec for _, _, sec in done)
         for idx, (state, h, _) in zip(wave, done):
+            host = jax.device_get(state.params)  # cut on the host: no program per leaf shape
             for j, i in enumerate(idx):
-                params[i] = jax.device_get(unstack(state.params, j))
+                params[i] = unstack(host, j)
                 hist[i] = h[j]
     return params, hist, seconds
 
