@@ -228,7 +228,9 @@ def test_bad_circle_labels_name_the_line(folder, tmp_path, text, word):
         calibrate.read_folder(src)
 
 
-@pytest.mark.parametrize("case", ["no_labels", "outside", "no_reference", "bad_contact_file"])
+@pytest.mark.parametrize(
+    "case", ["no_labels", "outside", "radius", "size", "no_reference", "bad_contact_file"]
+)
 def test_bad_calibration_input_is_a_one_line_error(folder, tmp_path, capsys, case):
     import shutil
 
@@ -243,6 +245,18 @@ def test_bad_calibration_input_is_a_one_line_error(folder, tmp_path, capsys, cas
         lines[1] = "press_0.png,150.0,60.0,20.0"
         (src / "circles.csv").write_text("\n".join(lines) + "\n")
         word = "outside"
+    elif case == "radius":
+        lines = (src / "circles.csv").read_text().splitlines()
+        lines[1] = lines[1].rsplit(",", 1)[0] + ",-4"
+        (src / "circles.csv").write_text("\n".join(lines) + "\n")
+        word = "radius r=-4 is not positive"
+    elif case == "size":  # a frame of another size: named, before its circle is checked
+        import cv2
+
+        name = (src / "circles.csv").read_text().splitlines()[1].split(",")[0]
+        img = cv2.imread(str(src / name))
+        cv2.imwrite(str(src / name), img[: img.shape[0] // 2, : img.shape[1] // 2])
+        word = f"{name}: {img.shape[1] // 2}x{img.shape[0] // 2}, the reference (reference.png)"
     elif case == "no_reference":
         (src / "reference.png").unlink()
         word = "reference"

@@ -174,7 +174,9 @@ def _label_for(name: str, circles: dict) -> str | None:
 def _disk_mask(hw: tuple[int, int], xyr: tuple[float, float, float], where: str) -> np.ndarray:
     x, y, r = xyr
     h, w = hw
-    if r <= 0 or x - r < -0.5 or y - r < -0.5 or x + r > w - 0.5 or y + r > h - 0.5:
+    if not r > 0:
+        raise TacMAEError(f"{where}: circle radius r={r:g} is not positive")
+    if x - r < -0.5 or y - r < -0.5 or x + r > w - 0.5 or y + r > h - 0.5:
         raise TacMAEError(
             f"{where}: circle x={x:g}, y={y:g}, r={r:g} lies outside the {w}x{h} frame"
         )
@@ -196,15 +198,25 @@ def read_folder(src: str | Path) -> tuple[list[np.ndarray], np.ndarray, list[np.
     circles = _circles(src)
     frames, masks = [], []
     used = set()
+    def read_frame(p: Path) -> np.ndarray:
+        img = read_image(p)
+        if img.shape[:2] != ref.shape[:2]:
+            (h, w), (rh, rw) = img.shape[:2], ref.shape[:2]
+            raise TacMAEError(
+                f"{p}: {w}x{h}, the reference ({ref_path.name}) {rw}x{rh}: a calibration "
+                "folder holds one sensor's frames at one size"
+            )
+        return img
+
     for p in _frames(src):
         mask_file = p.with_name(f"{p.stem}_mask.png")
         key = _label_for(p.name, circles) if circles is not None else None
         if key is not None:
-            img = read_image(p)
+            img = read_frame(p)
             masks.append(_disk_mask(img.shape[:2], circles[key], f"{src}/{p.name}"))
             used.add(key)
         elif mask_file.exists():
-            img = read_image(p)
+            img = read_frame(p)
             m = cv2.imread(str(mask_file), cv2.IMREAD_GRAYSCALE)
             if m is None or m.shape != img.shape[:2]:
                 raise TacMAEError(f"{mask_file}: unreadable or not the size of {p.name}")
