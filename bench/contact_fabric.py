@@ -121,7 +121,7 @@ def _contact_override(cfg, text: str):
 
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("--config", default=None, help="configs/<name>.py (default: built-in)")
+    p.add_argument("--config", default=None, help="configs/<name>.py (default: default)")
     p.add_argument("--calibration", default="gelsight_mini", choices=("gelsight", "gelsight_mini"))
     p.add_argument("--contrast", type=float, default=1.0, help="x taxim's shading")
     p.add_argument("--seed", type=int, default=7, help="simulation seed (the bench's: 7)")
@@ -129,11 +129,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--vary", action="append", default=[], help="data.contact.FIELD=VALUE")
     p.add_argument("--out", default=None, help="write the results as JSON here")
     args = p.parse_args(argv)
-    cfg = (
-        config_lib.load_config(args.config)
-        if args.config
-        else config_lib.from_configdict(config_lib.default_configdict())
-    )
+    cfg = config_lib.load_config(args.config or "default")
     varied = [(v, _contact_override(cfg, v)) for v in args.vary]  # bad options fail first
     frames, refs, truth, labels = synth.held_out_presses(
         cfg, args.calibration, args.contrast, args.seed, 20, args.events

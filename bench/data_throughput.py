@@ -167,7 +167,7 @@ def _table(title: str, rows: list[dict]) -> str:
 
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("--config", default=None, help="configs/<name>.py (default: built-in)")
+    p.add_argument("--config", default=None, help="configs/<name>.py (default: default)")
     p.add_argument("--data", default=None, help="data set for the loader (default: random)")
     p.add_argument("--contact", action="store_true", help="also measure contact IoU / MAE")
     p.add_argument("--no-synth", action="store_true", help="skip the whole-pipeline timing")
@@ -177,11 +177,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--events", type=int, default=4, help="contact rows: presses per class")
     p.add_argument("--out", default=None, help="write the results as JSON here")
     args = p.parse_args(argv)
-    cfg = (
-        config_lib.load_config(args.config)
-        if args.config
-        else config_lib.from_configdict(config_lib.default_configdict())
-    )
+    cfg = config_lib.load_config(args.config or "default")
     results = {"taxim": [bench_taxim(cfg)]}
     print(_table("taxim rendering", results["taxim"]), flush=True)
     if not args.no_synth:

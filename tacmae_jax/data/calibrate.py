@@ -12,7 +12,7 @@ smooth-contact peak in noise floors, the rim share, the two erosions and the tex
 of its peak, which depends on how strongly the sensor shades a contact (`GRID`), then at that
 point the edge refinement's share, step and convexity, or none (`EDGE_GRID`); the evidence
 maps are computed once per channel weighting, a smooth contact once per value of the settings
-it reads, an edge redrawn once per mask and edge setting (the whole search 2.7x faster).
+it reads, an edge redrawn once per mask and edge setting.
 Last, at the best point, the sensor's slope balance (`contact.slope_balance`, estimated from
 the frames without their labels: a ball's slopes face every way alike, so the colour
 response's anisotropy is the sensor's) is kept where it raises the mean IoU.
@@ -198,6 +198,7 @@ def read_folder(src: str | Path) -> tuple[list[np.ndarray], np.ndarray, list[np.
     circles = _circles(src)
     frames, masks = [], []
     used = set()
+
     def read_frame(p: Path) -> np.ndarray:
         img = read_image(p)
         if img.shape[:2] != ref.shape[:2]:
@@ -352,8 +353,13 @@ class _Search:
         self.smooth: dict[tuple, np.ndarray] = {}
         self.refined: dict[tuple, np.ndarray] = {}
 
+    @staticmethod
+    def maps_key(cfg: ContactConfig) -> tuple:
+        """What the evidence maps depend on: the channel weights and the slope balance."""
+        return cfg.channel_weights, cfg.slope_balance
+
     def maps_of(self, cfg: ContactConfig) -> tuple[list, float]:
-        key = (cfg.channel_weights, cfg.slope_balance)
+        key = self.maps_key(cfg)
         if key not in self.evidence:
             at = dataclasses.replace(self.base, channel_weights=key[0], slope_balance=key[1])
             maps = [evidence_maps(f, self.reference, at) for f in self.frames]
@@ -361,7 +367,7 @@ class _Search:
         return self.evidence[key]
 
     def fine_maps(self, cfg: ContactConfig) -> list:
-        key = (cfg.channel_weights, cfg.slope_balance, cfg.edge_width)
+        key = (*self.maps_key(cfg), cfg.edge_width)
         if key not in self.fine:
             at = dataclasses.replace(
                 self.base, channel_weights=key[0], slope_balance=key[1], edge_width=key[2]
@@ -380,7 +386,7 @@ class _Search:
     def ious(self, cfg: ContactConfig) -> np.ndarray:
         if cfg not in self.memo:
             maps, floor = self.maps_of(cfg)
-            maps_key = (cfg.channel_weights, cfg.slope_balance)
+            maps_key = self.maps_key(cfg)
             smooth_key = maps_key + tuple(getattr(cfg, k) for k in SMOOTH_SETTINGS)
             edge_key = (cfg.edge_width,) + tuple(getattr(cfg, k) for k in EDGE_SETTINGS)
             out = []

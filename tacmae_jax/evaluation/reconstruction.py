@@ -15,6 +15,12 @@ def _parts(params: Params) -> Params:
     return {k: params[k] for k in ("encoder", "decoder")}
 
 
+def _padded(images: np.ndarray, batch_size: int) -> np.ndarray:
+    """`images` filled up to `batch_size` rows by repeating the last (one compiled shape)."""
+    pad = batch_size - len(images)
+    return np.concatenate([images, np.repeat(images[-1:], pad, axis=0)]) if pad > 0 else images
+
+
 def reconstruct_images(
     model: TacMAE,
     params: Params,
@@ -34,10 +40,9 @@ def reconstruct_images(
     compiled at that batch size; each image keeps its mask (its key is its row's).
     """
     n = len(images)
-    if batch_size is not None and n < batch_size:
-        images = np.concatenate([images, np.repeat(images[-1:], batch_size - n, axis=0)])
-    pred, mask = reconstruct(model, _parts(params), images, key, mask_ratio)
-    pred, mask, images = pred[:n], mask[:n], images[:n]
+    batch = images if batch_size is None else _padded(images, batch_size)
+    pred, mask = reconstruct(model, _parts(params), batch, key, mask_ratio)
+    pred, mask = pred[:n], mask[:n]
     target = model.patchify(images)
     if model.cfg.norm_pix_loss:
         pred = unnormalize_pred(pred, target)
@@ -87,12 +92,12 @@ def loss_by_contact(
     n = len(images)
     for i, start in enumerate(range(0, n, batch_size)):
         chunk = images[start : start + batch_size]
-        pad = batch_size - len(chunk)  # one compiled shape
-        if pad:
-            chunk = np.concatenate([chunk, np.repeat(chunk[-1:], pad, axis=0)])
-        e, m = patch_errors(model, params, chunk, jax.random.fold_in(key, i), mask_ratio)
-        errs.append(e[: batch_size - pad])
-        masks.append(m[: batch_size - pad])
+        rows = len(chunk)
+        e, m = patch_errors(
+            model, params, _padded(chunk, batch_size), jax.random.fold_in(key, i), mask_ratio
+        )
+        errs.append(e[:rows])
+        masks.append(m[:rows])
     err, hidden = np.concatenate(errs), np.concatenate(masks) > 0.5
     touched = np.asarray(touched, bool)
 
