@@ -130,6 +130,14 @@ def test_tiny_experiment_end_to_end_and_resume(
     assert "Table I" in report and "Table II" in report and "Mask-ratio sweep" in report
     assert "ceiling: ViT trained on partial contact" in report and "training share" in report
     assert "| TacMAE | contact |" in report and "does not hold" not in report
+    # every job with a head has its training curve, read back from each seed's metrics.jsonl
+    assert "## Training curves" in report
+    assert res["rows"]["mae"]["curves"] is None and res["rows"]["sweep_0.50"]["curves"] is None
+    for name in main - {"mae"}:
+        curves = res["rows"][name]["curves"]
+        assert len(curves) == res["rows"][name]["n_seeds"], name
+        assert all(c["steps"] > 0 and c["final_ce"] > 0 for c in curves), (name, curves)
+        assert f"| {name} | " in report.split("## Training curves")[1], name
     # a results.json / result.json from before the input modes still summarises and renders
     from tacmae_jax import config, data
     from tacmae_jax.experiments import report as report_lib

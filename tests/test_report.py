@@ -2,6 +2,8 @@
 
 import json
 
+import pytest
+
 from tacmae_jax.evaluation.protocol import upgrade
 from tacmae_jax.experiments import report
 
@@ -82,3 +84,40 @@ def test_a_ceiling_below_a_transfer_is_said_to_bound_nothing():
     assert report._ceiling_note(rows, "contact") == ""  # a mode nobody evaluated
     del rows[report.ORACLE]
     assert report._ceiling_note(rows, "all") == ""
+
+
+def _logs(ces, every=20):
+    """A run's metrics.jsonl rows: step 1, then every `every` steps, with these ce values."""
+    steps = [1] + [every * i for i in range(1, len(ces))]
+    return [{"step": s, "ce": ce, "acc": 0.5, "loss": ce} for s, ce in zip(steps, ces)]
+
+
+def test_left_chance_is_where_the_smoothed_cross_entropy_leaves_ln_c():
+    # 20 classes: chance ln 20 = 3.00, the bar 0.9 x 3.00 = 2.70
+    plateau = _logs([3.3, 3.0, 3.0, 2.95, 3.0, 2.5, 2.3, 2.1, 1.9])
+    assert report.left_chance(plateau, 20) == 100  # logs at 80, 100, 120: 3.0, 2.5, 2.3
+    # one low batch inside the plateau is not leaving it: 3 logs are averaged
+    dip = _logs([3.3, 3.0, 2.3, 3.0, 3.0, 2.9, 2.9, 3.0])
+    assert report.left_chance(dip, 20) is None
+    assert report.left_chance(dip, 20, window=1) == 40
+    assert report.left_chance(_logs([3.0, 1.0, 0.5, 0.2]), 20) == 20  # (3.0 + 1.0 + 0.5) / 3
+    assert report.left_chance(_logs([0.0] * 6), 20) is None  # MAE logs ce 0: no head
+    assert report.left_chance(_logs([2.0, 1.5, 1.0]), 2) is None  # 2 classes: bar 0.62
+
+
+def test_training_curve_reads_the_end_of_the_run_and_the_report_shows_it():
+    run = _logs([3.3, 3.0, 3.0, 2.95, 3.0, 2.5, 2.3, 2.1, 1.9])
+    run[-1]["acc"], run[-2]["acc"], run[-3]["acc"] = 0.75, 0.5, 0.25
+    curve = report.training_curve(run, 20)
+    assert curve == {"left_chance": 100, "steps": 160, "final_ce": pytest.approx(2.1),
+                     "final_acc": pytest.approx(0.5)}
+    assert report.training_curve(_logs([0.0] * 4), 20) is None
+    late = dict(curve, left_chance=None)  # a seed that never left: all its steps at chance
+    rows = {"oracle": {"kind": "oracle", "curves": [curve, late],
+                       "modes": {"all": {"zero_shot": _cell(20.0)}}},
+            "mae": {"kind": "variant", "curves": None}}
+    text = "\n".join(report._curves_section(rows, 20, 32, "all"))
+    assert "0.9 x ln 20 = 2.70" in text and "| mae |" not in text
+    # (100 / 160 + 160 / 160) / 2 = 81% of the steps at chance
+    assert "| oracle | 100, never of 160 | 81% | 2.10 | 50.0% | 20.0 [18.0, 22.0] |" in text
+    assert report._curves_section({"mae": rows["mae"]}, 20, 32, "all") == []

@@ -326,7 +326,9 @@ def _rewrite_report(cfg: Config, workdir: Path) -> dict:
 def _write_results(cfg, workdir, done, ds, path, timing, figures, transfer_res) -> dict:
     """results.json and report.md from the finished jobs `done` and the `timing` record."""
     jobs_timing = {k: v for k, v in timing.items() if not k.startswith("_")}
-    results = report.summarize(cfg, done, ds, path, jobs_timing, sum(timing["_invocations"]))
+    results = report.summarize(
+        cfg, done, ds, path, jobs_timing, sum(timing["_invocations"]), workdir=workdir
+    )
     results["invocations"] = len(timing["_invocations"])
     results["figures"] = figures
     text = report.markdown(results)

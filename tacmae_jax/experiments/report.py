@@ -258,7 +258,77 @@ def _reconstruction(result: dict) -> dict | None:
     return {k: float(np.nanmean([r[k] for r in recs])) for k in REC_KEYS}
 
 
-def summarize(cfg: Config, done: dict, ds, data_path, timing: dict, seconds: float) -> dict:
+# A head has left chance where its train-batch cross-entropy, averaged over `CURVE_WINDOW`
+# logged steps around it (the batches are small), falls below `CHANCE_SHARE` x ln(classes).
+CHANCE_SHARE = 0.9
+CURVE_WINDOW = 3
+
+
+def left_chance(
+    metrics: list[dict], num_classes: int, share: float = CHANCE_SHARE, window: int = CURVE_WINDOW
+) -> int | None:
+    """The first logged step whose train-batch cross-entropy, averaged over the `window` logs
+    centred on it, lies below `share` x ln(`num_classes`) (a head at chance reads ln C), or
+    None if none does (or the run logs no cross-entropy: a model without a head)."""
+    logged = [(m["step"], m["ce"]) for m in metrics if m.get("ce") is not None]
+    if not any(ce > 0 for _, ce in logged):
+        return None
+    bar = share * float(np.log(num_classes))
+    for lo in range(len(logged) - window + 1):
+        if np.mean([ce for _, ce in logged[lo : lo + window]]) < bar:
+            return int(logged[lo + window // 2][0])
+    return None
+
+
+def training_curve(metrics: list[dict], num_classes: int) -> dict | None:
+    """One run's head from its logged train batches: the step it left chance (`left_chance`),
+    its last step, and its cross-entropy and accuracy at the end (mean of the last
+    `CURVE_WINDOW` logs). None for a run without a head's cross-entropy."""
+    logged = [m for m in metrics if m.get("ce") is not None and m.get("acc") is not None]
+    if not any(m["ce"] > 0 for m in logged):
+        return None
+    tail = logged[-CURVE_WINDOW:]
+    return {
+        "left_chance": left_chance(metrics, num_classes),
+        "steps": int(logged[-1]["step"]),
+        "final_ce": float(np.mean([m["ce"] for m in tail])),
+        "final_acc": float(np.mean([m["acc"] for m in tail])),
+    }
+
+
+def _curves(name: str, r: dict, num_classes: int, workdir: Path | None) -> list[dict] | None:
+    """`training_curve` of each seed of job `name` whose metrics can be read (the run folder
+    as recorded, or under `workdir/runs/<job>/` where the experiment folder has moved)."""
+    from tacmae_jax.train.loop import read_metrics
+
+    if r["kind"] == "sweep":
+        return None
+    out = []
+    for seed in r["seeds"]:
+        run = Path(seed.get("run_dir", ""))
+        if not (run / "metrics.jsonl").is_file() and workdir is not None:
+            run = Path(workdir) / "runs" / name / run.name
+        try:
+            curve = training_curve(read_metrics(run), num_classes)
+        except (OSError, ValueError, KeyError, TypeError):
+            return None
+        if curve is None:
+            return None
+        out.append(curve)
+    return out or None
+
+
+def summarize(
+    cfg: Config,
+    done: dict,
+    ds,
+    data_path,
+    timing: dict,
+    seconds: float,
+    workdir: Path | None = None,
+) -> dict:
+    """results.json's content from the finished jobs `done` (their `result.json`); `workdir`
+    (the experiment folder) finds each seed's metrics where the folder has moved."""
     from tacmae_jax.experiments.paper import paper_numbers
 
     done = upgrade(done)  # jobs' result.json from before the probe's rename too
@@ -291,6 +361,7 @@ def summarize(cfg: Config, done: dict, ds, data_path, timing: dict, seconds: flo
             "lr": r.get("lr"),
             "tuning": r.get("tuning"),
             "reconstruction": _reconstruction(r),
+            "curves": _curves(name, r, ds.num_classes, workdir),
         }
     counts = {
         f"{role}/{split}": len(ds.select(role=role, split=split))
@@ -504,6 +575,49 @@ def _resampled_unit(st: dict) -> str:
     )
 
 
+def _curves_section(rows: dict, num_classes: int, batch: int, mode: str) -> list[str]:
+    """The report's training-curves table (the rows with `curves`), or nothing."""
+    rows = {k: r for k, r in rows.items() if r.get("curves")}
+    if not rows:
+        return []
+    bar = CHANCE_SHARE * float(np.log(num_classes))
+    out = [
+        "",
+        "## Training curves",
+        "",
+        f"From each seed's logged train batches (`metrics.jsonl`, batches of {batch}): the "
+        "step at which its classifier left chance (the mean cross-entropy of the "
+        f"{CURVE_WINDOW} logs around it below {CHANCE_SHARE:g} x ln {num_classes} = "
+        f"{bar:.2f}), and its cross-entropy and accuracy on its last {CURVE_WINDOW} logged "
+        "batches, beside the test accuracy of its own classifier on the contact it trained on "
+        f"(adequate; the ceiling: partial), input `{mode}`. A job that left chance late spent "
+        "that share of its budget at chance; one that classifies its train batches far better "
+        "than its test frames has fitted its training frames.",
+        "",
+        "| job | left chance at step (each seed) | steps at chance | train ce at the end "
+        "| train-batch accuracy at the end | test accuracy, its own contact |",
+        "|---|---|---|---|---|---|",
+    ]
+    for name, r in rows.items():
+        cs = r["curves"]
+        at = [c["left_chance"] if c["left_chance"] is not None else "never" for c in cs]
+        share = np.mean(
+            [
+                (c["left_chance"] if c["left_chance"] is not None else c["steps"]) / c["steps"]
+                for c in cs
+            ]
+        )
+        key = "zero_shot" if r["kind"] == "oracle" else "adequate"
+        test = r.get("modes", {}).get(mode, {}).get(key)
+        out.append(
+            f"| {name} | {', '.join(map(str, at))} of {cs[0]['steps']} | {share:.0%} | "
+            f"{np.mean([c['final_ce'] for c in cs]):.2f} | "
+            f"{100 * np.mean([c['final_acc'] for c in cs]):.1f}% | "
+            f"{_ci(test) if test else '-'} |"
+        )
+    return out
+
+
 def markdown(res: dict) -> str:
     res = upgrade(res)
     rows, paper = res["rows"], res["paper"]
@@ -636,6 +750,7 @@ def markdown(res: dict) -> str:
             f"| {name} | {sec:.0f} | {r['train_seconds']:.1f} | {share:.0%} | "
             f"{r['images_per_s']:.0f} |"
         )
+    out += _curves_section(rows, res["num_classes"], s["batch_size"], headline)
     recs = {k: r for k, r in rows.items() if r.get("reconstruction")}
     if recs:
         out += [
