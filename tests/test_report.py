@@ -120,4 +120,10 @@ def test_training_curve_reads_the_end_of_the_run_and_the_report_shows_it():
     assert "0.9 x ln 20 = 2.70" in text and "| mae |" not in text
     # (100 / 160 + 160 / 160) / 2 = 81% of the steps at chance
     assert "| oracle | 100, never of 160 | 81% | 2.10 | 50.0% | 20.0 [18.0, 22.0] |" in text
+    assert "Spent more than half of their steps at chance: oracle (81%)." in text
     assert report._curves_section({"mae": rows["mae"]}, 20, 32, "all") == []
+    quick = {"vit": dict(rows["oracle"], kind="variant", curves=[curve])}  # 100 of 160: 62%
+    assert "at chance: vit (62%)." in "\n".join(report._curves_section(quick, 20, 32, "all"))
+    early = dict(curve, left_chance=40)  # 25% at chance: not named
+    quick["vit"]["curves"] = [early]
+    assert "Spent more" not in "\n".join(report._curves_section(quick, 20, 32, "all"))

@@ -598,15 +598,13 @@ def _curves_section(rows: dict, num_classes: int, batch: int, mode: str) -> list
         "| train-batch accuracy at the end | test accuracy, its own contact |",
         "|---|---|---|---|---|---|",
     ]
+    slow = []
     for name, r in rows.items():
         cs = r["curves"]
         at = [c["left_chance"] if c["left_chance"] is not None else "never" for c in cs]
-        share = np.mean(
-            [
-                (c["left_chance"] if c["left_chance"] is not None else c["steps"]) / c["steps"]
-                for c in cs
-            ]
-        )
+        share = float(np.mean([at_chance_share(c) for c in cs]))
+        if share > SLOW_START:
+            slow.append(f"{name} ({share:.0%})")
         key = "zero_shot" if r["kind"] == "oracle" else "adequate"
         test = r.get("modes", {}).get(mode, {}).get(key)
         out.append(
@@ -615,7 +613,25 @@ def _curves_section(rows: dict, num_classes: int, batch: int, mode: str) -> list
             f"{100 * np.mean([c['final_acc'] for c in cs]):.1f}% | "
             f"{_ci(test) if test else '-'} |"
         )
+    if slow:
+        out += [
+            "",
+            "Spent more than half of their steps at chance: "
+            + ", ".join(slow)
+            + ". Their numbers measure how soon they start to learn more than what they learn; "
+            "more steps (`train.steps`) would change them.",
+        ]
     return out
+
+
+SLOW_START = 0.5  # the report names a job whose seeds spent more than this share at chance
+
+
+def at_chance_share(curve: dict) -> float:
+    """The share of a run's steps spent at chance (`training_curve`): all of them where it
+    never left it."""
+    left = curve["left_chance"]
+    return (left if left is not None else curve["steps"]) / curve["steps"]
 
 
 def markdown(res: dict) -> str:
