@@ -325,7 +325,9 @@ def test_concurrent_runs_are_the_sequential_runs_and_stop_together(tiny_cfg, toy
     _leaves_equal(one_by_one, both)
     assert both_hist == hist and sec > 0
     ckpt = tmp_path / "groups"
-    held = [HeldAt(*toy, 16, seed=0, at=3), SignalAt(*toy, 16, seed=1, at=2)]
+    # the second run signals at step 2 and holds there until the main thread has heard it:
+    # without the hold it could finish its 6 tiny steps before the handler ran (CI, 2 workers)
+    held = [HeldAt(*toy, 16, seed=0, at=3), HeldAt(*toy, 16, seed=1, at=2, signal_at=2)]
     stop = r"after step [1-5] of train \[0\], step [1-5] of train \[1\]: checkpoints written in "
     with pytest.raises(Preempted, match=stop + re.escape(str(ckpt)) + ";"):
         replicas.train_groups(
