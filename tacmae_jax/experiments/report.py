@@ -262,6 +262,12 @@ def _reconstruction(result: dict) -> dict | None:
 # logged steps around it (the batches are small), falls below `CHANCE_SHARE` x ln(classes).
 CHANCE_SHARE = 0.9
 CURVE_WINDOW = 3
+SLOW_START = 0.5  # the report names a job whose seeds spent more than this share at chance
+
+
+def chance_bar(num_classes: int, share: float = CHANCE_SHARE) -> float:
+    """The cross-entropy below which a head has left chance: `share` x ln(`num_classes`)."""
+    return share * float(np.log(num_classes))
 
 
 def left_chance(
@@ -273,7 +279,7 @@ def left_chance(
     logged = [(m["step"], m["ce"]) for m in metrics if m.get("ce") is not None]
     if not any(ce > 0 for _, ce in logged):
         return None
-    bar = share * float(np.log(num_classes))
+    bar = chance_bar(num_classes, share)
     for lo in range(len(logged) - window + 1):
         if np.mean([ce for _, ce in logged[lo : lo + window]]) < bar:
             return int(logged[lo + window // 2][0])
@@ -316,6 +322,13 @@ def _curves(name: str, r: dict, num_classes: int, workdir: Path | None) -> list[
             return None
         out.append(curve)
     return out or None
+
+
+def at_chance_share(curve: dict) -> float:
+    """The share of a run's steps spent at chance (`training_curve`): all of them where it
+    never left it."""
+    left = curve["left_chance"]
+    return (left if left is not None else curve["steps"]) / curve["steps"]
 
 
 def summarize(
@@ -580,7 +593,7 @@ def _curves_section(rows: dict, num_classes: int, batch: int, mode: str) -> list
     rows = {k: r for k, r in rows.items() if r.get("curves")}
     if not rows:
         return []
-    bar = CHANCE_SHARE * float(np.log(num_classes))
+    bar = chance_bar(num_classes)
     out = [
         "",
         "## Training curves",
@@ -622,16 +635,6 @@ def _curves_section(rows: dict, num_classes: int, batch: int, mode: str) -> list
             "more steps (`train.steps`) would change them.",
         ]
     return out
-
-
-SLOW_START = 0.5  # the report names a job whose seeds spent more than this share at chance
-
-
-def at_chance_share(curve: dict) -> float:
-    """The share of a run's steps spent at chance (`training_curve`): all of them where it
-    never left it."""
-    left = curve["left_chance"]
-    return (left if left is not None else curve["steps"]) / curve["steps"]
 
 
 def markdown(res: dict) -> str:
