@@ -77,7 +77,8 @@ def _add_pretrain(sub: argparse._SubParsersAction) -> None:
 def _cmd_probe(args: argparse.Namespace) -> int:
     from tacmae_jax.evaluation.protocol import probe_run
 
-    r = probe_run(args.workdir, args.data)
+    with _start_again(f"no probe.json written to {args.workdir}"):
+        r = probe_run(args.workdir, args.data)
     head = r.get("intervals", {}).get(r.get("input"), {})  # the headline input mode's
     ci = {m: f" [{v['lo']:.1f}, {v['hi']:.1f}]" for m, v in head.items()}
     print(f"zero-shot transfer to partial contact: {100 * r['zero_shot']:.1f}%"
@@ -191,18 +192,22 @@ def _add_contact_arg(p: argparse.ArgumentParser) -> None:
 
 
 @contextlib.contextmanager
-def _whole_data_set(out: str) -> Iterator[None]:
-    """A data set is written whole or not at all: an interrupted `synth` / `prepare` keeps
-    nothing of its own (the writer removes its partial folder; an older set it was to
-    replace stays), so the message says to start again rather than to continue."""
+def _start_again(nothing: str) -> Iterator[None]:
+    """For a command whose output is written whole at its end or not at all (a data set: the
+    writer removes its partial folder, and an older set it was to replace stays; a
+    calibration file; `probe.json`): an interrupted run keeps nothing of its own, so the
+    message says what was not written (`nothing`) and to start again rather than to continue."""
     try:
         yield
     except Preempted as e:
         raise Preempted(
-            f"stopped by {e.signal_name}: no data set written to {out} (a data set is written "
-            "whole); run the same command to start again",
+            f"stopped by {e.signal_name}: {nothing}; run the same command to start again",
             signal_name=e.signal_name,
         ) from e
+
+
+def _whole_data_set(out: str) -> contextlib.AbstractContextManager[None]:
+    return _start_again(f"no data set written to {out} (a data set is written whole)")
 
 
 def _cmd_synth(args: argparse.Namespace) -> int:
@@ -212,6 +217,8 @@ def _cmd_synth(args: argparse.Namespace) -> int:
     if args.workers is not None and args.workers < 0:
         raise TacMAEError(f"--workers must be 0 (one per CPU core) or more, got {args.workers}")
     fs.check_run_dir(args.out, "--out")
+    if args.preview:
+        fs.check_output_file(args.preview, "--preview")
     cfg = _contact_config(args)
     workers = cfg.data.workers if args.workers is None else args.workers
     with _whole_data_set(args.out):
@@ -246,6 +253,8 @@ def _cmd_prepare(args: argparse.Namespace) -> int:
     from tacmae_jax.data.ingest import depth_line, loose_line, reference_line, summary_lines
 
     fs.check_run_dir(args.out, "--out")
+    if args.preview:
+        fs.check_output_file(args.preview, "--preview")
     cfg = _contact_config(args)
     with _whole_data_set(args.out):
         out = data.prepare(cfg, args.src, args.out, progress=not args.quiet,
@@ -293,9 +302,11 @@ def _cmd_calibrate_contact(args: argparse.Namespace) -> int:
 
     if args.folds < 0:
         raise TacMAEError(f"--folds {args.folds}: give 0 (no cross-validation) or more")
+    fs.check_output_file(args.out, "--out")
     cfg = _data_config(args)
     frames, ref, masks = calibrate.read_folder(args.src)
-    c = calibrate.calibrate(frames, ref, masks, cfg.data.contact, folds=args.folds)
+    with _start_again(f"no calibration written to {args.out}"):
+        c = calibrate.calibrate(frames, ref, masks, cfg.data.contact, folds=args.folds)
     held = c.held_out_summary()
     calibrate.save(args.out, c.settings, c.iou, c.base_iou, str(args.src), held)
     changed = {

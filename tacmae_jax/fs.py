@@ -6,7 +6,8 @@ checked before use, and one run per folder.
 - `write_manifest` / `verify_manifest`: SHA-256 of every file of a written folder (a
   checkpoint, an export), so truncated or altered files are named before anything restores.
 - `check_run_dir`: a `--workdir` / `--out` that is a file, has no parent, or holds another
-  program's files is refused in one line before any work.
+  program's files is refused in one line before any work; `check_output_file` the same for
+  a file written at the end (a calibration, a preview sheet).
 - `run_lock`: an exclusive `flock` on `<folder>/.tacmae.lock`, held while a run writes there
   and removed after; the kernel drops the lock when the process dies, so the file a killed
   run leaves behind never blocks the next.
@@ -208,6 +209,23 @@ def check_run_dir(path: str | Path, option: str = "--workdir", parents: bool = F
             f"{option} {path}: holds files that are not a tacmae run (e.g. '{foreign[0]}'); "
             "use an empty or new folder"
         )
+    return path
+
+
+def check_output_file(path: str | Path, option: str) -> Path:
+    """Refuse, in one line and before any work, an output file that could not be written at
+    the end: a folder in its place, or a parent folder that is missing, a file, or not
+    writable (as `check_run_dir` refuses a missing parent: a mistyped path does not grow a
+    tree in the wrong place). An existing file is fine: it is replaced whole."""
+    path = Path(path)
+    if path.is_dir():
+        raise TacMAEError(f"{option} {path}: is a folder, not a file")
+    parent = path.absolute().parent
+    if not parent.is_dir():
+        what = "is not a folder" if parent.exists() else "does not exist"
+        raise TacMAEError(f"{option} {path}: its parent folder {parent} {what}")
+    if not os.access(parent, os.W_OK | os.X_OK):
+        raise TacMAEError(f"{option} {path}: its parent folder {parent} is not writable")
     return path
 
 

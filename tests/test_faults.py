@@ -889,3 +889,65 @@ def test_an_interrupted_synth_says_to_start_again(monkeypatch, tmp_path, capsys,
         f"tacmae synth: stopped by SIGINT: no data set written to {out} (a data set is "
         "written whole); run the same command to start again"
     )
+
+
+@pytest.mark.parametrize("command", ["calibrate-contact", "probe"])
+def test_an_interrupted_calibration_or_probe_says_to_start_again(
+    monkeypatch, tmp_path, capsys, command
+):
+    # both write their one file at the end, so there is nothing to continue from
+    from tacmae_jax.data import calibrate
+    from tacmae_jax.evaluation import protocol
+
+    def stopped(*args, **kwargs):
+        raise Preempted(preemption._AT_ONCE.format("SIGTERM"), signal_name="SIGTERM")
+
+    monkeypatch.setattr(calibrate, "read_folder", lambda src: ([], None, []))
+    monkeypatch.setattr(calibrate, "calibrate", stopped)
+    monkeypatch.setattr(protocol, "probe_run", stopped)
+    out = tmp_path / "contact.json"
+    argv = {
+        "calibrate-contact": [command, "--src", str(tmp_path), "--out", str(out)],
+        "probe": [command, "--workdir", str(tmp_path)],
+    }[command]
+    assert cli.main(argv) == PREEMPTED_EXIT
+    err = capsys.readouterr().err.strip()
+    where = {"calibrate-contact": f"calibration written to {out}",
+             "probe": f"probe.json written to {tmp_path}"}[command]
+    assert err == (
+        f"tacmae {command}: stopped by SIGTERM: no {where}; run the same command to start again"
+    )
+    assert not out.exists() and not (tmp_path / "probe.json").exists()
+
+
+def test_output_files_are_checked_before_any_work(tmp_path, capsys, configs_dir):
+    # a calibration or a preview sheet is written at the end: a path that cannot take it is
+    # refused in one line first, not after minutes of fitting or simulating
+    (tmp_path / "afile").write_text("x")
+    (tmp_path / "folder").mkdir()
+    bad = {
+        tmp_path / "nowhere" / "c.json": "its parent folder {} does not exist",
+        tmp_path / "afile" / "c.json": "its parent folder {} is not a folder",
+        tmp_path / "folder": "is a folder, not a file",
+    }
+    for path, why in bad.items():
+        with pytest.raises(TacMAEError) as e:
+            fs.check_output_file(path, "--out")
+        assert str(e.value) == f"--out {path}: " + why.format(path.absolute().parent), e.value
+    for ok in (tmp_path / "new.json", tmp_path / "afile"):  # a new file, or one replaced
+        assert fs.check_output_file(ok, "--out") == ok
+    # the CLI checks the output first: the source folder (empty: an error of its own) is not
+    # read, and nothing is made where the output was to go
+    argv = ["calibrate-contact", "--src", str(tmp_path / "folder"), "--out",
+            str(tmp_path / "nowhere" / "c.json")]
+    assert cli.main(argv) == 2
+    err = capsys.readouterr().err.strip()
+    assert err.startswith("tacmae calibrate-contact: error: --out"), err
+    assert not (tmp_path / "nowhere").exists()
+    out = tmp_path / "ds"
+    argv = ["synth", "--config", str(configs_dir / "tiny.py"), "--out", str(out), "--quiet",
+            "--preview", str(tmp_path / "nowhere" / "p.png")]
+    assert cli.main(argv) == 2
+    err = capsys.readouterr().err.strip()
+    assert err.startswith("tacmae synth: error: --preview") and len(err.splitlines()) == 1, err
+    assert not out.exists()
