@@ -147,19 +147,21 @@ def easy_data_dir(tmp_path_factory, tiny_cfg):
         return wr.commit()
 
 
-# Rough seconds of the largest groups below (2 workers on a 2-core machine, 2026-12-21). A
-# worker starts them first, so no long group is left to the end while the other sits idle.
+# Rough seconds of the largest groups below (the sum of their tests' `--durations=0` times on
+# 2 workers, a 2-vCPU Zen 3, 2026-12-24: 906 s in all, so about 453 s a worker; the run took
+# 468 s). A worker starts them first, so no long group is left to the end while the other
+# sits idle.
 _GROUP_SECONDS = {
-    "test_end_to_end": 170,  # the tiny experiment
-    "tiny_run": 135,  # tiny_run, 3 notebooks, the transfer study, pretrain + probe
-    "test_contact": 110,
-    "test_evaluation": 100,
-    "test_train": 90,
-    "test_faults": 85,
-    "test_distributed": 60,
-    "test_bench": 50,
-    "test_resume_kill": 47,
-    "test_tuning": 46,
+    "test_faults": 126,
+    "test_end_to_end": 98,  # the tiny experiment (90-105 s alone)
+    "test_evaluation": 86,
+    "test_contact": 72,
+    "test_train": 70,
+    "tiny_run": 59,  # tiny_run, 3 notebooks, the transfer study, pretrain + probe
+    "test_distributed": 35,
+    "test_tuning": 31,
+    "test_core": 30,
+    "test_bench": 27,
 }
 
 
