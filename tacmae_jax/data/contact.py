@@ -519,19 +519,6 @@ def _face(s: np.ndarray, region: np.ndarray, contours: list, cfg: ContactConfig)
     return cv2.dilate(one, _disk(cfg.rim_grow)) if cfg.rim_grow > 0 else one
 
 
-def difference_map(
-    frame: np.ndarray,
-    reference: np.ndarray,
-    cfg: ContactConfig | None = None,
-    floor: float | None = None,
-) -> np.ndarray:
-    """Contact evidence of `frame` at the working size in units of the noise floor, `[h, w]`
-    float32; `floor` (e.g. `event_floor` of the whole press) or this frame's own."""
-    cfg = cfg or ContactConfig()
-    tex, smooth = evidence_maps(frame, reference, cfg)
-    return combine(tex, smooth, noise_floor(tex, cfg) if floor is None else floor, cfg)
-
-
 # The settings that `smooth_contact` and `refine_edges` read (with the helpers they pass
 # `cfg` to; tests/test_calibrate.py checks the lists against the code): a search over settings
 # reuses either stage's result wherever these agree (`calibrate`).

@@ -475,10 +475,6 @@ def orderings(rows: dict, correct: dict, mode: str, presses: dict | None = None)
     return checks
 
 
-def _fmt(ms) -> str:
-    return f"{ms[0]:.1f} ± {ms[1]:.1f}"
-
-
 def _ci(cell: dict | None) -> str:
     """`mean [lo, hi]` (the 95% interval), or `mean ± std` for an old result without it."""
     if cell is None:
