@@ -18,11 +18,21 @@ Each mean IoU (per kind, and `all` over every press) comes with its 95% bootstra
 over the presses (`<kind>_ci`, `intervals.mean_interval`), the number of presses it
 holds (`<kind>_n`) and its verdict against the issue's target (`--target`, IoU 0.85): `meets`
 when the interval lies at or above it, `misses` when below, `unresolved` otherwise.
+
+`--balance-seed N` also scores every press with the gel's slope balance (`ContactConfig.
+slope_balance`, the colour matrix `tacmae calibrate-contact` fits) estimated the way a user
+would, from calibration-ball presses alone: `--balance-presses` balls at 240x320 drawn with
+seed N under the same conditions, no labels. The row gets those scores (`balanced`, as
+above) and, per kind, the paired difference against the defaults on the same presses
+(`balanced_vs_default`: `{diff, lo, hi, verdict}`, `intervals.paired_mean_difference`).
+
+    python bench/contact_indenters.py --per-kind 12 --balance-seed 11 [--contrast 4]
 """
 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import sys
 import time
 
@@ -46,6 +56,27 @@ def summarise(ious: dict[str, list[float]], false: list[float], target: float) -
     return row
 
 
+def balanced_vs_default(balanced: dict[str, list[float]], default: dict[str, list[float]]):
+    """Per kind and over all presses: the paired IoU difference, balanced minus default."""
+    out = {}
+    pairs = [(k, balanced[k], default[k]) for k in default]
+    pairs.append(("all", [x for _, b, _ in pairs for x in b], [x for _, _, d in pairs for x in d]))
+    for kind, b, d in pairs:
+        r = intervals.paired_mean_difference(b, d)
+        out[kind] = {k: round(r[k], 3) for k in ("diff", "lo", "hi")} | {"verdict": r["verdict"]}
+    return out
+
+
+def ball_balance(cal: str, cfg, seed: int, presses: int, cond) -> tuple[float, ...]:
+    """The gel's slope balance from `presses` ball presses at 240x320 (seed `seed`), no labels."""
+    from tacmae_jax.data import contact
+
+    _, frames, ref, _ = indenters.scene(
+        cal, (240, 320), presses, seed, no_contact=0, kinds=("sphere",), cond=cond
+    )
+    return contact.slope_balance(list(frames), ref, cfg)
+
+
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--per-kind", type=int, default=4, help="presses per indenter kind")
@@ -61,6 +92,9 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--contrast", type=float, default=1.0, help="x taxim's shading (a real sensor)")
     p.add_argument("--target", type=float, default=0.85, help="IoU the verdicts compare with")
     p.add_argument("--out", default=None, help="write the rows as JSON here")
+    p.add_argument("--balance-seed", type=int, default=None,
+                   help="also score with each gel's slope balance estimated from ball presses")
+    p.add_argument("--balance-presses", type=int, default=12, help="ball presses per estimate")
     args = p.parse_args(argv)
     kinds = tuple(args.kinds.split(","))
     lo, hi = (float(v) for v in args.fraction.split(","))
@@ -71,7 +105,7 @@ def main(argv: list[str] | None = None) -> int:
         from tacmae_jax.data.calibrate import with_contact
 
         cfg = with_contact(cfg, args.contact)
-    rows = []
+    rows, balances = [], {}
     for hw in [tuple(int(v) for v in s.split("x")) for s in args.sizes.split(",")]:
         for cal in ("gelsight", "gelsight_mini"):
             t = time.time()
@@ -79,15 +113,24 @@ def main(argv: list[str] | None = None) -> int:
                 cal, hw, args.per_kind, args.seed, kinds=kinds, fractions=(lo, hi), cond=cond
             )
             ious, false = indenters.press_scores(*scene, cfg.data.contact, min_true=min_true)
-            rows.append(
-                {
-                    "calibration": cal,
-                    "size": f"{hw[0]}x{hw[1]}",
-                    "contrast": args.contrast,
-                    **summarise(ious, false, args.target),
-                    "seconds": round(time.time() - t, 1),
-                }
-            )
+            row = {
+                "calibration": cal,
+                "size": f"{hw[0]}x{hw[1]}",
+                "contrast": args.contrast,
+                **summarise(ious, false, args.target),
+            }
+            if args.balance_seed is not None:
+                if cal not in balances:
+                    balances[cal] = ball_balance(
+                        cal, cfg.data.contact, args.balance_seed, args.balance_presses, cond
+                    )
+                bcfg = dataclasses.replace(cfg.data.contact, slope_balance=balances[cal])
+                b_ious, b_false = indenters.press_scores(*scene, bcfg, min_true=min_true)
+                row["slope_balance"] = list(balances[cal])
+                row["balanced"] = summarise(b_ious, b_false, args.target)
+                row["balanced_vs_default"] = balanced_vs_default(b_ious, ious)
+            row["seconds"] = round(time.time() - t, 1)
+            rows.append(row)
             print(row_line(rows[-1]), flush=True)
     if args.out:
         write_json(args.out, rows)

@@ -221,3 +221,16 @@ def test_microbatches_bench_alternates_splits_and_tabulates_medians(
     assert "| 64 | 4 | 253 | 40.0 | 1.0 |" in out  # median of 252 and 254
     with pytest.raises(SystemExit):
         mb.main(["--microbatches", "3"])  # does not split a batch of 32
+
+
+def test_contact_indenters_pairs_the_balanced_scores_with_the_defaults(bench_script):
+    # known IoUs: the balance lifts every cylinder by 0.2 and leaves the spheres, per press
+    ind = bench_script("contact_indenters")
+    default = {"sphere": [0.9, 0.8, 0.85], "cylinder": [0.3, 0.5, 0.4]}
+    balanced = {"sphere": [0.9, 0.8, 0.85], "cylinder": [0.5, 0.7, 0.6]}
+    d = ind.balanced_vs_default(balanced, default)
+    assert d["sphere"] == {"diff": 0.0, "lo": 0.0, "hi": 0.0, "verdict": "unresolved"}
+    assert d["cylinder"]["diff"] == pytest.approx(0.2) and d["cylinder"]["verdict"] == "holds"
+    assert d["all"]["diff"] == pytest.approx(0.1) and d["all"]["lo"] > 0
+    worse = ind.balanced_vs_default({"cylinder": [0.1, 0.3, 0.2]}, {"cylinder": [0.3, 0.5, 0.4]})
+    assert worse["cylinder"]["verdict"] == "reversed"
