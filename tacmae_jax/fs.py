@@ -193,11 +193,7 @@ def check_run_dir(path: str | Path, option: str = "--workdir", parents: bool = F
         parent = path.absolute().parent
         while parents and not parent.exists() and parent != parent.parent:
             parent = parent.parent
-        if not parent.is_dir():
-            what = "is not a folder" if parent.exists() else "does not exist"
-            raise TacMAEError(f"{option} {path}: its parent folder {parent} {what}")
-        if not os.access(parent, os.W_OK | os.X_OK):
-            raise TacMAEError(f"{option} {path}: its parent folder {parent} is not writable")
+        _check_parent(path, parent, option)
         return path
     if not os.access(path, os.W_OK | os.X_OK):
         raise TacMAEError(f"{option} {path}: the folder is not writable")
@@ -220,13 +216,17 @@ def check_output_file(path: str | Path, option: str) -> Path:
     path = Path(path)
     if path.is_dir():
         raise TacMAEError(f"{option} {path}: is a folder, not a file")
-    parent = path.absolute().parent
+    _check_parent(path, path.absolute().parent, option)
+    return path
+
+
+def _check_parent(path: Path, parent: Path, option: str) -> None:
+    """The one-line refusal of a `parent` folder that is missing, a file, or not writable."""
     if not parent.is_dir():
         what = "is not a folder" if parent.exists() else "does not exist"
         raise TacMAEError(f"{option} {path}: its parent folder {parent} {what}")
     if not os.access(parent, os.W_OK | os.X_OK):
         raise TacMAEError(f"{option} {path}: its parent folder {parent} is not writable")
-    return path
 
 
 _held: dict[str, tuple[Any, int]] = {}  # lock path -> (open file, depth) of this process
