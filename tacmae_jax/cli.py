@@ -304,8 +304,8 @@ def _cmd_calibrate_contact(args: argparse.Namespace) -> int:
         raise TacMAEError(f"--folds {args.folds}: give 0 (no cross-validation) or more")
     fs.check_output_file(args.out, "--out")
     cfg = _data_config(args)
-    frames, ref, masks = calibrate.read_folder(args.src)
-    with _start_again(f"no calibration written to {args.out}"):
+    with _start_again(f"no calibration written to {args.out}"):  # reading a large folder too
+        frames, ref, masks = calibrate.read_folder(args.src)
         c = calibrate.calibrate(frames, ref, masks, cfg.data.contact, folds=args.folds)
     held = c.held_out_summary()
     calibrate.save(args.out, c.settings, c.iou, c.base_iou, str(args.src), held)
