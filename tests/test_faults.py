@@ -106,6 +106,21 @@ def test_damaged_checkpoint_without_manifest_is_caught_by_restore(fit_cfg, toy, 
     assert resumed.resumed_from == 3
 
 
+def test_a_step_folder_without_orbax_metadata_is_one_line(fit_cfg, toy, tmp_path, capsys, caplog):
+    """An emptied or half-copied step folder (no `_CHECKPOINT_METADATA`) newer than the good
+    ones: moved aside in the one line that names the missing file, without orbax's warning."""
+    ckpts = _crashed_run(fit_cfg, toy, tmp_path / "run")
+    (ckpts / "8").mkdir()
+    resumed = loop.fit(fit_cfg, tmp_path / "run", ArrayLoader(*toy, 16), **KW)
+    assert resumed.resumed_from == 6
+    lines = [ln for ln in capsys.readouterr().err.splitlines() if "checkpoint 8" in ln]
+    assert len(lines) == 1, lines
+    assert f"{checkpoint.ORBAX_METADATA} is missing" in lines[0]
+    assert "restored checkpoint 6 instead" in lines[0]
+    assert not [r for r in caplog.records if "Metadata file does not exist" in r.getMessage()]
+    assert [p.name for p in (tmp_path / "run" / "damaged").iterdir()][0].startswith("checkpoint-8-")
+
+
 def test_all_checkpoints_damaged_is_one_line_error(fit_cfg, toy, tmp_path):
     ckpts = _crashed_run(fit_cfg, toy, tmp_path / "run")
     _truncate(_largest_file(ckpts / "3"))

@@ -42,6 +42,7 @@ DATA_FILE = "data.json"
 EXPORT_DIR = "export"
 MODEL_FILE = "model.json"
 DAMAGED_DIR = "damaged"
+ORBAX_METADATA = "_CHECKPOINT_METADATA"  # orbax writes it into every step it finishes
 
 
 class OrbaxWriteErrors(logging.Filter):
@@ -49,12 +50,16 @@ class OrbaxWriteErrors(logging.Filter):
     failed writer thread, of its failed background commit (an async save's; it keeps the
     exception for the waiting caller) and asyncio's of each failed write task (a traceback
     each, hundreds of lines on a full disk). The save raises as well, in one line naming the
-    checkpoint and the reason (`save`, `export_model`, `save_params`)."""
+    checkpoint and the reason (`save`, `export_model`, `save_params`). Also orbax's warning
+    about a step folder without its metadata file, which `restore_latest` reports in its own
+    line as it moves that folder aside."""
 
     def filter(self, record: logging.LogRecord) -> bool:
         text = str(record.msg)
         if "orbax" in record.pathname and (
-            "raised an exception" in text or "in background save thread" in text
+            "raised an exception" in text
+            or "in background save thread" in text
+            or text.startswith("Metadata file does not exist")  # `restore` says it in its line
         ):
             return False
         lost_task = record.name == "asyncio" and "never retrieved" in text
@@ -190,6 +195,9 @@ def restore(
     step = mngr.latest_step() if step is None else step
     if step is None:
         raise TacMAEError(f"no finished checkpoint in {mngr.directory}")
+    orbax_record = _step_dir(mngr, step) / ORBAX_METADATA
+    if not orbax_record.is_file():  # an emptied or half-copied step folder
+        raise TacMAEError(f"{orbax_record} is missing")
     problem = fs.verify_manifest(_step_dir(mngr, step))
     if problem:
         raise TacMAEError(problem)
