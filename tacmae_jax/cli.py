@@ -444,5 +444,32 @@ def main(argv: list[str] | None = None) -> int:
     return int(code or 0)
 
 
+def run() -> None:
+    """The `tacmae` command (and `python -m tacmae_jax.cli`): `main`, its code the exit status.
+
+    A run stopped by a signal (exit 75, or 130 for a second Ctrl-C) leaves without the
+    interpreter's teardown, once the exit handlers (`atexit`: logging, a multi-process run's
+    shutdown) have run. A SIGTERM that landed while XLA compiled made that teardown crash
+    after the one line and with everything already written or removed: exit 139 (a segfault)
+    or 134 (an abort) instead of 75 (`tacmae probe` stopped 4 s in, on the tiny config: 8 of 8
+    tries). Every file is closed by then: the stop has unwound every writer."""
+    code = main()
+    if code in (PREEMPTED_EXIT, 130):
+        _leave(code)
+    sys.exit(code)
+
+
+def _leave(code: int) -> None:
+    import atexit
+    import os
+
+    sys.stdout.flush()
+    sys.stderr.flush()
+    getattr(atexit, "_run_exitfuncs", lambda: None)()
+    sys.stdout.flush()
+    sys.stderr.flush()
+    os._exit(code)
+
+
 if __name__ == "__main__":
-    sys.exit(main())
+    run()

@@ -966,3 +966,60 @@ def test_output_files_are_checked_before_any_work(tmp_path, capsys, configs_dir)
     err = capsys.readouterr().err.strip()
     assert err.startswith("tacmae synth: error: --preview") and len(err.splitlines()) == 1, err
     assert not out.exists()
+
+
+# A SIGTERM that lands while XLA compiles an evaluation program (sent from a thread once the
+# compile has started, as a cluster's would arrive): the run stops with its one line, and the
+# process must then exit 75, not crash in the interpreter's teardown (it did: 139, every time).
+_SIGNAL_MID_COMPILE = """
+import os, signal, sys, threading, time
+import jax._src.compiler as compiler
+from tacmae_jax import cli
+
+original, sent = compiler.backend_compile_and_load, []
+
+def _within(name):
+    f = sys._getframe()
+    while f is not None and f.f_code.co_name != name:
+        f = f.f_back
+    return f is not None
+
+def compile_with_a_signal(*args, **kwargs):
+    if not sent and _within("extract_visible"):
+        sent.append(True)
+        kill = lambda: (time.sleep(0.05), os.kill(os.getpid(), signal.SIGTERM))
+        threading.Thread(target=kill, daemon=True).start()
+    return original(*args, **kwargs)
+
+compiler.backend_compile_and_load = compile_with_a_signal
+sys.argv = ["tacmae", "probe", "--workdir", sys.argv[1]]
+cli.run()
+"""
+
+
+def test_a_stop_during_a_compile_exits_75_not_a_crash(tiny_run, tmp_path):
+    import tomllib
+
+    import jax._src.compiler as compiler
+
+    if not hasattr(compiler, "backend_compile_and_load"):
+        pytest.skip("this JAX compiles through another function")
+    run = tmp_path / "run"
+    shutil.copytree(tiny_run[0], run)
+    (run / "probe.json").unlink(missing_ok=True)
+    script = tmp_path / "stop_mid_compile.py"
+    script.write_text(_SIGNAL_MID_COMPILE)
+    # every program compiles, at XLA's own level (the suite's -O0 compiles too fast to be hit)
+    flags = [f for f in os.environ.get("XLA_FLAGS", "").split() if "optimization_level" not in f]
+    env = {**os.environ, "JAX_ENABLE_COMPILATION_CACHE": "false", "XLA_FLAGS": " ".join(flags)}
+    p = subprocess.run(
+        [sys.executable, str(script), str(run)], env=env, capture_output=True, text=True
+    )
+    assert p.returncode == PREEMPTED_EXIT, p.stderr[-2000:]
+    assert p.stderr.strip().splitlines()[-1] == (
+        f"tacmae probe: stopped by SIGTERM: no probe.json written to {run}; "
+        "run the same command to start again"
+    )
+    assert not (run / "probe.json").exists()
+    scripts = tomllib.loads((TESTS.parent / "pyproject.toml").read_text())["project"]["scripts"]
+    assert scripts["tacmae"] == "tacmae_jax.cli:run"  # the command is `run`, not `main`
