@@ -25,20 +25,35 @@ import jax
 
 def enable(path: str | None, min_compile_time_s: float) -> str | None:
     """Cache every compilation that takes at least `min_compile_time_s` in `path` (None: the
-    directory JAX already has, e.g. from JAX_COMPILATION_CACHE_DIR), written whole. Returns
-    None, or why `path` cannot hold the cache (a file in its way, no permission): the cache
-    then stays off, where JAX would warn at each compilation that it cannot read it."""
+    directory JAX already has, e.g. from JAX_COMPILATION_CACHE_DIR, at JAX's own minimum),
+    written whole. Returns None, or why the folder cannot hold the cache (a file in its way,
+    no permission): the cache then stays off, where JAX would warn at each compilation that
+    it cannot read it."""
     whole_file_writes()
     if path is None:
-        return None
+        given = jax.config.jax_compilation_cache_dir
+        if not given or "://" in given:  # none, or a remote store that JAX opens itself
+            return None
+        why = _unusable(given)
+        if why:
+            jax.config.update("jax_enable_compilation_cache", False)
+        return why
+    why = _unusable(path)
+    if why:
+        return why
+    jax.config.update("jax_compilation_cache_dir", path)
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", min_compile_time_s)
+    return None
+
+
+def _unusable(path: str) -> str | None:
+    """Why the folder `path` (made if missing) cannot hold the cache, or None."""
     try:
         os.makedirs(path, exist_ok=True)
     except OSError as e:
         return f"{e.filename or path}: {e.strerror or e}"
     if not os.access(path, os.W_OK | os.X_OK):
         return f"{path}: not writable"
-    jax.config.update("jax_compilation_cache_dir", path)
-    jax.config.update("jax_persistent_cache_min_compile_time_secs", min_compile_time_s)
     return None
 
 

@@ -114,6 +114,24 @@ def test_a_folder_that_cannot_hold_the_cache_leaves_it_off(tmp_path):
     assert jax.config.jax_compilation_cache_dir == before
 
 
+def test_a_cache_folder_named_by_the_environment_that_cannot_be_used_is_one_note(tmp_path):
+    # JAX_COMPILATION_CACHE_DIR under a file: one note, the cache off, no warning per compile
+    (tmp_path / "file").write_text("not a folder")
+    code = (
+        "from tacmae_jax import cli; cli._enable_compilation_cache(); "
+        "import jax, jax.numpy as jnp; print(float(jax.jit(lambda x: 2 * x)(jnp.ones(()))))"
+    )
+    env = {**os.environ, "JAX_COMPILATION_CACHE_DIR": str(tmp_path / "file" / "xla")}
+    out = subprocess.run(
+        [sys.executable, "-c", code], capture_output=True, text=True, timeout=120, env=env
+    )
+    assert out.returncode == 0 and out.stdout.split() == ["2.0"], out.stderr
+    assert out.stderr.strip().splitlines() == [
+        f"tacmae: note: compiled programs are not cached ({tmp_path / 'file' / 'xla'}: "
+        "Not a directory)"
+    ], out.stderr
+
+
 def test_cli_says_so_in_one_line_and_runs(tmp_path):
     (tmp_path / ".cache").write_text("a file where ~/.cache should be")
     env = {k: v for k, v in os.environ.items() if k != "JAX_COMPILATION_CACHE_DIR"}
