@@ -201,12 +201,13 @@ def restore(
     problem = fs.verify_manifest(_step_dir(mngr, step))
     if problem:
         raise TacMAEError(problem)
-    out = mngr.restore(
-        step,
-        args=ocp.args.Composite(
-            state=ocp.args.StandardRestore(abstract), meta=ocp.args.JsonRestore()
-        ),
-    )
+    with preemption.shielded():  # see `restore_params`
+        out = mngr.restore(
+            step,
+            args=ocp.args.Composite(
+                state=ocp.args.StandardRestore(abstract), meta=ocp.args.JsonRestore()
+            ),
+        )
     meta = dict(out["meta"])
     if int(meta.get("step", -1)) != step:
         raise TacMAEError(f"{_step_dir(mngr, step)}: its metadata says step {meta.get('step')}")
@@ -477,7 +478,11 @@ def restore_params(path: str | Path, abstract: Any) -> Any:
     problem = fs.verify_manifest(path)
     if problem:
         raise TacMAEError(f"damaged parameters: {problem}")
+    # A signal waits for the read: orbax turns an interrupt inside it into a plain error
+    # ("Encountered error while reading array index"), which would read as a damaged item (and
+    # move a good checkpoint aside, `restore_latest`) while the stop itself was lost.
     try:
-        return _checkpointer().restore(path, abstract)
+        with preemption.shielded():
+            return _checkpointer().restore(path, abstract)
     except Exception as e:
         raise TacMAEError(f"{path} cannot be restored: {fs.reason(e)}") from e
