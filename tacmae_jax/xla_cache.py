@@ -32,8 +32,8 @@ def enable(path: str | None, min_compile_time_s: float) -> str | None:
     whole_file_writes()
     if path is None:
         given = jax.config.jax_compilation_cache_dir
-        if not given or "://" in given:  # none, or a remote store that JAX opens itself
-            return None
+        if not jax.config.jax_enable_compilation_cache or not given or "://" in given:
+            return None  # off, none, or a remote store that JAX opens itself
         why = _unusable(given)
         if why:
             jax.config.update("jax_enable_compilation_cache", False)

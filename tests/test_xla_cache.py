@@ -126,10 +126,18 @@ def test_a_cache_folder_named_by_the_environment_that_cannot_be_used_is_one_note
         [sys.executable, "-c", code], capture_output=True, text=True, timeout=120, env=env
     )
     assert out.returncode == 0 and out.stdout.split() == ["2.0"], out.stderr
-    assert out.stderr.strip().splitlines() == [
+    note = (
         f"tacmae: note: compiled programs are not cached ({tmp_path / 'file' / 'xla'}: "
         "Not a directory)"
-    ], out.stderr
+    )
+    assert out.stderr.strip().splitlines() == [note], out.stderr
+    # the synth workers, which take the parent's cache folder, keep it off too
+    out = subprocess.run(
+        [sys.executable, "-m", "tacmae_jax.cli", "synth", "--config", "tiny", "--workers", "2",
+         "--out", str(tmp_path / "ds"), "--quiet"],
+        capture_output=True, text=True, timeout=300, env=env,
+    )
+    assert out.returncode == 0 and out.stderr.strip().splitlines() == [note], out.stderr
 
 
 def test_cli_says_so_in_one_line_and_runs(tmp_path):
