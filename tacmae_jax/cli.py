@@ -447,27 +447,44 @@ def main(argv: list[str] | None = None) -> int:
 def run() -> None:
     """The `tacmae` command (and `python -m tacmae_jax.cli`): `main`, its code the exit status.
 
-    A run stopped by a signal (exit 75, or 130 for a second Ctrl-C) leaves without the
-    interpreter's teardown, once the exit handlers (`atexit`: logging, a multi-process run's
-    shutdown) have run. A SIGTERM that landed while XLA compiled made that teardown crash
-    after the one line and with everything already written or removed: exit 139 (a segfault)
-    or 134 (an abort) instead of 75 (`tacmae probe` stopped 4 s in, on the tiny config: 8 of 8
-    tries). Every file is closed by then: the stop has unwound every writer."""
+    A run stopped by a signal (exit 75; 130 for a bare `KeyboardInterrupt`) leaves without the
+    interpreter's teardown: a SIGTERM that landed while XLA compiled made that teardown crash
+    after the one line, with everything already written or removed: exit 139 (a segfault) or
+    134 (an abort) instead of 75 (`tacmae probe` stopped 4 s in, on the tiny config: 8 of 8
+    tries). The stop has unwound every writer of this library by then; what still runs first
+    is what a normal exit runs: the threads that are not daemons are joined (for at most
+    `_JOIN_S` in all), then the exit handlers (`atexit`: logging, TensorBoard's event files, a
+    multi-process run's shutdown)."""
     code = main()
     if code in (PREEMPTED_EXIT, 130):
         _leave(code)
     sys.exit(code)
 
 
+_JOIN_S = 30.0
+
+
+def _flush() -> None:
+    for stream in (sys.stdout, sys.stderr):
+        try:
+            stream.flush()
+        except (AttributeError, OSError, ValueError):  # none, closed, or a closed pipe
+            pass
+
+
 def _leave(code: int) -> None:
     import atexit
     import os
+    import threading
+    import time
 
-    sys.stdout.flush()
-    sys.stderr.flush()
+    _flush()
+    deadline = time.monotonic() + _JOIN_S
+    for t in threading.enumerate():
+        if t is not threading.current_thread() and not t.daemon:
+            t.join(max(0.0, deadline - time.monotonic()))
     getattr(atexit, "_run_exitfuncs", lambda: None)()
-    sys.stdout.flush()
-    sys.stderr.flush()
+    _flush()
     os._exit(code)
 
 

@@ -121,6 +121,33 @@ def test_a_step_folder_without_orbax_metadata_is_one_line(fit_cfg, toy, tmp_path
     assert [p.name for p in (tmp_path / "run" / "damaged").iterdir()][0].startswith("checkpoint-8-")
 
 
+def test_a_stop_during_a_restore_keeps_the_checkpoint(fit_cfg, toy, tmp_path, monkeypatch):
+    """A SIGTERM while orbax reads the newest checkpoint (resuming) stops the run once the read
+    is done; orbax would turn the interrupt into a read error, and the good checkpoint would
+    be moved aside as damaged, the older one restored, and the stop lost."""
+    serialization = pytest.importorskip("orbax.checkpoint._src.serialization.serialization")
+    if not hasattr(serialization, "_read_shard"):
+        pytest.skip("this orbax reads its arrays through another function")
+    ckpts = _crashed_run(fit_cfg, toy, tmp_path / "run")
+    original, sent = serialization._read_shard, []
+
+    async def read_with_a_signal(*args, **kwargs):
+        if not sent:
+            sent.append(True)
+            os.kill(os.getpid(), signal.SIGTERM)  # handled at once, inside the read
+        return await original(*args, **kwargs)
+
+    monkeypatch.setattr(serialization, "_read_shard", read_with_a_signal)
+    with preemption.handle_signals(), pytest.raises(Preempted, match="SIGTERM"):
+        loop.fit(fit_cfg, tmp_path / "run", ArrayLoader(*toy, 16), **KW)
+    assert sent
+    assert not (tmp_path / "run" / "damaged").exists()
+    assert sorted(int(p.name) for p in ckpts.iterdir() if p.name.isdigit()) == [3, 6]
+    monkeypatch.setattr(serialization, "_read_shard", original)
+    resumed = loop.fit(fit_cfg, tmp_path / "run", ArrayLoader(*toy, 16), **KW)
+    assert resumed.resumed_from == 6
+
+
 def test_all_checkpoints_damaged_is_one_line_error(fit_cfg, toy, tmp_path):
     ckpts = _crashed_run(fit_cfg, toy, tmp_path / "run")
     _truncate(_largest_file(ckpts / "3"))
@@ -185,7 +212,8 @@ CHILD = textwrap.dedent(
                 yield step, batch
 
     data.TrainLoader = Slow
-    sys.exit(cli.main({argv!r}))
+    sys.argv = ["tacmae", *{argv!r}]
+    cli.run()  # as the `tacmae` command
     """
 )
 
@@ -984,12 +1012,24 @@ def _within(name):
         f = f.f_back
     return f is not None
 
+compiling = []
+
+def kill():
+    time.sleep(0.05)
+    if compiling:  # whether XLA was still compiling when the signal went
+        sys.stderr.write("signal sent mid-compile\\n")
+        sys.stderr.flush()
+    os.kill(os.getpid(), signal.SIGTERM)
+
 def compile_with_a_signal(*args, **kwargs):
     if not sent and _within("extract_visible"):
         sent.append(True)
-        kill = lambda: (time.sleep(0.05), os.kill(os.getpid(), signal.SIGTERM))
         threading.Thread(target=kill, daemon=True).start()
-    return original(*args, **kwargs)
+    compiling.append(True)
+    try:
+        return original(*args, **kwargs)
+    finally:
+        compiling.pop()
 
 compiler.backend_compile_and_load = compile_with_a_signal
 sys.argv = ["tacmae", "probe", "--workdir", sys.argv[1]]
@@ -1013,9 +1053,12 @@ def test_a_stop_during_a_compile_exits_75_not_a_crash(tiny_run, tmp_path):
     flags = [f for f in os.environ.get("XLA_FLAGS", "").split() if "optimization_level" not in f]
     env = {**os.environ, "JAX_ENABLE_COMPILATION_CACHE": "false", "XLA_FLAGS": " ".join(flags)}
     p = subprocess.run(
-        [sys.executable, str(script), str(run)], env=env, capture_output=True, text=True
+        [sys.executable, str(script), str(run)],
+        env=env, capture_output=True, text=True, timeout=300,
     )
     assert p.returncode == PREEMPTED_EXIT, p.stderr[-2000:]
+    if "signal sent mid-compile" not in p.stderr:
+        pytest.skip("the compile ended before the signal came: nothing to test on this machine")
     assert p.stderr.strip().splitlines()[-1] == (
         f"tacmae probe: stopped by SIGTERM: no probe.json written to {run}; "
         "run the same command to start again"

@@ -247,25 +247,27 @@ def _run(cfg, workdir, model, tx, mngr, state, loader, start, progress, par=None
     tb = tblog.open_writer(workdir, start, t.tensorboard) if path is not None else None
     log = _MetricsLog(path, t.log_every, t.batch_size, t.steps, bar, tb)
     t0 = t_steady = time.perf_counter()
-    with preemption.steps(), preemption.closing(loader.iterate(start, t.steps - start)) as it:
-        for step, batch in it:
-            state, metrics = step_fn(state, batch, mask_key)
-            done = step + 1
-            if done == start + 1:  # the first step compiles: the steady state starts after it
-                jax.block_until_ready(state)
-                t_steady = time.perf_counter()
-            log.push(done, metrics)
-            bar.update(1)
-            stop = preemption.requested(done)  # every step: all processes must ask
-            if stop or done % t.ckpt_every == 0 or done == t.steps:
-                log.flush()  # never save a state whose loss has not been checked
-                checkpoint.save(mngr, state, {"step": done, "seed": t.seed})
-            if stop and done < t.steps:
-                bar.close()
-                raise preemption.saved(done, mngr.directory)
-    log.flush()
-    if tb is not None:
-        tb.close()
+    try:  # the event file closed whichever way the loop ends (a stop, a failed step)
+        with preemption.steps(), preemption.closing(loader.iterate(start, t.steps - start)) as it:
+            for step, batch in it:
+                state, metrics = step_fn(state, batch, mask_key)
+                done = step + 1
+                if done == start + 1:  # the first step compiles: the steady state starts after it
+                    jax.block_until_ready(state)
+                    t_steady = time.perf_counter()
+                log.push(done, metrics)
+                bar.update(1)
+                stop = preemption.requested(done)  # every step: all processes must ask
+                if stop or done % t.ckpt_every == 0 or done == t.steps:
+                    log.flush()  # never save a state whose loss has not been checked
+                    checkpoint.save(mngr, state, {"step": done, "seed": t.seed})
+                if stop and done < t.steps:
+                    bar.close()
+                    raise preemption.saved(done, mngr.directory)
+        log.flush()
+    finally:
+        if tb is not None:
+            tb.close()
     jax.block_until_ready(state)
     bar.close()
     end = time.perf_counter()
