@@ -538,6 +538,33 @@ def test_signal_outside_a_training_loop_stops_at_once():
     assert signal.getsignal(signal.SIGTERM) is signal.SIG_DFL
 
 
+def test_a_stop_raised_where_python_swallows_it_comes_again():
+    # The handler raises where the main thread is; in a garbage-collector callback (JAX runs
+    # one at every collection) or a `__del__` Python prints that as "ignored" and goes on, and
+    # the run finished as if no signal had come (exit 0). It is sent again and stops here.
+    import gc
+
+    sent = []
+
+    def signal_inside_a_collection(phase, info):
+        if phase == "start" and not sent:
+            sent.append(True)
+            os.kill(os.getpid(), signal.SIGTERM)  # handled at once, inside this callback
+
+    previous = sys.unraisablehook
+    t0 = time.perf_counter()
+    with preemption.handle_signals(), pytest.raises(Preempted, match="SIGTERM"):
+        gc.callbacks.append(signal_inside_a_collection)
+        try:
+            gc.collect()
+            assert sent
+            time.sleep(5)  # where the stop sent again lands
+        finally:
+            gc.callbacks.remove(signal_inside_a_collection)
+    assert time.perf_counter() - t0 < 2.0
+    assert sys.unraisablehook is previous  # the hook is the caller's again
+
+
 # --- failed writes -------------------------------------------------------------------------
 
 

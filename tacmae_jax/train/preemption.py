@@ -28,6 +28,7 @@ from __future__ import annotations
 import contextlib
 import os
 import signal
+import sys
 import threading
 from collections.abc import Iterator
 from pathlib import Path
@@ -74,6 +75,30 @@ def _raise_at_once(signum: int) -> None:
     raise Preempted(_AT_ONCE.format(name), signal_name=name)
 
 
+REDELIVER_S = 0.02  # a stop Python swallowed is sent again after this
+
+
+def _redelivering(previous):
+    """`sys.unraisablehook` that sends a swallowed stop again. The handler raises `Preempted`
+    wherever the main thread is, and where that is a garbage-collector callback (JAX has one
+    that runs at every collection) or a `__del__`, Python prints the exception as "ignored"
+    and goes on: the run then finished as if no signal had come (`tacmae pretrain` stopped
+    3.5 s and 7.5 s in: exit 0, a traceback, the stop lost). The same signal is sent again a
+    moment later, when the main thread is back in ordinary code, where it raises. Every other
+    report goes to `previous`."""
+
+    def hook(unraisable) -> None:
+        exc = unraisable.exc_value
+        if isinstance(exc, Preempted) and _State.installed:
+            signum = signal.Signals[exc.signal_name]
+            threading.Timer(REDELIVER_S, os.kill, (os.getpid(), signum)).start()
+            return
+        previous(unraisable)
+
+    hook.redelivering = True
+    return hook
+
+
 def _multi_process() -> bool:
     return jax.process_count() > 1
 
@@ -84,13 +109,16 @@ def handle_signals() -> Iterator[None]:
     if threading.current_thread() is not threading.main_thread():
         yield
         return
-    previous = {}
+    previous, hook = {}, None
     if _State.installed == 0:
         _State.signum = None
         for s in _SIGNALS:
             if s == signal.SIGTERM and _multi_process():
                 continue  # JAX's preemption service handles it (see `requested`)
             previous[s] = signal.signal(s, _handler)
+        if not getattr(sys.unraisablehook, "redelivering", False):
+            hook = sys.unraisablehook
+            sys.unraisablehook = ours = _redelivering(hook)
     _State.installed += 1
     try:
         yield
@@ -98,6 +126,8 @@ def handle_signals() -> Iterator[None]:
         _State.installed -= 1
         for s, h in previous.items():
             signal.signal(s, h)
+        if hook is not None and sys.unraisablehook is ours:  # else wrapped since: inert
+            sys.unraisablehook = hook
         if _State.installed == 0:
             _State.signum = None
 
