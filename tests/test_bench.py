@@ -234,3 +234,18 @@ def test_contact_indenters_pairs_the_balanced_scores_with_the_defaults(bench_scr
     assert d["all"]["diff"] == pytest.approx(0.1) and d["all"]["lo"] > 0
     worse = ind.balanced_vs_default({"cylinder": [0.1, 0.3, 0.2]}, {"cylinder": [0.3, 0.5, 0.4]})
     assert worse["cylinder"]["verdict"] == "reversed"
+
+
+def test_preempt_sweep_reads_each_ending_and_compares_without_times(bench_script):
+    pre = bench_script("preempt")
+    assert pre.ending(75, True) == "stopped"
+    assert pre.ending(0, True) == "lost"  # still running when the signal went, yet exit 0
+    assert pre.ending(0, False) == "finished"
+    assert pre.ending(-15, True) == "unhandled" and pre.ending(-15, False) == "finished"
+    assert pre.ending(139, True) == "exit 139"
+    a = {"seeds": [{"zero_shot": 0.5, "run_dir": "/a/x", "probe": float("nan")}],
+         "train_seconds": 1.0, "images_per_s": 80.0, "lr": 1e-3}
+    b = {"seeds": [{"zero_shot": 0.5, "run_dir": "/b/y", "probe": float("nan")}],
+         "train_seconds": 2.5, "images_per_s": 95.0, "lr": 1e-3}
+    assert pre.comparable(a) == pre.comparable(b)
+    assert pre.comparable(a) != pre.comparable({**b, "lr": 2e-3})
