@@ -162,6 +162,13 @@ def sweep(command: str, root: Path, kills: int) -> list[dict]:
     return rows
 
 
+def wrong(rows: list[dict]) -> list[dict]:
+    """The rows where a stop was lost, a run crashed, or the second run did not end where an
+    uninterrupted one does."""
+    return [r for r in rows if r["ending"] == "lost" or r["ending"].startswith("exit")
+            or not r["identical"]]
+
+
 def main(argv: list[str] | None = None) -> list[dict]:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--commands", nargs="+", choices=COMMANDS, default=list(COMMANDS))
@@ -178,9 +185,7 @@ def main(argv: list[str] | None = None) -> list[dict]:
             subprocess.run(_argv("pretrain", root, root / "encoder"), check=True,
                            capture_output=True)
         rows = [r for c in args.commands for r in sweep(c, root, args.kills)]
-    bad = [r for r in rows if r["ending"] in ("lost",) or r["ending"].startswith("exit")
-           or not r["identical"]]
-    print(f"{len(rows)} stops, {len(bad)} wrong")
+    print(f"{len(rows)} stops, {len(wrong(rows))} wrong")
     if args.out:
         Path(args.out).parent.mkdir(parents=True, exist_ok=True)
         Path(args.out).write_text(json.dumps({"machine": machine_info(), "rows": rows}, indent=1))
@@ -188,4 +193,4 @@ def main(argv: list[str] | None = None) -> list[dict]:
 
 
 if __name__ == "__main__":
-    sys.exit(1 if any(not r["identical"] for r in main()) else 0)
+    sys.exit(1 if wrong(main()) else 0)

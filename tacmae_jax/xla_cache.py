@@ -30,19 +30,18 @@ def enable(path: str | None, min_compile_time_s: float) -> str | None:
     no permission): the cache then stays off, where JAX would warn at each compilation that
     it cannot read it."""
     whole_file_writes()
-    if path is None:
-        given = jax.config.jax_compilation_cache_dir
-        if not jax.config.jax_enable_compilation_cache or not given or "://" in given:
+    jax_own = path is None
+    if jax_own:
+        path = jax.config.jax_compilation_cache_dir
+        if not jax.config.jax_enable_compilation_cache or not path or "://" in path:
             return None  # off, none, or a remote store that JAX opens itself
-        why = _unusable(given)
-        if why:
-            jax.config.update("jax_enable_compilation_cache", False)
-        return why
     why = _unusable(path)
-    if why:
+    if why:  # else JAX would try the folder at every compilation (its own one too)
+        jax.config.update("jax_enable_compilation_cache", False)
         return why
-    jax.config.update("jax_compilation_cache_dir", path)
-    jax.config.update("jax_persistent_cache_min_compile_time_secs", min_compile_time_s)
+    if not jax_own:
+        jax.config.update("jax_compilation_cache_dir", path)
+        jax.config.update("jax_persistent_cache_min_compile_time_secs", min_compile_time_s)
     return None
 
 

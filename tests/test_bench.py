@@ -249,3 +249,7 @@ def test_preempt_sweep_reads_each_ending_and_compares_without_times(bench_script
          "train_seconds": 2.5, "images_per_s": 95.0, "lr": 1e-3}
     assert pre.comparable(a) == pre.comparable(b)
     assert pre.comparable(a) != pre.comparable({**b, "lr": 2e-3})
+    rows = [{"ending": e, "identical": same} for e, same in
+            [("stopped", True), ("lost", True), ("exit 139", True), ("unhandled", False),
+             ("finished", True)]]
+    assert [r["ending"] for r in pre.wrong(rows)] == ["lost", "exit 139", "unhandled"]

@@ -109,9 +109,13 @@ def test_a_folder_that_cannot_hold_the_cache_leaves_it_off(tmp_path):
 
     (tmp_path / "file").write_text("not a folder")
     before = jax.config.jax_compilation_cache_dir
-    why = xla_cache.enable(str(tmp_path / "file" / "xla"), 1.0)
-    assert why and "Not a directory" in why and str(tmp_path / "file") in why
-    assert jax.config.jax_compilation_cache_dir == before
+    try:
+        why = xla_cache.enable(str(tmp_path / "file" / "xla"), 1.0)
+        assert why and "Not a directory" in why and str(tmp_path / "file") in why
+        assert jax.config.jax_compilation_cache_dir == before
+        assert not jax.config.jax_enable_compilation_cache
+    finally:  # the rest of this process's tests keep the session's cache
+        jax.config.update("jax_enable_compilation_cache", True)
 
 
 def test_a_cache_folder_named_by_the_environment_that_cannot_be_used_is_one_note(tmp_path):

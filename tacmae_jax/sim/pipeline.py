@@ -65,14 +65,11 @@ def worker_init(parent_pid: int, xla_cache: str | None = None) -> None:
 
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     if xla_cache:  # every compilation cached: taxim's setup alone is 64 small ones (4 s)
-        import jax
-
         from tacmae_jax import xla_cache as cache
 
         # written whole: the workers compile the same at once; a folder the parent could not
-        # use (it said so) stays off here too, or JAX would warn at every compile
-        if cache.enable(xla_cache, 0.0):
-            jax.config.update("jax_enable_compilation_cache", False)
+        # use (it said so) is turned off here too
+        cache.enable(xla_cache, 0.0)
 
     def watch() -> None:
         while os.getppid() == parent_pid:

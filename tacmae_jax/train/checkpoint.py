@@ -195,10 +195,10 @@ def restore(
     step = mngr.latest_step() if step is None else step
     if step is None:
         raise TacMAEError(f"no finished checkpoint in {mngr.directory}")
-    orbax_record = _step_dir(mngr, step) / ORBAX_METADATA
-    if not orbax_record.is_file():  # an emptied or half-copied step folder
-        raise TacMAEError(f"{orbax_record} is missing")
-    problem = fs.verify_manifest(_step_dir(mngr, step))
+    folder = _step_dir(mngr, step)
+    if not (folder / ORBAX_METADATA).is_file():  # an emptied or half-copied step folder
+        raise TacMAEError(f"{folder / ORBAX_METADATA} is missing")
+    problem = fs.verify_manifest(folder)
     if problem:
         raise TacMAEError(problem)
     with preemption.shielded():  # see `restore_params`
@@ -210,7 +210,7 @@ def restore(
         )
     meta = dict(out["meta"])
     if int(meta.get("step", -1)) != step:
-        raise TacMAEError(f"{_step_dir(mngr, step)}: its metadata says step {meta.get('step')}")
+        raise TacMAEError(f"{folder}: its metadata says step {meta.get('step')}")
     return out["state"], meta
 
 
