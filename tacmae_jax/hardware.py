@@ -14,6 +14,10 @@ from pathlib import Path
 import jax
 
 BF16_FLAGS = ("amx_bf16", "avx512_bf16")  # /proc/cpuinfo flags of CPU bf16 matrix units
+# ... and of those whose bf16 step `compute_dtype = "auto"` takes: on AVX512-BF16 without
+# AMX (AMD Zen 5) the bf16 step ran no faster than float32 (bench/RESULTS.md, "JAX against
+# the PyTorch reference")
+BF16_AUTO_FLAGS = ("amx_bf16",)
 
 
 def parse_cpuinfo(text: str) -> tuple[str | None, set[str]]:
@@ -53,11 +57,24 @@ def bf16_matmul_units() -> bool:
     return any(f in cpu_flags() for f in BF16_FLAGS)
 
 
+def bf16_dots_run(batched: bool = False) -> bool:
+    """Whether the backend runs a dot of bf16 operands with an f32 result: any accelerator;
+    on the CPU, a dot without batch axes where `bf16_matmul_units()` (XLA:CPU runs such
+    dots only in its YNNPACK fusions, which on AVX512-BF16 CPUs do not take every batched
+    layout of attention's gradient; see `models.ops`)."""
+    if jax.default_backend() != "cpu":
+        return True
+    return not batched and bf16_matmul_units()
+
+
 def resolve_compute_dtype(name: str) -> str:
-    """`auto` -> bfloat16 where `bf16_matmul_units()`, else float32; other names unchanged."""
+    """`auto` -> bfloat16 on an accelerator or a CPU with AMX (`BF16_AUTO_FLAGS`), else
+    float32; other names unchanged."""
     if name != "auto":
         return name
-    return "bfloat16" if bf16_matmul_units() else "float32"
+    if jax.default_backend() != "cpu":
+        return "bfloat16"
+    return "bfloat16" if any(f in cpu_flags() for f in BF16_AUTO_FLAGS) else "float32"
 
 
 # -- the C allocator ------------------------------------------------------------------------

@@ -39,7 +39,7 @@ def _batch(n=8, seed=0):
 
 
 @pytest.mark.parametrize("variant", ["tacmae", "vit"])
-def test_every_dot_of_the_bf16_step_takes_bf16_and_accumulates_in_f32(
+def test_every_dense_dot_of_the_bf16_step_takes_bf16_and_accumulates_in_f32(
     tiny_cfg, variant, monkeypatch
 ):
     # the lowering a CPU with bf16 matrix units gets (lowering needs no such unit)
@@ -51,13 +51,28 @@ def test_every_dot_of_the_bf16_step_takes_bf16_and_accumulates_in_f32(
         return step_lib.train_step(model, tx, s, b, k)
 
     text = jax.jit(step).lower(state, _batch(), jax.random.key(1)).as_text()
-    dots = DOT.findall(text)
+    dots = [(m.groups(), "batching_dims" in m.group(0)) for m in DOT.finditer(text)]
+    dense = [d for d, batched in dots if not batched]
+    batched = [d for d, b in dots if b]
     # forward, input gradient and weight gradient of each of the 6 (ViT: 5) Dense layers per
-    # block ... at least 3 dots per Dense layer and per attention einsum
-    assert len(dots) >= 3 * 8, len(dots)
-    bad = [d for d in dots if not (d[0].endswith("xbf16>") and d[1].endswith("xbf16>"))]
-    bad += [d for d in dots if not d[2].endswith("xf32>")]
+    # block ... at least 3 dots per Dense layer
+    assert len(dense) >= 3 * 6, len(dense)
+    bad = [d for d in dense if not (d[0].endswith("xbf16>") and d[1].endswith("xbf16>"))]
+    bad += [d for d, _ in dots if not d[2].endswith("xf32>")]
     assert not bad, bad[:3]
+    # attention's batched dots: XLA:CPU runs no such dot in bf16 on every CPU that has bf16
+    # units (AVX512-BF16 without AMX: "Unsupported element type for DotThunk"), so they
+    # take the bf16-rounded operands as f32
+    assert len(batched) >= 6, len(batched)
+    assert not [d for d in batched if "bf16" in d[0] + d[1]], batched[:3]
+
+
+def test_batched_dots_take_bf16_where_the_backend_runs_them(monkeypatch):
+    monkeypatch.setattr(hardware.jax, "default_backend", lambda: "gpu")
+    text = jax.jit(lambda a, b: ops.bf16_einsum("bik,bkj->bij", a, b)).lower(
+        jnp.ones((2, 3, 4)), jnp.ones((2, 4, 5))
+    ).as_text()
+    assert "xbf16>, tensor<2x4x5xbf16>) -> tensor<2x3x5xf32>" in text
 
 
 def test_f32_step_has_no_bf16(tiny_cfg):
@@ -106,11 +121,14 @@ def test_bf16_losses_follow_f32_over_50_steps(tiny_cfg):
 
 def test_auto_compute_dtype_follows_the_cpu(monkeypatch):
     monkeypatch.setattr(hardware, "cpu_flags", lambda: frozenset({"avx2", "amx_bf16"}))
-    assert hardware.resolve_compute_dtype("auto") == (
-        "bfloat16" if jax.default_backend() == "cpu" else "bfloat16"
-    )
+    assert hardware.resolve_compute_dtype("auto") == "bfloat16"
     if jax.default_backend() == "cpu":
         monkeypatch.setattr(hardware, "cpu_flags", lambda: frozenset({"avx2", "fma"}))
+        assert hardware.resolve_compute_dtype("auto") == "float32"
+        # AVX512-BF16 without AMX (AMD Zen 4/5): the bf16 step runs, and is not faster
+        flags = frozenset({"avx2", "avx512f", "avx512_bf16"})
+        monkeypatch.setattr(hardware, "cpu_flags", lambda: flags)
+        assert hardware.bf16_matmul_units()
         assert hardware.resolve_compute_dtype("auto") == "float32"
     assert hardware.resolve_compute_dtype("float32") == "float32"
     assert hardware.resolve_compute_dtype("bfloat16") == "bfloat16"

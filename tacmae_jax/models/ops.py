@@ -127,15 +127,27 @@ def get(name: str) -> Ops:
 # operands are bf16 and the result is f32 (`preferred_element_type`). Autodiff of such a dot
 # gives transposed dots with an f32 cotangent, which fall back to the slow path; the VJPs
 # below cast the cotangent to bf16 and write each gradient dot in the forward's form.
-# Where the machine has no bf16 matrix units, XLA:CPU cannot run such a dot ("Unsupported
-# element type for DotThunk: BF16 x BF16 = F32"); there the bf16-rounded operands go into an
-# f32 dot, which computes the same products and sums at float32 speed.
+# XLA:CPU runs such a dot only inside a library fusion (YNNPACK); a dot left to its own
+# kernel fails at run time ("Unsupported element type for DotThunk::Execute: BF16 x BF16 =
+# F32"). Every dot does on a CPU without bf16 units; on one with AVX512-BF16 but no AMX
+# (AMD Zen 4/5), XLA 0.10.2 leaves attention's batched gradient dots to its own kernel (and
+# turns the 2-D weight gradients it cannot fuse into f32 dots itself). So where
+# `hardware.bf16_dots_run` says no (every dot on a CPU without bf16 units, a dot with batch
+# axes on any CPU), the bf16-rounded operands go into an f32 dot: the same products and
+# f32 sums, at float32 speed. Attention's batched dots are 4%
+# of the step's FLOPs at mask 0.1 (bench/RESULTS.md, "Every dot of the step").
+
+
+def _has_batch_axes(spec: str) -> bool:
+    ins, out = spec.split("->")
+    a, b = ins.split(",")
+    return bool(set(a.lstrip(".")) & set(b.lstrip(".")) & set(out.lstrip(".")))
 
 
 def _dot(spec: str, a: jax.Array, b: jax.Array, bf16: bool) -> jax.Array:
     if bf16:
         a, b = a.astype(jnp.bfloat16), b.astype(jnp.bfloat16)
-        if not hardware.bf16_matmul_units():
+        if not hardware.bf16_dots_run(batched=_has_batch_axes(spec)):
             a, b = a.astype(jnp.float32), b.astype(jnp.float32)
     return jnp.einsum(spec, a, b, preferred_element_type=jnp.float32)
 
