@@ -4,11 +4,13 @@ float32 and bfloat16, with compile and init times, peak memory and matmul-peak s
 
     python bench/throughput.py --config configs/bench.py
 
-`--against-torch` (needs `pip install -e '.[bench]'`) instead times the float32 train step
-against the PyTorch reference of `bench/torch_reference.py`: rows interleaved torch, JAX,
+`--against-torch` (needs `pip install -e '.[bench]'`) instead times the train step against
+the float32 PyTorch reference of `bench/torch_reference.py`: rows interleaved torch, JAX,
 torch, JAX ... per mask ratio (each in a fresh process; torch with `set_num_threads(cores)`,
-JAX with its default thread pool), steady state after warm-up, and writes this machine kind's
-table of JAX / torch ratios into bench/RESULTS.md:
+JAX with its default thread pool), steady state after warm-up (`measure.settle`), and
+writes this machine kind's table of JAX / torch ratios into bench/RESULTS.md. JAX runs
+float32 unless `--dtypes` names more (`--dtypes float32 bfloat16`: each repeat then times
+torch, JAX f32, JAX bf16):
 
     python bench/throughput.py --against-torch --ratios 0.1 0.7 0.9 --repeats 2
 """
@@ -28,10 +30,10 @@ from tacmae_jax.errors import TacMAEError
 
 HERE = Path(__file__).resolve().parent
 NOTE = (
-    "Config `{config}`, batch {batch}, float32; rows interleaved torch, jax per mask ratio "
-    "and repeat, each in a fresh process; images/s are steady state (warm-up and compile "
-    "excluded), the median of timed windows; `other load` is the CPU share other processes "
-    "took during them."
+    "Config `{config}`, batch {batch}, torch float32, jax {dtypes}; rows interleaved torch, "
+    "jax per mask ratio and repeat, each in a fresh process; images/s are steady state "
+    "(compile, warm-up and heap-growing windows excluded), the median of timed windows; "
+    "`other load` is the CPU share other processes took during them."
 )
 
 
@@ -71,15 +73,22 @@ def against_torch(args: argparse.Namespace) -> int:
     for rep in range(args.repeats):
         for ratio in args.ratios:
             t = torch_row(args.config, args.overrides, ratio, batch, timing)
-            spec = measure.RowSpec(
-                cfg.model.variant, ratio, "float32", cfg.data.image_size[0], batch
-            )
-            j = measure.row_in_subprocess(args.config, args.overrides, spec, timing, encode=False)
-            for r in (t, j):
+            js = [
+                measure.row_in_subprocess(
+                    args.config,
+                    args.overrides,
+                    measure.RowSpec(cfg.model.variant, ratio, dtype, cfg.data.image_size[0], batch),
+                    timing,
+                    encode=False,
+                )
+                for dtype in args.dtypes
+            ]
+            for r in (t, *js):
                 rows.append({**r, "repeat": rep})
                 if not args.quiet:
                     print(
-                        f"repeat {rep} mask {ratio:.1f} {r['framework']:5s}: "
+                        f"repeat {rep} mask {ratio:.1f} {r['framework']:5s} "
+                        f"{r.get('compute_dtype', 'float32'):8s}: "
                         f"{r['train_images_per_s']:7.1f} img/s, other load "
                         f"{report.fmt_load(r['other_load'])}",
                         flush=True,
@@ -99,7 +108,7 @@ def against_torch(args: argparse.Namespace) -> int:
     (out / f"{stem}.json").write_text(json.dumps(result, indent=1))
     (out / f"{stem}.md").write_text(table)
     if args.results_md:
-        note = NOTE.format(config=args.config, batch=batch)
+        note = NOTE.format(config=args.config, batch=batch, dtypes=" and ".join(args.dtypes))
         report.update_torch_results(Path(args.results_md), table, command, info, note)
     if not args.quiet:
         print("\n" + table + f"\nwrote {out / stem}.json, .md")
@@ -112,9 +121,11 @@ def main(argv: list[str] | None = None) -> int:
         return runner.main(argv)
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     runner.add_arguments(p)
-    p.add_argument("--against-torch", action="store_true", help="torch vs JAX, float32")
+    p.add_argument("--against-torch", action="store_true", help="torch f32 vs JAX (--dtypes)")
     p.add_argument("--repeats", type=int, default=2, help="interleaved torch/JAX pairs per ratio")
-    p.set_defaults(ratios=[0.1, 0.7, 0.9], steps=3, windows=3, warmup=2, max_windows=6)
+    p.set_defaults(
+        ratios=[0.1, 0.7, 0.9], dtypes=["float32"], steps=3, windows=3, warmup=2, max_windows=6
+    )
     try:
         return against_torch(p.parse_args(argv))
     except TacMAEError as e:

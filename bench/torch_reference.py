@@ -328,6 +328,7 @@ def measure_row(cd: Any, mask_ratio: float, batch_size: int, timing: Any) -> dic
         "train_windows": train["windows"],
         "train_other_load": train["other_load"],
         "clean_windows": train["clean_windows"],
+        "settle_faults": train["settle_faults"],
         "other_load": train["used_other_load"],
     }
 

@@ -108,6 +108,30 @@ def test_ratio_interval_against_numpy_and_its_readings():
     assert report._t975(11) == 2.228  # between table rows: the wider one
 
 
+def test_settle_runs_windows_until_the_heap_stops_growing(monkeypatch):
+    from tacmae_jax.benchmark import measure
+
+    def faults_per_window(seq):
+        state = {"total": 0, "windows": 0}
+        monkeypatch.setattr(measure, "_minor_faults", lambda: state["total"])
+
+        def run():
+            state["total"] += seq[state["windows"]]
+            state["windows"] += 1
+            return 1
+
+        return run
+
+    timing = measure.Timing(max_settle=4)
+    assert measure.settle(faults_per_window([140_000, 140_000, 12, 0]), timing) == [
+        140_000,
+        140_000,
+        12,
+    ]
+    assert measure.settle(faults_per_window([0, 0]), timing) == [0]
+    assert len(measure.settle(faults_per_window([9_000] * 9), timing)) == 4  # gives up
+
+
 def test_torch_table_reads_each_mask_ratio():
     from tacmae_jax.benchmark import report
 
@@ -131,6 +155,34 @@ def test_torch_table_reads_each_mask_ratio():
     assert line9.endswith("| ahead |")
     line1 = next(x for x in table.splitlines() if x.startswith("| 0.1 | 1 |"))
     assert "one pair" in line1
+
+
+def test_torch_table_pairs_each_jax_dtype_with_the_torch_row_of_its_repeat():
+    from tacmae_jax.benchmark import report
+
+    def row(fw, rep, ips, dtype="float32"):
+        return {
+            "framework": fw,
+            "repeat": rep,
+            "mask_ratio": 0.7,
+            "compute_dtype": dtype,
+            "train_images_per_s": ips,
+            "train_cpu_s_per_image": 0.05,
+            "batch_size": 32,
+            "other_load": 0.0,
+        }
+
+    rows = []
+    for rep, (t, f, b) in enumerate([(100.0, 120.0, 80.0), (50.0, 61.0, 41.0), (80.0, 95.0, 66.0)]):
+        rows += [row("torch", rep, t), row("jax", rep, f), row("jax", rep, b, "bfloat16")]
+    lines = report.torch_table(rows).splitlines()
+    assert "| jax dtype |" in lines[0]
+    # repeat 1's torch row was slow: each of its JAX rows is paired with it, not another's
+    assert any(x.startswith("| 1 | 0.7 | bfloat16 | 50.0 | 41.0 | 0.82x |") for x in lines)
+    f32 = next(x for x in lines if x.startswith("| 0.7 | float32 | 3 |"))
+    bf16 = next(x for x in lines if x.startswith("| 0.7 | bfloat16 | 3 |"))
+    assert f32.endswith("| ahead |") and bf16.endswith("| behind |")
+    assert lines.index(f32) < lines.index(bf16)
 
 
 def test_dots_einsum_flops_and_canonical_layout_against_numpy(bench_script):

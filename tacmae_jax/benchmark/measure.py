@@ -1,9 +1,10 @@
 """Measurement: train-step and encoder images/s of one row (a variant, mask ratio, dtype and
 image size), compile and init times, peak memory, XLA's FLOP count, and the matmul peak.
 
-Images/s here is always the steady state: compile and warm-up steps are excluded, and each
-figure is the median over timed windows (`timed_windows`), the ones taken while other
-processes used less than `Timing.max_other_load` of the CPU when there are enough of them.
+Images/s here is always the steady state: compile and warm-up steps are excluded, untimed
+windows run until the process stops growing its heap (`settle`), and each figure is the
+median over timed windows (`timed_windows`), the ones taken while other processes used less
+than `Timing.max_other_load` of the CPU when there are enough of them.
 """
 
 from __future__ import annotations
@@ -49,13 +50,43 @@ class Timing:
     warmup: int = 3
     max_windows: int = 15  # give up waiting for a quiet machine after this many
     max_other_load: float = 0.15  # a window is clean if other processes used less CPU
+    max_settle: int = 5  # untimed windows at most while the heap still grows (`settle`)
+
+
+# A window that page-faults fewer pages than this (16 MB) has stopped growing the heap.
+SETTLED_FAULTS = 4096
+
+
+def _minor_faults() -> int:
+    return resource.getrusage(resource.RUSAGE_SELF).ru_minflt
+
+
+def settle(run, timing: Timing) -> list[int]:
+    """Run untimed windows `run()` until one page-faults fewer than `SETTLED_FAULTS` pages
+    (`timing.max_settle` at most); the minor faults of each. Warm-up steps alone do not
+    reach the steady state: a JAX step dispatched while the one before still runs
+    allocates its temporaries beside that one's, so the first window of back-to-back
+    steps faulted in 550 MB to 1.3 GB more heap (140k-350k faults; now and then the second
+    window too) and ran at a third to two thirds of the later windows' rate (config B,
+    mask 0.1, 2026-12-24, bench/RESULTS.md). The torch reference faults nothing after its
+    warm-up steps."""
+    faults: list[int] = []
+    for _ in range(timing.max_settle):
+        f0 = _minor_faults()
+        run()
+        faults.append(_minor_faults() - f0)
+        if faults[-1] < SETTLED_FAULTS:
+            break
+    return faults
 
 
 def timed_windows(run, timing: Timing) -> dict[str, Any]:
     """Call `run()` (one window of work, returns items done) until `timing.windows` clean
-    windows were seen or `max_windows` ran; the median uses the clean ones if there are at
-    least half the windows asked, else all of them. `cpu_per_item`: this process's CPU
-    seconds per item (all its threads; a thread pool that spins while waiting counts too)."""
+    windows were seen or `max_windows` ran, after `settle`; the median uses the clean ones
+    if there are at least half the windows asked, else all of them. `cpu_per_item`: this
+    process's CPU seconds per item (all its threads; a thread pool that spins while waiting
+    counts too); `settle_faults`: the minor page faults of each untimed settling window."""
+    settle_faults = settle(run, timing) if timing.max_settle > 0 else []
     meter, rates, loads, cpu = CpuMeter(), [], [], []
     clean: list[int] = []
     while len(rates) < timing.max_windows and len(clean) < timing.windows:
@@ -76,6 +107,7 @@ def timed_windows(run, timing: Timing) -> dict[str, Any]:
         "other_load": [None if ld is None else round(ld, 3) for ld in loads],
         "clean_windows": len(clean),
         "used_other_load": round(statistics.median(used_loads), 3) if used_loads else None,
+        "settle_faults": settle_faults,
     }
 
 
@@ -201,6 +233,7 @@ def measure_row(cd, spec: RowSpec, timing: Timing, encode: bool = True) -> dict[
         "train_windows": train["windows"],
         "train_other_load": train["other_load"],
         "clean_windows": train["clean_windows"],
+        "settle_faults": train["settle_faults"],
         "other_load": train["used_other_load"],
         "encode_windows": enc["windows"],
     }

@@ -153,41 +153,58 @@ def update_block(
 
 def torch_table(rows: list[dict]) -> str:
     """Interleaved torch / JAX train-step rows and the JAX/torch ratio of each pair, then the
-    medians per mask ratio."""
+    medians per mask ratio (and per JAX compute dtype, where a run timed several: each JAX
+    row is paired with the torch float32 row of its repeat and mask ratio)."""
+    dtypes = sorted({r.get("compute_dtype", "float32") for r in rows if r["framework"] == "jax"})
+    several = len(dtypes) > 1
+    dcol, dsep = ("| jax dtype ", "|---") if several else ("", "")
     head = (
-        "| repeat | mask | torch img/s | jax img/s | jax / torch | torch CPU s/step "
+        f"| repeat | mask {dcol}| torch img/s | jax img/s | jax / torch | torch CPU s/step "
         "| jax CPU s/step | jax / torch per CPU-s | torch other load | jax other load |\n"
-        "|---|---|---|---|---|---|---|---|---|---|\n"
+        f"|---|---{dsep}|---|---|---|---|---|---|---|---|\n"
     )
-    pairs: dict[tuple[int, float], dict[str, dict]] = {}
+    torch_rows: dict[tuple[int, float], dict] = {}
+    jax_rows: dict[tuple[float, str, int], dict] = {}
     for r in rows:
-        pairs.setdefault((r["repeat"], r["mask_ratio"]), {})[r["framework"]] = r
+        if r["framework"] == "torch":
+            torch_rows[(r["repeat"], r["mask_ratio"])] = r
+        else:
+            jax_rows[(r["mask_ratio"], r.get("compute_dtype", "float32"), r["repeat"])] = r
     lines, ratios = [], {}
-    for (rep, mask), p in sorted(pairs.items(), key=lambda kv: (kv[0][1], kv[0][0])):
-        t, j = p.get("torch"), p.get("jax")
-        if not (t and j):
+    def order(key):  # by mask ratio, float32 first, then repeat
+        return key[0], key[1] != "float32", key[1], *key[2:]
+
+    for (mask, dtype, rep), j in sorted(jax_rows.items(), key=lambda kv: order(kv[0])):
+        t = torch_rows.get((rep, mask))
+        if t is None:
             continue
         ratio = j["train_images_per_s"] / t["train_images_per_s"]
-        ratios.setdefault(mask, []).append((t["train_images_per_s"], j["train_images_per_s"]))
+        ratios.setdefault((mask, dtype), []).append(
+            (t["train_images_per_s"], j["train_images_per_s"])
+        )
         tc, jc = (r.get("train_cpu_s_per_image", float("nan")) * r["batch_size"] for r in (t, j))
+        dcell = f"| {dtype} " if several else ""
         lines.append(
-            f"| {rep} | {mask:.1f} | {t['train_images_per_s']:.1f} | {j['train_images_per_s']:.1f} "
-            f"| {ratio:.2f}x | {tc:.2f} | {jc:.2f} | {tc / jc:.2f}x "
+            f"| {rep} | {mask:.1f} {dcell}| {t['train_images_per_s']:.1f} "
+            f"| {j['train_images_per_s']:.1f} | {ratio:.2f}x | {tc:.2f} | {jc:.2f} "
+            f"| {tc / jc:.2f}x "
             f"| {fmt_load(t['other_load'])} | {fmt_load(j['other_load'])} |"
         )
     summary = [
         "",
-        "| mask | pairs | torch img/s (median) | jax img/s (median) | jax / torch (medians) "
-        "| jax / torch per pair: geometric mean [95% interval] | reading |",
-        "|---|---|---|---|---|---|---|",
+        f"| mask {dcol}| pairs | torch img/s (median) | jax img/s (median) "
+        "| jax / torch (medians) | jax / torch per pair: geometric mean [95% interval] "
+        "| reading |",
+        f"|---{dsep}|---|---|---|---|---|---|",
     ]
-    for mask, tj in sorted(ratios.items()):
+    for (mask, dtype), tj in sorted(ratios.items(), key=lambda kv: order(kv[0])):
         tm = statistics.median(x[0] for x in tj)
         jm = statistics.median(x[1] for x in tj)
         mean, lo, hi = ratio_interval([j / t for t, j in tj])
         span = f"{mean:.2f}x [{lo:.2f}, {hi:.2f}]" if len(tj) > 1 else f"{mean:.2f}x (one pair)"
+        dcell = f"| {dtype} " if several else ""
         summary.append(
-            f"| {mask:.1f} | {len(tj)} | {tm:.1f} | {jm:.1f} | {jm / tm:.2f}x | {span} "
+            f"| {mask:.1f} {dcell}| {len(tj)} | {tm:.1f} | {jm:.1f} | {jm / tm:.2f}x | {span} "
             f"| {ratio_reading(lo, hi) if len(tj) > 1 else 'one pair: no interval'} |"
         )
     return head + "\n".join(lines) + "\n" + "\n".join(summary) + "\n"
