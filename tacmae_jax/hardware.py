@@ -15,8 +15,8 @@ import jax
 
 BF16_FLAGS = ("amx_bf16", "avx512_bf16")  # /proc/cpuinfo flags of CPU bf16 matrix units
 # ... and of those whose bf16 step `compute_dtype = "auto"` takes: on AVX512-BF16 without
-# AMX (AMD Zen 5) the bf16 step ran no faster than float32 (bench/RESULTS.md, "JAX against
-# the PyTorch reference")
+# AMX (AMD Zen 5) the bf16 step ran at 0.90x [0.82, 0.99] of float32 at mask 0.7, 1.07x at
+# 0.1 (bench/RESULTS.md, "JAX against the PyTorch reference")
 BF16_AUTO_FLAGS = ("amx_bf16",)
 
 
@@ -50,9 +50,15 @@ def cpu_flags() -> frozenset[str]:
         return frozenset()
 
 
+def backend() -> str:
+    """`jax.default_backend()` (one place for tests to patch)."""
+    return jax.default_backend()
+
+
 def bf16_matmul_units() -> bool:
-    """True where bf16 matmuls beat float32: any accelerator, or a CPU with AMX/AVX512-BF16."""
-    if jax.default_backend() != "cpu":
+    """True where the backend has bf16 matrix units: any accelerator, or a CPU with AMX or
+    AVX512-BF16 (where XLA:CPU can run a bf16 x bf16 -> f32 dot at all)."""
+    if backend() != "cpu":
         return True
     return any(f in cpu_flags() for f in BF16_FLAGS)
 
@@ -60,9 +66,9 @@ def bf16_matmul_units() -> bool:
 def bf16_dots_run(batched: bool = False) -> bool:
     """Whether the backend runs a dot of bf16 operands with an f32 result: any accelerator;
     on the CPU, a dot without batch axes where `bf16_matmul_units()` (XLA:CPU runs such
-    dots only in its YNNPACK fusions, which on AVX512-BF16 CPUs do not take every batched
-    layout of attention's gradient; see `models.ops`)."""
-    if jax.default_backend() != "cpu":
+    dots only in its YNNPACK fusions, which on an AVX512-BF16 CPU did not take attention's
+    batched key-gradient dot; see `models.ops`)."""
+    if backend() != "cpu":
         return True
     return not batched and bf16_matmul_units()
 
@@ -72,7 +78,7 @@ def resolve_compute_dtype(name: str) -> str:
     float32; other names unchanged."""
     if name != "auto":
         return name
-    if jax.default_backend() != "cpu":
+    if backend() != "cpu":
         return "bfloat16"
     return "bfloat16" if any(f in cpu_flags() for f in BF16_AUTO_FLAGS) else "float32"
 

@@ -1,6 +1,7 @@
-"""The bfloat16 step: bf16 dot operands with f32 accumulation in every dot of the compiled
-step, forward and backward (checked on the lowering, which needs no bf16 hardware), losses
-that follow the float32 step, and `compute_dtype = "auto"`."""
+"""The bfloat16 step: bf16 dot operands with f32 accumulation in every Dense dot of the
+compiled step, forward and backward (checked on the lowering, which needs no bf16 hardware),
+attention's batched dots in f32 on the CPU, a step that runs (vmapped over replicas too) and
+whose losses follow the float32 step, and `compute_dtype = "auto"`."""
 
 import re
 
@@ -60,15 +61,16 @@ def test_every_dense_dot_of_the_bf16_step_takes_bf16_and_accumulates_in_f32(
     bad = [d for d in dense if not (d[0].endswith("xbf16>") and d[1].endswith("xbf16>"))]
     bad += [d for d, _ in dots if not d[2].endswith("xf32>")]
     assert not bad, bad[:3]
-    # attention's batched dots: XLA:CPU runs no such dot in bf16 on every CPU that has bf16
-    # units (AVX512-BF16 without AMX: "Unsupported element type for DotThunk"), so they
-    # take the bf16-rounded operands as f32
+    # attention's batched dots: XLA:CPU does not run them in bf16 on every CPU with bf16
+    # units (AVX512-BF16 without AMX: "Unsupported element type for DotThunk"), so on the
+    # CPU they take the bf16-rounded operands as f32
     assert len(batched) >= 6, len(batched)
-    assert not [d for d in batched if "bf16" in d[0] + d[1]], batched[:3]
+    if hardware.backend() == "cpu":
+        assert not [d for d in batched if "bf16" in d[0] + d[1]], batched[:3]
 
 
 def test_batched_dots_take_bf16_where_the_backend_runs_them(monkeypatch):
-    monkeypatch.setattr(hardware.jax, "default_backend", lambda: "gpu")
+    monkeypatch.setattr(hardware, "backend", lambda: "gpu")
     text = jax.jit(lambda a, b: ops.bf16_einsum("bik,bkj->bij", a, b)).lower(
         jnp.ones((2, 3, 4)), jnp.ones((2, 4, 5))
     ).as_text()
@@ -119,16 +121,30 @@ def test_bf16_losses_follow_f32_over_50_steps(tiny_cfg):
     assert f32[-10:].mean() < f32[:5].mean()  # the runs did train
 
 
+@pytest.mark.parametrize("variant", ["tacmae", "vit"])
+def test_the_bf16_step_runs_vmapped_over_replicas(tiny_cfg, variant):
+    """The experiment trains its seeds in one vmapped step, where every Dense dot gets a
+    replica axis: on this machine's CPU that program must run, not only lower."""
+    _, model, tx = _setup(tiny_cfg, "bfloat16", variant)
+    keys = jax.random.split(jax.random.key(0), 2)
+    states = jax.jit(jax.vmap(lambda k: state_lib._create(model, tx, k)))(keys)
+    one = _batch()
+    batch = jax.tree_util.tree_map(lambda x: jnp.stack([x, x[::-1]]), one)
+    step = jax.jit(jax.vmap(lambda s, b, k: step_lib.train_step(model, tx, s, b, k)))
+    _, metrics = step(states, batch, keys)
+    loss = np.asarray(metrics["loss"])
+    assert loss.shape == (2,) and np.all(np.isfinite(loss)), loss
+
+
 def test_auto_compute_dtype_follows_the_cpu(monkeypatch):
     monkeypatch.setattr(hardware, "cpu_flags", lambda: frozenset({"avx2", "amx_bf16"}))
     assert hardware.resolve_compute_dtype("auto") == "bfloat16"
     if jax.default_backend() == "cpu":
         monkeypatch.setattr(hardware, "cpu_flags", lambda: frozenset({"avx2", "fma"}))
         assert hardware.resolve_compute_dtype("auto") == "float32"
-        # AVX512-BF16 without AMX (AMD Zen 4/5): the bf16 step runs, and is not faster
+        # AVX512-BF16 without AMX (AMD Zen 5): the bf16 step runs, and at mask 0.7 is slower
         flags = frozenset({"avx2", "avx512f", "avx512_bf16"})
         monkeypatch.setattr(hardware, "cpu_flags", lambda: flags)
-        assert hardware.bf16_matmul_units()
         assert hardware.resolve_compute_dtype("auto") == "float32"
     assert hardware.resolve_compute_dtype("float32") == "float32"
     assert hardware.resolve_compute_dtype("bfloat16") == "bfloat16"

@@ -171,6 +171,7 @@ def torch_table(rows: list[dict]) -> str:
         else:
             jax_rows[(r["mask_ratio"], r.get("compute_dtype", "float32"), r["repeat"])] = r
     lines, ratios = [], {}
+
     def order(key):  # by mask ratio, float32 first, then repeat
         return key[0], key[1] != "float32", key[1], *key[2:]
 

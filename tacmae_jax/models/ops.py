@@ -130,7 +130,7 @@ def get(name: str) -> Ops:
 # XLA:CPU runs such a dot only inside a library fusion (YNNPACK); a dot left to its own
 # kernel fails at run time ("Unsupported element type for DotThunk::Execute: BF16 x BF16 =
 # F32"). Every dot does on a CPU without bf16 units; on one with AVX512-BF16 but no AMX
-# (AMD Zen 4/5), XLA 0.10.2 leaves attention's batched gradient dots to its own kernel (and
+# (AMD Zen 5), XLA 0.10.2 left attention's batched key-gradient dot to its own kernel (and
 # turns the 2-D weight gradients it cannot fuse into f32 dots itself). So where
 # `hardware.bf16_dots_run` says no (every dot on a CPU without bf16 units, a dot with batch
 # axes on any CPU), the bf16-rounded operands go into an f32 dot: the same products and

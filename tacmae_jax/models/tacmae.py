@@ -62,7 +62,7 @@ class TacMAE:
 
     @property
     def dtype(self) -> jnp.dtype:
-        """The compute dtype (`auto`: bfloat16 where the machine has bf16 matrix units)."""
+        """The compute dtype (`auto`: `hardware.resolve_compute_dtype`)."""
         return jnp.dtype(resolve_compute_dtype(self.cfg.compute_dtype))
 
     # -- modules ----------------------------------------------------------------------------
