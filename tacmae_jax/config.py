@@ -256,6 +256,11 @@ class TrainConfig:
     # same masks, with about 1/microbatches of the step's activation memory (large images)
     microbatches: int = 1
     tensorboard: bool = True  # TensorBoard events in <workdir>/tensorboard beside metrics.jsonl
+    # steps dispatched and not yet done, at most: 1 waits for each step before the next is
+    # dispatched; 0 leaves it to JAX's asynchronous dispatch. On XLA:CPU a step dispatched
+    # while the one before runs starts beside it with temporaries of its own: at 224 px and
+    # mask 0.1 the step ran 1.3-1.5x slower that way (`train.dispatch.InFlight`)
+    in_flight: int = 1
 
 
 @dataclasses.dataclass(frozen=True)
@@ -578,6 +583,8 @@ def validate(cfg: Config) -> Config:
         raise TacMAEError(f"data.synth.calibration: unknown '{d.synth.calibration}'")
     if cfg.train.batch_size < 1 or cfg.train.steps < 1:
         raise TacMAEError("train.batch_size and train.steps must be positive")
+    if cfg.train.in_flight < 0:
+        raise TacMAEError(f"train.in_flight: {cfg.train.in_flight} is negative (0: no limit)")
     if cfg.train.microbatches < 1 or cfg.train.batch_size % cfg.train.microbatches:
         raise TacMAEError(
             f"train.microbatches: {cfg.train.microbatches} does not split train.batch_size "

@@ -275,6 +275,27 @@ def test_microbatches_bench_alternates_splits_and_tabulates_medians(
         mb.main(["--microbatches", "3"])  # does not split a batch of 32
 
 
+def test_in_flight_bench_alternates_and_pairs_each_repeat(bench_script, monkeypatch, capsys):
+    # rows stood in for (as above): the order alternates within each pair of rows, each row
+    # gets its override, and each pair's ratio is of its own two rows
+    inf = bench_script("in_flight")
+    calls = []
+
+    def fake_row(config, overrides, spec, timing, encode=True):
+        n = int(overrides[0].split("=")[1])
+        calls.append((spec.image_size, n))
+        rep = (len(calls) - 1) // 2
+        ips = {0: 20.0 * (rep + 1), 1: 30.0 * (rep + 1)}[n]  # 1.5x in every pair
+        return {"train_images_per_s": ips, "peak_rss_mb": 1000.0 + 100 * n,
+                "train_windows": [ips], "settle_faults": [0], "other_load": 0.0}  # fmt: skip
+
+    monkeypatch.setattr(inf.measure, "row_in_subprocess", fake_row)
+    assert inf.main(["--sizes", "96", "--repeats", "2"]) == 0
+    assert calls == [(96, 0), (96, 1), (96, 1), (96, 0)]
+    out = capsys.readouterr().out
+    assert "| 96 | 30.0, 1000 | 45.0, 1100 | 1.50x [1.50, 1.50] |" in out
+
+
 def test_contact_indenters_pairs_the_balanced_scores_with_the_defaults(bench_script):
     # known IoUs: the balance lifts every cylinder by 0.2 and leaves the spheres, per press
     ind = bench_script("contact_indenters")

@@ -60,6 +60,7 @@ def test_overrides_parse_by_field_type(configs_dir):
         ("data.contact.edge_width=8", "data.contact: edge_width 0 (off) or >= 16"),
         ("train.ckpt_every=0", "train.ckpt_every must be at least 1, got 0"),
         ("train.log_every=0", "train.log_every must be at least 1, got 0"),
+        ("train.in_flight=-1", "train.in_flight: -1 is negative (0: no limit)"),
         ("train.keep_checkpoints=0", "train.keep_checkpoints must be at least 1"),
         ("opt.base_lr=nan", "opt.base_lr must be finite and >= 0, got nan"),
         ("opt.base_lr=-1.0", "opt.base_lr must be finite and >= 0, got -1.0"),

@@ -199,6 +199,18 @@ def test_fit_resume_in_process_is_bit_identical(tiny_cfg, tmp_path):
     assert (part / "export" / "model.json").is_file()
 
 
+def test_fit_is_the_same_whether_it_waits_for_each_step_or_not(tiny_cfg, tmp_path):
+    x, y = toy_images(64, seed=3)
+    kwargs = dict(image_shape=(32, 32, 3), num_classes=4, progress=False)
+    params = []
+    for n in (1, 0):
+        cfg = config.replace(tiny_cfg, train={"steps": 6, "in_flight": n})
+        run = loop.fit(cfg, tmp_path / f"in_flight_{n}", ArrayLoader(x, y, 16), **kwargs)
+        params.append(jax.tree_util.tree_leaves(run.state.params))
+    for a, b in zip(*params):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+
+
 def test_non_finite_loss_stops_without_checkpoint(tiny_cfg, tmp_path):
     cfg = config.replace(tiny_cfg, train={"steps": 6, "ckpt_every": 2})
     x, y = toy_images(32, seed=3)
@@ -215,3 +227,28 @@ def test_non_finite_loss_stops_without_checkpoint(tiny_cfg, tmp_path):
     ckpts = tmp_path / "nan" / "checkpoints"
     assert not ckpts.exists() or not any(p.name.isdigit() for p in ckpts.iterdir())
     assert not (tmp_path / "nan" / "export").exists()
+
+
+def test_in_flight_waits_for_every_step_but_the_last_limit_minus_one(monkeypatch):
+    from tacmae_jax.train import dispatch
+
+    waited = []
+    monkeypatch.setattr(dispatch.jax, "block_until_ready", waited.append)
+    one = dispatch.InFlight(1)  # the default: each step done before the next is dispatched
+    one.push("m0")
+    assert waited == ["m0"]
+    one.push("m1")
+    assert waited == ["m0", "m1"]
+    waited.clear()
+    two = dispatch.InFlight(2)
+    for m in ("m0", "m1", "m2"):
+        two.push(m)
+    assert waited == ["m0", "m1"]  # m2 may still run while the next step is dispatched
+    waited.clear()
+    free = dispatch.InFlight(0)
+    for m in ("m0", "m1"):
+        free.push(m)
+    assert waited == []
+    with pytest.raises(ValueError, match="limit must be >= 0"):
+        dispatch.InFlight(-1)
+

@@ -168,6 +168,7 @@ def measure_row(cd, spec: RowSpec, timing: Timing, encode: bool = True) -> dict[
     import numpy as np
 
     from tacmae_jax.models.tacmae import encode_features
+    from tacmae_jax.train import dispatch
     from tacmae_jax.train.state import create_state
     from tacmae_jax.train.step import make_train_step
 
@@ -195,10 +196,13 @@ def measure_row(cd, spec: RowSpec, timing: Timing, encode: bool = True) -> dict[
         state, metrics = compiled(state, batch, key)
     jax.block_until_ready(state)
 
+    in_flight = dispatch.InFlight(cfg.train.in_flight)  # as the training loops dispatch
+
     def train_window() -> int:
         nonlocal state
         for _ in range(timing.steps):
-            state, _ = compiled(state, batch, key)
+            state, out = compiled(state, batch, key)
+            in_flight.push(out)
         jax.block_until_ready(state)
         return timing.steps * b
 

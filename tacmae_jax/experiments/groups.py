@@ -183,6 +183,7 @@ def _train(
         checkpoint_dir=out / CHECKPOINTS,
         peaks=peaks,
         tags=tags,
+        in_flight=cfg.train.in_flight,
         concurrent=concurrent_runs(cfg),
     )
 

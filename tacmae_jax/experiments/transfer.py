@@ -148,6 +148,7 @@ def _fit(
         initial=lambda idx: _stack([finetune.init_state(net, tx, init_params[i]) for i in idx]),
         checkpoint_dir=out / CHECKPOINTS,
         concurrent=concurrent_runs(cfg),
+        in_flight=cfg.train.in_flight,
     )
 
 

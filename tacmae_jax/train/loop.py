@@ -23,7 +23,7 @@ from tacmae_jax import distributed, fs
 from tacmae_jax.config import Config
 from tacmae_jax.errors import TacMAEError
 from tacmae_jax.models.tacmae import TacMAE
-from tacmae_jax.train import checkpoint, preemption, tblog
+from tacmae_jax.train import checkpoint, dispatch, preemption, tblog
 from tacmae_jax.train import jit as jit_lib
 from tacmae_jax.train.state import abstract_state, create_state, make_optimizer
 from tacmae_jax.train.step import make_parallel_train_step, make_train_step, train_step
@@ -247,10 +247,12 @@ def _run(cfg, workdir, model, tx, mngr, state, loader, start, progress, par=None
     tb = tblog.open_writer(workdir, start, t.tensorboard) if path is not None else None
     log = _MetricsLog(path, t.log_every, t.batch_size, t.steps, bar, tb)
     t0 = t_steady = time.perf_counter()
+    in_flight = dispatch.InFlight(t.in_flight)
     try:  # the event file closed whichever way the loop ends (a stop, a failed step)
         with preemption.steps(), preemption.closing(loader.iterate(start, t.steps - start)) as it:
             for step, batch in it:
                 state, metrics = step_fn(state, batch, mask_key)
+                in_flight.push(metrics)
                 done = step + 1
                 if done == start + 1:  # the first step compiles: the steady state starts after it
                     jax.block_until_ready(state)

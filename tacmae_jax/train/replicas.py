@@ -31,7 +31,7 @@ import numpy as np
 
 from tacmae_jax import waiting
 from tacmae_jax.errors import Preempted, TacMAEError
-from tacmae_jax.train import checkpoint, optim, preemption
+from tacmae_jax.train import checkpoint, dispatch, optim, preemption
 from tacmae_jax.train.jit import compiler_options, jit
 
 # Jitted, vmapped programs of the init and step functions `run_replicas` was given, newest
@@ -84,6 +84,7 @@ def run_replicas(
     states: Any = None,
     checkpoint_dir: str | Path | None = None,
     peaks: Sequence[float] | None = None,
+    in_flight: int = 1,
 ) -> tuple[Any, list[list[dict[str, float]]], float]:
     """Train `len(seeds)` replicas for `steps` steps.
 
@@ -95,7 +96,8 @@ def run_replicas(
     `peaks`, if given, is each replica's peak learning rate (`optim.with_peak`: the replicas
     of one program may train at different rates), else the optimizer's own. The programs of
     `init` and `step` are kept per function (`replica_program`): pass the same functions again
-    and they are not traced or compiled again.
+    and they are not traced or compiled again. `in_flight`: steps dispatched and not yet
+    done, at most (`train.in_flight`, `dispatch.InFlight`).
     `checkpoint_dir` (see the module docstring) also keeps the final state, so that a group
     already done is not trained again; the caller removes it when it no longer needs it.
     """
@@ -135,6 +137,7 @@ def run_replicas(
         leave=False,
     )
     pending = None
+    waiting_for = dispatch.InFlight(in_flight)
     todo = steps - start
     t0 = time.perf_counter()
 
@@ -154,6 +157,7 @@ def run_replicas(
         for i in range(start, steps):
             batch = stack_batches([next(it)[1] for it in iters])
             state, metrics = vstep(state, batch, mask_keys)
+            waiting_for.push(metrics)
             if i == start and todo > 1:  # the first step compiles: time the others
                 jax.block_until_ready(state)
                 t0 = time.perf_counter()
@@ -206,6 +210,7 @@ def train_groups(
     peaks: Sequence[float] | None = None,
     tags: Sequence[str] | None = None,
     concurrent: int = 1,
+    in_flight: int = 1,
 ) -> tuple[list[Any], list[list[dict[str, float]]], float]:
     """All seeds stacked in one program (`vmap`) or one after another; returns per-seed
     params (on the host), per-seed metric rows and the wall seconds of the step loops.
@@ -213,6 +218,7 @@ def train_groups(
     (one per seed) their peak learning rates (`run_replicas`). `checkpoint_dir`: each group's
     `run_replicas` checkpoints in a folder of it, named by the `tags` of its runs (default:
     their seeds; give tags where one seed trains more than once, e.g. at several rates).
+    `in_flight`: as `run_replicas`'s.
 
     `concurrent` > 1 trains that many groups at once (in waves), each on a thread of its own,
     to the same results bit for bit (the seconds are then each wave's longest loop). A signal
@@ -242,6 +248,7 @@ def train_groups(
             if checkpoint_dir is None
             else Path(checkpoint_dir) / ("seeds-" + "-".join(tags[i] for i in idx)),
             peaks=None if peaks is None else [peaks[i] for i in idx],
+            in_flight=in_flight,
         )
 
     params, hist, seconds = [None] * len(seeds), [None] * len(seeds), 0.0
