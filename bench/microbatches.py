@@ -20,7 +20,7 @@ import statistics
 import sys
 
 from tacmae_jax.benchmark import measure
-from tacmae_jax.benchmark.machine import cpu_info
+from tacmae_jax.benchmark.machine import announce_cpu
 from tacmae_jax.benchmark.report import write_json
 
 
@@ -43,9 +43,7 @@ def main(argv: list[str] | None = None) -> int:
     timing = measure.Timing(
         steps=args.steps, windows=args.windows, warmup=2, max_windows=args.windows + 1
     )
-    cpu = cpu_info()
-    print(f"cpu: {cpu.get('cpu')} family {cpu.get('cpu_family')} model {cpu.get('cpu_model')}")
-    print(f"isa: {', '.join(cpu.get('isa', [])) or '-'}", flush=True)
+    cpu = announce_cpu()
     rows = []
     for repeat in range(args.repeats):
         for size in args.sizes:

@@ -22,6 +22,15 @@ from tacmae_jax.hardware import parse_cpuinfo
 ISA_FLAGS = ("avx2", "avx512f", "avx512_bf16", "amx_bf16")
 
 
+def announce_cpu() -> dict[str, Any]:
+    """`cpu_info()`, after printing its model, family and flags in two lines (the heading of
+    a benchmark script's output)."""
+    cpu = cpu_info()
+    print(f"cpu: {cpu.get('cpu')} family {cpu.get('cpu_family')} model {cpu.get('cpu_model')}")
+    print(f"isa: {', '.join(cpu.get('isa', [])) or '-'}", flush=True)
+    return cpu
+
+
 def cpu_info(cpuinfo_path: str = "/proc/cpuinfo") -> dict[str, Any]:
     """{"cpu": model name, "isa": the ISA_FLAGS present, in that order, and "cpu_family",
     "cpu_model" where the text gives them}."""
