@@ -15,8 +15,8 @@ import jax
 
 BF16_FLAGS = ("amx_bf16", "avx512_bf16")  # /proc/cpuinfo flags of CPU bf16 matrix units
 # ... and of those whose bf16 step `compute_dtype = "auto"` takes: on AVX512-BF16 without
-# AMX (AMD Zen 5) the bf16 step ran at 0.90x [0.82, 0.99] of float32 at mask 0.7, 1.07x at
-# 0.1 (bench/RESULTS.md, "JAX against the PyTorch reference")
+# AMX (AMD Zen 5) the bf16 step ran at 0.88x [0.79, 0.99] of float32 at mask 0.7, and at
+# 0.90x / 0.92x at 0.1 / 0.9 (bench/RESULTS.md, "JAX against the PyTorch reference")
 BF16_AUTO_FLAGS = ("amx_bf16",)
 
 
