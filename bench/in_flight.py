@@ -6,8 +6,8 @@
 
 Each row is the benchmark's own (`tacmae_jax.benchmark.measure`: a fresh process, random
 images, batch 32, mask 0.7 unless `--mask-ratio`, float32; untimed windows until the heap
-stops growing, then the median of timed windows of back-to-back steps) with
-`--set train.in_flight=n`; the rows alternate over n within each repeat. It prints each
+stops growing, then the median of timed windows of steps dispatched as `train.in_flight`
+says) with `--set train.in_flight=n`; the rows alternate over n within each repeat. It prints each
 row's train images/s and peak RSS, then per size the medians and the paired ratio of
 in_flight 1 to 0 (geometric mean of the repeats with a 95% t interval), with the CPU model
 and flags.

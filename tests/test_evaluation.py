@@ -147,6 +147,13 @@ def test_vmapped_replicas_match_sequential_and_fit(tiny_cfg, tmp_path):
     loaders = [ArrayLoader(x, y, 16, seed=s) for s in (0, 1)]
     both, hist, _ = replicas.run_replicas(init, step, [0, 1], loaders, 6, progress=False)
     one, _, _ = replicas.run_replicas(init, step, [1], loaders[1:], 6, progress=False)
+    for n in (0, 2):  # steps dispatched without waiting, or two in flight: the same run
+        other, other_hist, _ = replicas.run_replicas(
+            init, step, [0, 1], loaders, 6, progress=False, in_flight=n
+        )
+        assert other_hist == hist
+        for a, b in zip(jax.tree_util.tree_leaves(both), jax.tree_util.tree_leaves(other)):
+            np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
     for a, b in zip(
         jax.tree_util.tree_leaves(replicas.unstack(both.params, 1)),
         jax.tree_util.tree_leaves(replicas.unstack(one.params, 0)),

@@ -203,12 +203,13 @@ def test_fit_is_the_same_whether_it_waits_for_each_step_or_not(tiny_cfg, tmp_pat
     x, y = toy_images(64, seed=3)
     kwargs = dict(image_shape=(32, 32, 3), num_classes=4, progress=False)
     params = []
-    for n in (1, 0):
+    for n in (1, 0, 2):  # 2: the pushed metrics must outlive the next step's donation
         cfg = config.replace(tiny_cfg, train={"steps": 6, "in_flight": n})
         run = loop.fit(cfg, tmp_path / f"in_flight_{n}", ArrayLoader(x, y, 16), **kwargs)
         params.append(jax.tree_util.tree_leaves(run.state.params))
-    for a, b in zip(*params):
+    for a, b, c in zip(*params):
         np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(c))
 
 
 def test_non_finite_loss_stops_without_checkpoint(tiny_cfg, tmp_path):
@@ -251,4 +252,3 @@ def test_in_flight_waits_for_every_step_but_the_last_limit_minus_one(monkeypatch
     assert waited == []
     with pytest.raises(ValueError, match="limit must be >= 0"):
         dispatch.InFlight(-1)
-

@@ -65,11 +65,11 @@ def settle(run, timing: Timing) -> list[int]:
     """Run untimed windows `run()` until one page-faults fewer than `SETTLED_FAULTS` pages
     (`timing.max_settle` at most); the minor faults of each. Warm-up steps alone do not
     reach the steady state: a JAX step dispatched while the one before still runs
-    allocates its temporaries beside that one's, so the first window of back-to-back
-    steps faulted in 550 MB to 1.3 GB more heap (140k-350k faults; now and then the second
-    window too) and ran at a third to two thirds of the later windows' rate (config B,
-    mask 0.1, 2026-12-24, bench/RESULTS.md). The torch reference faults nothing after its
-    warm-up steps."""
+    allocates its temporaries beside that one's (`train.in_flight` 0, before that option),
+    so the first window of back-to-back steps faulted in 550 MB to 1.3 GB more heap
+    (140k-350k faults; now and then the second window too) and ran at a third to two
+    thirds of the later windows' rate (config B, mask 0.1, 2026-12-24, bench/RESULTS.md).
+    The torch reference faults nothing after its warm-up steps."""
     faults: list[int] = []
     for _ in range(timing.max_settle):
         f0 = _minor_faults()

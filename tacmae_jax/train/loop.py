@@ -89,7 +89,8 @@ def _step_of(line: str) -> float:
 
 
 class _MetricsLog:
-    """Metrics fetched one step late (keeps dispatch asynchronous), logged every N steps."""
+    """Metrics fetched one step late (with `train.in_flight` 0 the next step is queued by
+    then), logged every N steps."""
 
     def __init__(
         self, path: Path, log_every: int, batch_size: int, last_step: int, bar: Any, tb=None
@@ -115,7 +116,7 @@ class _MetricsLog:
             self.tb.flush()
 
     def _handle(self, step: int, metrics: dict[str, jax.Array]) -> None:
-        values = _fetch(metrics)  # the step after it is already queued, so this rarely waits
+        values = _fetch(metrics)  # its step is done (in_flight 1) or the next queued: no wait
         _check_finite(values, step)
         if step % self.log_every and step not in (1, self.last_step):
             return
