@@ -42,6 +42,7 @@ def measure(switch: str, value: str, steps: int, config: str, ratio: float = 0.7
     from tacmae_jax import config as config_lib
     from tacmae_jax import hardware
     from tacmae_jax.models.tacmae import TacMAE
+    from tacmae_jax.train import dispatch
     from tacmae_jax.train import jit as jit_lib
     from tacmae_jax.train import state as state_lib
     from tacmae_jax.train import step as step_lib
@@ -68,14 +69,17 @@ def measure(switch: str, value: str, steps: int, config: str, ratio: float = 0.7
         t0 = time.perf_counter()
         compiled = step.lower(state, batch, key).compile()
         compile_s = time.perf_counter() - t0
+    in_flight = dispatch.InFlight(cfg.train.in_flight)  # as the training loops dispatch
     for _ in range(3):  # warm-up
-        state, _ = compiled(state, batch, key)
+        state, out = compiled(state, batch, key)
+        in_flight.push(out)
     jax.block_until_ready(state)
     windows = []
     for _ in range(3):
         t0 = time.perf_counter()
         for _ in range(steps):
-            state, _ = compiled(state, batch, key)
+            state, out = compiled(state, batch, key)
+            in_flight.push(out)
         jax.block_until_ready(state)
         windows.append(steps * b / (time.perf_counter() - t0))
     return {
