@@ -42,12 +42,18 @@ def usable_cores() -> int:
         return os.cpu_count() or 1
 
 
+@functools.cache
 def cpu_flags() -> frozenset[str]:
-    """The flags of the first CPU in /proc/cpuinfo (empty where there is none)."""
+    """The flags of the first CPU in /proc/cpuinfo (empty where there is none); read once
+    (every bf16 dot asks at trace time)."""
     try:
         return frozenset(parse_cpuinfo(Path("/proc/cpuinfo").read_text())[1])
     except OSError:
         return frozenset()
+
+
+def _cpu_has_any(flags: tuple[str, ...]) -> bool:
+    return any(f in cpu_flags() for f in flags)
 
 
 def backend() -> str:
@@ -60,7 +66,7 @@ def bf16_matmul_units() -> bool:
     AVX512-BF16 (where XLA:CPU can run a bf16 x bf16 -> f32 dot at all)."""
     if backend() != "cpu":
         return True
-    return any(f in cpu_flags() for f in BF16_FLAGS)
+    return _cpu_has_any(BF16_FLAGS)
 
 
 def bf16_dots_run(batched: bool = False) -> bool:
@@ -80,7 +86,7 @@ def resolve_compute_dtype(name: str) -> str:
         return name
     if backend() != "cpu":
         return "bfloat16"
-    return "bfloat16" if any(f in cpu_flags() for f in BF16_AUTO_FLAGS) else "float32"
+    return "bfloat16" if _cpu_has_any(BF16_AUTO_FLAGS) else "float32"
 
 
 # -- the C allocator ------------------------------------------------------------------------

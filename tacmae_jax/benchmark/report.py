@@ -155,8 +155,7 @@ def torch_table(rows: list[dict]) -> str:
     """Interleaved torch / JAX train-step rows and the JAX/torch ratio of each pair, then the
     medians per mask ratio (and per JAX compute dtype, where a run timed several: each JAX
     row is paired with the torch float32 row of its repeat and mask ratio)."""
-    dtypes = sorted({r.get("compute_dtype", "float32") for r in rows if r["framework"] == "jax"})
-    several = len(dtypes) > 1
+    several = len({r.get("compute_dtype", "float32") for r in rows if r["framework"] == "jax"}) > 1
     dcol, dsep = ("| jax dtype ", "|---") if several else ("", "")
     head = (
         f"| repeat | mask {dcol}| torch img/s | jax img/s | jax / torch | torch CPU s/step "

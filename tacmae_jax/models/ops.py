@@ -134,8 +134,8 @@ def get(name: str) -> Ops:
 # turns the 2-D weight gradients it cannot fuse into f32 dots itself). So where
 # `hardware.bf16_dots_run` says no (every dot on a CPU without bf16 units, a dot with batch
 # axes on any CPU), the bf16-rounded operands go into an f32 dot: the same products and
-# f32 sums, at float32 speed. Attention's batched dots are 4%
-# of the step's FLOPs at mask 0.1 (bench/RESULTS.md, "Every dot of the step").
+# f32 sums, at float32 speed. Attention's batched dots are 4% of the step's FLOPs at mask
+# 0.1 (bench/RESULTS.md, "Every dot of the step").
 
 
 def _has_batch_axes(spec: str) -> bool:
