@@ -26,39 +26,24 @@ from tacmae_jax.benchmark.report import ratio_interval, write_json
 
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("--config", default="configs/bench.py")
-    p.add_argument("--sizes", type=int, nargs="+", default=[224, 128], help="image sizes, px")
-    p.add_argument("--mask-ratio", type=float, default=0.7)
-    p.add_argument("--batch-size", type=int, default=32)
-    p.add_argument("--repeats", type=int, default=3, help="pairs of rows per size")
-    p.add_argument("--steps", type=int, default=4, help="train steps per timed window")
-    p.add_argument("--windows", type=int, default=3, help="timed windows per row")
-    p.add_argument("--out", default=None, help="write the rows as JSON here")
+    measure.add_override_args(p, repeats=3, steps=4, windows=3)
     args = p.parse_args(argv)
-    timing = measure.Timing(
-        steps=args.steps, windows=args.windows, warmup=2, max_windows=args.windows + 1
-    )
     cpu = announce_cpu()
     rows = []
-    for repeat in range(args.repeats):
-        for size in args.sizes:
-            spec = measure.RowSpec("tacmae", args.mask_ratio, "float32", size, args.batch_size)
-            for n in (0, 1) if repeat % 2 == 0 else (1, 0):
-                r = measure.row_in_subprocess(
-                    args.config, [f"train.in_flight={n}"], spec, timing, encode=False
-                )
-                row = {
-                    "repeat": repeat,
-                    "image_size": size,
-                    "in_flight": n,
-                    "train_images_per_s": r["train_images_per_s"],
-                    "peak_rss_mb": r["peak_rss_mb"],
-                    "train_windows": r["train_windows"],
-                    "settle_faults": r["settle_faults"],
-                    "other_load": r["other_load"],
-                }
-                rows.append(row)
-                print("  ".join(f"{k} {v}" for k, v in row.items()), flush=True)
+    runs = measure.override_rows(args, "train.in_flight", [0, 1], alternate=True)
+    for repeat, size, n, r in runs:
+        row = {
+            "repeat": repeat,
+            "image_size": size,
+            "in_flight": n,
+            "train_images_per_s": r["train_images_per_s"],
+            "peak_rss_mb": r["peak_rss_mb"],
+            "train_windows": r["train_windows"],
+            "settle_faults": r["settle_faults"],
+            "other_load": r["other_load"],
+        }
+        rows.append(row)
+        print("  ".join(f"{k} {v}" for k, v in row.items()), flush=True)
     print(
         "\n| size | in_flight 0: img/s, peak RSS MB (medians) | in_flight 1 | "
         "1 / 0 img/s per pair [95% interval] |"

@@ -26,43 +26,28 @@ from tacmae_jax.benchmark.report import write_json
 
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("--config", default="configs/bench.py")
-    p.add_argument("--sizes", type=int, nargs="+", default=[224, 128], help="image sizes, px")
+    measure.add_override_args(p, repeats=2, steps=3, windows=2)
     p.add_argument("--microbatches", type=int, nargs="+", default=[1, 2, 4])
-    p.add_argument("--mask-ratio", type=float, default=0.7)
     p.add_argument("--dtype", default="float32", choices=("float32", "bfloat16"))
-    p.add_argument("--batch-size", type=int, default=32)
-    p.add_argument("--repeats", type=int, default=2, help="rows per size and m")
-    p.add_argument("--steps", type=int, default=3, help="train steps per timed window")
-    p.add_argument("--windows", type=int, default=2, help="timed windows per row")
-    p.add_argument("--out", default=None, help="write the rows as JSON here")
     args = p.parse_args(argv)
     bad = [m for m in args.microbatches if m < 1 or args.batch_size % m]
     if bad:
         p.error(f"--microbatches {bad[0]} does not split --batch-size {args.batch_size}")
-    timing = measure.Timing(
-        steps=args.steps, windows=args.windows, warmup=2, max_windows=args.windows + 1
-    )
     cpu = announce_cpu()
     rows = []
-    for repeat in range(args.repeats):
-        for size in args.sizes:
-            spec = measure.RowSpec("tacmae", args.mask_ratio, args.dtype, size, args.batch_size)
-            for m in args.microbatches:
-                r = measure.row_in_subprocess(
-                    args.config, [f"train.microbatches={m}"], spec, timing, encode=False
-                )
-                row = {
-                    "repeat": repeat,
-                    "image_size": size,
-                    "microbatches": m,
-                    "peak_rss_mb": r["peak_rss_mb"],
-                    "train_images_per_s": r["train_images_per_s"],
-                    "compile_s": r["compile_s"],
-                    "loss_after_warmup": round(r["loss_after_warmup"], 6),
-                }
-                rows.append(row)
-                print("  ".join(f"{k} {v}" for k, v in row.items()), flush=True)
+    option, values = "train.microbatches", args.microbatches
+    for repeat, size, m, r in measure.override_rows(args, option, values, args.dtype):
+        row = {
+            "repeat": repeat,
+            "image_size": size,
+            "microbatches": m,
+            "peak_rss_mb": r["peak_rss_mb"],
+            "train_images_per_s": r["train_images_per_s"],
+            "compile_s": r["compile_s"],
+            "loss_after_warmup": round(r["loss_after_warmup"], 6),
+        }
+        rows.append(row)
+        print("  ".join(f"{k} {v}" for k, v in row.items()), flush=True)
     print("\n| size | microbatches | peak RSS MB (median) | train img/s (median) | compile s |")
     print("|---|---|---|---|---|")
     for size in args.sizes:

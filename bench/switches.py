@@ -36,11 +36,10 @@ MARK = "<!-- switches -->"
 def measure(switch: str, value: str, steps: int, config: str, ratio: float = 0.7) -> dict:
     """One row in this process: init seconds, compile seconds, steady-state images/s."""
     import jax
-    import jax.numpy as jnp
-    import numpy as np
 
     from tacmae_jax import config as config_lib
     from tacmae_jax import hardware
+    from tacmae_jax.benchmark import measure as bench_measure
     from tacmae_jax.models.tacmae import TacMAE
     from tacmae_jax.train import dispatch
     from tacmae_jax.train import jit as jit_lib
@@ -54,12 +53,8 @@ def measure(switch: str, value: str, steps: int, config: str, ratio: float = 0.7
     shape = (*cfg.data.image_size, cfg.data.channels)
     model = TacMAE.from_config(cfg.model, shape, cfg.data.synth.num_classes)
     tx = state_lib.make_optimizer(cfg.opt, cfg.train)
-    rng = np.random.default_rng(0)
     b = cfg.train.batch_size
-    batch = {
-        "image": jnp.asarray(rng.random((b, *shape), dtype=np.float32)),
-        "label": jnp.asarray(rng.integers(0, model.num_classes, b), jnp.int32),
-    }
+    batch = bench_measure.random_batch(model, b)
     with jit_lib.cpu_compile(cfg.train.cpu_compile):
         t0 = time.perf_counter()
         state = jax.block_until_ready(state_lib.create_state(model, tx, jax.random.key(0)))

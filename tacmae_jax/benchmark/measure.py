@@ -154,6 +154,18 @@ def _model_and_tx(cd, spec: RowSpec):
     return cfg, model, make_optimizer(cfg.opt, cfg.train)
 
 
+def random_batch(model, batch_size: int) -> dict:
+    """The benchmark's batch: uniform random images and labels of `model`'s shape (seed 0)."""
+    import jax.numpy as jnp
+    import numpy as np
+
+    rng = np.random.default_rng(0)
+    return {
+        "image": jnp.asarray(rng.random((batch_size, *model.image_shape), dtype=np.float32)),
+        "label": jnp.asarray(rng.integers(0, model.num_classes, batch_size), jnp.int32),
+    }
+
+
 def _peak_rss_mb() -> float:
     rss = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
     return rss / 1024.0 if sys.platform != "darwin" else rss / 2**20
@@ -164,8 +176,6 @@ def measure_row(cd, spec: RowSpec, timing: Timing, encode: bool = True) -> dict[
     steps; compile excluded), the encoder's (skipped, 0.0, when `encode` is False), compile and
     init seconds, peak RSS, XLA's FLOPs per step; each row names its CPU model and flags."""
     import jax
-    import jax.numpy as jnp
-    import numpy as np
 
     from tacmae_jax.models.tacmae import encode_features
     from tacmae_jax.train import dispatch
@@ -173,12 +183,8 @@ def measure_row(cd, spec: RowSpec, timing: Timing, encode: bool = True) -> dict[
     from tacmae_jax.train.step import make_train_step
 
     cfg, model, tx = _model_and_tx(cd, spec)
-    rng = np.random.default_rng(0)
+    batch = random_batch(model, spec.batch_size)
     b = spec.batch_size
-    batch = {
-        "image": jnp.asarray(rng.random((b, *model.image_shape), dtype=np.float32)),
-        "label": jnp.asarray(rng.integers(0, model.num_classes, b), jnp.int32),
-    }
     t0 = time.perf_counter()
     state = jax.block_until_ready(create_state(model, tx, jax.random.key(0)))
     init_s = time.perf_counter() - t0
@@ -267,6 +273,34 @@ def row_in_subprocess(
     if proc.returncode != 0:
         raise TacMAEError(f"benchmark row {spec} failed:\n{proc.stderr[-2000:]}")
     return {**json.loads(proc.stdout.strip().splitlines()[-1]), "cold_compile": True}
+
+
+def add_override_args(p, repeats: int, steps: int, windows: int) -> None:
+    """The options of a bench script that pairs settings of one config option over the
+    benchmark's rows (`override_rows`): config, sizes, mask ratio, batch, repeats, timing,
+    output file."""
+    p.add_argument("--config", default="configs/bench.py")
+    p.add_argument("--sizes", type=int, nargs="+", default=[224, 128], help="image sizes, px")
+    p.add_argument("--mask-ratio", type=float, default=0.7)
+    p.add_argument("--batch-size", type=int, default=32)
+    p.add_argument("--repeats", type=int, default=repeats, help="rows per size and setting")
+    p.add_argument("--steps", type=int, default=steps, help="train steps per timed window")
+    p.add_argument("--windows", type=int, default=windows, help="timed windows per row")
+    p.add_argument("--out", default=None, help="write the rows as JSON here")
+
+
+def override_rows(args, option: str, values: list, dtype: str = "float32", alternate=False):
+    """(repeat, image size, value, row) of `row_in_subprocess` (TacMAE, no encoder timing)
+    with `--set option=value` for each of `values`, per repeat and size of `args` (from
+    `add_override_args`); `alternate` reverses the order of the values on odd repeats."""
+    timing = Timing(steps=args.steps, windows=args.windows, warmup=2, max_windows=args.windows + 1)
+    for repeat in range(args.repeats):
+        for size in args.sizes:
+            spec = RowSpec("tacmae", args.mask_ratio, dtype, size, args.batch_size)
+            order = values[::-1] if alternate and repeat % 2 else values
+            for v in order:
+                row = row_in_subprocess(args.config, [f"{option}={v}"], spec, timing, encode=False)
+                yield repeat, size, v, row
 
 
 def row_main(payload: str) -> None:
