@@ -81,8 +81,9 @@ class ModelConfig:
     norm_pix_loss: bool = True  # per-patch normalised targets: texture, not the static background
     lambda_rec: float = 1.0  # weight of the masked reconstruction loss
     lambda_ce: float = 0.01  # weight of the head's cross-entropy
-    # float32 | bfloat16 (bf16 dot operands, f32 accumulation; params stay float32) | auto
-    # (bfloat16 where the CPU has AMX, or on an accelerator; else float32)
+    # float32 | bfloat16 (bf16 dot operands, f32 accumulation; params stay float32; on a CPU
+    # the activations between dots stay float32 too) | auto (bfloat16 where the CPU has AMX
+    # or AVX512-BF16, or on an accelerator; else float32)
     compute_dtype: str = "float32"
     pixel_mean: float = 0.5  # encoder input: (image - pixel_mean) / pixel_std
     pixel_std: float = 0.07  # about the std of background-subtracted frames (targets: image units)

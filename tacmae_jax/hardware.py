@@ -14,10 +14,6 @@ from pathlib import Path
 import jax
 
 BF16_FLAGS = ("amx_bf16", "avx512_bf16")  # /proc/cpuinfo flags of CPU bf16 matrix units
-# ... and of those whose bf16 step `compute_dtype = "auto"` takes: on AVX512-BF16 without
-# AMX (AMD Zen 5) the bf16 step ran at 0.88x [0.79, 0.99] of float32 at mask 0.7, and at
-# 0.90x / 0.92x at 0.1 / 0.9 (bench/RESULTS.md, "JAX against the PyTorch reference")
-BF16_AUTO_FLAGS = ("amx_bf16",)
 
 
 def parse_cpuinfo(text: str) -> tuple[str | None, set[str]]:
@@ -52,10 +48,6 @@ def cpu_flags() -> frozenset[str]:
         return frozenset()
 
 
-def _cpu_has_any(flags: tuple[str, ...]) -> bool:
-    return any(f in cpu_flags() for f in flags)
-
-
 def backend() -> str:
     """`jax.default_backend()` (one place for tests to patch)."""
     return jax.default_backend()
@@ -66,7 +58,7 @@ def bf16_matmul_units() -> bool:
     AVX512-BF16 (where XLA:CPU can run a bf16 x bf16 -> f32 dot at all)."""
     if backend() != "cpu":
         return True
-    return _cpu_has_any(BF16_FLAGS)
+    return any(f in cpu_flags() for f in BF16_FLAGS)
 
 
 def bf16_dots_run(batched: bool = False) -> bool:
@@ -79,14 +71,27 @@ def bf16_dots_run(batched: bool = False) -> bool:
     return not batched and bf16_matmul_units()
 
 
+def bf16_elementwise() -> bool:
+    """Whether the backend does elementwise arithmetic in bf16: any accelerator; not XLA:CPU,
+    which computes each bf16 elementwise op in f32 and rounds its result back to bf16 (two
+    converts an op, and a rounding after each). The bf16 step keeps its activations in f32
+    where this is False (`models.vit.activation_dtype`)."""
+    return backend() != "cpu"
+
+
 def resolve_compute_dtype(name: str) -> str:
-    """`auto` -> bfloat16 on an accelerator or a CPU with AMX (`BF16_AUTO_FLAGS`), else
-    float32; other names unchanged."""
+    """`auto` -> bfloat16 where `bf16_matmul_units()` (an accelerator, a CPU with AMX or
+    AVX512-BF16), else float32; other names unchanged.
+
+    On AVX512-BF16 without AMX (AMD Zen 5, config B, batch 32) the bf16 step ran at 1.39x /
+    1.20x / 1.23x of float32 at mask 0.1 / 0.7 / 0.9 (bench/bf16_step.py, one process, 10
+    rounds, every interval above 1) and at 1.16x [0.98, 1.38] / 1.26x [1.15, 1.37] / 1.28x
+    [1.06, 1.56] in the torch benchmark's fresh-process rows (bench/RESULTS.md, "JAX against
+    the PyTorch reference"). Before its f32 activations and chunked weight gradients it ran
+    at 0.88-0.92x there, and `auto` took AMX alone. The step on AMX is not measured."""
     if name != "auto":
         return name
-    if backend() != "cpu":
-        return "bfloat16"
-    return "bfloat16" if _cpu_has_any(BF16_AUTO_FLAGS) else "float32"
+    return "bfloat16" if bf16_matmul_units() else "float32"
 
 
 # -- the C allocator ------------------------------------------------------------------------

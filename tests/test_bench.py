@@ -326,3 +326,29 @@ def test_preempt_sweep_reads_each_ending_and_compares_without_times(bench_script
             [("stopped", True), ("lost", True), ("exit 139", True), ("unhandled", False),
              ("finished", True)]]
     assert [r["ending"] for r in pre.wrong(rows)] == ["lost", "exit 139", "unhandled"]
+
+
+def test_bf16_step_bench_summary_against_known_windows(bench_script):
+    b = bench_script("bf16_step")
+    times = {"float32": [2.0, 4.0], "bfloat16": [1.0, 2.0], "slow": [4.0, 8.0]}
+    rows = {r["form"]: r for r in b.summarise(times)}
+    assert rows["float32"]["speedup"] == pytest.approx(1.0)
+    assert rows["bfloat16"]["speedup"] == pytest.approx(2.0)  # 2x in both rounds
+    assert rows["bfloat16"]["lo"] == pytest.approx(2.0) and rows["slow"]["hi"] == pytest.approx(0.5)
+    assert rows["slow"]["median_s"] == pytest.approx(6.0)
+
+
+def test_bf16_step_bench_runs_every_form(bench_script, tmp_path, capsys):
+    # a real run on the tiny model: each form's step is compiled with its own choices (the
+    # script checks its lowering and exits otherwise) and timed
+    b = bench_script("bf16_step")
+    out = tmp_path / "bf16.json"
+    argv = ["--config", "configs/tiny.py", "--size", "32", "--ratios", "0.5", "--rounds", "2",
+            "--steps", "1", "--batch-size", "4", "--out", str(out)]  # fmt: skip
+    assert b.main(argv) == 0
+    text = capsys.readouterr().out
+    assert "float32: 0 chunked weight-gradient dots, 0 bf16 elementwise ops" in text
+    rows = json.loads(out.read_text())["rows"]
+    assert [r["form"] for r in rows] == list(b.FORMS)
+    assert all(len(r["windows_s"]) == 2 and r["median_s"] > 0 for r in rows)
+    assert "| 0.5 | bfloat16 |" in text

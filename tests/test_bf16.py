@@ -1,7 +1,8 @@
 """The bfloat16 step: bf16 dot operands with f32 accumulation in every Dense dot of the
 compiled step, forward and backward (checked on the lowering, which needs no bf16 hardware),
-attention's batched dots in f32 on the CPU, a step that runs (vmapped over replicas too) and
-whose losses follow the float32 step, and `compute_dtype = "auto"`."""
+the weight gradients as chunked contractions where bf16 dots run, attention's batched dots
+in f32 on the CPU, f32 activations between the dots on the CPU, a step that runs (vmapped
+over replicas too) and whose losses follow the float32 step, and `compute_dtype = "auto"`."""
 
 import re
 
@@ -11,7 +12,7 @@ import numpy as np
 import pytest
 
 from tacmae_jax import config, hardware
-from tacmae_jax.models import ops
+from tacmae_jax.models import ops, vit
 from tacmae_jax.models.tacmae import TacMAE
 from tacmae_jax.train import state as state_lib
 from tacmae_jax.train import step as step_lib
@@ -142,10 +143,10 @@ def test_auto_compute_dtype_follows_the_cpu(monkeypatch):
     if jax.default_backend() == "cpu":
         monkeypatch.setattr(hardware, "cpu_flags", lambda: frozenset({"avx2", "fma"}))
         assert hardware.resolve_compute_dtype("auto") == "float32"
-        # AVX512-BF16 without AMX (AMD Zen 5): the bf16 step runs, and at mask 0.7 is slower
+        # AVX512-BF16 without AMX (AMD Zen 5): the bf16 step is the faster (bench/bf16_step.py)
         flags = frozenset({"avx2", "avx512f", "avx512_bf16"})
         monkeypatch.setattr(hardware, "cpu_flags", lambda: flags)
-        assert hardware.resolve_compute_dtype("auto") == "float32"
+        assert hardware.resolve_compute_dtype("auto") == "bfloat16"
     assert hardware.resolve_compute_dtype("float32") == "float32"
     assert hardware.resolve_compute_dtype("bfloat16") == "bfloat16"
 
@@ -161,3 +162,79 @@ def test_bf16_weight_gradients_are_one_dot_over_the_batch(tiny_cfg):
     shapes = re.findall(r"= f32\[(\d+),(\d+),(\d+)\]\{[0-9,]*\} dot\(", text)
     per_example = [s for s in shapes if int(s[0]) == 8 and (int(s[1]), int(s[2])) in kernels]
     assert not per_example, per_example
+
+
+def _bf16_rounded(x: np.ndarray) -> np.ndarray:
+    return np.asarray(jnp.asarray(x, jnp.bfloat16).astype(jnp.float32), np.float64)
+
+
+@pytest.mark.parametrize("rows, chunk", [(2048, 64), (608, 32), (96, 32), (600, 8), (37, 0)])
+def test_row_chunk(rows, chunk):
+    assert ops._row_chunk(rows) == chunk
+
+
+@pytest.mark.parametrize("chunk", [0, 8, 32])
+def test_bf16_weight_gradient_matches_numpy(chunk):
+    """x^T g of the bf16-rounded operands, summed in float64 by NumPy, against the 2-D dot
+    and the chunked contraction (each bf16 product is exact in f32; only the f32 sums differ).
+    Where the CPU has no bf16 units the same dots run on the rounded values in f32."""
+    rng = np.random.default_rng(chunk)
+    x = rng.standard_normal((4, 24, 12)).astype(np.float32)  # leading axes: examples, tokens
+    g = rng.standard_normal((4, 24, 10)).astype(np.float32)
+    got = jax.jit(lambda a, b: ops._weight_grad(a, b, True, chunk))(x, g)
+    want = _bf16_rounded(x).reshape(-1, 12).T @ _bf16_rounded(g).reshape(-1, 10)
+    assert got.dtype == jnp.float32 and got.shape == (12, 10)
+    np.testing.assert_allclose(got, want, rtol=1e-5, atol=1e-5)
+
+
+def _dot_lines(text: str) -> list[str]:
+    return [line for line in text.splitlines() if "stablehlo.dot_general" in line]
+
+
+def test_bf16_weight_gradients_are_chunked_where_bf16_dots_run(tiny_cfg, monkeypatch):
+    """Where bf16 dots run (patched: lowering needs no bf16 unit), each Dense kernel's
+    gradient contracts chunks of token rows (two contracted axes, bf16 operands); without
+    bf16 units it stays one 2-D dot."""
+    _, model, tx = _setup(tiny_cfg, "bfloat16")
+    state = jax.eval_shape(lambda k: state_lib._create(model, tx, k), jax.random.key(0))
+
+    def lowered() -> str:
+        step = jax.jit(lambda s, b, k: step_lib.train_step(model, tx, s, b, k))
+        return step.lower(state, _batch(), jax.random.key(1)).as_text()
+
+    chunked = re.compile(r"contracting_dims = \[0, 1\] x \[0, 1\].*xbf16>, tensor<.*xbf16>\)")
+    monkeypatch.setattr(hardware, "bf16_matmul_units", lambda: True)
+    kernels = [x for x in jax.tree_util.tree_leaves(state.params) if len(x.shape) == 2]
+    assert len([d for d in _dot_lines(lowered()) if chunked.search(d)]) == len(kernels)
+    monkeypatch.setattr(hardware, "bf16_matmul_units", lambda: False)
+    assert not [d for d in _dot_lines(lowered()) if "contracting_dims = [0, 1]" in d]
+
+
+_ELEMENTWISE = re.compile(r"stablehlo\.(add|multiply|subtract|exponential|erf|maximum)\b.*")
+
+
+def _bf16_elementwise_ops(backend: str, monkeypatch) -> list[str]:
+    monkeypatch.setattr(hardware, "backend", lambda: backend)
+    model = TacMAE.from_config(
+        config.replace(
+            config.Config(), model={"patch_size": 4, "enc_depth": 1, "compute_dtype": "bfloat16"}
+        ).model,
+        SHAPE,
+        4,
+    )
+    params = jax.eval_shape(model.init, jax.random.key(0))
+    patches = jnp.zeros((2, model.num_patches, model.patch_dim))
+    text = jax.jit(lambda p, x: model.encoder.apply({"params": p}, x)).lower(
+        params["encoder"], patches
+    ).as_text()
+    return [m.group(0) for m in _ELEMENTWISE.finditer(text) if "bf16" in m.group(0)]
+
+
+def test_bf16_activations_are_f32_on_the_cpu_and_bf16_elsewhere(monkeypatch):
+    """XLA:CPU rounds after every bf16 elementwise op; on the CPU the bf16 encoder's adds,
+    GELU and LayerNorm work in f32, on an accelerator (patched) in bf16."""
+    assert vit.activation_dtype(jnp.float32) == jnp.float32
+    assert not _bf16_elementwise_ops("cpu", monkeypatch)
+    assert vit.activation_dtype(jnp.bfloat16) == jnp.float32
+    assert _bf16_elementwise_ops("gpu", monkeypatch)
+    assert vit.activation_dtype(jnp.bfloat16) == jnp.bfloat16

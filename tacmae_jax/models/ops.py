@@ -131,7 +131,8 @@ def get(name: str) -> Ops:
 # kernel fails at run time ("Unsupported element type for DotThunk::Execute: BF16 x BF16 =
 # F32"). Every dot does on a CPU without bf16 units; on one with AVX512-BF16 but no AMX
 # (AMD Zen 5), XLA 0.10.2 left attention's batched key-gradient dot to its own kernel (and
-# turns the 2-D weight gradients it cannot fuse into f32 dots itself). So where
+# turned the 2-D weight gradients it did not fuse into f32 dots itself: `_weight_grad` below
+# writes them so that it fuses them). So where
 # `hardware.bf16_dots_run` says no (every dot on a CPU without bf16 units, a dot with batch
 # axes on any CPU), the bf16-rounded operands go into an f32 dot: the same products and
 # f32 sums, at float32 speed. Attention's batched dots are 4% of the step's FLOPs at mask
@@ -152,6 +153,46 @@ def _dot(spec: str, a: jax.Array, b: jax.Array, bf16: bool) -> jax.Array:
     return jnp.einsum(spec, a, b, preferred_element_type=jnp.float32)
 
 
+# A weight gradient `x^T g` contracts the rows of x [M, K] and g [M, N]. As one 2-D dot with
+# both operands contracted on their leading axis, XLA:CPU 0.10.2 on an AVX512-BF16 CPU (AMD
+# Zen 5) took it out of its YNNPACK fusions and ran it as an f32 dot with converts around it;
+# the same sum split into chunks of rows, `cmk,cmn->kn` (two contracted axes), runs on the bf16
+# units. In the config-B train step (batch 32, bf16, Zen 5) that made the step 1.23x / 1.15x
+# / 1.17x faster at mask 0.1 / 0.7 / 0.9 (bench/bf16_step.py; bench/RESULTS.md, "The bf16
+# step on AVX512-BF16"); chunks of 32 or 128 rows were within 0.06 of 64. Not every M is a
+# multiple of 64 (the encoder's 19 visible tokens x 32 = 608 at mask 0.7), so the chunk is
+# the largest power of two from 8 to 64 that divides M (608: 32), else the 2-D dot; chunks
+# of 8 or 16 rows are not measured. CPU only: the evidence is XLA:CPU's.
+WEIGHT_GRAD_CHUNK = 64
+_MIN_CHUNK = 8  # below this the plain 2-D dot
+
+
+def _row_chunk(m: int) -> int:
+    c = WEIGHT_GRAD_CHUNK
+    while c >= _MIN_CHUNK and m % c:
+        c //= 2
+    return c if c >= _MIN_CHUNK else 0
+
+
+def weight_grads_chunked(bf16: bool) -> bool:
+    """Whether `_weight_grad` contracts chunks of rows by default: bf16 on a CPU with bf16
+    matrix units (see above)."""
+    return bf16 and hardware.backend() == "cpu" and hardware.bf16_matmul_units()
+
+
+def _weight_grad(x: jax.Array, g: jax.Array, bf16: bool, chunk: int | None = None) -> jax.Array:
+    """`x^T g` over every leading axis: x [..., K], g [..., N] -> f32 [K, N], as one 2-D dot,
+    or as a contraction over chunks of `chunk` rows (by default `_row_chunk` rows where
+    `weight_grads_chunked`)."""
+    x, g = x.reshape(-1, x.shape[-1]), g.reshape(-1, g.shape[-1])
+    if chunk is None:
+        chunk = _row_chunk(x.shape[0]) if weight_grads_chunked(bf16) else 0
+    if not chunk:
+        return _dot("mk,mn->kn", x, g, bf16)
+    x, g = x.reshape(-1, chunk, x.shape[-1]), g.reshape(-1, chunk, g.shape[-1])
+    return _dot("cmk,cmn->kn", x, g, bf16)
+
+
 def _grad_specs(spec: str) -> tuple[str, str, str]:
     ins, out = spec.split("->")
     a, b = ins.split(",")
@@ -161,8 +202,9 @@ def _grad_specs(spec: str) -> tuple[str, str, str]:
 @functools.partial(jax.custom_vjp, nondiff_argnums=(0, 3))
 def vjp_einsum(spec: str, a: jax.Array, b: jax.Array, bf16: bool = False) -> jax.Array:
     """`einsum(spec, a, b)` -> f32 whose gradients are einsums of the forward's form (no
-    transposed copy of an operand; a weight gradient `...k,...n->kn` as one 2-D contraction
-    over all rows), and with `bf16`, bf16 operands and f32 accumulation in all three dots.
+    transposed copy of an operand; a weight gradient `...k,...n->kn` as one contraction over
+    all rows, `_weight_grad`), and with `bf16`, bf16 operands and f32 accumulation in all
+    three dots.
 
     Every index of `spec` must appear in two of its three terms (a contraction, a batch or
     an output index), so that each gradient is an einsum of the same kind."""
@@ -177,8 +219,8 @@ def _vjp_einsum_bwd(spec, bf16, res, g):
     a, b = res
     sa, sb, so = _grad_specs(spec)
     da = _dot(f"{so},{sb}->{sa}", g, b, bf16)
-    if sb == "kn" and a.ndim > 2:  # a weight gradient: one contraction over every token row
-        db = _dot("mk,mn->kn", a.reshape(-1, a.shape[-1]), g.reshape(-1, g.shape[-1]), bf16)
+    if sb == "kn" and sa[-1:] == "k" and so[-1:] == "n" and sa[:-1] == so[:-1]:
+        db = _weight_grad(a, g, bf16)  # a weight gradient: one contraction over every row
     else:
         db = _dot(f"{sa},{so}->{sb}", a, g, bf16)
     return da.astype(a.dtype), db.astype(b.dtype)

@@ -2,8 +2,10 @@
 the decoder with mask tokens. Shapes: `[..., tokens, dim]`; any leading axes (none under
 `jax.vmap` of a per-example loss, a batch axis elsewhere).
 
-Precision: parameters are float32; `dtype` is the compute dtype of matmuls and activations.
-LayerNorm statistics and the softmax run in float32 whatever `dtype` is.
+Precision: parameters are float32; `dtype` is the compute dtype. With bfloat16, every dot
+takes bf16 operands and accumulates in f32 (`ops.matmul`, `ops.bf16_einsum`), and the
+activations between the dots are bf16 where the backend computes in bf16 and f32 on a CPU
+(`activation_dtype`). LayerNorm statistics and the softmax run in float32 whatever `dtype` is.
 """
 
 from __future__ import annotations
@@ -12,6 +14,7 @@ import flax.linen as nn
 import jax
 import jax.numpy as jnp
 
+from tacmae_jax import hardware
 from tacmae_jax.models import ops as ops_lib
 from tacmae_jax.patches import sincos_pos_embed_2d
 
@@ -22,10 +25,22 @@ MASK_TOKEN_INIT = nn.initializers.normal(0.02)
 LN_EPS = 1e-6
 
 
+def activation_dtype(dtype: Dtype) -> Dtype:
+    """The dtype of the activations between dots under compute dtype `dtype`: `dtype`, except
+    bfloat16 on a CPU, where it is float32. XLA:CPU has no bf16 arithmetic and computes each
+    bf16 elementwise op in f32 with a rounding to bf16 after it. In the config-B train step
+    (Zen 5) bf16 activations left the bf16 step at 0.97-1.02x of f32; in f32 they made it
+    1.07-1.11x faster than that (bench/bf16_step.py; bench/RESULTS.md, "The bf16 step on
+    AVX512-BF16"). The dots still take bf16 operands: each casts its own."""
+    if jnp.dtype(dtype) == jnp.bfloat16 and not hardware.bf16_elementwise():
+        return jnp.dtype(jnp.float32)
+    return jnp.dtype(dtype)
+
+
 class EinsumDense(nn.Module):
     """`nn.Dense`'s parameters (same names, order and init) through `ops.matmul`: gradients
     in the forward's form; with `bf16`, bf16 operands and f32 accumulation in every dot
-    (and a bfloat16 result)."""
+    (and a result in `activation_dtype(bfloat16)`)."""
 
     features: int
     bf16: bool = False
@@ -35,7 +50,7 @@ class EinsumDense(nn.Module):
         kernel = self.param("kernel", xavier, (x.shape[-1], self.features))
         bias = self.param("bias", nn.initializers.zeros, (self.features,))
         y = ops_lib.matmul(x, kernel, self.bf16) + bias
-        return y.astype(jnp.bfloat16 if self.bf16 else jnp.float32)
+        return y.astype(activation_dtype(jnp.bfloat16) if self.bf16 else jnp.float32)
 
 
 def dense(
@@ -65,14 +80,15 @@ class _Affine(nn.Module):
 
 
 class LayerNorm(nn.Module):
-    """LayerNorm (eps 1e-6) computed in float32, returned in the compute dtype."""
+    """LayerNorm (eps 1e-6) computed in float32, returned in `activation_dtype(dtype)`."""
 
     dtype: Dtype = jnp.float32
     ops: str = "fused"  # `model.ops`: see models/ops.py
 
     @nn.compact
     def __call__(self, x: jax.Array) -> jax.Array:
-        return _Affine(self.ops, name="ln")(x.astype(jnp.float32)).astype(self.dtype)
+        act = activation_dtype(self.dtype)
+        return _Affine(self.ops, name="ln")(x.astype(jnp.float32)).astype(act)
 
 
 class Attention(nn.Module):
@@ -86,12 +102,13 @@ class Attention(nn.Module):
 
     @nn.compact
     def __call__(self, x: jax.Array, keep: jax.Array | None = None) -> jax.Array:
+        act = activation_dtype(self.dtype)
         head_dim = self.dim // self.heads
         qkv = dense(3 * self.dim, self.dtype, "qkv", self.ops)(x)
         # split (its gradient is one concatenate), not index (three pads and a sum)
         split = jnp.split(qkv, 3, axis=-1)
         q, k, v = (t.reshape(*x.shape[:-1], self.heads, head_dim) for t in split)
-        q = q * jnp.asarray(head_dim**-0.5, self.dtype)
+        q = q * jnp.asarray(head_dim**-0.5, act)
         bf16 = jnp.dtype(self.dtype) == jnp.bfloat16
         if bf16:
             logits = ops_lib.bf16_einsum("...qhd,...khd->...hqk", q, k)
@@ -100,9 +117,9 @@ class Attention(nn.Module):
         if keep is not None:  # a hidden key gets weight exactly 0 (exp underflows)
             hidden = jnp.finfo(jnp.float32).min
             logits = jnp.where(keep[..., None, None, :], logits, hidden)
-        weights = ops_lib.get(self.ops).softmax(logits).astype(self.dtype)
+        weights = ops_lib.get(self.ops).softmax(logits).astype(act)
         if bf16:
-            out = ops_lib.bf16_einsum("...hqk,...khd->...qhd", weights, v).astype(self.dtype)
+            out = ops_lib.bf16_einsum("...hqk,...khd->...qhd", weights, v).astype(act)
         else:
             out = jnp.einsum("...hqk,...khd->...qhd", weights, v)
         out = out.reshape(*x.shape[:-1], self.dim)
@@ -188,13 +205,14 @@ class Encoder(nn.Module):
         ids_keep: jax.Array | None = None,
         keep: jax.Array | None = None,
     ) -> jax.Array:
-        pos = jnp.asarray(sincos_pos_embed_2d(self.dim, self.grid_hw), self.dtype)
+        act = activation_dtype(self.dtype)
+        pos = jnp.asarray(sincos_pos_embed_2d(self.dim, self.grid_hw), act)
         pos = jnp.broadcast_to(pos, (*patches.shape[:-1], self.dim))
         if ids_keep is not None:  # mask the inputs first: embed only the visible patches
             patches, pos = gather_tokens(patches, ids_keep), gather_tokens(pos, ids_keep)
         if keep is not None:  # hidden pixels never enter (not even as 0 x inf in attention)
             patches = jnp.where(keep[..., None], patches, 0)
-        x = dense(self.dim, self.dtype, "patch_embed", self.ops)(patches.astype(self.dtype)) + pos
+        x = dense(self.dim, self.dtype, "patch_embed", self.ops)(patches.astype(act)) + pos
         for i in range(self.depth):
             x = self._block(i)(x, keep)
         return LayerNorm(self.dtype, self.ops, name="norm")(x)
@@ -222,14 +240,13 @@ class Decoder(nn.Module):
 
     @nn.compact
     def __call__(self, latents: jax.Array, ids_restore: jax.Array) -> jax.Array:
+        act = activation_dtype(self.dtype)
         x = dense(self.dim, self.dtype, "embed", self.ops)(latents)
         n = ids_restore.shape[-1]
         mask_token = self.param("mask_token", MASK_TOKEN_INIT, (self.dim,))
-        fill = jnp.broadcast_to(
-            mask_token.astype(self.dtype), (*x.shape[:-2], n - x.shape[-2], self.dim)
-        )
+        fill = jnp.broadcast_to(mask_token.astype(act), (*x.shape[:-2], n - x.shape[-2], self.dim))
         x = gather_tokens(jnp.concatenate([x, fill], axis=-2), ids_restore)
-        x = x + jnp.asarray(sincos_pos_embed_2d(self.dim, self.grid_hw), self.dtype)
+        x = x + jnp.asarray(sincos_pos_embed_2d(self.dim, self.grid_hw), act)
         for i in range(self.depth):
             x = self._block(i)(x)
         x = LayerNorm(self.dtype, self.ops, name="norm")(x)
@@ -252,7 +269,8 @@ class Head(nn.Module):
 
     @nn.compact
     def __call__(self, latents: jax.Array, keep: jax.Array | None = None) -> jax.Array:
-        pooled = masked_mean(latents, keep).astype(self.dtype)
+        act = activation_dtype(self.dtype)
+        pooled = masked_mean(latents, keep).astype(act)
         h = nn.relu(dense(self.hidden, self.dtype, "fc1", self.ops)(pooled))
         logits = dense(self.num_classes, self.dtype, "fc2", self.ops)(h).astype(jnp.float32)
         return nn.relu(logits) if self.final_relu else logits
