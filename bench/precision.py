@@ -21,6 +21,7 @@ import tempfile
 from pathlib import Path
 
 from tacmae_jax import config as config_lib
+from tacmae_jax.benchmark.machine import announce_cpu
 from tacmae_jax.evaluation.protocol import probe_run
 from tacmae_jax.train import loop
 
@@ -36,23 +37,24 @@ def run_one(cfg, data: str, workdir: Path) -> dict:
         "rec_final": statistics.mean(r["rec"] for r in tail),
         "loss_final": statistics.mean(r["loss"] for r in tail),
         "zero_shot": probe["zero_shot"],
-        "probe": probe["finetune"],
+        "probe": probe["probe"],
+        "adequate": probe["adequate"],
         "rec_curve": [(r["step"], r["rec"]) for r in rows],
     }
 
 
 def summarize(results: dict) -> str:
     lines = [
-        "| dtype | seed | rec loss (end) | zero-shot | linear probe |",
-        "|---|---|---|---|---|",
+        "| dtype | seed | rec loss (end) | zero-shot | linear probe | adequate test |",
+        "|---|---|---|---|---|---|",
     ]
     for dtype, per_seed in results.items():
         for seed, r in per_seed.items():
             lines.append(
                 f"| {dtype} | {seed} | {r['rec_final']:.4f} | {100 * r['zero_shot']:.1f}% "
-                f"| {100 * r['probe']:.1f}% |"
+                f"| {100 * r['probe']:.1f}% | {100 * r['adequate']:.1f}% |"
             )
-    keys = ("rec_final", "zero_shot", "probe")
+    keys = ("rec_final", "zero_shot", "probe", "adequate")
     mean = {
         d: {k: statistics.mean(r[k] for r in s.values()) for k in keys} for d, s in results.items()
     }
@@ -62,7 +64,8 @@ def summarize(results: dict) -> str:
         f"Mean over seeds: rec loss bf16/f32 = {b['rec_final'] / f['rec_final']:.4f} "
         f"({100 * (b['rec_final'] / f['rec_final'] - 1):+.2f}%), zero-shot "
         f"{100 * (b['zero_shot'] - f['zero_shot']):+.1f} points, probe "
-        f"{100 * (b['probe'] - f['probe']):+.1f} points."
+        f"{100 * (b['probe'] - f['probe']):+.1f} points, adequate test "
+        f"{100 * (b['adequate'] - f['adequate']):+.1f} points."
     )
     return "\n".join(lines) + "\n"
 
@@ -75,6 +78,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE")
     p.add_argument("--out", default="bench/results")
     args = p.parse_args(argv)
+    cpu = announce_cpu()
     results: dict = {}
     with tempfile.TemporaryDirectory(prefix="tacmae-precision-") as tmp:
         for dtype in ("float32", "bfloat16"):
@@ -94,7 +98,7 @@ def main(argv: list[str] | None = None) -> int:
     out.mkdir(parents=True, exist_ok=True)
     stem = f"precision-{datetime.date.today().isoformat()}-{socket.gethostname()}"
     command = " ".join(["python bench/precision.py", *(argv if argv is not None else sys.argv[1:])])
-    payload = {"command": command, "config": args.config, "results": results}
+    payload = {"command": command, "config": args.config, "cpu": cpu, "results": results}
     (out / f"{stem}.json").write_text(json.dumps(payload, indent=1))
     (out / f"{stem}.md").write_text(f"`{command}`\n\n{table}")
     return 0

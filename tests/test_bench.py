@@ -352,3 +352,17 @@ def test_bf16_step_bench_runs_every_form(bench_script, tmp_path, capsys):
     assert [r["form"] for r in rows] == list(b.FORMS)
     assert all(len(r["windows_s"]) == 2 and r["median_s"] > 0 for r in rows)
     assert "| 0.5 | bfloat16 |" in text
+
+
+def test_precision_bench_summary_of_known_runs(bench_script):
+    prec = bench_script("precision")
+    run = lambda rec, zs, lp, ad: {"rec_final": rec, "zero_shot": zs, "probe": lp, "adequate": ad}  # noqa: E731
+    results = {
+        "float32": {0: run(0.80, 0.20, 0.30, 0.80), 1: run(0.90, 0.30, 0.40, 0.90)},
+        "bfloat16": {0: run(0.90, 0.25, 0.30, 0.80), 1: run(0.80, 0.25, 0.40, 0.80)},
+    }
+    text = prec.summarize(results)
+    assert "| bfloat16 | 1 | 0.8000 | 25.0% | 40.0% | 80.0% |" in text
+    # means: rec 0.85 against 0.85, zero-shot 25 against 25, probe 35 against 35, adequate 80 / 85
+    assert "rec loss bf16/f32 = 1.0000 (+0.00%), zero-shot +0.0 points, probe +0.0 points, " \
+        "adequate test -5.0 points." in text
