@@ -1,5 +1,6 @@
 """What the machine can do: its usable cores, and what its matrix units can do, for
-`model.compute_dtype = "auto"`; and how the process's C allocator treats XLA:CPU's
+`model.compute_dtype = "auto"`; the CPU's kind as benchmark rows and experiment reports name
+it (`cpu_info`, `machine_key`); and how the process's C allocator treats XLA:CPU's
 per-execution buffers (`reuse_freed_memory`)."""
 
 from __future__ import annotations
@@ -8,8 +9,10 @@ import ctypes
 import functools
 import os
 import platform
+import subprocess
 import sys
 from pathlib import Path
+from typing import Any
 
 import jax
 
@@ -92,6 +95,61 @@ def resolve_compute_dtype(name: str) -> str:
     if name != "auto":
         return name
     return "bfloat16" if bf16_matmul_units() else "float32"
+
+
+# -- the CPU's kind (benchmark rows and the experiment report name it) ----------------------
+
+ISA_FLAGS = ("avx2", "avx512f", "avx512_bf16", "amx_bf16")
+
+
+def cpu_info(cpuinfo_path: str = "/proc/cpuinfo") -> dict[str, Any]:
+    """{"cpu": model name, "isa": the ISA_FLAGS present, in that order, and "cpu_family",
+    "cpu_model" where the text gives them}."""
+    text = ""
+    try:
+        with open(cpuinfo_path) as f:
+            text = f.read()
+    except OSError:
+        pass
+    model, flags = parse_cpuinfo(text)
+    generation = cpu_generation(text)
+    if model is None or not flags:
+        try:
+            out = subprocess.run(["lscpu"], capture_output=True, text=True, timeout=10).stdout
+            m2, f2 = parse_cpuinfo(out)
+            model, flags = model or m2, flags or f2
+            generation = generation or cpu_generation(out)
+        except (OSError, subprocess.SubprocessError):
+            pass
+    return {"cpu": model or platform.processor() or "unknown", "isa": isa_of(flags), **generation}
+
+
+def cpu_generation(text: str) -> dict[str, int]:
+    """{"cpu_family", "cpu_model"} of the first processor in a /proc/cpuinfo or `lscpu` text,
+    where both are given: a virtual machine's model name can be as vague as "AMD EPYC", which
+    covers Zen 1 to Zen 4, and the step's speed against torch differs between them."""
+    out: dict[str, int] = {}
+    for line in text.splitlines():
+        key, _, value = line.partition(":")
+        name = {"cpu family": "cpu_family", "model": "cpu_model"}.get(key.strip().lower())
+        if name and name not in out and value.strip().isdigit():
+            out[name] = int(value)
+    return out if len(out) == 2 else {}
+
+
+def isa_of(flags: set[str]) -> list[str]:
+    return [f for f in ISA_FLAGS if f in flags]
+
+
+def machine_key(machine: dict[str, Any]) -> str:
+    """The machine kind a results table is kept for: CPU model (with its family and model
+    numbers where they were recorded) + relevant flags."""
+    isa = "+".join(machine.get("isa") or []) or "no-avx2"
+    gen = ""
+    if "cpu_family" in machine and "cpu_model" in machine:
+        gen = f" (family {machine['cpu_family']} model {machine['cpu_model']})"
+    return f"{machine.get('cpu', 'unknown')}{gen} [{isa}]"
+
 
 
 # -- the C allocator ------------------------------------------------------------------------

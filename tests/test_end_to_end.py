@@ -128,6 +128,12 @@ def test_tiny_experiment_end_to_end_and_resume(
         assert c["verdict"] in ("holds", "reversed", "unresolved") and c["lo"] <= c["hi"]
     report = (work / "report.md").read_text()
     assert "Table I" in report and "Table II" in report and "Mask-ratio sweep" in report
+    # the machine of the invocation, recorded when it ran: CPU kind, flags and compute dtype
+    from tacmae_jax.hardware import cpu_info, machine_key
+
+    machines = json.loads((work / "timing.json").read_text())["_machines"]
+    assert len(machines) == 1 and machine_key(cpu_info()) in machines[0]
+    assert machines[0].endswith("compute float32") and f"Machine: {machines[0]}." in report
     assert "ceiling: ViT trained on partial contact" in report and "training share" in report
     assert "| TacMAE | contact |" in report and "does not hold" not in report
     # every job with a head has its training curve, read back from each seed's metrics.jsonl

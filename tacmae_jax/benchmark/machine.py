@@ -3,7 +3,7 @@
 - `cpu_info()`: the CPU model, its family and model numbers, and the ISA flags that decide
   the matmul paths (avx2, avx512f, avx512_bf16, amx_bf16), from /proc/cpuinfo (or `lscpu`);
   `machine_key` names a machine kind by them, so results of different kinds are never mixed
-  in one table.
+  in one table (both defined in `tacmae_jax.hardware`).
 - `CpuMeter`: the CPU share other processes took during a timed window (from /proc/stat).
 """
 
@@ -12,14 +12,18 @@ from __future__ import annotations
 import os
 import platform
 import socket
-import subprocess
 import time
 from typing import Any
 
 from tacmae_jax import hardware
-from tacmae_jax.hardware import parse_cpuinfo
 
-ISA_FLAGS = ("avx2", "avx512f", "avx512_bf16", "amx_bf16")
+# the CPU's kind, now in `hardware` (the experiment report names it too); kept importable here
+from tacmae_jax.hardware import ISA_FLAGS as ISA_FLAGS
+from tacmae_jax.hardware import cpu_generation as cpu_generation
+from tacmae_jax.hardware import cpu_info as cpu_info
+from tacmae_jax.hardware import isa_of as isa_of
+from tacmae_jax.hardware import machine_key as machine_key
+from tacmae_jax.hardware import parse_cpuinfo as parse_cpuinfo
 
 
 def announce_cpu() -> dict[str, Any]:
@@ -29,55 +33,6 @@ def announce_cpu() -> dict[str, Any]:
     print(f"cpu: {cpu.get('cpu')} family {cpu.get('cpu_family')} model {cpu.get('cpu_model')}")
     print(f"isa: {', '.join(cpu.get('isa', [])) or '-'}", flush=True)
     return cpu
-
-
-def cpu_info(cpuinfo_path: str = "/proc/cpuinfo") -> dict[str, Any]:
-    """{"cpu": model name, "isa": the ISA_FLAGS present, in that order, and "cpu_family",
-    "cpu_model" where the text gives them}."""
-    text = ""
-    try:
-        with open(cpuinfo_path) as f:
-            text = f.read()
-    except OSError:
-        pass
-    model, flags = parse_cpuinfo(text)
-    generation = cpu_generation(text)
-    if model is None or not flags:
-        try:
-            out = subprocess.run(["lscpu"], capture_output=True, text=True, timeout=10).stdout
-            m2, f2 = parse_cpuinfo(out)
-            model, flags = model or m2, flags or f2
-            generation = generation or cpu_generation(out)
-        except (OSError, subprocess.SubprocessError):
-            pass
-    return {"cpu": model or platform.processor() or "unknown", "isa": isa_of(flags), **generation}
-
-
-def cpu_generation(text: str) -> dict[str, int]:
-    """{"cpu_family", "cpu_model"} of the first processor in a /proc/cpuinfo or `lscpu` text,
-    where both are given: a virtual machine's model name can be as vague as "AMD EPYC", which
-    covers Zen 1 to Zen 4, and the step's speed against torch differs between them."""
-    out: dict[str, int] = {}
-    for line in text.splitlines():
-        key, _, value = line.partition(":")
-        name = {"cpu family": "cpu_family", "model": "cpu_model"}.get(key.strip().lower())
-        if name and name not in out and value.strip().isdigit():
-            out[name] = int(value)
-    return out if len(out) == 2 else {}
-
-
-def isa_of(flags: set[str]) -> list[str]:
-    return [f for f in ISA_FLAGS if f in flags]
-
-
-def machine_key(machine: dict[str, Any]) -> str:
-    """The machine kind a results table is kept for: CPU model (with its family and model
-    numbers where they were recorded) + relevant flags."""
-    isa = "+".join(machine.get("isa") or []) or "no-avx2"
-    gen = ""
-    if "cpu_family" in machine and "cpu_model" in machine:
-        gen = f" (family {machine['cpu_family']} model {machine['cpu_model']})"
-    return f"{machine.get('cpu', 'unknown')}{gen} [{isa}]"
 
 
 def machine_info() -> dict[str, Any]:

@@ -266,6 +266,7 @@ def _run_experiment(
     figures = report.make_figures(cfg, workdir, done, ds, evdata)
     # wall time over every invocation, so a resumed experiment reports its whole cost
     timing["_invocations"] = [*timing.get("_invocations", []), time.perf_counter() - t_start]
+    timing["_machines"] = [*timing.get("_machines", []), report.machine_line(cfg)]
     fs.write_json(timeline_file, timing)
     return _write_results(cfg, workdir, done, ds, path, timing, figures, transfer_res)
 
@@ -327,7 +328,14 @@ def _write_results(cfg, workdir, done, ds, path, timing, figures, transfer_res) 
     """results.json and report.md from the finished jobs `done` and the `timing` record."""
     jobs_timing = {k: v for k, v in timing.items() if not k.startswith("_")}
     results = report.summarize(
-        cfg, done, ds, path, jobs_timing, sum(timing["_invocations"]), workdir=workdir
+        cfg,
+        done,
+        ds,
+        path,
+        jobs_timing,
+        sum(timing["_invocations"]),
+        workdir=workdir,
+        machines=timing.get("_machines"),
     )
     results["invocations"] = len(timing["_invocations"])
     results["figures"] = figures

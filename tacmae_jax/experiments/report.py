@@ -339,9 +339,11 @@ def summarize(
     timing: dict,
     seconds: float,
     workdir: Path | None = None,
+    machines: list[str] | None = None,
 ) -> dict:
     """results.json's content from the finished jobs `done` (their `result.json`); `workdir`
-    (the experiment folder) finds each seed's metrics where the folder has moved."""
+    (the experiment folder) finds each seed's metrics where the folder has moved; `machines`
+    the `machine_line` of each invocation that ran jobs (this host's where not recorded)."""
     from tacmae_jax.experiments.paper import paper_numbers
 
     done = upgrade(done)  # jobs' result.json from before the probe's rename too
@@ -410,9 +412,22 @@ def summarize(
         "seconds": seconds,
         "job_seconds": timing,
         "train_share": trained / seconds if seconds else None,
-        "machine": f"{platform.machine()}, {hardware.usable_cores()} cores, jax {jax.__version__}",
+        "machine": "; ".join(dict.fromkeys(machines)) if machines else machine_line(cfg),
         "settings": _settings(cfg),
     }
+
+
+def machine_line(cfg: Config) -> str:
+    """This host as the report names it: the CPU kind (model name, family and model numbers,
+    matmul flags, `hardware.machine_key`), usable cores, jax, and the compute dtype
+    `model.compute_dtype` resolves to here (`auto` follows the CPU). Accuracies differ in
+    their last digits between CPU kinds, so a run says which one it ran on."""
+    dtype = hardware.resolve_compute_dtype(cfg.model.compute_dtype)
+    return (
+        f"{platform.machine()} {hardware.machine_key(hardware.cpu_info())}, "
+        f"{hardware.usable_cores()} cores, "
+        f"jax {jax.__version__}, compute {dtype}"
+    )
 
 
 def _settings(cfg: Config) -> dict:
