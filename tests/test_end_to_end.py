@@ -80,7 +80,7 @@ def test_experiment_rejects_unknown_variant(tmp_path, configs_dir, capsys):
 
 
 def test_tiny_experiment_end_to_end_and_resume(
-    tmp_path, configs_dir, tiny_data, capsys, bench_script
+    tmp_path, configs_dir, tiny_data, capsys, bench_script, monkeypatch
 ):
     work = tmp_path / "exp"
     argv = [
@@ -241,6 +241,21 @@ def test_tiny_experiment_end_to_end_and_resume(
     assert "cao" not in json.loads((work / "results.json").read_text())["rows"]
     assert cli.main(argv + ["--only", "cao"]) == 0
     assert (work / "runs" / "tacmae" / "result.json").read_text() == keep
+    # the invocation that redid cao names its machine too; --report-only named none; one
+    # stopped in its first job has named its machine before it (the job may resume elsewhere)
+    assert len(json.loads((work / "timing.json").read_text())["_machines"]) == 2
+    from tacmae_jax.errors import PREEMPTED_EXIT, Preempted
+    from tacmae_jax.experiments import experiment as experiment_lib
+
+    def stopped(*args, **kwargs):
+        raise Preempted("stopped in the job")
+
+    (work / "runs" / "cao" / "result.json").unlink()
+    with monkeypatch.context() as m:
+        m.setattr(experiment_lib, "run_job", stopped)
+        assert cli.main(argv + ["--only", "cao"]) == PREEMPTED_EXIT
+    assert len(json.loads((work / "timing.json").read_text())["_machines"]) == 3
+    assert cli.main(argv + ["--only", "cao"]) == 0
     assert (work / "runs" / "cao" / "result.json").is_file()
     # the finished jobs were trained on tiny_data: a data set with one frame fewer is refused
     other = tmp_path / "other"

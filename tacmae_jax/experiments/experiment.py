@@ -232,6 +232,17 @@ def _run_experiment(
     done: dict[str, dict] = {}
     timeline_file = workdir / "timing.json"
     timing = fs.read_cached_json(timeline_file, "timing starts again") or {}
+    noted = False
+
+    def note_machine() -> None:
+        # this invocation's host, recorded before it computes anything for the report, so a
+        # run stopped and resumed elsewhere names both machines
+        nonlocal noted
+        if not noted:
+            timing["_machines"] = [*timing.get("_machines", []), report.machine_line(cfg)]
+            fs.write_json(timeline_file, timing)
+            noted = True
+
     bar = tqdm(jobs, desc="experiment", unit="job", disable=not progress, dynamic_ncols=True)
     for job in bar:
         preemption.check()
@@ -242,6 +253,7 @@ def _run_experiment(
             done[job.name] = finished
             continue
         main_tuning = (done.get("tacmae") or {}).get("tuning")
+        note_machine()
         done[job.name] = run_job(
             job,
             ds,
@@ -262,11 +274,11 @@ def _run_experiment(
     if cfg.experiment.transfer:  # the object study, from this experiment's encoders and CNNs
         from tacmae_jax.experiments import transfer
 
+        note_machine()
         transfer_res = transfer.run_transfer(workdir, workdir / "transfer", progress=progress)
     figures = report.make_figures(cfg, workdir, done, ds, evdata)
     # wall time over every invocation, so a resumed experiment reports its whole cost
     timing["_invocations"] = [*timing.get("_invocations", []), time.perf_counter() - t_start]
-    timing["_machines"] = [*timing.get("_machines", []), report.machine_line(cfg)]
     fs.write_json(timeline_file, timing)
     return _write_results(cfg, workdir, done, ds, path, timing, figures, transfer_res)
 

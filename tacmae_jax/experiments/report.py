@@ -343,7 +343,8 @@ def summarize(
 ) -> dict:
     """results.json's content from the finished jobs `done` (their `result.json`); `workdir`
     (the experiment folder) finds each seed's metrics where the folder has moved; `machines`
-    the `machine_line` of each invocation that ran jobs (this host's where not recorded)."""
+    the `machine_line` of each invocation that ran jobs or the transfer study, stopped ones
+    included (this host's where none is recorded)."""
     from tacmae_jax.experiments.paper import paper_numbers
 
     done = upgrade(done)  # jobs' result.json from before the probe's rename too
