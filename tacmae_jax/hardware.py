@@ -151,7 +151,6 @@ def machine_key(machine: dict[str, Any]) -> str:
     return f"{machine.get('cpu', 'unknown')}{gen} [{isa}]"
 
 
-
 # -- the C allocator ------------------------------------------------------------------------
 # XLA:CPU allocates each execution's temporaries as one buffer (498 MB for a train step of
 # configs/bench.py at mask 0.1) with posix_memalign from the worker thread that runs it.

@@ -161,8 +161,11 @@ def _dot(spec: str, a: jax.Array, b: jax.Array, bf16: bool) -> jax.Array:
 # / 1.17x faster at mask 0.1 / 0.7 / 0.9 (bench/bf16_step.py; bench/RESULTS.md, "The bf16
 # step on AVX512-BF16"); chunks of 32 or 128 rows were within 0.06 of 64. Not every M is a
 # multiple of 64 (the encoder's 19 visible tokens x 32 = 608 at mask 0.7), so the chunk is
-# the largest power of two from 8 to 64 that divides M (608: 32), else the 2-D dot; chunks
-# of 8 or 16 rows are not measured. CPU only: the evidence is XLA:CPU's.
+# the largest power of two from 8 to 64 that divides M (608: 32), else the 2-D dot (so with
+# `train.microbatches=8`, 76 encoder rows a microbatch, the 2-D dot); chunks of 8 or 16 rows
+# are not measured. CPU only: the evidence is XLA:CPU's. On AMX too: issue 16 measured the
+# chunked form of `x^T g` alone on an AMX Xeon at 315-783 GFLOP/s against 106-155 for the
+# 2-D dot (c = 32 ... 256); the whole step with chunks is not measured on AMX.
 WEIGHT_GRAD_CHUNK = 64
 _MIN_CHUNK = 8  # below this the plain 2-D dot
 
