@@ -3,6 +3,7 @@ bf16 step's two CPU-specific choices buys.
 
     python bench/bf16_step.py                               # config B, mask 0.1 0.7 0.9
     python bench/bf16_step.py --ratios 0.7 --rounds 20 --out bench/results/bf16-step.json
+    python bench/bf16_step.py --ratios 0.7 --forms bfloat16   # is bf16 the faster here?
 
 The forms (`model.compute_dtype`, with the two choices set at trace time):
 
@@ -124,16 +125,23 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--batch-size", type=int, default=32)
     p.add_argument("--rounds", type=int, default=10, help="windows per form")
     p.add_argument("--steps", type=int, default=5, help="steps per window")
+    p.add_argument("--forms", nargs="+", default=list(FORMS), metavar="FORM",
+                   help="the forms to time (float32 always: the base of the ratios); "
+                        "default all")  # fmt: skip
     p.add_argument("--out", default=None, help="write the windows and the table as JSON here")
     args = p.parse_args(argv)
+    unknown = [f for f in args.forms if f not in FORMS]
+    if unknown:
+        p.error(f"--forms: '{unknown[0]}' is not one of: {', '.join(FORMS)}")
+    forms = [f for f in FORMS if f == "float32" or f in args.forms]
     cpu = announce_cpu()
     results, table = [], [
         "| mask | form | ms a step (median) | speed-up over float32 [95% interval] |",
         "|---|---|---|---|",
     ]
     for ratio in args.ratios:
-        runs = {f: compile_form(args.config, ratio, args.size, args.batch_size, f) for f in FORMS}
-        times: dict[str, list[float]] = {f: [] for f in FORMS}
+        runs = {f: compile_form(args.config, ratio, args.size, args.batch_size, f) for f in forms}
+        times: dict[str, list[float]] = {f: [] for f in forms}
         for _ in range(args.rounds):
             for f, run in runs.items():
                 times[f].append(window(run, args.steps))
@@ -142,7 +150,7 @@ def main(argv: list[str] | None = None) -> int:
             table.append(f"| {ratio:.1f} | {s['form']} | {1e3 * s['median_s']:.1f} | "
                          f"{s['speedup']:.2f}x [{s['lo']:.2f}, {s['hi']:.2f}] |")  # fmt: skip
             results.append({"mask_ratio": ratio, **s, "windows_s": times[s["form"]]})
-        print("\n".join(table[-len(FORMS):]), flush=True)
+        print("\n".join(table[-len(forms):]), flush=True)
     print("\n" + "\n".join(table))
     if args.out:
         command = " ".join(["python bench/bf16_step.py", *(sys.argv[1:] if argv is None else argv)])

@@ -338,20 +338,25 @@ def test_bf16_step_bench_summary_against_known_windows(bench_script):
     assert rows["slow"]["median_s"] == pytest.approx(6.0)
 
 
-def test_bf16_step_bench_runs_every_form(bench_script, tmp_path, capsys):
+def test_bf16_step_bench_runs_its_forms(bench_script, tmp_path, capsys):
     # a real run on the tiny model: each form's step is compiled with its own choices (the
-    # script checks its lowering and exits otherwise) and timed
+    # script checks its lowering and exits otherwise) and timed; float32 is always the base.
+    # Three of the four forms (the fourth only combines the two choices the others make)
     b = bench_script("bf16_step")
     out = tmp_path / "bf16.json"
+    forms = ["bf16, bf16 activations, 2-D weight gradients", "bfloat16"]
     argv = ["--config", "configs/tiny.py", "--size", "32", "--ratios", "0.5", "--rounds", "2",
-            "--steps", "1", "--batch-size", "4", "--out", str(out)]  # fmt: skip
+            "--steps", "1", "--batch-size", "4", "--out", str(out), "--forms", *forms]  # fmt: skip
     assert b.main(argv) == 0
     text = capsys.readouterr().out
     assert "float32: 0 chunked weight-gradient dots, 0 bf16 elementwise ops" in text
     rows = json.loads(out.read_text())["rows"]
-    assert [r["form"] for r in rows] == list(b.FORMS)
+    assert [r["form"] for r in rows] == ["float32", *forms]
     assert all(len(r["windows_s"]) == 2 and r["median_s"] > 0 for r in rows)
     assert "| 0.5 | bfloat16 |" in text
+    with pytest.raises(SystemExit):
+        b.main(["--forms", "bf17"])
+    assert "--forms: 'bf17' is not one of: float32, " in capsys.readouterr().err
 
 
 def test_precision_bench_summary_of_known_runs(bench_script):

@@ -239,24 +239,22 @@ def test_tiny_experiment_end_to_end_and_resume(
     err = capsys.readouterr().err.strip()
     assert "leaves out the jobs that have not finished (cao)" in err, err
     assert "cao" not in json.loads((work / "results.json").read_text())["rows"]
-    assert cli.main(argv + ["--only", "cao"]) == 0
-    assert (work / "runs" / "tacmae" / "result.json").read_text() == keep
-    # the invocation that redid cao names its machine too; --report-only named none; one
-    # stopped in its first job has named its machine before it (the job may resume elsewhere)
-    assert len(json.loads((work / "timing.json").read_text())["_machines"]) == 2
+    # an invocation stopped in its first job has named its machine before it (the job may
+    # resume on another host); --report-only named none
     from tacmae_jax.errors import PREEMPTED_EXIT, Preempted
     from tacmae_jax.experiments import experiment as experiment_lib
 
     def stopped(*args, **kwargs):
         raise Preempted("stopped in the job")
 
-    (work / "runs" / "cao" / "result.json").unlink()
     with monkeypatch.context() as m:
         m.setattr(experiment_lib, "run_job", stopped)
         assert cli.main(argv + ["--only", "cao"]) == PREEMPTED_EXIT
-    assert len(json.loads((work / "timing.json").read_text())["_machines"]) == 3
+    assert len(json.loads((work / "timing.json").read_text())["_machines"]) == 2
     assert cli.main(argv + ["--only", "cao"]) == 0
+    assert (work / "runs" / "tacmae" / "result.json").read_text() == keep
     assert (work / "runs" / "cao" / "result.json").is_file()
+    assert len(json.loads((work / "timing.json").read_text())["_machines"]) == 3
     # the finished jobs were trained on tiny_data: a data set with one frame fewer is refused
     other = tmp_path / "other"
     shutil.copytree(tiny_data, other)
