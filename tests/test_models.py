@@ -2,6 +2,7 @@
 
 import dataclasses
 import functools
+import operator
 
 import chex
 import jax
@@ -172,14 +173,37 @@ def test_blocks_are_initialised_independently(model_and_params):
 
 
 def test_init_draws_flax_init_values(tiny_cfg):
-    """`TacMAE.init` reproduces flax's `Module.init` bit for bit, with and without `rows`."""
+    """`TacMAE.init` reproduces flax's `Module.init` bit for bit: on the host for a concrete
+    key (typed or raw), traced under jit with and without `rows`, and under vmap."""
     for variant in ("tacmae", "vit"):
         cfg = config.replace(tiny_cfg, model={"variant": variant})
         model = TacMAE.from_config(cfg.model, (32, 32, 3), 4)
         key = jax.random.key(3)
         ref = jax.jit(tacmae_mod.flax_init, static_argnums=0)(model, key)
-        chex.assert_trees_all_equal(model.init(key), ref)
-        chex.assert_trees_all_equal(model.init(key, tacmae_mod.init_rows(model)), ref)
+        host = model.init(key)
+        assert all(isinstance(x, jax.Array) for x in jax.tree.leaves(host))
+        chex.assert_trees_all_equal(host, ref)
+        chex.assert_trees_all_equal(model.init(jax.random.key_data(key)), ref)  # a raw key
+        chex.assert_trees_all_equal(jax.jit(model.init)(key), ref)
+        rows = tacmae_mod.init_rows(model)
+        chex.assert_trees_all_equal(jax.jit(model.init)(key, rows), ref)
+    stacked = jax.vmap(model.init)(jax.random.split(jax.random.key(5), 2))
+    for i, k in enumerate(jax.random.split(jax.random.key(5), 2)):
+        chex.assert_trees_all_equal(jax.tree.map(operator.itemgetter(i), stacked), model.init(k))
+
+
+def test_host_key_derivation_is_jax_threefry():
+    """The NumPy threefry that derives the parameters' keys on the host gives jax's own
+    split and fold_in (jax computes the reference)."""
+    for seed in (0, 1, 12345, 2**31 + 7):
+        key = jax.random.key(seed)
+        data = np.asarray(jax.random.key_data(key))
+        split = np.stack(tacmae_mod._threefry2x32(*data, np.zeros(3), np.arange(3)), -1)
+        np.testing.assert_array_equal(split, jax.random.key_data(jax.random.split(key, 3)))
+        hashes = np.array([0, 1, 987654321, 2**32 - 1], np.uint32)
+        folded = np.stack(tacmae_mod._threefry2x32(*data, np.zeros(4), hashes), -1)
+        for h, f in zip(hashes, folded):
+            np.testing.assert_array_equal(f, jax.random.key_data(jax.random.fold_in(key, h)))
 
 
 def test_variants_have_their_parts(tiny_cfg):

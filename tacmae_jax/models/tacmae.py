@@ -94,9 +94,10 @@ class TacMAE:
 
     def init(self, key: jax.Array, rows: tuple[jax.Array, ...] | None = None) -> Params:
         """Fresh float32 params for every part of this variant: the values flax's
-        `Module.init` gives (`flax_init`); with `model.param_init = "fast"` drawn as in
-        `draw_params` (jitted, no eager flax init; `rows` (`init_rows`) only help as
-        arguments of a top-level jit), with "flax" by `flax_init` itself."""
+        `Module.init` gives (`flax_init`). With `model.param_init = "fast"` a concrete key
+        draws them with `host_params` (one small jit, the rest in NumPy), a traced one
+        (under a jit or vmap) with `draw_params`, where `rows` (`init_rows`) help as
+        arguments of a top-level jit; with "flax" `flax_init` itself does (jitted)."""
         return _init(self, key, rows)
 
     # -- apply functions (pure in params; jit them or call under jit) -----------------------
@@ -209,34 +210,98 @@ def init_rows(model: TacMAE) -> tuple[np.ndarray, ...]:
     return tuple(np.int32(i) for i in range(n))
 
 
-def draw_params(model: TacMAE, key: jax.Array, rows: tuple[jax.Array, ...] | None) -> Params:
-    """`flax_init`'s values: per-parameter keys by one vmapped fold_in, every weight matrix's
-    uniform draws as a prefix of one vmapped `uniform` of the largest size (threefry bits
-    depend on the flat index only), scaled as `nn.initializers.xavier_uniform()` does."""
-    if not jax.config.jax_threefry_partitionable:  # the prefix property below needs it
-        return flax_init(model, key)
+def _drawn(model: TacMAE) -> tuple[list[ParamSpec], list[ParamSpec]]:
+    """The parameters drawn at random: the weight matrices and the tokens, in specs' order."""
     specs = param_specs(model)
+    return [s for s in specs if s.init == "kernel"], [s for s in specs if s.init == "mask_token"]
+
+
+def _param_keys(model: TacMAE, key: jax.Array) -> jax.Array:
+    """Each drawn parameter's key (`_drawn` order): fold_in of its part's key (a split of
+    `key`) and flax's hash of its path, as flax derives it; one vmapped fold_in."""
+    mats, tokens = _drawn(model)
     part_keys = jax.random.split(key, len(PARTS))
-    mats = [s for s in specs if s.init == "kernel"]
-    rows = iter(rows if rows is not None else range(len(mats)))
-    keys = jax.vmap(jax.random.fold_in)(
-        part_keys[np.array([PARTS.index(s.path[0]) for s in mats])],
-        np.array([s.key_hash for s in mats], np.uint32),
+    return jax.vmap(jax.random.fold_in)(
+        part_keys[np.array([PARTS.index(s.path[0]) for s in mats + tokens])],
+        np.array([s.key_hash for s in mats + tokens], np.uint32),
     )
+
+
+def _draws(model: TacMAE, keys: jax.Array) -> tuple[jax.Array, dict[tuple[str, ...], jax.Array]]:
+    """The random part of `flax_init`, from `_param_keys`: each weight matrix's uniform draws
+    in [-1, 1), as a prefix of row i of one vmapped `uniform` of the largest size (threefry
+    bits depend on the flat index only), and each token's normal draw."""
+    mats, tokens = _drawn(model)
     longest = max(int(np.prod(s.shape)) for s in mats)
-    draws = jax.vmap(lambda k: jax.random.uniform(k, (longest,), jnp.float32, -1.0))(keys)
+    draws = jax.vmap(lambda k: jax.random.uniform(k, (longest,), jnp.float32, -1.0))(
+        keys[: len(mats)]
+    )
+    drawn = {
+        s.path: MASK_TOKEN_INIT(keys[len(mats) + j], s.shape, jnp.float32)
+        for j, s in enumerate(tokens)
+    }
+    return draws, drawn
+
+
+@functools.partial(jax.jit, static_argnums=0)
+def _draws_of_key_data(model: TacMAE, key_data: jax.Array):
+    return _draws(model, jax.random.wrap_key_data(key_data, impl="threefry2x32"))
+
+
+# Threefry-2x32 (Salmon et al. 2011, 20 rounds), as jax's threefry2x32 primitive computes it:
+# `host_params` derives the parameters' keys with it in NumPy, which spares XLA compiling
+# the two threefry loops of split and fold_in (about 0.3 s of an init: bench/RESULTS.md).
+_ROTATIONS = ((13, 15, 26, 6), (17, 29, 16, 24))
+
+
+def _threefry2x32(k1, k2, x1, x2) -> tuple[np.ndarray, np.ndarray]:
+    ks = (np.uint32(k1), np.uint32(k2), np.uint32(k1) ^ np.uint32(k2) ^ np.uint32(0x1BD11BDA))
+    x = [np.asarray(x1, np.uint32) + ks[0], np.asarray(x2, np.uint32) + ks[1]]
+    for i in range(5):
+        for r in _ROTATIONS[i % 2]:
+            x[0] = x[0] + x[1]
+            x[1] = x[0] ^ ((x[1] << np.uint32(r)) | (x[1] >> np.uint32(32 - r)))
+        x[0] = x[0] + ks[(i + 1) % 3]
+        x[1] = x[1] + ks[(i + 2) % 3] + np.uint32(i + 1)
+    return x[0], x[1]
+
+
+def _host_param_keys(model: TacMAE, key: jax.Array) -> np.ndarray | None:
+    """`_param_keys` as uint32 key data [n, 2], computed in NumPy, for a concrete threefry
+    key with `jax_threefry_partitionable` (split and fold_in are then one threefry of the
+    counters (0, i) and (0, data)); None for any other key."""
+    if jax.dtypes.issubdtype(key.dtype, jax.dtypes.prng_key):
+        if str(jax.random.key_impl(key)) != "threefry2x32":
+            return None
+        key = jax.random.key_data(key)
+    elif jax.config.jax_default_prng_impl != "threefry2x32":
+        return None
+    data = np.asarray(key)
+    if data.shape != (2,) or data.dtype != np.uint32:
+        return None
+    mats, tokens = _drawn(model)
+    parts = _threefry2x32(*data, np.zeros(len(PARTS)), np.arange(len(PARTS)))  # split
+    which = np.array([PARTS.index(s.path[0]) for s in mats + tokens])
+    hashes = np.array([s.key_hash for s in mats + tokens], np.uint32)
+    folded = _threefry2x32(parts[0][which], parts[1][which], np.zeros_like(hashes), hashes)
+    return np.stack(folded, axis=-1)
+
+
+def _xavier_scale(shape: tuple[int, ...]) -> np.float32:
+    """sqrt(3 * variance), variance = 1 / mean(fan_in, fan_out): uniform [-1, 1) draws times
+    this are `nn.initializers.xavier_uniform()`'s (float32, as flax computes it)."""
+    fan_in, fan_out = shape
+    return np.sqrt(np.float32(3) * np.float32(1.0 / ((fan_in + fan_out) / 2)))
+
+
+def _assemble(model: TacMAE, value_of) -> Params:
+    """The params pytree of `param_specs(model)`, each leaf `value_of(spec, i)` (i: the
+    spec's index among the weight matrices, or None)."""
     params: Params = {}
-    for spec in specs:
-        if spec.init == "kernel":
-            (fan_in, fan_out), i = spec.shape, next(rows)  # mats is specs' order
-            row = jax.lax.dynamic_index_in_dim(draws, i, keepdims=False)[: fan_in * fan_out]
-            variance = jnp.array(1.0 / ((fan_in + fan_out) / 2), jnp.float32)
-            value = row.reshape(spec.shape) * jnp.sqrt(3 * variance)
-        elif spec.init == "mask_token":
-            k = jax.random.fold_in(part_keys[PARTS.index(spec.path[0])], spec.key_hash)
-            value = MASK_TOKEN_INIT(k, spec.shape, jnp.float32)
-        else:
-            value = (jnp.zeros if spec.init == "bias" else jnp.ones)(spec.shape, jnp.float32)
+    i = 0
+    for spec in param_specs(model):
+        value = value_of(spec, i if spec.init == "kernel" else None)
+        i += spec.init == "kernel"
         node = params
         for name in spec.path[:-1]:
             node = node.setdefault(name, {})
@@ -244,11 +309,65 @@ def draw_params(model: TacMAE, key: jax.Array, rows: tuple[jax.Array, ...] | Non
     return params
 
 
+def draw_params(model: TacMAE, key: jax.Array, rows: tuple[jax.Array, ...] | None) -> Params:
+    """`flax_init`'s values, traced (under a jit of the caller's, or `TacMAE.init`'s under
+    vmap): the draws of `_draws`, each weight matrix cut out of them by a kernel that the
+    matrices of one shape share (its row `rows[i]` is data where `rows` are arguments of a
+    top-level jit) and scaled as `nn.initializers.xavier_uniform()` does."""
+    if not jax.config.jax_threefry_partitionable:  # the prefix property of `_draws` needs it
+        return flax_init(model, key)
+    draws, drawn = _draws(model, _param_keys(model, key))
+    rows = rows if rows is not None else tuple(range(len(draws)))
+
+    def value_of(spec: ParamSpec, i: int | None) -> jax.Array:
+        if spec.init == "kernel":
+            row = jax.lax.dynamic_index_in_dim(draws, rows[i], keepdims=False)
+            return row[: int(np.prod(spec.shape))].reshape(spec.shape) * _xavier_scale(spec.shape)
+        if spec.init == "mask_token":
+            return drawn[spec.path]
+        return (jnp.zeros if spec.init == "bias" else jnp.ones)(spec.shape, jnp.float32)
+
+    return _assemble(model, value_of)
+
+
+def host_params(model: TacMAE, key: jax.Array) -> Params:
+    """`draw_params`'s values for a concrete key: the keys derived in NumPy
+    (`_host_param_keys`), the draws jitted (`_draws`: two threefry kernels), the cut-outs,
+    scales, zeros and ones in NumPy (the same float32 products), the tree put on the device.
+    XLA then compiles no kernel per parameter shape and no copy per leaf, which made most of
+    `create_state`'s time (bench/RESULTS.md)."""
+    key_data = _host_param_keys(model, key)
+    if key_data is None:
+        draws, drawn = _draws_jit(model, key)
+    else:
+        draws, drawn = _draws_of_key_data(model, key_data)
+    draws = np.asarray(draws)
+
+    def value_of(spec: ParamSpec, i: int | None) -> Any:
+        if spec.init == "kernel":
+            row = draws[i, : int(np.prod(spec.shape))]
+            return row.reshape(spec.shape) * _xavier_scale(spec.shape)
+        if spec.init == "mask_token":
+            return drawn[spec.path]
+        return (np.zeros if spec.init == "bias" else np.ones)(spec.shape, np.float32)
+
+    return jax.device_put(_assemble(model, value_of))
+
+
 @functools.partial(jax.jit, static_argnums=0)
+def _draws_jit(model: TacMAE, key: jax.Array):
+    return _draws(model, _param_keys(model, key))
+
+
 def _init(model: TacMAE, key: jax.Array, rows: tuple[jax.Array, ...] | None) -> Params:
     if model.cfg.param_init == "flax":
-        return flax_init(model, key)
-    return draw_params(model, key, rows)
+        return _flax_init_jit(model, key)
+    if isinstance(key, jax.core.Tracer) or not jax.config.jax_threefry_partitionable:
+        return _draw_params_jit(model, key, rows)
+    try:
+        return host_params(model, key)
+    except jax.errors.TracerArrayConversionError:  # a concrete key inside someone's trace
+        return _draw_params_jit(model, key, rows)
 
 
 def flax_init(model: TacMAE, key: jax.Array) -> Params:
@@ -264,6 +383,10 @@ def flax_init(model: TacMAE, key: jax.Array) -> Params:
     if model.cfg.has_head:
         params["head"] = model.head.init(k_head, latents)["params"]
     return params
+
+
+_flax_init_jit = functools.partial(jax.jit, static_argnums=0)(flax_init)
+_draw_params_jit = functools.partial(jax.jit, static_argnums=0)(draw_params)
 
 
 @functools.partial(jax.jit, static_argnums=0)

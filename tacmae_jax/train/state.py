@@ -10,7 +10,7 @@ import jax.numpy as jnp
 import optax
 
 from tacmae_jax.config import OptConfig, TrainConfig
-from tacmae_jax.models.tacmae import Params, TacMAE, init_rows
+from tacmae_jax.models.tacmae import Params, TacMAE
 from tacmae_jax.train import jit as jit_lib
 from tacmae_jax.train import optim
 from tacmae_jax.train.optim import NO_DECAY_NAMES, decay_mask  # noqa: F401 - re-exported
@@ -71,22 +71,22 @@ def init_state(params: Params, tx: optax.GradientTransformation) -> TrainState:
 
 
 def create_state(model: TacMAE, tx: optax.GradientTransformation, key: jax.Array) -> TrainState:
-    """Fresh state, built under jit (no eager Flax init; see `TacMAE.init` for `rows`)."""
+    """Fresh state: `model.init(key)` (for a concrete key its weight matrices are cut out on
+    the host, `tacmae.host_params`) and the optimizer state under one jit; traced as a whole
+    under someone's jit or vmap (a replica group's init)."""
     if isinstance(key, jax.core.Tracer):  # under someone's jit: compiler options are theirs
         return _create(model, tx, key)
-    return _create_jit(model, tx, key, init_rows(model))
+    return _init_state_jit(model.init(key), tx)
 
 
 compiler_options = jit_lib.compiler_options  # the name older callers import
 
 
-def _create(
-    model: TacMAE, tx: optax.GradientTransformation, key: jax.Array, rows: Any = None
-) -> TrainState:
-    return init_state(model.init(key, rows), tx)
+def _create(model: TacMAE, tx: optax.GradientTransformation, key: jax.Array) -> TrainState:
+    return init_state(model.init(key), tx)
 
 
-_create_jit = jit_lib.per_setting(_create, static_argnums=(0, 1))  # one program per setting
+_init_state_jit = jit_lib.per_setting(init_state, static_argnums=(1,))  # one program a setting
 
 
 def abstract_state(model: TacMAE, tx: optax.GradientTransformation) -> TrainState:
