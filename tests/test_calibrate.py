@@ -89,8 +89,13 @@ def test_held_out_scores_are_fits_without_each_fold(folder):
     for f in range(3):
         rest = [i for i in range(6) if i % 3 != f]
         chosen, _, _ = calibrate.fit(
-            [frames[i] for i in rest], ref, [masks[i] for i in rest],
-            grid=GRID, edge_grid={}, channel_grid=(), balance=balance,
+            [frames[i] for i in rest],
+            ref,
+            [masks[i] for i in rest],
+            grid=GRID,
+            edge_grid={},
+            channel_grid=(),
+            balance=balance,
         )
         # the search measures every press against the floor of all of them (labels unused;
         # on the maps of the chosen balance), so the held-out press is scored as it scores it
@@ -216,6 +221,10 @@ def test_circle_labels_in_the_forms_tools_write(folder, tmp_path, kind):
         ("file,x,y,r\npress_0.png,1,two,3\n", "line 2: expected file, x, y, r"),
         ("file,x,y,r\n\npress_0.png,1,2\n", "line 3: expected file, x, y, r"),  # a blank line
         ("file,x,y,r\nghost.png,10,10,3\n", "labels name frames that do not exist"),
+        ("file,x,y,r\npress_0.png,nan,40,9\n", "line 2: x = nan is not a finite number"),
+        ("file,x,y,r\npress_0.png,50,40,inf\n", "line 2: r = inf is not a finite number"),
+        ("file,x,y,r\npress_0.png,50,40,9\npress_0.png,60,40,9\n", "line 3: a second circle"),
+        ("file,x,y,r\npress_0.png,0.4,0.5,0.06\n", "under 2 px"),  # normalised units
     ],
 )
 def test_bad_circle_labels_name_the_line(folder, tmp_path, text, word):
@@ -275,3 +284,65 @@ def test_bad_calibration_input_is_a_one_line_error(folder, tmp_path, capsys, cas
     assert main(args) == 2
     err = capsys.readouterr().err.strip()
     assert len(err.splitlines()) == 1 and word in err, err
+
+
+def test_circles_json_naming_a_frame_twice_or_beside_a_csv_is_an_error(folder, tmp_path):
+    import shutil
+
+    src = tmp_path / "src"
+    shutil.copytree(folder, src)
+    (src / "circles.json").write_text('{"press_0.png": [50, 40, 9]}')
+    with pytest.raises(calibrate.TacMAEError, match="both circles.csv and circles.json"):
+        calibrate.read_folder(src)
+    (src / "circles.csv").unlink()
+    (src / "circles.json").write_text('{"press_0.png": [50, 40, 9], "press_0.png": [5, 4, 9]}')
+    with pytest.raises(calibrate.TacMAEError, match="names press_0.png twice"):
+        calibrate.read_folder(src)
+
+
+@pytest.mark.parametrize("form", ["0/1", "0/255 red RGBA", "painted alpha", "16-bit"])
+def test_mask_labels_in_the_forms_tools_write(folder, tmp_path, form):
+    """A mask means the same as 0/1, 0/255 grey, a colour on black or the opaque part of an
+    RGBA image, at 8 or 16 bits; an empty mask is an error naming it."""
+    import cv2
+
+    r = synth.Renderer(SynthConfig(calibration="gelsight", render_hw=(120, 160), render_batch=6))
+    src = indenters.write_calibration_folder(tmp_path / "m", r, n=6, seed=3, masks=True)
+    _, _, want = calibrate.read_folder(src)
+    files = sorted(src.glob("*_mask.png"))
+    for f in files:
+        m = cv2.imread(str(f), cv2.IMREAD_GRAYSCALE) > 127
+        if form == "0/1":
+            out = m.astype(np.uint8)
+        elif form == "0/255 red RGBA":  # red paint on opaque black: grey 76, not above 127
+            out = np.zeros((*m.shape, 4), np.uint8)
+            out[..., 3] = 255
+            out[m, 2] = 255
+        elif form == "painted alpha":  # white everywhere, the contact opaque
+            out = np.full((*m.shape, 4), 255, np.uint8)
+            out[..., 3] = np.where(m, 255, 0)
+        else:
+            out = m.astype(np.uint16) * 65535
+        cv2.imwrite(str(f), out)
+    _, _, got = calibrate.read_folder(src)
+    assert all(np.array_equal(a, b) for a, b in zip(got, want, strict=True))
+    cv2.imwrite(str(files[0]), np.zeros(want[0].shape, np.uint8))
+    with pytest.raises(calibrate.TacMAEError, match=f"{files[0].name}: marks no contact"):
+        calibrate.read_folder(src)
+
+
+def test_a_fit_that_finds_no_labelled_contact_writes_nothing(folder, tmp_path, capsys):
+    """Labels that mark where no frame shows a contact (here: every circle moved to a corner)
+    leave the best IoU near 0: exit 2, no calibration written."""
+    import shutil
+
+    src = tmp_path / "src"
+    shutil.copytree(folder, src)
+    lines = (src / "circles.csv").read_text().splitlines()
+    lines = lines[:1] + [f"{ln.split(',')[0]},12,12,8" for ln in lines[1:]]
+    (src / "circles.csv").write_text("\n".join(lines) + "\n")
+    out = tmp_path / "c.json"
+    assert main(["calibrate-contact", "--src", str(src), "--out", str(out), "--folds", "0"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and "finds no contact they mark" in err, err
+    assert not out.exists()

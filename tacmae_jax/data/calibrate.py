@@ -58,6 +58,13 @@ from tacmae_jax.data.ingest import (
 )
 from tacmae_jax.errors import TacMAEError
 
+# A circle smaller than this (pixels) is not a contact a frame can show: most likely a label in
+# normalised units.
+MIN_RADIUS = 2.0
+# A fit that reaches no better mean IoU than this against its labels has found no contact the
+# labels mark (labels of other frames, another sensor's reference): no calibration is written.
+MIN_FIT_IOU = 0.2
+
 # The constants that depend on a sensor's gain, optics and gel; the rest stay as configured.
 GRID = {
     "threshold": (1.2, 1.6, 2.4, 3.5),
@@ -119,36 +126,62 @@ def _csv_circles(path: Path) -> dict[str, tuple[float, float, float]]:
                 f"{path}: needs columns file, x, y, r (no column for {', '.join(missing)})"
             ) from None
         cols, body = tuple(found[k] for k in ("file", "x", "y", "r")), rows[1:]
-    out = {}
+    out, lines = {}, {}
     for n, row in body:
         try:
             f, x, y, r = (row[i].strip() for i in cols)
-            out[f] = (float(x), float(y), float(r))
+            xyr = (float(x), float(y), float(r))
         except (IndexError, ValueError):
             raise TacMAEError(f"{path}: line {n}: expected file, x, y, r, got {row}") from None
+        _check_numbers(xyr, f"{path}: line {n}")
+        if f in out:
+            raise TacMAEError(f"{path}: line {n}: a second circle for {f} (line {lines[f]})")
+        out[f], lines[f] = xyr, n
     return out
+
+
+def _check_numbers(xyr: tuple, where: str) -> None:
+    """x, y and r of a circle are finite numbers (a NaN passes every bounds check)."""
+    for name, v in zip("xyr", xyr):
+        if not np.isfinite(v):
+            raise TacMAEError(f"{where}: {name} = {v} is not a finite number")
 
 
 def _json_circles(path: Path) -> dict[str, tuple[float, float, float]]:
     """circles.json: `{"press_0.png": [x, y, r], ...}`, or a list of `{"file", "x", "y",
     "r"}` objects (`radius` for `r` too)."""
+
+    def pairs(items: list) -> dict:  # an object naming a file twice
+        keys = [k for k, _ in items]
+        twice = sorted({k for k in keys if keys.count(k) > 1})
+        if twice:
+            raise TacMAEError(f"{path}: names {twice[0]} twice")
+        return dict(items)
+
     try:
-        data = json.loads(path.read_text())
+        data = json.loads(path.read_text(), object_pairs_hook=pairs)
         if isinstance(data, list):
-            return {
-                str(d["file"]): (float(d["x"]), float(d["y"]), float(d.get("r", d.get("radius"))))
+            items = [
+                (str(d["file"]), (float(d["x"]), float(d["y"]), float(d.get("r", d.get("radius")))))
                 for d in data
-            }
-        return {k: tuple(float(v) for v in xyr) for k, (*xyr,) in data.items()}
+            ]
+            out = pairs(items)
+        else:
+            out = {k: tuple(float(v) for v in xyr) for k, (*xyr,) in data.items()}
     except (ValueError, TypeError, AttributeError, KeyError, UnicodeDecodeError) as e:
         raise TacMAEError(
             f"{path}: needs {{file: [x, y, r]}} or [{{file, x, y, r}}] ({type(e).__name__}: {e})"
         ) from e
+    for f, xyr in out.items():
+        _check_numbers(xyr, f"{path}: {f}")
+    return out
 
 
 def _circles(src: Path) -> dict[str, tuple[float, float, float]] | None:
     """`file -> (x, y, r)` from circles.csv or circles.json, or None if neither exists. A
     file may be named by its name, its stem or a path ending in it (`_label_for`)."""
+    if (src / "circles.csv").exists() and (src / "circles.json").exists():
+        raise TacMAEError(f"{src}: both circles.csv and circles.json: keep the one to use")
     if (src / "circles.csv").exists():
         circles = _csv_circles(src / "circles.csv")
     elif (src / "circles.json").exists():
@@ -176,6 +209,11 @@ def _disk_mask(hw: tuple[int, int], xyr: tuple[float, float, float], where: str)
     h, w = hw
     if not r > 0:
         raise TacMAEError(f"{where}: circle radius r={r:g} is not positive")
+    if r < MIN_RADIUS:
+        raise TacMAEError(
+            f"{where}: circle radius r={r:g} is under {MIN_RADIUS:g} px (circles are in pixels "
+            "of the frame, not normalised units)"
+        )
     if x - r < -0.5 or y - r < -0.5 or x + r > w - 0.5 or y + r > h - 0.5:
         raise TacMAEError(
             f"{where}: circle x={x:g}, y={y:g}, r={r:g} lies outside the {w}x{h} frame"
@@ -183,6 +221,25 @@ def _disk_mask(hw: tuple[int, int], xyr: tuple[float, float, float], where: str)
     m = np.zeros(hw, np.uint8)
     cv2.circle(m, (round(x * 16), round(y * 16)), round(r * 16), 1, -1, cv2.LINE_8, shift=4)
     return m.astype(bool)
+
+
+def _read_mask(path: Path, hw: tuple[int, int], frame: str) -> np.ndarray:
+    """A label mask: contact where it is above half its largest value, so 0/1, 0/255 and
+    0/65535 masks, grey or coloured, mean the same; where the alpha channel varies, the
+    painted (opaque) part. An empty mask is an error: a calibration press shows a contact."""
+    m = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
+    if m is None or m.shape[:2] != hw:
+        raise TacMAEError(f"{path}: unreadable or not the size of {frame}")
+    if m.ndim == 3:
+        alpha = m[..., 3] if m.shape[2] == 4 else None
+        m = alpha if alpha is not None and alpha.min() != alpha.max() else m[..., :3].max(axis=2)
+    top = int(m.max())
+    if top == 0:
+        raise TacMAEError(
+            f"{path}: marks no contact (every pixel 0): a calibration press's label shows its "
+            "contact (leave no-contact frames out)"
+        )
+    return m > top / 2
 
 
 def read_folder(src: str | Path) -> tuple[list[np.ndarray], np.ndarray, list[np.ndarray]]:
@@ -218,10 +275,7 @@ def read_folder(src: str | Path) -> tuple[list[np.ndarray], np.ndarray, list[np.
             used.add(key)
         elif mask_file.exists():
             img = read_frame(p)
-            m = cv2.imread(str(mask_file), cv2.IMREAD_GRAYSCALE)
-            if m is None or m.shape != img.shape[:2]:
-                raise TacMAEError(f"{mask_file}: unreadable or not the size of {p.name}")
-            masks.append(m > 127)
+            masks.append(_read_mask(mask_file, img.shape[:2], p.name))
         else:
             continue
         frames.append(img)
