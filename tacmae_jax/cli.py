@@ -234,6 +234,17 @@ def _start_again(nothing: str) -> Iterator[None]:
         ) from e
 
 
+def _check_preview(path: str) -> None:
+    """`--preview`: a writable image file whose extension OpenCV writes (.png, .jpg, ...)."""
+    import cv2
+
+    fs.check_output_file(path, "--preview")
+    if not cv2.haveImageWriter(str(path)):
+        raise TacMAEError(
+            f"--preview {path}: not an image file name OpenCV can write (give .png or .jpg)"
+        )
+
+
 def _whole_data_set(out: str) -> contextlib.AbstractContextManager[None]:
     return _start_again(f"no data set written to {out} (a data set is written whole)")
 
@@ -246,7 +257,7 @@ def _cmd_synth(args: argparse.Namespace) -> int:
         raise TacMAEError(f"--workers must be 0 (one per CPU core) or more, got {args.workers}")
     fs.check_run_dir(args.out, "--out")
     if args.preview:
-        fs.check_output_file(args.preview, "--preview")
+        _check_preview(args.preview)
     cfg = _contact_config(args)
     workers = cfg.data.workers if args.workers is None else args.workers
     with _whole_data_set(args.out):
@@ -291,7 +302,7 @@ def _cmd_prepare(args: argparse.Namespace) -> int:
 
     fs.check_run_dir(args.out, "--out")
     if args.preview:
-        fs.check_output_file(args.preview, "--preview")
+        _check_preview(args.preview)
     cfg = _contact_config(args)
     with _whole_data_set(args.out):
         out = data.prepare(

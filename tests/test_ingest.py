@@ -450,8 +450,18 @@ def test_prepared_recordings_run_the_protocol(tmp_path, capsys, configs_dir):
                     _imwrite(src / cls / f"touch{k}.png", f)
     assert _prepare(src, tmp_path / "ds") == 0
     work = tmp_path / "run"
-    argv = ["experiment", "--config", str(configs_dir / "tiny.py"), "--data",
-            str(tmp_path / "ds"), "--workdir", str(work), "--quiet", "--only", "tacmae"]
+    argv = [
+        "experiment",
+        "--config",
+        str(configs_dir / "tiny.py"),
+        "--data",
+        str(tmp_path / "ds"),
+        "--workdir",
+        str(work),
+        "--quiet",
+        "--only",
+        "tacmae",
+    ]
     assert main(argv) == 0, capsys.readouterr().err
     res = json.loads((work / "results.json").read_text())
     assert res["counts"]["partial/test"] > 0 and res["num_classes"] == 4
@@ -478,7 +488,6 @@ def test_gelfabric_layout(tmp_path):
     assert ds.class_names == ["F2", "F10"]  # natural order
     assert sorted(set(ds.placements)) == ["flat", "fold", "random"]
     assert len(set(ds.event_ids)) == 6 and "F10_2017-03-01" in ds.event_ids
-
 
 
 def test_a_labels_file_names_the_events_and_their_classes(tmp_path, capsys):
@@ -538,8 +547,9 @@ def test_bad_labels_files_are_one_line_errors(tmp_path, capsys, text, needle):
     (tmp_path / "outside").mkdir()
     labels = tmp_path / "labels.csv"
     labels.write_text(text)
-    err = _assert_failed(tmp_path, capsys, _prepare(src, tmp_path / "ds", "--labels", str(labels)),
-                         needle)
+    err = _assert_failed(
+        tmp_path, capsys, _prepare(src, tmp_path / "ds", "--labels", str(labels)), needle
+    )
     assert err.startswith("tacmae prepare: error:")
 
 
@@ -592,6 +602,7 @@ def test_files_an_operating_system_adds_are_not_recordings(tmp_path, layout):
         assert _prepare(src, tmp_path / f"ds_{src.name}") == 0
     manifest = [(tmp_path / f"ds_{n}" / "manifest.csv").read_bytes() for n in ("clean", "copied")]
     assert manifest[0] == manifest[1]
+
 
 # --- bad input ----------------------------------------------------------------------------
 
@@ -857,3 +868,72 @@ def test_a_frame_of_another_png_kind_is_refused_not_converted(
     assert cv2.imwrite(str(mask), cv2.cvtColor(cv2.imread(str(mask)), cv2.COLOR_BGR2RGB))
     with pytest.raises(TacMAEError, match=f"the PNG is 8-bit RGB, {said} gray"):
         data.load_dataset(ds).true_masks()
+
+
+def _one_line_error(capsys, code, word):
+    err = capsys.readouterr().err.strip()
+    assert code == 2 and len(err.splitlines()) == 1 and word in err, err
+
+
+def test_an_output_inside_its_source_or_a_data_set_as_source_is_refused(tmp_path, capsys):
+    """A data set written inside its source would be read as recordings by the next run."""
+    src = _folders(tmp_path / "src")
+    _one_line_error(capsys, _prepare(src, src / "prepared"), "lies inside the source")
+    assert not (src / "prepared").exists()
+    assert _prepare(src, tmp_path / "ds") == 0
+    capsys.readouterr()
+    _one_line_error(capsys, _prepare(tmp_path / "ds", tmp_path / "ds2"), "--data")
+    (tmp_path / "ds").rename(src / "old")  # a data set moved into the recordings
+    _one_line_error(capsys, _prepare(src, tmp_path / "ds3"), "a prepared tacmae data set")
+
+
+def test_a_link_to_a_recording_read_already_is_refused(tmp_path, capsys):
+    """An alias (a link to a press or a class) would store a press twice, perhaps in two
+    splits; a link to a folder above it would recurse."""
+    src = _folders(tmp_path / "src")
+    (src / "cotton" / "press_link").symlink_to(src / "cotton" / "press1")
+    _one_line_error(capsys, _prepare(src, tmp_path / "ds"), "the same recording or folder as")
+    (src / "cotton" / "press_link").unlink()
+    (src / "denim" / "again").symlink_to(src)  # a loop
+    _one_line_error(capsys, _prepare(src, tmp_path / "ds"), "(a link)")
+    (src / "denim" / "again").unlink()
+    assert _prepare(src, tmp_path / "ds") == 0
+
+
+def test_a_labels_file_naming_one_folder_two_ways_is_refused(tmp_path, capsys):
+    src = tmp_path / "src"
+    ref, frames = _press()
+    for k, f in enumerate(frames):
+        _imwrite(src / "recordings" / "take0" / f"{k}.png", f)
+    _imwrite(src / "reference.png", ref)
+    for second in ("recordings/take0/", "./recordings/take0"):
+        (tmp_path / "labels.csv").write_text(f"event,class\nrecordings/take0,a\n{second},b\n")
+        code = _prepare(src, tmp_path / "ds", "--labels", str(tmp_path / "labels.csv"))
+        _one_line_error(capsys, code, "labelled again (line 2)")
+
+
+def test_a_few_gelfabric_names_among_class_folders_do_not_switch_the_layout(tmp_path, capsys):
+    """The layout most frames follow is read; the other kind is left out, with a note."""
+    src = _folders(tmp_path / "src")
+    ref, frames = _press()
+    for k, f in enumerate([ref, *frames[:3]]):  # a press whose frames carry such names
+        _imwrite(src / "extras" / "take" / f"F1_flat_{k}_20230101.jpg", f)
+    assert _prepare(src, tmp_path / "ds") == 0
+    assert "read as the folders layout: those 4 are frames" in capsys.readouterr().err
+    assert set(data.load_dataset(tmp_path / "ds").class_names) == {"cotton", "denim", "extras"}
+
+
+def test_one_rgb_image_saved_as_npy_is_refused(tmp_path, capsys):
+    src = tmp_path / "src"
+    ref, frames = _press()
+    (src / "cotton").mkdir(parents=True)
+    np.save(src / "cotton" / "a.npy", frames[0])
+    _imwrite(src / "cotton" / "reference.png", ref)
+    _one_line_error(capsys, _prepare(src, tmp_path / "ds"), "one 3-channel image?")
+
+
+def test_a_preview_name_opencv_cannot_write_is_refused_before_any_work(tmp_path, capsys):
+    src = _folders(tmp_path / "src")
+    code = _prepare(src, tmp_path / "ds", "--preview", str(tmp_path / "preview"))
+    _one_line_error(capsys, code, "OpenCV can write")
+    assert not (tmp_path / "ds").exists()

@@ -32,7 +32,9 @@ from __future__ import annotations
 import csv
 import dataclasses
 import os
+import posixpath
 import re
+import sys
 from collections import Counter, defaultdict
 from collections.abc import Callable
 from pathlib import Path
@@ -216,6 +218,12 @@ def read_array(path: Path) -> tuple[list[np.ndarray], np.ndarray | None]:
         raise TacMAEError(
             f"{path}: frames of shape {frames.shape}; expected [T, H, W] or [T, H, W, C]"
         )
+    if frames.ndim == 3 and frames.shape[-1] in (3, 4):  # frames 3 or 4 px wide: no sensor's
+        raise TacMAEError(
+            f"{path}: frames of shape {frames.shape} read as {frames.shape[0]} frames "
+            f"{frames.shape[-1]} px wide: one {frames.shape[-1]}-channel image? An array file "
+            "holds a stack [T, H, W] or [T, H, W, C] (save frames[None] for one frame)"
+        )
     images = [_as_rgb(f, f"{path}: frame {i}") for i, f in enumerate(frames)]
     ref = None
     if refs:
@@ -360,11 +368,13 @@ def scan_folders(src: Path, skipped: list | None = None) -> list[RawEvent]:
         raise TacMAEError(f"{src}: empty source (no class folders and no GelFabric frames)")
     src_ref = find_reference(src)
     events = []
+    seen = {os.path.realpath(src): src}
     for cdir in classes:
+        _once(cdir, seen)
         files = _images_in(cdir)  # its reference and its loose frames, listed once
         class_ref = _reference_among(files, cdir)
         shared, level = (class_ref, "class") if class_ref else (src_ref, "source")
-        found = _events_below(cdir, cdir, shared, level)
+        found = _events_below(cdir, cdir, shared, level, seen)
         loose = [p for p in files if not is_reference(p)]
         if loose and shared is None:
             _bad(
@@ -421,18 +431,41 @@ def _recording_event(
     return RawEvent(cls, name, "", path, load, where)
 
 
-def _events_below(cdir: Path, folder: Path, shared: Path | None, level: str) -> list[RawEvent]:
+def _once(entry: Path, seen: dict[str, Path]) -> None:
+    """Note that `entry` is read; a second path to one recording or folder (a link, or a link
+    to a folder above it: a loop) is an error naming both."""
+    if entry.is_dir() and (entry / "dataset.json").is_file():
+        raise TacMAEError(
+            f"{entry}: a prepared tacmae data set (dataset.json) inside the source: move it out "
+            "(prepare reads recordings, not data sets)"
+        )
+    real = os.path.realpath(entry)
+    if real in seen:
+        raise TacMAEError(
+            f"{entry}: the same recording or folder as {seen[real]} (a link): the source would "
+            "read it twice; remove the link"
+        )
+    seen[real] = entry
+
+
+def _events_below(
+    cdir: Path, folder: Path, shared: Path | None, level: str, seen: dict[str, Path] | None = None
+) -> list[RawEvent]:
     """The events in `folder` (the class folder or a group below it): folders of frames,
     videos and array files. A folder of groups is searched in turn, its reference (if any)
-    shared by the events below it; an event is named by its path below the class folder."""
+    shared by the events below it; an event is named by its path below the class folder.
+    `seen`: the real paths read so far (`_once`)."""
+    seen = {} if seen is None else seen
     found = []
     for entry in sorted(folder.iterdir(), key=lambda p: natural_key(p.name)):
         if not is_recording(entry):
             continue
+        if entry.is_dir() or entry.suffix.lower() in VIDEO_EXT + ARRAY_EXT:
+            _once(entry, seen)
         if entry.is_dir() and _holds_events(entry):
             group_ref = _quiet_ref(entry)
             level_below = "group" if group_ref else level
-            found += _events_below(cdir, entry, group_ref or shared, level_below)
+            found += _events_below(cdir, entry, group_ref or shared, level_below, seen)
             continue
         name = entry.relative_to(cdir).as_posix()
         name = name if entry.is_dir() else name.removesuffix(entry.suffix)
@@ -503,14 +536,39 @@ def _bad(message: str, where: Path, skipped: list | None) -> None:
 
 
 def detect_layout(src: Path) -> str:
-    """'gelfabric' if any file under SRC follows that naming, else 'folders'."""
-    return "gelfabric" if any(GELFABRIC.match(p.name) for p in _files_under(src)) else "folders"
+    """'gelfabric' if most frames under SRC follow that naming, else 'folders'. Where both
+    kinds are present the other kind is left out, and a note on stderr names one of them
+    (`--layout` chooses)."""
+    named, other = [], []
+    for p in _files_under(src):
+        if p.suffix.lower() in IMAGE_EXT + VIDEO_EXT + ARRAY_EXT and not is_reference(p):
+            (named if GELFABRIC.match(p.name) else other).append(p)
+    layout = "gelfabric" if len(named) > len(other) else "folders"
+    if named and other:
+        how = (
+            f"{len(other)} others left out (e.g. {other[0].relative_to(src)})"
+            if layout == "gelfabric"
+            else f"those {len(named)} are frames of their folders (e.g. "
+            f"{named[0].relative_to(src)})"
+        )
+        print(
+            f"tacmae: note: {src}: {len(named)} GelFabric-named frames and {len(other)} other "
+            f"recordings, read as the {layout} layout: {how}; --layout chooses",
+            file=sys.stderr,
+        )
+    return layout
 
 
 def _files_under(src: Path):
     """Every recording file below `src` (`is_recording`: hidden and system entries, and all
     below them, left out)."""
+    seen = set()
     for root, dirs, files in os.walk(src, followlinks=True):
+        real = os.path.realpath(root)
+        if real in seen:  # a link to a folder already walked (or above it: a loop)
+            dirs[:] = []
+            continue
+        seen.add(real)
         dirs[:] = sorted(d for d in dirs if is_recording(Path(d)))
         for name in sorted(files):
             if is_recording(Path(name)):
@@ -569,9 +627,11 @@ def read_labels(path: Path) -> list[tuple[int, str, str]]:
         event, cls = r[cols["event"]].strip(), r[cols["class"]].strip()
         if not event or not cls:
             raise TacMAEError(f"{path}:{line}: an empty event or class")
-        if event in seen:
-            raise TacMAEError(f"{path}:{line}: {event} is labelled again (line {seen[event]})")
-        seen[event] = line
+        event = event.replace("\\", "/") if "\\" in event and "/" not in event else event
+        same = posixpath.normpath(event)  # recordings/take0, ./recordings/take0/ alike
+        if same in seen:
+            raise TacMAEError(f"{path}:{line}: {event} is labelled again (line {seen[same]})")
+        seen[same] = line
         out.append((line, event, cls))
     return out
 
@@ -594,6 +654,7 @@ def scan_labelled(src: Path, labels: Path, skipped: list | None = None) -> list[
     it, one in `src`; recordings under `src` that no row names are not read."""
     events = []
     src_abs = src.resolve()
+    named: dict[Path, int] = {}  # resolved path -> line: one recording named twice (a link)
     for line, rel, cls in read_labels(labels):
         path = src / rel
         where = f"{labels}:{line}"
@@ -603,6 +664,12 @@ def scan_labelled(src: Path, labels: Path, skipped: list | None = None) -> list[
         if not path.resolve().is_relative_to(src_abs):
             _bad(f"{where}: {rel} lies outside {src}", path, skipped)
             continue
+        if path.resolve() in named:
+            raise TacMAEError(
+                f"{where}: {rel} is the recording line {named[path.resolve()]} names (a link "
+                "or another spelling of its path): label each recording once"
+            )
+        named[path.resolve()] = line
         name = Path(rel).as_posix().removesuffix(path.suffix if path.is_file() else "")
         shared, level = _nearest_reference(path.parent, src)
         ev = _recording_event(cls, name, path, shared, level)
@@ -610,15 +677,29 @@ def scan_labelled(src: Path, labels: Path, skipped: list | None = None) -> list[
             events.append(ev)
         elif path.suffix.lower() in IMAGE_EXT and shared is not None:
             events.append(
-                RawEvent(cls, name, "", path, _frame_loader(path, shared), level,
-                         floor_group=str(path.parent))
+                RawEvent(
+                    cls,
+                    name,
+                    "",
+                    path,
+                    _frame_loader(path, shared),
+                    level,
+                    floor_group=str(path.parent),
+                )
             )
         elif path.suffix.lower() in IMAGE_EXT:
-            _bad(f"{where}: {rel} is a single frame and has no no-contact reference beside it or "
-                 f"above it (add reference.png to its folder or to {src})", path, skipped)
+            _bad(
+                f"{where}: {rel} is a single frame and has no no-contact reference beside it or "
+                f"above it (add reference.png to its folder or to {src})",
+                path,
+                skipped,
+            )
         else:
-            _bad(f"{where}: {rel} is not a folder of frames, a video, an array file or an "
-                 "image", path, skipped)
+            _bad(
+                f"{where}: {rel} is not a folder of frames, a video, an array file or an image",
+                path,
+                skipped,
+            )
     return events
 
 
@@ -862,6 +943,17 @@ def prepare(
 ) -> Path:
     """Ingest real recordings under `src` into a data set at `out_dir` (written atomically);
     `labels`: a labels file naming the events and their classes (`scan_labelled`)."""
+    src_abs, out_abs = Path(src).resolve(), Path(out_dir).resolve()
+    if out_abs == src_abs or out_abs.is_relative_to(src_abs):
+        raise TacMAEError(
+            f"{out_dir}: lies inside the source {src}: a later run would read the data set as "
+            "recordings; write it outside the source"
+        )
+    if (Path(src) / "dataset.json").is_file():
+        raise TacMAEError(
+            f"{src}: is a prepared tacmae data set (dataset.json), not recordings: train on it "
+            "with --data"
+        )
     skipped: list | None = [] if skip_bad else None
     events = scan(src, layout, skipped, labels)
     classes = sorted({ev.class_name for ev in events}, key=natural_key)

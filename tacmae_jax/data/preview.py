@@ -11,9 +11,11 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from tacmae_jax import fs
 from tacmae_jax.config import ContactConfig
 from tacmae_jax.data.contact import contact_contours, event_floor
 from tacmae_jax.data.dataset import Dataset, load_dataset
+from tacmae_jax.errors import TacMAEError
 
 _COLORS = {"adequate": (40, 90, 255), "partial": (255, 40, 40)}  # RGB
 _TILE = 192
@@ -72,5 +74,11 @@ def write_preview(
     sheet = np.concatenate(rows, axis=0)
     png = Path(png)
     png.parent.mkdir(parents=True, exist_ok=True)
-    cv2.imwrite(str(png), cv2.cvtColor(sheet, cv2.COLOR_RGB2BGR), [cv2.IMWRITE_PNG_COMPRESSION, 9])
-    return png
+    ok, encoded = cv2.imencode(
+        png.suffix or ".png",
+        cv2.cvtColor(sheet, cv2.COLOR_RGB2BGR),
+        [cv2.IMWRITE_PNG_COMPRESSION, 9],
+    )
+    if not ok:
+        raise TacMAEError(f"{png}: OpenCV could not encode the preview as {png.suffix or '.png'}")
+    return fs.write_bytes(png, encoded.tobytes())  # whole or not at all
