@@ -346,3 +346,33 @@ def test_a_fit_that_finds_no_labelled_contact_writes_nothing(folder, tmp_path, c
     err = capsys.readouterr().err.strip()
     assert len(err.splitlines()) == 1 and "finds no contact they mark" in err, err
     assert not out.exists()
+
+
+def test_calibration_narrows_the_work_width_for_frames_cropped_to_part_of_the_gel():
+    """Real Mini presses cut to 260 x 260 px around the ball (a zoomed camera): the contact is
+    larger in the detector's pixels than its settings expect; the width stage picks a narrower
+    work width, and the presses the fit did not see gain over the same search without it."""
+    import sys
+    from pathlib import Path
+
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "bench"))
+    import contact_crops
+
+    from tacmae_jax.data import real_presses
+
+    p = real_presses.load("gelsight_mini")
+    win = contact_crops.window(p, 260)
+    truth = p.masks()
+    frames, masks, ref = [f[win] for f in p.frames], [m[win] for m in truth], p.reference[win]
+    even, odd = list(range(0, len(p), 2)), list(range(1, len(p), 2))
+    small = {"threshold": (1.8,), "smooth_peak": (8.0,), "tex_rel": (0.1,)}
+    ious = {}
+    for scales in (None, ()):
+        cfg, _, _ = calibrate.fit(
+            [frames[i] for i in even], ref, [masks[i] for i in even], grid=small, edge_grid={},
+            channel_grid=(), balance=False, width_scales=scales,
+        )  # fmt: skip
+        ious[scales] = contact_crops.mean_iou(cfg, frames, ref, masks, odd)
+        if scales is None:
+            assert cfg.work_width < ContactConfig().work_width
+    assert ious[None] > ious[()] + 0.03, ious

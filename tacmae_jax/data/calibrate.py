@@ -6,8 +6,9 @@ frame; `ref`, `background`, `bg` or `no_contact` as `prepare` takes them), press
 `filename` / `image`, `cx` / `center_x`, `radius`, ..., or no header), `circles.json`
 (`{"press_0.png": [x, y, r], ...}` or `[{"file", "x", "y", "r"}, ...]`), or one mask per frame
 (`<frame>_mask.png`, white = contact). The fit searches a small grid of the detector's
-sensor-dependent constants for the best mean IoU against the labels: first which colour
-channels carry the sensor's shading (`CHANNEL_GRID`), then the texture threshold and the
+sensor-dependent constants for the best mean IoU against the labels: first the work width
+(`WIDTH_SCALES`: frames cropped to a part of the gel show a contact larger in its pixels),
+then which colour channels carry the sensor's shading (`CHANNEL_GRID`), then the texture threshold and the
 smooth-contact peak in noise floors, the rim share, the two erosions and the texture's share
 of its peak, which depends on how strongly the sensor shades a contact (`GRID`), then at that
 point the edge refinement's share, step and convexity, or none (`EDGE_GRID`); the evidence
@@ -85,7 +86,13 @@ EDGE_GRID = {
     "edge_floors": (12.0, 18.0, 26.0),
 }
 
-# Searched first, at the configured settings: which colour channels carry the sensor's shading
+# Searched first, at the configured settings: the work width as a share of the configured one.
+# The detector's pixel sizes are at the work width, set for frames that show the whole gel; a
+# recording cropped to a part of it (a zoomed camera) shows a contact larger in those pixels,
+# and a narrower work width brings it back to the sizes the settings expect.
+WIDTH_SCALES = (1.0, 0.75, 0.5, 0.375)
+
+# Searched next, at the width found: which colour channels carry the sensor's shading
 # (`ContactConfig.channel_weights`): equal, or one channel weighted 2x or 3x.
 CHANNEL_GRID = ((1.0, 1.0, 1.0),) + tuple(
     tuple(k if c == i else 1.0 for c in range(3)) for k in (2.0, 3.0) for i in range(3)
@@ -300,14 +307,25 @@ def fit(
     edge_grid: dict | None = None,
     channel_grid: tuple | None = None,
     balance: bool | tuple[float, ...] = True,
+    width_scales: tuple[float, ...] | None = None,
 ) -> tuple[ContactConfig, float, float]:
-    """Best settings for mean IoU against `masks`: the channel weights of `channel_grid`
-    (default `CHANNEL_GRID`; (): keep `base`'s) at `base`, then the best point of `grid`
+    """Best settings for mean IoU against `masks`: the work width, `base`'s times each of
+    `width_scales` (default `WIDTH_SCALES`; (): keep `base`'s), then the channel weights of
+    `channel_grid` (default `CHANNEL_GRID`; (): keep `base`'s) there, then the best point of `grid`
     (default `GRID`), then of `edge_grid` (default `EDGE_GRID`; {}: none) around it, then
     the frames' slope balance or `base`'s there (`balance` False: `base`'s; a tuple: that
     balance or `base`'s). Returns (settings, their IoU, IoU of `base`)."""
     c = calibrate(
-        frames, reference, masks, base, grid, edge_grid, channel_grid, folds=0, balance=balance
+        frames,
+        reference,
+        masks,
+        base,
+        grid,
+        edge_grid,
+        channel_grid,
+        folds=0,
+        balance=balance,
+        width_scales=width_scales,
     )
     return c.settings, c.iou, c.base_iou
 
@@ -358,6 +376,7 @@ def calibrate(
     channel_grid: tuple | None = None,
     folds: int = 5,
     balance: bool | tuple[float, ...] = True,
+    width_scales: tuple[float, ...] | None = None,
 ) -> Calibration:
     """`fit` on every press, and (`folds` >= 2, at most one fold a press) the same search
     again without each fold, scored on the fold it left out. Every setting is scored once on
@@ -369,19 +388,21 @@ def calibrate(
     grid = GRID if grid is None else grid
     edge_grid = EDGE_GRID if edge_grid is None else edge_grid
     channel_grid = CHANNEL_GRID if channel_grid is None else channel_grid
+    scales = WIDTH_SCALES if width_scales is None else width_scales
+    widths = tuple(dict.fromkeys(max(16, round(base.work_width * k)) for k in scales))
     balances = (base.slope_balance,)
     b = slope_balance(frames, s.reference, base) if balance is True else balance or ()
     if b and tuple(b) != base.slope_balance:
         balances += (tuple(b),)
     every = np.arange(len(frames))
-    best, best_iou = s.fit(every, grid, edge_grid, channel_grid, balances)
+    best, best_iou = s.fit(every, grid, edge_grid, channel_grid, balances, widths)
     k = min(folds, len(frames))
     held = None
     if k >= 2:
         held = np.zeros(len(frames))
         for f in range(k):
             out = every % k == f
-            chosen, _ = s.fit(every[~out], grid, edge_grid, channel_grid, balances)
+            chosen, _ = s.fit(every[~out], grid, edge_grid, channel_grid, balances, widths)
             held[out] = s.ious(chosen)[out]
     base_ious = s.ious(s.base)
     return Calibration(
@@ -409,13 +430,16 @@ class _Search:
 
     @staticmethod
     def maps_key(cfg: ContactConfig) -> tuple:
-        """What the evidence maps depend on: the channel weights and the slope balance."""
-        return cfg.channel_weights, cfg.slope_balance
+        """What the evidence maps depend on: the channel weights, the slope balance and the
+        work width."""
+        return cfg.channel_weights, cfg.slope_balance, cfg.work_width
 
     def maps_of(self, cfg: ContactConfig) -> tuple[list, float]:
         key = self.maps_key(cfg)
         if key not in self.evidence:
-            at = dataclasses.replace(self.base, channel_weights=key[0], slope_balance=key[1])
+            at = dataclasses.replace(
+                self.base, channel_weights=key[0], slope_balance=key[1], work_width=key[2]
+            )
             maps = [evidence_maps(f, self.reference, at) for f in self.frames]
             self.evidence[key] = maps, min(noise_floor(tex, at) for tex, _ in maps)
         return self.evidence[key]
@@ -424,7 +448,11 @@ class _Search:
         key = (*self.maps_key(cfg), cfg.edge_width)
         if key not in self.fine:
             at = dataclasses.replace(
-                self.base, channel_weights=key[0], slope_balance=key[1], edge_width=key[2]
+                self.base,
+                channel_weights=key[0],
+                slope_balance=key[1],
+                work_width=key[2],
+                edge_width=key[3],
             )
             self.fine[key] = [edge_map(f, self.reference, at) for f in self.frames]
         return self.fine[key]
@@ -482,8 +510,12 @@ class _Search:
                 best, best_iou = cfg, iou
         return best, best_iou
 
-    def fit(self, idx, grid, edge_grid, channel_grid, balances=()) -> tuple[ContactConfig, float]:
+    def fit(
+        self, idx, grid, edge_grid, channel_grid, balances=(), widths=()
+    ) -> tuple[ContactConfig, float]:
         best, best_iou = self.base, self.score(self.base, idx)
+        if len(widths) > 1:  # first: the scale every other setting's pixel sizes are at
+            best, best_iou = self.search(best, best_iou, {"work_width": tuple(widths)}, idx)
         if channel_grid:
             best, best_iou = self.search(
                 best, best_iou, {"channel_weights": tuple(channel_grid)}, idx
