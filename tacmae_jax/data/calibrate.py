@@ -8,11 +8,12 @@ frame; `ref`, `background`, `bg` or `no_contact` as `prepare` takes them), press
 (`<frame>_mask.png`, white = contact). The fit searches a small grid of the detector's
 sensor-dependent constants for the best mean IoU against the labels: first the work width
 (`WIDTH_SCALES`: frames cropped to a part of the gel show a contact larger in its pixels),
-then which colour channels carry the sensor's shading (`CHANNEL_GRID`), then the texture threshold and the
-smooth-contact peak in noise floors, the rim share, the two erosions and the texture's share
-of its peak, which depends on how strongly the sensor shades a contact (`GRID`), then at that
-point the edge refinement's share, step and convexity, or none (`EDGE_GRID`); the evidence
-maps are computed once per channel weighting, a smooth contact once per value of the settings
+then which colour channels carry the sensor's shading (`CHANNEL_GRID`), then the texture
+threshold and the smooth-contact peak in noise floors, the rim share, the two erosions and
+the texture's share of its peak, which depends on how strongly the sensor shades a contact
+(`GRID`), then at that point the edge refinement's share, step and convexity, or none
+(`EDGE_GRID`); the evidence maps are computed once per channel weighting and work width, a
+smooth contact once per value of the settings
 it reads, an edge redrawn once per mask and edge setting.
 Last, at the best point, the sensor's slope balance (`contact.slope_balance`, estimated from
 the frames without their labels: a ball's slopes face every way alike, so the colour
