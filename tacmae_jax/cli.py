@@ -81,14 +81,10 @@ def _cmd_probe(args: argparse.Namespace) -> int:
         r = probe_run(args.workdir, args.data)
     head = r.get("intervals", {}).get(r.get("input"), {})  # the headline input mode's
     ci = {m: f" [{v['lo']:.1f}, {v['hi']:.1f}]" for m, v in head.items()}
-    print(
-        f"zero-shot transfer to partial contact: {100 * r['zero_shot']:.1f}%"
-        f"{ci.get('zero_shot', '')} ({r['zero_shot_by']})"
-    )
-    print(
-        f"linear probe on partial contact: {100 * r['probe']:.1f}%{ci.get('probe', '')} test "
-        f"({100 * r['probe_val']:.1f}% val, epoch {r['probe_best_epoch']})"
-    )
+    print(f"zero-shot transfer to partial contact: {100 * r['zero_shot']:.1f}%"
+          f"{ci.get('zero_shot', '')} ({r['zero_shot_by']})")
+    print(f"linear probe on partial contact: {100 * r['probe']:.1f}%{ci.get('probe', '')} test "
+          f"({100 * r['probe_val']:.1f}% val, epoch {r['probe_best_epoch']})")
     if "adequate" in ci:
         print(f"adequate contact (in distribution): {100 * r['adequate']:.1f}%{ci['adequate']}")
     if ci:
@@ -111,20 +107,13 @@ def _cmd_experiment(args: argparse.Namespace) -> int:
     cfg = config_lib.load_config(args.config, args.overrides)
     if args.report_only:
         if args.data or args.only:
-            raise TacMAEError(
-                "--report-only takes neither --data nor --only: it rewrites the "
-                "report of the folder's finished jobs on their own data set"
-            )
+            raise TacMAEError("--report-only takes neither --data nor --only: it rewrites the "
+                              "report of the folder's finished jobs on their own data set")
         res = rewrite_report(cfg, args.workdir)
     else:
         fs.check_run_dir(args.workdir)
-        res = run_experiment(
-            cfg,
-            args.workdir,
-            data_dir=args.data,
-            progress=not args.quiet,
-            only=tuple(args.only or ()),
-        )
+        res = run_experiment(cfg, args.workdir, data_dir=args.data, progress=not args.quiet,
+                             only=tuple(args.only or ()))
     print(f"report: {args.workdir}/report.md ({res['seconds'] / 60:.1f} min)")
     for c in res["checks"]:  # the headline input mode's verdicts (eval.input)
         print(f"  {c['verdict']:<10} {c['claim']} ({c['diff']:+.1f} points)")
@@ -136,19 +125,13 @@ def _add_experiment(sub: argparse._SubParsersAction) -> None:
     _add_config_args(p)
     p.add_argument("--workdir", required=True, help="experiment folder (resumable)")
     p.add_argument("--data", default=None, help="prepared data set (default: simulate)")
-    p.add_argument(
-        "--only",
-        action="append",
-        metavar="JOB",
-        help="run only these jobs or kinds (variant, baseline, sweep, oracle); repeatable",
-    )
+    p.add_argument("--only", action="append", metavar="JOB",
+                   help="run only these jobs or kinds (variant, baseline, sweep, oracle); "
+                        "repeatable")
     p.add_argument("--quiet", action="store_true", help="no progress bars")
-    p.add_argument(
-        "--report-only",
-        action="store_true",
-        help="write results.json and report.md of a finished experiment again, "
-        "with this version's statistics; trains nothing",
-    )
+    p.add_argument("--report-only", action="store_true",
+                   help="write results.json and report.md of a finished experiment again, "
+                        "with this version's statistics; trains nothing")
     p.set_defaults(func=_cmd_experiment)
 
 
@@ -159,15 +142,11 @@ def _cmd_transfer(args: argparse.Namespace) -> int:
     fs.check_run_dir(args.workdir)
     cfg = config_lib.load_config(args.config, args.overrides) if args.config else None
     res = run_transfer(args.encoder, args.workdir, cfg, progress=not args.quiet)
-    print(
-        f"report: {args.workdir}/report.md (attempts reach "
-        f"{100 * res['contact_detected_mean']:.1f}% of the field on average)"
-    )
+    print(f"report: {args.workdir}/report.md (attempts reach "
+          f"{100 * res['contact_detected_mean']:.1f}% of the field on average)")
     for name, m in res["models"].items():
-        print(
-            f"  {LABELS[name]:12s} average success {m['success_rate_mean']:.1f} "
-            f"+- {m['success_rate_std']:.1f}%"
-        )
+        print(f"  {LABELS[name]:12s} average success {m['success_rate_mean']:.1f} "
+              f"+- {m['success_rate_std']:.1f}%")
     return 0
 
 
@@ -175,11 +154,8 @@ def _add_transfer(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser(
         "transfer", help="object-transfer study: fine-tune on six objects, classify partial touches"
     )
-    p.add_argument(
-        "--encoder",
-        required=True,
-        help="a pretraining run (its export/) or an experiment folder (its seeds, CNNs)",
-    )
+    p.add_argument("--encoder", required=True,
+                   help="a pretraining run (its export/) or an experiment folder (its seeds, CNNs)")
     _add_config_args(p, required=False)
     p.add_argument("--workdir", required=True, help="study folder (resumable)")
     p.add_argument("--quiet", action="store_true", help="no progress bars")
@@ -211,12 +187,8 @@ def _contact_config(args: argparse.Namespace):
 
 
 def _add_contact_arg(p: argparse.ArgumentParser) -> None:
-    p.add_argument(
-        "--contact",
-        default=None,
-        metavar="JSON",
-        help="contact-detector settings from tacmae calibrate-contact",
-    )
+    p.add_argument("--contact", default=None, metavar="JSON",
+                   help="contact-detector settings from tacmae calibrate-contact")
 
 
 @contextlib.contextmanager
@@ -275,21 +247,12 @@ def _add_synth(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("synth", help="simulate fabric presses with taxim into a data set")
     _add_config_args(p, required=False)
     p.add_argument("--out", required=True, help="data-set folder to write")
-    p.add_argument(
-        "--preview",
-        default=None,
-        metavar="PNG",
-        help="also draw sample frames with their contact contours",
-    )
+    p.add_argument("--preview", default=None, metavar="PNG",
+                   help="also draw sample frames with their contact contours")
     p.add_argument("--overwrite", action="store_true", help="replace an existing folder")
-    p.add_argument(
-        "--workers",
-        type=int,
-        default=None,
-        metavar="N",
-        help="render in N processes, 0: one per CPU core (default: data.workers, "
-        "0); the same data set whatever N is",
-    )
+    p.add_argument("--workers", type=int, default=None, metavar="N",
+                   help="render in N processes, 0: one per CPU core (default: data.workers, "
+                        "0); the same data set whatever N is")
     _add_contact_arg(p)
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=_cmd_synth)
@@ -305,16 +268,9 @@ def _cmd_prepare(args: argparse.Namespace) -> int:
         _check_preview(args.preview)
     cfg = _contact_config(args)
     with _whole_data_set(args.out):
-        out = data.prepare(
-            cfg,
-            args.src,
-            args.out,
-            progress=not args.quiet,
-            skip_bad=args.skip_bad,
-            layout=args.layout,
-            overwrite=args.overwrite,
-            labels=args.labels,
-        )
+        out = data.prepare(cfg, args.src, args.out, progress=not args.quiet,
+                           skip_bad=args.skip_bad, layout=args.layout, overwrite=args.overwrite,
+                           labels=args.labels)
     if args.preview:
         data.write_preview(out, args.preview, cfg.data.contact)
     info = read_info(out)
@@ -330,35 +286,20 @@ def _cmd_prepare(args: argparse.Namespace) -> int:
 def _add_prepare(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("prepare", help="turn real tactile recordings into a data set")
     _add_config_args(p, required=False)
-    p.add_argument(
-        "--src",
-        required=True,
-        help="SRC/<class>/<event>/ frames, "
-        "SRC/<class>/<event>.mp4|npy|npz, events grouped below a class "
-        "(SRC/<class>/<session>/<event>/...), SRC/<class>/<frame>.png (loose "
-        "frames, one event each), or GelFabric F<n>_<type>_<frame>_<date>.jpg; "
-        "reference.png in the event, group, class or SRC folder",
-    )
+    p.add_argument("--src", required=True, help="SRC/<class>/<event>/ frames, "
+                   "SRC/<class>/<event>.mp4|npy|npz, events grouped below a class "
+                   "(SRC/<class>/<session>/<event>/...), SRC/<class>/<frame>.png (loose "
+                   "frames, one event each), or GelFabric F<n>_<type>_<frame>_<date>.jpg; "
+                   "reference.png in the event, group, class or SRC folder")
     p.add_argument("--out", required=True, help="data-set folder to write")
     p.add_argument("--layout", default="auto", choices=("auto", "folders", "gelfabric"))
-    p.add_argument(
-        "--labels",
-        default=None,
-        metavar="CSV",
-        help="a file of 'event,class' rows (event: a folder of frames, a video, an "
-        "array file or an image, as a path below SRC) instead of class folders",
-    )
-    p.add_argument(
-        "--skip-bad",
-        action="store_true",
-        help="skip unreadable events (counted and reported) instead of failing",
-    )
-    p.add_argument(
-        "--preview",
-        default=None,
-        metavar="PNG",
-        help="also draw sample frames with their detected contact contours",
-    )
+    p.add_argument("--labels", default=None, metavar="CSV",
+                   help="a file of 'event,class' rows (event: a folder of frames, a video, an "
+                   "array file or an image, as a path below SRC) instead of class folders")
+    p.add_argument("--skip-bad", action="store_true",
+                   help="skip unreadable events (counted and reported) instead of failing")
+    p.add_argument("--preview", default=None, metavar="PNG",
+                   help="also draw sample frames with their detected contact contours")
     p.add_argument("--overwrite", action="store_true", help="replace an existing folder")
     _add_contact_arg(p)
     p.add_argument("--quiet", action="store_true", help="no progress bar")
@@ -386,56 +327,40 @@ def _cmd_calibrate_contact(args: argparse.Namespace) -> int:
         )
     held = c.held_out_summary()
     calibrate.save(args.out, c.settings, c.iou, c.base_iou, str(args.src), held)
-    changed = {k: v for k, v in vars(c.settings).items() if getattr(cfg.data.contact, k) != v}
-    print(
-        f"{len(frames)} labelled frames: mean IoU {c.iou:.3f} "
-        f"(configured settings {c.base_iou:.3f})"
-    )
+    changed = {
+        k: v for k, v in vars(c.settings).items() if getattr(cfg.data.contact, k) != v
+    }
+    print(f"{len(frames)} labelled frames: mean IoU {c.iou:.3f} "
+          f"(configured settings {c.base_iou:.3f})")
     if "slope_balance" in changed:
         gain = float(np.linalg.eigvalsh(np.reshape(c.settings.slope_balance, (3, 3))).max())
-        print(
-            f"slope balance: the sensor shades slopes along its weak direction {gain:.2f}x "
-            "weaker than along its strong one; evened out (data.contact.slope_balance)"
-        )
+        print(f"slope balance: the sensor shades slopes along its weak direction {gain:.2f}x "
+              "weaker than along its strong one; evened out (data.contact.slope_balance)")
         changed["slope_balance"] = "3x3 matrix (in the file)"
     if held is not None:
         ci, base, d = held["iou_ci"], held["default_iou_ci"], held["difference_ci"]
-        print(
-            f"held out ({c.folds} folds, each press scored by settings fitted without it): "
-            f"{held['iou']:.3f} [{ci[0]:.3f}, {ci[1]:.3f}] against "
-            f"{held['default_iou']:.3f} [{base[0]:.3f}, {base[1]:.3f}]: "
-            f"{held['difference']:+.3f} [{d[0]:+.3f}, {d[1]:+.3f}], {held['verdict']}"
-        )
+        print(f"held out ({c.folds} folds, each press scored by settings fitted without it): "
+              f"{held['iou']:.3f} [{ci[0]:.3f}, {ci[1]:.3f}] against "
+              f"{held['default_iou']:.3f} [{base[0]:.3f}, {base[1]:.3f}]: "
+              f"{held['difference']:+.3f} [{d[0]:+.3f}, {d[1]:+.3f}], {held['verdict']}")
         if held["verdict"] != "holds":
             how = "behind them" if held["verdict"] == "reversed" else "not resolved ahead of them"
-            print(
-                f"tacmae: note: on presses it was not fitted on, the calibration is {how}: "
-                "label more presses, or keep the configured settings",
-                file=sys.stderr,
-            )
+            print(f"tacmae: note: on presses it was not fitted on, the calibration is {how}: "
+                  "label more presses, or keep the configured settings", file=sys.stderr)
     print(f"changed: {changed or 'nothing'}; written to {args.out} (use: --contact {args.out})")
     return 0
 
 
 def _add_calibrate_contact(sub: argparse._SubParsersAction) -> None:
-    p = sub.add_parser(
-        "calibrate-contact", help="fit the contact detector to labelled presses of a sensor"
-    )
+    p = sub.add_parser("calibrate-contact",
+                       help="fit the contact detector to labelled presses of a sensor")
     _add_config_args(p, required=False)
-    p.add_argument(
-        "--src",
-        required=True,
-        help="folder: reference.png, frames, and circles.csv "
-        "(file,x,y,r px), circles.json or <frame>_mask.png",
-    )
+    p.add_argument("--src", required=True, help="folder: reference.png, frames, and circles.csv "
+                   "(file,x,y,r px), circles.json or <frame>_mask.png")
     p.add_argument("--out", required=True, help="calibration JSON to write")
-    p.add_argument(
-        "--folds",
-        type=int,
-        default=5,
-        help="cross-validate on this many folds of the presses (0 or 1: off; at most "
-        "as many folds as presses)",
-    )
+    p.add_argument("--folds", type=int, default=5,
+                   help="cross-validate on this many folds of the presses (0 or 1: off; at most "
+                        "as many folds as presses)")
     p.set_defaults(func=_cmd_calibrate_contact)
 
 

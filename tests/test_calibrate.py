@@ -89,13 +89,8 @@ def test_held_out_scores_are_fits_without_each_fold(folder):
     for f in range(3):
         rest = [i for i in range(6) if i % 3 != f]
         chosen, _, _ = calibrate.fit(
-            [frames[i] for i in rest],
-            ref,
-            [masks[i] for i in rest],
-            grid=GRID,
-            edge_grid={},
-            channel_grid=(),
-            balance=balance,
+            [frames[i] for i in rest], ref, [masks[i] for i in rest],
+            grid=GRID, edge_grid={}, channel_grid=(), balance=balance,
         )
         # the search measures every press against the floor of all of them (labels unused;
         # on the maps of the chosen balance), so the held-out press is scored as it scores it

@@ -450,18 +450,8 @@ def test_prepared_recordings_run_the_protocol(tmp_path, capsys, configs_dir):
                     _imwrite(src / cls / f"touch{k}.png", f)
     assert _prepare(src, tmp_path / "ds") == 0
     work = tmp_path / "run"
-    argv = [
-        "experiment",
-        "--config",
-        str(configs_dir / "tiny.py"),
-        "--data",
-        str(tmp_path / "ds"),
-        "--workdir",
-        str(work),
-        "--quiet",
-        "--only",
-        "tacmae",
-    ]
+    argv = ["experiment", "--config", str(configs_dir / "tiny.py"), "--data",
+            str(tmp_path / "ds"), "--workdir", str(work), "--quiet", "--only", "tacmae"]
     assert main(argv) == 0, capsys.readouterr().err
     res = json.loads((work / "results.json").read_text())
     assert res["counts"]["partial/test"] > 0 and res["num_classes"] == 4
@@ -488,6 +478,7 @@ def test_gelfabric_layout(tmp_path):
     assert ds.class_names == ["F2", "F10"]  # natural order
     assert sorted(set(ds.placements)) == ["flat", "fold", "random"]
     assert len(set(ds.event_ids)) == 6 and "F10_2017-03-01" in ds.event_ids
+
 
 
 def test_a_labels_file_names_the_events_and_their_classes(tmp_path, capsys):
@@ -547,9 +538,8 @@ def test_bad_labels_files_are_one_line_errors(tmp_path, capsys, text, needle):
     (tmp_path / "outside").mkdir()
     labels = tmp_path / "labels.csv"
     labels.write_text(text)
-    err = _assert_failed(
-        tmp_path, capsys, _prepare(src, tmp_path / "ds", "--labels", str(labels)), needle
-    )
+    err = _assert_failed(tmp_path, capsys, _prepare(src, tmp_path / "ds", "--labels", str(labels)),
+                         needle)
     assert err.startswith("tacmae prepare: error:")
 
 
@@ -602,7 +592,6 @@ def test_files_an_operating_system_adds_are_not_recordings(tmp_path, layout):
         assert _prepare(src, tmp_path / f"ds_{src.name}") == 0
     manifest = [(tmp_path / f"ds_{n}" / "manifest.csv").read_bytes() for n in ("clean", "copied")]
     assert manifest[0] == manifest[1]
-
 
 # --- bad input ----------------------------------------------------------------------------
 

@@ -677,29 +677,15 @@ def scan_labelled(src: Path, labels: Path, skipped: list | None = None) -> list[
             events.append(ev)
         elif path.suffix.lower() in IMAGE_EXT and shared is not None:
             events.append(
-                RawEvent(
-                    cls,
-                    name,
-                    "",
-                    path,
-                    _frame_loader(path, shared),
-                    level,
-                    floor_group=str(path.parent),
-                )
+                RawEvent(cls, name, "", path, _frame_loader(path, shared), level,
+                         floor_group=str(path.parent))
             )
         elif path.suffix.lower() in IMAGE_EXT:
-            _bad(
-                f"{where}: {rel} is a single frame and has no no-contact reference beside it or "
-                f"above it (add reference.png to its folder or to {src})",
-                path,
-                skipped,
-            )
+            _bad(f"{where}: {rel} is a single frame and has no no-contact reference beside it or "
+                 f"above it (add reference.png to its folder or to {src})", path, skipped)
         else:
-            _bad(
-                f"{where}: {rel} is not a folder of frames, a video, an array file or an image",
-                path,
-                skipped,
-            )
+            _bad(f"{where}: {rel} is not a folder of frames, a video, an array file or an "
+                 "image", path, skipped)
     return events
 
 
