@@ -208,12 +208,23 @@ def _start_again(nothing: str) -> Iterator[None]:
 
 def _check_preview(path: str) -> None:
     """`--preview`: a writable image file whose extension OpenCV writes (.png, .jpg, ...)."""
+    import os
+
     import cv2
+    import numpy as np
 
     fs.check_output_file(path, "--preview")
-    if not cv2.haveImageWriter(str(path)):
+    ext = os.path.splitext(str(path))[1]
+    ok = bool(ext) and cv2.haveImageWriter(str(path))
+    if ok:  # an extension OpenCV knows may still not take a colour sheet (.pbm)
+        try:
+            ok = cv2.imencode(ext, np.zeros((8, 8, 3), np.uint8))[0]
+        except cv2.error:
+            ok = False
+    if not ok:
         raise TacMAEError(
-            f"--preview {path}: not an image file name OpenCV can write (give .png or .jpg)"
+            f"--preview {path}: not an image file name OpenCV can write a colour sheet to "
+            "(give .png or .jpg)"
         )
 
 

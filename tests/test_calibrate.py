@@ -295,7 +295,9 @@ def test_circles_json_naming_a_frame_twice_or_beside_a_csv_is_an_error(folder, t
         calibrate.read_folder(src)
 
 
-@pytest.mark.parametrize("form", ["0/1", "0/255 red RGBA", "painted alpha", "16-bit"])
+@pytest.mark.parametrize(
+    "form", ["0/1", "0/255 red RGBA", "painted alpha", "16-bit", "opaque but one pixel"]
+)
 def test_mask_labels_in_the_forms_tools_write(folder, tmp_path, form):
     """A mask means the same as 0/1, 0/255 grey, a colour on black or the opaque part of an
     RGBA image, at 8 or 16 bits; an empty mask is an error naming it."""
@@ -316,8 +318,13 @@ def test_mask_labels_in_the_forms_tools_write(folder, tmp_path, form):
         elif form == "painted alpha":  # white everywhere, the contact opaque
             out = np.full((*m.shape, 4), 255, np.uint8)
             out[..., 3] = np.where(m, 255, 0)
-        else:
+        elif form == "16-bit":
             out = m.astype(np.uint16) * 65535
+        else:  # a white disk on opaque black, one pixel of the canvas not quite opaque
+            out = np.zeros((*m.shape, 4), np.uint8)
+            out[m] = 255
+            out[..., 3] = 255
+            out[0, 0, 3] = 254
         cv2.imwrite(str(f), out)
     _, _, got = calibrate.read_folder(src)
     assert all(np.array_equal(a, b) for a, b in zip(got, want, strict=True))

@@ -4,6 +4,7 @@ input as a one-line error with exit code 2 and no output folder left behind."""
 import csv
 import dataclasses
 import json
+import shutil
 
 import cv2
 import numpy as np
@@ -874,6 +875,10 @@ def test_an_output_inside_its_source_or_a_data_set_as_source_is_refused(tmp_path
     _one_line_error(capsys, _prepare(tmp_path / "ds", tmp_path / "ds2"), "--data")
     (tmp_path / "ds").rename(src / "old")  # a data set moved into the recordings
     _one_line_error(capsys, _prepare(src, tmp_path / "ds3"), "a prepared tacmae data set")
+    shutil.rmtree(src / "old")
+    (src / "dataset.json").write_text('{"camera": "gelsight"}')  # a recording tool's own files
+    (src / "cotton" / "press1" / "dataset.json").write_text("{}")
+    assert _prepare(src, tmp_path / "ds3") == 0
 
 
 def test_a_link_to_a_recording_read_already_is_refused(tmp_path, capsys):

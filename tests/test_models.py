@@ -187,6 +187,11 @@ def test_init_draws_flax_init_values(tiny_cfg):
         chex.assert_trees_all_equal(jax.jit(model.init)(key), ref)
         rows = tacmae_mod.init_rows(model)
         chex.assert_trees_all_equal(jax.jit(model.init)(key, rows), ref)
+    for impl in ("rbg", "unsafe_rbg"):  # no prefix property: flax's own init draws them
+        other = jax.random.key(3, impl=impl)
+        ref = jax.jit(tacmae_mod.flax_init, static_argnums=0)(model, other)
+        chex.assert_trees_all_equal(model.init(other), ref)
+        chex.assert_trees_all_equal(jax.jit(model.init)(other), ref)
     stacked = jax.vmap(model.init)(jax.random.split(jax.random.key(5), 2))
     for i, k in enumerate(jax.random.split(jax.random.key(5), 2)):
         chex.assert_trees_all_equal(jax.tree.map(operator.itemgetter(i), stacked), model.init(k))

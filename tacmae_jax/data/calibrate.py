@@ -233,14 +233,17 @@ def _disk_mask(hw: tuple[int, int], xyr: tuple[float, float, float], where: str)
 
 def _read_mask(path: Path, hw: tuple[int, int], frame: str) -> np.ndarray:
     """A label mask: contact where it is above half its largest value, so 0/1, 0/255 and
-    0/65535 masks, grey or coloured, mean the same; where the alpha channel varies, the
-    painted (opaque) part. An empty mask is an error: a calibration press shows a contact."""
+    0/65535 masks, grey or coloured, mean the same; where the colour is the same everywhere,
+    the painted (opaque) part of an RGBA mask. An empty mask is an error: a calibration
+    press shows a contact."""
     m = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
     if m is None or m.shape[:2] != hw:
         raise TacMAEError(f"{path}: unreadable or not the size of {frame}")
     if m.ndim == 3:
+        colour = m[..., :3].max(axis=2)
         alpha = m[..., 3] if m.shape[2] == 4 else None
-        m = alpha if alpha is not None and alpha.min() != alpha.max() else m[..., :3].max(axis=2)
+        plain = colour.min() == colour.max()  # the colour marks nothing: the alpha may
+        m = alpha if alpha is not None and plain else colour
     top = int(m.max())
     if top == 0:
         raise TacMAEError(

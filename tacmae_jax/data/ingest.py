@@ -31,6 +31,7 @@ from __future__ import annotations
 
 import csv
 import dataclasses
+import json
 import os
 import posixpath
 import re
@@ -45,6 +46,7 @@ from tqdm import tqdm
 
 from tacmae_jax.config import Config
 from tacmae_jax.data.contact import event_contact, evidence_maps, noise_floor, prepare_reference
+from tacmae_jax.data.dataset import FORMAT as DATASET_FORMAT
 from tacmae_jax.data.dataset import png_whole
 from tacmae_jax.data.writer import DatasetWriter, field_window
 from tacmae_jax.errors import TacMAEError
@@ -431,10 +433,20 @@ def _recording_event(
     return RawEvent(cls, name, "", path, load, where)
 
 
+def _is_data_set(folder: Path) -> bool:
+    """Whether `folder` holds a tacmae data set: a `dataset.json` of that format (a recording
+    tool may write a file of that name too)."""
+    try:
+        info = json.loads((folder / "dataset.json").read_text())
+    except (OSError, ValueError, UnicodeDecodeError):
+        return False
+    return isinstance(info, dict) and info.get("format") == DATASET_FORMAT
+
+
 def _once(entry: Path, seen: dict[str, Path]) -> None:
     """Note that `entry` is read; a second path to one recording or folder (a link, or a link
     to a folder above it: a loop) is an error naming both."""
-    if entry.is_dir() and (entry / "dataset.json").is_file():
+    if entry.is_dir() and _is_data_set(entry):
         raise TacMAEError(
             f"{entry}: a prepared tacmae data set (dataset.json) inside the source: move it out "
             "(prepare reads recordings, not data sets)"
@@ -935,7 +947,7 @@ def prepare(
             f"{out_dir}: lies inside the source {src}: a later run would read the data set as "
             "recordings; write it outside the source"
         )
-    if (Path(src) / "dataset.json").is_file():
+    if _is_data_set(Path(src)):
         raise TacMAEError(
             f"{src}: is a prepared tacmae data set (dataset.json), not recordings: train on it "
             "with --data"

@@ -74,11 +74,9 @@ def write_preview(
     sheet = np.concatenate(rows, axis=0)
     png = Path(png)
     png.parent.mkdir(parents=True, exist_ok=True)
-    ok, encoded = cv2.imencode(
-        png.suffix or ".png",
-        cv2.cvtColor(sheet, cv2.COLOR_RGB2BGR),
-        [cv2.IMWRITE_PNG_COMPRESSION, 9],
-    )
+    ext = png.suffix or ".png"
+    params = [cv2.IMWRITE_PNG_COMPRESSION, 9] if ext.lower() == ".png" else []
+    ok, encoded = cv2.imencode(ext, cv2.cvtColor(sheet, cv2.COLOR_RGB2BGR), params)
     if not ok:
         raise TacMAEError(f"{png}: OpenCV could not encode the preview as {png.suffix or '.png'}")
     return fs.write_bytes(png, encoded.tobytes())  # whole or not at all

@@ -314,7 +314,7 @@ def draw_params(model: TacMAE, key: jax.Array, rows: tuple[jax.Array, ...] | Non
     vmap): the draws of `_draws`, each weight matrix cut out of them by a kernel that the
     matrices of one shape share (its row `rows[i]` is data where `rows` are arguments of a
     top-level jit) and scaled as `nn.initializers.xavier_uniform()` does."""
-    if not jax.config.jax_threefry_partitionable:  # the prefix property of `_draws` needs it
+    if not (jax.config.jax_threefry_partitionable and _threefry(key)):  # what `_draws` needs
         return flax_init(model, key)
     draws, drawn = _draws(model, _param_keys(model, key))
     rows = rows if rows is not None else tuple(range(len(draws)))
@@ -336,6 +336,8 @@ def host_params(model: TacMAE, key: jax.Array) -> Params:
     scales, zeros and ones in NumPy (the same float32 products), the tree put on the device.
     XLA then compiles no kernel per parameter shape and no copy per leaf, which made most of
     `create_state`'s time (bench/RESULTS.md)."""
+    if not (jax.config.jax_threefry_partitionable and _threefry(key)):
+        return _flax_init_jit(model, key)  # the prefix draws need both
     key_data = _host_param_keys(model, key)
     if key_data is None:
         draws, drawn = _draws_jit(model, key)
@@ -359,8 +361,17 @@ def _draws_jit(model: TacMAE, key: jax.Array):
     return _draws(model, _param_keys(model, key))
 
 
+def _threefry(key: jax.Array) -> bool:
+    """Whether `key` (typed, or raw uint32 data of the default impl) is a threefry key, whose
+    bits depend on their flat index only (with `jax_threefry_partitionable`): the property
+    the prefix draws of `_draws` need. An rbg key's bits do not have it."""
+    if jax.dtypes.issubdtype(key.dtype, jax.dtypes.prng_key):
+        return str(jax.random.key_impl(key)) == "threefry2x32"
+    return jax.config.jax_default_prng_impl == "threefry2x32"
+
+
 def _init(model: TacMAE, key: jax.Array, rows: tuple[jax.Array, ...] | None) -> Params:
-    if model.cfg.param_init == "flax":
+    if model.cfg.param_init == "flax" or not _threefry(key):
         return _flax_init_jit(model, key)
     if isinstance(key, jax.core.Tracer) or not jax.config.jax_threefry_partitionable:
         return _draw_params_jit(model, key, rows)
