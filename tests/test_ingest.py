@@ -931,3 +931,23 @@ def test_a_preview_name_opencv_cannot_write_is_refused_before_any_work(tmp_path,
     code = _prepare(src, tmp_path / "ds", "--preview", str(tmp_path / "preview"))
     _one_line_error(capsys, code, "OpenCV can write")
     assert not (tmp_path / "ds").exists()
+
+
+def test_a_jpeg_is_whole_through_its_segments_and_scans():
+    """`jpeg_whole`: baseline, progressive and restart-marker JPEGs, with or without a
+    camera's trailer after the end marker, are whole; cut short anywhere they are not, even
+    where an EXIF-style thumbnail (a whole JPEG inside an APP1 segment) keeps its own end
+    marker near the start."""
+    ref, _ = _press()
+    thumb = cv2.imencode(".jpg", ref[::8, ::8])[1].tobytes()
+    app1 = b"\xff\xe1" + (len(thumb) + 8).to_bytes(2, "big") + b"Exif\x00\x00" + thumb
+    for params in ([], [cv2.IMWRITE_JPEG_PROGRESSIVE, 1], [cv2.IMWRITE_JPEG_RST_INTERVAL, 4]):
+        plain = cv2.imencode(".jpg", ref, params)[1].tobytes()
+        for blob in (plain, plain[:2] + app1 + plain[2:]):
+            assert cv2.imdecode(np.frombuffer(blob, np.uint8), cv2.IMREAD_COLOR) is not None
+            assert ingest.jpeg_whole(blob)
+            assert ingest.jpeg_whole(blob + bytes(5000) + b"\xff\xd8 a trailer")
+            for keep in (0.3, 0.7, 0.95, 0.999):
+                assert not ingest.jpeg_whole(blob[: int(len(blob) * keep)])
+            assert not ingest.jpeg_whole(blob[:-2])
+    assert not ingest.jpeg_whole(b"\x89PNG\r\n\x1a\n")

@@ -88,6 +88,50 @@ def natural_key(name: str) -> list:
 # --- reading files ------------------------------------------------------------------------
 
 
+def jpeg_whole(data: bytes) -> bool:
+    """Whether a JPEG file's bytes run from its start (SOI) through every segment and scan
+    to an end marker (EOI): segments are skipped by their lengths (an EXIF thumbnail's own
+    markers lie inside one), a scan's data runs to the next marker that is not a stuffed
+    0xFF00 or a restart. Bytes after the EOI (a camera's trailer) are allowed; a file cut
+    short anywhere has no EOI after its last scan."""
+    n = len(data)
+    if data[:2] != b"\xff\xd8":
+        return False
+    i = 2
+    while i + 2 <= n:
+        if data[i] != 0xFF:
+            return False
+        marker = data[i + 1]
+        if marker == 0xFF:  # fill byte before a marker
+            i += 1
+            continue
+        if marker == 0xD9:
+            return True
+        if 0xD0 <= marker <= 0xD7 or marker == 0x01:  # restart, TEM: no length
+            i += 2
+            continue
+        if i + 4 > n:
+            return False
+        length = int.from_bytes(data[i + 2 : i + 4], "big")
+        if length < 2:
+            return False
+        i += 2 + length
+        if marker == 0xDA:  # start of scan: entropy-coded data up to the next real marker
+            while True:
+                j = data.find(b"\xff", i)
+                if j < 0 or j + 1 >= n:
+                    return False
+                follow = data[j + 1]
+                if follow == 0x00 or 0xD0 <= follow <= 0xD7:
+                    i = j + 2
+                elif follow == 0xFF:
+                    i = j + 1
+                else:
+                    i = j
+                    break
+    return False
+
+
 def read_image(path: Path) -> np.ndarray:
     """An image file as RGB `[H, W, 3]`, uint8 or (a 16-bit PNG / TIFF) uint16, a grayscale
     one repeated to three channels; unreadable or truncated files raise. `to_8bit` brings a
@@ -97,7 +141,7 @@ def read_image(path: Path) -> np.ndarray:
     except OSError as e:
         raise TacMAEError(f"{path}: cannot be read ({e.strerror})") from e
     ext = path.suffix.lower()
-    if ext in (".jpg", ".jpeg") and (data[:2] != b"\xff\xd8" or b"\xff\xd9" not in data[-64:]):
+    if ext in (".jpg", ".jpeg") and not jpeg_whole(data):
         raise TacMAEError(f"{path}: truncated or not a JPEG file")
     if ext == ".png" and not png_whole(data):
         raise TacMAEError(f"{path}: truncated or not a PNG file")
