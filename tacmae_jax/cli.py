@@ -337,6 +337,9 @@ def _cmd_calibrate_contact(args: argparse.Namespace) -> int:
             f"no-contact frame; no calibration written to {args.out}"
         )
     held = c.held_out_summary()
+    if held is None and args.folds >= 2:
+        print(f"tacmae: note: {len(frames)} labelled press(es): too few to cross-validate; the "
+              "figure below is on the presses it was fitted on", file=sys.stderr)
     calibrate.save(args.out, c.settings, c.iou, c.base_iou, str(args.src), held)
     changed = {
         k: v for k, v in vars(c.settings).items() if getattr(cfg.data.contact, k) != v

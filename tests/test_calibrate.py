@@ -378,3 +378,35 @@ def test_calibration_narrows_the_work_width_for_frames_cropped_to_part_of_the_ge
         if scales is None:
             assert cfg.work_width < ContactConfig().work_width
     assert ious[None] > ious[()] + 0.03, ious
+
+
+@pytest.mark.parametrize(
+    "doc, word",
+    [
+        (None, "calibration file does not exist"),
+        ({"contact": {"threshold": "high"}}, "data.contact.threshold: expected float"),
+    ],
+)
+def test_a_missing_or_bad_calibration_file_is_named(folder, tmp_path, capsys, doc, word):
+    path = tmp_path / "c.json"
+    if doc is not None:
+        path.write_text(json.dumps(doc))
+    args = ["prepare", "--src", str(folder), "--out", str(tmp_path / "ds"), "--contact", str(path)]
+    assert main(args) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and f"{path}: " in err and word in err, err
+
+
+def test_one_labelled_press_says_it_cannot_be_cross_validated(folder, tmp_path, capsys):
+    import shutil
+
+    src = tmp_path / "src"
+    shutil.copytree(folder, src)
+    lines = (src / "circles.csv").read_text().splitlines()
+    (src / "circles.csv").write_text("\n".join(lines[:2]) + "\n")
+    for f in src.glob("press_*.png"):
+        if f.name != lines[1].split(",")[0]:
+            f.unlink()
+    out = tmp_path / "c.json"
+    assert main(["calibrate-contact", "--src", str(src), "--out", str(out)]) == 0
+    assert "too few to cross-validate" in capsys.readouterr().err and out.exists()

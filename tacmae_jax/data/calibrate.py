@@ -557,10 +557,16 @@ def save(
 def with_contact(cfg: Config, path: str | Path) -> Config:
     """`cfg` with its `data.contact` group taken from a calibration file."""
     path = Path(path)
+    if not path.is_file():
+        what = "is a folder" if path.is_dir() else "does not exist"
+        raise TacMAEError(f"{path}: calibration file {what}")
     try:
         doc = json.loads(path.read_text())
         values = doc["contact"]
     except (OSError, ValueError, KeyError, TypeError) as e:
         raise TacMAEError(f"{path}: not a calibration file of tacmae calibrate-contact") from e
-    group = config_lib.build_group(ContactConfig, values, "data.contact")
+    try:
+        group = config_lib.build_group(ContactConfig, values, "data.contact")
+    except (TacMAEError, ValueError) as e:  # a bad value: say which file holds it
+        raise TacMAEError(f"{path}: {e}") from e
     return config_lib.replace(cfg, data={"contact": group})
