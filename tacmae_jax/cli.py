@@ -215,12 +215,10 @@ def _check_preview(path: str) -> None:
 
     fs.check_output_file(path, "--preview")
     ext = os.path.splitext(str(path))[1]
-    ok = bool(ext) and cv2.haveImageWriter(str(path))
-    if ok:  # an extension OpenCV knows may still not take a colour sheet (.pbm)
-        try:
-            ok = cv2.imencode(ext, np.zeros((8, 8, 3), np.uint8))[0]
-        except cv2.error:
-            ok = False
+    try:  # the encoder itself: an extension OpenCV knows may not take a colour sheet (.pbm)
+        ok = bool(ext) and cv2.imencode(ext, np.zeros((8, 8, 3), np.uint8))[0]
+    except cv2.error:
+        ok = False
     if not ok:
         raise TacMAEError(
             f"--preview {path}: not an image file name OpenCV can write a colour sheet to "

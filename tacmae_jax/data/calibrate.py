@@ -23,6 +23,7 @@ The result is a JSON file that `prepare` and `synth` take with `--contact FILE`.
 
 from __future__ import annotations
 
+import collections
 import dataclasses
 import itertools
 import json
@@ -160,8 +161,7 @@ def _json_circles(path: Path) -> dict[str, tuple[float, float, float]]:
     "r"}` objects (`radius` for `r` too)."""
 
     def pairs(items: list) -> dict:  # an object naming a file twice
-        keys = [k for k, _ in items]
-        twice = sorted({k for k in keys if keys.count(k) > 1})
+        twice = sorted(k for k, n in collections.Counter(k for k, _ in items).items() if n > 1)
         if twice:
             raise TacMAEError(f"{path}: names {twice[0]} twice")
         return dict(items)

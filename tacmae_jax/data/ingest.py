@@ -33,7 +33,6 @@ import csv
 import dataclasses
 import json
 import os
-import posixpath
 import re
 import sys
 from collections import Counter, defaultdict
@@ -505,13 +504,12 @@ def _once(entry: Path, seen: dict[str, Path]) -> None:
 
 
 def _events_below(
-    cdir: Path, folder: Path, shared: Path | None, level: str, seen: dict[str, Path] | None = None
+    cdir: Path, folder: Path, shared: Path | None, level: str, seen: dict[str, Path]
 ) -> list[RawEvent]:
     """The events in `folder` (the class folder or a group below it): folders of frames,
     videos and array files. A folder of groups is searched in turn, its reference (if any)
     shared by the events below it; an event is named by its path below the class folder.
     `seen`: the real paths read so far (`_once`)."""
-    seen = {} if seen is None else seen
     found = []
     for entry in sorted(folder.iterdir(), key=lambda p: natural_key(p.name)):
         if not is_recording(entry):
@@ -684,10 +682,9 @@ def read_labels(path: Path) -> list[tuple[int, str, str]]:
         if not event or not cls:
             raise TacMAEError(f"{path}:{line}: an empty event or class")
         event = event.replace("\\", "/") if "\\" in event and "/" not in event else event
-        same = posixpath.normpath(event)  # recordings/take0, ./recordings/take0/ alike
-        if same in seen:
-            raise TacMAEError(f"{path}:{line}: {event} is labelled again (line {seen[same]})")
-        seen[same] = line
+        if event in seen:  # other spellings of one path: `scan_labelled`, by the real path
+            raise TacMAEError(f"{path}:{line}: {event} is labelled again (line {seen[event]})")
+        seen[event] = line
         out.append((line, event, cls))
     return out
 
@@ -717,15 +714,16 @@ def scan_labelled(src: Path, labels: Path, skipped: list | None = None) -> list[
         if not path.exists():
             _bad(f"{where}: {path} does not exist", path, skipped)
             continue
-        if not path.resolve().is_relative_to(src_abs):
+        real = path.resolve()
+        if not real.is_relative_to(src_abs):
             _bad(f"{where}: {rel} lies outside {src}", path, skipped)
             continue
-        if path.resolve() in named:
+        if real in named:
             raise TacMAEError(
-                f"{where}: {rel} is the recording line {named[path.resolve()]} names (a link "
-                "or another spelling of its path): label each recording once"
+                f"{where}: {rel} is labelled again (line {named[real]}): the same recording, "
+                "by another spelling of its path or a link"
             )
-        named[path.resolve()] = line
+        named[real] = line
         name = Path(rel).as_posix().removesuffix(path.suffix if path.is_file() else "")
         shared, level = _nearest_reference(path.parent, src)
         ev = _recording_event(cls, name, path, shared, level)

@@ -267,15 +267,11 @@ def _threefry2x32(k1, k2, x1, x2) -> tuple[np.ndarray, np.ndarray]:
 
 
 def _host_param_keys(model: TacMAE, key: jax.Array) -> np.ndarray | None:
-    """`_param_keys` as uint32 key data [n, 2], computed in NumPy, for a concrete threefry
-    key with `jax_threefry_partitionable` (split and fold_in are then one threefry of the
-    counters (0, i) and (0, data)); None for any other key."""
+    """`_param_keys` as uint32 key data [n, 2], computed in NumPy, for one concrete threefry
+    key (`_threefry`) with `jax_threefry_partitionable` (split and fold_in are then one
+    threefry of the counters (0, i) and (0, data)); None for a key of another shape."""
     if jax.dtypes.issubdtype(key.dtype, jax.dtypes.prng_key):
-        if str(jax.random.key_impl(key)) != "threefry2x32":
-            return None
         key = jax.random.key_data(key)
-    elif jax.config.jax_default_prng_impl != "threefry2x32":
-        return None
     data = np.asarray(key)
     if data.shape != (2,) or data.dtype != np.uint32:
         return None
@@ -371,9 +367,9 @@ def _threefry(key: jax.Array) -> bool:
 
 
 def _init(model: TacMAE, key: jax.Array, rows: tuple[jax.Array, ...] | None) -> Params:
-    if model.cfg.param_init == "flax" or not _threefry(key):
+    if model.cfg.param_init == "flax":
         return _flax_init_jit(model, key)
-    if isinstance(key, jax.core.Tracer) or not jax.config.jax_threefry_partitionable:
+    if isinstance(key, jax.core.Tracer):  # both fall back to flax_init where they must
         return _draw_params_jit(model, key, rows)
     try:
         return host_params(model, key)
