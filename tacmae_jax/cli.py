@@ -39,7 +39,7 @@ def _cmd_pretrain(args: argparse.Namespace) -> int:
     from tacmae_jax import config as config_lib
     from tacmae_jax.train import loop
 
-    fs.check_run_dir(args.workdir)
+    fs.check_run_dir(args.workdir, kind=fs.PRETRAIN)
     overrides = args.overrides + list(args.extra)
     if args.distributed:
         overrides.append("parallel.distributed=true")
@@ -111,7 +111,7 @@ def _cmd_experiment(args: argparse.Namespace) -> int:
                               "report of the folder's finished jobs on their own data set")
         res = rewrite_report(cfg, args.workdir)
     else:
-        fs.check_run_dir(args.workdir)
+        fs.check_run_dir(args.workdir, kind=fs.EXPERIMENT)
         res = run_experiment(cfg, args.workdir, data_dir=args.data, progress=not args.quiet,
                              only=tuple(args.only or ()))
     print(f"report: {args.workdir}/report.md ({res['seconds'] / 60:.1f} min)")
@@ -139,7 +139,7 @@ def _cmd_transfer(args: argparse.Namespace) -> int:
     from tacmae_jax import config as config_lib
     from tacmae_jax.experiments.transfer import LABELS, run_transfer
 
-    fs.check_run_dir(args.workdir)
+    fs.check_run_dir(args.workdir, kind=fs.TRANSFER)
     cfg = config_lib.load_config(args.config, args.overrides) if args.config else None
     res = run_transfer(args.encoder, args.workdir, cfg, progress=not args.quiet)
     print(f"report: {args.workdir}/report.md (attempts reach "
@@ -236,7 +236,7 @@ def _cmd_synth(args: argparse.Namespace) -> int:
 
     if args.workers is not None and args.workers < 0:
         raise TacMAEError(f"--workers must be 0 (one per CPU core) or more, got {args.workers}")
-    fs.check_run_dir(args.out, "--out")
+    fs.check_run_dir(args.out, "--out", kind=fs.DATA_SET)
     if args.preview:
         _check_preview(args.preview)
     cfg = _contact_config(args)
@@ -272,7 +272,7 @@ def _cmd_prepare(args: argparse.Namespace) -> int:
     from tacmae_jax.data.dataset import read_info
     from tacmae_jax.data.ingest import depth_line, loose_line, reference_line, summary_lines
 
-    fs.check_run_dir(args.out, "--out")
+    fs.check_run_dir(args.out, "--out", kind=fs.DATA_SET)
     if args.preview:
         _check_preview(args.preview)
     cfg = _contact_config(args)

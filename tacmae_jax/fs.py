@@ -179,13 +179,44 @@ def verify_manifest(folder: str | Path) -> str | None:
 # What tacmae writes into the folders it is given (`--workdir`, `--out`).
 RUN_MARKERS = ("config.json", "dataset.json")
 
+# The kinds of folder the commands make, each told apart by entries only it writes
+# (`folder_kinds`): a data set (`synth`, `prepare`), a pretraining run (`pretrain`), an
+# experiment and an object-transfer study.
+DATA_SET, PRETRAIN, EXPERIMENT, TRANSFER = (
+    "data set", "pretraining run", "experiment", "transfer study"
+)
+FOLDER_KINDS = {
+    DATA_SET: ("dataset.json",),
+    PRETRAIN: ("checkpoints", "export", "metrics.jsonl"),
+    EXPERIMENT: ("runs", "timing.json"),
+    TRANSFER: ("models", "objects"),
+}
 
-def check_run_dir(path: str | Path, option: str = "--workdir", parents: bool = False) -> Path:
+
+def folder_kinds(path: str | Path) -> dict[str, str]:
+    """Each kind of tacmae folder (`FOLDER_KINDS`) that `path` holds the files of, with the
+    first entry that shows it; empty for a missing, empty or foreign folder, or a run that
+    has written only its config so far."""
+    path = Path(path)
+    found = {}
+    for kind, entries in FOLDER_KINDS.items():
+        entry = next((e for e in entries if (path / e).exists()), None)
+        if entry is not None:
+            found[kind] = entry
+    return found
+
+
+def check_run_dir(
+    path: str | Path, option: str = "--workdir", parents: bool = False, kind: str | None = None
+) -> Path:
     """Refuse, in one line, a run folder that cannot be used: a file, a missing or unwritable
     parent, or an existing folder of someone else's files (not empty, no tacmae marker).
     Hidden files (a `.nfs*`, `.DS_Store`, our lock) do not count as foreign. `parents=True`
     (library callers) accepts missing parents that can be created; the CLI refuses them, so
-    a mistyped path does not grow a tree in the wrong place."""
+    a mistyped path does not grow a tree in the wrong place. With `kind` (one of
+    `FOLDER_KINDS`), a folder that holds another command's files is refused too: a pretraining
+    run written into a data set is deleted with it by `synth --overwrite`, and one written
+    into an experiment is taken for the experiment's encoders by `transfer`."""
     path = Path(path)
     if path.exists() and not path.is_dir():
         raise TacMAEError(f"{option} {path}: is a file, not a folder")
@@ -197,6 +228,14 @@ def check_run_dir(path: str | Path, option: str = "--workdir", parents: bool = F
         return path
     if not os.access(path, os.W_OK | os.X_OK):
         raise TacMAEError(f"{option} {path}: the folder is not writable")
+    if kind is not None:
+        other = {k: e for k, e in folder_kinds(path).items() if k != kind}
+        if other:
+            found, entry = next(iter(other.items()))
+            raise TacMAEError(
+                f"{option} {path}: holds a tacmae {found} ('{entry}'), not a {kind}; use a "
+                "new folder"
+            )
     if any((path / m).is_file() for m in RUN_MARKERS):
         return path
     foreign = sorted(p.name for p in path.iterdir() if not p.name.startswith("."))
@@ -303,12 +342,14 @@ def run_lock(folder: str | Path) -> Iterator[Path]:
 
 
 @contextlib.contextmanager
-def use_run_dir(path: str | Path, option: str = "--workdir", lock: bool = True) -> Iterator[Path]:
-    """`check_run_dir` (missing parents are created), create the folder, and hold its run
-    lock for the block (`lock=False` for the other processes of a multi-process run: process
-    0 holds it for them). A folder created here and still empty at the end (the run was
-    refused) is removed again."""
-    path = check_run_dir(path, option, parents=True)
+def use_run_dir(
+    path: str | Path, option: str = "--workdir", lock: bool = True, kind: str | None = None
+) -> Iterator[Path]:
+    """`check_run_dir` (missing parents are created; `kind` as there), create the folder, and
+    hold its run lock for the block (`lock=False` for the other processes of a multi-process
+    run: process 0 holds it for them). A folder created here and still empty at the end (the
+    run was refused) is removed again."""
+    path = check_run_dir(path, option, parents=True, kind=kind)
     if not lock:
         yield path
         return

@@ -52,6 +52,7 @@ def test_workdir_with_other_config_is_refused(capsys, tmp_path, configs_dir, tin
     work = tmp_path / "run"
     work.mkdir()
     (work / "config.json").write_text(tiny_cfg.to_json())
+    (work / "metrics.jsonl").write_text("")  # it has trained (records alone are replaced)
     before = (work / "config.json").read_bytes()
     code, err = _run(
         capsys,
@@ -66,5 +67,5 @@ def test_workdir_with_other_config_is_refused(capsys, tmp_path, configs_dir, tin
     assert code == 2
     assert "holds a different config (model.mask_ratio was 0.7, now 0.5)" in err
     assert (work / "config.json").read_bytes() == before
-    assert sorted(p.name for p in work.iterdir()) == ["config.json"]
+    assert sorted(p.name for p in work.iterdir()) == ["config.json", "metrics.jsonl"]
     assert json.loads(before)["model"]["mask_ratio"] == 0.7

@@ -253,6 +253,13 @@ def test_tiny_experiment_end_to_end_and_resume(
     assert len(json.loads((work / "timing.json").read_text())["_machines"]) == 2
     assert cli.main(argv + ["--only", "cao"]) == 0
     assert (work / "runs" / "tacmae" / "result.json").read_text() == keep
+    # the report holds the folder's other finished jobs too, not only the one run now
+    assert set(json.loads((work / "results.json").read_text())["rows"]) == set(res["rows"])
+    capsys.readouterr()
+    assert cli.main(argv + ["--only", "caoo"]) == 2  # a typo runs and reports nothing
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and "--only caoo: no such job or kind" in err, err
+    assert set(json.loads((work / "results.json").read_text())["rows"]) == set(res["rows"])
     assert (work / "runs" / "cao" / "result.json").is_file()
     assert len(json.loads((work / "timing.json").read_text())["_machines"]) == 3
     # the finished jobs were trained on tiny_data: a data set with one frame fewer is refused

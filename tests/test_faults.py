@@ -106,6 +106,18 @@ def test_damaged_checkpoint_without_manifest_is_caught_by_restore(fit_cfg, toy, 
     assert resumed.resumed_from == 3
 
 
+def test_a_checkpoint_without_its_manifest_is_restored_with_a_note(fit_cfg, toy, tmp_path, capsys):
+    """A run killed between orbax's write and the manifest leaves a checkpoint nothing can
+    verify: it restores (it is most likely whole), and a line says it was not checked."""
+    ckpts = _crashed_run(fit_cfg, toy, tmp_path / "run")
+    (ckpts / "6" / fs.MANIFEST_FILE).unlink()
+    capsys.readouterr()
+    resumed = loop.fit(fit_cfg, tmp_path / "run", ArrayLoader(*toy, 16), **KW)
+    assert resumed.resumed_from == 6
+    err = capsys.readouterr().err
+    assert f"checkpoint 6 has no {fs.MANIFEST_FILE}" in err and "unchecked" in err, err
+
+
 def test_a_step_folder_without_orbax_metadata_is_one_line(fit_cfg, toy, tmp_path, capsys, caplog):
     """An emptied or half-copied step folder (no `_CHECKPOINT_METADATA`) newer than the good
     ones: moved aside in the one line that names the missing file, without orbax's warning."""
@@ -753,6 +765,83 @@ def test_overwrite_never_replaces_a_foreign_folder(tiny_cfg, tmp_path):
     assert (foreign / "thesis.tex").read_text() == "years of work"
 
 
+def _folder(path: Path, *entries: str) -> Path:
+    """A folder holding these entries (a name with a dot is a file, else a folder)."""
+    path.mkdir()
+    for e in entries:
+        (path / e).write_text("{}") if "." in e else (path / e).mkdir()
+    return path
+
+
+def test_each_command_refuses_another_commands_folder(configs_dir, tmp_path, capsys):
+    """A pretraining run written into a data set went with it on `synth --overwrite`; one
+    written into an experiment folder was taken for its encoders by `transfer`."""
+    folders = {
+        fs.DATA_SET: _folder(tmp_path / "data", "dataset.json", "images"),
+        fs.PRETRAIN: _folder(tmp_path / "pre", "config.json", "checkpoints", "metrics.jsonl"),
+        fs.EXPERIMENT: _folder(tmp_path / "exp", "config.json", "runs", "timing.json"),
+        fs.TRANSFER: _folder(tmp_path / "tra", "config.json", "models", "objects"),
+    }
+    tiny = str(configs_dir / "tiny.py")
+    commands = {
+        fs.DATA_SET: (["synth", "--config", tiny], "--out"),
+        fs.PRETRAIN: (["pretrain", "--config", tiny, "--quiet"], "--workdir"),
+        fs.EXPERIMENT: (["experiment", "--config", tiny, "--quiet"], "--workdir"),
+        fs.TRANSFER: (["transfer", "--encoder", str(tmp_path), "--quiet"], "--workdir"),
+    }
+    before = {k: sorted(p.name for p in f.iterdir()) for k, f in folders.items()}
+    for kind, (argv, option) in commands.items():
+        for other, folder in folders.items():
+            if other == kind:
+                assert fs.check_run_dir(folder, kind=kind) == folder
+                continue
+            assert cli.main([*argv, option, str(folder)]) == 2
+            err = capsys.readouterr().err.strip()
+            assert len(err.splitlines()) == 1, err
+            assert f"{option} {folder}: holds a tacmae {other} (" in err and kind in err, err
+    assert {k: sorted(p.name for p in f.iterdir()) for k, f in folders.items()} == before
+    assert fs.folder_kinds(tmp_path / "nothing") == {}
+    assert fs.folder_kinds(_folder(tmp_path / "fresh", "config.json")) == {}  # not yet trained
+
+
+def test_overwrite_never_replaces_a_run_kept_in_a_data_set(tiny_cfg, tiny_data_dir, tmp_path):
+    from tacmae_jax import sim
+
+    for entry in ("checkpoints", "config.json"):
+        ds = tmp_path / entry.replace(".", "_")
+        shutil.copytree(tiny_data_dir, ds)
+        _ = (ds / entry).write_text("{}") if "." in entry else (ds / entry).mkdir()
+        before = sorted(p.name for p in ds.iterdir())
+        with pytest.raises(TacMAEError, match=f"besides the data set \\('{entry}'\\)"):
+            sim.synthesize(tiny_cfg, ds, progress=False, overwrite=True)
+        assert sorted(p.name for p in ds.iterdir()) == before
+
+
+def test_a_folder_a_refused_run_left_takes_the_corrected_config(tiny_cfg, tiny_data_dir, tmp_path):
+    """A run refused after it wrote its records (a data set of other images) leaves only
+    them; the corrected command uses the folder. Once anything else is there, it is refused."""
+    run = tmp_path / "run"
+    run.mkdir()
+    other = config.replace(tiny_cfg, train={"steps": 3})
+    checkpoint.write_config(run, other)
+    checkpoint.write_config(run, tiny_cfg)  # only records: replaced
+    assert config.from_record(json.loads((run / "config.json").read_text())) == tiny_cfg
+    (run / "metrics.jsonl").write_text("")
+    with pytest.raises(TacMAEError, match="holds a different config"):
+        checkpoint.write_config(run, other)
+    (run / "metrics.jsonl").unlink()
+    checkpoint.write_data_record(run, tiny_data_dir)
+    elsewhere = tmp_path / "copy"
+    shutil.copytree(tiny_data_dir, elsewhere)
+    rows = (elsewhere / "manifest.csv").read_text().splitlines(keepends=True)
+    (elsewhere / "manifest.csv").write_text("".join(rows[:-1]))  # another data set
+    checkpoint.write_data_record(run, elsewhere)  # only records: replaced
+    assert json.loads((run / "data.json").read_text())["path"] == str(elsewhere.absolute())
+    (run / "checkpoints").mkdir()
+    with pytest.raises(TacMAEError, match="trained on another data set"):
+        checkpoint.write_data_record(run, tiny_data_dir)
+
+
 def test_workdir_checks_accept_run_folders(tmp_path):
     run = tmp_path / "run"
     run.mkdir()
@@ -800,6 +889,7 @@ def test_a_damaged_run_config_is_one_line(tmp_path, tiny_cfg, text, needle):
     run = tmp_path / "run"
     run.mkdir()
     (run / "config.json").write_text(text)
+    (run / "checkpoints").mkdir()  # a run that has trained (records alone are replaced)
     with pytest.raises(TacMAEError, match=needle) as e:
         checkpoint.write_config(run, tiny_cfg)
     assert "\n" not in str(e.value) and "new --workdir" in str(e.value)

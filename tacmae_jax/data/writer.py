@@ -20,6 +20,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from tacmae_jax import fs
 from tacmae_jax.config import Config, ContactConfig
 from tacmae_jax.data.contact import resize_mask
 from tacmae_jax.data.dataset import COLUMNS, FORMAT, ROLES, SPLITS, VERSION, read_info
@@ -168,6 +169,15 @@ def check_output(out: Path, overwrite: bool) -> None:
         raise TacMAEError(
             f"{out}: holds files that are not a data set (e.g. '{sorted(entries)[0].name}'); "
             "--overwrite replaces only data sets: use an empty or new folder"
+        )
+    runs = {k: e for k, e in fs.folder_kinds(out).items() if k != fs.DATA_SET}
+    if (out / "config.json").is_file():
+        runs.setdefault("run", "config.json")
+    if entries and runs:  # a run written into the data set would go with it
+        kind, entry = next(iter(runs.items()))
+        raise TacMAEError(
+            f"{out}: holds a tacmae {kind} besides the data set ('{entry}'); --overwrite "
+            "replaces only a data set: move the run out, or use a new folder"
         )
 
 

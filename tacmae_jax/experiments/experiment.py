@@ -59,6 +59,20 @@ def plan(cfg: Config) -> list[Job]:
     return jobs
 
 
+def check_only(cfg: Config, only: tuple[str, ...]) -> None:
+    """Refuse, in one line, an `--only` that names no job or kind of `plan(cfg)`: it would
+    run nothing and report nothing."""
+    jobs = plan(cfg)
+    known = {j.name for j in jobs} | {j.kind for j in jobs}
+    for name in only:
+        if name not in known:
+            kinds = sorted({j.kind for j in jobs})
+            raise TacMAEError(
+                f"--only {name}: no such job or kind in this config (jobs: "
+                f"{', '.join(j.name for j in jobs)}; kinds: {', '.join(kinds)})"
+            )
+
+
 def _reusable(job: Job, done: dict[str, dict]) -> dict | None:
     """A sweep point at the main TacMAE ratio reuses the TacMAE job's first seeds."""
     main = done.get("tacmae")
@@ -200,8 +214,9 @@ def run_experiment(
     SIGTERM / SIGINT stop it after the current training step (checkpointed) or between jobs
     with `Preempted`; the same call then continues where it stopped."""
     workdir = Path(workdir)
+    check_only(cfg, only)
     with (
-        fs.use_run_dir(workdir),
+        fs.use_run_dir(workdir, kind=fs.EXPERIMENT),
         preemption.handle_signals(),
         jit_lib.cpu_compile(cfg.train.cpu_compile),
     ):
@@ -270,6 +285,8 @@ def _run_experiment(
         fs.write_json(timeline_file, timing)
     bar.close()
     preemption.check()
+    if only:  # the report holds every finished job of the folder, not only those run now
+        done = _with_finished_others(cfg, workdir, done)
     transfer_res = None
     if cfg.experiment.transfer:  # the object study, from this experiment's encoders and CNNs
         from tacmae_jax.experiments import transfer
@@ -283,6 +300,19 @@ def _run_experiment(
     return _write_results(cfg, workdir, done, ds, path, timing, figures, transfer_res)
 
 
+def _with_finished_others(cfg: Config, workdir: Path, done: dict[str, dict]) -> dict:
+    """`done` with the folder's other finished jobs (an earlier run's), in `plan` order."""
+    out: dict[str, dict] = {}
+    for job in plan(cfg):
+        if job.name in done:
+            out[job.name] = done[job.name]
+            continue
+        kept = _finished(job, out, workdir, f"the report leaves job {job.name} out")
+        if kept is not None:
+            out[job.name] = kept
+    return out
+
+
 def rewrite_report(cfg: Config, workdir: str | Path) -> dict:
     """Write `results.json` and `report.md` of a finished experiment again from its jobs'
     `result.json` files, with this version's statistics (`tacmae experiment --report-only`):
@@ -291,7 +321,7 @@ def rewrite_report(cfg: Config, workdir: str | Path) -> dict:
     workdir = Path(workdir)
     if not (workdir / checkpoint.CONFIG_FILE).is_file():
         raise TacMAEError(f"{workdir} is not an experiment folder: it has no config.json")
-    with fs.use_run_dir(workdir):  # not while a run writes the folder
+    with fs.use_run_dir(workdir, kind=fs.EXPERIMENT):  # not while a run writes the folder
         return _rewrite_report(cfg, workdir)
 
 

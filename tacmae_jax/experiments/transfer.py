@@ -329,7 +329,7 @@ def run_transfer(
     SIGTERM / SIGINT stop it after the current fine-tuning step (checkpointed) or between
     models with `Preempted`; the same call then continues where it stopped."""
     workdir = Path(workdir)
-    with fs.use_run_dir(workdir), preemption.handle_signals():
+    with fs.use_run_dir(workdir, kind=fs.TRANSFER), preemption.handle_signals():
         src = find_sources(encoder_run)
         cfg = transfer_config(src, transfer_cfg)
         with jit_lib.cpu_compile(cfg.train.cpu_compile):

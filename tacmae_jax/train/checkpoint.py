@@ -211,6 +211,12 @@ def restore(
     meta = dict(out["meta"])
     if int(meta.get("step", -1)) != step:
         raise TacMAEError(f"{folder}: its metadata says step {meta.get('step')}")
+    if not (folder / fs.MANIFEST_FILE).is_file() and jax.process_index() == 0:
+        print(
+            f"tacmae: note: checkpoint {step} has no {fs.MANIFEST_FILE} (a run stopped while "
+            "saving it, or one from before manifests): restored unchecked",
+            file=sys.stderr,
+        )
     return out["state"], meta
 
 
@@ -267,9 +273,10 @@ def _move_damaged(mngr: ocp.CheckpointManager, step: int, workdir: Path) -> Path
 
 
 def write_config(workdir: Path, cfg: Config) -> None:
-    """Record the run's config, or check that an existing workdir holds the same one."""
+    """Record the run's config, or check that an existing workdir holds the same one (a
+    folder that holds nothing but the records takes the new one: `_untrained`)."""
     path = workdir / CONFIG_FILE
-    if path.exists():
+    if path.exists() and not _untrained(workdir):
         old = _read_record(path, "use a new --workdir")
         try:  # a record from before a field existed compares at the value it ran with
             old = from_record(old).to_dict()
@@ -286,6 +293,14 @@ def write_config(workdir: Path, cfg: Config) -> None:
     fs.write_text(path, cfg.to_json())
 
 
+def _untrained(workdir: Path) -> bool:
+    """Whether a run folder holds its records alone (`config.json`, `data.json`): a run
+    refused before it wrote anything else (a data set of other images, an option found bad
+    late), whose records the corrected command replaces, as a new folder would take them."""
+    records = (CONFIG_FILE, DATA_FILE)
+    return all(p.name.startswith(".") or p.name in records for p in workdir.iterdir())
+
+
 def write_data_record(workdir: Path, data_path: str | Path) -> None:
     """Record which data set the run trains on, or check that it is the one recorded.
 
@@ -297,7 +312,7 @@ def write_data_record(workdir: Path, data_path: str | Path) -> None:
 
     path = workdir / DATA_FILE
     new = {"path": str(Path(data_path).absolute()), "fingerprint": fingerprint(data_path)}
-    if path.exists():
+    if path.exists() and not _untrained(workdir):
         old = _read_record(path, "use a new --workdir")
         if old.get("fingerprint") == new["fingerprint"]:
             if old.get("path") != new["path"]:

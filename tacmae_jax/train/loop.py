@@ -327,7 +327,7 @@ def pretrain(
     workdir = Path(workdir)
     distributed.initialize(cfg.parallel)  # before anything touches the JAX backend
     main = jax.process_index() == 0
-    with fs.use_run_dir(workdir, lock=main), preemption.handle_signals():
+    with fs.use_run_dir(workdir, lock=main, kind=fs.PRETRAIN), preemption.handle_signals():
         return _pretrain(cfg, workdir, data_dir, resume, progress)
 
 
