@@ -6,14 +6,11 @@ used for the peak-memory figure) is `--set data.image_size=[224,224]`; the bench
     tacmae bench --config configs/bench.py
 """
 
-import pathlib
-import runpy
-
-_default = runpy.run_path(str(pathlib.Path(__file__).with_name("default.py")))["get_config"]
+from tacmae_jax.config import base_configdict
 
 
 def get_config():
-    c = _default()
+    c = base_configdict(__file__, "default")
     c.name = "bench"
     c.model.variant = "tacmae"  # the benchmark also times "vit" (no masking) itself
     c.model.patch_size = 16  # 128x128 -> 8x8 = 64 patches (224x224 -> 14x14 = 196)

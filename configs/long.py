@@ -13,14 +13,11 @@ by side on threads (`experiment.concurrent_runs`) those two jobs took 17.1 min i
 35.2 on a second host of that kind.
 """
 
-import pathlib
-import runpy
-
-_default = runpy.run_path(str(pathlib.Path(__file__).with_name("default.py")))["get_config"]
+from tacmae_jax.config import base_configdict
 
 
 def get_config():
-    c = _default()
+    c = base_configdict(__file__, "default")
     c.name = "long"
     c.train.steps = 3000
     c.train.ckpt_every = 500

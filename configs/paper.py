@@ -7,14 +7,11 @@ The paper states no image, patch or model size; this uses the reference MAE's Vi
 224 px with its 512-wide 8-block decoder. Without --data it simulates 118 fabric classes.
 """
 
-import pathlib
-import runpy
-
-_vit_base = runpy.run_path(str(pathlib.Path(__file__).with_name("vit_base.py")))["get_config"]
+from tacmae_jax.config import base_configdict
 
 
 def get_config():
-    c = _vit_base()
+    c = base_configdict(__file__, "vit_base")
     c.name = "paper"
     # The paper's head ends in a ReLU after the logits too; measured here, that froze a 20-class
     # head (ce stuck at ln 20, zero gradient), so model.head_final_relu stays False. The paper's

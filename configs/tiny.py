@@ -3,14 +3,11 @@
     tacmae pretrain --config configs/tiny.py --workdir runs/tiny
 """
 
-import pathlib
-import runpy
-
-_default = runpy.run_path(str(pathlib.Path(__file__).with_name("default.py")))["get_config"]
+from tacmae_jax.config import base_configdict
 
 
 def get_config():
-    c = _default()
+    c = base_configdict(__file__, "default")
     c.name = "tiny"
     c.model.patch_size = 8  # 32x32 -> 16 patches
     c.model.enc_dim = 32

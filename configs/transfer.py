@@ -8,14 +8,11 @@ fine-tuning, 12 partial touches each (about 11.5% of the field) to recognise; Ta
 reference MAE's layer-wise lr decay, both CNN baselines from their fabric pretraining.
 """
 
-import pathlib
-import runpy
-
-_default = runpy.run_path(str(pathlib.Path(__file__).with_name("default.py")))["get_config"]
+from tacmae_jax.config import base_configdict
 
 
 def get_config():
-    c = _default()
+    c = base_configdict(__file__, "default")
     c.name = "transfer"
     c.transfer.seeds = 2  # as many as the default experiment's TacMAE seeds
     c.transfer.steps = 200

@@ -3,14 +3,11 @@
     tacmae pretrain --config configs/vit_base.py --workdir runs/vit_base --data DATA
 """
 
-import pathlib
-import runpy
-
-_default = runpy.run_path(str(pathlib.Path(__file__).with_name("default.py")))["get_config"]
+from tacmae_jax.config import base_configdict
 
 
 def get_config():
-    c = _default()
+    c = base_configdict(__file__, "default")
     c.name = "vit_base"
     c.model.patch_size = 16  # 224x224 -> 14x14 = 196 patches
     c.model.enc_dim = 768

@@ -450,8 +450,12 @@ def _validate_data(d: DataConfig) -> None:
     if d.bit_depth not in (0, 10, 12, 14, 16):
         raise TacMAEError(f"data.bit_depth must be 0 (auto), 10, 12, 14 or 16, got {d.bit_depth}")
     s = d.synth
-    if s.num_classes < 1 or s.events_per_class < 1 or s.frames_per_event < 2:
-        raise TacMAEError("data.synth: num_classes, events_per_class >= 1, frames_per_event >= 2")
+    if s.num_classes < 2 or s.events_per_class < 1 or s.frames_per_event < 2:
+        raise TacMAEError(
+            "data.synth: num_classes >= 2 (classes to tell apart), events_per_class >= 1, "
+            f"frames_per_event >= 2; got {s.num_classes}, {s.events_per_class}, "
+            f"{s.frames_per_event}"
+        )
     if min(s.render_hw) < 16 or s.render_batch < 1 or s.max_depth_mm <= 0:
         raise TacMAEError("data.synth: render_hw >= 16, render_batch >= 1, max_depth_mm > 0")
     if not 0.0 <= s.partial_event_fraction <= 1.0 or not 0.0 <= s.contact_scale < 1.0:
@@ -507,6 +511,39 @@ def _validate_data(d: DataConfig) -> None:
         raise TacMAEError("data.select.partial_per_event must be >= 1")
 
 
+def _validate_sizes(cfg: Config) -> None:
+    """Sizes and counts that must be positive (a zero or negative width, head count or batch
+    size ends in a division by zero or a shape error deep inside JAX), finite weights."""
+    m = cfg.model
+    for name in ("patch_size", "enc_dim", "enc_depth", "enc_heads", "dec_dim", "dec_heads",
+                 "head_hidden"):  # fmt: skip
+        if getattr(m, name) < 1:
+            raise TacMAEError(f"model.{name} must be at least 1, got {getattr(m, name)}")
+    if m.dec_depth < 0:
+        raise TacMAEError(f"model.dec_depth must be 0 or more, got {m.dec_depth}")
+    if not math.isfinite(m.mlp_ratio) or min(m.enc_dim, m.dec_dim) * m.mlp_ratio < 1:
+        raise TacMAEError(f"model.mlp_ratio must leave an MLP at least 1 wide, got {m.mlp_ratio}")
+    for name in ("lambda_rec", "lambda_ce"):
+        v = getattr(m, name)
+        if not math.isfinite(v) or v < 0:
+            raise TacMAEError(f"model.{name} must be finite and >= 0, got {v}")
+    e = cfg.eval
+    if e.batch_size < 1 or e.probe_epochs < 1:
+        raise TacMAEError(
+            f"eval.batch_size and eval.probe_epochs must be at least 1, got {e.batch_size}, "
+            f"{e.probe_epochs}"
+        )
+    if not (math.isfinite(e.probe_lr) and e.probe_lr > 0) or not e.probe_weight_decay >= 0:
+        raise TacMAEError("eval.probe_lr must be positive and eval.probe_weight_decay >= 0")
+    if cfg.data.prefetch < 0:
+        raise TacMAEError(f"data.prefetch must be 0 (none) or more, got {cfg.data.prefetch}")
+    b = cfg.baseline
+    if not b.widths or min(b.widths) < 1 or b.hidden < 1 or b.steps < 0:
+        raise TacMAEError(
+            "baseline: widths and hidden must be positive, steps 0 (train.steps) or more"
+        )
+
+
 def _validate_opt(o: OptConfig) -> None:
     """Finite learning rates and decays in their ranges (a NaN or negative rate trains to
     garbage, or compares unequal to itself when a run resumes)."""
@@ -553,6 +590,7 @@ def validate(cfg: Config) -> Config:
         raise TacMAEError(f"model.variant: unknown variant '{m.variant}' (one of {VARIANTS})")
     if not 0.0 <= m.mask_ratio < 1.0:
         raise TacMAEError(f"model.mask_ratio: {m.mask_ratio} is outside [0, 1)")
+    _validate_sizes(cfg)
     h, w = d.image_size
     if h % m.patch_size or w % m.patch_size:
         raise TacMAEError(
@@ -707,6 +745,11 @@ _PARSERS = {
 
 
 def _parse_value(text: str, field_type: type) -> Any:
+    if field_type is str and len(text) >= 2 and text[0] == text[-1] == '"':
+        try:  # a JSON string, as a JSON value is written: "mae"
+            return json.loads(text)
+        except ValueError:
+            pass
     parser = _PARSERS.get(field_type)
     if parser is not None:
         return parser.parse(text)
@@ -801,6 +844,14 @@ def load_configdict(config: str | Path) -> ml_collections.ConfigDict:
             f"config file {path}: get_config() returned {type(cd).__name__}, not a ConfigDict"
         )
     return cd if isinstance(cd, ml_collections.ConfigDict) else ml_collections.ConfigDict(cd)
+
+
+def base_configdict(here: str | Path, name: str) -> ml_collections.ConfigDict:
+    """The ConfigDict a config file builds on (`configs/tiny.py` on `default`): the file
+    `name`.py beside `here` (a config file's `__file__`: an edited copy of the set stays one
+    set), else the shipped config of that name (one config copied out alone)."""
+    sibling = Path(here).with_name(f"{name}.py")
+    return load_configdict(sibling if sibling.is_file() else name)
 
 
 def load_config(config: str | Path, overrides: list[str] | None = None) -> Config:

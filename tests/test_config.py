@@ -42,6 +42,25 @@ def test_overrides_parse_by_field_type(configs_dir):
     assert cfg.parallel.distributed is True and cfg.opt.base_lr == 1e-3
     assert cfg.model.mask_ratio == 0.0 and cfg.experiment.variants == ("tacmae", "mae")
     assert cfg.data.dir == "123"
+    quoted = config.load_config(configs_dir / "tiny.py", ['model.variant="mae"', 'data.dir="a b"'])
+    assert quoted.model.variant == "mae" and quoted.data.dir == "a b"  # JSON strings too
+
+
+def test_a_config_copied_out_alone_builds_on_the_shipped_one(configs_dir, tmp_path):
+    """`configs/tiny.py` builds on the `default.py` beside it, or on the shipped one where
+    it has been copied out alone (a user's first step to a config of their own)."""
+    alone = tmp_path / "alone" / "mytiny.py"
+    alone.parent.mkdir()
+    alone.write_text((configs_dir / "tiny.py").read_text())
+    assert config.load_config(alone) == config.load_config(configs_dir / "tiny.py")
+    pair = tmp_path / "pair"
+    pair.mkdir()
+    (pair / "tiny.py").write_text((configs_dir / "tiny.py").read_text())
+    (pair / "default.py").write_text(
+        (configs_dir / "default.py").read_text().replace('c.name = "default"', 'c.name = "d"\n'
+                                                         "    c.train.seed = 7")
+    )
+    assert config.load_config(pair / "tiny.py").train.seed == 7  # the edited one beside it
 
 
 @pytest.mark.parametrize(
@@ -68,6 +87,19 @@ def test_overrides_parse_by_field_type(configs_dir):
         ("opt.b2=1.0", "opt.b1 and opt.b2 must be in [0, 1)"),
         ("baseline.lr=inf", "baseline.lr must be positive"),
         ("experiment.concurrent_runs=-1", "experiment.concurrent_runs must be 0 (every run at"),
+        # sizes that ended in a ZeroDivisionError or a shape error inside JAX
+        ("model.patch_size=0", "model.patch_size must be at least 1, got 0"),
+        ("model.patch_size=-8", "model.patch_size must be at least 1, got -8"),
+        ("model.enc_heads=0", "model.enc_heads must be at least 1, got 0"),
+        ("model.enc_dim=-32", "model.enc_dim must be at least 1, got -32"),
+        ("model.head_hidden=0", "model.head_hidden must be at least 1, got 0"),
+        ("model.dec_depth=-1", "model.dec_depth must be 0 or more, got -1"),
+        ("model.mlp_ratio=0", "model.mlp_ratio must leave an MLP at least 1 wide"),
+        ("model.lambda_ce=-1.0", "model.lambda_ce must be finite and >= 0"),
+        ("eval.batch_size=0", "eval.batch_size and eval.probe_epochs must be at least 1"),
+        ("data.prefetch=-1", "data.prefetch must be 0 (none) or more, got -1"),
+        ("baseline.hidden=0", "baseline: widths and hidden must be positive"),
+        ("data.synth.num_classes=1", "data.synth: num_classes >= 2 (classes to tell apart)"),
     ],
 )
 def test_bad_override_is_one_line(configs_dir, override, needle):

@@ -106,6 +106,8 @@ def load_eval_data(
     processes, 0: one per CPU core) and no-contact backgrounds. `names` (e.g. `("adequate/test",
     "partial/test")`) loads only those role/split views; by default the protocol's,
     `IN_DISTRIBUTION` if any."""
+    if ds.num_classes < 2:
+        raise TacMAEError(f"{source} holds one class: there is nothing to classify")
     splits, masks, backs = {}, {}, {}
     optional = () if names is not None else (IN_DISTRIBUTION,)
     for name in (*SPLITS, IN_DISTRIBUTION) if names is None else names:

@@ -346,6 +346,11 @@ def _pretrain(cfg: Config, workdir: Path, data_dir, resume: bool, progress: bool
     train = ds.select(role="adequate", split="train")
     if len(train) == 0:
         raise TacMAEError(f"{path} has no adequate-contact training frames")
+    if ds.num_classes < 2 and cfg.model.has_head:
+        raise TacMAEError(
+            f"{path} holds one class: the {cfg.model.variant} variant trains a classifier "
+            "(model.variant=mae pretrains without one)"
+        )
     if tuple(ds.image_shape) != (*cfg.data.image_size, cfg.data.channels):
         raise TacMAEError(
             f"{path} holds images of shape {tuple(ds.image_shape)}, but the config asks for "
