@@ -401,6 +401,7 @@ def test_array_file_layout(tmp_path, capsys):
     [
         ("truncated", "cannot be read as a NumPy array file"),
         ("pickled", "cannot be read as a NumPy array file"),
+        ("text", "take.npz: is not a .npz archive"),  # NumPy calls it pickled data
         ("float", "float32 frames; expected uint8 or uint16"),
         ("unnamed", "holds arrays ['a', 'b']; name the frames one of"),
         ("shape", "frames of shape (8, 96)"),
@@ -420,6 +421,8 @@ def test_bad_array_files_are_one_line_errors(tmp_path, capsys, case, message):
         np.save(path, np.array([{"frame": 1}], dtype=object), allow_pickle=True)
     elif case == "float":
         np.save(path, stack.astype(np.float32) / 255)
+    elif case == "text":
+        path.write_text("frames,of,a,spreadsheet\n")
     elif case == "unnamed":
         np.savez(path, a=stack, b=stack)
     elif case == "shape":

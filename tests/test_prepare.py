@@ -2,7 +2,9 @@
 
 import csv
 import dataclasses
+import json
 import os
+import shutil
 from collections import defaultdict
 
 import numpy as np
@@ -155,6 +157,12 @@ def test_ensure_dataset_reuses_given_and_synthesized(tiny_cfg, tiny_data_dir, tm
     wrong = config_lib.replace(tiny_cfg, data={"image_size": (64, 64)}, model={"patch_size": 8})
     with pytest.raises(TacMAEError, match="images are 32x32"):
         sim.ensure_dataset(wrong, tmp_path, str(tiny_data_dir))
+    edited = tmp_path / "edited"  # a record that disagrees with its images is named as such
+    shutil.copytree(tiny_data_dir, edited)
+    info = json.loads((edited / "dataset.json").read_text())
+    (edited / "dataset.json").write_text(json.dumps({**info, "image_size": [64, 64]}))
+    with pytest.raises(TacMAEError, match=r"records 64x64x3 images, but images/.* is 32x32x3"):
+        sim.ensure_dataset(tiny_cfg, tmp_path, str(edited))
     small = config_lib.replace(
         tiny_cfg,
         data={"synth": dataclasses.replace(tiny_cfg.data.synth, num_classes=2, events_per_class=3)},

@@ -235,6 +235,15 @@ def read_array(path: Path) -> tuple[list[np.ndarray], np.ndarray | None]:
     the array named `frames`, `images` or `imgs`, or the file's only array; the reference the
     array named `reference`, `ref`, `background`, `bg` or `f0` (taxim's data packs), `[H, W]`
     or `[H, W, C]`. No pickled objects are read."""
+    magic = {".npy": (b"\x93NUMPY", "a .npy array file"), ".npz": (b"PK", "a .npz archive")}
+    want, what = magic.get(path.suffix.lower(), magic[".npz"])
+    try:
+        with open(path, "rb") as f:
+            head = f.read(len(want))
+    except OSError as e:
+        raise TacMAEError(f"{path}: cannot be read ({e.strerror or e})") from e
+    if head != want:  # else NumPy calls any other file pickled data
+        raise TacMAEError(f"{path}: is not {what} (it does not start as NumPy writes one)")
     try:
         if path.suffix.lower() == ".npy":
             arrays = {"frames": np.load(path, allow_pickle=False)}

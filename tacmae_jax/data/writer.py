@@ -129,10 +129,31 @@ def check_compatible(path: Path, cfg: Config) -> None:
     info = read_info(path)
     size, ch = list(info["image_size"]), info["channels"]
     if size != list(cfg.data.image_size) or ch != cfg.data.channels:
+        _check_recorded_size(path, size, ch)
         raise TacMAEError(
             f"{path}: images are {size[0]}x{size[1]}x{ch}, the config wants "
             f"{cfg.data.image_size[0]}x{cfg.data.image_size[1]}x{cfg.data.channels} "
             "(re-run tacmae synth/prepare with this config)"
+        )
+
+
+def _check_recorded_size(path: Path, size: list, channels: int) -> None:
+    """Refuse a data set whose `dataset.json` records another image size than its first
+    image has (an edited or mixed-up record), naming both, rather than reporting the record."""
+    try:
+        with open(path / "manifest.csv", newline="") as f:
+            first = next(csv.DictReader(f))
+        img = cv2.imread(str(path / first["path"]), cv2.IMREAD_UNCHANGED)
+    except (OSError, StopIteration, KeyError, TypeError):
+        return  # the loader names what is wrong with the manifest
+    if img is None:
+        return
+    shape = [*img.shape[:2], img.shape[2] if img.ndim == 3 else 1]
+    if shape != [*size, channels]:
+        raise TacMAEError(
+            f"{path / 'dataset.json'} records {size[0]}x{size[1]}x{channels} images, but "
+            f"{first['path']} is {shape[0]}x{shape[1]}x{shape[2]}: the data set is damaged "
+            "(make it again with tacmae synth/prepare)"
         )
 
 
