@@ -118,6 +118,19 @@ def test_a_checkpoint_without_its_manifest_is_restored_with_a_note(fit_cfg, toy,
     assert f"checkpoint 6 has no {fs.MANIFEST_FILE}" in err and "unchecked" in err, err
 
 
+def test_checkpoints_of_another_model_config_say_so(fit_cfg, toy, tmp_path):
+    """Checkpoints copied in from a run of another model (orbax: 'Requested shape ... is not
+    compatible ... set `strict=False`') are named as such, not as damaged files."""
+    wide = config.replace(fit_cfg, model={"enc_dim": 64})
+    _crashed_run(fit_cfg, toy, tmp_path / "run")
+    other = _crashed_run(wide, toy, tmp_path / "wide")
+    shutil.rmtree(tmp_path / "run" / "checkpoints")
+    shutil.copytree(other, tmp_path / "run" / "checkpoints")
+    with pytest.raises(TacMAEError, match=r"made by another model config \(a parameter") as e:
+        loop.fit(fit_cfg, tmp_path / "run", ArrayLoader(*toy, 16), **KW)
+    assert "strict=False" not in str(e.value) and "\n" not in str(e.value)
+
+
 def test_a_step_folder_without_orbax_metadata_is_one_line(fit_cfg, toy, tmp_path, capsys, caplog):
     """An emptied or half-copied step folder (no `_CHECKPOINT_METADATA`) newer than the good
     ones: moved aside in the one line that names the missing file, without orbax's warning."""

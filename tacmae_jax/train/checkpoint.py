@@ -21,6 +21,7 @@ from __future__ import annotations
 import json
 import logging
 import os
+import re
 import shutil
 import sys
 import time
@@ -188,6 +189,11 @@ def _discard(mngr: ocp.CheckpointManager, step: int) -> None:
     mngr.reload()
 
 
+_OTHER_SHAPE = re.compile(
+    r"Requested shape: (\(.*?\)) is not compatible with the stored shape: (\(.*?\))"
+)
+
+
 def restore(
     mngr: ocp.CheckpointManager, abstract: TrainState, step: int | None = None
 ) -> tuple[TrainState, dict[str, Any]]:
@@ -201,13 +207,22 @@ def restore(
     problem = fs.verify_manifest(folder)
     if problem:
         raise TacMAEError(problem)
-    with preemption.shielded():  # see `restore_params`
-        out = mngr.restore(
-            step,
-            args=ocp.args.Composite(
-                state=ocp.args.StandardRestore(abstract), meta=ocp.args.JsonRestore()
-            ),
-        )
+    try:
+        with preemption.shielded():  # see `restore_params`
+            out = mngr.restore(
+                step,
+                args=ocp.args.Composite(
+                    state=ocp.args.StandardRestore(abstract), meta=ocp.args.JsonRestore()
+                ),
+            )
+    except ValueError as e:  # orbax's words for a checkpoint of another model
+        shapes = _OTHER_SHAPE.search(str(e))
+        if shapes is None:
+            raise
+        raise TacMAEError(
+            f"made by another model config (a parameter stored {shapes[2]}, this config's "
+            f"{shapes[1]})"
+        ) from e
     meta = dict(out["meta"])
     if int(meta.get("step", -1)) != step:
         raise TacMAEError(f"{folder}: its metadata says step {meta.get('step')}")
