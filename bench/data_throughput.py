@@ -61,7 +61,7 @@ def bench_taxim(cfg, batches: int = 6) -> dict:
 
 def bench_synth_events(cfg, events: int = 24) -> dict:
     """Whole-pipeline events/s: heights, render, markers, noise, contact, PNG writing."""
-    s = dataclasses.replace(cfg.data.synth, num_classes=max(1, events // 8), events_per_class=8)
+    s = dataclasses.replace(cfg.data.synth, num_classes=max(2, events // 8), events_per_class=8)
     small = config_lib.replace(cfg, data={"synth": s})
     synth.Renderer(s).reference()  # warm
     with tempfile.TemporaryDirectory() as tmp:

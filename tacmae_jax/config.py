@@ -534,13 +534,17 @@ def _validate_sizes(cfg: Config) -> None:
             f"{e.probe_epochs}"
         )
     if not (math.isfinite(e.probe_lr) and e.probe_lr > 0) or not e.probe_weight_decay >= 0:
-        raise TacMAEError("eval.probe_lr must be positive and eval.probe_weight_decay >= 0")
+        raise TacMAEError(
+            "eval.probe_lr must be positive and eval.probe_weight_decay >= 0, got "
+            f"{e.probe_lr}, {e.probe_weight_decay}"
+        )
     if cfg.data.prefetch < 0:
         raise TacMAEError(f"data.prefetch must be 0 (none) or more, got {cfg.data.prefetch}")
     b = cfg.baseline
     if not b.widths or min(b.widths) < 1 or b.hidden < 1 or b.steps < 0:
         raise TacMAEError(
-            "baseline: widths and hidden must be positive, steps 0 (train.steps) or more"
+            "baseline: widths and hidden must be positive, steps 0 (train.steps) or more; got "
+            f"{tuple(b.widths)}, {b.hidden}, {b.steps}"
         )
 
 
@@ -851,7 +855,8 @@ def base_configdict(here: str | Path, name: str) -> ml_collections.ConfigDict:
     `name`.py beside `here` (a config file's `__file__`: an edited copy of the set stays one
     set), else the shipped config of that name (one config copied out alone)."""
     sibling = Path(here).with_name(f"{name}.py")
-    return load_configdict(sibling if sibling.is_file() else name)
+    own = sibling.is_file() and not sibling.samefile(here)  # a tiny.py copied as default.py
+    return load_configdict(sibling if own else name)
 
 
 def load_config(config: str | Path, overrides: list[str] | None = None) -> Config:

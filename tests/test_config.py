@@ -61,6 +61,10 @@ def test_a_config_copied_out_alone_builds_on_the_shipped_one(configs_dir, tmp_pa
                                                          "    c.train.seed = 7")
     )
     assert config.load_config(pair / "tiny.py").train.seed == 7  # the edited one beside it
+    itself = tmp_path / "itself"  # tiny.py saved as default.py: it builds on the shipped one
+    itself.mkdir()
+    (itself / "default.py").write_text((configs_dir / "tiny.py").read_text())
+    assert config.load_config(itself / "default.py") == config.load_config(configs_dir / "tiny.py")
 
 
 @pytest.mark.parametrize(

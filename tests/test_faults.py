@@ -115,7 +115,7 @@ def test_a_checkpoint_without_its_manifest_is_restored_with_a_note(fit_cfg, toy,
     resumed = loop.fit(fit_cfg, tmp_path / "run", ArrayLoader(*toy, 16), **KW)
     assert resumed.resumed_from == 6
     err = capsys.readouterr().err
-    assert f"checkpoint 6 has no {fs.MANIFEST_FILE}" in err and "unchecked" in err, err
+    assert f"{ckpts / '6'} has no {fs.MANIFEST_FILE}" in err and "unchecked" in err, err
 
 
 def test_checkpoints_of_another_model_config_say_so(fit_cfg, toy, tmp_path):
@@ -126,9 +126,13 @@ def test_checkpoints_of_another_model_config_say_so(fit_cfg, toy, tmp_path):
     other = _crashed_run(wide, toy, tmp_path / "wide")
     shutil.rmtree(tmp_path / "run" / "checkpoints")
     shutil.copytree(other, tmp_path / "run" / "checkpoints")
-    with pytest.raises(TacMAEError, match=r"made by another model config \(a parameter") as e:
+    with pytest.raises(TacMAEError, match=r"was made by another model config \(a parameter") as e:
         loop.fit(fit_cfg, tmp_path / "run", ArrayLoader(*toy, 16), **KW)
     assert "strict=False" not in str(e.value) and "\n" not in str(e.value)
+    assert not (tmp_path / "run" / checkpoint.DAMAGED_DIR).exists()  # not damaged: left alone
+    assert sorted(p.name for p in (tmp_path / "run" / "checkpoints").iterdir()) == sorted(
+        p.name for p in other.iterdir()
+    )
 
 
 def test_a_step_folder_without_orbax_metadata_is_one_line(fit_cfg, toy, tmp_path, capsys, caplog):
@@ -850,9 +854,24 @@ def test_a_folder_a_refused_run_left_takes_the_corrected_config(tiny_cfg, tiny_d
     (elsewhere / "manifest.csv").write_text("".join(rows[:-1]))  # another data set
     checkpoint.write_data_record(run, elsewhere)  # only records: replaced
     assert json.loads((run / "data.json").read_text())["path"] == str(elsewhere.absolute())
+    (run / "data").mkdir()  # the run's own simulated data set is one of its records
+    checkpoint.write_config(run, other)
     (run / "checkpoints").mkdir()
     with pytest.raises(TacMAEError, match="trained on another data set"):
         checkpoint.write_data_record(run, tiny_data_dir)
+
+
+def test_a_corrected_command_reuses_the_folder_of_a_refused_one(
+    configs_dir, tiny_data_dir, tmp_path, capsys
+):
+    """The whole path: `pretrain` refused for a data set of other images (after it wrote its
+    records), then the same folder with the image size put right trains."""
+    argv = _pretrain_argv(configs_dir, tmp_path / "run", "--data", str(tiny_data_dir),
+                          "--set", "train.steps=2")  # fmt: skip
+    assert cli.main([*argv, "--set", "data.image_size=[48,48]"]) == 2
+    assert "the config wants 48x48x3" in capsys.readouterr().err
+    assert cli.main(argv) == 0
+    assert (tmp_path / "run" / "export").is_dir()
 
 
 def test_workdir_checks_accept_run_folders(tmp_path):

@@ -189,6 +189,11 @@ def _discard(mngr: ocp.CheckpointManager, step: int) -> None:
     mngr.reload()
 
 
+class OtherModelError(TacMAEError):
+    """A checkpoint whose parameters have other shapes than the model: not damaged, another
+    config's (copied in); `restore_latest` leaves it where it is."""
+
+
 _OTHER_SHAPE = re.compile(
     r"Requested shape: (\(.*?\)) is not compatible with the stored shape: (\(.*?\))"
 )
@@ -219,17 +224,18 @@ def restore(
         shapes = _OTHER_SHAPE.search(str(e))
         if shapes is None:
             raise
-        raise TacMAEError(
-            f"made by another model config (a parameter stored {shapes[2]}, this config's "
-            f"{shapes[1]})"
+        raise OtherModelError(
+            f"checkpoint {step} in {mngr.directory} was made by another model config (a "
+            f"parameter stored {shapes[2]}, this config's {shapes[1]}): resume with the config "
+            "it was trained with, or use a new --workdir"
         ) from e
     meta = dict(out["meta"])
     if int(meta.get("step", -1)) != step:
         raise TacMAEError(f"{folder}: its metadata says step {meta.get('step')}")
     if not (folder / fs.MANIFEST_FILE).is_file() and jax.process_index() == 0:
         print(
-            f"tacmae: note: checkpoint {step} has no {fs.MANIFEST_FILE} (a run stopped while "
-            "saving it, or one from before manifests): restored unchecked",
+            f"tacmae: note: {folder} has no {fs.MANIFEST_FILE} (a run stopped while saving "
+            "it, or a checkpoint from before manifests): restored unchecked",
             file=sys.stderr,
         )
     return out["state"], meta
@@ -251,6 +257,8 @@ def restore_latest(
     for step in steps:
         try:
             restored = restore(mngr, abstract, step)
+        except OtherModelError:
+            raise  # nothing is wrong with the files: none is moved aside
         except Exception as e:
             reason = fs.reason(e)
             why = why or reason
@@ -309,11 +317,21 @@ def write_config(workdir: Path, cfg: Config) -> None:
 
 
 def _untrained(workdir: Path) -> bool:
-    """Whether a run folder holds its records alone (`config.json`, `data.json`): a run
-    refused before it wrote anything else (a data set of other images, an option found bad
-    late), whose records the corrected command replaces, as a new folder would take them."""
+    """Whether a run folder holds its records alone (`config.json`, `data.json`, its own
+    simulated `data/`): a run refused before it wrote anything else (a data set of other
+    images, an option found bad late), whose records the corrected command replaces, as a
+    new folder would take them."""
     records = (CONFIG_FILE, DATA_FILE)
-    return all(p.name.startswith(".") or p.name in records for p in workdir.iterdir())
+    return all(
+        p.name.startswith(".") or p.name in records or _own_data_set(p)
+        for p in workdir.iterdir()
+    )
+
+
+def _own_data_set(p: Path) -> bool:
+    """A run's own simulated data set (`<workdir>/data`, made from its config: the corrected
+    config makes it again where its settings differ)."""
+    return p.name == "data" and p.is_dir()
 
 
 def write_data_record(workdir: Path, data_path: str | Path) -> None:
