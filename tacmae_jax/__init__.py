@@ -1,7 +1,7 @@
 """tacmae_jax: tactile representation learning with masked autoencoders, in JAX/Flax.
 
     import tacmae_jax as tm
-    cfg = tm.load_config("configs/tiny.py")
+    cfg = tm.load_config("tiny")
     model = tm.TacMAE.from_config(cfg.model, image_shape=(32, 32, 3), num_classes=4)
     params = model.init(jax.random.key(0))
     feats = tm.encode_features(model, params["encoder"], images)   # [B, dim]

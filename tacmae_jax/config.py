@@ -859,9 +859,20 @@ def base_configdict(here: str | Path, name: str) -> ml_collections.ConfigDict:
     return load_configdict(sibling if own else name)
 
 
-def load_config(config: str | Path, overrides: list[str] | None = None) -> Config:
+def load_config(
+    config: str | Path, overrides: list[str] | str | dict[str, Any] | None = None
+) -> Config:
     """Read a config (`configs/<x>.py`, or a shipped name such as `default`), apply dotted
-    overrides, return the typed `Config`."""
+    overrides (`["train.steps=100", ...]`, one such string, or `{"train.steps": 100}`),
+    return the typed `Config`."""
+    if config is None or not isinstance(config, (str, Path)):
+        raise TacMAEError(f"config: a config file's path or a shipped name, got {config!r}")
+    if isinstance(overrides, str):
+        overrides = [overrides]
+    elif isinstance(overrides, dict):
+        overrides = [
+            f"{k}={v if isinstance(v, str) else json.dumps(v)}" for k, v in overrides.items()
+        ]
     cd = load_configdict(config)
     apply_overrides(cd, overrides or [])
     return from_configdict(cd)

@@ -46,6 +46,7 @@ import jax
 import numpy as np
 
 from tacmae_jax.config import BaselineConfig, ModelConfig, build_group
+from tacmae_jax.data.dataset import NORMALIZE
 from tacmae_jax.errors import TacMAEError
 from tacmae_jax.evaluation.features import extract_batched
 from tacmae_jax.models.cnn import Baseline
@@ -119,11 +120,42 @@ def save_classifier(
     extra: dict | None = None,
 ) -> Path:
     """Write `out/params` (orbax) and `out/classifier.json` (written last: it marks the folder
-    complete; a half-written folder never loads)."""
+    complete; a half-written folder never loads). `net`: a `TacMAE` (its encoder and head),
+    a `ViTClassifier` or a `CNNClassifier`; everything is checked before anything is
+    written: the class names against the head, `normalize` and `fit`, the parts of
+    `params`, and an `out` that is another command's folder."""
     from tacmae_jax import fs
     from tacmae_jax.train.checkpoint import save_params
 
+    if isinstance(net, TacMAE):
+        net = ViTClassifier(net)
+    if not isinstance(net, (ViTClassifier, CNNClassifier)):
+        raise TacMAEError(
+            f"save_classifier: net is a {type(net).__name__}; pass a TacMAE, ViTClassifier "
+            "or CNNClassifier"
+        )
+    n = net.model.num_classes
+    if len(class_names) != n:
+        raise TacMAEError(f"save_classifier: {len(class_names)} class names for a head of {n}")
+    if normalize not in NORMALIZE or fit not in ("crop", "stretch"):
+        raise TacMAEError(
+            f"save_classifier: normalize '{normalize}' (one of {', '.join(NORMALIZE)}) or fit "
+            f"'{fit}' (crop or stretch) unknown"
+        )
+    if isinstance(net, ViTClassifier):
+        need = ("encoder", "head")
+        missing = [p for p in need if not isinstance(params, dict) or p not in params]
+        if missing:
+            raise TacMAEError(f"save_classifier: params has no '{missing[0]}'")
+        params = {k: params[k] for k in need}  # a whole model.init tree: no decoder
     out = Path(out).absolute()
+    kinds = (fs.DATA_SET, fs.EXPERIMENT, fs.TRANSFER)  # its metrics.jsonl marks a pretraining run
+    others = {k: e for k, e in fs.folder_kinds(out).items() if k in kinds}
+    if others:
+        kind, entry = next(iter(others.items()))
+        raise TacMAEError(
+            f"{out}: holds a tacmae {kind} ('{entry}'); save the classifier in a folder of its own"
+        )
     (out / CLASSIFIER_FILE).unlink(missing_ok=True)
     out.mkdir(parents=True, exist_ok=True)
     save_params(out / PARAMS_DIR, params)
@@ -195,6 +227,16 @@ class Classifier:
                 "fit": _run_fit(run_dir),
             }
             return cls(ViTClassifier(model), params, meta, batch_size)
+        if (path / "runs").is_dir():
+            raise TacMAEError(
+                f"{path}: an experiment folder; load one of its runs, e.g. "
+                f"{path / 'runs' / 'tacmae' / 'seed0'}"
+            )
+        if (path / "checkpoints").is_dir() and not path.joinpath(EXPORT_DIR).is_dir():
+            raise TacMAEError(
+                f"{path}: a run that has not finished (checkpoints, no {EXPORT_DIR}/); run the "
+                "same pretrain again to finish it"
+            )
         raise TacMAEError(
             f"{path}: not a classifier ({CLASSIFIER_FILE}), a run with an exported head, "
             "or a baseline run"

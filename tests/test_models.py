@@ -238,6 +238,52 @@ def test_wrong_image_shape_is_a_clear_error(model_and_params):
         model.encode(params["encoder"], jnp.zeros((2, 32, 32, 1)))
 
 
+def test_public_functions_name_a_wrong_argument(model_and_params, tiny_cfg, tmp_path):
+    """Found by a user trial: camera frames (uint8) gave meaningless features without a word,
+    and a wrong params tree, a single frame or a whole Config ended in flax / JAX errors."""
+    tm = tacmae_jax
+    model, params = model_and_params
+    x = np.random.default_rng(0).random((3, 32, 32, 3), np.float32)
+    assert tm.encode_features(model, params["encoder"], list(x)).shape == (3, 32)  # a list
+    cases = [
+        (lambda: tm.encode_features(model, params["encoder"], (x * 255).astype(np.uint8)),
+         "images of dtype uint8; the model takes float images in"),
+        (lambda: tm.encode_features(model, params, x), "takes the encoder's params"),
+        (lambda: tm.predict_logits(model, params["encoder"], x), "params has no 'encoder'"),
+        (lambda: tm.reconstruct(model, {"encoder": params["encoder"]}, x, jax.random.key(0), 0.7),
+         "params has no 'decoder'"),
+        (lambda: tm.reconstruct(model, params, x[0], jax.random.key(0), 0.7),
+         r"images of shape \(32, 32, 3\); expected \[B, H, W, C\]"),
+        (lambda: TacMAE.from_config(tiny_cfg, (32, 32, 3), 4), r"\(pass cfg.model\)"),
+        (lambda: TacMAE.from_config(tiny_cfg.model, (32, 32), 4), "expected \\(H, W, C\\)"),
+        (lambda: TacMAE.from_config(tiny_cfg.model, (32, 32, 3), 0), "num_classes must be"),
+        (lambda: tm.load_config(None), "a config file's path or a shipped name"),
+        (lambda: tm.save_classifier(tmp_path / "c", model, params, class_names=["a"],
+                                    normalize="diff", fit="crop"), "1 class names for a head of 4"),
+        (lambda: tm.save_classifier(tmp_path / "c", model, params, class_names=list("abcd"),
+                                    normalize="zscore", fit="crop"), "normalize 'zscore'"),
+    ]  # fmt: skip
+    for call, needle in cases:
+        with pytest.raises(tm.TacMAEError, match=needle) as e:
+            call()
+        assert "\n" not in str(e.value)
+    assert not (tmp_path / "c").exists()  # refused before anything was written
+    assert tm.load_config("tiny", "train.steps=5").train.steps == 5  # one string
+    assert tm.load_config("tiny", {"train.steps": 6, "model.variant": "mae"}).model.variant == "mae"
+    # the object users hold, with the tree model.init returns: the encoder and head are kept
+    out = tm.save_classifier(tmp_path / "c", model, params, class_names=list("abcd"),
+                             normalize="diff", fit="crop")  # fmt: skip
+    clf = tm.Classifier.load(out)
+    frame = (x[0] * 255).astype(np.uint8)
+    assert clf.predict(frame, frame).name in "abcd"
+    (tmp_path / "exp" / "runs").mkdir(parents=True)
+    with pytest.raises(tm.TacMAEError, match="an experiment folder; load one of its runs"):
+        tm.Classifier.load(tmp_path / "exp")
+    (tmp_path / "half" / "checkpoints").mkdir(parents=True)
+    with pytest.raises(tm.TacMAEError, match="a run that has not finished"):
+        tm.Classifier.load(tmp_path / "half")
+
+
 def test_bfloat16_forward_close_to_float32(tiny_cfg):
     f32 = TacMAE.from_config(tiny_cfg.model, (32, 32, 3), 4)
     bf16 = TacMAE.from_config(

@@ -43,8 +43,18 @@ class TacMAE:
     def from_config(
         cls, cfg: ModelConfig, image_shape: tuple[int, int, int], num_classes: int
     ) -> TacMAE:
-        grid_shape(image_shape[:2], cfg.patch_size)  # fail early on a bad size
-        return cls(cfg, tuple(int(s) for s in image_shape), int(num_classes))
+        if not isinstance(cfg, ModelConfig):
+            hint = " (pass cfg.model)" if hasattr(cfg, "model") else ""
+            raise TacMAEError(
+                f"TacMAE.from_config takes a ModelConfig{hint}, got {type(cfg).__name__}"
+            )
+        shape = tuple(image_shape)
+        if len(shape) != 3 or min(shape) < 1:
+            raise TacMAEError(f"image_shape {shape}: expected (H, W, C), each at least 1")
+        if int(num_classes) < 1:
+            raise TacMAEError(f"num_classes must be at least 1, got {num_classes}")
+        grid_shape(shape[:2], cfg.patch_size)  # fail early on a bad size
+        return cls(cfg, tuple(int(s) for s in shape), int(num_classes))
 
     # -- geometry ---------------------------------------------------------------------------
     @property
@@ -396,21 +406,59 @@ _flax_init_jit = functools.partial(jax.jit, static_argnums=0)(flax_init)
 _draw_params_jit = functools.partial(jax.jit, static_argnums=0)(draw_params)
 
 
-@functools.partial(jax.jit, static_argnums=0)
+def _model_images(images: Any, fn: str, batch: bool = False) -> Any:
+    """The images a public function was given, as an array (a list is stacked), or a one-line
+    error: pixels of an integer type (camera frames) are not the float images in [0, 1] the
+    model takes, and would give meaningless outputs without a word."""
+    if not hasattr(images, "dtype"):
+        images = np.asarray(images)
+    if not jnp.issubdtype(images.dtype, jnp.floating):
+        raise TacMAEError(
+            f"{fn}: images of dtype {images.dtype}; the model takes float images in [0, 1] "
+            "(a data set's `arrays(normalize)`; `tacmae_jax.Classifier` takes camera frames)"
+        )
+    if batch and images.ndim != 4:
+        raise TacMAEError(f"{fn}: images of shape {tuple(images.shape)}; expected [B, H, W, C]")
+    return images
+
+
+def _parts(params: Any, fn: str, need: tuple[str, ...]) -> None:
+    """One line for a parameter tree without the parts `fn` reads (`model.init`'s keys)."""
+    missing = [p for p in need if not isinstance(params, dict) or p not in params]
+    if missing:
+        have = sorted(params) if isinstance(params, dict) else type(params).__name__
+        raise TacMAEError(
+            f"{fn}: params has no '{missing[0]}' (it holds {have}); pass the whole tree "
+            "`model.init` returns, or a run's export with that part"
+        )
+
+
 def encode_features(
-    model: TacMAE, enc_params: Params, images: jax.Array, keep: jax.Array | None = None
+    model: TacMAE, enc_params: Params, images: Any, keep: jax.Array | None = None
 ) -> jax.Array:
     """Jitted pooled features on all patches (or the visible set `keep` [B, N]):
-    [B, H, W, C] -> [B, enc_dim]."""
+    [B, H, W, C] (float, in [0, 1]) -> [B, enc_dim]; takes `params["encoder"]`."""
+    if isinstance(enc_params, dict) and "encoder" in enc_params:
+        raise TacMAEError("encode_features takes the encoder's params, params['encoder']")
+    return _encode_features(model, enc_params, _model_images(images, "encode_features"), keep)
+
+
+@functools.partial(jax.jit, static_argnums=0)
+def _encode_features(model, enc_params, images, keep):
     return model.features(enc_params, images, keep)
 
 
-@functools.partial(jax.jit, static_argnums=0)
 def predict_logits(
-    model: TacMAE, params: Params, images: jax.Array, keep: jax.Array | None = None
+    model: TacMAE, params: Params, images: Any, keep: jax.Array | None = None
 ) -> jax.Array:
     """Jitted head logits on all patches (or the visible set `keep` [B, N]; zero-shot use):
-    [B, H, W, C] -> [B, classes]."""
+    [B, H, W, C] (float, in [0, 1]) -> [B, classes]; takes the encoder's and head's params."""
+    _parts(params, "predict_logits", ("encoder", "head"))
+    return _predict_logits(model, params, _model_images(images, "predict_logits"), keep)
+
+
+@functools.partial(jax.jit, static_argnums=0)
+def _predict_logits(model, params, images, keep):
     latents = model.encode(params["encoder"], images, keep=keep)
     return model.classify(params["head"], latents, keep)
 
@@ -463,15 +511,21 @@ def _embed(model, params, images, ids_keep, valid):
     return feats, model.classify(params["head"], feats[..., None, :])  # a pool of one: exact
 
 
-@functools.partial(jax.jit, static_argnums=(0, 4))
 def reconstruct(
-    model: TacMAE, params: Params, images: jax.Array, key: jax.Array, mask_ratio: float
+    model: TacMAE, params: Params, images: Any, key: jax.Array, mask_ratio: float
 ) -> tuple[jax.Array, jax.Array]:
     """Masked reconstruction for pictures: returns (pred patches [B, N, P*P*C], mask [B, N]).
 
     `model.unpatchify(pred)` gives images [B, H, W, C]. Predictions are in target space
     (per-patch normalised when `norm_pix_loss` is on; see
     `losses.unnormalize_pred` to map them back to pixels)."""
+    _parts(params, "reconstruct", ("encoder", "decoder"))
+    images = _model_images(images, "reconstruct", batch=True)
+    return _reconstruct(model, params, images, key, mask_ratio)
+
+
+@functools.partial(jax.jit, static_argnums=(0, 4))
+def _reconstruct(model, params, images, key, mask_ratio):
     keys = jax.random.split(key, images.shape[0])
     m = batch_masking(keys, model.num_patches, mask_ratio)
     latents = model.encode(params["encoder"], images, m.ids_keep)
