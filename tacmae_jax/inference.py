@@ -190,6 +190,20 @@ def _run_fit(run_dir: Path) -> str:
     return read_config(run_dir).data.fit
 
 
+def _frame_or_batch(frame: Any, what: str) -> np.ndarray:
+    """One frame `[H, W, C]` or a batch `[B, H, W, C]` of at least one, as an array; a
+    grayscale `[H, W]` frame or an empty batch is one line (it read as a batch of rows)."""
+    a = np.asarray(frame)
+    if a.ndim == 2:
+        raise TacMAEError(
+            f"{what} of shape {a.shape}: a grayscale frame [H, W]; give an RGB frame [H, W, 3] "
+            "(np.repeat(frame[..., None], 3, axis=-1), and its reference the same way)"
+        )
+    if a.ndim not in (3, 4) or a.size == 0:
+        raise TacMAEError(f"{what} of shape {a.shape}: expected [H, W, 3] or a batch [B, H, W, 3]")
+    return a
+
+
 class Classifier:
     """A trained classifier with the training preprocessing; see the module docstring."""
 
@@ -362,7 +376,7 @@ class Classifier:
         `predict(..., floor=...)`."""
         from tacmae_jax.data.contact import event_floor
 
-        frames = np.asarray(frames)
+        frames = _frame_or_batch(frames, "frames")
         frames = frames[None] if frames.ndim == 3 else frames
         x, r = self._fields(frames, np.asarray(reference))
         return event_floor(list(x), r[0], contact)
@@ -437,7 +451,7 @@ class Classifier:
         is one press against one reference: module docstring; `masks`: the frames' contact
         masks, bool `[H, W]` or `[B, H, W]`, at their size or the model's, instead of
         detecting them)."""
-        frame = np.asarray(frame)
+        frame = _frame_or_batch(frame, "frame")
         single = frame.ndim == 3
         frames = frame[None] if single else frame
         ref = np.asarray(reference)

@@ -25,6 +25,8 @@ def grid_shape(image_hw: tuple[int, int], patch_size: int) -> tuple[int, int]:
 
 def patchify(images_BxHxWxC: jax.Array, patch_size: int) -> jax.Array:
     """[B, H, W, C] -> [B, N, P*P*C], N = (H/P) * (W/P); within a patch (row, col, channel)."""
+    if not hasattr(images_BxHxWxC, "ndim"):  # a list of images
+        images_BxHxWxC = jnp.asarray(images_BxHxWxC)
     if images_BxHxWxC.ndim != 4:
         raise TacMAEError(f"patchify expects [B, H, W, C] images, got shape {images_BxHxWxC.shape}")
     b, h, w, c = images_BxHxWxC.shape
@@ -39,6 +41,12 @@ def unpatchify(
     patches_BxNxD: jax.Array, patch_size: int, image_shape: tuple[int, int, int]
 ) -> jax.Array:
     """Exact inverse of `patchify`: [B, N, P*P*C] -> [B, H, W, C] for `image_shape` (H, W, C)."""
+    if len(image_shape) != 3 or getattr(patches_BxNxD, "ndim", 0) != 3:
+        raise TacMAEError(
+            f"unpatchify takes patches [B, N, P*P*C] (got shape "
+            f"{tuple(getattr(patches_BxNxD, 'shape', ()))}) and an image_shape (H, W, C) (got "
+            f"{tuple(image_shape)})"
+        )
     h, w, c = image_shape
     gh, gw = grid_shape((h, w), patch_size)
     b, n, d = patches_BxNxD.shape
@@ -78,6 +86,10 @@ def random_masking(key: jax.Array, num_patches: int, mask_ratio: float) -> Mask:
     `num_patches` and `mask_ratio` are static Python numbers; a ratio outside [0, 1) or one
     that keeps no patch raises `TacMAEError` (a `ValueError`).
     """
+    if not isinstance(num_patches, (int, np.integer)) or isinstance(num_patches, bool):
+        raise TacMAEError(f"num_patches: a Python int, got {num_patches!r}")
+    if not hasattr(key, "dtype"):
+        raise TacMAEError(f"key: a jax.random key (jax.random.key(0)), got {key!r}")
     keep = num_kept(num_patches, mask_ratio)
     noise = jax.random.bits(key, (num_patches,), jnp.uint32)  # as the reference: argsort(noise)
     ids_shuffle = jnp.argsort(noise)
@@ -88,6 +100,12 @@ def random_masking(key: jax.Array, num_patches: int, mask_ratio: float) -> Mask:
 
 def batch_masking(keys_B: jax.Array, num_patches: int, mask_ratio: float) -> Mask:
     """`random_masking` vmapped over one key per sample: fields gain a leading batch axis."""
+    typed = hasattr(keys_B, "dtype") and jax.dtypes.issubdtype(keys_B.dtype, jax.dtypes.prng_key)
+    if not hasattr(keys_B, "ndim") or keys_B.ndim != (1 if typed else 2):
+        raise TacMAEError(
+            "batch_masking takes one key per sample, [B] (jax.random.split(key, B)); got "
+            f"{getattr(keys_B, 'shape', keys_B)!r}"
+        )
     return jax.vmap(lambda k: random_masking(k, num_patches, mask_ratio))(keys_B)
 
 
@@ -113,6 +131,8 @@ def sincos_pos_embed_2d(dim: int, grid_hw: tuple[int, int]) -> np.ndarray:
     """
     if dim % 4:
         raise TacMAEError(f"sin-cos position embeddings need a width divisible by 4, got {dim}")
+    if np.ndim(grid_hw) != 1 or len(grid_hw) != 2:
+        raise TacMAEError(f"grid_hw: the patch grid (rows, columns), got {grid_hw!r}")
     gh, gw = grid_hw
     rows, cols = np.meshgrid(np.arange(gh), np.arange(gw), indexing="ij")
     emb = np.concatenate([_sincos_1d(dim // 2, cols), _sincos_1d(dim // 2, rows)], axis=1)

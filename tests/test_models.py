@@ -276,6 +276,12 @@ def test_public_functions_name_a_wrong_argument(model_and_params, tiny_cfg, tmp_
     clf = tm.Classifier.load(out)
     frame = (x[0] * 255).astype(np.uint8)
     assert clf.predict(frame, frame).name in "abcd"
+    with pytest.raises(tm.TacMAEError, match=r"a grayscale frame \[H, W\]"):
+        clf.predict(frame[..., 0], frame[..., 0])  # read as a batch of 32 rows before
+    with pytest.raises(tm.TacMAEError, match=r"shape \(0, 32, 32, 3\): expected"):
+        clf.predict(frame[None][:0], frame)
+    with pytest.raises(tm.TacMAEError, match="init takes a jax.random key"):
+        model.init(0)
     (tmp_path / "exp" / "runs").mkdir(parents=True)
     with pytest.raises(tm.TacMAEError, match="an experiment folder; load one of its runs"):
         tm.Classifier.load(tmp_path / "exp")

@@ -6,7 +6,15 @@ import numpy as np
 import pytest
 
 import tacmae_jax
-from tacmae_jax.patches import batch_masking, num_kept
+from tacmae_jax.errors import TacMAEError
+from tacmae_jax.patches import (
+    batch_masking,
+    num_kept,
+    patchify,
+    random_masking,
+    sincos_pos_embed_2d,
+    unpatchify,
+)
 
 
 def np_patchify(x, p):
@@ -112,3 +120,23 @@ def test_bad_mask_ratio(ratio):
     with pytest.raises(ValueError):
         tacmae_jax.random_masking(jax.random.key(0), 16, ratio)
     assert num_kept(16, 0.0) == 16
+
+
+def test_building_blocks_name_a_wrong_argument():
+    """Found by a user trial: each of these ended in a JAX or NumPy error."""
+    key = jax.random.key(0)
+    cases = [
+        (lambda: batch_masking(key, 16, 0.5), r"one key per sample, \[B\]"),
+        (lambda: random_masking(0, 16, 0.5), "key: a jax.random key"),
+        (lambda: random_masking(key, 16.0, 0.5), "num_patches: a Python int, got 16.0"),
+        (lambda: sincos_pos_embed_2d(32, 4), r"grid_hw: the patch grid \(rows, columns\)"),
+        (lambda: unpatchify(np.zeros((16, 192)), 8, (32, 32, 3)), r"patches \[B, N, P\*P\*C\]"),
+        (lambda: unpatchify(np.zeros((1, 16, 192)), 8, (32, 32)), r"image_shape \(H, W, C\)"),
+    ]
+    for call, needle in cases:
+        with pytest.raises(TacMAEError, match=needle):
+            call()
+    images = list(np.zeros((2, 32, 32, 3), np.float32))
+    assert patchify(images, 8).shape == (2, 16, 192)  # a list of images
+    raw = jax.random.split(jax.random.PRNGKey(0), 3)  # raw uint32 keys [B, 2] still work
+    assert batch_masking(raw, 16, 0.5).mask.shape == (3, 16)

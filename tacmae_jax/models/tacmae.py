@@ -108,6 +108,10 @@ class TacMAE:
         draws them with `host_params` (one small jit, the rest in NumPy), a traced one
         (under a jit or vmap) with `draw_params`, where `rows` (`init_rows`) help as
         arguments of a top-level jit; with "flax" `flax_init` itself does (jitted)."""
+        if not hasattr(key, "dtype"):
+            raise TacMAEError(
+                f"init takes a jax.random key (jax.random.key(0)), got {type(key).__name__}"
+            )
         return _init(self, key, rows)
 
     # -- apply functions (pure in params; jit them or call under jit) -----------------------
