@@ -859,6 +859,18 @@ def base_configdict(here: str | Path, name: str) -> ml_collections.ConfigDict:
     return load_configdict(sibling if own else name)
 
 
+def _override_text(key: str, value: Any) -> str:
+    """An override's value as `--set` would spell it (NumPy scalars and paths included)."""
+    if isinstance(value, (str, Path)):
+        return str(value)
+    if value is None:
+        raise TacMAEError(f"override {key}: None is no value of a config field")
+    try:
+        return json.dumps(value, default=lambda o: o.item() if hasattr(o, "item") else list(o))
+    except (TypeError, ValueError):
+        raise TacMAEError(f"override {key}: {type(value).__name__} is no config value") from None
+
+
 def load_config(
     config: str | Path, overrides: list[str] | str | dict[str, Any] | None = None
 ) -> Config:
@@ -866,13 +878,13 @@ def load_config(
     overrides (`["train.steps=100", ...]`, one such string, or `{"train.steps": 100}`),
     return the typed `Config`."""
     if config is None or not isinstance(config, (str, Path)):
-        raise TacMAEError(f"config: a config file's path or a shipped name, got {config!r}")
+        raise TacMAEError(
+            f"config: a config file's path or a shipped name, got {type(config).__name__}"
+        )
     if isinstance(overrides, str):
         overrides = [overrides]
     elif isinstance(overrides, dict):
-        overrides = [
-            f"{k}={v if isinstance(v, str) else json.dumps(v)}" for k, v in overrides.items()
-        ]
+        overrides = [f"{k}={_override_text(k, v)}" for k, v in overrides.items()]
     cd = load_configdict(config)
     apply_overrides(cd, overrides or [])
     return from_configdict(cd)

@@ -39,6 +39,7 @@ from __future__ import annotations
 import dataclasses
 import functools
 import json
+from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
 
@@ -46,7 +47,6 @@ import jax
 import numpy as np
 
 from tacmae_jax.config import BaselineConfig, ModelConfig, build_group
-from tacmae_jax.data.dataset import NORMALIZE
 from tacmae_jax.errors import TacMAEError
 from tacmae_jax.evaluation.features import extract_batched
 from tacmae_jax.models.cnn import Baseline
@@ -125,6 +125,7 @@ def save_classifier(
     written: the class names against the head, `normalize` and `fit`, the parts of
     `params`, and an `out` that is another command's folder."""
     from tacmae_jax import fs
+    from tacmae_jax.data.dataset import NORMALIZE
     from tacmae_jax.train.checkpoint import save_params
 
     if isinstance(net, TacMAE):
@@ -144,7 +145,7 @@ def save_classifier(
         )
     if isinstance(net, ViTClassifier):
         need = ("encoder", "head")
-        missing = [p for p in need if not isinstance(params, dict) or p not in params]
+        missing = [p for p in need if not isinstance(params, Mapping) or p not in params]
         if missing:
             raise TacMAEError(f"save_classifier: params has no '{missing[0]}'")
         params = {k: params[k] for k in need}  # a whole model.init tree: no decoder
@@ -190,17 +191,21 @@ def _run_fit(run_dir: Path) -> str:
     return read_config(run_dir).data.fit
 
 
-def _frame_or_batch(frame: Any, what: str) -> np.ndarray:
+def _frame_or_batch(frame: Any, what: str, channels: int) -> np.ndarray:
     """One frame `[H, W, C]` or a batch `[B, H, W, C]` of at least one, as an array; a
     grayscale `[H, W]` frame or an empty batch is one line (it read as a batch of rows)."""
     a = np.asarray(frame)
     if a.ndim == 2:
+        fix = "frame[..., None]" if channels == 1 else "np.repeat(frame[..., None], 3, axis=-1)"
         raise TacMAEError(
-            f"{what} of shape {a.shape}: a grayscale frame [H, W]; give an RGB frame [H, W, 3] "
-            "(np.repeat(frame[..., None], 3, axis=-1), and its reference the same way)"
+            f"{what} of shape {a.shape}: a frame [H, W] without its channel axis; this model "
+            f"takes [H, W, {channels}] ({fix}, and its reference the same way)"
         )
     if a.ndim not in (3, 4) or a.size == 0:
-        raise TacMAEError(f"{what} of shape {a.shape}: expected [H, W, 3] or a batch [B, H, W, 3]")
+        raise TacMAEError(
+            f"{what} of shape {a.shape}: expected [H, W, {channels}] or a batch "
+            f"[B, H, W, {channels}]"
+        )
     return a
 
 
@@ -249,7 +254,7 @@ class Classifier:
         if (path / "checkpoints").is_dir() and not path.joinpath(EXPORT_DIR).is_dir():
             raise TacMAEError(
                 f"{path}: a run that has not finished (checkpoints, no {EXPORT_DIR}/); run the "
-                "same pretrain again to finish it"
+                "same command again to finish it"
             )
         raise TacMAEError(
             f"{path}: not a classifier ({CLASSIFIER_FILE}), a run with an exported head, "
@@ -376,7 +381,7 @@ class Classifier:
         `predict(..., floor=...)`."""
         from tacmae_jax.data.contact import event_floor
 
-        frames = _frame_or_batch(frames, "frames")
+        frames = _frame_or_batch(frames, "frames", self.image_shape[-1])
         frames = frames[None] if frames.ndim == 3 else frames
         x, r = self._fields(frames, np.asarray(reference))
         return event_floor(list(x), r[0], contact)
@@ -451,7 +456,7 @@ class Classifier:
         is one press against one reference: module docstring; `masks`: the frames' contact
         masks, bool `[H, W]` or `[B, H, W]`, at their size or the model's, instead of
         detecting them)."""
-        frame = _frame_or_batch(frame, "frame")
+        frame = _frame_or_batch(frame, "frame", self.image_shape[-1])
         single = frame.ndim == 3
         frames = frame[None] if single else frame
         ref = np.asarray(reference)

@@ -6,6 +6,7 @@ patches in row-major order (left to right, then top to bottom), as the reference
 
 from __future__ import annotations
 
+import operator
 from typing import NamedTuple
 
 import jax
@@ -41,11 +42,12 @@ def unpatchify(
     patches_BxNxD: jax.Array, patch_size: int, image_shape: tuple[int, int, int]
 ) -> jax.Array:
     """Exact inverse of `patchify`: [B, N, P*P*C] -> [B, H, W, C] for `image_shape` (H, W, C)."""
-    if len(image_shape) != 3 or getattr(patches_BxNxD, "ndim", 0) != 3:
+    if not hasattr(patches_BxNxD, "ndim"):  # a list of patch arrays
+        patches_BxNxD = jnp.asarray(patches_BxNxD)
+    if np.ndim(image_shape) != 1 or len(image_shape) != 3 or patches_BxNxD.ndim != 3:
         raise TacMAEError(
-            f"unpatchify takes patches [B, N, P*P*C] (got shape "
-            f"{tuple(getattr(patches_BxNxD, 'shape', ()))}) and an image_shape (H, W, C) (got "
-            f"{tuple(image_shape)})"
+            f"unpatchify takes patches [B, N, P*P*C] (got shape {patches_BxNxD.shape}) and an "
+            f"image_shape (H, W, C) (got {np.shape(image_shape)} values)"
         )
     h, w, c = image_shape
     gh, gw = grid_shape((h, w), patch_size)
@@ -86,10 +88,16 @@ def random_masking(key: jax.Array, num_patches: int, mask_ratio: float) -> Mask:
     `num_patches` and `mask_ratio` are static Python numbers; a ratio outside [0, 1) or one
     that keeps no patch raises `TacMAEError` (a `ValueError`).
     """
-    if not isinstance(num_patches, (int, np.integer)) or isinstance(num_patches, bool):
-        raise TacMAEError(f"num_patches: a Python int, got {num_patches!r}")
+    try:
+        if isinstance(num_patches, (bool, float)) or np.ndim(num_patches) != 0:
+            raise TypeError
+        num_patches = operator.index(num_patches)
+    except TypeError:
+        raise TacMAEError(
+            f"num_patches: an int, got {type(num_patches).__name__} {np.shape(num_patches)}"
+        ) from None
     if not hasattr(key, "dtype"):
-        raise TacMAEError(f"key: a jax.random key (jax.random.key(0)), got {key!r}")
+        raise TacMAEError(f"key: a jax.random key (jax.random.key(0)), got {type(key).__name__}")
     keep = num_kept(num_patches, mask_ratio)
     noise = jax.random.bits(key, (num_patches,), jnp.uint32)  # as the reference: argsort(noise)
     ids_shuffle = jnp.argsort(noise)
@@ -100,11 +108,13 @@ def random_masking(key: jax.Array, num_patches: int, mask_ratio: float) -> Mask:
 
 def batch_masking(keys_B: jax.Array, num_patches: int, mask_ratio: float) -> Mask:
     """`random_masking` vmapped over one key per sample: fields gain a leading batch axis."""
+    if isinstance(keys_B, (list, tuple)):  # a list of keys
+        keys_B = jnp.stack(keys_B)
     typed = hasattr(keys_B, "dtype") and jax.dtypes.issubdtype(keys_B.dtype, jax.dtypes.prng_key)
     if not hasattr(keys_B, "ndim") or keys_B.ndim != (1 if typed else 2):
         raise TacMAEError(
             "batch_masking takes one key per sample, [B] (jax.random.split(key, B)); got "
-            f"{getattr(keys_B, 'shape', keys_B)!r}"
+            f"{type(keys_B).__name__} of shape {getattr(keys_B, 'shape', None)}"
         )
     return jax.vmap(lambda k: random_masking(k, num_patches, mask_ratio))(keys_B)
 
@@ -132,7 +142,10 @@ def sincos_pos_embed_2d(dim: int, grid_hw: tuple[int, int]) -> np.ndarray:
     if dim % 4:
         raise TacMAEError(f"sin-cos position embeddings need a width divisible by 4, got {dim}")
     if np.ndim(grid_hw) != 1 or len(grid_hw) != 2:
-        raise TacMAEError(f"grid_hw: the patch grid (rows, columns), got {grid_hw!r}")
+        raise TacMAEError(
+            f"grid_hw: the patch grid (rows, columns), got {type(grid_hw).__name__} of shape "
+            f"{np.shape(grid_hw)}"
+        )
     gh, gw = grid_hw
     rows, cols = np.meshgrid(np.arange(gh), np.arange(gw), indexing="ij")
     emb = np.concatenate([_sincos_1d(dim // 2, cols), _sincos_1d(dim // 2, rows)], axis=1)

@@ -5,6 +5,7 @@ import functools
 import operator
 
 import chex
+import flax
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -270,13 +271,18 @@ def test_public_functions_name_a_wrong_argument(model_and_params, tiny_cfg, tmp_
     assert not (tmp_path / "c").exists()  # refused before anything was written
     assert tm.load_config("tiny", "train.steps=5").train.steps == 5  # one string
     assert tm.load_config("tiny", {"train.steps": 6, "model.variant": "mae"}).model.variant == "mae"
+    assert tm.load_config("tiny", {"train.steps": np.int64(7)}).train.steps == 7  # NumPy values
+    with pytest.raises(tm.TacMAEError, match="override data.normalize: None is no value"):
+        tm.load_config("tiny", {"data.normalize": None})
+    frozen = flax.core.FrozenDict(params)  # any Mapping of the parts
+    assert tm.predict_logits(model, frozen, x).shape == (3, 4)
     # the object users hold, with the tree model.init returns: the encoder and head are kept
     out = tm.save_classifier(tmp_path / "c", model, params, class_names=list("abcd"),
                              normalize="diff", fit="crop")  # fmt: skip
     clf = tm.Classifier.load(out)
     frame = (x[0] * 255).astype(np.uint8)
     assert clf.predict(frame, frame).name in "abcd"
-    with pytest.raises(tm.TacMAEError, match=r"a grayscale frame \[H, W\]"):
+    with pytest.raises(tm.TacMAEError, match=r"without its channel axis; .* takes \[H, W, 3\]"):
         clf.predict(frame[..., 0], frame[..., 0])  # read as a batch of 32 rows before
     with pytest.raises(tm.TacMAEError, match=r"shape \(0, 32, 32, 3\): expected"):
         clf.predict(frame[None][:0], frame)

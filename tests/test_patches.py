@@ -128,7 +128,7 @@ def test_building_blocks_name_a_wrong_argument():
     cases = [
         (lambda: batch_masking(key, 16, 0.5), r"one key per sample, \[B\]"),
         (lambda: random_masking(0, 16, 0.5), "key: a jax.random key"),
-        (lambda: random_masking(key, 16.0, 0.5), "num_patches: a Python int, got 16.0"),
+        (lambda: random_masking(key, 16.0, 0.5), "num_patches: an int, got float"),
         (lambda: sincos_pos_embed_2d(32, 4), r"grid_hw: the patch grid \(rows, columns\)"),
         (lambda: unpatchify(np.zeros((16, 192)), 8, (32, 32, 3)), r"patches \[B, N, P\*P\*C\]"),
         (lambda: unpatchify(np.zeros((1, 16, 192)), 8, (32, 32)), r"image_shape \(H, W, C\)"),
@@ -140,3 +140,8 @@ def test_building_blocks_name_a_wrong_argument():
     assert patchify(images, 8).shape == (2, 16, 192)  # a list of images
     raw = jax.random.split(jax.random.PRNGKey(0), 3)  # raw uint32 keys [B, 2] still work
     assert batch_masking(raw, 16, 0.5).mask.shape == (3, 16)
+    assert batch_masking(list(jax.random.split(key, 2)), 16, 0.5).mask.shape == (2, 16)
+    assert random_masking(key, jnp.int32(16), 0.5).mask.shape == (16,)  # a concrete scalar
+    with pytest.raises(TacMAEError) as e:
+        sincos_pos_embed_2d(32, np.zeros((3, 3)))
+    assert "\n" not in str(e.value)

@@ -15,6 +15,7 @@ from __future__ import annotations
 import dataclasses
 import functools
 import hashlib
+from collections.abc import Mapping
 from typing import Any, NamedTuple
 
 import flax
@@ -428,9 +429,9 @@ def _model_images(images: Any, fn: str, batch: bool = False) -> Any:
 
 def _parts(params: Any, fn: str, need: tuple[str, ...]) -> None:
     """One line for a parameter tree without the parts `fn` reads (`model.init`'s keys)."""
-    missing = [p for p in need if not isinstance(params, dict) or p not in params]
+    missing = [p for p in need if not isinstance(params, Mapping) or p not in params]
     if missing:
-        have = sorted(params) if isinstance(params, dict) else type(params).__name__
+        have = sorted(params) if isinstance(params, Mapping) else type(params).__name__
         raise TacMAEError(
             f"{fn}: params has no '{missing[0]}' (it holds {have}); pass the whole tree "
             "`model.init` returns, or a run's export with that part"
@@ -442,7 +443,7 @@ def encode_features(
 ) -> jax.Array:
     """Jitted pooled features on all patches (or the visible set `keep` [B, N]):
     [B, H, W, C] (float, in [0, 1]) -> [B, enc_dim]; takes `params["encoder"]`."""
-    if isinstance(enc_params, dict) and "encoder" in enc_params:
+    if isinstance(enc_params, Mapping) and "encoder" in enc_params:
         raise TacMAEError("encode_features takes the encoder's params, params['encoder']")
     return _encode_features(model, enc_params, _model_images(images, "encode_features"), keep)
 
