@@ -206,6 +206,11 @@ def folder_kinds(path: str | Path) -> dict[str, str]:
     return found
 
 
+def other_kind(path: str | Path, kinds: tuple[str, ...]) -> tuple[str, str] | None:
+    """The first kind of `kinds` whose files `path` holds, with the entry that shows it."""
+    return next(((k, e) for k, e in folder_kinds(path).items() if k in kinds), None)
+
+
 def check_run_dir(
     path: str | Path, option: str = "--workdir", parents: bool = False, kind: str | None = None
 ) -> Path:
@@ -228,14 +233,13 @@ def check_run_dir(
         return path
     if not os.access(path, os.W_OK | os.X_OK):
         raise TacMAEError(f"{option} {path}: the folder is not writable")
-    if kind is not None:
-        other = {k: e for k, e in folder_kinds(path).items() if k != kind}
-        if other:
-            found, entry = next(iter(other.items()))
-            raise TacMAEError(
-                f"{option} {path}: holds a tacmae {found} ('{entry}'), not a {kind}; use a "
-                "new folder"
-            )
+    other = other_kind(path, tuple(k for k in FOLDER_KINDS if k != kind)) if kind else None
+    if other is not None:
+        found, entry = other
+        raise TacMAEError(
+            f"{option} {path}: holds a tacmae {found} ('{entry}'), not a {kind}; use a new "
+            "folder"
+        )
     if any((path / m).is_file() for m in RUN_MARKERS):
         return path
     foreign = sorted(p.name for p in path.iterdir() if not p.name.startswith("."))

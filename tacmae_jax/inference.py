@@ -39,7 +39,6 @@ from __future__ import annotations
 import dataclasses
 import functools
 import json
-from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
 
@@ -50,7 +49,7 @@ from tacmae_jax.config import BaselineConfig, ModelConfig, build_group
 from tacmae_jax.errors import TacMAEError
 from tacmae_jax.evaluation.features import extract_batched
 from tacmae_jax.models.cnn import Baseline
-from tacmae_jax.models.tacmae import TacMAE
+from tacmae_jax.models.tacmae import TacMAE, check_parts
 from tacmae_jax.train.finetune import Classifier as _Net
 from tacmae_jax.train.finetune import CNNClassifier, ViTClassifier, predict_logits
 
@@ -144,16 +143,13 @@ def save_classifier(
             f"'{fit}' (crop or stretch) unknown"
         )
     if isinstance(net, ViTClassifier):
-        need = ("encoder", "head")
-        missing = [p for p in need if not isinstance(params, Mapping) or p not in params]
-        if missing:
-            raise TacMAEError(f"save_classifier: params has no '{missing[0]}'")
-        params = {k: params[k] for k in need}  # a whole model.init tree: no decoder
+        check_parts(params, "save_classifier", ("encoder", "head"))
+        params = {k: params[k] for k in ("encoder", "head")}  # a model.init tree: no decoder
     out = Path(out).absolute()
-    kinds = (fs.DATA_SET, fs.EXPERIMENT, fs.TRANSFER)  # its metrics.jsonl marks a pretraining run
-    others = {k: e for k, e in fs.folder_kinds(out).items() if k in kinds}
-    if others:
-        kind, entry = next(iter(others.items()))
+    # not a pretraining run's marks: a classifier folder keeps its own metrics.jsonl
+    other = fs.other_kind(out, (fs.DATA_SET, fs.EXPERIMENT, fs.TRANSFER))
+    if other is not None:
+        kind, entry = other
         raise TacMAEError(
             f"{out}: holds a tacmae {kind} ('{entry}'); save the classifier in a folder of its own"
         )

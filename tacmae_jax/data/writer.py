@@ -191,11 +191,11 @@ def check_output(out: Path, overwrite: bool) -> None:
             f"{out}: holds files that are not a data set (e.g. '{sorted(entries)[0].name}'); "
             "--overwrite replaces only data sets: use an empty or new folder"
         )
-    runs = {k: e for k, e in fs.folder_kinds(out).items() if k != fs.DATA_SET}
-    if (out / "config.json").is_file():
-        runs.setdefault("run", "config.json")
-    if entries and runs:  # a run written into the data set would go with it
-        kind, entry = next(iter(runs.items()))
+    run = fs.other_kind(out, (fs.PRETRAIN, fs.EXPERIMENT, fs.TRANSFER))
+    if run is None and (out / "config.json").is_file():
+        run = ("run", "config.json")
+    if entries and run:  # a run written into the data set would go with it
+        kind, entry = run
         raise TacMAEError(
             f"{out}: holds a tacmae {kind} besides the data set ('{entry}'); --overwrite "
             "replaces only a data set: move the run out, or use a new folder"

@@ -286,7 +286,7 @@ def _run_experiment(
     bar.close()
     preemption.check()
     if only:  # the report holds every finished job of the folder, not only those run now
-        done = _with_finished_others(cfg, workdir, done)
+        done = _finished_jobs(cfg, workdir, "the report leaves job {} out", done)
     transfer_res = None
     if cfg.experiment.transfer:  # the object study, from this experiment's encoders and CNNs
         from tacmae_jax.experiments import transfer
@@ -300,14 +300,13 @@ def _run_experiment(
     return _write_results(cfg, workdir, done, ds, path, timing, figures, transfer_res)
 
 
-def _with_finished_others(cfg: Config, workdir: Path, done: dict[str, dict]) -> dict:
-    """`done` with the folder's other finished jobs (an earlier run's), in `plan` order."""
+def _finished_jobs(cfg: Config, workdir: Path, redo: str, done: dict | None = None) -> dict:
+    """Every finished job of the folder in `plan` order: those in `done` (run now), the others
+    from their `result.json` (`_finished`; `redo`, with `{}` for the job's name, says what
+    happens to a damaged one)."""
     out: dict[str, dict] = {}
     for job in plan(cfg):
-        if job.name in done:
-            out[job.name] = done[job.name]
-            continue
-        kept = _finished(job, out, workdir, f"the report leaves job {job.name} out")
+        kept = (done or {}).get(job.name) or _finished(job, out, workdir, redo.format(job.name))
         if kept is not None:
             out[job.name] = kept
     return out
@@ -336,13 +335,8 @@ def _rewrite_report(cfg: Config, workdir: Path) -> dict:
     path = record["path"]
     checkpoint.write_data_record(workdir, path)  # the data set the jobs were scored on
     ds = data.load_dataset(path)
-    done, missing = {}, []
-    for job in plan(cfg):
-        finished = _finished(job, done, workdir, f"`tacmae experiment` redoes job {job.name}")
-        if finished is not None:
-            done[job.name] = finished
-        else:
-            missing.append(job.name)
+    done = _finished_jobs(cfg, workdir, "`tacmae experiment` redoes job {}")
+    missing = [job.name for job in plan(cfg) if job.name not in done]
     if not done:
         raise TacMAEError(f"{workdir}: no job has finished; `tacmae experiment` runs them")
     if missing:  # as a run with --only reports the jobs it ran

@@ -427,7 +427,7 @@ def _model_images(images: Any, fn: str, batch: bool = False) -> Any:
     return images
 
 
-def _parts(params: Any, fn: str, need: tuple[str, ...]) -> None:
+def check_parts(params: Any, fn: str, need: tuple[str, ...]) -> None:
     """One line for a parameter tree without the parts `fn` reads (`model.init`'s keys)."""
     missing = [p for p in need if not isinstance(params, Mapping) or p not in params]
     if missing:
@@ -458,7 +458,7 @@ def predict_logits(
 ) -> jax.Array:
     """Jitted head logits on all patches (or the visible set `keep` [B, N]; zero-shot use):
     [B, H, W, C] (float, in [0, 1]) -> [B, classes]; takes the encoder's and head's params."""
-    _parts(params, "predict_logits", ("encoder", "head"))
+    check_parts(params, "predict_logits", ("encoder", "head"))
     return _predict_logits(model, params, _model_images(images, "predict_logits"), keep)
 
 
@@ -524,7 +524,7 @@ def reconstruct(
     `model.unpatchify(pred)` gives images [B, H, W, C]. Predictions are in target space
     (per-patch normalised when `norm_pix_loss` is on; see
     `losses.unnormalize_pred` to map them back to pixels)."""
-    _parts(params, "reconstruct", ("encoder", "decoder"))
+    check_parts(params, "reconstruct", ("encoder", "decoder"))
     images = _model_images(images, "reconstruct", batch=True)
     return _reconstruct(model, params, images, key, mask_ratio)
 

@@ -322,16 +322,11 @@ def _untrained(workdir: Path) -> bool:
     images, an option found bad late), whose records the corrected command replaces, as a
     new folder would take them."""
     records = (CONFIG_FILE, DATA_FILE)
+    # its data/ is made from its config: the corrected config makes it again where it differs
     return all(
-        p.name.startswith(".") or p.name in records or _own_data_set(p)
+        p.name.startswith(".") or p.name in records or (p.name == "data" and p.is_dir())
         for p in workdir.iterdir()
     )
-
-
-def _own_data_set(p: Path) -> bool:
-    """A run's own simulated data set (`<workdir>/data`, made from its config: the corrected
-    config makes it again where its settings differ)."""
-    return p.name == "data" and p.is_dir()
 
 
 def write_data_record(workdir: Path, data_path: str | Path) -> None:
