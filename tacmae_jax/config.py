@@ -439,6 +439,77 @@ def _build(cls: type, values: Any, where: str) -> Any:
     return cls(**kwargs)
 
 
+# The range of each number of `ContactConfig`: (low, high, low included, high included), None
+# for no bound. Every value must also be finite: a NaN passes no comparison and an infinite
+# share or radius means nothing, and either would change every mask without a word.
+_CONTACT_RANGES = {
+    "work_width": (16, None, True, True),
+    "marker_contrast": (0, 1, True, False),
+    "highpass": (0, None, True, True),
+    "smooth_weight": (0, None, True, True),
+    "bend": (0, None, True, True),
+    "smooth_peak": (0, None, True, True),
+    "smooth_floor": (0, None, True, True),
+    "smooth_rel": (0, None, True, True),
+    "smooth_local": (0, None, True, True),
+    "smooth_texture": (0, None, True, True),
+    "smooth_gate": (0, None, True, True),
+    "smooth_close": (0, None, True, True),
+    "smooth_erode": (0, None, True, True),
+    "rim_hole": (0, None, True, True),
+    "rim_grow": (0, None, True, True),
+    "blur": (1, None, True, True),
+    "floor_quantile": (0, 1, False, False),
+    "min_floor": (0, None, False, True),
+    "threshold": (0, None, False, True),
+    "tex_rel": (0, 1, True, False),
+    "seed_factor": (0, None, True, True),
+    "open_kernel": (0, None, True, True),
+    "erode": (0, None, True, True),
+    "ring_fill": (0, None, True, True),
+    "close_radius": (0, None, True, True),
+    "min_area_fraction": (0, 1, True, False),
+    "edge_strong": (0, None, True, True),
+    "edge_rel": (0, 1, False, False),
+    "edge_step": (0, None, True, True),
+    "edge_convex": (0, 1, True, True),
+    "edge_blob": (0, 1, True, True),
+    "edge_floors": (0, None, False, True),
+}
+
+
+def _range_text(lo, hi, lo_in: bool, hi_in: bool) -> str:
+    if hi is None:
+        return f"{'>=' if lo_in else '>'} {lo}"
+    return f"in {'[' if lo_in else '('}{lo}, {hi}{']' if hi_in else ')'}"
+
+
+def validate_contact(c: ContactConfig) -> None:
+    """Every setting of the contact detector in its range (`_CONTACT_RANGES`), finite, and
+    the tuples well formed; a `TacMAEError` naming the first that is not, and its value."""
+    for name, (lo, hi, lo_in, hi_in) in _CONTACT_RANGES.items():
+        v = getattr(c, name)
+        ok = isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
+        ok = ok and (v >= lo if lo_in else v > lo)
+        ok = ok and (hi is None or (v <= hi if hi_in else v < hi))
+        if not ok:
+            rule = _range_text(lo, hi, lo_in, hi_in)
+            raise TacMAEError(f"data.contact.{name} must be a finite number {rule}, got {v!r}")
+    if not (c.edge_width == 0 or c.edge_width >= 16):
+        raise TacMAEError(f"data.contact.edge_width must be 0 (off) or >= 16, got {c.edge_width}")
+    w = tuple(c.channel_weights)
+    if len(w) != 3 or not all(math.isfinite(v) and v >= 0 for v in w) or sum(w) <= 0:
+        raise TacMAEError(
+            f"data.contact.channel_weights: three finite weights >= 0 (R, G, B), not all 0; got {w}"
+        )
+    b = tuple(c.slope_balance)
+    if b and (len(b) != 9 or not all(math.isfinite(v) for v in b)):
+        raise TacMAEError(
+            "data.contact.slope_balance: empty (none) or a 3x3 matrix as 9 finite numbers "
+            f"(row-major, as tacmae calibrate-contact writes it); got {len(b)} values"
+        )
+
+
 def _validate_data(d: DataConfig) -> None:
     """The data group's own constraints (sizes, synthesis, contact, selection)."""
     if min(d.image_size) < 1 or d.channels not in (1, 3):
@@ -462,45 +533,7 @@ def _validate_data(d: DataConfig) -> None:
         raise TacMAEError("data.synth: partial_event_fraction in [0, 1], contact_scale in [0, 1)")
     if not s.contrast > 0:
         raise TacMAEError(f"data.synth.contrast must be > 0 (x taxim's shading), got {s.contrast}")
-    c = d.contact
-    if c.work_width < 16 or c.blur < 1 or c.threshold <= 0 or c.open_kernel < 0:
-        raise TacMAEError("data.contact: work_width >= 16, blur >= 1, threshold > 0, open >= 0")
-    signs = (c.erode, c.highpass, c.smooth_weight, c.seed_factor, c.bend, c.close_radius,
-             c.smooth_erode, c.smooth_rel, c.smooth_peak, c.smooth_floor, c.smooth_local,
-             c.smooth_texture, c.smooth_gate, c.smooth_close, c.rim_hole, c.rim_grow,
-             c.ring_fill)
-    if min(signs) < 0 or not 0 <= c.marker_contrast < 1:
-        raise TacMAEError(
-            "data.contact: erode, highpass, smooth_weight, seed_factor, bend, close_radius and "
-            "the smooth_*, rim_* and ring_fill settings >= 0, marker_contrast < 1"
-        )
-    if not (c.edge_width == 0 or c.edge_width >= 16) or min(c.edge_strong, c.edge_step) < 0:
-        raise TacMAEError("data.contact: edge_width 0 (off) or >= 16, edge_strong, edge_step >= 0")
-    if not 0 < c.edge_rel < 1 or not 0 <= c.edge_convex <= 1:
-        raise TacMAEError(
-            f"data.contact: edge_rel in (0, 1), edge_convex in [0, 1]; got {c.edge_rel}, "
-            f"{c.edge_convex}"
-        )
-    if not 0 <= c.edge_blob <= 1 or c.edge_floors <= 0:
-        raise TacMAEError(
-            f"data.contact: edge_blob in [0, 1] (0: off), edge_floors > 0; got {c.edge_blob}, "
-            f"{c.edge_floors}"
-        )
-    w = tuple(c.channel_weights)
-    if len(w) != 3 or min(w) < 0 or sum(w) <= 0:
-        raise TacMAEError(
-            f"data.contact.channel_weights: three weights >= 0 (R, G, B), not all 0; got {w}"
-        )
-    b = tuple(c.slope_balance)
-    if b and (len(b) != 9 or not all(math.isfinite(v) for v in b)):
-        raise TacMAEError(
-            "data.contact.slope_balance: empty (none) or a 3x3 matrix as 9 finite numbers "
-            f"(row-major, as tacmae calibrate-contact writes it); got {len(b)} values"
-        )
-    if not 0 < c.floor_quantile < 1 or c.min_floor <= 0:
-        raise TacMAEError("data.contact: floor_quantile in (0, 1), min_floor > 0")
-    if not 0 <= c.tex_rel < 1:
-        raise TacMAEError(f"data.contact.tex_rel must be in [0, 1) (of a peak), got {c.tex_rel}")
+    validate_contact(d.contact)
     sel = d.select
     if not 0.0 <= sel.partial_min < sel.partial_max <= sel.adequate_min < 1.0:
         raise TacMAEError(

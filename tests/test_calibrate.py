@@ -385,6 +385,12 @@ def test_calibration_narrows_the_work_width_for_frames_cropped_to_part_of_the_ge
     [
         (None, "calibration file does not exist"),
         ({"contact": {"threshold": "high"}}, "data.contact.threshold: expected float"),
+        # values of the right type out of range: named with the file (they were named
+        # without it, or, a NaN, taken, changing every mask)
+        ({"contact": {"threshold": float("nan")}}, "data.contact.threshold must be a finite"),
+        ({"contact": {"work_width": -5}}, "data.contact.work_width must be a finite number >="),
+        ({"contact": {"floor_quantile": 2}}, "data.contact.floor_quantile must be a finite"),
+        ({"contact": {"slope_balance": [1, 2, 3]}}, "data.contact.slope_balance: empty (none)"),
     ],
 )
 def test_a_missing_or_bad_calibration_file_is_named(folder, tmp_path, capsys, doc, word):

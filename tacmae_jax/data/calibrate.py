@@ -567,6 +567,7 @@ def with_contact(cfg: Config, path: str | Path) -> Config:
         raise TacMAEError(f"{path}: not a calibration file of tacmae calibrate-contact") from e
     try:
         group = config_lib.build_group(ContactConfig, values, "data.contact")
+        config_lib.validate_contact(group)
     except (TacMAEError, ValueError) as e:  # a bad value: say which file holds it
         raise TacMAEError(f"{path}: {e}") from e
     return config_lib.replace(cfg, data={"contact": group})
