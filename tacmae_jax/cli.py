@@ -318,6 +318,7 @@ def _add_prepare(sub: argparse._SubParsersAction) -> None:
 def _cmd_calibrate_contact(args: argparse.Namespace) -> int:
     import numpy as np
 
+    from tacmae_jax import intervals
     from tacmae_jax.data import calibrate
 
     if args.folds < 0:
@@ -357,6 +358,9 @@ def _cmd_calibrate_contact(args: argparse.Namespace) -> int:
               f"{held['difference']:+.3f} [{d[0]:+.3f}, {d[1]:+.3f}], {held['verdict']}")
         if held["verdict"] != "holds":
             how = "behind them" if held["verdict"] == "reversed" else "not resolved ahead of them"
+            if held["presses"] < intervals.MIN_ITEMS:
+                how = (f"not resolved on {held['presses']} presses (a verdict needs at least "
+                       f"{intervals.MIN_ITEMS})")
             print(f"tacmae: note: on presses it was not fitted on, the calibration is {how}: "
                   "label more presses, or keep the configured settings", file=sys.stderr)
     print(f"changed: {changed or 'nothing'}; written to {args.out} (use: --contact {args.out})")

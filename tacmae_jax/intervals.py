@@ -15,6 +15,11 @@ RESAMPLES = 2000  # bootstrap draws per interval
 RNG_SEED = 0  # every interval draws from default_rng(RNG_SEED)
 LEVEL = 0.95
 VERDICTS = ("holds", "reversed", "unresolved")
+# A verdict rests on at least this many independent items (presses; frames where none are
+# given): from fewer, a percentile bootstrap's interval is only the spread of the few values
+# it redraws (two presses both ahead read "holds" whatever lies between them), so it says
+# nothing about the next press, and the verdict is "unresolved".
+MIN_ITEMS = 8
 TARGET_VERDICTS = ("meets", "misses", "unresolved")
 
 
@@ -29,9 +34,11 @@ def percentile(values: np.ndarray, level: float) -> tuple[float, float]:
     return float(lo), float(hi)
 
 
-def verdict(lo: float, hi: float) -> str:
+def verdict(lo: float, hi: float, items: int | None = None) -> str:
     """'holds' when the interval of a difference lies above 0, 'reversed' below, else
-    'unresolved'."""
+    'unresolved' (also where it was drawn from fewer than `MIN_ITEMS` independent `items`)."""
+    if items is not None and items < MIN_ITEMS:
+        return "unresolved"
     if lo > 0:
         return "holds"
     if hi < 0:
@@ -95,8 +102,8 @@ def paired_mean_difference(
     level: float = LEVEL,
 ) -> dict:
     """Mean of `a - b` over the same items (two detectors on the same frames), its interval
-    (`mean_interval`, clusters resampled together) and the verdict on `a > b`:
-    `{"diff", "lo", "hi", "verdict", "n"}`."""
+    (`mean_interval`, clusters resampled together) and the verdict on `a > b` (unresolved
+    from fewer than `MIN_ITEMS` clusters): `{"diff", "lo", "hi", "verdict", "n", "clusters"}`."""
     a, b = (np.asarray(x, np.float64).reshape(-1) for x in (a, b))
     if a.shape != b.shape:
         raise ValueError(f"the two were scored on {a.size} and {b.size} items")
@@ -105,8 +112,9 @@ def paired_mean_difference(
         "diff": r["mean"],
         "lo": r["lo"],
         "hi": r["hi"],
-        "verdict": verdict(r["lo"], r["hi"]),
+        "verdict": verdict(r["lo"], r["hi"], r["clusters"]),
         "n": r["n"],
+        "clusters": r["clusters"],
     }
 
 

@@ -149,3 +149,27 @@ def test_paired_mean_difference_and_target_verdicts():
         stats.mean_interval([0.1, 0.2], [0])
     with pytest.raises(ValueError, match="no values"):
         stats.mean_interval([])
+
+
+def test_too_few_independent_items_give_no_verdict():
+    # Two presses both ahead: the bootstrap redraws only those two values, and its interval
+    # lay above 0 ("holds", from `tacmae calibrate-contact` on two presses). Below
+    # MIN_ITEMS presses (frames where no presses are given) the verdict is unresolved.
+    few = stats.MIN_ITEMS - 1
+    ahead = stats.paired_mean_difference([0.78, 0.79], [0.71, 0.72])
+    assert ahead["lo"] > 0 and ahead["verdict"] == "unresolved" and ahead["clusters"] == 2
+    assert stats.paired_mean_difference(np.full(few, 0.8), np.full(few, 0.7))["verdict"] == (
+        "unresolved"
+    )
+    enough = stats.paired_mean_difference(
+        np.linspace(0.8, 0.9, stats.MIN_ITEMS), np.linspace(0.7, 0.8, stats.MIN_ITEMS)
+    )
+    assert enough["verdict"] == "holds"
+    # many frames of few presses: the presses count
+    frames = np.repeat(np.arange(few), 10)
+    right, wrong = np.ones((3, frames.size)), np.zeros((3, frames.size))
+    assert stats.paired_difference(right, wrong)["verdict"] == "holds"  # 70 frames, one by one
+    assert stats.paired_difference(right, wrong, frames)["verdict"] == "unresolved"
+    many = np.repeat(np.arange(stats.MIN_ITEMS), 10)
+    right, wrong = np.ones((3, many.size)), np.zeros((3, many.size))
+    assert stats.paired_difference(right, wrong, many)["verdict"] == "holds"

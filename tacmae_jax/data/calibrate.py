@@ -352,8 +352,8 @@ class Calibration:
     def held_out_summary(self) -> dict | None:
         """The held-out IoU and the configured settings' on the same presses, each with its
         95% bootstrap interval over the presses, and their paired difference with its verdict
-        (`holds`: ahead on presses the fit did not see; `tacmae_jax.intervals`). None without
-        folds."""
+        (`holds`: ahead on presses the fit did not see; unresolved from fewer than
+        `intervals.MIN_ITEMS` presses; `tacmae_jax.intervals`). None without folds."""
         if self.held_out is None:
             return None
         got, was = intervals.mean_interval(self.held_out), intervals.mean_interval(self.base)
@@ -367,6 +367,7 @@ class Calibration:
             "difference": d["diff"],
             "difference_ci": [d["lo"], d["hi"]],
             "verdict": d["verdict"],
+            "presses": d["clusters"],
         }
 
 

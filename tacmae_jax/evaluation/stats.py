@@ -22,6 +22,7 @@ import numpy as np
 
 from tacmae_jax.intervals import (  # noqa: F401  (re-exported: the one place of each)
     LEVEL,
+    MIN_ITEMS,
     RESAMPLES,
     RNG_SEED,
     TARGET_VERDICTS,
@@ -100,7 +101,8 @@ def paired_difference(
 ) -> dict:
     """Accuracy of `a` minus `b` on the same frames, in points: `{"diff", "lo", "hi",
     "verdict", "paired_seeds"}`. Seeds are resampled jointly when both have as many; the
-    frames by press where `clusters` gives each frame's press."""
+    frames by press where `clusters` gives each frame's press. From fewer than `MIN_ITEMS`
+    presses (frames, without `clusters`) the verdict is unresolved."""
     a, b = as_correct(correct_a), as_correct(correct_b)
     if a.shape[1] != b.shape[1]:
         raise ValueError(f"the two models were tested on {a.shape[1]} and {b.shape[1]} frames")
@@ -111,10 +113,11 @@ def paired_difference(
     seeds_b = seeds_a if paired else _counts(rng, b.shape[0], resamples)
     d = _resampled_means(a, seeds_a, frames) - _resampled_means(b, seeds_b, frames)
     lo, hi = _interval(d, level)
+    items = a.shape[1] if clusters is None else len(np.unique(np.asarray(clusters)))
     return {
         "diff": 100 * float(a.mean() - b.mean()),
         "lo": 100 * lo,
         "hi": 100 * hi,
-        "verdict": verdict(lo, hi),
+        "verdict": verdict(lo, hi, items),
         "paired_seeds": paired,
     }
