@@ -168,3 +168,24 @@ def test_two_processes_match_single_and_resume(tmp_path, configs_dir, tiny_cfg):
         for j, w in enumerate(want):
             np.testing.assert_allclose(got[f"arr_{j}"], w, rtol=1e-4, atol=1e-5)
     assert (work / "export" / "model.json").is_file()
+
+
+def test_the_command_line_starts_the_distributed_runtime(tmp_path):
+    # `tacmae pretrain --distributed` always failed: the command line's signal handlers asked
+    # jax.process_count(), which starts the backend, before the command called
+    # jax.distributed.initialize (which must come first). One process of a one-process run
+    # goes through the same order as each of several (the two-process run: the slow test).
+    env = _env(
+        TACMAE_COORDINATOR=f"127.0.0.1:{_free_port()}",
+        TACMAE_NUM_PROCESSES="1",
+        TACMAE_PROCESS_ID="0",
+    )
+    work = tmp_path / "run"
+    args = ["pretrain", "--distributed", "--config", "tiny", "--workdir", str(work), "--quiet",
+            "--set", "train.steps=2", "--set", "train.ckpt_every=2"]  # fmt: skip
+    res = subprocess.run(
+        [sys.executable, "-m", "tacmae_jax.cli", *args],
+        capture_output=True, text=True, timeout=600, env=env,
+    )  # fmt: skip
+    assert res.returncode == 0, res.stderr[-3000:]
+    assert (work / "export" / "model.json").is_file()

@@ -100,7 +100,10 @@ def _redelivering(previous):
 
 
 def _multi_process() -> bool:
-    return jax.process_count() > 1
+    """Whether this is one process of several. Asked without starting the backend: the
+    command line installs the handlers before a command calls `jax.distributed.initialize`,
+    which must come before anything starts it (`jax.process_count()` would)."""
+    return jax.distributed.is_initialized() and jax.process_count() > 1
 
 
 @contextlib.contextmanager
