@@ -162,7 +162,11 @@ def test_transfer_study_writes_the_table(tiny_study):
     assert len(att) == n_obj * n_att and set(att.column("split")) == {"test"}
 
 
-def test_transfer_resumes_without_retraining(tiny_study, capsys):
+def test_transfer_resumes_without_retraining(tiny_study, capsys, tmp_path):
+    import shutil
+
+    from tacmae_jax import fs
+
     out, argv = tiny_study
     before = {p: p.stat().st_mtime_ns for p in (out / "models").glob("*/result.json")}
     assert cli.main(argv) == 0
@@ -171,6 +175,23 @@ def test_transfer_resumes_without_retraining(tiny_study, capsys):
     capsys.readouterr()
     assert cli.main([*argv, "--set", "transfer.steps=13"]) == 2  # another config: refused
     assert "holds a different config" in capsys.readouterr().err
+    # The same encoder moved: continued, nothing redone. Another encoder of the same config:
+    # refused (it kept the first encoder's models and reported them under the second's name).
+    enc = argv.index("--encoder") + 1
+    moved = tmp_path / "moved"
+    shutil.copytree(argv[enc], moved)
+    assert cli.main([*argv[:enc], str(moved), *argv[enc + 1 :]]) == 0
+    assert {p: p.stat().st_mtime_ns for p in (out / "models").glob("*/result.json")} == before
+    other = moved / "export"
+    meta = json.loads((other / "model.json").read_text())
+    (other / "model.json").write_text(json.dumps({**meta, "note": "another run"}))
+    fs.write_manifest(other)
+    capsys.readouterr()
+    assert cli.main([*argv[:enc], str(moved), *argv[enc + 1 :]]) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and "holds a transfer study fine-tuned from" in err, err
+    assert {p: p.stat().st_mtime_ns for p in (out / "models").glob("*/result.json")} == before
+    assert json.loads((out / "sources.json").read_text())["encoder_run"] == str(moved)
 
 
 def test_classifier_round_trip_matches_the_evaluator(tiny_study, tiny_cfg):

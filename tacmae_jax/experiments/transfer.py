@@ -12,6 +12,7 @@ here on the run's fabric data with the run's `baseline` settings.
     OUT/models/<model>/seed<i>/        fine-tuned classifiers (`tacmae_jax.Classifier.load`)
     OUT/models/<model>/result.json     per-seed successes (a finished model is not redone)
     OUT/results.json, OUT/report.md    the per-object table in the paper's form
+    OUT/sources.json                   the encoder run it fine-tunes (another is refused)
 
 The objects are rendered with the encoder run's sensor and image settings (`data`), so the
 fine-tuned model sees what its pretraining saw; the `transfer` group comes from `--config`.
@@ -46,6 +47,7 @@ from tacmae_jax.train import finetune, preemption, replicas
 from tacmae_jax.train import jit as jit_lib
 
 RESULT_FILE = "result.json"
+SOURCES_FILE = "sources.json"  # which encoders (and CNNs) the study fine-tunes
 # The paper's Table III (successes out of 12 per object).
 LABELS = {"tacmae": "TacMAE", "yuan": "Yuan et al.", "cao": "Cao et al."}
 
@@ -346,6 +348,7 @@ def _run_transfer(
 
     t_start = time.perf_counter()
     write_config(workdir, cfg)  # one study per folder: another config is refused
+    _check_sources(workdir, encoder_run, src)  # ... and other encoders
     paths = objects.ensure_objects(cfg, workdir / "objects", progress=progress)
     sets = {
         "finetune": data.load_dataset(paths.finetune),
@@ -376,6 +379,48 @@ def _run_transfer(
     fs.write_json(workdir / "results.json", results)
     fs.write_text(workdir / "report.md", markdown(results))
     return results
+
+
+def sources_fingerprint(src: Sources) -> str:
+    """SHA-256 of the models a study starts from: the TacMAE encoder exports and the CNN
+    runs' parameters (`fs.folder_digest`: their content, wherever they lie)."""
+    import hashlib
+
+    from tacmae_jax.train.checkpoint import EXPORT_DIR
+
+    h = hashlib.sha256(src.kind.encode())
+    for d in src.encoders:
+        h.update(fs.folder_digest(d / EXPORT_DIR).encode())
+    for name in sorted(src.cnns):
+        for d in src.cnns[name]:
+            h.update(name.encode() + fs.folder_digest(d / "params").encode())
+    return h.hexdigest()
+
+
+def _check_sources(workdir: Path, encoder_run: str | Path, src: Sources) -> None:
+    """Record which models the study in `workdir` fine-tunes (`SOURCES_FILE`), or check that
+    `src` is the one recorded. A study continued from another encoder would keep the models
+    fine-tuned from the first and report them under the second's name; it is refused, unless
+    nothing has been trained yet (the objects alone depend only on the config)."""
+    path = workdir / SOURCES_FILE
+    new = {
+        "encoder_run": str(Path(encoder_run).absolute()),
+        "kind": src.kind,
+        "fingerprint": sources_fingerprint(src),
+    }
+    old = fs.read_cached_json(path, "recording the sources again") if path.exists() else None
+    trained = any(
+        p.is_dir() and any(p.iterdir()) for p in (workdir / "models", workdir / "pretrained")
+    )
+    if old is not None and old.get("fingerprint") != new["fingerprint"] and trained:
+        raise TacMAEError(
+            f"{workdir} holds a transfer study fine-tuned from {old.get('encoder_run')} "
+            f"({old.get('kind')}, fingerprint {str(old.get('fingerprint'))[:12]}); --encoder "
+            f"{encoder_run} is another ({new['fingerprint'][:12]}): use a new --workdir, or "
+            "the encoder the study was made from"
+        )
+    if old != new:
+        fs.write_json(path, new)
 
 
 def summarize(cfg: Config, done: dict, attempts, src: Sources) -> dict:
