@@ -897,6 +897,30 @@ def test_a_link_to_a_recording_read_already_is_refused(tmp_path, capsys):
     assert _prepare(src, tmp_path / "ds") == 0
 
 
+def test_a_dangling_link_or_a_take_inside_an_event_is_refused(tmp_path, capsys):
+    """Both were left out without a word (exit 0): a link to a press or a frame on a disk not
+    mounted, and a second take saved in a folder inside the first's event folder."""
+    src = _folders(tmp_path / "src", events=2)
+    gone = tmp_path / "not_mounted"
+    (src / "cotton" / "press7").symlink_to(gone / "press7")
+    _one_line_error(capsys, _prepare(src, tmp_path / "ds"), "press7: a link to")
+    (src / "cotton" / "press7").unlink()
+    (src / "denim" / "press0" / "009.png").symlink_to(gone / "009.png")
+    _one_line_error(capsys, _prepare(src, tmp_path / "ds"), "which does not exist")
+    assert not (tmp_path / "ds").exists()
+    assert _prepare(src, tmp_path / "ds", "--skip-bad") == 0  # noted, the rest kept
+    info = json.loads((tmp_path / "ds" / "dataset.json").read_text())
+    assert any("009.png: a link to" in s["reason"] for s in info["skipped"])
+    (src / "denim" / "press0" / "009.png").unlink()
+    ref, frames = _press(seed=99)
+    for k, f in enumerate(frames):
+        _imwrite(src / "cotton" / "press1" / "retake" / f"{k:03d}.png", f)
+    _one_line_error(capsys, _prepare(src, tmp_path / "ds2"), "inside the event folder")
+    (src / "cotton" / "press1" / "retake").rename(src / "cotton" / "press1_retake")
+    assert _prepare(src, tmp_path / "ds2") == 0
+    assert "cotton__press1_retake" in data.load_dataset(tmp_path / "ds2").event_ids
+
+
 def test_a_labels_file_naming_one_folder_two_ways_is_refused(tmp_path, capsys):
     src = tmp_path / "src"
     ref, frames = _press()

@@ -428,7 +428,7 @@ def scan_folders(src: Path, skipped: list | None = None) -> list[RawEvent]:
         files = _images_in(cdir)  # its reference and its loose frames, listed once
         class_ref = _reference_among(files, cdir)
         shared, level = (class_ref, "class") if class_ref else (src_ref, "source")
-        found = _events_below(cdir, cdir, shared, level, seen)
+        found = _events_below(cdir, cdir, shared, level, seen, skipped)
         loose = [p for p in files if not is_reference(p)]
         if loose and shared is None:
             _bad(
@@ -464,6 +464,43 @@ def _holds_events(folder: Path) -> bool:
     if any(e.is_file() and e.suffix.lower() in IMAGE_EXT and not is_reference(e) for e in entries):
         return False
     return any(e.is_dir() or e.suffix.lower() in VIDEO_EXT + ARRAY_EXT for e in entries)
+
+
+def _nested_recordings(event_dir: Path) -> list[Path]:
+    """The folders inside an event's folder that hold recordings (frames, videos, arrays),
+    at any depth below them."""
+    exts = IMAGE_EXT + VIDEO_EXT + ARRAY_EXT
+    return [
+        sub
+        for sub in sorted(event_dir.iterdir(), key=lambda p: natural_key(p.name))
+        if is_recording(sub)
+        and sub.is_dir()
+        and any(p.suffix.lower() in exts for p in _files_under(sub))
+    ]
+
+
+def _dangling_links(src: Path, skipped: list | None) -> None:
+    """Every link below `src` whose target is gone (an unmounted disk, a moved folder): an
+    error naming it (`skipped`: each noted), since the recordings behind it would be left
+    out without a word."""
+    seen = set()
+    for root, dirs, files in os.walk(src, followlinks=True):
+        real = os.path.realpath(root)
+        if real in seen:  # a link to a folder walked already, or above it (a loop: `_once`)
+            dirs[:] = []
+            continue
+        seen.add(real)
+        dirs[:] = [d for d in dirs if is_recording(Path(d))]
+        for name in sorted(dirs + files):
+            p = Path(root) / name
+            if is_recording(p) and p.is_symlink() and not p.exists():
+                _bad(
+                    f"{p}: a link to {os.readlink(p)}, which does not exist (a disk not "
+                    "mounted, a folder moved): its recordings cannot be read; restore the "
+                    "target or remove the link",
+                    p,
+                    skipped,
+                )
 
 
 def _recording_event(
@@ -513,12 +550,19 @@ def _once(entry: Path, seen: dict[str, Path]) -> None:
 
 
 def _events_below(
-    cdir: Path, folder: Path, shared: Path | None, level: str, seen: dict[str, Path]
+    cdir: Path,
+    folder: Path,
+    shared: Path | None,
+    level: str,
+    seen: dict[str, Path],
+    skipped: list | None = None,
 ) -> list[RawEvent]:
     """The events in `folder` (the class folder or a group below it): folders of frames,
     videos and array files. A folder of groups is searched in turn, its reference (if any)
     shared by the events below it; an event is named by its path below the class folder.
-    `seen`: the real paths read so far (`_once`)."""
+    `seen`: the real paths read so far (`_once`). A folder of recordings inside an event's
+    folder is an error (`skipped`: noted and left out), since an event reads its own
+    frames only: a second take saved inside the first would be lost without a word."""
     found = []
     for entry in sorted(folder.iterdir(), key=lambda p: natural_key(p.name)):
         if not is_recording(entry):
@@ -528,8 +572,17 @@ def _events_below(
         if entry.is_dir() and _holds_events(entry):
             group_ref = _quiet_ref(entry)
             level_below = "group" if group_ref else level
-            found += _events_below(cdir, entry, group_ref or shared, level_below, seen)
+            found += _events_below(cdir, entry, group_ref or shared, level_below, seen, skipped)
             continue
+        if entry.is_dir():
+            for sub in _nested_recordings(entry):
+                _bad(
+                    f"{sub}: a folder of recordings inside the event folder {entry} (which holds "
+                    "frames of its own): an event reads its own frames only; move it beside "
+                    f"{entry.name} to make it an event of its own, or out of the source",
+                    sub,
+                    skipped,
+                )
         name = entry.relative_to(cdir).as_posix()
         name = name if entry.is_dir() else name.removesuffix(entry.suffix)
         ev = _recording_event(cdir.name, name, entry, shared, level)
@@ -770,6 +823,7 @@ def scan(
         if not Path(labels).is_file():
             raise TacMAEError(f"{labels}: labels file does not exist")
         return scan_labelled(src, Path(labels), skipped)
+    _dangling_links(src, skipped)
     if layout == "auto":
         layout = detect_layout(src)
     return scan_gelfabric(src, skipped) if layout == "gelfabric" else scan_folders(src, skipped)
