@@ -2,6 +2,7 @@
 with taxim ground truth on held-out simulated presses of both calibrations."""
 
 import dataclasses
+import re
 import warnings
 
 import cv2
@@ -158,6 +159,28 @@ def test_noise_floor_scales_thresholds():
     a = contact.contact_mask(_noisy(clean, 0.8, 7), _noisy(ref, 0.8, 8))
     b = contact.contact_mask(_noisy(loud, 3.2, 7), _noisy(ref, 3.2, 8))
     assert contact.mask_iou(a, truth) > 0.85 and contact.mask_iou(b, truth) > 0.85
+
+
+@pytest.mark.parametrize(
+    "make, word",
+    [
+        (lambda f: f.astype(np.float32), "float pixels from"),  # 0-255 floats
+        (lambda f: f.astype(np.uint16) * 256, "uint16 pixels"),  # a 16-bit camera's
+        (lambda f: f.tolist(), "int64 pixels"),  # a list of ints
+        (lambda f: np.concatenate([f, f[..., :1]], -1), "RGBA: give frame[..., :3]"),
+        (lambda f: np.stack([f, f]), "detect a batch frame by frame"),
+    ],
+)
+def test_pixels_on_another_scale_are_refused(make, word):
+    # They were taken on the wrong scale (floats 0-255, uint16, lists: another fraction than
+    # the same frame as uint8), an alpha channel as a colour, a batch failed inside OpenCV.
+    ref = _background(96, 128)
+    frame = _textured(ref, _disk(96, 128, 20))
+    f32 = contact.contact_fraction(frame.astype(np.float32) / 255, ref.astype(np.float32) / 255)
+    assert f32 == contact.contact_fraction(frame, ref)  # uint8 and floats in [0, 1] agree
+    with pytest.raises(TacMAEError, match=re.escape(word)) as e:
+        contact.contact_mask(make(frame), make(ref) if word.startswith("RGBA") else ref)
+    assert "\n" not in str(e.value)
 
 
 @pytest.mark.parametrize("case", ["size", "channels", "constant", "black"])

@@ -50,14 +50,35 @@ from tacmae_jax.config import ContactConfig
 from tacmae_jax.errors import TacMAEError
 
 
-def _as_float(img: np.ndarray) -> np.ndarray:
-    """uint8 `[H, W, C]` / `[H, W]` or float in [0, 1] -> float32 `[H, W, C]`."""
+def _as_float(img: np.ndarray, what: str = "frame") -> np.ndarray:
+    """uint8 `[H, W, C]` / `[H, W]` or float in [0, 1] -> float32 `[H, W, C]` (C 1 or 3).
+    Anything else is a `TacMAEError` naming `what`: other integer pixels (a 16-bit camera's,
+    a list of ints) or floats beyond [0, 1] would be read on another scale than the noise
+    floor's minimum, an alpha channel averaged in as a colour, a batch fail inside OpenCV."""
     img = np.asarray(img)
     if img.ndim == 2:
         img = img[..., None]
+    if img.ndim != 3 or img.shape[-1] not in (1, 3) or min(img.shape) < 1:
+        hint = " (RGBA: give frame[..., :3])" if img.ndim == 3 and img.shape[-1] == 4 else ""
+        raise TacMAEError(
+            f"{what} of shape {img.shape}: expected one frame [H, W], [H, W, 1] or [H, W, 3]"
+            f"{hint}; detect a batch frame by frame (or with event_masks)"
+        )
     if img.dtype == np.uint8:
         return img.astype(np.float32) / 255.0
-    return img.astype(np.float32)
+    if not np.issubdtype(img.dtype, np.floating):
+        raise TacMAEError(
+            f"{what}: {img.dtype} pixels; give uint8, or floats in [0, 1] (a 16-bit camera's "
+            "frames: tacmae_jax.data.ingest.to_8bit, the reference with them)"
+        )
+    img = img.astype(np.float32)
+    lo, hi = float(img.min()), float(img.max())
+    if not (np.isfinite(lo) and np.isfinite(hi)) or lo < -1e-3 or hi > 1.0 + 1e-3:
+        raise TacMAEError(
+            f"{what}: float pixels from {lo:g} to {hi:g}; expected [0, 1] (divide 8-bit "
+            "values by 255)"
+        )
+    return img
 
 
 def _channel_mean(x: np.ndarray) -> np.ndarray:
@@ -112,7 +133,7 @@ class _Reference:
     each working size resized, with its marker dots (the work every frame would redo)."""
 
     def __init__(self, reference: np.ndarray):
-        self.image = _as_float(reference)
+        self.image = _as_float(reference, "reference")
         self._sized: dict = {}
 
     def at(self, hw: tuple[int, int], contrast: float) -> tuple[np.ndarray, np.ndarray | None]:
