@@ -24,6 +24,11 @@ covers as its visible set, a CNN the frame with untouched pixels set to the no-c
 background. Masks already at hand (a data set's `Dataset.contact_masks()`) can be passed as
 `masks=` instead.
 
+The frames are cropped (`fit`) and their contact detected (`contact`) with the settings the
+training data set recorded (`Dataset.preprocessing`, kept with the model), whatever the
+training run's config said: a data set prepared with `data.fit=stretch` or a calibration
+(`prepare --contact`) is classified through the same steps.
+
 The detector measures contact in units of the sensor's noise floor (`data.contact`). By
 default each frame's floor is estimated on the frame itself, from its untouched field; a
 frame in full contact has none, so its floor comes out too high and its contact too small.
@@ -45,7 +50,7 @@ from typing import Any
 import jax
 import numpy as np
 
-from tacmae_jax.config import BaselineConfig, ModelConfig, build_group
+from tacmae_jax.config import BaselineConfig, ContactConfig, ModelConfig, build_group
 from tacmae_jax.errors import TacMAEError
 from tacmae_jax.evaluation.features import extract_batched
 from tacmae_jax.models.cnn import Baseline
@@ -116,13 +121,16 @@ def save_classifier(
     class_names: list[str],
     normalize: str,
     fit: str,
+    contact: ContactConfig | dict | None = None,
     extra: dict | None = None,
 ) -> Path:
     """Write `out/params` (orbax) and `out/classifier.json` (written last: it marks the folder
     complete; a half-written folder never loads). `net`: a `TacMAE` (its encoder and head),
     a `ViTClassifier` or a `CNNClassifier`; everything is checked before anything is
     written: the class names against the head, `normalize` and `fit`, the parts of
-    `params`, and an `out` that is another command's folder."""
+    `params`, and an `out` that is another command's folder. `contact`: the detector
+    settings the training data were chosen with (a data set's
+    `preprocessing["contact"]`), which `predict(..., input="contact")` then uses by default."""
     from tacmae_jax import fs
     from tacmae_jax.data.dataset import NORMALIZE
     from tacmae_jax.train.checkpoint import save_params
@@ -142,6 +150,7 @@ def save_classifier(
             f"save_classifier: normalize '{normalize}' (one of {', '.join(NORMALIZE)}) or fit "
             f"'{fit}' (crop or stretch) unknown"
         )
+    contact = _contact_record(contact, "save_classifier: contact")
     if isinstance(net, ViTClassifier):
         check_parts(params, "save_classifier", ("encoder", "head"))
         params = {k: params[k] for k in ("encoder", "head")}  # a model.init tree: no decoder
@@ -161,6 +170,7 @@ def save_classifier(
         "class_names": list(class_names),
         "normalize": normalize,
         "fit": fit,
+        **({} if contact is None else {"contact": contact}),
         **(extra or {}),
     }
     fs.write_text(out / CLASSIFIER_FILE, json.dumps(meta, indent=2, sort_keys=True))
@@ -177,11 +187,42 @@ def _read_json(path: Path) -> dict:
     return meta
 
 
-def _run_fit(run_dir: Path) -> str:
-    """How the run cropped its frames (`data.fit`): from its config record, which must be
-    readable when it exists (a silent guess could preprocess frames unlike training)."""
+def _contact_record(contact, what: str) -> dict | None:
+    """Detector settings (a `ContactConfig` or its dict, as a data set records them) as the
+    checked dict a classifier keeps, or None."""
+    from tacmae_jax.config import validate_contact
+
+    if contact is None:
+        return None
+    if isinstance(contact, ContactConfig):
+        contact = dataclasses.asdict(contact)
+    try:
+        validate_contact(build_group(ContactConfig, contact, "data.contact"))
+    except (TacMAEError, ValueError, TypeError) as e:
+        raise TacMAEError(f"{what}: {e}") from None
+    return json.loads(json.dumps(contact))
+
+
+def _contact_of(meta: dict) -> ContactConfig | None:
+    """The detector settings a classifier's training data were chosen with, or None (a model
+    saved before they were kept, or without them: the defaults)."""
+    if meta.get("contact") is None:
+        return None
+    try:
+        return build_group(ContactConfig, meta["contact"], "data.contact")
+    except (TacMAEError, ValueError, TypeError) as e:
+        raise TacMAEError(f"the classifier's contact settings are malformed ({e})") from None
+
+
+def _run_fit(run_dir: Path, meta: dict) -> str:
+    """How the training images were cropped from the sensor's frames: as the data set recorded
+    it (kept in the model's metadata `meta`), else (a model saved before that was kept) the
+    run's config record, which must be readable when it exists (a silent guess could
+    preprocess frames unlike training)."""
     from tacmae_jax.train.checkpoint import read_config
 
+    if meta.get("fit") is not None:
+        return meta["fit"]
     if not (run_dir / "config.json").is_file():
         return "crop"  # an export copied without its run folder: the default it had
     return read_config(run_dir).data.fit
@@ -213,6 +254,8 @@ class Classifier:
         self.class_names = list(meta["class_names"])
         self.normalize = meta.get("normalize", "raw")
         self.fit = meta.get("fit", "crop")
+        # the detector settings its training data were chosen with (None: the defaults)
+        self.contact = _contact_of(self.meta)
         self.image_shape = tuple(int(s) for s in meta["image_shape"])
         self.batch_size = int(batch_size)
 
@@ -239,7 +282,8 @@ class Classifier:
                 **_model_meta(ViTClassifier(model)),
                 "class_names": names,
                 "normalize": meta.get("normalize", "raw"),
-                "fit": _run_fit(run_dir),
+                "fit": _run_fit(run_dir, meta),
+                "contact": meta.get("contact"),
             }
             return cls(ViTClassifier(model), params, meta, batch_size)
         if (path / "runs").is_dir():
@@ -274,7 +318,8 @@ class Classifier:
             **_model_meta(net),
             "class_names": info["class_names"],
             "normalize": info.get("normalize", "raw"),
-            "fit": _run_fit(path),
+            "fit": _run_fit(path, info),
+            "contact": info.get("contact"),
         }
         return cls(net, params, meta, batch_size)
 
@@ -380,7 +425,7 @@ class Classifier:
         frames = _frame_or_batch(frames, "frames", self.image_shape[-1])
         frames = frames[None] if frames.ndim == 3 else frames
         x, r = self._fields(frames, np.asarray(reference))
-        return event_floor(list(x), r[0], contact)
+        return event_floor(list(x), r[0], self.contact if contact is None else contact)
 
     def model_inputs(
         self,
@@ -392,7 +437,8 @@ class Classifier:
         masks: np.ndarray | None = None,
     ) -> tuple[np.ndarray, np.ndarray | None]:
         """(images, keep or None) of uint8 frames in input mode `all` or `contact`
-        (`contact`: a `ContactConfig` for the detector; None: the calibrated defaults;
+        (`contact`: a `ContactConfig` for the detector; None: `self.contact`, the settings
+        the training data were chosen with, a calibration included, else the defaults;
         `floor`: the detector's noise floor, module docstring; `masks`: contact masks of the
         frames, bool `[B, H, W]` at their size or the model's, instead of detecting them)."""
         from tacmae_jax.data.dataset import normalize_images
@@ -420,7 +466,10 @@ class Classifier:
         elif floor is not None:
             given = floor
         try:  # the detector checks a given floor
-            found = inputs.contact_masks(fx, fr, contact, events=events, floor=given)
+            cfg = self.contact if contact is None else contact
+            found = inputs.contact_masks(fx, fr, cfg, events=events, floor=given)
+        except TacMAEError:  # the frames' own fault (a constant frame, ...): as it says
+            raise
         except (TypeError, ValueError) as e:
             raise TacMAEError(f"floor: {e}") from None
         found = self._model_masks(found, fx.shape)

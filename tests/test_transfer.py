@@ -307,6 +307,54 @@ def test_classifier_preprocesses_raw_sensor_frames(tiny_study, tiny_run):
     np.testing.assert_array_equal(zs.predict(test.images(), test.references()).label, want)
 
 
+def test_classifier_prepares_frames_as_its_data_set_was_prepared(tiny_study, tiny_run, tmp_path):
+    """A run on a data set prepared with `data.fit=stretch` or a calibration (`prepare
+    --contact`) under a config that said otherwise cropped robot frames where training had
+    stretched them, and detected their contact with the defaults (found by a user trial):
+    the data set's `preprocessing` now goes with the model and the Classifier uses it."""
+    import dataclasses
+    import shutil
+
+    from tacmae_jax import fs
+    from tacmae_jax.config import ContactConfig
+
+    run = tiny_run[0]
+    meta = json.loads((run / "export" / "model.json").read_text())
+    ds = data.load_dataset(meta["data_dir"])
+    assert {k: meta[k] for k in ("fit", "contact")} == ds.preprocessing
+    out, _ = tiny_study
+    kept = json.loads((out / "models" / "tacmae" / "seed0" / "classifier.json").read_text())
+    objects_ds = data.load_dataset(out / "objects" / "finetune")
+    assert {k: kept[k] for k in ("fit", "contact")} == objects_ds.preprocessing
+    base = json.loads((out / "pretrained" / "yuan" / "seed0" / "baseline.json").read_text())
+    assert {k: base[k] for k in ("fit", "contact")} == ds.preprocessing
+    # the data set's settings win over the run's config record
+    copy = tmp_path / "run"
+    shutil.copytree(run, copy)
+    calibrated = {**meta["contact"], "threshold": 2.4}
+    (copy / "export" / "model.json").write_text(
+        json.dumps({**meta, "fit": "stretch", "contact": calibrated})
+    )
+    fs.write_manifest(copy / "export")
+    assert config.from_json((copy / "config.json").read_text()).data.fit == "crop"
+    clf = tm.Classifier.load(copy)
+    assert clf.fit == "stretch" and clf.contact.threshold == 2.4
+    frames, refs = ds.images()[:4], ds.references()[:4]
+    _, keep = clf.model_inputs(frames, refs, "contact")
+    _, want = clf.model_inputs(frames, refs, "contact", contact=clf.contact)
+    np.testing.assert_array_equal(keep, want)
+    assert tm.Classifier.load(run).contact == ContactConfig(**{
+        k: tuple(v) if isinstance(v, list) else v for k, v in meta["contact"].items()
+    })  # fmt: skip
+    # save_classifier checks what it is given
+    net, params = clf.net, clf.params
+    bad = dataclasses.replace(ContactConfig(), threshold=float("nan"))
+    with pytest.raises(tm.TacMAEError, match="save_classifier: contact: data.contact.threshold"):
+        tm.save_classifier(tmp_path / "c", net, params, class_names=clf.class_names,
+                           normalize="diff", fit="crop", contact=bad)  # fmt: skip
+    assert not (tmp_path / "c").exists()
+
+
 def test_latency_benchmark_runs_at_a_tiny_size(tiny_study, tmp_path, capsys, bench_script):
     out, _ = tiny_study
     bench = bench_script("latency")

@@ -164,6 +164,17 @@ class Dataset:
         return self._rows[name][self._index]
 
     @property
+    def preprocessing(self) -> dict:
+        """How the stored images were made from the sensor's frames, as `dataset.json`
+        records it: `fit` (the crop to the field) and `contact` (the detector's settings, a
+        calibration included: they chose the frames and drew the stored masks). A model
+        trained on the data set keeps them (its export, `baseline.json`, `classifier.json`),
+        so that `Classifier` prepares a new frame as these were prepared, whatever the
+        config of the run said; keys a data set predates are left out."""
+        settings = self.info.get("settings") or {}
+        return {k: settings[k] for k in ("fit", "contact") if k in settings}
+
+    @property
     def labels(self) -> np.ndarray:
         """`[n]` int32 class indices."""
         return self.column("label").astype(np.int32)

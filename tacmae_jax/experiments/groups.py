@@ -255,6 +255,7 @@ def train_tacmae_group(
         "data_dir": data_dir,
         "normalize": cfg.data.normalize,
         "class_names": list(ds.class_names),
+        **ds.preprocessing,
     }
     for run_cfg, run_dir, p, h in zip(cfgs, dirs, params, hist):
         _write_run(run_dir, run_cfg, h)
@@ -305,6 +306,7 @@ def train_baseline_group(
                     "num_classes": ds.num_classes,
                     "class_names": list(ds.class_names),
                     "normalize": cfg.data.normalize,
+                    **ds.preprocessing,
                 },
                 indent=2,
             ),

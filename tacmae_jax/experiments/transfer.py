@@ -269,7 +269,8 @@ def _train_model(name: str, src: Sources, cfg: Config, sets: dict, out: Path, pr
             p,
             class_names=list(t.objects),
             normalize=normalize,
-            fit=cfg.data.fit,
+            fit=sets["finetune"].preprocessing.get("fit", cfg.data.fit),
+            contact=sets["finetune"].preprocessing.get("contact"),
             extra={"finetuned_from": source, "study": "transfer"},
         )
         fs.write_text(run_dir / "metrics.jsonl", "".join(json.dumps(r) + "\n" for r in h))

@@ -368,6 +368,7 @@ def _pretrain(cfg: Config, workdir: Path, data_dir, resume: bool, progress: bool
         "data_dir": str(Path(path).absolute()),
         "normalize": cfg.data.normalize,
         "class_names": list(ds.class_names),
+        **ds.preprocessing,
     }
     return fit(
         cfg,
