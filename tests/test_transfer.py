@@ -343,6 +343,9 @@ def test_classifier_prepares_frames_as_its_data_set_was_prepared(tiny_study, tin
     _, keep = clf.model_inputs(frames, refs, "contact")
     _, want = clf.model_inputs(frames, refs, "contact", contact=clf.contact)
     np.testing.assert_array_equal(keep, want)
+    with pytest.raises(tm.TacMAEError) as e:  # the frame's fault, not the floor's
+        clf.predict(np.zeros_like(frames[0]), refs[0], input="contact")
+    assert str(e.value).startswith("frame is constant (all black)"), e.value
     assert tm.Classifier.load(run).contact == ContactConfig(**{
         k: tuple(v) if isinstance(v, list) else v for k, v in meta["contact"].items()
     })  # fmt: skip
