@@ -235,14 +235,14 @@ def _run_experiment(
     path = sim.ensure_dataset(cfg, workdir, data_dir, progress=progress)
     checkpoint.write_data_record(workdir, path)  # finished jobs are never mixed with other data
     ds = data.load_dataset(path)
-    evdata = protocol.load_eval_data(
-        ds, cfg.data.normalize, source=path, contact=cfg.data.contact, workers=cfg.data.workers
-    )
     if tuple(ds.image_shape) != (*cfg.data.image_size, cfg.data.channels):
         raise TacMAEError(
             f"{path} holds images of shape {tuple(ds.image_shape)}, but the config asks for "
-            f"{(*cfg.data.image_size, cfg.data.channels)}"
+            f"{(*cfg.data.image_size, cfg.data.channels)} (data.image_size, data.channels)"
         )
+    evdata = protocol.load_eval_data(
+        ds, cfg.data.normalize, source=path, contact=cfg.data.contact, workers=cfg.data.workers
+    )
     jobs = [j for j in plan(cfg) if not only or j.name in only or j.kind in only]
     done: dict[str, dict] = {}
     timeline_file = workdir / "timing.json"

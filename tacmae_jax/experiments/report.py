@@ -833,7 +833,8 @@ def markdown(res: dict) -> str:
         out += [
             "",
             f"Training took {res['train_share']:.0%} of the experiment's "
-            f"{res['seconds'] / 60:.1f} min wall time (data simulation, figures and the "
-            "transfer study included in the total).",
+            f"{res['seconds'] / 60:.1f} min wall time (the rest: making or loading the data, "
+            "compiling, evaluating, the figures and, where the config runs it, the transfer "
+            "study).",
         ]
     return "\n".join(out) + "\n"
