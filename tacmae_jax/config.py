@@ -656,7 +656,10 @@ def validate(cfg: Config) -> Config:
     if cfg.eval.input not in ("all", "contact"):
         raise TacMAEError(f"eval.input: '{cfg.eval.input}' is not all or contact")
     if d.synth.calibration not in ("gelsight", "gelsight_mini"):
-        raise TacMAEError(f"data.synth.calibration: unknown '{d.synth.calibration}'")
+        raise TacMAEError(
+            f"data.synth.calibration: '{d.synth.calibration}' is not one of taxim's calibrations "
+            "(gelsight, gelsight_mini)"
+        )
     if cfg.train.batch_size < 1 or cfg.train.steps < 1:
         raise TacMAEError("train.batch_size and train.steps must be positive")
     if cfg.train.in_flight < 0:
