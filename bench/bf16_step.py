@@ -35,6 +35,7 @@ import sys
 import time
 from typing import Any
 
+from tacmae_jax.benchmark import script
 from tacmae_jax.benchmark.machine import announce_cpu
 from tacmae_jax.benchmark.report import ratio_interval, write_json
 
@@ -117,9 +118,10 @@ def summarise(times: dict[str, list[float]]) -> list[dict[str, Any]]:
     return out
 
 
+@script.one_line_errors("bf16_step")
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("--config", default="configs/bench.py")
+    p.add_argument("--config", default="bench", help="config file or shipped name (%(default)s)")
     p.add_argument("--ratios", type=float, nargs="+", default=[0.1, 0.7, 0.9])
     p.add_argument("--size", type=int, default=128, help="image size, px")
     p.add_argument("--batch-size", type=int, default=32)
@@ -134,6 +136,8 @@ def main(argv: list[str] | None = None) -> int:
     if unknown:
         p.error(f"--forms: '{unknown[0]}' is not one of: {', '.join(FORMS)}")
     forms = [f for f in FORMS if f == "float32" or f in args.forms]
+    script.check_config(args.config)  # before any work: one line, exit 2
+    script.check_output_file(args.out, "--out")
     cpu = announce_cpu()
     results, table = [], [
         "| mask | form | ms a step (median) | speed-up over float32 [95% interval] |",

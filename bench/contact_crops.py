@@ -24,6 +24,7 @@ import time
 import cv2
 import numpy as np
 
+from tacmae_jax.benchmark import script
 from tacmae_jax.benchmark.machine import announce_cpu
 from tacmae_jax.benchmark.report import row_line, write_json
 from tacmae_jax.config import ContactConfig
@@ -72,6 +73,7 @@ def measure(sensor: str, field: int, width: bool) -> dict:
     }
 
 
+@script.one_line_errors("contact_crops")
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--sensors", nargs="*", default=list(real_presses.SENSORS))
@@ -79,6 +81,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--no-width", action="store_true", help="calibrate without the width stage")
     ap.add_argument("--out", default=None, help="JSON of the rows")
     args = ap.parse_args(argv)
+    for sensor in args.sensors:  # an unknown sensor before any work
+        real_presses.calib_dir(sensor)
+    script.check_output_file(args.out, "--out")
     announce_cpu()
     rows = []
     for sensor in args.sensors:

@@ -29,6 +29,7 @@ import numpy as np
 
 from tacmae_jax import config as config_lib
 from tacmae_jax import intervals
+from tacmae_jax.benchmark import script
 from tacmae_jax.benchmark.report import write_json
 from tacmae_jax.data import contact
 from tacmae_jax.sim import synth, textures
@@ -119,6 +120,7 @@ def _contact_override(cfg, text: str):
     return dataclasses.replace(cfg.data.contact, **{field: getattr(varied, field)})
 
 
+@script.one_line_errors("contact_fabric")
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--config", default=None, help="configs/<name>.py (default: default)")
@@ -129,7 +131,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--vary", action="append", default=[], help="data.contact.FIELD=VALUE")
     p.add_argument("--out", default=None, help="write the results as JSON here")
     args = p.parse_args(argv)
-    cfg = config_lib.load_config(args.config or "default")
+    cfg = script.check_config(args.config or "default")
+    script.check_output_file(args.out, "--out")
     varied = [(v, _contact_override(cfg, v)) for v in args.vary]  # bad options fail first
     frames, refs, truth, labels = synth.held_out_presses(
         cfg, args.calibration, args.contrast, args.seed, 20, args.events

@@ -37,6 +37,7 @@ import sys
 import time
 
 from tacmae_jax import intervals
+from tacmae_jax.benchmark import script
 from tacmae_jax.benchmark.report import row_line, write_json
 from tacmae_jax.config import Config
 from tacmae_jax.sim import indenters
@@ -77,6 +78,7 @@ def ball_balance(cal: str, cfg, seed: int, presses: int, cond) -> tuple[float, .
     return contact.slope_balance(list(frames), ref, cfg)
 
 
+@script.one_line_errors("contact_indenters")
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--per-kind", type=int, default=4, help="presses per indenter kind")
@@ -105,6 +107,7 @@ def main(argv: list[str] | None = None) -> int:
         from tacmae_jax.data.calibrate import with_contact
 
         cfg = with_contact(cfg, args.contact)
+    script.check_output_file(args.out, "--out")
     rows, balances = [], {}
     for hw in [tuple(int(v) for v in s.split("x")) for s in args.sizes.split(",")]:
         for cal in ("gelsight", "gelsight_mini"):

@@ -35,6 +35,7 @@ import cv2
 import numpy as np
 
 from tacmae_jax import intervals
+from tacmae_jax.benchmark import script
 from tacmae_jax.benchmark.report import row_line, write_json
 from tacmae_jax.config import Config
 from tacmae_jax.data import calibrate, contact, real_presses
@@ -233,6 +234,7 @@ def bench_sizes(sensor: str, cfg, sizes: list[tuple[int, int]]) -> list[dict]:
     return rows
 
 
+@script.one_line_errors("contact_real")
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--sensors", default=",".join(real_presses.SENSORS))
@@ -252,6 +254,9 @@ def main(argv: list[str] | None = None) -> int:
     cfg = Config()
     if args.contact:
         cfg = calibrate.with_contact(cfg, args.contact)
+    for sensor in args.sensors.split(","):  # an unknown sensor before any work
+        real_presses.calib_dir(sensor)
+    script.check_output_file(args.out, "--out")
     rows = []
     for sensor in args.sensors.split(","):
         found = bench_sensor(sensor, cfg.data.contact, not args.no_calibrate)

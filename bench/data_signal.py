@@ -14,6 +14,7 @@ import argparse
 import sys
 import time
 
+from tacmae_jax.benchmark import script
 from tacmae_jax.benchmark.report import write_json
 from tacmae_jax.data import signal
 
@@ -38,11 +39,14 @@ def markdown(report: dict) -> str:
     return "\n".join(lines) + "\n"
 
 
+@script.one_line_errors("data_signal")
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--data", required=True, help="data-set folder (tacmae synth / prepare)")
     p.add_argument("--out", default=None, help="write the report as JSON here (+ .md beside)")
     args = p.parse_args(argv)
+    script.load_data_set(args.data)  # a missing or wrong-kind folder: one line, exit 2
+    script.check_output_file(args.out, "--out")
     t0 = time.perf_counter()
     report = signal.signal_report(args.data)
     report["seconds"] = round(time.perf_counter() - t0, 2)

@@ -28,6 +28,7 @@ import numpy as np
 
 from tacmae_jax import config as config_lib
 from tacmae_jax import data, intervals, sim
+from tacmae_jax.benchmark import script
 from tacmae_jax.benchmark.report import write_json
 from tacmae_jax.data.writer import DatasetWriter, field_window
 from tacmae_jax.sim import synth
@@ -165,6 +166,7 @@ def _table(title: str, rows: list[dict]) -> str:
     return "\n".join(lines)
 
 
+@script.one_line_errors("data_throughput")
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--config", default=None, help="configs/<name>.py (default: default)")
@@ -177,7 +179,10 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--events", type=int, default=4, help="contact rows: presses per class")
     p.add_argument("--out", default=None, help="write the results as JSON here")
     args = p.parse_args(argv)
-    cfg = config_lib.load_config(args.config or "default")
+    cfg = script.check_config(args.config or "default")
+    if args.data:  # before any work: a missing or wrong-kind folder in one line
+        script.load_data_set(args.data)
+    script.check_output_file(args.out, "--out")
     results = {"taxim": [bench_taxim(cfg)]}
     print(_table("taxim rendering", results["taxim"]), flush=True)
     if not args.no_synth:

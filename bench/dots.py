@@ -2,8 +2,10 @@
 against PyTorch on the same contraction and the same CPU.
 
     python bench/dots.py                                   # configs/bench.py, mask 0.1 0.7 0.9
-    python bench/dots.py --mask-ratio 0.1 --top 12 --out bench/results/dots.json
-    python bench/dots.py --results-md bench/RESULTS.md     # this machine's block there
+    python bench/dots.py --mask-ratio 0.1 --out bench/results/dots.json   # every dot, JSON
+    python bench/dots.py --results-md bench/RESULTS.md --top 12   # this machine's block there
+
+It prints every dot; `--top` is the number of dots per mask ratio in the `--results-md` table.
 
 The dots are read off the train step's jaxpr (`jax.make_jaxpr` of the jitted step, after
 autodiff and the per-example vmap, so forward and backward, custom gradients included): each
@@ -41,7 +43,7 @@ import numpy as np
 
 from tacmae_jax import config as config_lib
 from tacmae_jax.benchmark import machine as machine_lib
-from tacmae_jax.benchmark import measure
+from tacmae_jax.benchmark import measure, script
 from tacmae_jax.benchmark.report import machine_line, row_line, update_block, write_json
 
 BEGIN, END = "<!-- bench-dots:begin", "<!-- bench-dots:end"
@@ -220,9 +222,10 @@ def markdown(results: list[dict[str, Any]], top: int) -> str:
     return "\n\n".join(parts) + "\n"
 
 
+@script.one_line_errors("dots")
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    p.add_argument("--config", default="configs/bench.py")
+    p.add_argument("--config", default="bench", help="config file or shipped name (%(default)s)")
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE")
     p.add_argument("--mask-ratio", type=float, nargs="+", default=[0.1, 0.7, 0.9])
     p.add_argument("--variant", default="tacmae")
@@ -231,12 +234,23 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--reps", type=int, default=20, help="timed calls per dot and form")
     p.add_argument("--no-bf16", action="store_true", help="skip the bf16 form")
     p.add_argument("--threads", type=int, default=None, help="torch threads (default: cores)")
-    p.add_argument("--top", type=int, default=10, help="dots per mask ratio in the table")
+    p.add_argument(
+        "--top",
+        type=int,
+        default=10,
+        help="dots per mask ratio in the --results-md table (the printed rows and --out hold "
+        "every dot; without --results-md it changes nothing)",
+    )
     p.add_argument("--out", default=None, help="JSON of every row")
     p.add_argument("--results-md", default=None, help="put this machine's block in this file")
     args = p.parse_args(argv)
     if args.reps < 1:
         p.error("--reps must be at least 1")
+    if args.top < 1:
+        p.error("--top must be at least 1")
+    script.check_config(args.config, args.set)  # before any work: one line, exit 2
+    script.check_output_file(args.out, "--out")
+    script.check_output_file(args.results_md, "--results-md")
 
     from tacmae_jax import hardware
 

@@ -22,7 +22,9 @@ import time
 import numpy as np
 
 from tacmae_jax import data
+from tacmae_jax.benchmark import script
 from tacmae_jax.benchmark.report import row_line, write_json
+from tacmae_jax.errors import TacMAEError
 from tacmae_jax.evaluation import inputs
 
 
@@ -64,6 +66,7 @@ def measure(ds, workers: int = 0) -> list[dict]:
     return rows
 
 
+@script.one_line_errors("eval_masks")
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--data", required=True, help="a simulated data set (with masks/ and contact/)")
@@ -71,9 +74,14 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--workers", type=int, default=0, help="detection processes; 0: one per core")
     ap.add_argument("--out", default=None, help="write the rows as JSON here")
     args = ap.parse_args(argv)
-    ds = data.load_dataset(args.data)
+    script.check_output_file(args.out, "--out")
+    ds = script.load_data_set(args.data)
     if args.split != "all":
         ds = ds.select(split=args.split)
+    if any(not str(m) for m in ds.column("mask")):  # before the detection work
+        raise TacMAEError(
+            f"--data {args.data}: has no true contact masks (a simulated data set has them)"
+        )
     rows = measure(ds, args.workers)
     for row in rows:
         print(row_line(row))

@@ -23,14 +23,14 @@ import sys
 import time
 from pathlib import Path
 
-from tacmae_jax import config as config_lib
-from tacmae_jax import hardware
+from tacmae_jax import fs, hardware
+from tacmae_jax.benchmark import script
 from tacmae_jax.benchmark.machine import machine_info, machine_key
 from tacmae_jax.benchmark.report import write_json
-from tacmae_jax.data.dataset import load_dataset
 from tacmae_jax.errors import TacMAEError
 from tacmae_jax.evaluation import protocol
 from tacmae_jax.experiments import groups
+from tacmae_jax.train.checkpoint import read_config
 
 
 def _cpu() -> float:
@@ -62,6 +62,7 @@ def time_job(run: Path, job: str, data, ecfg, repeats: int, width: int) -> dict:
     return {"job": job, "runs": len(dirs), "width": width, "rows": rows, "same": same}
 
 
+@script.one_line_errors("eval_threads")
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--run", required=True, help="a finished `tacmae experiment` folder")
@@ -70,18 +71,30 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--out", help="write the rows as JSON here")
     args = ap.parse_args(argv)
     run = Path(args.run)
+    if args.repeats < 1:
+        ap.error("--repeats must be at least 1")
+    script.check_output_file(args.out, "--out")
+    if not run.exists():  # before the data set loads: one line, exit 2
+        raise TacMAEError(f"--run {run}: no such folder")
+    if not (run / "runs").is_dir():
+        hint = script.kind_hint(run, fs.EXPERIMENT) if run.is_dir() else ""
+        raise TacMAEError(f"--run {run}: not a `tacmae experiment` folder (no runs/){hint}")
+    cfg = read_config(run)
+    for job in args.jobs:  # every job before any work
+        if not sorted((run / "runs" / job).glob("seed*")):
+            where = run / "runs" / job
+            raise TacMAEError(f"--run {run}: no runs of job '{job}' (no {where}/seed*)")
+    res = run / "results.json"  # the data set its results.json names, else its own
     try:
-        cfg = config_lib.from_record(json.loads((run / "config.json").read_text()))
-        res = run / "results.json"  # the data set its results.json names, else its own
-        ds = load_dataset(json.loads(res.read_text())["data"] if res.is_file() else run / "data")
-        data = protocol.load_eval_data(ds, cfg.data.normalize, contact=cfg.data.contact)
-        info = machine_info()
-        print(f"{machine_key(info)}, {hardware.usable_cores()} usable cores")
-        width = groups.concurrent_evaluations(cfg)
-        jobs = [time_job(run, j, data, cfg.eval, args.repeats, width) for j in args.jobs]
-    except TacMAEError as e:
-        print(f"eval_threads: error: {e}", file=sys.stderr)
-        return 2
+        data_dir = json.loads(res.read_text())["data"] if res.is_file() else run / "data"
+    except (ValueError, KeyError, TypeError) as e:
+        raise TacMAEError(f"{res}: names no data set ({fs.reason(e)})") from e
+    ds = script.load_data_set(data_dir, "the experiment's data set")
+    data = protocol.load_eval_data(ds, cfg.data.normalize, contact=cfg.data.contact)
+    info = machine_info()
+    print(f"{machine_key(info)}, {hardware.usable_cores()} usable cores")
+    width = groups.concurrent_evaluations(cfg)
+    jobs = [time_job(run, j, data, cfg.eval, args.repeats, width) for j in args.jobs]
     if args.out:
         write_json(args.out, {"machine": info, "run": str(run), "jobs": jobs})
     return 0 if all(j["same"] for j in jobs) else 1

@@ -24,6 +24,10 @@ from pathlib import Path
 
 import numpy as np
 
+from tacmae_jax import fs
+from tacmae_jax.benchmark import script
+from tacmae_jax.errors import TacMAEError
+
 
 def _cpu() -> str:
     try:
@@ -49,12 +53,11 @@ def _stats(ms: list[float]) -> dict:
     return {"median_ms": float(q[0]), "p90_ms": float(q[1]), "mean_ms": statistics.fmean(ms)}
 
 
-def measure(model_dir: str, frames: int, warmup: int, render_hw: tuple[int, int]) -> dict:
-    import tacmae_jax as tm
-
-    t0 = time.perf_counter()
-    clf = tm.Classifier.load(model_dir)
-    load_s = time.perf_counter() - t0
+def measure(
+    model_dir: str, frames: int, warmup: int, render_hw: tuple[int, int], loaded=None
+) -> dict:
+    """One model's row; `loaded`: its (classifier, load seconds) if `timed_load` made them."""
+    clf, load_s = loaded or timed_load(model_dir)
     rng = np.random.default_rng(0)
     h, w, c = clf.image_shape
     raw = rng.integers(0, 256, (*render_hw, 3), dtype=np.uint8)
@@ -109,6 +112,27 @@ def table(results: list[dict]) -> str:
     return "\n".join(lines)
 
 
+def load(model_dir: str):
+    """`Classifier.load`, its refusal prefixed with `--model` and, for a data set, an
+    experiment or a transfer study given in its place, what the folder is instead."""
+    import tacmae_jax as tm
+
+    if not Path(model_dir).exists():
+        raise TacMAEError(f"--model {model_dir}: no such folder")
+    try:
+        return tm.Classifier.load(model_dir)
+    except TacMAEError as e:
+        kinds = (fs.DATA_SET, fs.EXPERIMENT, fs.TRANSFER)
+        raise TacMAEError(f"--model {e}{script.kind_hint(model_dir, 'classifier', kinds)}") from e
+
+
+def timed_load(model_dir: str):
+    t0 = time.perf_counter()
+    clf = load(model_dir)
+    return clf, time.perf_counter() - t0
+
+
+@script.one_line_errors("latency")
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     p.add_argument("--model", action="append", required=True, help="classifier folder(s)")
@@ -120,16 +144,21 @@ def main(argv: list[str] | None = None) -> int:
     )
     args = p.parse_args(argv)
     if args.frames < 1:
-        print("--frames must be at least 1", file=sys.stderr)
+        print("latency: error: --frames must be at least 1", file=sys.stderr)
         return 2
-    results = [measure(m, args.frames, args.warmup, tuple(args.render_hw)) for m in args.model]
+    out = Path(args.out or f"bench/results/latency-{time.strftime('%Y-%m-%d')}.json")
+    script.check_output_file(out, "--out")
+    loaded = [timed_load(m) for m in args.model]  # every folder before any timing
+    results = [
+        measure(m, args.frames, args.warmup, tuple(args.render_hw), lo)
+        for m, lo in zip(args.model, loaded, strict=True)
+    ]
     machine = {
         "cpu": _cpu(),
         "cores": os.cpu_count(),
         "load_average_1min": os.getloadavg()[0],
         "python": platform.python_version(),
     }
-    out = Path(args.out or f"bench/results/latency-{time.strftime('%Y-%m-%d')}.json")
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text(json.dumps({"machine": machine, "rows": results}, indent=2))
     print(f"{machine['cpu']}, {machine['cores']} cores, load {machine['load_average_1min']:.2f}")

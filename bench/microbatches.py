@@ -19,11 +19,12 @@ import argparse
 import statistics
 import sys
 
-from tacmae_jax.benchmark import measure
+from tacmae_jax.benchmark import measure, script
 from tacmae_jax.benchmark.machine import announce_cpu
 from tacmae_jax.benchmark.report import write_json
 
 
+@script.one_line_errors("microbatches")
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     measure.add_override_args(p, repeats=2, steps=3, windows=2)
@@ -33,6 +34,8 @@ def main(argv: list[str] | None = None) -> int:
     bad = [m for m in args.microbatches if m < 1 or args.batch_size % m]
     if bad:
         p.error(f"--microbatches {bad[0]} does not split --batch-size {args.batch_size}")
+    script.check_config(args.config)  # here, not in the first row's child process
+    script.check_output_file(args.out, "--out")
     cpu = announce_cpu()
     rows = []
     option, values = "train.microbatches", args.microbatches

@@ -21,6 +21,7 @@ import tempfile
 from pathlib import Path
 
 from tacmae_jax import config as config_lib
+from tacmae_jax.benchmark import script
 from tacmae_jax.benchmark.machine import announce_cpu
 from tacmae_jax.evaluation.protocol import probe_run
 from tacmae_jax.train import loop
@@ -70,14 +71,18 @@ def summarize(results: dict) -> str:
     return "\n".join(lines) + "\n"
 
 
+@script.one_line_errors("precision")
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    p.add_argument("--config", default="configs/default.py")
+    p.add_argument("--config", default="default", help="config file or shipped name (%(default)s)")
     p.add_argument("--data", required=True, help="a prepared (or simulated) data set")
     p.add_argument("--seeds", type=int, nargs="+", default=[0])
     p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE")
     p.add_argument("--out", default="bench/results")
     args = p.parse_args(argv)
+    script.check_config(args.config, args.overrides)  # before any work: one line, exit 2
+    script.load_data_set(args.data)
+    script.check_output_dir(args.out, "--out")
     cpu = announce_cpu()
     results: dict = {}
     with tempfile.TemporaryDirectory(prefix="tacmae-precision-") as tmp:

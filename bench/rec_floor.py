@@ -30,6 +30,7 @@ import numpy as np
 
 from tacmae_jax import config as config_lib
 from tacmae_jax import losses, patches
+from tacmae_jax.benchmark import script
 from tacmae_jax.benchmark.report import row_line, write_json
 from tacmae_jax.data import dataset
 from tacmae_jax.sim import pipeline
@@ -80,14 +81,16 @@ def measure(cfg, workdir: Path, workers: int) -> dict:
     }
 
 
+@script.one_line_errors("rec_floor")
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--config", default="configs/default.py")
+    ap.add_argument("--config", default="default", help="config file or shipped name (%(default)s)")
     ap.add_argument("--events-per-class", type=int, default=4)
     ap.add_argument("--workers", type=int, default=0, help="0: one per CPU core")
     ap.add_argument("--out", default=None, help="write the result as JSON here")
     args = ap.parse_args(argv)
-    cfg = config_lib.load_config(args.config)
+    cfg = script.check_config(args.config)
+    script.check_output_file(args.out, "--out")
     s = dataclasses.replace(cfg.data.synth, events_per_class=args.events_per_class)
     cfg = config_lib.replace(cfg, data={"synth": s})
     with tempfile.TemporaryDirectory() as tmp:

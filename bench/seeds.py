@@ -15,12 +15,13 @@ from __future__ import annotations
 
 import argparse
 import resource
+import sys
 import time
 
 import jax
 import numpy as np
 
-from tacmae_jax import config as config_lib
+from tacmae_jax.benchmark import script
 from tacmae_jax.benchmark.machine import machine_info, machine_key
 from tacmae_jax.models.cnn import Baseline
 from tacmae_jax.models.tacmae import TacMAE
@@ -59,19 +60,20 @@ def _time(init, step, seeds, shape, batch, steps, classes, how):
     return len(seeds) * steps * batch / wall, (_cpu() - c) / wall
 
 
-def main() -> None:
+@script.one_line_errors("seeds")
+def main() -> int:
     import tempfile
 
     # pass 2 must not pay for compilation: reuse pass 1's executables from a persistent cache
     jax.config.update("jax_compilation_cache_dir", tempfile.mkdtemp(prefix="seeds-bench-"))
     jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
     ap = argparse.ArgumentParser()
-    ap.add_argument("--config", default="configs/default.py")
+    ap.add_argument("--config", default="default", help="config file or shipped name (%(default)s)")
     ap.add_argument("--seeds", type=int, default=2)
     ap.add_argument("--steps", type=int, default=40)
     ap.add_argument("--repeats", type=int, default=1, help="timed passes of each way")
     args = ap.parse_args()
-    cfg = config_lib.load_config(args.config)
+    cfg = script.check_config(args.config)
     shape, b, k = (*cfg.data.image_size, cfg.data.channels), cfg.train.batch_size, 20
     seeds = list(range(args.seeds))
     model = TacMAE.from_config(cfg.model, shape, k)
@@ -107,7 +109,8 @@ def main() -> None:
             for how in ways
         ]
         print(f"| {name} | " + " | ".join(cells) + " |")
+    return 0
 
 
 if __name__ == "__main__":
-    main()
+    sys.exit(main())

@@ -6,10 +6,18 @@ variable, read at `import tacmae_jax`: `hardware.reuse_freed_memory`) changes no
 whether glibc keeps freed memory for the next step. This measures what each fast path buys,
 so that every default is the faster of the two. Every row runs in a fresh process (cold
 compile, own memory); the two settings of a switch alternate, `--repeats` times each, in one
-run. Config B (configs/bench.py), float32, mask 0.7, batch 32.
+run. Config B (configs/bench.py) by default, float32, mask 0.7, batch 32; the table's header
+names the config, dtype, size, mask and batch that ran, and its command line the one given.
 
     python bench/switches.py                      # prints the table
     python bench/switches.py --write bench/RESULTS.md
+
+`--write FILE` keeps one block per machine kind, config, mask ratio and switch set (all, or
+the `--only` one), between `<!-- switches:begin KEY -->` and `<!-- switches:end KEY -->`: a
+run replaces the block of its own key and nothing else (other machine kinds' rows, other
+configs', the hand-written text outside the blocks, the older unkeyed `<!-- switches -->`
+block). A first block goes after the older one, else under the section's heading (added at
+the end of the file when missing).
 """
 
 from __future__ import annotations
@@ -17,6 +25,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import shlex
 import statistics
 import subprocess
 import sys
@@ -30,7 +39,9 @@ SWITCHES = {
     "train.cpu_compile": ("o1", "stock"),
     "$TACMAE_CPU_MALLOC": ("reuse", "stock"),  # an environment variable, not a config field
 }
-MARK = "<!-- switches -->"
+MARK = "<!-- switches -->"  # the older, unkeyed block: kept as it is
+BEGIN, END = "<!-- switches:begin", "<!-- switches:end"
+HEADING = "## Switches: fast path against stock twin"
 
 
 def measure(switch: str, value: str, steps: int, config: str, ratio: float = 0.7) -> dict:
@@ -104,10 +115,9 @@ def _subprocess_row(switch: str, value: str, steps: int, config: str, ratio: flo
 
 
 def machine() -> str:
-    from tacmae_jax.benchmark.machine import cpu_info
+    from tacmae_jax.benchmark.machine import cpu_info, machine_key
 
-    info = cpu_info()
-    return f"{info['cpu']} ({', '.join(info['isa']) or 'no avx2'})"
+    return machine_key(cpu_info())
 
 
 def table(rows: list[dict]) -> str:
@@ -129,15 +139,60 @@ def table(rows: list[dict]) -> str:
     return "\n".join(lines)
 
 
+def block_key(machine_kind: str, config: str, ratio: float, only: str | None) -> str:
+    """The key of a run's block in a `--write` file: machine kind, config, mask, switches."""
+    key = f"{machine_kind}, {config}, mask {ratio:g}, {f'{only} only' if only else 'all switches'}"
+    return key.replace("--", "- -")  # never the end of the HTML comment it sits in
+
+
+def write_block(path: Path, key: str, body: str) -> None:
+    """Put `body` in `path` in place of the block of `key`, keeping everything else."""
+    from tacmae_jax import fs
+    from tacmae_jax.benchmark.report import update_block
+
+    text = path.read_text() if path.exists() else ""
+    if END not in text and text.count(MARK) >= 2:  # the first keyed block: after the old one
+        i = text.index(MARK)
+        j = text.index(MARK, i + len(MARK)) + len(MARK)
+        block = f"{BEGIN} {key} -->\n{body.rstrip()}\n{END} {key} -->"
+        fs.write_text(path, text[:j] + "\n\n" + block + text[j:])
+    else:
+        update_block(path, BEGIN, END, key, body, HEADING)
+
+
 def main(argv: list[str] | None = None) -> int:
+    from tacmae_jax.benchmark import script
+
+    return script.one_line_errors("switches")(_main)(argv)
+
+
+def _main(argv: list[str] | None) -> int:
+    from tacmae_jax.benchmark import runner, script
+
+    argv = sys.argv[1:] if argv is None else argv
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("--config", default=str(ROOT / "configs" / "bench.py"))
+    p.add_argument("--config", default="bench", help="config file or shipped name (%(default)s)")
     p.add_argument("--repeats", type=int, default=2, help="runs of each setting (alternating)")
     p.add_argument("--steps", type=int, default=10, help="steps per timing window (3 windows)")
     p.add_argument("--only", choices=sorted(SWITCHES), help="one switch only")
     p.add_argument("--ratio", type=float, default=0.7, help="mask ratio")
-    p.add_argument("--write", type=Path, help="replace the switches section of this file")
+    p.add_argument(
+        "--write",
+        type=Path,
+        help="put the table in this file (e.g. bench/RESULTS.md) in place of the block of "
+        "this machine kind, config, mask and switch set, keeping the rest",
+    )
     a = p.parse_args(argv)
+    if a.repeats < 1 or a.steps < 1:
+        p.error("--repeats and --steps must be at least 1")
+    # the config here, before any child process: a bad one in one line, and the header true
+    cfg = script.check_config(a.config, [f"model.mask_ratio={a.ratio}"])
+    script.check_output_file(a.write, "--write")
+    config = (
+        "config B"
+        if runner.is_config_b(script.check_config(a.config))
+        else f"config `{a.config}`"
+    )
     rows = []
     for switch, values in SWITCHES.items():
         if a.only and switch != a.only:
@@ -146,24 +201,21 @@ def main(argv: list[str] | None = None) -> int:
             for value in values:
                 rows.append(_subprocess_row(switch, value, a.steps, a.config, a.ratio))
                 print(json.dumps(rows[-1]), flush=True)
-    text = (
-        f"{MARK}\nMachine: {machine()}; config B, float32, mask {a.ratio:g}, batch 32; "
-        f"each row a fresh process, settings alternating, {a.repeats} runs each; steady state "
-        f"= median of 3 windows of {a.steps} steps after 3 warm-up steps (compile excluded).\n"
-        f"Command: `python bench/switches.py --repeats {a.repeats} --steps {a.steps}"
-        f"{'' if a.ratio == 0.7 else f' --ratio {a.ratio:g}'}`\n\n"
-        f"{table(rows)}\n{MARK}"
+    kind = machine()
+    h, w = cfg.data.image_size
+    body = (
+        f"Machine: {kind}; {config}, {cfg.model.compute_dtype}, {h}x{w} px, mask {a.ratio:g}, "
+        f"batch {cfg.train.batch_size}; each row a fresh process, settings alternating, "
+        f"{a.repeats} runs each; steady state = median of 3 windows of {a.steps} steps after "
+        f"3 warm-up steps (compile excluded).\n"
+        f"Command: `{shlex.join(['python', 'bench/switches.py', *argv])}`\n\n"
+        f"{table(rows)}\n"
     )
-    print(text)
+    print(body, end="")
     if a.write:
-        old = a.write.read_text() if a.write.exists() else ""
-        if old.count(MARK) >= 2:
-            head, _, rest = old.partition(MARK)
-            _, _, tail = rest.partition(MARK)
-            new = head + text + tail
-        else:
-            new = old.rstrip() + "\n\n## Switches: fast path against stock twin\n\n" + text + "\n"
-        a.write.write_text(new)
+        key = block_key(kind, config.replace("`", ""), a.ratio, a.only)
+        write_block(a.write, key, body)
+        print(f"wrote the block '{key}' in {a.write}")
     return 0
 
 

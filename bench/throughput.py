@@ -2,17 +2,27 @@
 same): train-step and encoder images/s at mask ratios 0.1..0.9 and for the supervised ViT, in
 float32 and bfloat16, with compile and init times, peak memory and matmul-peak shares.
 
-    python bench/throughput.py --config configs/bench.py
+    python bench/throughput.py                                   # config B, bench/results/
+    python bench/throughput.py --results-md bench/RESULTS.md     # + this machine kind's block
+
+Every run writes its dated JSON, markdown table and plot to `--out` (default: bench/results
+of this checkout). `bench/RESULTS.md` changes only with `--results-md PATH`: the run's table
+then replaces the block of this machine kind in PATH (the rest of the file is kept), and only
+a run of config B (`configs/bench.py` as shipped: no `--set`, no `--batch-size`) may write
+it, since RESULTS.md's throughput blocks sit under config B's heading; the block names the
+config and the command. A smoke run (`--config tiny`) leaves RESULTS.md alone.
 
 `--against-torch` (needs `pip install -e '.[bench]'`) instead times the train step against
 the float32 PyTorch reference of `bench/torch_reference.py`: rows interleaved torch, JAX,
 torch, JAX ... per mask ratio (each in a fresh process; torch with `set_num_threads(cores)`,
-JAX with its default thread pool), steady state after warm-up (`measure.settle`), and
-writes this machine kind's table of JAX / torch ratios into bench/RESULTS.md. JAX runs
-float32 unless `--dtypes` names more (`--dtypes float32 bfloat16`: each repeat then times
-torch, JAX f32, JAX bf16):
+JAX with its default thread pool), steady state after warm-up (`measure.settle`), `--repeats`
+pairs per ratio; with `--results-md PATH` this machine kind's table of JAX / torch ratios goes
+into PATH (its note names the config). JAX runs float32 unless `--dtypes` names more
+(`--dtypes float32 bfloat16`: each repeat then times torch, JAX f32, JAX bf16). Its defaults
+differ from the JAX-only run's: `--ratios 0.1 0.7 0.9 --dtypes float32 --steps 3 --windows 3
+--warmup 2 --max-windows 6 --repeats 2`.
 
-    python bench/throughput.py --against-torch --ratios 0.1 0.7 0.9 --repeats 2
+    python bench/throughput.py --against-torch --repeats 2 --results-md bench/RESULTS.md
 """
 
 import argparse
@@ -20,17 +30,28 @@ import dataclasses
 import datetime
 import json
 import os
+import shlex
 import subprocess
 import sys
 from pathlib import Path
 
 from tacmae_jax import config as config_lib
 from tacmae_jax.benchmark import machine, measure, report, runner
+from tacmae_jax.benchmark.script import check_output_dir, check_output_file
 from tacmae_jax.errors import TacMAEError
 
 HERE = Path(__file__).resolve().parent
+TORCH_DEFAULTS = {
+    "ratios": [0.1, 0.7, 0.9],
+    "dtypes": ["float32"],
+    "steps": 3,
+    "windows": 3,
+    "warmup": 2,
+    "max_windows": 6,
+    "repeats": 2,
+}
 NOTE = (
-    "Config `{config}`, batch {batch}, torch float32, jax {dtypes}; rows interleaved torch, "
+    "{config}, batch {batch}, torch float32, jax {dtypes}; rows interleaved torch, "
     "jax per mask ratio and repeat, each in a fresh process; images/s are steady state "
     "(compile, warm-up and heap-growing windows excluded), the median of timed windows; "
     "`other load` is the CPU share other processes took during them."
@@ -65,6 +86,13 @@ def against_torch(args: argparse.Namespace) -> int:
     config_lib.apply_overrides(cd, args.overrides)
     cfg = config_lib.from_configdict(cd)
     batch = args.batch_size or cfg.train.batch_size
+    if args.repeats < 1:
+        raise TacMAEError(f"--repeats {args.repeats}: must be at least 1")
+    if args.results_md:  # before any work: nothing measured for a file it cannot write
+        check_output_file(args.results_md, "--results-md")
+    out = Path(args.out or runner.default_out())
+    check_output_dir(out, "--out")
+    label = runner.config_label(args.config, args.overrides, cfg, args.batch_size)
     timing = measure.Timing(
         args.steps, args.windows, args.warmup, args.max_windows, args.max_other_load
     )
@@ -93,14 +121,13 @@ def against_torch(args: argparse.Namespace) -> int:
                         f"{report.fmt_load(r['other_load'])}",
                         flush=True,
                     )
-    env = [f"{k}={os.environ[k]}" for k in ("OMP_WAIT_POLICY",) if k in os.environ]
-    command = args.record_command or " ".join([*env, "python bench/throughput.py", *sys.argv[1:]])
+    command = args.record_command
     table = report.torch_table(rows)
-    out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     stem = f"{datetime.date.today().isoformat()}-{info['host']}-against-torch"
     result = {
         "command": command,
+        "config": label,
         "machine": info,
         "timing": dataclasses.asdict(timing),
         "rows": rows,
@@ -108,29 +135,66 @@ def against_torch(args: argparse.Namespace) -> int:
     (out / f"{stem}.json").write_text(json.dumps(result, indent=1))
     (out / f"{stem}.md").write_text(table)
     if args.results_md:
-        note = NOTE.format(config=args.config, batch=batch, dtypes=" and ".join(args.dtypes))
+        config = label[0].upper() + label[1:]
+        note = NOTE.format(config=config, batch=batch, dtypes=" and ".join(args.dtypes))
         report.update_torch_results(Path(args.results_md), table, command, info, note)
+        if not args.quiet:
+            print(f"wrote the block of {machine.machine_key(info)} in {args.results_md}")
     if not args.quiet:
         print("\n" + table + f"\nwrote {out / stem}.json, .md")
     return 0
 
 
+def build_parser() -> argparse.ArgumentParser:
+    """Both modes' options: the JAX-only run's (`runner.add_arguments`) and --against-torch."""
+    p = argparse.ArgumentParser(
+        description=__doc__.split("\n\n")[0],
+        epilog="Defaults named above are the JAX-only run's; --against-torch names its own.",
+    )
+    runner.add_arguments(p)
+    g = p.add_argument_group("against the PyTorch reference")
+    g.add_argument(
+        "--against-torch",
+        action="store_true",
+        help="time torch float32 against JAX (--dtypes) instead, interleaved, each row in a "
+        "fresh process (needs pip install -e '.[bench]'); its defaults: "
+        + " ".join(
+            f"--{k.replace('_', '-')} {' '.join(map(str, v)) if isinstance(v, list) else v}"
+            for k, v in TORCH_DEFAULTS.items()
+        ),
+    )
+    g.add_argument(
+        "--repeats",
+        type=int,
+        default=None,
+        help="interleaved torch / JAX pairs per mask ratio (--against-torch only; default 2)",
+    )
+    return p
+
+
 def main(argv: list[str] | None = None) -> int:
     argv = sys.argv[1:] if argv is None else argv
-    if "--against-torch" not in argv:
+    if argv[:1] == ["--row"]:  # the child side of a fresh-process row
         return runner.main(argv)
-    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    runner.add_arguments(p)
-    p.add_argument("--against-torch", action="store_true", help="torch f32 vs JAX (--dtypes)")
-    p.add_argument("--repeats", type=int, default=2, help="interleaved torch/JAX pairs per ratio")
-    p.set_defaults(
-        ratios=[0.1, 0.7, 0.9], dtypes=["float32"], steps=3, windows=3, warmup=2, max_windows=6
-    )
+    p = build_parser()
+    args = p.parse_args(argv)
+    if args.against_torch:  # parsed again: that mode's defaults under what was given
+        p.set_defaults(**TORCH_DEFAULTS)
+        args = p.parse_args(argv)
+    elif args.repeats is not None:
+        p.error("--repeats: only with --against-torch")
+    env = [f"{k}={os.environ[k]}" for k in ("OMP_WAIT_POLICY",) if k in os.environ]
+    if args.record_command is None:
+        words = [*env] if args.against_torch else []
+        args.record_command = " ".join([*words, "python bench/throughput.py", shlex.join(argv)])
     try:
-        return against_torch(p.parse_args(argv))
+        if args.against_torch:
+            return against_torch(args)
+        runner.run(args)
     except TacMAEError as e:
         print(f"throughput: error: {e}", file=sys.stderr)
         return 2
+    return 0
 
 
 if __name__ == "__main__":

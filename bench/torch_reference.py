@@ -334,12 +334,18 @@ def measure_row(cd: Any, mask_ratio: float, batch_size: int, timing: Any) -> dic
 
 
 def main(argv: list[str] | None = None) -> int:
+    from tacmae_jax.benchmark import script
+
+    return script.one_line_errors("torch_reference")(_main)(argv)
+
+
+def _main(argv: list[str] | None = None) -> int:
     from tacmae_jax import config as config_lib
     from tacmae_jax.benchmark.measure import Timing
 
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--row", default=None, help=argparse.SUPPRESS)  # JSON, from throughput.py
-    p.add_argument("--config", default="configs/bench.py")
+    p.add_argument("--config", default="bench", help="config file or shipped name (%(default)s)")
     p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE")
     p.add_argument("--mask-ratio", type=float, default=0.7)
     p.add_argument("--batch-size", type=int, default=32)

@@ -9,6 +9,7 @@ import pytest
 
 from tacmae_jax import benchmark, cli
 from tacmae_jax.benchmark import measure
+from tacmae_jax.errors import TacMAEError
 
 REQUIRED = (
     "variant",
@@ -44,7 +45,14 @@ def _check_outputs(out, rows_expected):
     assert json_path.with_suffix(".png").stat().st_size > 1000
 
 
-def test_benchmark_in_process_writes_table_plot_and_results_md(configs_dir, tmp_path):
+def test_benchmark_in_process_writes_table_plot_and_results_md(
+    configs_dir, tmp_path, monkeypatch
+):
+    # Only config B may write RESULTS.md (its throughput blocks sit under config B's heading);
+    # the tiny config stands in for it here, so the block says "config B".
+    from tacmae_jax.benchmark import runner
+
+    monkeypatch.setattr(runner, "is_config_b", lambda cfg, batch_size=0: True)
     results_md = tmp_path / "RESULTS.md"
     results_md.write_text("# Results\n\nhand-written notes\n")
     args = ["--config", str(configs_dir / "tiny.py"), "--ratios", "0.5", "--dtypes", "float32"]
@@ -55,6 +63,7 @@ def test_benchmark_in_process_writes_table_plot_and_results_md(configs_dir, tmp_
     text = results_md.read_text()
     assert "hand-written notes" in text and text.count(benchmark.RESULTS_BEGIN) == 1
     assert "| vit | 32 | 0.0 | float32 |" in text
+    assert "config B (`configs/bench.py`)), `" in text
 
 
 def test_results_md_keeps_notes_and_replaces_the_generated_block(tmp_path):
@@ -297,15 +306,18 @@ def test_in_flight_bench_alternates_and_pairs_each_repeat(bench_script, monkeypa
 
 
 def test_contact_indenters_pairs_the_balanced_scores_with_the_defaults(bench_script):
-    # known IoUs: the balance lifts every cylinder by 0.2 and leaves the spheres, per press
+    # known IoUs: the balance lifts every cylinder by 0.2 and leaves the spheres, per press;
+    # 9 presses a kind (a verdict needs intervals.MIN_ITEMS = 8 independent presses)
     ind = bench_script("contact_indenters")
-    default = {"sphere": [0.9, 0.8, 0.85], "cylinder": [0.3, 0.5, 0.4]}
-    balanced = {"sphere": [0.9, 0.8, 0.85], "cylinder": [0.5, 0.7, 0.6]}
+    default = {"sphere": [0.9, 0.8, 0.85] * 3, "cylinder": [0.3, 0.5, 0.4] * 3}
+    balanced = {"sphere": [0.9, 0.8, 0.85] * 3, "cylinder": [0.5, 0.7, 0.6] * 3}
     d = ind.balanced_vs_default(balanced, default)
     assert d["sphere"] == {"diff": 0.0, "lo": 0.0, "hi": 0.0, "verdict": "unresolved"}
     assert d["cylinder"]["diff"] == pytest.approx(0.2) and d["cylinder"]["verdict"] == "holds"
     assert d["all"]["diff"] == pytest.approx(0.1) and d["all"]["lo"] > 0
-    worse = ind.balanced_vs_default({"cylinder": [0.1, 0.3, 0.2]}, {"cylinder": [0.3, 0.5, 0.4]})
+    worse = ind.balanced_vs_default(
+        {"cylinder": [0.1, 0.3, 0.2] * 3}, {"cylinder": [0.3, 0.5, 0.4] * 3}
+    )
     assert worse["cylinder"]["verdict"] == "reversed"
 
 
@@ -371,3 +383,250 @@ def test_precision_bench_summary_of_known_runs(bench_script):
     # means: rec 0.85 against 0.85, zero-shot 25 against 25, probe 35 against 35, adequate 80 / 85
     assert "rec loss bf16/f32 = 1.0000 (+0.00%), zero-shot +0.0 points, probe +0.0 points, " \
         "adequate test -5.0 points." in text
+
+
+# --- bad input: one line, exit 2, nothing written (bench/*.py, tacmae_jax.benchmark.script) ---
+
+
+def _one_error_line(err: str, prog: str) -> str:
+    lines = [x for x in err.splitlines() if x.strip()]
+    assert len(lines) == 1 and lines[0].startswith(f"{prog}: error: "), err
+    assert "Traceback" not in err
+    return lines[0]
+
+
+@pytest.mark.parametrize(
+    "name, argv, says",
+    [
+        ("data_signal", ["--data", "{missing}"], "--data {missing}: no such data-set folder"),
+        ("eval_masks", ["--data", "{missing}"], "--data {missing}: no such data-set folder"),
+        ("eval_threads", ["--run", "{missing}"], "--run {missing}: no such folder"),
+        ("latency", ["--model", "{missing}", "--frames", "2"], "--model {missing}: no such folder"),
+    ],
+)
+def test_a_missing_folder_is_one_line_and_exit_2_in_a_fresh_process(
+    name, argv, says, tmp_path
+):
+    # the trial's commands, as a user runs them: before, each ended in a traceback, exit 1
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    missing = str(tmp_path / "nonexist")
+    script = Path(__file__).resolve().parents[1] / "bench" / f"{name}.py"
+    proc = subprocess.run(
+        [sys.executable, str(script), *(a.format(missing=missing) for a in argv)],
+        capture_output=True, text=True, cwd=tmp_path, timeout=300,
+    )  # fmt: skip
+    assert proc.returncode == 2, proc.stderr
+    assert says.format(missing=missing) in _one_error_line(proc.stderr, name)
+    assert sorted(p.name for p in tmp_path.iterdir()) == []  # no bench/results/ made
+
+
+def test_a_folder_of_another_kind_is_named_for_what_it_is(bench_script, tmp_path, capsys):
+    exp = tmp_path / "exp"  # an experiment's layout: runs/, its data set in data/
+    (exp / "runs").mkdir(parents=True)
+    (exp / "data").mkdir()
+    (exp / "data" / "dataset.json").write_text("{}")
+    assert bench_script("data_signal").main(["--data", str(exp)]) == 2
+    line = _one_error_line(capsys.readouterr().err, "data_signal")
+    assert f"it is a tacmae experiment, not a data set (its data set: {exp / 'data'})" in line
+    assert bench_script("eval_masks").main(["--data", str(exp)]) == 2
+    assert "it is a tacmae experiment" in _one_error_line(capsys.readouterr().err, "eval_masks")
+    data = exp / "data"
+    assert bench_script("latency").main(["--model", str(data), "--out", str(tmp_path / "l.json")])
+    assert "it is a tacmae data set, not a classifier" in _one_error_line(
+        capsys.readouterr().err, "latency"
+    )
+    assert bench_script("eval_threads").main(["--run", str(data)]) == 2
+    line = _one_error_line(capsys.readouterr().err, "eval_threads")
+    assert "not a `tacmae experiment` folder (no runs/); it is a tacmae data set" in line
+    assert not (tmp_path / "l.json").exists()
+
+
+@pytest.mark.parametrize(
+    "name, extra",
+    [
+        ("in_flight", []),
+        ("microbatches", []),
+        ("switches", ["--only", "model.ops"]),
+        ("bf16_step", []),
+        ("dots", []),
+        ("rec_floor", []),
+    ],
+)
+def test_a_config_that_does_not_load_is_refused_before_any_row(
+    bench_script, name, extra, tmp_path, capsys
+):
+    # in_flight, microbatches and switches measure in child processes: the first child's
+    # traceback was the error before
+    argv = ["--config", str(tmp_path / "nonexist.py"), *extra]
+    assert bench_script(name).main(argv) == 2
+    line = _one_error_line(capsys.readouterr().err, name)
+    assert line.endswith(f"--config: config file {tmp_path / 'nonexist.py'} does not exist")
+
+
+def test_an_output_file_that_cannot_be_written_is_refused_first(bench_script, tmp_path, capsys):
+    from tacmae_jax.benchmark import script
+
+    (tmp_path / "afile").write_text("x")
+    assert script.check_output_file(tmp_path / "new" / "deeper" / "r.json", "--out")  # made later
+    with pytest.raises(TacMAEError, match="--out .*: is a folder, not a file"):
+        script.check_output_file(tmp_path, "--out")
+    with pytest.raises(TacMAEError, match="afile is a file, not a folder"):
+        script.check_output_file(tmp_path / "afile" / "r.json", "--out")
+    argv = ["--only", "model.ops", "--write", str(tmp_path / "afile" / "R.md")]
+    assert bench_script("switches").main(argv) == 2
+    assert "--write" in _one_error_line(capsys.readouterr().err, "switches")
+
+
+# --- RESULTS.md is written only when asked, and only with config B's numbers ---------------
+
+
+def test_results_md_is_left_alone_unless_named():
+    import argparse
+
+    p = argparse.ArgumentParser()
+    benchmark.add_arguments(p)
+    args = p.parse_args([])
+    assert args.results_md is None and args.out is None and args.config == "bench"
+    assert "default: no such file is touched" in p.format_help()
+
+
+def test_config_b_is_told_from_other_configs(configs_dir):
+    from tacmae_jax import config as config_lib
+    from tacmae_jax.benchmark import runner
+
+    b = config_lib.load_config("bench")
+    assert runner.is_config_b(b)
+    assert runner.is_config_b(config_lib.load_config(configs_dir / "bench.py"))
+    assert runner.is_config_b(b, b.train.batch_size) and not runner.is_config_b(b, 8)
+    assert not runner.is_config_b(config_lib.load_config("bench", ["train.steps=3"]))
+    assert not runner.is_config_b(config_lib.load_config("tiny"))
+    assert runner.config_label("bench", [], b) == "config B (`configs/bench.py`)"
+    tiny = config_lib.load_config("tiny")
+    assert runner.config_label("tiny", ["a.b=1"], tiny, 4) == (
+        "config `tiny` --set a.b=1 --batch-size 4 (not config B)"
+    )
+
+
+def test_a_smoke_run_may_not_write_results_md(bench_script, configs_dir, tmp_path, capsys):
+    # the trial's `throughput.py --config tiny` put 32 px numbers under "Config B": now it is
+    # refused before any row, the file and --out untouched
+    results_md = tmp_path / "RESULTS.md"
+    results_md.write_text("# Results\n\n## Config B\n")
+    argv = ["--config", str(configs_dir / "tiny.py"), "--out", str(tmp_path / "out")]
+    argv += ["--results-md", str(results_md), "--in-process", *TINY]
+    assert bench_script("throughput").main(argv) == 2
+    line = _one_error_line(capsys.readouterr().err, "throughput")
+    assert "(not config B)" in line and "leave --results-md out" in line
+    assert results_md.read_text() == "# Results\n\n## Config B\n"
+    assert not (tmp_path / "out").exists()
+
+
+def test_bench_results_and_data_script_are_the_checkouts_from_any_folder(
+    tmp_path, monkeypatch, capsys
+):
+    import argparse
+    from pathlib import Path
+
+    from tacmae_jax.benchmark import runner
+
+    root = Path(__file__).resolve().parents[1]
+    monkeypatch.chdir(tmp_path)
+    assert runner.default_out() == root / "bench" / "results"
+    p = argparse.ArgumentParser()
+    benchmark.add_arguments(p)
+    assert runner.data_script(p.parse_args([])) == root / "bench" / "data_throughput.py"
+    assert runner.data_script(p.parse_args(["--no-data"])) is None
+    with pytest.raises(TacMAEError, match="--data-script nope.py: no such"):
+        runner.data_script(p.parse_args(["--data-script", "nope.py"]))
+    monkeypatch.setattr(runner, "BENCH_DIR", tmp_path / "bench")  # installed without bench/
+    assert runner.data_script(p.parse_args([])) is None
+    assert "benchmark: note: no data-side numbers" in capsys.readouterr().err
+    assert runner.default_out() == Path("bench/results")
+
+
+def test_throughput_help_lists_the_torch_mode(bench_script, capsys):
+    tp = bench_script("throughput")
+    text = tp.build_parser().format_help()
+    assert "--against-torch" in text and "--repeats" in text and "--results-md PATH" in text
+    with pytest.raises(SystemExit) as e:
+        tp.main(["--repeats", "3"])
+    assert e.value.code == 2
+    assert "--repeats: only with --against-torch" in capsys.readouterr().err
+
+
+def test_dots_help_says_what_top_changes(bench_script, capsys):
+    with pytest.raises(SystemExit):
+        bench_script("dots").main(["--help"])
+    help_text = " ".join(capsys.readouterr().out.split())
+    assert "in the --results-md table" in help_text and "without --results-md" in help_text
+
+
+# --- switches.py --write: its own block only ----------------------------------------------
+
+SWITCHES_MD = """# Benchmark results
+
+## Switches: fast path against stock twin
+
+<!-- switches -->
+Machine: AMD EPYC (avx2); config B, float32, mask 0.7, batch 32; ...
+Command: `python bench/switches.py --repeats 2 --steps 3`
+
+| switch | setting | init (s) | compile (s) | steady train img/s | runs |
+|---|---|---|---|---|---|
+| model.ops | fused (default) | 1.67 | 7.32 | 80.2 / 89.6 | 2 |
+
+Reading (2026-12-16): hand-written.
+<!-- switches -->
+
+## Every dot of the step, alone
+"""
+
+
+def test_switches_write_replaces_only_its_own_block(bench_script, tmp_path):
+    sw = bench_script("switches")
+    path = tmp_path / "RESULTS.md"
+    path.write_text(SWITCHES_MD)
+    a = sw.block_key("CPU A [avx2]", "config B", 0.7, None)
+    b = sw.block_key("CPU B [avx2+avx512f]", "config B", 0.7, None)
+    sw.write_block(path, a, "rows of A, first\n")
+    sw.write_block(path, b, "rows of B\n")
+    sw.write_block(path, a, "rows of A, second\n")
+    text = path.read_text()
+    assert text.startswith(SWITCHES_MD.split("\n\n## Every dot")[0])  # the old block, as it was
+    assert "Reading (2026-12-16): hand-written." in text
+    assert text.endswith("## Every dot of the step, alone\n")
+    assert "rows of A, first" not in text and text.count("rows of A, second") == 1
+    assert text.index("Reading") < text.index("rows of A, second") < text.index("## Every dot")
+    assert "rows of B" in text and text.count("<!-- switches:begin") == 2
+    only = sw.block_key("CPU A [avx2]", "config B", 0.7, "model.ops")
+    sw.write_block(path, only, "one switch\n")  # its own block: the full run's rows stay
+    assert "rows of A, second" in path.read_text() and "one switch" in path.read_text()
+
+
+def test_switches_header_and_command_are_what_ran(bench_script, configs_dir, tmp_path, monkeypatch):
+    sw = bench_script("switches")
+    calls = []
+
+    def fake_row(switch, value, steps, config, ratio):
+        calls.append((switch, value, steps, config, ratio))
+        return {"switch": switch, "value": value, "init_s": 1.0, "compile_s": 2.0,
+                "steady_images_per_s": 3.0}  # fmt: skip
+
+    monkeypatch.setattr(sw, "_subprocess_row", fake_row)
+    path = tmp_path / "RESULTS.md"
+    path.write_text(SWITCHES_MD)
+    tiny = str(configs_dir / "tiny.py")
+    argv = ["--config", tiny, "--only", "model.param_init", "--repeats", "1", "--steps", "2"]
+    argv += ["--ratio", "0.5", "--write", str(path)]
+    assert sw.main(argv) == 0
+    assert [c[:2] for c in calls] == [("model.param_init", "fast"), ("model.param_init", "flax")]
+    text = path.read_text()
+    assert SWITCHES_MD.split("\n\n## Every dot")[0] in text  # committed rows and reading kept
+    block = text.split("<!-- switches:begin", 1)[1]
+    assert f"config `{tiny}`, float32, 32x32 px, mask 0.5, batch 16;" in block
+    assert "config B" not in block and "batch 32" not in block
+    assert f"Command: `python bench/switches.py --config {tiny} --only model.param_init" in block
+    assert "model.param_init only -->" in block

@@ -5,9 +5,11 @@
 - `machine`: the CPU model and ISA flags (`cpu_info`, `machine_key`) and the meter of other
   processes' CPU load (`CpuMeter`);
 - `report`: markdown tables, the ratio plot and `bench/RESULTS.md`'s per-machine blocks;
-- `runner`: the JAX-only run behind `bench/throughput.py` and `tacmae bench`.
+- `runner`: the JAX-only run behind `bench/throughput.py` and `tacmae bench`;
+- `script`: what the bench scripts share: bad input refused in one line, exit 2.
 
-    python bench/throughput.py --config configs/bench.py
+    python bench/throughput.py --config configs/bench.py   # results in bench/results/ only
+    python bench/throughput.py --results-md bench/RESULTS.md   # + this machine kind's block
     python bench/throughput.py --against-torch          # needs pip install -e '.[bench]'
     tacmae bench --config configs/bench.py --ratios 0.7 --dtypes bfloat16
 """

@@ -279,7 +279,7 @@ def add_override_args(p, repeats: int, steps: int, windows: int) -> None:
     """The options of a bench script that pairs settings of one config option over the
     benchmark's rows (`override_rows`): config, sizes, mask ratio, batch, repeats, timing,
     output file."""
-    p.add_argument("--config", default="configs/bench.py")
+    p.add_argument("--config", default="bench", help="config file or shipped name (%(default)s)")
     p.add_argument("--sizes", type=int, nargs="+", default=[224, 128], help="image sizes, px")
     p.add_argument("--mask-ratio", type=float, default=0.7)
     p.add_argument("--batch-size", type=int, default=32)

@@ -12,6 +12,7 @@ import statistics
 from pathlib import Path
 from typing import Any
 
+from tacmae_jax import fs
 from tacmae_jax.benchmark.machine import machine_key
 from tacmae_jax.benchmark.measure import DTYPES
 
@@ -115,10 +116,14 @@ def machine_line(machine: dict[str, Any]) -> str:
     )
 
 
-def update_results_md(path: Path, table: str, command: str, machine: dict) -> None:
-    """Replace this machine kind's JAX-only block of `path`, keeping the rest."""
+def update_results_md(
+    path: Path, table: str, command: str, machine: dict, config: str | None = None
+) -> None:
+    """Replace this machine kind's JAX-only block of `path`, keeping the rest; `config`
+    names the config the run measured."""
+    run = f"Latest run ({datetime.date.today().isoformat()}{f', {config}' if config else ''})"
     text = (
-        f"Latest run ({datetime.date.today().isoformat()}), `{command}`\n\n"
+        f"{run}, `{command}`\n\n"
         f"{machine_line(machine)}\n\n{table}"
     )
     update_block(path, RESULTS_BEGIN, RESULTS_END, machine_key(machine), text)
@@ -148,7 +153,7 @@ def update_block(
             text = text[:i] + "\n\n" + block + "\n" + text[i:]
         else:
             text = text.rstrip() + "\n\n" + block + "\n"
-    path.write_text(text)
+    fs.write_text(path, text)  # whole or not at all
 
 
 def torch_table(rows: list[dict]) -> str:

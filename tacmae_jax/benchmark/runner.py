@@ -1,5 +1,12 @@
 """The JAX-only benchmark run behind `bench/throughput.py` and `tacmae bench`: the rows (each
-in a fresh process), the matmul peaks before and after, the data side, then the report."""
+in a fresh process), the matmul peaks before and after, the data side, then the report.
+
+The dated JSON, markdown and PNG go to `--out` (default: `bench/results` of the checkout
+this package sits in, else `./bench/results`). `bench/RESULTS.md` is written only when
+`--results-md` names it, and only by a run of config B (`configs/bench.py` as shipped, no
+`--set` or `--batch-size`), the config its throughput section is headed with: the run's
+block replaces that of the same machine kind, the rest of the file is kept.
+"""
 
 from __future__ import annotations
 
@@ -11,7 +18,7 @@ import sys
 from pathlib import Path
 from typing import Any
 
-from tacmae_jax.benchmark.machine import machine_info
+from tacmae_jax.benchmark.machine import machine_info, machine_key
 from tacmae_jax.benchmark.measure import (
     DTYPES,
     RATIOS,
@@ -31,7 +38,71 @@ from tacmae_jax.benchmark.report import (
     plot_ratios,
     update_results_md,
 )
+from tacmae_jax.benchmark.script import check_output_dir, check_output_file
 from tacmae_jax.errors import TacMAEError
+
+# the checkout's bench/ folder (absent where the package was installed without it)
+BENCH_DIR = Path(__file__).resolve().parents[2] / "bench"
+
+
+def default_out() -> Path:
+    """Where the dated results go without `--out`: the checkout's bench/results, else
+    ./bench/results."""
+    return BENCH_DIR / "results" if BENCH_DIR.is_dir() else Path("bench/results")
+
+
+def is_config_b(cfg: Any, batch_size: int = 0) -> bool:
+    """Whether typed config `cfg` at `--batch-size` `batch_size` (0: the config's) is config B,
+    `configs/bench.py` as shipped."""
+    from tacmae_jax import config as config_lib
+
+    return cfg == config_lib.load_config("bench") and batch_size in (0, cfg.train.batch_size)
+
+
+def config_label(config: str, overrides: list[str], cfg: Any, batch_size: int = 0) -> str:
+    """The config a run measured, as its results name it."""
+    if is_config_b(cfg, batch_size):
+        return "config B (`configs/bench.py`)"
+    sets = "".join(f" --set {o}" for o in overrides)
+    batch = f" --batch-size {batch_size}" if batch_size else ""
+    return f"config `{config}`{sets}{batch} (not config B)"
+
+
+def check_results_md(args: argparse.Namespace, cfg: Any) -> None:
+    """Refuse, before any work, a `--results-md` the run may not write: one that cannot be
+    written, or any for a run of another config than config B (RESULTS.md's throughput blocks
+    sit under config B's heading)."""
+    if not args.results_md:
+        return
+    check_output_file(args.results_md, "--results-md")
+    if not is_config_b(cfg, args.batch_size):
+        label = config_label(args.config, args.overrides, cfg, args.batch_size)
+        raise TacMAEError(
+            f"--results-md {args.results_md}: this run is of {label}, and the throughput "
+            "blocks there are config B's; leave --results-md out (the results still go to "
+            "--out)"
+        )
+
+
+def data_script(args: argparse.Namespace) -> Path | None:
+    """The data-side script to run (None: --no-data, or the default one is not here, with a
+    note saying so); an explicit `--data-script` that does not exist is refused."""
+    if args.no_data:
+        return None
+    if args.data_script:
+        path = Path(args.data_script)
+        if not path.is_file():
+            raise TacMAEError(f"--data-script {path}: no such file")
+        return path
+    path = BENCH_DIR / "data_throughput.py"
+    if path.is_file():
+        return path
+    print(
+        f"benchmark: note: no data-side numbers: {path} is not here (a checkout's "
+        "bench/data_throughput.py; --data-script PATH names it, --no-data skips it)",
+        file=sys.stderr,
+    )
+    return None
 
 
 def run(args: argparse.Namespace) -> dict[str, Any]:
@@ -43,6 +114,10 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
     cfg = config_lib.from_configdict(cd)
     if cfg.data.image_size[0] != cfg.data.image_size[1]:
         raise TacMAEError("the benchmark expects square images (data.image_size)")
+    check_results_md(args, cfg)  # before any work, as the output folder and the data script
+    check_output_dir(args.out or default_out(), "--out")
+    data_py = data_script(args)
+    label = config_label(args.config, args.overrides, cfg, args.batch_size)
     timing = Timing(args.steps, args.windows, args.warmup, args.max_windows, args.max_other_load)
     variant = cfg.model.variant if cfg.model.variant != "vit" else "tacmae"
     specs = row_specs(
@@ -77,18 +152,19 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
     end_peaks = {d: matmul_peak(d, args.peak_n)["gflops"] for d in DTYPES}
     peaks = {d: max(peaks[d], end_peaks[d]) for d in DTYPES}
     add_peak_shares(rows, peaks)
-    data = None if args.no_data else data_throughput(Path(args.data_script), args.config)
-    return _write(args, rows, peaks, machine, data, timing)
+    data = None if data_py is None else data_throughput(data_py, args.config)
+    return _write(args, rows, peaks, machine, data, timing, label)
 
 
-def _write(args, rows, peaks, machine, data, timing) -> dict[str, Any]:
-    out = Path(args.out)
+def _write(args, rows, peaks, machine, data, timing, label) -> dict[str, Any]:
+    out = Path(args.out or default_out())
     out.mkdir(parents=True, exist_ok=True)
     stem = f"{datetime.date.today().isoformat()}-{machine['host']}"
     command = args.record_command or " ".join(["python bench/throughput.py", *sys.argv[1:]])
     table = markdown_table(rows, peaks, args.peak_n) + data_markdown(data)
     result = {
         "command": command,
+        "config": label,
         "machine": machine,
         "matmul_peak_gflops": peaks,
         "timing": dataclasses.asdict(timing),
@@ -99,7 +175,9 @@ def _write(args, rows, peaks, machine, data, timing) -> dict[str, Any]:
     (out / f"{stem}.md").write_text(table)
     plot_ratios(rows, out / f"{stem}.png")
     if args.results_md:
-        update_results_md(Path(args.results_md), table, command, machine)
+        update_results_md(Path(args.results_md), table, command, machine, label)
+        if not args.quiet:
+            print(f"wrote the block of {machine_key(machine)} in {args.results_md}")
     if not args.quiet:
         print()
         print(table)
@@ -111,7 +189,12 @@ def _write(args, rows, peaks, machine, data, timing) -> dict[str, Any]:
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--config", default="configs/bench.py", help="configs/<name>.py")
+    p.add_argument(
+        "--config",
+        default="bench",
+        help="a config file or a shipped config's name (default: bench, configs/bench.py: "
+        "config B)",
+    )
     p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE")
     p.add_argument("--ratios", type=float, nargs="*", default=list(RATIOS), help="mask ratios")
     p.add_argument("--dtypes", nargs="*", default=list(DTYPES), choices=DTYPES)
@@ -127,9 +210,25 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--max-other-load", type=float, default=0.15, help="clean-window threshold")
     p.add_argument("--peak-n", type=int, default=2048, help="size of the peak matmul")
     p.add_argument("--in-process", action="store_true", help="no subprocess per row (tests)")
-    p.add_argument("--out", default="bench/results", help="folder for the json/md/png")
-    p.add_argument("--results-md", default="bench/RESULTS.md", help="'' to leave it alone")
-    p.add_argument("--data-script", default="bench/data_throughput.py")
+    p.add_argument(
+        "--out",
+        default=None,
+        help="folder for the dated json/md/png (default: bench/results of this checkout, "
+        "else ./bench/results)",
+    )
+    p.add_argument(
+        "--results-md",
+        default=None,
+        metavar="PATH",
+        help="also put this machine kind's table in this file (e.g. bench/RESULTS.md), in "
+        "place of its block there; the JAX-only run writes it only for config B (no --set, "
+        "no --batch-size); default: no such file is touched",
+    )
+    p.add_argument(
+        "--data-script",
+        default=None,
+        help="the data-side script (default: bench/data_throughput.py of this checkout)",
+    )
     p.add_argument("--no-data", action="store_true", help="skip the data-side numbers")
     p.add_argument("--record-command", default=None, help=argparse.SUPPRESS)
     p.add_argument("--quiet", action="store_true")
