@@ -142,18 +142,6 @@ def _files(folder: Path) -> list[Path]:
     )
 
 
-def folder_digest(folder: str | Path) -> str:
-    """SHA-256 of what a folder holds: of its manifest where it has one (a checkpoint, an
-    export, parameters: the size and SHA-256 of every file), else of the same record made
-    now. Two copies of one export have the same digest, wherever they lie."""
-    folder = Path(folder)
-    manifest = folder / MANIFEST_FILE
-    if manifest.is_file():
-        return hashlib.sha256(manifest.read_bytes()).hexdigest()
-    files = {str(p.relative_to(folder)): [p.stat().st_size, _sha256(p)] for p in _files(folder)}
-    return hashlib.sha256(json.dumps({"files": files}, sort_keys=True).encode()).hexdigest()
-
-
 def write_manifest(folder: str | Path) -> Path:
     """Record size and SHA-256 of every file under `folder` in `folder/tacmae_sha256.json`."""
     folder = Path(folder)

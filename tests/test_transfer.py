@@ -165,8 +165,6 @@ def test_transfer_study_writes_the_table(tiny_study):
 def test_transfer_resumes_without_retraining(tiny_study, capsys, tmp_path):
     import shutil
 
-    from tacmae_jax import fs
-
     out, argv = tiny_study
     before = {p: p.stat().st_mtime_ns for p in (out / "models").glob("*/result.json")}
     assert cli.main(argv) == 0
@@ -182,10 +180,8 @@ def test_transfer_resumes_without_retraining(tiny_study, capsys, tmp_path):
     shutil.copytree(argv[enc], moved)
     assert cli.main([*argv[:enc], str(moved), *argv[enc + 1 :]]) == 0
     assert {p: p.stat().st_mtime_ns for p in (out / "models").glob("*/result.json")} == before
-    other = moved / "export"
-    meta = json.loads((other / "model.json").read_text())
-    (other / "model.json").write_text(json.dumps({**meta, "note": "another run"}))
-    fs.write_manifest(other)
+    record = json.loads((moved / "data.json").read_text())  # as if trained on other data
+    (moved / "data.json").write_text(json.dumps({**record, "fingerprint": "0" * 64}))
     capsys.readouterr()
     assert cli.main([*argv[:enc], str(moved), *argv[enc + 1 :]]) == 2
     err = capsys.readouterr().err.strip()

@@ -382,20 +382,29 @@ def _run_transfer(
     return results
 
 
-def sources_fingerprint(src: Sources) -> str:
-    """SHA-256 of the models a study starts from: the TacMAE encoder exports and the CNN
-    runs' parameters (`fs.folder_digest`: their content, wherever they lie)."""
+def sources_fingerprint(src: Sources, run: str | Path) -> str:
+    """SHA-256 of what made the models a study starts from: the encoder run's kind, its config
+    and the fingerprint of the data set it trained on (its `data.json` record, else the data
+    set itself). Training is deterministic, so these name the encoders and the CNNs; a job an
+    experiment redid from its checkpoints is the same (its files are not: orbax's metadata
+    carries the time of writing)."""
     import hashlib
 
-    from tacmae_jax.train.checkpoint import EXPORT_DIR
+    from tacmae_jax.train.checkpoint import DATA_FILE
 
-    h = hashlib.sha256(src.kind.encode())
-    for d in src.encoders:
-        h.update(fs.folder_digest(d / EXPORT_DIR).encode())
-    for name in sorted(src.cnns):
-        for d in src.cnns[name]:
-            h.update(name.encode() + fs.folder_digest(d / "params").encode())
-    return h.hexdigest()
+    run = Path(run)
+    record = run / DATA_FILE if src.kind == "experiment" else src.encoders[0] / DATA_FILE
+    data_fp = None
+    try:  # the run's record, read only (the run is not this study's to repair)
+        data_fp = json.loads(record.read_text()).get("fingerprint")
+    except (OSError, ValueError, AttributeError):
+        pass
+    if data_fp is None and src.data_dir and Path(src.data_dir).is_dir():
+        from tacmae_jax import data
+
+        data_fp = data.fingerprint(src.data_dir)
+    doc = {"kind": src.kind, "config": src.run_cfg.to_dict(), "data": data_fp}
+    return hashlib.sha256(json.dumps(doc, sort_keys=True).encode()).hexdigest()
 
 
 def _check_sources(workdir: Path, encoder_run: str | Path, src: Sources) -> None:
@@ -407,7 +416,7 @@ def _check_sources(workdir: Path, encoder_run: str | Path, src: Sources) -> None
     new = {
         "encoder_run": str(Path(encoder_run).absolute()),
         "kind": src.kind,
-        "fingerprint": sources_fingerprint(src),
+        "fingerprint": sources_fingerprint(src, encoder_run),
     }
     old = fs.read_cached_json(path, "recording the sources again") if path.exists() else None
     trained = any(
