@@ -916,9 +916,19 @@ def test_a_dangling_link_or_a_take_inside_an_event_is_refused(tmp_path, capsys):
     for k, f in enumerate(frames):
         _imwrite(src / "cotton" / "press1" / "retake" / f"{k:03d}.png", f)
     _one_line_error(capsys, _prepare(src, tmp_path / "ds2"), "inside the event folder")
+    # with a labels file: the same for each labelled folder, unless the inner one is labelled
+    labels = tmp_path / "labels.csv"
+    labels.write_text("event,class\ncotton/press0,cotton\ncotton/press1,cotton\n"
+                      "denim/press0,denim\ndenim/press1,denim\n")
+    code = _prepare(src, tmp_path / "ds3", "--labels", str(labels))
+    _one_line_error(capsys, code, "labels.csv:3: ")
+    labels.write_text(labels.read_text() + "cotton/press1/retake,cotton\n")
+    assert _prepare(src, tmp_path / "ds3", "--labels", str(labels)) == 0
     (src / "cotton" / "press1" / "retake").rename(src / "cotton" / "press1_retake")
     assert _prepare(src, tmp_path / "ds2") == 0
     assert "cotton__press1_retake" in data.load_dataset(tmp_path / "ds2").event_ids
+    (src / "notes.txt").symlink_to(gone / "notes.txt")  # no recording: not refused
+    assert _prepare(src, tmp_path / "ds4") == 0
 
 
 def test_a_labels_file_naming_one_folder_two_ways_is_refused(tmp_path, capsys):

@@ -480,9 +480,10 @@ def _nested_recordings(event_dir: Path) -> list[Path]:
 
 
 def _dangling_links(src: Path, skipped: list | None) -> None:
-    """Every link below `src` whose target is gone (an unmounted disk, a moved folder): an
-    error naming it (`skipped`: each noted), since the recordings behind it would be left
-    out without a word."""
+    """Every link below `src` whose target is gone (an unmounted disk, a moved folder) and that
+    names a recording (an image, video or array file, or a folder: no suffix): an error naming
+    it (`skipped`: each noted), since the recordings behind it would be left out without a
+    word. A link to a notes file is no recording."""
     seen = set()
     for root, dirs, files in os.walk(src, followlinks=True):
         real = os.path.realpath(root)
@@ -493,7 +494,12 @@ def _dangling_links(src: Path, skipped: list | None) -> None:
         dirs[:] = [d for d in dirs if is_recording(Path(d))]
         for name in sorted(dirs + files):
             p = Path(root) / name
-            if is_recording(p) and p.is_symlink() and not p.exists():
+            if (
+                is_recording(p)
+                and p.is_symlink()
+                and not p.exists()
+                and (p.suffix == "" or p.suffix.lower() in IMAGE_EXT + VIDEO_EXT + ARRAY_EXT)
+            ):  # a frame, a video, an array file or (no suffix) a folder: a recording lost
                 _bad(
                     f"{p}: a link to {os.readlink(p)}, which does not exist (a disk not "
                     "mounted, a folder moved): its recordings cannot be read; restore the "
@@ -770,7 +776,9 @@ def scan_labelled(src: Path, labels: Path, skipped: list | None = None) -> list[
     events = []
     src_abs = src.resolve()
     named: dict[Path, int] = {}  # resolved path -> line: one recording named twice (a link)
-    for line, rel, cls in read_labels(labels):
+    rows = read_labels(labels)
+    labelled = {(src / rel).resolve() for _, rel, _ in rows}
+    for line, rel, cls in rows:
         path = src / rel
         where = f"{labels}:{line}"
         if not path.exists():
@@ -786,6 +794,14 @@ def scan_labelled(src: Path, labels: Path, skipped: list | None = None) -> list[
                 "by another spelling of its path or a link"
             )
         named[real] = line
+        if path.is_dir():  # what a labelled folder holds is read as a folder event's is
+            _dangling_links(path, skipped)
+            for sub in _nested_recordings(path):
+                if sub.resolve() in labelled:  # an event of its own row
+                    continue
+                _bad(f"{where}: {sub} is a folder of recordings inside the labelled event {rel}: "
+                     "an event reads its own frames only; label it on a row of its own", sub,
+                     skipped)
         name = Path(rel).as_posix().removesuffix(path.suffix if path.is_file() else "")
         shared, level = _nearest_reference(path.parent, src)
         ev = _recording_event(cls, name, path, shared, level)
