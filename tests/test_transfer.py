@@ -188,6 +188,13 @@ def test_transfer_resumes_without_retraining(tiny_study, capsys, tmp_path):
     assert len(err.splitlines()) == 1 and "holds a transfer study fine-tuned from" in err, err
     assert {p: p.stat().st_mtime_ns for p in (out / "models").glob("*/result.json")} == before
     assert json.loads((out / "sources.json").read_text())["encoder_run"] == str(moved)
+    # a study from before the record: checked against the encoders its models name
+    (out / "sources.json").unlink()
+    assert cli.main([*argv[:enc], str(moved), *argv[enc + 1 :]]) == 2
+    assert "holds a transfer study fine-tuned from" in capsys.readouterr().err
+    assert not (out / "sources.json").exists()
+    assert cli.main(argv) == 0 and (out / "sources.json").is_file()
+    assert {p: p.stat().st_mtime_ns for p in (out / "models").glob("*/result.json")} == before
 
 
 def test_classifier_round_trip_matches_the_evaluator(tiny_study, tiny_cfg):
@@ -352,6 +359,14 @@ def test_classifier_prepares_frames_as_its_data_set_was_prepared(tiny_study, tin
         tm.save_classifier(tmp_path / "c", net, params, class_names=clf.class_names,
                            normalize="diff", fit="crop", contact=bad)  # fmt: skip
     assert not (tmp_path / "c").exists()
+    with pytest.raises(tm.TacMAEError, match="contact: data.contact.threshold must be a finite"):
+        clf.predict(frames[0], refs[0], input="contact", contact=bad)
+    (copy / "export" / "model.json").write_text(
+        json.dumps({**meta, "contact": {**meta["contact"], "threshold": float("nan")}})
+    )
+    fs.write_manifest(copy / "export")
+    with pytest.raises(tm.TacMAEError, match="contact settings are malformed"):
+        tm.Classifier.load(copy)
 
 
 def test_latency_benchmark_runs_at_a_tiny_size(tiny_study, tmp_path, capsys, bench_script):

@@ -403,7 +403,14 @@ def sources_fingerprint(src: Sources, run: str | Path) -> str:
         from tacmae_jax import data
 
         data_fp = data.fingerprint(src.data_dir)
-    doc = {"kind": src.kind, "config": src.run_cfg.to_dict(), "data": data_fp}
+    # the config as the run recorded it: read through today's Config it would change with
+    # every field a later version adds, and lock every study out after an upgrade
+    config_dir = run if src.kind == "experiment" else src.encoders[0]
+    try:
+        config = json.loads((config_dir / "config.json").read_text())
+    except (OSError, ValueError):
+        config = src.run_cfg.to_dict()
+    doc = {"kind": src.kind, "config": config, "data": data_fp}
     return hashlib.sha256(json.dumps(doc, sort_keys=True).encode()).hexdigest()
 
 
@@ -429,6 +436,16 @@ def _check_sources(workdir: Path, encoder_run: str | Path, src: Sources) -> None
             f"{encoder_run} is another ({new['fingerprint'][:12]}): use a new --workdir, or "
             "the encoder the study was made from"
         )
+    if old is None and trained:  # a study from before the record (or a damaged one)
+        done = fs.read_cached_json(workdir / "models" / "tacmae" / RESULT_FILE, "redoing tacmae")
+        given = {str(e) for e in src.encoders}
+        was = {str(r.get("finetuned_from")) for r in (done or {}).get("seeds", [])}
+        if was - given:
+            raise TacMAEError(
+                f"{workdir} holds a transfer study fine-tuned from {sorted(was)[0]}, not from "
+                f"--encoder {encoder_run}: use a new --workdir, or the encoder the study was "
+                "made from"
+            )
     if old != new:
         fs.write_json(path, new)
 
@@ -568,6 +585,6 @@ def markdown(res: dict) -> str:
             f"({LABELS[o['against']]}): **{o['verdict']}**, TacMAE minus it "
             f"{o['diff']:+.1f} points of the touches, 95% interval [{o['lo']:+.1f}, "
             f"{o['hi']:+.1f}] (paired over touches and seeds; *holds* above 0, *reversed* "
-            "below, *unresolved* across it).",
+            "below, *unresolved* across it or from fewer than 8 touches).",
         ]
     return "\n".join(lines) + "\n"
