@@ -93,10 +93,14 @@ def summary(scores: dict) -> dict:
     return {
         "iou": round(iou["mean"], 3),
         "iou_ci": [round(iou["lo"], 3), round(iou["hi"], 3)],
-        "iou_vs_0.85": intervals.against_target(iou["lo"], iou["hi"], 0.85),
+        "iou_vs_0.85": intervals.against_target(
+            iou["lo"], iou["hi"], 0.85, items=iou["clusters"]
+        ),
         "error": round(err["mean"], 3),
         "error_ci": [round(err["lo"], 3), round(err["hi"], 3)],
-        "error_vs_0.05": intervals.against_target(err["lo"], err["hi"], 0.05, False),
+        "error_vs_0.05": intervals.against_target(
+            err["lo"], err["hi"], 0.05, False, err["clusters"]
+        ),
         "frames": iou["n"],
         "presses": iou["clusters"],
     }

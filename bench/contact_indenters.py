@@ -52,7 +52,9 @@ def summarise(ious: dict[str, list[float]], false: list[float], target: float) -
         row[kind] = round(ci["mean"], 3)
         row[f"{kind}_ci"] = [round(ci["lo"], 3), round(ci["hi"], 3)]
         row[f"{kind}_n"] = ci["n"]
-        row[f"{kind}_vs_target"] = intervals.against_target(ci["lo"], ci["hi"], target)
+        row[f"{kind}_vs_target"] = intervals.against_target(
+            ci["lo"], ci["hi"], target, items=ci["clusters"]
+        )
     row["no_contact_max"] = max([0.0, *false])
     return row
 

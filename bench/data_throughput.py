@@ -145,10 +145,14 @@ def bench_contact(
                 "events": classes * events,
                 "iou": iou["mean"],
                 "iou_ci": [round(iou["lo"], 3), round(iou["hi"], 3)],
-                "iou_vs_0.85": intervals.against_target(iou["lo"], iou["hi"], 0.85),
+                "iou_vs_0.85": intervals.against_target(
+                    iou["lo"], iou["hi"], 0.85, items=iou["clusters"]
+                ),
                 "mae": err["mean"],
                 "mae_ci": [round(err["lo"], 3), round(err["hi"], 3)],
-                "mae_vs_0.05": intervals.against_target(err["lo"], err["hi"], 0.05, False),
+                "mae_vs_0.05": intervals.against_target(
+                    err["lo"], err["hi"], 0.05, False, err["clusters"]
+                ),
                 "frames": iou["n"],
                 "presses": iou["clusters"],
             }

@@ -118,10 +118,15 @@ def paired_mean_difference(
     }
 
 
-def against_target(lo: float, hi: float, target: float, higher_is_better: bool = True) -> str:
+def against_target(
+    lo: float, hi: float, target: float, higher_is_better: bool = True, items: int | None = None
+) -> str:
     """'meets' when the interval `[lo, hi]` lies on the good side of `target` (at or above
     it, or at or below it where lower is better), 'misses' when it lies wholly on the other
-    side, else 'unresolved'."""
+    side, else 'unresolved' (also where it was drawn from fewer than `MIN_ITEMS` independent
+    `items`)."""
+    if items is not None and items < MIN_ITEMS:
+        return "unresolved"
     if not higher_is_better:
         lo, hi, target = -hi, -lo, -target
     if lo >= target:

@@ -170,6 +170,8 @@ def test_too_few_independent_items_give_no_verdict():
     right, wrong = np.ones((3, frames.size)), np.zeros((3, frames.size))
     assert stats.paired_difference(right, wrong)["verdict"] == "holds"  # 70 frames, one by one
     assert stats.paired_difference(right, wrong, frames)["verdict"] == "unresolved"
+    assert stats.against_target(0.9, 0.95, 0.85, items=few) == "unresolved"  # 4 presses a kind
+    assert stats.against_target(0.9, 0.95, 0.85, items=stats.MIN_ITEMS) == "meets"
     many = np.repeat(np.arange(stats.MIN_ITEMS), 10)
     right, wrong = np.ones((3, many.size)), np.zeros((3, many.size))
     assert stats.paired_difference(right, wrong, many)["verdict"] == "holds"

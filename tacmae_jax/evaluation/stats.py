@@ -13,7 +13,7 @@ seeds, the same resampled seed indices: seed i of both shares its data order and
 which is the paired difference. The interval is
 the percentile one, `RESAMPLES` draws from `default_rng(RNG_SEED)`, so a report is
 reproducible. A difference whose 95% interval lies above 0 *holds*, below 0 is *reversed*,
-one that straddles 0 is *unresolved*.
+one that straddles 0, or that rests on fewer than `MIN_ITEMS` presses, is *unresolved*.
 """
 
 from __future__ import annotations

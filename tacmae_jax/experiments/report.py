@@ -735,7 +735,7 @@ def markdown(res: dict) -> str:
         "Each claim is the paired difference (same test frames, same seeds) of the first "
         "model's accuracy minus the second's, in points, with its 95% bootstrap interval: "
         "it *holds* when the interval lies above 0, is *reversed* when it lies below 0, and "
-        "is *unresolved* otherwise.",
+        "is *unresolved* otherwise, or when it rests on fewer than 8 test presses.",
         "",
     ]
     by_mode = res.get("checks_by_mode") or {headline: res["checks"]}
