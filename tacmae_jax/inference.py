@@ -206,12 +206,31 @@ def _contact_record(contact, what: str) -> dict | None:
 def _contact_of(meta: dict) -> ContactConfig | None:
     """The detector settings a classifier's training data were chosen with, or None (a model
     saved before they were kept, or without them: the defaults)."""
+    from tacmae_jax.config import validate_contact
+
     if meta.get("contact") is None:
         return None
     try:
-        return build_group(ContactConfig, meta["contact"], "data.contact")
+        contact = build_group(ContactConfig, meta["contact"], "data.contact")
+        validate_contact(contact)
     except (TacMAEError, ValueError, TypeError) as e:
         raise TacMAEError(f"the classifier's contact settings are malformed ({e})") from None
+    return contact
+
+
+def _given_contact(contact) -> ContactConfig | None:
+    """A `contact=` argument: a `ContactConfig` (or None), checked as a config's is."""
+    from tacmae_jax.config import validate_contact
+
+    if contact is None:
+        return None
+    if not isinstance(contact, ContactConfig):
+        raise TacMAEError(f"contact: a ContactConfig or None, got {type(contact).__name__}")
+    try:
+        validate_contact(contact)
+    except TacMAEError as e:
+        raise TacMAEError(f"contact: {e}") from None
+    return contact
 
 
 def _run_fit(run_dir: Path, meta: dict) -> str:
@@ -425,6 +444,7 @@ class Classifier:
         frames = _frame_or_batch(frames, "frames", self.image_shape[-1])
         frames = frames[None] if frames.ndim == 3 else frames
         x, r = self._fields(frames, np.asarray(reference))
+        contact = _given_contact(contact)
         return event_floor(list(x), r[0], self.contact if contact is None else contact)
 
     def model_inputs(
@@ -446,6 +466,7 @@ class Classifier:
 
         if input not in inputs.MODES:
             raise TacMAEError(f"input: '{input}' is not one of {inputs.MODES}")
+        contact = _given_contact(contact)
         x, r = self._model_size(frames, references)
         images = normalize_images(x, r, self.normalize)
         if input == "all":
