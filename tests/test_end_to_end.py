@@ -48,10 +48,16 @@ def test_pretrain_standalone_then_probe(tiny_run, easy_data_dir, capsys):
     )
     assert f"{100 * res['zero_shot']:.1f}% [{ci['lo']:.1f}, {ci['hi']:.1f}]" in out
     # the same encoder, probed where learning is certain: well above chance (0.25)
+    capsys.readouterr()
     assert cli.main(["probe", "--workdir", str(run), "--data", str(easy_data_dir)]) == 0
     easy = json.loads((run / "probe.json").read_text())
     assert easy["data_dir"] == str(easy_data_dir)
     assert easy["probe"] >= 0.75, easy
+    # ... whose classes are not the head's: its zero-shot is not the head's, which would
+    # score class i of the one as class i of the other (a user trial read 0% on its own
+    # classes in another order, as if the model had learnt nothing)
+    assert easy["zero_shot_by"] == "linear on adequate features"
+    assert "zero-shot is by a linear classifier" in capsys.readouterr().err
 
 
 def test_probe_without_finished_run_is_exit_2(tmp_path, capsys):
@@ -61,6 +67,13 @@ def test_probe_without_finished_run_is_exit_2(tmp_path, capsys):
     assert "holds no exported model" in err and len(err.strip().splitlines()) == 1
     assert cli.main(["probe", "--workdir", str(tmp_path / "missing")]) == 2
     assert "missing: no such run or export folder" in capsys.readouterr().err
+    exp = tmp_path / "experiment"  # a finished experiment's models are its runs
+    (exp / "runs" / "tacmae" / "seed0" / "export").mkdir(parents=True)
+    (exp / "runs" / "tacmae" / "seed0" / "export" / "model.json").write_text("{}")
+    (exp / "timing.json").write_text("{}")
+    assert cli.main(["probe", "--workdir", str(exp)]) == 2
+    err = capsys.readouterr().err
+    assert "an experiment folder, whose models are its runs" in err and "seed0" in err, err
 
 
 def test_experiment_rejects_unknown_variant(tmp_path, configs_dir, capsys):

@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import dataclasses
 import functools
+import sys
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
@@ -134,14 +135,17 @@ def load_eval_data(
     )
 
 
-def check_compatible(image_shape: tuple, num_classes: int, data: EvalData, where: str) -> None:
-    """A model trained for other images or classes cannot be evaluated on this data."""
+def check_compatible(
+    image_shape: tuple, num_classes: int | None, data: EvalData, where: str
+) -> None:
+    """A model trained for other images (or, with a head: `num_classes` not None, other
+    classes) cannot be evaluated on this data."""
     if tuple(image_shape) != tuple(data.image_shape):
         raise TacMAEError(
             f"{where} was trained on images of shape {tuple(image_shape)} but the data set holds "
             f"{tuple(data.image_shape)} (H, W, C); prepare the data at the model's size"
         )
-    if num_classes != data.num_classes:
+    if num_classes is not None and num_classes != data.num_classes:
         raise TacMAEError(
             f"{where} has {num_classes} classes but the data set has {data.num_classes}"
         )
@@ -286,13 +290,19 @@ def evaluate_tacmae(
     seed: int = 0,
 ) -> dict:
     """The protocol for a TacMAE / MAE / ViT model (`params` holds encoder and maybe head)."""
-    check_compatible(model.image_shape, model.num_classes, data, where)
+    classes = model.num_classes if "head" in params else None  # a probe learns any classes
+    check_compatible(model.image_shape, classes, data, where)
     return evaluate(functools.partial(embed, model, params), data, ecfg, seed, model.cfg.patch_size)
 
 
-def evaluate_export(run_dir: str | Path, data: EvalData, ecfg: EvalConfig) -> dict:
-    """Restore a run's exported encoder (and head) and run the protocol on it."""
+def evaluate_export(
+    run_dir: str | Path, data: EvalData, ecfg: EvalConfig, head: bool = True
+) -> dict:
+    """Restore a run's exported encoder (and head, unless `head` is False: its zero-shot is
+    then MAE's, a linear classifier on adequate features) and run the protocol on it."""
     model, params = load_for_eval(run_dir)
+    if not head:
+        params = {k: v for k, v in params.items() if k != "head"}
     return evaluate_loaded(model, params, data, ecfg, where=str(run_dir))
 
 
@@ -349,10 +359,22 @@ def probe_run(
     ecfg = ecfg or read_config(run_dir).eval
     ds = data_lib.load_dataset(path)
     contact = read_config(run_dir).data.contact
+    # a head scores the classes it was trained on, by index: on a data set of other classes
+    # (or the same in another order) its zero-shot would score one class as another
+    trained_on = meta.get("class_names")
+    head = "head" in meta.get("parts", ())
+    if head and trained_on is not None and list(trained_on) != list(ds.class_names):
+        head = False
+        print(
+            f"tacmae: note: {run_dir}'s head classifies {list(trained_on)}, {path} holds "
+            f"{list(ds.class_names)}: zero-shot is by a linear classifier on adequate-contact "
+            "features (as MAE's), not by the head",
+            file=sys.stderr,
+        )
     evdata = load_eval_data(
         ds, meta.get("normalize", "raw"), source=path, contact=contact, workers=0
     )
-    result = evaluate_export(run_dir, evdata, ecfg)
+    result = evaluate_export(run_dir, evdata, ecfg, head=head)
     result["data_dir"] = str(path)
     presses = press_ids(ds)
     result["intervals"] = {  # %, 95%, the test presses drawn whole (one run: no seed spread)

@@ -470,6 +470,13 @@ def load_export(
     if not path.is_dir():
         raise TacMAEError(f"{path}: no such run or export folder")
     if not meta_file.is_file():
+        if (path / "runs").is_dir() and (path / "timing.json").is_file():
+            seeds = sorted((path / "runs").glob(f"*/seed*/{EXPORT_DIR}/{MODEL_FILE}"))
+            example = seeds[0].parents[1] if seeds else path / "runs" / "tacmae" / "seed0"
+            raise TacMAEError(
+                f"{path}: an experiment folder, whose models are its runs; give one of them, "
+                f"e.g. {example}"
+            )
         raise TacMAEError(
             f"{path} holds no exported model (no {MODEL_FILE}); has training finished?"
         )
