@@ -188,6 +188,15 @@ def test_transfer_resumes_without_retraining(tiny_study, capsys, tmp_path):
     assert len(err.splitlines()) == 1 and "holds a transfer study fine-tuned from" in err, err
     assert {p: p.stat().st_mtime_ns for p in (out / "models").glob("*/result.json")} == before
     assert json.loads((out / "sources.json").read_text())["encoder_run"] == str(moved)
+    # an encoder of another config: named as another encoder, not as "a different config"
+    # (the study's config is the encoder's with --config's transfer group)
+    other_cfg = tmp_path / "other_cfg"
+    shutil.copytree(argv[enc], other_cfg)
+    rec = json.loads((other_cfg / "config.json").read_text())
+    rec["opt"]["base_lr"] *= 3
+    (other_cfg / "config.json").write_text(json.dumps(rec))
+    assert cli.main([*argv[:enc], str(other_cfg), *argv[enc + 1 :]]) == 2
+    assert "holds a transfer study fine-tuned from" in capsys.readouterr().err
     # a study from before the record: checked against the encoders its models name
     (out / "sources.json").unlink()
     assert cli.main([*argv[:enc], str(moved), *argv[enc + 1 :]]) == 2

@@ -348,8 +348,10 @@ def _run_transfer(
     from tacmae_jax.train.checkpoint import write_config
 
     t_start = time.perf_counter()
+    # other encoders first: the config is theirs with --config's transfer group, so another
+    # encoder's config would be refused as "a different config", which the user did not give
+    _check_sources(workdir, encoder_run, src)
     write_config(workdir, cfg)  # one study per folder: another config is refused
-    _check_sources(workdir, encoder_run, src)  # ... and other encoders
     paths = objects.ensure_objects(cfg, workdir / "objects", progress=progress)
     sets = {
         "finetune": data.load_dataset(paths.finetune),
