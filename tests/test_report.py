@@ -55,6 +55,14 @@ def test_old_results_json_reads_as_probe(tmp_path):
     text = report.markdown(json.loads(path.read_text()))  # the raw old dict renders too
     assert "| TacMAE | all | 40.0 [38.0, 42.0] | 61.5 [59.5, 63.5] |" in text
     assert "linear probe" in text and "holds" in text
+    # a folder with one job (--only): the tables say which jobs are not in it, the orderings
+    # that there are none (they were a bare header and an empty list)
+    assert "Not in this folder's finished jobs: w/o classification head (MAE), w/o " in text
+    assert "Not in this folder's finished jobs: Yuan et al., Cao et al., ceiling" in text
+    assert "None here: each compares two jobs" not in text
+    old = json.loads(path.read_text())
+    old["checks"], old["checks_by_mode"] = [], {"all": []}
+    assert "None here: each compares two jobs" in report.markdown(old)
 
 
 def test_old_job_result_summarises_as_probe():

@@ -529,6 +529,9 @@ def _table(rows: dict, keys: list[str], names: dict, paper: dict, modes) -> list
             p = paper.get(k)
             ref = [f"{p[0]} ± {p[1]}", f"{p[2]} ± {p[3]}"] if p and mode == "all" else ["", ""]
             out.append(f"| {names[k]} | {mode} | " + " | ".join(cells + ref) + " |")
+    missing = [names[k] for k in keys if k not in rows]
+    if missing:  # a folder run with --only, or a config that leaves a job out
+        out += ["", f"Not in this folder's finished jobs: {', '.join(missing)}."]
     return out
 
 
@@ -739,6 +742,12 @@ def markdown(res: dict) -> str:
         "",
     ]
     by_mode = res.get("checks_by_mode") or {headline: res["checks"]}
+    if not any(by_mode.values()):
+        out += [
+            "None here: each compares two jobs, and this folder has not finished both jobs of "
+            "any of them.",
+            "",
+        ]
     for mode in [headline] + [m for m in by_mode if m != headline]:
         checks = by_mode.get(mode) or []
         if not checks:
