@@ -300,3 +300,16 @@ def test_interrupted_multi_worker_synth_leaves_nothing(tiny_cfg_small, tmp_path,
         sim.synthesize(tiny_cfg_small, tmp_path / "ds", progress=False, workers=2)
     assert list(tmp_path.iterdir()) == []  # no data set, no temporary folder
     assert multiprocessing.active_children() == []  # the workers are gone
+
+
+def test_describe_names_classes_a_split_leaves_without_test_frames(tiny_data_dir):
+    import json
+
+    from tacmae_jax import data
+
+    info = json.loads((tiny_data_dir / "dataset.json").read_text())
+    line = data.describe(tiny_data_dir)
+    for role in ("adequate", "partial"):
+        empty = [k for k, v in info["counts"]["by_class"].items() if v[role]["test"] == 0]
+        assert (f"no {role} test frames of {', '.join(empty)}" in line) == bool(empty), line
+    assert "\n" not in line

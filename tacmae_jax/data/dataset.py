@@ -306,10 +306,20 @@ def describe(path: str | Path) -> str:
         f"{role} " + "/".join(str(c["by_role_split"][role][s]) for s in ("train", "val", "test"))
         for role in ("adequate", "partial")
     ]
+    # a class with too few presses can get none in a split (7:2:1 by press): every number on
+    # that split then covers the other classes only, which the totals do not show
+    untested = {
+        role: [k for k, v in c.get("by_class", {}).items() if v.get(role, {}).get("test") == 0]
+        for role in ("adequate", "partial")
+    }
+    gaps = "; ".join(
+        f"no {role} test frames of {', '.join(names)}" for role, names in untested.items() if names
+    )
     return (
         f"{path}: {c['images']} images from {c['events']} events, "
         f"{len(info['class_names'])} classes; train/val/test {', '.join(parts)}"
         + (f"; skipped {len(info['skipped'])} bad inputs" if info.get("skipped") else "")
+        + (f" ({gaps}: too few presses a class for the split)" if gaps else "")
     )
 
 
