@@ -150,7 +150,11 @@ def save_classifier(
             f"save_classifier: normalize '{normalize}' (one of {', '.join(NORMALIZE)}) or fit "
             f"'{fit}' (crop or stretch) unknown"
         )
-    contact = _contact_record(contact, "save_classifier: contact")
+    contact = _checked_contact(contact, "save_classifier: contact")
+    if contact is not None:  # as a data set records it (`writer.contact_settings`)
+        from tacmae_jax.data.writer import contact_settings
+
+        contact = json.loads(json.dumps(contact_settings(contact)))
     if isinstance(net, ViTClassifier):
         check_parts(params, "save_classifier", ("encoder", "head"))
         params = {k: params[k] for k in ("encoder", "head")}  # a model.init tree: no decoder
@@ -187,49 +191,22 @@ def _read_json(path: Path) -> dict:
     return meta
 
 
-def _contact_record(contact, what: str) -> dict | None:
-    """Detector settings (a `ContactConfig` or its dict, as a data set records them) as the
-    checked dict a classifier keeps, or None."""
+def _checked_contact(contact, what: str, records: bool = True) -> ContactConfig | None:
+    """Detector settings checked as a config's are (`validate_contact`): a `ContactConfig`,
+    or (`records`) its dict as a data set or a model records it; None stays None. An error
+    is one line starting with `what`."""
     from tacmae_jax.config import validate_contact
 
     if contact is None:
         return None
-    if isinstance(contact, ContactConfig):
-        contact = dataclasses.asdict(contact)
     try:
-        validate_contact(build_group(ContactConfig, contact, "data.contact"))
+        if records and isinstance(contact, dict):
+            contact = build_group(ContactConfig, contact, "data.contact")
+        if not isinstance(contact, ContactConfig):
+            raise TacMAEError(f"a ContactConfig or None, got {type(contact).__name__}")
+        validate_contact(contact)
     except (TacMAEError, ValueError, TypeError) as e:
         raise TacMAEError(f"{what}: {e}") from None
-    return json.loads(json.dumps(contact))
-
-
-def _contact_of(meta: dict) -> ContactConfig | None:
-    """The detector settings a classifier's training data were chosen with, or None (a model
-    saved before they were kept, or without them: the defaults)."""
-    from tacmae_jax.config import validate_contact
-
-    if meta.get("contact") is None:
-        return None
-    try:
-        contact = build_group(ContactConfig, meta["contact"], "data.contact")
-        validate_contact(contact)
-    except (TacMAEError, ValueError, TypeError) as e:
-        raise TacMAEError(f"the classifier's contact settings are malformed ({e})") from None
-    return contact
-
-
-def _given_contact(contact) -> ContactConfig | None:
-    """A `contact=` argument: a `ContactConfig` (or None), checked as a config's is."""
-    from tacmae_jax.config import validate_contact
-
-    if contact is None:
-        return None
-    if not isinstance(contact, ContactConfig):
-        raise TacMAEError(f"contact: a ContactConfig or None, got {type(contact).__name__}")
-    try:
-        validate_contact(contact)
-    except TacMAEError as e:
-        raise TacMAEError(f"contact: {e}") from None
     return contact
 
 
@@ -274,7 +251,9 @@ class Classifier:
         self.normalize = meta.get("normalize", "raw")
         self.fit = meta.get("fit", "crop")
         # the detector settings its training data were chosen with (None: the defaults)
-        self.contact = _contact_of(self.meta)
+        self.contact = _checked_contact(
+            self.meta.get("contact"), "the classifier's contact settings are malformed"
+        )
         self.image_shape = tuple(int(s) for s in meta["image_shape"])
         self.batch_size = int(batch_size)
 
@@ -444,7 +423,7 @@ class Classifier:
         frames = _frame_or_batch(frames, "frames", self.image_shape[-1])
         frames = frames[None] if frames.ndim == 3 else frames
         x, r = self._fields(frames, np.asarray(reference))
-        contact = _given_contact(contact)
+        contact = _checked_contact(contact, "contact", records=False)
         return event_floor(list(x), r[0], self.contact if contact is None else contact)
 
     def model_inputs(
@@ -466,7 +445,7 @@ class Classifier:
 
         if input not in inputs.MODES:
             raise TacMAEError(f"input: '{input}' is not one of {inputs.MODES}")
-        contact = _given_contact(contact)
+        contact = _checked_contact(contact, "contact", records=False)
         x, r = self._model_size(frames, references)
         images = normalize_images(x, r, self.normalize)
         if input == "all":
