@@ -54,6 +54,7 @@ IMAGE_EXT = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff")
 REFERENCE_STEMS = ("reference", "ref", "background", "bg", "no_contact", "nocontact")
 VIDEO_EXT = (".mp4", ".avi", ".mov", ".mkv", ".m4v", ".webm", ".mpg", ".mpeg")
 ARRAY_EXT = (".npy", ".npz")
+RECORDING_EXT = IMAGE_EXT + VIDEO_EXT + ARRAY_EXT  # a file that holds frames
 ARRAY_FRAMES = ("frames", "images", "imgs")  # names of an .npz file's frames
 ARRAY_REFERENCES = ("reference", "ref", "background", "bg", "f0")  # ... and of its reference
 LAYOUTS = ("auto", "folders", "gelfabric")
@@ -469,13 +470,12 @@ def _holds_events(folder: Path) -> bool:
 def _nested_recordings(event_dir: Path) -> list[Path]:
     """The folders inside an event's folder that hold recordings (frames, videos, arrays),
     at any depth below them."""
-    exts = IMAGE_EXT + VIDEO_EXT + ARRAY_EXT
     return [
         sub
         for sub in sorted(event_dir.iterdir(), key=lambda p: natural_key(p.name))
         if is_recording(sub)
         and sub.is_dir()
-        and any(p.suffix.lower() in exts for p in _files_under(sub))
+        and any(p.suffix.lower() in RECORDING_EXT for p in _files_under(sub))
     ]
 
 
@@ -498,7 +498,7 @@ def _dangling_links(src: Path, skipped: list | None) -> None:
                 is_recording(p)
                 and p.is_symlink()
                 and not p.exists()
-                and (p.suffix == "" or p.suffix.lower() in IMAGE_EXT + VIDEO_EXT + ARRAY_EXT)
+                and (p.suffix == "" or p.suffix.lower() in RECORDING_EXT)
             ):  # a frame, a video, an array file or (no suffix) a folder: a recording lost
                 _bad(
                     f"{p}: a link to {os.readlink(p)}, which does not exist (a disk not "
@@ -663,7 +663,7 @@ def detect_layout(src: Path) -> str:
     (`--layout` chooses)."""
     named, other = [], []
     for p in _files_under(src):
-        if p.suffix.lower() in IMAGE_EXT + VIDEO_EXT + ARRAY_EXT and not is_reference(p):
+        if p.suffix.lower() in RECORDING_EXT and not is_reference(p):
             (named if GELFABRIC.match(p.name) else other).append(p)
     layout = "gelfabric" if len(named) > len(other) else "folders"
     if named and other:

@@ -394,11 +394,11 @@ def sources_fingerprint(src: Sources, run: str | Path) -> str:
 
     from tacmae_jax.train.checkpoint import DATA_FILE
 
-    run = Path(run)
-    record = run / DATA_FILE if src.kind == "experiment" else src.encoders[0] / DATA_FILE
+    # the folder holding the records: the experiment's, or the pretraining run's
+    home = Path(run) if src.kind == "experiment" else src.encoders[0]
     data_fp = None
     try:  # the run's record, read only (the run is not this study's to repair)
-        data_fp = json.loads(record.read_text()).get("fingerprint")
+        data_fp = json.loads((home / DATA_FILE).read_text()).get("fingerprint")
     except (OSError, ValueError, AttributeError):
         pass
     if data_fp is None and src.data_dir and Path(src.data_dir).is_dir():
@@ -407,9 +407,8 @@ def sources_fingerprint(src: Sources, run: str | Path) -> str:
         data_fp = data.fingerprint(src.data_dir)
     # the config as the run recorded it: read through today's Config it would change with
     # every field a later version adds, and lock every study out after an upgrade
-    config_dir = run if src.kind == "experiment" else src.encoders[0]
     try:
-        config = json.loads((config_dir / "config.json").read_text())
+        config = json.loads((home / "config.json").read_text())
     except (OSError, ValueError):
         config = src.run_cfg.to_dict()
     doc = {"kind": src.kind, "config": config, "data": data_fp}
@@ -442,9 +441,10 @@ def _check_sources(workdir: Path, encoder_run: str | Path, src: Sources) -> None
         done = fs.read_cached_json(workdir / "models" / "tacmae" / RESULT_FILE, "redoing tacmae")
         given = {str(e) for e in src.encoders}
         was = {str(r.get("finetuned_from")) for r in (done or {}).get("seeds", [])}
-        if was - given:
+        other = sorted(was - given)
+        if other:
             raise TacMAEError(
-                f"{workdir} holds a transfer study fine-tuned from {sorted(was)[0]}, not from "
+                f"{workdir} holds a transfer study fine-tuned from {other[0]}, not from "
                 f"--encoder {encoder_run}: use a new --workdir, or the encoder the study was "
                 "made from"
             )
