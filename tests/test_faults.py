@@ -150,6 +150,38 @@ def test_a_step_folder_without_orbax_metadata_is_one_line(fit_cfg, toy, tmp_path
     assert [p.name for p in (tmp_path / "run" / "damaged").iterdir()][0].startswith("checkpoint-8-")
 
 
+def test_a_cut_orbax_metadata_file_is_one_line(fit_cfg, toy, tmp_path, capsys, caplog):
+    """A `_CHECKPOINT_METADATA` cut short: the one line that moves the step aside, without
+    orbax's error quoting the file's content (found by a user trial: `ERROR:absl:Failed to
+    json parse Metadata file: ...` printed before it)."""
+    ckpts = _crashed_run(fit_cfg, toy, tmp_path / "run")
+    meta = ckpts / "6" / checkpoint.ORBAX_METADATA
+    meta.write_bytes(meta.read_bytes()[:20])
+    resumed = loop.fit(fit_cfg, tmp_path / "run", ArrayLoader(*toy, 16), **KW)
+    assert resumed.resumed_from == 3
+    lines = [ln for ln in capsys.readouterr().err.splitlines() if "checkpoint 6" in ln]
+    assert len(lines) == 1 and checkpoint.ORBAX_METADATA in lines[0], lines
+    assert not [r for r in caplog.records if "Metadata file" in r.getMessage()]
+
+
+def test_a_metrics_line_that_is_not_utf8_is_dropped_on_resume(
+    fit_cfg, toy, uninterrupted, tmp_path
+):
+    """A flipped bit in `metrics.jsonl` (a byte that is not UTF-8) is a damaged line, dropped
+    as a line cut short by a kill is; before, the resumed run stopped with a
+    UnicodeDecodeError traceback (found by a user trial)."""
+    _crashed_run(fit_cfg, toy, tmp_path / "run")
+    path = tmp_path / "run" / loop.METRICS_FILE
+    data = bytearray(path.read_bytes())
+    data[2] |= 0x80  # inside the first line's first key
+    path.write_bytes(bytes(data))
+    resumed = loop.fit(fit_cfg, tmp_path / "run", ArrayLoader(*toy, 16), **KW)
+    assert resumed.resumed_from == 6
+    _leaves_equal(uninterrupted.state, resumed.state)
+    steps = [r["step"] for r in loop.read_metrics(tmp_path / "run")]
+    assert steps == [r["step"] for r in loop.read_metrics(uninterrupted.workdir)][1:]
+
+
 def test_a_stop_during_a_restore_keeps_the_checkpoint(fit_cfg, toy, tmp_path, monkeypatch):
     """A SIGTERM while orbax reads the newest checkpoint (resuming) stops the run once the read
     is done; orbax would turn the interrupt into a read error, and the good checkpoint would

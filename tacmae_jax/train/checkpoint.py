@@ -52,7 +52,8 @@ class OrbaxWriteErrors(logging.Filter):
     exception for the waiting caller) and asyncio's of each failed write task (a traceback
     each, hundreds of lines on a full disk). The save raises as well, in one line naming the
     checkpoint and the reason (`save`, `export_model`, `save_params`). Also orbax's warning
-    about a step folder without its metadata file, which `restore_latest` reports in its own
+    about a step folder without its metadata file, or with one it cannot read or parse (cut
+    short, zeroed: the error quotes the whole file), which `restore_latest` reports in its own
     line as it moves that folder aside."""
 
     def filter(self, record: logging.LogRecord) -> bool:
@@ -60,13 +61,18 @@ class OrbaxWriteErrors(logging.Filter):
         if "orbax" in record.pathname and (
             "raised an exception" in text
             or "in background save thread" in text
-            or text.startswith("Metadata file does not exist")  # `restore` says it in its line
+            or text.startswith(_METADATA_PROBLEMS)  # `restore` says it in its line
         ):
             return False
         lost_task = record.name == "asyncio" and "never retrieved" in text
         return not (lost_task and _from_checkpoint_io(record))
 
 
+_METADATA_PROBLEMS = (
+    "Metadata file does not exist",
+    "Failed to read Metadata file",
+    "Failed to json parse Metadata file",
+)
 _CHECKPOINT_IO = ("orbax", "tensorstore")
 
 

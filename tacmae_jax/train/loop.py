@@ -72,16 +72,18 @@ def _check_finite(metrics: dict[str, float], step: int) -> None:
 
 
 def _truncate_metrics(path: Path, last_step: int) -> None:
-    """Keep only the metric lines up to the resumed step (a killed run may have written more)."""
+    """Keep only the metric lines up to the resumed step (a killed run may have written more).
+    Read as bytes: a line that is not UTF-8 (a flipped bit) is dropped like a cut one."""
     if not path.exists():
         return
-    lines = [ln for ln in path.read_text().splitlines() if ln.strip()]
+    lines = [ln for ln in path.read_bytes().splitlines() if ln.strip()]
     kept = [ln for ln in lines if _step_of(ln) <= last_step]
-    fs.write_text(path, "".join(ln + "\n" for ln in kept))
+    fs.write_bytes(path, b"".join(ln + b"\n" for ln in kept))
 
 
-def _step_of(line: str) -> float:
-    """The step of a metrics line; a line cut short by a kill counts as past every step."""
+def _step_of(line: bytes) -> float:
+    """The step of a metrics line; a line cut short by a kill, or damaged (not UTF-8, not
+    JSON), counts as past every step."""
     try:
         return json.loads(line).get("step", 0)
     except ValueError:
