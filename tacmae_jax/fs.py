@@ -159,9 +159,12 @@ def verify_manifest(folder: str | Path) -> str | None:
     path = folder / MANIFEST_FILE
     if not path.is_file():
         return None
-    try:
-        files = json.loads(path.read_text())["files"]
-    except (OSError, ValueError, KeyError, TypeError) as e:
+    try:  # {relative path: [size, SHA-256]}
+        files = {
+            str(rel): (int(size), str(digest))
+            for rel, (size, digest) in json.loads(path.read_text())["files"].items()
+        }
+    except (OSError, ValueError, KeyError, TypeError, AttributeError) as e:
         return f"{path}: unreadable manifest ({reason(e)})"
     for rel, (size, digest) in sorted(files.items()):
         p = folder / rel

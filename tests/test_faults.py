@@ -255,6 +255,34 @@ def test_damaged_export_names_the_file(uninterrupted, tmp_path):
         Classifier.load(run)
 
 
+@pytest.mark.parametrize("manifest", ['{"files": []}', '{"files": null}', '{"files": {"a": 5}}'])
+def test_a_manifest_of_the_wrong_shape_is_one_line(uninterrupted, tmp_path, manifest):
+    """A manifest that is JSON but not {path: [size, SHA-256]} is unreadable, like a cut one
+    (found by a user trial: a TypeError / AttributeError traceback)."""
+    run = tmp_path / "run"
+    shutil.copytree(uninterrupted.workdir, run)
+    (run / "export" / fs.MANIFEST_FILE).write_text(manifest)
+    with pytest.raises(TacMAEError, match=f"{fs.MANIFEST_FILE}: unreadable manifest"):
+        checkpoint.load_export(run)
+
+
+def test_an_export_record_without_its_parts_is_one_line(uninterrupted, tmp_path):
+    """`model.json` edited without its `parts` (no manifest to catch the edit): one line
+    naming the file, for `probe` too (found by a user trial: a KeyError traceback)."""
+    from tacmae_jax.evaluation import protocol
+
+    run = tmp_path / "run"
+    shutil.copytree(uninterrupted.workdir, run)
+    (run / "export" / fs.MANIFEST_FILE).unlink()
+    record = run / "export" / checkpoint.MODEL_FILE
+    for parts in (None, "encoder"):
+        meta = json.loads(record.read_text())
+        meta.pop("parts") if parts is None else meta.update(parts=parts)
+        record.write_text(json.dumps(meta))
+        with pytest.raises(TacMAEError, match="model.json: malformed"):
+            protocol.load_for_eval(run)
+
+
 # --- preemption --------------------------------------------------------------------------------
 
 CHILD = textwrap.dedent(

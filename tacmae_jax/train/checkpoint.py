@@ -493,6 +493,8 @@ def load_export(
         meta = json.loads(meta_file.read_text())
         cfg = build_group(ModelConfig, meta["model"], "model")
         model = TacMAE.from_config(cfg, tuple(meta["image_shape"]), meta["num_classes"])
+        if not isinstance(meta["parts"], list):
+            raise TypeError(f"parts is {meta['parts']!r}, not a list of names")
     except (ValueError, KeyError, TypeError) as e:
         raise TacMAEError(f"{meta_file}: malformed ({fs.reason(e)})") from e
     missing = [p for p in parts if p not in meta["parts"]]
