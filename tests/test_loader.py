@@ -151,3 +151,21 @@ def test_grayscale_data_set(tmp_path, tiny_cfg):
     g = data.load_dataset(tmp_path / "g")
     assert g.image_shape == (32, 32, 1) and g.arrays("diff").shape == (2, 32, 32, 1)
     assert data.TrainLoader(g, 2, seed=0).batch(0)["image"].shape == (2, 32, 32, 1)
+
+
+def test_a_flipped_bit_in_an_image_is_one_line(tiny_data_dir, tmp_path, capfd):
+    """A frame whole in length but with a flipped bit: named by the chunk whose CRC fails,
+    before OpenCV decodes it (found by a user trial: libpng's `IDAT: incorrect data check`
+    printed above the one line)."""
+    import shutil
+
+    root = shutil.copytree(tiny_data_dir, tmp_path / "d")
+    ds = data.load_dataset(root)
+    frame = root / ds.column("path")[0]
+    raw = bytearray(frame.read_bytes())
+    raw[len(raw) // 2] ^= 0x40
+    frame.write_bytes(bytes(raw))
+    capfd.readouterr()
+    with pytest.raises(TacMAEError, match=r"damaged \(its 'IDAT' chunk fails its CRC check\)"):
+        ds.arrays()
+    assert "libpng" not in capfd.readouterr().err

@@ -22,6 +22,7 @@ import hashlib
 import json
 import queue
 import threading
+import zlib
 from collections.abc import Iterator
 from pathlib import Path
 
@@ -76,6 +77,22 @@ def png_kind(data: bytes) -> str:
     return f"{depth}-bit {_PNG_COLOURS.get(colour, f'colour type {colour}')}"
 
 
+def png_bad_chunk(data: bytes) -> str | None:
+    """The name of the first chunk of a whole PNG whose CRC-32 does not match its bytes (a
+    flipped bit), or None. Cheap beside the decode, and it keeps libpng's own message
+    (`IDAT: incorrect data check`) off stderr."""
+    at = 8
+    while at + 12 <= len(data):
+        size = int.from_bytes(data[at : at + 4], "big")
+        end = at + 8 + size
+        if end + 4 > len(data):
+            return data[at + 4 : at + 8].decode("latin-1")
+        if zlib.crc32(data[at + 4 : end]) != int.from_bytes(data[end : end + 4], "big"):
+            return data[at + 4 : at + 8].decode("latin-1")
+        at = end + 4
+    return None
+
+
 def read_png(path: Path, shape: tuple[int, int, int]) -> np.ndarray:
     """A stored image as uint8 `[H, W, C]` (RGB or gray), checked against `shape`. A cut or
     foreign file is refused before OpenCV decodes it (it would log its own error too)."""
@@ -89,6 +106,8 @@ def read_png(path: Path, shape: tuple[int, int, int]) -> np.ndarray:
     kind, want = png_kind(data), "8-bit gray" if shape[2] == 1 else "8-bit RGB"
     if kind != want:  # OpenCV would convert it without a word
         raise TacMAEError(f"{path}: the PNG is {kind}, the data set's images are {want}")
+    if (bad := png_bad_chunk(data)) is not None:
+        raise TacMAEError(f"{path}: damaged (its {bad!r} chunk fails its CRC check)")
     img = cv2.imdecode(np.frombuffer(data, np.uint8), flag)
     if img is None:
         raise TacMAEError(f"{path}: cannot be read as an image")
