@@ -238,7 +238,8 @@ def bench_sizes(sensor: str, cfg, sizes: list[tuple[int, int]]) -> list[dict]:
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--sensors", default=",".join(real_presses.SENSORS))
-    ap.add_argument("--contact", default=None, help="calibration JSON (default: built-in)")
+    ap.add_argument("--contact", default=None,
+                    help="calibration JSON or preset name (default: built-in)")
     ap.add_argument("--no-calibrate", action="store_true", help="skip the even/odd calibration")
     ap.add_argument("--out", default=None, help="write the rows as JSON here")
     ap.add_argument(

@@ -187,8 +187,9 @@ def _contact_config(args: argparse.Namespace):
 
 
 def _add_contact_arg(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--contact", default=None, metavar="JSON",
-                   help="contact-detector settings from tacmae calibrate-contact")
+    p.add_argument("--contact", default=None, metavar="JSON|PRESET",
+                   help="contact-detector settings: a file from tacmae calibrate-contact, or a "
+                        "sensor's preset (gelsight, gelsight_mini)")
 
 
 @contextlib.contextmanager
@@ -327,7 +328,9 @@ def _cmd_calibrate_contact(args: argparse.Namespace) -> int:
     cfg = _data_config(args)
     with _start_again(f"no calibration written to {args.out}"):  # reading a large folder too
         frames, ref, masks = calibrate.read_folder(args.src)
-        c = calibrate.calibrate(frames, ref, masks, cfg.data.contact, folds=args.folds)
+        c = calibrate.calibrate(
+            frames, ref, masks, cfg.data.contact, folds=args.folds, textured=args.textured
+        )
     if c.iou < calibrate.MIN_FIT_IOU:
         raise TacMAEError(
             f"{args.src}: the best settings reach a mean IoU of {c.iou:.3f} on these labels "
@@ -339,7 +342,7 @@ def _cmd_calibrate_contact(args: argparse.Namespace) -> int:
     if held is None and args.folds >= 2:
         print(f"tacmae: note: {len(frames)} labelled press(es): too few to cross-validate; the "
               "figure below is on the presses it was fitted on", file=sys.stderr)
-    calibrate.save(args.out, c.settings, c.iou, c.base_iou, str(args.src), held)
+    calibrate.save(args.out, c.settings, c.iou, c.base_iou, str(args.src), held, args.textured)
     changed = {
         k: v for k, v in vars(c.settings).items() if getattr(cfg.data.contact, k) != v
     }
@@ -377,6 +380,9 @@ def _add_calibrate_contact(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--folds", type=int, default=5,
                    help="cross-validate on this many folds of the presses (0 or 1: off; at most "
                         "as many folds as presses)")
+    p.add_argument("--textured", action="store_true",
+                   help="the labels mark textured contacts (fabric masks): also fit the "
+                        "texture's share of its peak, which presses of a ball cannot inform")
     p.set_defaults(func=_cmd_calibrate_contact)
 
 

@@ -416,3 +416,74 @@ def test_one_labelled_press_says_it_cannot_be_cross_validated(folder, tmp_path, 
     out = tmp_path / "c.json"
     assert main(["calibrate-contact", "--src", str(src), "--out", str(out)]) == 0
     assert "too few to cross-validate" in capsys.readouterr().err and out.exists()
+
+
+def test_ball_presses_leave_the_texture_share_alone_unless_told(folder, monkeypatch):
+    # A ball's only texture is the ring its edge lights: its labels cannot inform the
+    # texture's share of a fabric's peak, so only `textured` labels search TEXTURE_GRID.
+    monkeypatch.setattr(calibrate, "GRID", GRID)  # the small grid, with or without tex_rel
+    frames, ref, masks = calibrate.read_folder(folder)
+    base = ContactConfig(tex_rel=0.17)  # off TEXTURE_GRID, so a searched value shows
+    kw = {"edge_grid": {}, "channel_grid": (), "balance": False, "width_scales": ()}
+    plain, _, _ = calibrate.fit(frames, ref, masks, base, **kw)
+    assert plain.tex_rel == 0.17
+    textured, _, _ = calibrate.fit(frames, ref, masks, base, textured=True, **kw)
+    assert textured.tex_rel in calibrate.TEXTURE_GRID["tex_rel"]
+
+
+@pytest.mark.parametrize("name", calibrate.PRESETS)
+def test_shipped_presets_are_held_out_calibrations_of_real_presses(name):
+    # `bench/contact_presets.py --check` refits them (minutes); here: what each file claims
+    path = calibrate.calibration_file(name)
+    assert path == calibrate.PRESETS_DIR / f"{name}.json" and path.is_file()
+    doc = json.loads(path.read_text())
+    assert doc["textured"] is False and "real ball presses" in doc["src"]
+    held = doc["held_out"]
+    assert held["folds"] == 5 and held["verdict"] == "holds" and held["difference_ci"][0] > 0
+    cfg = calibrate.load_contact(name)
+    assert json.loads(json.dumps(dataclasses.asdict(cfg))) == doc["contact"]
+    assert cfg != ContactConfig() and cfg.tex_rel == ContactConfig().tex_rel
+
+
+def test_a_preset_name_stands_for_its_file_in_prepare(folder, tmp_path, capsys):
+    import shutil
+
+    src = tmp_path / "src"  # the presses as loose frames of two classes, one reference
+    for i in range(6):
+        (src / "ab"[i // 3]).mkdir(parents=True, exist_ok=True)
+        shutil.copy(folder / f"press_{i}.png", src / "ab"[i // 3] / f"press_{i}.png")
+    shutil.copy(folder / "reference.png", src / "reference.png")
+    out = tmp_path / "ds"
+    select = ["partial_min=0.01", "partial_max=0.03", "adequate_min=0.045"]  # small balls
+    args = ["prepare", "--src", str(src), "--out", str(out), "--contact", "gelsight_mini"]
+    args += [a for v in select for a in ("--set", f"data.select.{v}")]
+    assert main(args) == 0
+    from tacmae_jax import data
+
+    recorded = data.load_dataset(out).preprocessing["contact"]
+    from tacmae_jax.config import build_group
+
+    want = calibrate.load_contact("gelsight_mini")
+    assert build_group(ContactConfig, recorded, "data.contact") == want != ContactConfig()
+    capsys.readouterr()
+    args[args.index("gelsight_mini")] = "gelsight_max"  # neither a file nor a preset
+    assert main(args) == 2
+    err = capsys.readouterr().err.strip()
+    assert err.splitlines() == [
+        "tacmae prepare: error: gelsight_max: calibration file does not exist, and it is not a "
+        "preset (gelsight, gelsight_mini)"
+    ], err
+
+
+def test_the_shipped_mini_preset_is_what_its_bench_fits(bench_script, tmp_path, capsys):
+    """About 15 s: `bench/contact_presets.py --check` refits the preset from taxim's real
+    presses and compares it with the shipped file, writing nothing into the package."""
+    shipped = calibrate.PRESETS_DIR / "gelsight_mini.json"
+    before = shipped.read_bytes()
+    out = tmp_path / "presets.json"
+    assert bench_script("contact_presets").main(
+        ["--check", "--sensors", "gelsight_mini", "--out", str(out)]
+    ) == 0
+    (row,) = json.loads(out.read_text())
+    assert row["shipped_matches"] and row["verdict"] == "holds"
+    assert shipped.read_bytes() == before

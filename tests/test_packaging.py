@@ -1,4 +1,5 @@
-"""The installed package works outside the checkout: a wheel in a fresh venv finds its configs."""
+"""The installed package works outside the checkout: a wheel in a fresh venv finds its configs
+and its contact-detector presets."""
 
 import os
 import shutil
@@ -50,10 +51,14 @@ def test_wheel_in_fresh_venv_resolves_shipped_configs(tmp_path):
         [str(py), "-c",
          "import tacmae_jax, tacmae_jax.config as c; print(tacmae_jax.__file__); "
          "cfg = c.load_config('default'); print(cfg.name, cfg.model.enc_dim, "
-         "c.load_config('tiny').data.image_size); print(' '.join(c.shipped_configs()))"],
+         "c.load_config('tiny').data.image_size); print(' '.join(c.shipped_configs())); "
+         "from tacmae_jax.data import calibrate as k; print(k.calibration_file('gelsight_mini'), "
+         "k.load_contact('gelsight').threshold)"],
         cwd, env,
     )
-    where, loaded, names = out.strip().splitlines()
+    where, loaded, names, preset = out.strip().splitlines()
+    preset_file, _ = preset.split()
+    assert Path(preset_file).is_relative_to(venv), preset  # the contact presets ship too
     assert Path(where).is_relative_to(venv), where  # the wheel, not the checkout
     assert loaded == "default 96 (32, 32)"
     assert {"default", "tiny", "paper", "vit_base", "bench", "transfer"} <= set(names.split())

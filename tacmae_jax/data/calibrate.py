@@ -9,9 +9,10 @@ frame; `ref`, `background`, `bg` or `no_contact` as `prepare` takes them), press
 sensor-dependent constants for the best mean IoU against the labels: first the work width
 (`WIDTH_SCALES`: frames cropped to a part of the gel show a contact larger in its pixels),
 then which colour channels carry the sensor's shading (`CHANNEL_GRID`), then the texture
-threshold and the smooth-contact peak in noise floors, the rim share, the two erosions and
-the texture's share of its peak, which depends on how strongly the sensor shades a contact
-(`GRID`), then at that point the edge refinement's share, step and convexity, or none
+threshold and the smooth-contact peak in noise floors, the rim share and the two erosions
+(`GRID`; with `textured`, labels of textured contacts such as fabric masks, also the texture's
+share of its peak, which depends on how strongly the sensor shades a contact: `TEXTURE_GRID`),
+then at that point the edge refinement's share, step and convexity, or none
 (`EDGE_GRID`); the evidence maps are computed once per channel weighting and work width, a
 smooth contact once per value of the settings
 it reads, an edge redrawn once per mask and edge setting.
@@ -19,6 +20,10 @@ Last, at the best point, the sensor's slope balance (`contact.slope_balance`, es
 the frames without their labels: a ball's slopes face every way alike, so the colour
 response's anisotropy is the sensor's) is kept where it raises the mean IoU.
 The result is a JSON file that `prepare` and `synth` take with `--contact FILE`.
+
+Two such files ship with the package (`PRESETS`, `--contact gelsight` / `gelsight_mini`):
+the calibrations of the two sensors whose real ball presses taxim ships
+(`data.real_presses`), written by `bench/contact_presets.py`.
 """
 
 from __future__ import annotations
@@ -75,8 +80,14 @@ GRID = {
     "smooth_rel": (0.5, 0.7),
     "smooth_erode": (0, 1, 2, 3, 4),  # 3: the default (the high-pass spread and the bulge)
     "erode": (3, 5),
-    "tex_rel": (0.0, 0.1, 0.25),  # 0.1: the default; more for a sensor that shades strongly
 }
+# Searched with GRID only where the labelled presses are textured contacts (`textured`, the
+# command's `--textured`): the texture's share of its region's peak (0.1: the default; more
+# for a sensor that shades strongly). A smooth indenter's only texture is the ring its edge
+# lights, whose share of the peak says nothing of a fabric's: fitted on the domed GelSight's
+# ball presses it rose to 0.25 (+0.011 IoU on those balls, held out), which cost the
+# simulated fabric presses of that gel 0.14-0.18 IoU (`bench/contact_presets.py --fabric`).
+TEXTURE_GRID = {"tex_rel": (0.0, 0.1, 0.25)}
 # Searched at the best point of GRID: a strong contact's edge at a share of its peak, where the
 # difference steps down by a share of it and the region is convex, and a blob's where it fades
 # to a number of floors (`contact.refine_edges`); edge_width 0 is off.
@@ -312,13 +323,15 @@ def fit(
     channel_grid: tuple | None = None,
     balance: bool | tuple[float, ...] = True,
     width_scales: tuple[float, ...] | None = None,
+    textured: bool = False,
 ) -> tuple[ContactConfig, float, float]:
     """Best settings for mean IoU against `masks`: the work width, `base`'s times each of
     `width_scales` (default `WIDTH_SCALES`; (): keep `base`'s), then the channel weights of
-    `channel_grid` (default `CHANNEL_GRID`; (): keep `base`'s) there, then the best point of `grid`
-    (default `GRID`), then of `edge_grid` (default `EDGE_GRID`; {}: none) around it, then
-    the frames' slope balance or `base`'s there (`balance` False: `base`'s; a tuple: that
-    balance or `base`'s). Returns (settings, their IoU, IoU of `base`)."""
+    `channel_grid` (default `CHANNEL_GRID`; (): keep `base`'s) there, then the best point of
+    `grid` (default `GRID`, and `TEXTURE_GRID` with it where `textured`), then of `edge_grid`
+    (default `EDGE_GRID`; {}: none) around it, then the frames' slope balance or `base`'s
+    there (`balance` False: `base`'s; a tuple: that balance or `base`'s). Returns (settings,
+    their IoU, IoU of `base`)."""
     c = calibrate(
         frames,
         reference,
@@ -330,6 +343,7 @@ def fit(
         folds=0,
         balance=balance,
         width_scales=width_scales,
+        textured=textured,
     )
     return c.settings, c.iou, c.base_iou
 
@@ -382,15 +396,18 @@ def calibrate(
     folds: int = 5,
     balance: bool | tuple[float, ...] = True,
     width_scales: tuple[float, ...] | None = None,
+    textured: bool = False,
 ) -> Calibration:
     """`fit` on every press, and (`folds` >= 2, at most one fold a press) the same search
     again without each fold, scored on the fold it left out. Every setting is scored once on
     every press and the scores are shared by the searches, so the folds cost only the
     settings the full search did not visit. The slope balance is estimated once, from every
-    frame: it reads no label, so each fold still chooses it on its own presses' labels."""
+    frame: it reads no label, so each fold still chooses it on its own presses' labels.
+    `textured`: the labels mark textured contacts (fabric), so the default grid also searches
+    `TEXTURE_GRID`; left False for smooth indenters (balls), which cannot inform it."""
     base = base or ContactConfig()
     s = _Search(frames, reference, masks, base)
-    grid = GRID if grid is None else grid
+    grid = (GRID | (TEXTURE_GRID if textured else {})) if grid is None else grid
     edge_grid = EDGE_GRID if edge_grid is None else edge_grid
     channel_grid = CHANNEL_GRID if channel_grid is None else channel_grid
     scales = WIDTH_SCALES if width_scales is None else width_scales
@@ -540,27 +557,52 @@ def save(
     base_iou: float,
     src: str,
     held_out: dict | None = None,
+    textured: bool = False,
 ) -> Path:
     """The calibration file, written atomically: `{"contact": {...}, "iou": ..., "default_iou":
-    ..., "src": ...}` and, where the presses were cross-validated, `"held_out": {...}` (the
-    held-out IoU and its comparison with the configured settings)."""
+    ..., "src": ..., "textured": ...}` and, where the presses were cross-validated,
+    `"held_out": {...}` (the held-out IoU and its comparison with the configured settings)."""
     path = Path(path)
     try:
         path.parent.mkdir(parents=True, exist_ok=True)
     except OSError as e:
         raise TacMAEError(f"could not write {path}: {fs.reason(e)}") from e
-    doc = {"contact": dataclasses.asdict(cfg), "iou": iou, "default_iou": base_iou, "src": src}
+    doc = {
+        "contact": dataclasses.asdict(cfg),
+        "iou": iou,
+        "default_iou": base_iou,
+        "src": src,
+        "textured": textured,
+    }
     if held_out is not None:
         doc["held_out"] = held_out
     return fs.write_text(path, json.dumps(doc, indent=1) + "\n")
 
 
-def with_contact(cfg: Config, path: str | Path) -> Config:
-    """`cfg` with its `data.contact` group taken from a calibration file."""
-    path = Path(path)
-    if not path.is_file():
-        what = "is a folder" if path.is_dir() else "does not exist"
-        raise TacMAEError(f"{path}: calibration file {what}")
+# The calibrations that ship with the package, by sensor: `presets/<name>.json`, each fitted
+# by `bench/contact_presets.py` on the real ball presses of that sensor that taxim ships.
+PRESETS_DIR = Path(__file__).with_name("presets")
+PRESETS = ("gelsight", "gelsight_mini")
+
+
+def calibration_file(name: str | Path) -> Path:
+    """The calibration file `name` names: a path, or where no file is there, one of `PRESETS`
+    (a bare name: `gelsight_mini`). A one-line error names what is wrong."""
+    path = Path(name)
+    if path.is_file():
+        return path
+    if str(name) in PRESETS:
+        return PRESETS_DIR / f"{name}.json"
+    what = "is a folder" if path.is_dir() else "does not exist"
+    raise TacMAEError(
+        f"{path}: calibration file {what}, and it is not a preset ({', '.join(PRESETS)})"
+    )
+
+
+def load_contact(path: str | Path) -> ContactConfig:
+    """The detector settings of a calibration file or of a preset named by its sensor
+    (`calibration_file`: `load_contact("gelsight_mini")`), checked as a config's are."""
+    path = calibration_file(path)
     try:
         doc = json.loads(path.read_text())
         values = doc["contact"]
@@ -571,4 +613,10 @@ def with_contact(cfg: Config, path: str | Path) -> Config:
         config_lib.validate_contact(group)
     except (TacMAEError, ValueError) as e:  # a bad value: say which file holds it
         raise TacMAEError(f"{path}: {e}") from e
-    return config_lib.replace(cfg, data={"contact": group})
+    return group
+
+
+def with_contact(cfg: Config, path: str | Path) -> Config:
+    """`cfg` with its `data.contact` group taken from a calibration file or a preset's name
+    (`load_contact`)."""
+    return config_lib.replace(cfg, data={"contact": load_contact(path)})
