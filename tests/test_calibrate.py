@@ -418,7 +418,7 @@ def test_one_labelled_press_says_it_cannot_be_cross_validated(folder, tmp_path, 
     assert "too few to cross-validate" in capsys.readouterr().err and out.exists()
 
 
-def test_ball_presses_leave_the_texture_share_alone_unless_told(folder, monkeypatch):
+def test_ball_presses_leave_the_texture_share_alone_unless_told(folder, monkeypatch, tmp_path):
     # A ball's only texture is the ring its edge lights: its labels cannot inform the
     # texture's share of a fabric's peak, so only `textured` labels search TEXTURE_GRID.
     monkeypatch.setattr(calibrate, "GRID", GRID)  # the small grid, with or without tex_rel
@@ -429,6 +429,15 @@ def test_ball_presses_leave_the_texture_share_alone_unless_told(folder, monkeypa
     assert plain.tex_rel == 0.17
     textured, _, _ = calibrate.fit(frames, ref, masks, base, textured=True, **kw)
     assert textured.tex_rel in calibrate.TEXTURE_GRID["tex_rel"]
+    # the command: --textured reaches the search and the file says which it was
+    for flag, want in (["--textured"], True), ([], False):
+        out = tmp_path / f"c{want}.json"
+        args = ["calibrate-contact", "--src", str(folder), "--out", str(out), "--folds", "0"]
+        # at half the peak a ring's inside is lost, so a search that looks moves off it
+        assert main([*args, *flag, "--set", "data.contact.tex_rel=0.5"]) == 0
+        doc = json.loads(out.read_text())
+        assert doc["textured"] is want
+        assert (doc["contact"]["tex_rel"] == 0.5) is not want, doc["contact"]["tex_rel"]
 
 
 @pytest.mark.parametrize("name", calibrate.PRESETS)
