@@ -3,6 +3,7 @@
     python bench/contact_real.py                      # both sensors, defaults and calibrated
     python bench/contact_real.py --no-calibrate --contact contact.json --out real.json
     python bench/contact_real.py --no-calibrate --sizes 240x320,120x160   # smaller recordings
+    python bench/contact_real.py --no-calibrate --jpeg 95,75,50           # stored as JPEG
 
 The frames are the real recordings taxim's two calibrations were fitted on
 (`tacmae_jax.data.real_presses`): the domed GelSight (48 presses of a ball, contact 3.5-4.3%
@@ -207,6 +208,30 @@ def bench_sensor(sensor: str, cfg, calibrated: bool) -> list[dict]:
     return rows
 
 
+def _jpeg(img: np.ndarray, quality: int) -> np.ndarray:
+    """An RGB frame through a JPEG file of `quality`, as OpenCV writes and reads it."""
+    ok, buf = cv2.imencode(".jpg", img[..., ::-1], [cv2.IMWRITE_JPEG_QUALITY, quality])
+    return cv2.imdecode(buf, cv2.IMREAD_COLOR)[..., ::-1]
+
+
+def bench_jpeg(sensor: str, cfg, qualities: list[int]) -> list[dict]:
+    """The defaults on the same presses recorded as JPEG files (GelFabric's frames are JPEG):
+    frames and reference each encoded at every quality and decoded again; with the paired
+    difference against the PNG frames (`vs_png`)."""
+    p = real_presses.load(sensor)
+    truth, every = p.masks(), np.arange(len(p))
+    png = [contact.contact_mask(f, p.reference, cfg) for f in p.frames] if qualities else []
+    rows = []
+    for q in qualities:
+        ref = _jpeg(p.reference, q)
+        det = [contact.contact_mask(_jpeg(f, q), ref, cfg) for f in p.frames]
+        row = {"sensor": sensor, "detector": "tacmae_jax", "presses": "all", "jpeg": q}
+        d = versus(det, png, truth, every)
+        vs = {"vs_png": d["iou_diff"], "vs_png_ci": d["iou_diff_ci"]}
+        rows.append({**row, **score(det, truth, every), **vs, "vs_png_verdict": d["verdict"]})
+    return rows
+
+
 def bench_sizes(sensor: str, cfg, sizes: list[tuple[int, int]]) -> list[dict]:
     """The defaults on the same presses recorded smaller: frames and reference resized to
     each `(h, w)` by area averaging (as a camera binning its pixels), the annotated disks
@@ -247,7 +272,16 @@ def main(argv: list[str] | None = None) -> int:
         default="",
         help="also score the defaults on the presses resized to these HxW (e.g. 240x320,120x160)",
     )
+    ap.add_argument("--jpeg", default="",
+                    help="also score the defaults on the presses stored as JPEG at these "
+                         "qualities (e.g. 95,75,50)")
     args = ap.parse_args(argv)
+    try:
+        qualities = [int(v) for v in args.jpeg.split(",") if v]
+    except ValueError:
+        qualities = [0]
+    if any(not 1 <= q <= 100 for q in qualities):
+        ap.error(f"--jpeg: '{args.jpeg}' is not a list of JPEG qualities 1-100 such as 95,75,50")
     try:
         sizes = [tuple(int(v) for v in s.split("x")) for s in args.sizes.split(",") if s]
     except ValueError:
@@ -261,7 +295,8 @@ def main(argv: list[str] | None = None) -> int:
     rows = []
     for sensor in args.sensors.split(","):
         found = bench_sensor(sensor, cfg.data.contact, not args.no_calibrate)
-        for row in found + bench_sizes(sensor, cfg.data.contact, sizes):
+        found += bench_sizes(sensor, cfg.data.contact, sizes)
+        for row in found + bench_jpeg(sensor, cfg.data.contact, qualities):
             rows.append(row)
             print(row_line(row), flush=True)
     if args.out:

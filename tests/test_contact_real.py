@@ -65,6 +65,19 @@ def test_defaults_hold_on_smaller_recordings(presses, bench_script):
         assert row["iou"] >= bar and row["fraction_error"] < 0.012, row
 
 
+def test_defaults_hold_on_jpeg_recordings(presses, bench_script):
+    # GelFabric stores its frames as JPEG: its 8x8 blocks and the chroma halved add an error
+    # of their own to every frame and to the reference, which a floor measured on the frame
+    # takes in (measured: means within 0.01 of the PNG frames' at qualities 95-50 on both
+    # sensors; paired at 75, -0.002 [-0.008, +0.002] domed, +0.009 [-0.008, +0.025] Mini).
+    bench = bench_script("contact_real")
+    bar = {"gelsight": 0.75, "gelsight_mini": 0.62}[presses.sensor]
+    q75, q50 = bench.bench_jpeg(presses.sensor, ContactConfig(), [75, 50])
+    for row in q75, q50:
+        assert row["iou"] >= bar and row["fraction_error"] < 0.012, row
+    assert q75["vs_png_ci"][0] > -0.03, q75
+
+
 def test_no_contact_on_the_real_reference(presses):
     # The sensor's own no-contact frame with fresh camera noise and a brightness drift: the
     # thresholds sit in units of the noise floor measured on the frame, so nothing is found.
