@@ -175,3 +175,39 @@ def test_a_grid_that_leaves_the_job_at_chance_goes_on_below_it(
     assert "| vit | adequate/val | 90.0 | 0.0 | 0.0 | x0.03 |" in report
     with pytest.raises(config.TacMAEError, match="tune_extend"):
         config.replace(cfg, experiment={"tune_extend": -1})
+
+
+def test_a_damaged_tuning_record_is_moved_aside_and_its_rate_trained_again(
+    tmp_path, configs_dir, tiny_data_dir, monkeypatch, capsys
+):
+    """A run stopped after its learning-rate search, whose record of one rate is then
+    damaged (a disk fault, an edit): the same command trains that rate again, with one line,
+    instead of a JSONDecodeError traceback."""
+    from tacmae_jax.errors import Preempted
+    from tacmae_jax.experiments import groups
+
+    real, calls = groups.train_baseline_group, []
+
+    def stop_after_tuning(*args, **kw):
+        calls.append(None)
+        if len(calls) == 2:  # the seeds' group, after the search's
+            raise Preempted("stopped")
+        return real(*args, **kw)
+
+    monkeypatch.setattr(groups, "train_baseline_group", stop_after_tuning)
+    work = tmp_path / "exp"
+    argv = ["experiment", "--config", str(configs_dir / "tiny.py"), "--workdir", str(work),
+            "--data", str(tiny_data_dir), "--quiet", "--only", "yuan",
+            "--set", "experiment.seeds=2", "--set", "train.steps=8",
+            "--set", "experiment.tune_lr=[0.3,3.0]"]
+    assert cli.main(argv) == 75
+    record = work / "runs" / "yuan" / tuning.TUNE_DIR / "x0.3.json"
+    val = json.loads(record.read_text())["val"]
+    record.write_bytes(bytes(len(record.read_bytes())))  # zeroed, as a power loss leaves it
+    monkeypatch.setattr(groups, "train_baseline_group", real)
+    capsys.readouterr()
+    assert cli.main(argv) == 0
+    err = capsys.readouterr().err
+    assert "x0.3.json is unreadable" in err and "training x0.3 again" in err, err
+    t = json.loads((work / "runs" / "yuan" / "result.json").read_text())["tuning"]
+    assert t["scales"] == [0.3, 3.0] and t["val"][0] == val

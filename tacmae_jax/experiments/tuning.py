@@ -32,7 +32,6 @@ that the ratio is the only thing that changes along the sweep.
 from __future__ import annotations
 
 import functools
-import json
 import shutil
 from pathlib import Path
 
@@ -141,8 +140,11 @@ def tune(
     def record(s: float) -> Path:
         return where / f"x{s:g}.json"
 
+    def recorded(s: float) -> dict | None:  # a damaged record is moved aside, the rate redone
+        return fs.read_cached_json(record(s), f"training x{s:g} again")
+
     def train(scales: list[float]) -> None:
-        todo = [s for s in scales if not record(s).is_file()]
+        todo = [s for s in scales if recorded(s) is None]
         if not todo:
             return
         cfgs = [scaled(job.cfg, job.kind, s) for s in todo]
@@ -176,7 +178,7 @@ def tune(
         shutil.rmtree(where / groups.CHECKPOINTS, ignore_errors=True)
 
     def read(scales: list[float]) -> list[dict]:
-        return [json.loads(record(s).read_text()) for s in scales]
+        return [recorded(s) for s in scales]
 
     scales = list(ex.tune_lr)
     train(scales)
