@@ -10,6 +10,8 @@ import pytest
 
 import tacmae_jax as tm
 from tacmae_jax import cli, config, data
+from tacmae_jax.errors import TacMAEError
+from tacmae_jax.experiments import transfer
 from tacmae_jax.sim import objects
 from tacmae_jax.train import finetune
 
@@ -204,6 +206,23 @@ def test_transfer_resumes_without_retraining(tiny_study, capsys, tmp_path):
     assert not (out / "sources.json").exists()
     assert cli.main(argv) == 0 and (out / "sources.json").is_file()
     assert {p: p.stat().st_mtime_ns for p in (out / "models").glob("*/result.json")} == before
+
+
+def test_damaged_encoder_or_cnn_records_are_one_line(tiny_study, tiny_run, tmp_path):
+    """`transfer --encoder` on a run whose export `model.json` is damaged, or whose CNN's
+    `baseline.json` is (a flipped bit, a power loss): one line naming the file (found by a user
+    trial: JSONDecodeError tracebacks, exit 1)."""
+    import shutil
+
+    out, _ = tiny_study
+    run = shutil.copytree(tiny_run[0], tmp_path / "run")
+    (run / "export" / "model.json").write_text("{")
+    with pytest.raises(TacMAEError, match="exported model is damaged: .*model.json"):
+        transfer.find_sources(run)
+    cnn = shutil.copytree(out / "pretrained" / "yuan" / "seed0", tmp_path / "cnn")
+    (cnn / "baseline.json").write_bytes(bytes(len((cnn / "baseline.json").read_bytes())))
+    with pytest.raises(TacMAEError, match=r"baseline\.json: unreadable"):
+        transfer._restore_cnn(cnn)
 
 
 def test_classifier_round_trip_matches_the_evaluator(tiny_study, tiny_cfg):

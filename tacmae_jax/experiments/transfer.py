@@ -64,7 +64,7 @@ class Sources:
 
 
 def find_sources(run: str | Path) -> Sources:
-    from tacmae_jax.train.checkpoint import EXPORT_DIR, MODEL_FILE, read_config
+    from tacmae_jax.train.checkpoint import EXPORT_DIR, MODEL_FILE, load_export, read_config
 
     run = Path(run)
     if (run / EXPORT_DIR / MODEL_FILE).is_file():
@@ -88,7 +88,7 @@ def find_sources(run: str | Path) -> Sources:
         )
     if not encoders:
         raise TacMAEError(f"--encoder {run}: no finished TacMAE encoder export in it")
-    meta = json.loads((encoders[0] / EXPORT_DIR / MODEL_FILE).read_text())
+    _, _, meta = load_export(encoders[0], parts=())  # checked: a damaged one is one line
     if meta["model"]["variant"] not in ("tacmae", "mae", "vit"):
         raise TacMAEError(f"--encoder {run}: unknown variant {meta['model']['variant']}")
     data_dir = meta.get("data_dir", "")
@@ -206,10 +206,12 @@ def _pretrained_cnns(src: Sources, name: str, out: Path, seeds: int, progress: b
 def _restore_cnn(run_dir: Path) -> tuple[Baseline, dict]:
     from tacmae_jax.train.checkpoint import read_config, restore_params
 
-    info = json.loads((run_dir / "baseline.json").read_text())
-    base = Baseline(
-        info["name"], read_config(run_dir).baseline, tuple(info["image_shape"]), info["num_classes"]
-    )
+    bcfg, path = read_config(run_dir).baseline, run_dir / "baseline.json"
+    try:
+        info = json.loads(path.read_text())
+        base = Baseline(info["name"], bcfg, tuple(info["image_shape"]), info["num_classes"])
+    except (OSError, ValueError, KeyError, TypeError) as e:
+        raise TacMAEError(f"{path}: unreadable ({fs.reason(e)})") from e
     abstract = jax.eval_shape(base.init, jax.random.key(0))
     params = restore_params(run_dir / "params", abstract)
     return base, params
