@@ -708,7 +708,7 @@ _LABEL_COLUMNS = {
 
 def read_csv(path: Path, what: str) -> list[tuple[int, list[str]]]:
     """A CSV file's rows with their line numbers, blank lines left out (a BOM too); an
-    unreadable or empty file raises, naming `what` it should hold."""
+    unreadable or empty file, or one holding NUL bytes, raises, naming `what` it should hold."""
     try:
         with open(path, newline="", encoding="utf-8-sig") as fh:
             reader = csv.reader(fh)
@@ -717,6 +717,10 @@ def read_csv(path: Path, what: str) -> list[tuple[int, list[str]]]:
         raise TacMAEError(f"{path}: cannot be read ({e})") from e
     if not rows:
         raise TacMAEError(f"{path}: holds no {what}")
+    for line, r in rows:  # what a crash leaves of a file: its last blocks zeroed
+        if any("\0" in c for c in r):
+            raise TacMAEError(f"{path}:{line}: holds NUL bytes (a file zeroed or cut by a "
+                              "crash or a disk fault, or not text)")
     return rows
 
 
