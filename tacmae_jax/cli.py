@@ -467,7 +467,10 @@ def main(argv: list[str] | None = None) -> int:
 
     try:
         with preemption.handle_signals():
-            code = args.func(args)
+            try:
+                code = args.func(args)
+            finally:
+                _close_progress_bars()
     except TacMAEError as e:
         print(f"tacmae {args.command}: error: {e}", file=sys.stderr)
         return 2
@@ -482,6 +485,16 @@ def main(argv: list[str] | None = None) -> int:
         print(f"tacmae {args.command}: error: {where}{e.strerror or e}", file=sys.stderr)
         return 2
     return int(code or 0)
+
+
+def _close_progress_bars() -> None:
+    """End the progress bars a failed or stopped command left open: its one line then prints
+    below them, not glued onto a bar's line with the bar drawn again after it (an error that
+    unwinds a loop keeps the loop's bar alive until it is collected)."""
+    from tqdm import tqdm
+
+    for bar in list(tqdm._instances):
+        bar.close()
 
 
 def run() -> None:

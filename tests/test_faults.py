@@ -991,6 +991,32 @@ def test_a_damaged_run_config_is_one_line(tmp_path, tiny_cfg, text, needle):
         Classifier.load(run)
 
 
+def test_an_error_prints_below_the_progress_bar_it_cut_short(
+    tmp_path, monkeypatch, capsys, configs_dir
+):
+    """The disk fills while `tacmae synth` shows its bar (found by a user trial: the one line
+    was glued onto the bar's line, `synth:  54%|... 13/24 [...]tacmae synth: error: ...`, and
+    the bar drawn again below it when it was collected, so a terminal's last line was the bar)."""
+    import pathlib
+
+    real, calls = pathlib.Path.write_bytes, {"n": 0}
+
+    def write_bytes(self, content):  # the disk fills after five images
+        calls["n"] += 1
+        if calls["n"] > 5:
+            raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC), str(self))
+        return real(self, content)
+
+    monkeypatch.setattr(pathlib.Path, "write_bytes", write_bytes)
+    argv = ["synth", "--config", str(configs_dir / "tiny.py"), "--out", str(tmp_path / "ds"),
+            "--workers", "1"]
+    assert cli.main(argv) == 2
+    err = capsys.readouterr().err
+    assert "synth: " in err  # the bar was drawn
+    last = err.splitlines()[-1]
+    assert last.startswith("tacmae synth: error: ") and "No space left" in last, err[-600:]
+
+
 def test_a_full_disk_names_the_data_set_file(tmp_path, monkeypatch):
     from tacmae_jax.data import writer
 
