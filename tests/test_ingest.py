@@ -666,6 +666,32 @@ def test_bad_input_is_a_one_line_error(tmp_path, capsys, case):
     assert err.startswith("tacmae prepare: error:")
 
 
+@pytest.mark.parametrize(
+    "case, message", [("stack", "a TIFF of 8 pages"), ("cut", "cannot be decoded as an image")]
+)
+def test_a_tiff_stack_or_a_cut_tiff_is_one_line_and_opencv_stays_quiet(
+    tmp_path, capfd, case, message
+):
+    # Found by a user trial: a press saved as one multi-page TIFF was read as its first page
+    # (7 of 8 frames dropped without a word), and a TIFF cut short had libtiff's two
+    # "[ERROR] ... TIFF_Error" lines printed above the one line.
+    src = _folders(tmp_path / "src", events=2)
+    ref, frames = _press(seed=5)
+    ev = src / "denim" / "stack"
+    _imwrite(ev / "reference.png", ref)
+    bgr = [cv2.cvtColor(f, cv2.COLOR_RGB2BGR) for f in frames]
+    if case == "stack":
+        assert cv2.imwritemulti(str(ev / "press.tiff"), bgr)
+    else:
+        ok, buf = cv2.imencode(".tiff", bgr[-1])
+        (ev / "press.tiff").write_bytes(buf.tobytes()[: len(buf) // 2])
+    capfd.readouterr()
+    rc = _prepare(src, tmp_path / "ds")
+    err = capfd.readouterr().err.strip()
+    assert rc == 2 and len(err.splitlines()) == 1 and "press.tiff: " + message in err, err
+    assert not (tmp_path / "ds").exists()
+
+
 def test_empty_or_missing_source(tmp_path, capsys):
     (tmp_path / "src").mkdir()
     _assert_failed(tmp_path, capsys, _prepare(tmp_path / "src", tmp_path / "ds"), "src")
