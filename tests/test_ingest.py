@@ -667,14 +667,19 @@ def test_bad_input_is_a_one_line_error(tmp_path, capsys, case):
 
 
 @pytest.mark.parametrize(
-    "case, message", [("stack", "a TIFF of 8 pages"), ("cut", "cannot be decoded as an image")]
+    "case, message",
+    [
+        ("stack", "press.tiff: a TIFF of 8 pages"),
+        ("cut_tiff", "press.tiff: cannot be decoded as an image"),
+        ("cut_bmp", "press.bmp: cannot be decoded as an image"),
+    ],
 )
-def test_a_tiff_stack_or_a_cut_tiff_is_one_line_and_opencv_stays_quiet(
+def test_a_tiff_stack_or_a_cut_image_is_one_line_and_opencv_stays_quiet(
     tmp_path, capfd, case, message
 ):
     # Found by a user trial: a press saved as one multi-page TIFF was read as its first page
-    # (7 of 8 frames dropped without a word), and a TIFF cut short had libtiff's two
-    # "[ERROR] ... TIFF_Error" lines printed above the one line.
+    # (7 of 8 frames dropped without a word), and a TIFF or BMP cut short had OpenCV's
+    # "[ERROR] ..." lines (libtiff's two TIFF_Error, "Unexpected end of input") above the line.
     src = _folders(tmp_path / "src", events=2)
     ref, frames = _press(seed=5)
     ev = src / "denim" / "stack"
@@ -683,12 +688,13 @@ def test_a_tiff_stack_or_a_cut_tiff_is_one_line_and_opencv_stays_quiet(
     if case == "stack":
         assert cv2.imwritemulti(str(ev / "press.tiff"), bgr)
     else:
-        ok, buf = cv2.imencode(".tiff", bgr[-1])
-        (ev / "press.tiff").write_bytes(buf.tobytes()[: len(buf) // 2])
+        ext = ".tiff" if case == "cut_tiff" else ".bmp"
+        ok, buf = cv2.imencode(ext, bgr[-1])
+        (ev / f"press{ext}").write_bytes(buf.tobytes()[: len(buf) // 2])
     capfd.readouterr()
     rc = _prepare(src, tmp_path / "ds")
     err = capfd.readouterr().err.strip()
-    assert rc == 2 and len(err.splitlines()) == 1 and "press.tiff: " + message in err, err
+    assert rc == 2 and len(err.splitlines()) == 1 and message in err, err
     assert not (tmp_path / "ds").exists()
 
 

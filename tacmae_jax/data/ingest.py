@@ -147,17 +147,13 @@ def read_image(path: Path) -> np.ndarray:
         raise TacMAEError(f"{path}: truncated or not a PNG file")
     if ext == ".png" and (bad := png_bad_chunk(data)) is not None:
         raise TacMAEError(f"{path}: damaged (its {bad!r} chunk fails its CRC check)")
-    flags = cv2.IMREAD_COLOR | cv2.IMREAD_ANYDEPTH
-    if ext in (".tif", ".tiff"):
-        pages = tiff_pages(data, flags)
-        if len(pages) > 1:  # read as its first page, the press's other frames were dropped
-            raise TacMAEError(
-                f"{path}: a TIFF of {len(pages)} pages; a frame file holds one frame (save a "
-                "press as a folder of frames, a video or an array file)"
-            )
-        img = pages[0] if pages else None
-    else:
-        img = cv2.imdecode(np.frombuffer(data, np.uint8), flags)
+    pages = decoded(data, cv2.IMREAD_COLOR | cv2.IMREAD_ANYDEPTH, ext in (".tif", ".tiff"))
+    if len(pages) > 1:  # read as its first page, the press's other frames were dropped
+        raise TacMAEError(
+            f"{path}: a TIFF of {len(pages)} pages; a frame file holds one frame (save a press "
+            "as a folder of frames, a video or an array file)"
+        )
+    img = pages[0] if pages else None
     if img is None:
         raise TacMAEError(f"{path}: cannot be decoded as an image")
     if img.dtype not in (np.uint8, np.uint16):
@@ -165,20 +161,24 @@ def read_image(path: Path) -> np.ndarray:
     return cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
 
 
-def tiff_pages(data: bytes, flags: int) -> list[np.ndarray]:
-    """The pages of a TIFF file's bytes, none where it cannot be decoded. libtiff's report of a
-    damaged file (OpenCV's "[ERROR] ... TIFF_Error" lines on stderr) is silenced: the caller's
-    one line names the file."""
+def decoded(data: bytes, flags: int, pages: bool = False) -> list[np.ndarray]:
+    """The image an image file's bytes hold (with `pages`, every page of a TIFF), none where it
+    cannot be decoded. The decoders' reports of a damaged file (OpenCV's "[ERROR] ..." lines on
+    stderr: a BMP cut short, libtiff's TIFF_Error) are silenced: the caller's one line names
+    the file."""
     log = cv2.utils.logging
     level = log.getLogLevel()
     log.setLogLevel(log.LOG_LEVEL_SILENT)
     try:
-        ok, pages = cv2.imdecodemulti(np.frombuffer(data, np.uint8), flags)
+        if pages:
+            ok, images = cv2.imdecodemulti(np.frombuffer(data, np.uint8), flags)
+            return list(images) if ok else []
+        img = cv2.imdecode(np.frombuffer(data, np.uint8), flags)
+        return [] if img is None else [img]
     except cv2.error:
-        ok, pages = False, []
+        return []
     finally:
         log.setLogLevel(level)
-    return list(pages) if ok else []
 
 
 SENSOR_DEPTHS = (10, 12, 14, 16)  # the bit depths cameras deliver in 16-bit files
