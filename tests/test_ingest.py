@@ -533,6 +533,7 @@ def test_a_labels_file_names_the_events_and_their_classes(tmp_path, capsys):
         ("folder,colour\nday1/take0,denim\n", "a header needs"),
         ("day1/take0\n", "expected an event and a class"),
         ("", "holds no labels"),
+        ("event,class\n", "labels.csv: holds no labels (a header only)"),  # not "src: no ..."
         # zeroed by a crash: a class of NUL bytes was read as a class, one in a path raised
         # ValueError("embedded null byte")
         ("event,class\nday1/take0,den" + "\0" * 8, "labels.csv:2: holds NUL bytes"),

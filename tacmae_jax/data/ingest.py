@@ -767,6 +767,8 @@ def read_labels(path: Path) -> list[tuple[int, str, str]]:
     cols = header_columns(rows[0][1], _LABEL_COLUMNS)
     if all(v is not None for v in cols.values()):
         rows = rows[1:]
+        if not rows:
+            raise TacMAEError(f"{path}: holds no labels (a header only)")
     elif any(v is not None for v in cols.values()):
         raise TacMAEError(
             f"{path}:{rows[0][0]}: a header needs an event column ({_LABEL_COLUMNS['event'][0]}, "
