@@ -493,7 +493,7 @@ def _close_progress_bars() -> None:
     unwinds a loop keeps the loop's bar alive until it is collected)."""
     from tqdm import tqdm
 
-    for bar in list(tqdm._instances):
+    for bar in list(getattr(tqdm, "_instances", ())):  # tqdm's own record of its open bars
         bar.close()
 
 
