@@ -2,6 +2,7 @@
 failed writes, two runs on one folder, and unusable --workdir / --out paths."""
 
 import errno
+import gc
 import json
 import os
 import re
@@ -118,7 +119,7 @@ def test_a_checkpoint_without_its_manifest_is_restored_with_a_note(fit_cfg, toy,
     assert f"{ckpts / '6'} has no {fs.MANIFEST_FILE}" in err and "unchecked" in err, err
 
 
-def test_checkpoints_of_another_model_config_say_so(fit_cfg, toy, tmp_path):
+def test_checkpoints_of_another_model_config_say_so(fit_cfg, toy, tmp_path, monkeypatch):
     """Checkpoints copied in from a run of another model (orbax: 'Requested shape ... is not
     compatible ... set `strict=False`') are named as such, not as damaged files."""
     wide = config.replace(fit_cfg, model={"enc_dim": 64})
@@ -126,6 +127,8 @@ def test_checkpoints_of_another_model_config_say_so(fit_cfg, toy, tmp_path):
     other = _crashed_run(wide, toy, tmp_path / "wide")
     shutil.rmtree(tmp_path / "run" / "checkpoints")
     shutil.copytree(other, tmp_path / "run" / "checkpoints")
+    reports = []  # what reaches the process's hook under the library's filter
+    monkeypatch.setattr(sys, "unraisablehook", reports.append)
     with pytest.raises(TacMAEError, match=r"was made by another model config \(a parameter") as e:
         loop.fit(fit_cfg, tmp_path / "run", ArrayLoader(*toy, 16), **KW)
     assert "strict=False" not in str(e.value) and "\n" not in str(e.value)
@@ -133,6 +136,13 @@ def test_checkpoints_of_another_model_config_say_so(fit_cfg, toy, tmp_path):
     assert sorted(p.name for p in (tmp_path / "run" / "checkpoints").iterdir()) == sorted(
         p.name for p in other.iterdir()
     )
+    # the failed restore's read coroutines, closed unfinished when the next restore (here the
+    # other run's) drops them, are not reported: each was a multi-line 'Exception ignored in:
+    # <coroutine ...>' traceback, in a notebook after the one-line error
+    del e
+    loop.fit(wide, tmp_path / "wide", ArrayLoader(*toy, 16), **KW)
+    gc.collect()
+    assert not reports, [str(r.exc_value)[:200] for r in reports]
 
 
 def test_a_step_folder_without_orbax_metadata_is_one_line(fit_cfg, toy, tmp_path, capsys, caplog):

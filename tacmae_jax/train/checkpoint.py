@@ -85,7 +85,11 @@ def _from_checkpoint_io(record: logging.LogRecord) -> bool:
     message = record.getMessage()
     if any(name in message for name in _CHECKPOINT_IO):
         return True
-    exc = record.exc_info[1] if record.exc_info else None
+    return _through_checkpoint_io(record.exc_info[1] if record.exc_info else None)
+
+
+def _through_checkpoint_io(exc: BaseException | None) -> bool:
+    """Whether `exc`'s traceback passes through orbax's or tensorstore's code."""
     tb = exc.__traceback__ if exc is not None else None
     while tb is not None:
         if any(name in tb.tb_frame.f_code.co_filename for name in _CHECKPOINT_IO):
@@ -99,12 +103,17 @@ def closed_loop_reports(previous):
     loop of a failed orbax read or write has closed. When a checkpoint fails to restore
     (damaged data behind no manifest) each of tensorstore's pending reads then tries to post
     its result to that loop and is reported: 150-250 tracebacks, interleaved, before and
-    after the one-line error (`restore_latest` names the checkpoint and the reason). Every
-    other unraisable exception reaches `previous`."""
+    after the one-line error (`restore_latest` names the checkpoint and the reason). Also
+    the read coroutines such a restore left unfinished: when the next restore drops them
+    (in a notebook, say) each is closed and orbax reports the close as a failed read, a
+    multi-line `Exception ignored in: <coroutine ...>` apiece. Every other unraisable
+    exception reaches `previous`."""
 
     def hook(unraisable) -> None:
         exc = unraisable.exc_value
         if isinstance(exc, RuntimeError) and str(exc) == "Event loop is closed":
+            return
+        if isinstance(exc.__cause__, GeneratorExit) and _through_checkpoint_io(exc):
             return
         previous(unraisable)
 
