@@ -107,11 +107,13 @@ def write_figure(fig: Any, path: str | Path) -> Path:
 # --- checksummed folders --------------------------------------------------------------------
 
 
-def read_cached_json(path: str | Path, redo: str) -> Any | None:
+def read_cached_json(path: str | Path, redo: str, move: bool = True) -> Any | None:
     """A JSON file that a resumable command wrote as a record of finished work, or None when
     it is absent or unreadable. An unreadable one (truncated, hand-edited, not a JSON object)
     is moved aside to `<name>.damaged-<time>`, never deleted, with one line on stderr saying
-    `redo` (what the command does instead)."""
+    `redo` (what the command does instead). With `move` False, for a command that cannot go
+    on without it and must leave the folder as it is, it stays where it is and the one line
+    is a `TacMAEError` ending in `redo`."""
     path = Path(path)
     if not path.is_file():
         return None
@@ -122,6 +124,8 @@ def read_cached_json(path: str | Path, redo: str) -> Any | None:
         return obj
     except (OSError, UnicodeDecodeError, ValueError) as e:
         why = reason(e)
+    if not move:
+        raise TacMAEError(f"{path} is unreadable ({why}); {redo}")
     dest = path.with_name(f"{path.name}.damaged-{time.strftime('%Y%m%dT%H%M%S')}")
     os.replace(path, dest)
     print(f"tacmae: {path} is unreadable ({why}); moved to {dest.name}, {redo}", file=sys.stderr)

@@ -245,6 +245,14 @@ def test_tiny_experiment_end_to_end_and_resume(
     nothing[nothing.index(str(work))] = str(tmp_path / "nothing")
     assert cli.main(nothing) == 2 and not (tmp_path / "nothing").exists()
     assert "is not an experiment folder" in capsys.readouterr().err
+    # a damaged timing.json: one line, and the folder left as it is (it was moved aside,
+    # with a second line after the note)
+    (work / "timing.json").write_text(timing_before[: len(timing_before) // 2])
+    assert cli.main(rewrite) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and "timing.json is unreadable" in err, err
+    assert "report cannot be written again" in err and not list(work.glob("timing.json.*"))
+    (work / "timing.json").write_text(timing_before)
     # resume: a finished job is kept, a removed one is redone
     keep = (work / "runs" / "tacmae" / "result.json").read_text()
     (work / "runs" / "cao" / "result.json").unlink()

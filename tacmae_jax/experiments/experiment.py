@@ -329,7 +329,7 @@ def _rewrite_report(cfg: Config, workdir: Path) -> dict:
 
     _check_experiment_workdir(workdir, cfg)
     cannot = "the report cannot be written again"
-    record = fs.read_cached_json(workdir / checkpoint.DATA_FILE, cannot) or {}
+    record = fs.read_cached_json(workdir / checkpoint.DATA_FILE, cannot, move=False) or {}
     if not record.get("path"):
         raise TacMAEError(f"{workdir} records no data set ({checkpoint.DATA_FILE})")
     path = record["path"]
@@ -345,7 +345,7 @@ def _rewrite_report(cfg: Config, workdir: Path) -> dict:
             f"({', '.join(missing)}); `tacmae experiment` without --report-only runs them",
             file=sys.stderr,
         )
-    timing = fs.read_cached_json(workdir / "timing.json", cannot) or {}
+    timing = fs.read_cached_json(workdir / "timing.json", cannot, move=False) or {}
     if not timing.get("_invocations"):
         raise TacMAEError(f"{workdir}: no timing.json of a finished experiment")
     old = fs.read_cached_json(workdir / "results.json", "the figures are not listed") or {}
