@@ -255,6 +255,10 @@ class Classifier:
             self.meta.get("contact"), "the classifier's contact settings are malformed"
         )
         self.image_shape = tuple(int(s) for s in meta["image_shape"])
+        if isinstance(batch_size, bool) or not isinstance(batch_size, (int, np.integer)):
+            raise TacMAEError(f"batch_size: expected a whole number, got {batch_size!r}")
+        if batch_size < 1:
+            raise TacMAEError(f"batch_size: {batch_size} frames; give at least 1")
         self.batch_size = int(batch_size)
 
     # -- loading ------------------------------------------------------------------------------
@@ -359,7 +363,7 @@ class Classifier:
                 )
             if a.dtype != np.uint8:
                 raise TacMAEError(f"{what}: expected uint8 pixels, got {a.dtype}")
-        if references.ndim == frames.ndim - 1:
+        if references.shape == frames.shape[1:]:  # one reference for the batch
             references = np.broadcast_to(references, frames.shape)
         if references.shape != frames.shape:
             raise TacMAEError(
@@ -395,6 +399,11 @@ class Classifier:
 
         masks = np.asarray(masks)
         h, w = self.image_shape[:2]
+        if np.issubdtype(masks.dtype, np.floating) and not np.isin(masks, (0, 1)).all():
+            raise TacMAEError(
+                f"masks: {masks.dtype} values other than 0 and 1; expected bool masks "
+                "(threshold a soft mask first, e.g. masks > 0.5)"
+            )
         if masks.ndim == 2:
             masks = masks[None]
         if masks.ndim != 3 or len(masks) != shape[0]:
@@ -423,6 +432,8 @@ class Classifier:
         frames = _frame_or_batch(frames, "frames", self.image_shape[-1])
         frames = frames[None] if frames.ndim == 3 else frames
         x, r = self._fields(frames, np.asarray(reference))
+        if not all(np.array_equal(r[0], ri) for ri in r[1:]):
+            raise TacMAEError("noise_floor: the frames share one reference; got several")
         contact = _checked_contact(contact, "contact", records=False)
         return event_floor(list(x), r[0], self.contact if contact is None else contact)
 
@@ -463,6 +474,8 @@ class Classifier:
             if not all(np.array_equal(fr[0], ri) for ri in fr[1:]):
                 raise TacMAEError("floor='press': the frames of a press share one reference")
             events = ["press"] * len(fx)
+        elif isinstance(floor, bool) or (floor is not None and np.ndim(floor) != 0):
+            raise TacMAEError(f"floor: {floor!r} is not 'press', a number or None")
         elif floor is not None:
             given = floor
         try:  # the detector checks a given floor
@@ -480,6 +493,12 @@ class Classifier:
         """Preprocessed images `[B, H, W, C]` (and a ViT's visible sets `[B, N]`) -> logits
         `[B, classes]`: one frame as a batch of one, more in padded fixed-size batches (the
         evaluator's `extract_batched`)."""
+        images = images if hasattr(images, "dtype") else np.asarray(images)
+        if not jax.numpy.issubdtype(images.dtype, jax.numpy.floating):  # bfloat16 included
+            raise TacMAEError(
+                f"Classifier.logits: images of dtype {images.dtype}; it takes preprocessed float "
+                "images in [0, 1] (`preprocess(frames, references)`; `predict` takes camera frames)"
+            )
         fn = functools.partial(predict_logits, self.net, self.params)
         extra = () if keep is None else (keep,)
         if len(images) == 1:

@@ -296,6 +296,50 @@ def test_public_functions_name_a_wrong_argument(model_and_params, tiny_cfg, tmp_
         tm.Classifier.load(tmp_path / "half")
 
 
+
+def test_classifier_names_a_wrong_argument(model_and_params, tmp_path):
+    """Found by an API user trial: a reference of another size than a batch's frames ended in
+    a NumPy broadcasting error, batch_size=0 in a `range()` error; uint8 images gave
+    `Classifier.logits` meaningless logits, a soft float mask read as contact wherever it was
+    not 0, `floor=True` as a floor of 1 and `noise_floor` measured on the first of several
+    references, each without a word."""
+    tm = tacmae_jax
+    model, params = model_and_params
+    out = tm.save_classifier(tmp_path / "c", model, params, class_names=list("abcd"),
+                             normalize="diff", fit="crop")  # fmt: skip
+    clf = tm.Classifier.load(out)
+    rng = np.random.default_rng(0)
+    ref = rng.integers(100, 140, (48, 64, 3)).astype(np.uint8)
+    frame = ref.copy()
+    frame[10:30, 20:40] = 220
+    two, refs = np.stack([frame, frame]), np.stack([ref, ref[::-1]])
+    cases = [
+        (lambda: clf.predict(two, ref[:40]), r"reference of shape \(40, 64, 3\) does not match"),
+        (lambda: clf.noise_floor(frame, ref[:40]), r"reference of shape \(40, 64, 3\)"),
+        (lambda: clf.noise_floor(two, refs), "noise_floor: the frames share one reference"),
+        (lambda: tm.Classifier.load(out, batch_size=0), "batch_size: 0 frames"),
+        (lambda: tm.Classifier.load(out, batch_size=8.0), "batch_size: expected a whole number"),
+        (lambda: clf.logits(np.zeros((2, 32, 32, 3), np.uint8)),
+         "Classifier.logits: images of dtype uint8; it takes preprocessed float"),
+        (lambda: clf.predict(frame, ref, input="contact", masks=np.full((48, 64), 0.3)),
+         "masks: float64 values other than 0 and 1"),
+        (lambda: clf.predict(frame, ref, input="contact", floor=True), "floor: True is not"),
+        (lambda: clf.predict(two, ref, input="contact", floor=np.array([0.01, 0.02])),
+         r"floor: array\(\[0.01, 0.02\]\) is not"),
+    ]  # fmt: skip
+    for call, needle in cases:
+        with pytest.raises(tm.TacMAEError, match=needle) as e:
+            call()
+        assert "\n" not in str(e.value)
+    # what stays accepted: one reference for a batch, 0/1 float masks, a NumPy floor
+    assert len(clf.predict(two, ref).name) == 2
+    whole = clf.predict(frame, ref, input="contact", masks=np.ones((48, 64), bool))
+    ones = clf.predict(frame, ref, input="contact", masks=np.ones((48, 64)))
+    np.testing.assert_array_equal(whole.probs, ones.probs)
+    assert clf.predict(frame, ref, input="contact", floor=np.float32(0.01)).name in "abcd"
+    assert clf.noise_floor(two, np.stack([ref, ref])) > 0
+    assert tm.Classifier.load(out, batch_size=np.int64(4)).batch_size == 4
+
 def test_bfloat16_forward_close_to_float32(tiny_cfg):
     f32 = TacMAE.from_config(tiny_cfg.model, (32, 32, 3), 4)
     bf16 = TacMAE.from_config(
