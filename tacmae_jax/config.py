@@ -49,6 +49,12 @@ def augmentation_names(augment: Any, where: str = "augment") -> tuple[str, ...]:
         return AUGMENTATIONS
     if augment is False or augment is None:
         return ()
+    if isinstance(augment, str):  # one name, not its letters
+        augment = (augment,)
+    if not isinstance(augment, (list, tuple)):
+        raise TacMAEError(
+            f"{where}: {augment!r} is not a list of names such as ['flip','crop'] ([] for none)"
+        )
     names = tuple(augment)
     for name in names:
         if name not in AUGMENTATIONS:
@@ -818,6 +824,10 @@ def apply_overrides(cd: ml_collections.ConfigDict, overrides: list[str]) -> None
 
 def _apply(cd: ml_collections.ConfigDict, overrides: list[str]) -> None:
     for item in overrides:
+        if not isinstance(item, str):
+            raise TacMAEError(
+                f"override {item!r}: expected a 'key=value' string (or overrides as a dict)"
+            )
         key, eq, text = item.partition("=")
         key = key.strip()
         if not eq or not key:

@@ -118,6 +118,13 @@ def test_bad_override_is_one_line(configs_dir, override, needle):
     assert needle in str(e.value) and "\n" not in str(e.value)
 
 
+def test_an_override_not_a_string_is_one_line(configs_dir):
+    """Found by an API user trial: a (key, value) pair in the overrides list ended in an
+    AttributeError ('tuple' object has no attribute 'partition')."""
+    with pytest.raises(TacMAEError, match=r"override \('train.steps', 3\): expected a 'key=value'"):
+        config.load_config(configs_dir / "tiny.py", [("train.steps", 3)])
+
+
 @pytest.mark.parametrize(
     "body,needle",
     [

@@ -141,6 +141,34 @@ def test_loader_errors_and_early_stop(ds):
     assert threading.active_count() == before
 
 
+
+def test_loader_and_load_dataset_name_a_wrong_argument(ds, tiny_data_dir):
+    """Found by an API user trial: batch_size 0 said the subset had fewer images than 0, a
+    float or string batch size and a seed of None or -1 ended in NumPy errors, augment='flip'
+    was read as the names 'f', 'l', ... and a data set's dataset.json given for its folder
+    was 'no such data-set folder'."""
+    sub = ds.select(role="adequate")
+    cases = [
+        (lambda: data.TrainLoader(sub, 0), "batch_size: 0 images; it must be at least 1"),
+        (lambda: data.TrainLoader(sub, 8.0), "batch_size: expected a whole number, got 8.0"),
+        (lambda: data.TrainLoader(sub, "8"), "batch_size: expected a whole number, got '8'"),
+        (lambda: data.TrainLoader(sub, 8, seed=None), "seed: expected a whole number, got None"),
+        (lambda: data.TrainLoader(sub, 8, seed=-1), "seed: -1 is negative"),
+        (lambda: data.TrainLoader(sub, 8, augment=1), "augment: 1 is not a list of names"),
+        (lambda: data.load_dataset(tiny_data_dir / "dataset.json"),
+         "dataset.json: a file; give the data-set folder that holds dataset.json"),
+    ]  # fmt: skip
+    for call, needle in cases:
+        with pytest.raises(TacMAEError, match=needle) as e:
+            call()
+        assert "\n" not in str(e.value)
+    one = data.TrainLoader(sub, 8, seed=np.int64(1), augment="flip", prefetch=0)
+    assert one.augment == ("flip",)
+    named = data.TrainLoader(sub, 8, seed=1, augment=("flip",), prefetch=0)
+    np.testing.assert_array_equal(one.batch(2)["image"], named.batch(2)["image"])
+    with pytest.raises(TacMAEError, match="has 0 images, fewer than the batch size"):
+        data.TrainLoader(ds.select(placement="nowhere"), 0)  # an empty subset says so
+
 def test_grayscale_data_set(tmp_path, tiny_cfg):
     cfg = config_lib.replace(tiny_cfg, data={"channels": 1})
     rng = np.random.default_rng(0)

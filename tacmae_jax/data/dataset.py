@@ -280,6 +280,8 @@ class Dataset:
 def read_info(root: Path) -> dict:
     """`dataset.json` of a complete data set, or a `TacMAEError` saying what is wrong."""
     path = root / "dataset.json"
+    if root.is_file():
+        raise TacMAEError(f"{root}: a file; give the data-set folder that holds dataset.json")
     if not root.is_dir():
         raise TacMAEError(f"{root}: no such data-set folder")
     if not path.is_file():
@@ -506,7 +508,14 @@ class TrainLoader:
     ):
         if normalize not in NORMALIZE:
             raise TacMAEError(f"normalize: '{normalize}' is not one of {NORMALIZE}")
-        if batch_size < 1 or len(ds) < batch_size:
+        for name, value in (("batch_size", batch_size), ("seed", seed)):
+            if isinstance(value, bool) or not isinstance(value, (int, np.integer)):
+                raise TacMAEError(f"{name}: expected a whole number, got {value!r}")
+        if seed < 0:
+            raise TacMAEError(f"seed: {seed} is negative")
+        if batch_size < 1 and len(ds):
+            raise TacMAEError(f"batch_size: {batch_size} images; it must be at least 1")
+        if len(ds) < max(batch_size, 1):
             raise TacMAEError(
                 f"the data subset has {len(ds)} images, fewer than the batch size {batch_size}"
             )
