@@ -522,6 +522,14 @@ def test_a_labels_file_names_the_events_and_their_classes(tmp_path, capsys):
     plain.write_text("robot/slide.avi,silk\ntouches/t1.png,silk\n")
     got = [(ev.class_name, ev.name, ev.reference) for ev in ingest.scan(src, labels=plain)]
     assert got == [("silk", "robot/slide", "first frame"), ("silk", "touches/t1", "group")]
+    # names that differ only in case stay two classes, with one line saying so
+    rows[1] = rows[1].replace("denim", "Denim")
+    labels.write_text("\n".join(rows) + "\n")
+    capsys.readouterr()
+    assert _prepare(src, tmp_path / "ds_case", "--labels", str(labels)) == 0
+    assert data.load_dataset(tmp_path / "ds_case").class_names == ["cotton", "Denim", "denim"]
+    notes = [ln for ln in capsys.readouterr().err.splitlines() if "differ only in case" in ln]
+    assert len(notes) == 1 and "('Denim', 'denim')" in notes[0], notes
 
 
 @pytest.mark.parametrize(

@@ -80,9 +80,11 @@ class RawEvent:
     floor_group: str = ""  # events measured against one noise floor (loose frames of a folder)
 
 
-def natural_key(name: str) -> list:
-    """Sort key with digit runs compared as numbers: frame2 < frame10."""
-    return [int(t) if t.isdigit() else t.lower() for t in re.split(r"(\d+)", name)]
+def natural_key(name: str) -> tuple[list, str]:
+    """Sort key with digit runs compared as numbers: frame2 < frame10. Names it cannot tell
+    apart (`Denim` / `denim`, `take1` / `take01`) are ordered by the name itself, so that
+    the order never depends on the order they were found in (a set's, run to run)."""
+    return [int(t) if t.isdigit() else t.lower() for t in re.split(r"(\d+)", name)], name
 
 
 # --- reading files ------------------------------------------------------------------------
@@ -1083,6 +1085,19 @@ def no_frame_kept(fractions: list[float], cfg: Config) -> str:
     )
 
 
+def _note_case_twins(src: Path, classes: list[str]) -> None:
+    """One line on stderr for class names that differ only in case (`silk`, `Silk`: a typo in
+    a labels file, or folders made on two systems); they stay two classes, as named."""
+    twins: dict[str, list[str]] = defaultdict(list)
+    for c in classes:
+        twins[c.casefold()].append(c)
+    groups = [g for g in twins.values() if len(g) > 1]
+    if groups:
+        shown = "; ".join(", ".join(repr(c) for c in g) for g in groups)
+        print(f"tacmae: note: {src}: class names that differ only in case ({shown}) stay "
+              "separate classes; rename them if they are one", file=sys.stderr)
+
+
 def prepare(
     cfg: Config,
     src: str | Path,
@@ -1112,6 +1127,7 @@ def prepare(
     classes = sorted({ev.class_name for ev in events}, key=natural_key)
     if not events:
         raise TacMAEError(f"{src}: no usable events")
+    _note_case_twins(src, classes)
     label = {c: i for i, c in enumerate(classes)}
     ids = _event_ids(events, all(ev.placement for ev in events))
     extra = {"src": str(Path(src).resolve())}
