@@ -297,6 +297,31 @@ def test_public_functions_name_a_wrong_argument(model_and_params, tiny_cfg, tmp_
 
 
 
+
+def test_keep_and_key_are_checked(model_and_params):
+    """Found by an API user trial: a visible set `keep` of the wrong width ended in a JAX
+    broadcasting error, soft float weights gave features unlike any visible set's without a
+    word, and an int key to `reconstruct` a JAX PRNG TypeError."""
+    tm = tacmae_jax
+    model, params = model_and_params
+    x = np.random.default_rng(0).random((2, 32, 32, 3), np.float32)
+    keep = np.zeros((2, 16), bool)
+    keep[:, :4] = True
+    cases = [
+        (lambda: tm.encode_features(model, params["encoder"], x, keep[:, :8]),
+         r"encode_features: keep of shape \(2, 8\) \(bool\); expected bool \[B, 16\]"),
+        (lambda: tm.encode_features(model, params["encoder"], x, keep * 0.5),
+         r"keep of shape \(2, 16\) \(float64\)"),
+        (lambda: tm.predict_logits(model, params, x, keep[:, :8]), "predict_logits: keep of"),
+        (lambda: tm.reconstruct(model, params, x, 0, 0.5), "reconstruct: key: a jax.random key"),
+    ]  # fmt: skip
+    for call, needle in cases:
+        with pytest.raises(tm.TacMAEError, match=needle) as e:
+            call()
+        assert "\n" not in str(e.value)
+    assert tm.encode_features(model, params["encoder"], x, list(keep)).shape == (2, 32)
+    assert tm.predict_logits(model, params, x, jnp.asarray(keep)).shape == (2, 4)
+
 def test_classifier_names_a_wrong_argument(model_and_params, tmp_path):
     """Found by an API user trial: a reference of another size than a batch's frames ended in
     a NumPy broadcasting error, batch_size=0 in a `range()` error; uint8 images gave

@@ -427,6 +427,22 @@ def _model_images(images: Any, fn: str, batch: bool = False) -> Any:
     return images
 
 
+def _model_keep(keep: Any, model: TacMAE, fn: str) -> Any:
+    """A visible set `keep` as given (None stays None), or a one-line error: a bool flag per
+    patch on the last axis (other shapes ended in a JAX broadcasting error, soft float
+    weights in features unlike any visible set's)."""
+    if keep is None:
+        return None
+    if not hasattr(keep, "dtype"):
+        keep = np.asarray(keep)
+    if keep.dtype != bool or keep.ndim == 0 or keep.shape[-1] != model.num_patches:
+        raise TacMAEError(
+            f"{fn}: keep of shape {tuple(keep.shape)} ({keep.dtype}); expected bool [B, "
+            f"{model.num_patches}], one flag per patch (True: visible)"
+        )
+    return keep
+
+
 def check_parts(params: Any, fn: str, need: tuple[str, ...]) -> None:
     """One line for a parameter tree without the parts `fn` reads (`model.init`'s keys)."""
     missing = [p for p in need if not isinstance(params, Mapping) or p not in params]
@@ -445,7 +461,8 @@ def encode_features(
     [B, H, W, C] (float, in [0, 1]) -> [B, enc_dim]; takes `params["encoder"]`."""
     if isinstance(enc_params, Mapping) and "encoder" in enc_params:
         raise TacMAEError("encode_features takes the encoder's params, params['encoder']")
-    return _encode_features(model, enc_params, _model_images(images, "encode_features"), keep)
+    images = _model_images(images, "encode_features")
+    return _encode_features(model, enc_params, images, _model_keep(keep, model, "encode_features"))
 
 
 @functools.partial(jax.jit, static_argnums=0)
@@ -459,7 +476,8 @@ def predict_logits(
     """Jitted head logits on all patches (or the visible set `keep` [B, N]; zero-shot use):
     [B, H, W, C] (float, in [0, 1]) -> [B, classes]; takes the encoder's and head's params."""
     check_parts(params, "predict_logits", ("encoder", "head"))
-    return _predict_logits(model, params, _model_images(images, "predict_logits"), keep)
+    images = _model_images(images, "predict_logits")
+    return _predict_logits(model, params, images, _model_keep(keep, model, "predict_logits"))
 
 
 @functools.partial(jax.jit, static_argnums=0)
@@ -526,6 +544,10 @@ def reconstruct(
     `losses.unnormalize_pred` to map them back to pixels)."""
     check_parts(params, "reconstruct", ("encoder", "decoder"))
     images = _model_images(images, "reconstruct", batch=True)
+    if not hasattr(key, "dtype"):
+        raise TacMAEError(
+            f"reconstruct: key: a jax.random key (jax.random.key(0)), got {type(key).__name__}"
+        )
     return _reconstruct(model, params, images, key, mask_ratio)
 
 
