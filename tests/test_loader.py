@@ -146,7 +146,8 @@ def test_loader_and_load_dataset_name_a_wrong_argument(ds, tiny_data_dir):
     """Found by an API user trial: batch_size 0 said the subset had fewer images than 0, a
     float or string batch size and a seed of None or -1 ended in NumPy errors, augment='flip'
     was read as the names 'f', 'l', ... and a data set's dataset.json given for its folder
-    was 'no such data-set folder'."""
+    was 'no such data-set folder'; a negative step, an unknown column and a bad normalize of
+    an empty view (which returned zeros) came later."""
     sub = ds.select(role="adequate")
     cases = [
         (lambda: data.TrainLoader(sub, 0), "batch_size: 0 images; it must be at least 1"),
@@ -168,6 +169,12 @@ def test_loader_and_load_dataset_name_a_wrong_argument(ds, tiny_data_dir):
     np.testing.assert_array_equal(one.batch(2)["image"], named.batch(2)["image"])
     with pytest.raises(TacMAEError, match="has 0 images, fewer than the batch size"):
         data.TrainLoader(ds.select(placement="nowhere"), 0)  # an empty subset says so
+    with pytest.raises(TacMAEError, match="step: expected a whole number >= 0, got -1"):
+        one.batch(-1)  # a NumPy 'expected non-negative integer' before
+    with pytest.raises(TacMAEError, match="column: 'lable' is not one of path, reference"):
+        ds.column("lable")  # a KeyError before
+    with pytest.raises(TacMAEError, match="normalize: 'Diff' is not one of"):
+        ds.select(placement="nowhere").arrays("Diff")  # zeros before, where a full view fails
 
 def test_grayscale_data_set(tmp_path, tiny_cfg):
     cfg = config_lib.replace(tiny_cfg, data={"channels": 1})

@@ -180,6 +180,8 @@ class Dataset:
 
     def column(self, name: str) -> np.ndarray:
         """One manifest column for the rows of this view."""
+        if name not in self._rows:
+            raise TacMAEError(f"column: '{name}' is not one of {', '.join(self._rows)}")
         return self._rows[name][self._index]
 
     @property
@@ -265,6 +267,8 @@ class Dataset:
 
     def arrays(self, normalize: str = "raw") -> np.ndarray:
         """The whole view as float32 `[n, H, W, C]` in [0, 1] (for evaluation)."""
+        if normalize not in NORMALIZE:  # an empty view too: the same call fails on a full one
+            raise TacMAEError(f"normalize: '{normalize}' is not one of {NORMALIZE}")
         if len(self) == 0:
             return np.zeros((0,) + self.image_shape, np.float32)
         return normalize_images(self.images(), self.references(), normalize)
@@ -527,6 +531,8 @@ class TrainLoader:
 
     def indices(self, step: int) -> np.ndarray:
         """Row positions (into the view) of the batch at `step`."""
+        if isinstance(step, bool) or not isinstance(step, (int, np.integer)) or step < 0:
+            raise TacMAEError(f"step: expected a whole number >= 0, got {step!r}")
         epoch, k = divmod(step, self.steps_per_epoch)
         perm = np.random.default_rng([self.seed, epoch]).permutation(len(self._index))
         return perm[k * self.batch_size : (k + 1) * self.batch_size]
