@@ -91,7 +91,10 @@ def _redelivering(previous):
         exc = unraisable.exc_value
         if isinstance(exc, Preempted) and _State.installed:
             signum = signal.Signals[exc.signal_name]
-            threading.Timer(REDELIVER_S, os.kill, (os.getpid(), signum)).start()
+            main = threading.main_thread().ident  # to it: a signal sent to the process
+            # may land on another thread, and then a main thread blocked in a wait (a sleep,
+            # a queue) runs the handler only when the wait ends (seen: 5 s)
+            threading.Timer(REDELIVER_S, signal.pthread_kill, (main, signum)).start()
             return
         previous(unraisable)
 
