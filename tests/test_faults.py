@@ -73,6 +73,19 @@ def uninterrupted(fit_cfg, toy, tmp_path_factory):
     return loop.fit(fit_cfg, tmp_path_factory.mktemp("full") / "run", ArrayLoader(*toy, 16), **KW)
 
 
+def _disk_fills_after(monkeypatch, n: int) -> None:
+    """`Path.write_bytes` fails with ENOSPC after `n` writes, as a full disk does."""
+    real, calls = Path.write_bytes, {"n": 0}
+
+    def write_bytes(self, content):
+        calls["n"] += 1
+        if calls["n"] > n:
+            raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC), str(self))
+        return real(self, content)
+
+    monkeypatch.setattr(Path, "write_bytes", write_bytes)
+
+
 def _crashed_run(cfg, toy, workdir: Path, crash: int = 7) -> Path:
     with pytest.raises(RuntimeError, match="simulated crash"):
         loop.fit(cfg, workdir, CrashAt(*toy, 16, crash=crash), **KW)
@@ -749,7 +762,6 @@ def test_failed_file_write_keeps_previous(tmp_path, monkeypatch):
 
 
 def test_failed_dataset_write_keeps_previous(tiny_cfg, tiny_data_dir, tmp_path, monkeypatch):
-    import pathlib
     import shutil
 
     from tacmae_jax import data, sim
@@ -757,16 +769,7 @@ def test_failed_dataset_write_keeps_previous(tiny_cfg, tiny_data_dir, tmp_path, 
     out = tmp_path / "ds"
     shutil.copytree(tiny_data_dir, out)
     before = sorted(p.relative_to(out) for p in out.rglob("*"))
-    calls = {"n": 0}
-    real = pathlib.Path.write_bytes
-
-    def write_bytes(self, content):  # the disk fills after five images
-        calls["n"] += 1
-        if calls["n"] > 5:
-            raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC), str(self))
-        return real(self, content)
-
-    monkeypatch.setattr(pathlib.Path, "write_bytes", write_bytes)
+    _disk_fills_after(monkeypatch, 5)  # images
     full = r"\.png: could not be written \(No space left on device\)"
     with pytest.raises(TacMAEError, match=full):
         sim.synthesize(tiny_cfg, out, progress=False, overwrite=True)
@@ -1007,17 +1010,7 @@ def test_an_error_prints_below_the_progress_bar_it_cut_short(
     """The disk fills while `tacmae synth` shows its bar (found by a user trial: the one line
     was glued onto the bar's line, `synth:  54%|... 13/24 [...]tacmae synth: error: ...`, and
     the bar drawn again below it when it was collected, so a terminal's last line was the bar)."""
-    import pathlib
-
-    real, calls = pathlib.Path.write_bytes, {"n": 0}
-
-    def write_bytes(self, content):  # the disk fills after five images
-        calls["n"] += 1
-        if calls["n"] > 5:
-            raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC), str(self))
-        return real(self, content)
-
-    monkeypatch.setattr(pathlib.Path, "write_bytes", write_bytes)
+    _disk_fills_after(monkeypatch, 5)  # images
     argv = ["synth", "--config", str(configs_dir / "tiny.py"), "--out", str(tmp_path / "ds"),
             "--workers", "1"]
     assert cli.main(argv) == 2
