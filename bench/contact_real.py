@@ -276,12 +276,13 @@ def main(argv: list[str] | None = None) -> int:
                     help="also score the defaults on the presses stored as JPEG at these "
                          "qualities (e.g. 95,75,50)")
     args = ap.parse_args(argv)
+    bad_jpeg = f"--jpeg: '{args.jpeg}' is not a list of JPEG qualities 1-100 such as 95,75,50"
     try:
         qualities = [int(v) for v in args.jpeg.split(",") if v]
     except ValueError:
-        qualities = [0]
+        ap.error(bad_jpeg)
     if any(not 1 <= q <= 100 for q in qualities):
-        ap.error(f"--jpeg: '{args.jpeg}' is not a list of JPEG qualities 1-100 such as 95,75,50")
+        ap.error(bad_jpeg)
     try:
         sizes = [tuple(int(v) for v in s.split("x")) for s in args.sizes.split(",") if s]
     except ValueError:

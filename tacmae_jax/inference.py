@@ -191,6 +191,12 @@ def _read_json(path: Path) -> dict:
     return meta
 
 
+def _one_reference(references: np.ndarray, error: str) -> None:
+    """`error` where the frames' references `[n, H, W, C]` are not all one frame."""
+    if not all(np.array_equal(references[0], r) for r in references[1:]):
+        raise TacMAEError(error)
+
+
 def _checked_contact(contact, what: str, records: bool = True) -> ContactConfig | None:
     """Detector settings checked as a config's are (`validate_contact`): a `ContactConfig`,
     or (`records`) its dict as a data set or a model records it; None stays None. An error
@@ -432,8 +438,7 @@ class Classifier:
         frames = _frame_or_batch(frames, "frames", self.image_shape[-1])
         frames = frames[None] if frames.ndim == 3 else frames
         x, r = self._fields(frames, np.asarray(reference))
-        if not all(np.array_equal(r[0], ri) for ri in r[1:]):
-            raise TacMAEError("noise_floor: the frames share one reference; got several")
+        _one_reference(r, "noise_floor: the frames share one reference; got several")
         contact = _checked_contact(contact, "contact", records=False)
         return event_floor(list(x), r[0], self.contact if contact is None else contact)
 
@@ -471,8 +476,7 @@ class Classifier:
         if isinstance(floor, str):
             if floor != "press":
                 raise TacMAEError(f"floor: '{floor}' is not 'press', a number or None")
-            if not all(np.array_equal(fr[0], ri) for ri in fr[1:]):
-                raise TacMAEError("floor='press': the frames of a press share one reference")
+            _one_reference(fr, "floor='press': the frames of a press share one reference")
             events = ["press"] * len(fx)
         elif isinstance(floor, bool) or (floor is not None and np.ndim(floor) != 0):
             raise TacMAEError(f"floor: {floor!r} is not 'press', a number or None")

@@ -93,6 +93,16 @@ def png_bad_chunk(data: bytes) -> str | None:
     return None
 
 
+def png_problem(data: bytes) -> str | None:
+    """What is wrong with a PNG file's bytes before any decoder sees them (a cut or foreign
+    file, a flipped bit), or None."""
+    if not png_whole(data):
+        return "truncated or not a PNG file"
+    if (bad := png_bad_chunk(data)) is not None:
+        return f"damaged (its {bad!r} chunk fails its CRC check)"
+    return None
+
+
 def read_png(path: Path, shape: tuple[int, int, int]) -> np.ndarray:
     """A stored image as uint8 `[H, W, C]` (RGB or gray), checked against `shape`. A cut or
     foreign file is refused before OpenCV decodes it (it would log its own error too)."""
@@ -101,13 +111,11 @@ def read_png(path: Path, shape: tuple[int, int, int]) -> np.ndarray:
         data = path.read_bytes()
     except OSError as e:
         raise TacMAEError(f"{path}: cannot be read ({e.strerror})") from e
-    if not png_whole(data):
-        raise TacMAEError(f"{path}: truncated or not a PNG file")
+    if (problem := png_problem(data)) is not None:
+        raise TacMAEError(f"{path}: {problem}")
     kind, want = png_kind(data), "8-bit gray" if shape[2] == 1 else "8-bit RGB"
     if kind != want:  # OpenCV would convert it without a word
         raise TacMAEError(f"{path}: the PNG is {kind}, the data set's images are {want}")
-    if (bad := png_bad_chunk(data)) is not None:
-        raise TacMAEError(f"{path}: damaged (its {bad!r} chunk fails its CRC check)")
     img = cv2.imdecode(np.frombuffer(data, np.uint8), flag)
     if img is None:
         raise TacMAEError(f"{path}: cannot be read as an image")
@@ -517,12 +525,12 @@ class TrainLoader:
                 raise TacMAEError(f"{name}: expected a whole number, got {value!r}")
         if seed < 0:
             raise TacMAEError(f"seed: {seed} is negative")
-        if batch_size < 1 and len(ds):
-            raise TacMAEError(f"batch_size: {batch_size} images; it must be at least 1")
-        if len(ds) < max(batch_size, 1):
+        if len(ds) == 0 or len(ds) < batch_size:  # an empty subset says so, whatever the size
             raise TacMAEError(
                 f"the data subset has {len(ds)} images, fewer than the batch size {batch_size}"
             )
+        if batch_size < 1:
+            raise TacMAEError(f"batch_size: {batch_size} images; it must be at least 1")
         self.batch_size, self.seed, self.normalize = batch_size, seed, normalize
         self.augment, self.prefetch = augmentation_names(augment), prefetch
         self._frames, self._refs, self._index, self._ref_index = ds._source()

@@ -46,7 +46,7 @@ from tqdm import tqdm
 from tacmae_jax.config import Config
 from tacmae_jax.data.contact import event_contact, evidence_maps, noise_floor, prepare_reference
 from tacmae_jax.data.dataset import FORMAT as DATASET_FORMAT
-from tacmae_jax.data.dataset import png_bad_chunk, png_whole
+from tacmae_jax.data.dataset import png_problem
 from tacmae_jax.data.writer import DatasetWriter, field_window
 from tacmae_jax.errors import TacMAEError
 
@@ -145,10 +145,8 @@ def read_image(path: Path) -> np.ndarray:
     ext = path.suffix.lower()
     if ext in (".jpg", ".jpeg") and not jpeg_whole(data):
         raise TacMAEError(f"{path}: truncated or not a JPEG file")
-    if ext == ".png" and not png_whole(data):
-        raise TacMAEError(f"{path}: truncated or not a PNG file")
-    if ext == ".png" and (bad := png_bad_chunk(data)) is not None:
-        raise TacMAEError(f"{path}: damaged (its {bad!r} chunk fails its CRC check)")
+    if ext == ".png" and (problem := png_problem(data)) is not None:
+        raise TacMAEError(f"{path}: {problem}")
     pages = decoded(data, cv2.IMREAD_COLOR | cv2.IMREAD_ANYDEPTH, ext in (".tif", ".tiff"))
     if len(pages) > 1:  # read as its first page, the press's other frames were dropped
         raise TacMAEError(

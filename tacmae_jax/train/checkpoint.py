@@ -113,7 +113,8 @@ def closed_loop_reports(previous):
         exc = unraisable.exc_value
         if isinstance(exc, RuntimeError) and str(exc) == "Event loop is closed":
             return
-        if isinstance(exc.__cause__, GeneratorExit) and _through_checkpoint_io(exc):
+        closed = isinstance(getattr(exc, "__cause__", None), GeneratorExit)  # exc may be None
+        if closed and _through_checkpoint_io(exc):
             return
         previous(unraisable)
 
