@@ -677,6 +677,36 @@ def test_a_stop_raised_where_python_swallows_it_comes_again():
     assert sys.unraisablehook is previous  # the hook is the caller's again
 
 
+def test_a_stop_that_lands_inside_the_hook_is_sent_again():
+    # Python drops what `sys.unraisablehook` raises ("Exception ignored in sys.unraisablehook").
+    # A stop that lands while the hook runs (seen: it waited on a thread it had started) is
+    # sent again rather than raised there; here it lands in the report's next hook.
+    import types
+
+    landed = []
+
+    def next_hook(unraisable):
+        os.kill(os.getpid(), signal.SIGTERM)  # handled at once, inside the hook
+        landed.append(True)
+
+    t0 = time.perf_counter()
+    with preemption.handle_signals():
+        hook = preemption._redelivering(next_hook)
+        hook(types.SimpleNamespace(exc_value=ValueError("another report")))  # returns
+        assert landed
+        with pytest.raises(Preempted, match="SIGTERM"):
+            time.sleep(5)  # where the stop sent again lands
+    assert time.perf_counter() - t0 < 2.0
+
+
+def test_a_stop_sent_again_belongs_to_its_block():
+    # A stop still to be sent again when its block ends is dropped, not raised in the next.
+    with preemption.handle_signals():
+        preemption._RESEND.put((signal.SIGTERM, preemption._State.blocks))
+    with preemption.handle_signals():
+        time.sleep(0.3)  # nothing comes
+
+
 # --- failed writes -------------------------------------------------------------------------
 
 

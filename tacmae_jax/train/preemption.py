@@ -26,10 +26,13 @@ loop stops after its own current step.
 from __future__ import annotations
 
 import contextlib
+import functools
 import os
+import queue
 import signal
 import sys
 import threading
+import time
 from collections.abc import Iterator
 from pathlib import Path
 
@@ -42,6 +45,7 @@ _SIGNALS = (signal.SIGTERM, signal.SIGINT)
 
 class _State:
     installed = 0  # nesting depth of handle_signals()
+    blocks = 0  # outermost handle_signals() blocks entered so far (a stop belongs to one)
     loops = 0  # nesting depth of steps()
     shielded = 0  # nesting depth of shielded()
     signum: int | None = None
@@ -65,6 +69,9 @@ def _handler(signum: int, frame) -> None:
             if _State.loops == 0:
                 _State.held = signum
             return
+        if _inside_hook(frame):  # what the hook raises Python drops ("Exception ignored in
+            _RESEND.put((signum, _State.blocks))  # sys.unraisablehook"): sent again instead
+            return
         _raise_at_once(signum)
     if not again:
         _State.signum = signum
@@ -77,27 +84,59 @@ def _raise_at_once(signum: int) -> None:
 
 REDELIVER_S = 0.02  # a stop Python swallowed is sent again after this
 
+# Stops to send again, read by one daemon thread. `SimpleQueue.put` runs no Python code and
+# takes no lock a signal handler could already hold: it is safe to call from the hook and the
+# handler, wherever they interrupted the main thread (starting a thread there is not).
+_RESEND: queue.SimpleQueue = queue.SimpleQueue()
+_resender: threading.Thread | None = None
 
-def _redelivering(previous):
+
+def _resend_loop() -> None:
+    main = threading.main_thread().ident
+    while True:
+        signum, block = _RESEND.get()
+        time.sleep(REDELIVER_S)  # the main thread is back in ordinary code by then, or it
+        if _State.installed and _State.blocks == block:  # is swallowed again, comes back here
+            # to the main thread: a signal sent to the process may land on another thread,
+            # and a main thread blocked in a wait then ran the handler only when it ended
+            signal.pthread_kill(main, signum)
+
+
+def _start_resender() -> None:
+    global _resender
+    if _resender is None or not _resender.is_alive():  # (not alive in a forked child)
+        _resender = threading.Thread(target=_resend_loop, name="tacmae-resend", daemon=True)
+        _resender.start()
+
+
+def _hook(previous, unraisable) -> None:
     """`sys.unraisablehook` that sends a swallowed stop again. The handler raises `Preempted`
     wherever the main thread is, and where that is a garbage-collector callback (JAX has one
     that runs at every collection) or a `__del__`, Python prints the exception as "ignored"
     and goes on: the run then finished as if no signal had come (`tacmae pretrain` stopped
     3.5 s and 7.5 s in: exit 0, a traceback, the stop lost). The same signal is sent again a
-    moment later, when the main thread is back in ordinary code, where it raises. Every other
-    report goes to `previous`."""
+    moment later, when the main thread is back in ordinary code, where it raises (by the
+    thread that reads `_RESEND`: a timer thread started here fired, behind busy threads,
+    before `Thread.start` had returned, and what the handler raised here was dropped too).
+    Every other report goes to `previous`."""
+    exc = unraisable.exc_value
+    if isinstance(exc, Preempted) and _State.installed:
+        _RESEND.put((signal.Signals[exc.signal_name], _State.blocks))
+        return
+    previous(unraisable)
 
-    def hook(unraisable) -> None:
-        exc = unraisable.exc_value
-        if isinstance(exc, Preempted) and _State.installed:
-            signum = signal.Signals[exc.signal_name]
-            main = threading.main_thread().ident  # to it: a signal sent to the process
-            # may land on another thread, and then a main thread blocked in a wait (a sleep,
-            # a queue) runs the handler only when the wait ends (seen: 5 s)
-            threading.Timer(REDELIVER_S, signal.pthread_kill, (main, signum)).start()
-            return
-        previous(unraisable)
 
+def _inside_hook(frame) -> bool:
+    """Whether `frame` runs inside `_hook` (a signal that lands there, or in what it calls)."""
+    while frame is not None:
+        if frame.f_code is _hook.__code__:
+            return True
+        frame = frame.f_back
+    return False
+
+
+def _redelivering(previous):
+    hook = functools.partial(_hook, previous)
     hook.redelivering = True
     return hook
 
@@ -118,10 +157,12 @@ def handle_signals() -> Iterator[None]:
     previous, hook = {}, None
     if _State.installed == 0:
         _State.signum = None
+        _State.blocks += 1  # a stop still to be sent again from a block before is dropped
         for s in _SIGNALS:
             if s == signal.SIGTERM and _multi_process():
                 continue  # JAX's preemption service handles it (see `requested`)
             previous[s] = signal.signal(s, _handler)
+        _start_resender()
         if not getattr(sys.unraisablehook, "redelivering", False):
             hook = sys.unraisablehook
             sys.unraisablehook = ours = _redelivering(hook)
