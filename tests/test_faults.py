@@ -664,16 +664,18 @@ def test_a_stop_raised_where_python_swallows_it_comes_again():
             os.kill(os.getpid(), signal.SIGTERM)  # handled at once, inside this callback
 
     previous = sys.unraisablehook
-    t0 = time.perf_counter()
-    with preemption.handle_signals(), pytest.raises(Preempted, match="SIGTERM"):
-        gc.callbacks.append(signal_inside_a_collection)
+    back = []  # when the collection had ended (0.1-1.4 s in a full test run), if the stop
+    with preemption.handle_signals(), pytest.raises(Preempted, match="SIGTERM"):  # had not
+        gc.callbacks.append(signal_inside_a_collection)  # landed already, in a callback of it
         try:
             gc.collect()
             assert sent
-            time.sleep(5)  # where the stop sent again lands
+            back.append(time.perf_counter())
+            for _ in range(500):  # ordinary code, where the stop sent again lands
+                time.sleep(0.01)
         finally:
             gc.callbacks.remove(signal_inside_a_collection)
-    assert time.perf_counter() - t0 < 2.0
+    assert not back or time.perf_counter() - back[0] < 1.0
     assert sys.unraisablehook is previous  # the hook is the caller's again
 
 

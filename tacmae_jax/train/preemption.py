@@ -46,6 +46,7 @@ _SIGNALS = (signal.SIGTERM, signal.SIGINT)
 class _State:
     installed = 0  # nesting depth of handle_signals()
     blocks = 0  # outermost handle_signals() blocks entered so far (a stop belongs to one)
+    handled = 0  # calls of the handler so far (a stop sent again has reached it when this moves)
     loops = 0  # nesting depth of steps()
     shielded = 0  # nesting depth of shielded()
     signum: int | None = None
@@ -63,6 +64,7 @@ _AT_ONCE = "stopped by {} (what was finished is saved; run the same command to c
 
 
 def _handler(signum: int, frame) -> None:
+    _State.handled += 1
     again = _State.signum is not None
     if _State.loops == 0 or (again and signum == signal.SIGINT):
         if _State.shielded:  # in a loop the save under way is followed by the stop anyway
@@ -83,6 +85,7 @@ def _raise_at_once(signum: int) -> None:
 
 
 REDELIVER_S = 0.02  # a stop Python swallowed is sent again after this
+RESEND_WAIT_S = 0.1  # and again while the handler has not run this long after a send
 
 # Stops to send again, read by one daemon thread. `SimpleQueue.put` runs no Python code and
 # takes no lock a signal handler could already hold: it is safe to call from the hook and the
@@ -96,10 +99,19 @@ def _resend_loop() -> None:
     while True:
         signum, block = _RESEND.get()
         time.sleep(REDELIVER_S)  # the main thread is back in ordinary code by then, or it
-        if _State.installed and _State.blocks == block:  # is swallowed again, comes back here
+        # is swallowed again and comes back here. Sent until the handler has run: in a full
+        # test run one send set the signal's flag but woke no wait, and the handler ran only
+        # when the main thread's 5 s sleep had ended (1 run in 3 to 10)
+        while _State.installed and _State.blocks == block:
+            handled = _State.handled
             # to the main thread: a signal sent to the process may land on another thread,
             # and a main thread blocked in a wait then ran the handler only when it ended
             signal.pthread_kill(main, signum)
+            t0 = time.monotonic()
+            while _State.handled == handled and time.monotonic() - t0 < RESEND_WAIT_S:
+                time.sleep(0.005)
+            if _State.handled != handled:
+                break
 
 
 def _start_resender() -> None:
