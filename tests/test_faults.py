@@ -132,7 +132,7 @@ def test_a_checkpoint_without_its_manifest_is_restored_with_a_note(fit_cfg, toy,
     assert f"{ckpts / '6'} has no {fs.MANIFEST_FILE}" in err and "unchecked" in err, err
 
 
-def test_checkpoints_of_another_model_config_say_so(fit_cfg, toy, tmp_path, monkeypatch):
+def test_checkpoints_of_another_model_config_say_so(fit_cfg, toy, tmp_path, monkeypatch, recwarn):
     """Checkpoints copied in from a run of another model (orbax: 'Requested shape ... is not
     compatible ... set `strict=False`') are named as such, not as damaged files."""
     wide = config.replace(fit_cfg, model={"enc_dim": 64})
@@ -156,6 +156,23 @@ def test_checkpoints_of_another_model_config_say_so(fit_cfg, toy, tmp_path, monk
     loop.fit(wide, tmp_path / "wide", ArrayLoader(*toy, 16), **KW)
     gc.collect()
     assert not reports, [str(r.exc_value)[:200] for r in reports]
+    # nor those it never started ("RuntimeWarning: coroutine '_read_...' was never awaited")
+    assert not [w for w in recwarn if "never awaited" in str(w.message)], recwarn.list
+
+
+def test_read_coroutines_a_failed_restore_never_started_are_not_warned_of(recwarn):
+    # Which of them are dropped unstarted depends on timing (one in a full test run, under
+    # the test above); here one is made and dropped as such
+    import inspect
+
+    from orbax.checkpoint._src.serialization import serialization
+
+    checkpoint.quiet_orbax_background()
+    read = serialization._read_array_index_and_device_put
+    coroutine = read(**dict.fromkeys(inspect.signature(read).parameters))
+    del coroutine
+    gc.collect()
+    assert not [w for w in recwarn if "never awaited" in str(w.message)], recwarn.list
 
 
 def test_a_step_folder_without_orbax_metadata_is_one_line(fit_cfg, toy, tmp_path, capsys, caplog):

@@ -25,6 +25,7 @@ import re
 import shutil
 import sys
 import time
+import warnings
 from pathlib import Path
 from typing import Any
 
@@ -123,15 +124,22 @@ def closed_loop_reports(previous):
 
 
 _ORBAX_WRITE_ERRORS = OrbaxWriteErrors()
+# orbax's per-shard read coroutines (orbax/checkpoint/_src/serialization/serialization.py)
+_UNSTARTED_READS = (
+    r"coroutine '_read_(shard|array_index_and_device_put|and_create_array)' was never awaited"
+)
 
 
 def quiet_orbax_background() -> None:
-    """Install both filters, once per process, before orbax first reads or writes for this
+    """Install the filters, once per process, before orbax first reads or writes for this
     library (`manager`, `_checkpointer`), so that the CLI and library callers alike see a
     failed read or write as one error, not as hundreds of background tracebacks. Idempotent:
     `addFilter` skips a filter it holds, and the hook is marked."""
     for name in ("absl", "asyncio"):
         logging.getLogger(name).addFilter(_ORBAX_WRITE_ERRORS)
+    # and the read coroutines a failed restore never started: Python warns of each when it is
+    # dropped, in a notebook below the one-line error (a filter added again moves to the front)
+    warnings.filterwarnings("ignore", _UNSTARTED_READS, RuntimeWarning)
     if not getattr(sys.unraisablehook, "tacmae", False):
         sys.unraisablehook = closed_loop_reports(sys.unraisablehook)
 
