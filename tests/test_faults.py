@@ -721,9 +721,24 @@ def test_a_stop_that_lands_inside_the_hook_is_sent_again():
 def test_a_stop_sent_again_belongs_to_its_block():
     # A stop still to be sent again when its block ends is dropped, not raised in the next.
     with preemption.handle_signals():
-        preemption._RESEND.put((signal.SIGTERM, preemption._State.blocks))
+        state = preemption._State
+        preemption._RESEND.put((signal.SIGTERM, state.blocks, state.handled))
     with preemption.handle_signals():
         time.sleep(0.3)  # nothing comes
+
+
+def test_a_stop_queued_twice_raises_once():
+    # The handler inside the hook queues the stop, and the hook queues the same stop: it is
+    # raised once, not a second time in the code that handles the first.
+    with preemption.handle_signals():
+        state = preemption._State
+        for _ in range(2):
+            preemption._RESEND.put((signal.SIGTERM, state.blocks, state.handled))
+        with pytest.raises(Preempted, match="SIGTERM"):
+            for _ in range(200):
+                time.sleep(0.01)
+        for _ in range(50):  # nothing more comes
+            time.sleep(0.01)
 
 
 # --- failed writes -------------------------------------------------------------------------

@@ -46,7 +46,7 @@ _SIGNALS = (signal.SIGTERM, signal.SIGINT)
 class _State:
     installed = 0  # nesting depth of handle_signals()
     blocks = 0  # outermost handle_signals() blocks entered so far (a stop belongs to one)
-    handled = 0  # calls of the handler so far (a stop sent again has reached it when this moves)
+    handled = 0  # calls of the handler so far (a stop to send again is sent while this stays)
     loops = 0  # nesting depth of steps()
     shielded = 0  # nesting depth of shielded()
     signum: int | None = None
@@ -72,8 +72,8 @@ def _handler(signum: int, frame) -> None:
                 _State.held = signum
             return
         if _inside_hook(frame):  # what the hook raises Python drops ("Exception ignored in
-            _RESEND.put((signum, _State.blocks))  # sys.unraisablehook"): sent again instead
-            return
+            _RESEND.put((signum, _State.blocks, _State.handled))  # sys.unraisablehook"):
+            return  # it is sent again instead
         _raise_at_once(signum)
     if not again:
         _State.signum = signum
@@ -97,21 +97,19 @@ _resender: threading.Thread | None = None
 def _resend_loop() -> None:
     main = threading.main_thread().ident
     while True:
-        signum, block = _RESEND.get()
+        signum, block, handled = _RESEND.get()
         time.sleep(REDELIVER_S)  # the main thread is back in ordinary code by then, or it
-        # is swallowed again and comes back here. Sent until the handler has run: in a full
-        # test run one send set the signal's flag but woke no wait, and the handler ran only
-        # when the main thread's 5 s sleep had ended (1 run in 3 to 10)
-        while _State.installed and _State.blocks == block:
-            handled = _State.handled
+        # is swallowed again and comes back here. Sent until the handler has run, and not
+        # when it has run since the stop was queued (one stop queued twice, by the handler
+        # inside the hook and by the hook, raises once): in about 1 full test run in 10 one
+        # send did not wake the main thread's 5 s sleep (why was not found)
+        while _State.installed and _State.blocks == block and _State.handled == handled:
             # to the main thread: a signal sent to the process may land on another thread,
             # and a main thread blocked in a wait then ran the handler only when it ended
             signal.pthread_kill(main, signum)
             t0 = time.monotonic()
             while _State.handled == handled and time.monotonic() - t0 < RESEND_WAIT_S:
                 time.sleep(0.005)
-            if _State.handled != handled:
-                break
 
 
 def _start_resender() -> None:
@@ -133,7 +131,7 @@ def _hook(previous, unraisable) -> None:
     Every other report goes to `previous`."""
     exc = unraisable.exc_value
     if isinstance(exc, Preempted) and _State.installed:
-        _RESEND.put((signal.Signals[exc.signal_name], _State.blocks))
+        _RESEND.put((signal.Signals[exc.signal_name], _State.blocks, _State.handled))
         return
     previous(unraisable)
 
