@@ -168,7 +168,7 @@ def test_mask_labels_read_like_circles(folder, tmp_path):
 
 
 @pytest.mark.parametrize(
-    "kind", ["aliases", "no_header", "json_list", "paths_and_stems", "json_map"]
+    "kind", ["aliases", "no_header", "json_list", "paths_and_stems", "json_map", "json_bom"]
 )
 def test_circle_labels_in_the_forms_tools_write(folder, tmp_path, kind):
     """The same circles as a labelling tool may write them read as the same masks."""
@@ -201,9 +201,10 @@ def test_circle_labels_in_the_forms_tools_write(folder, tmp_path, kind):
             f"{n},{r['x']},{r['y']},{r['r']}" for n, r in zip(names, rows, strict=True)
         ]
         (src / "circles.csv").write_text("\n".join(lines) + "\n")
-    else:
+    else:  # json_bom: as Windows editors save UTF-8, a BOM first (the CSV reader takes it)
         doc = {r["file"]: [float(r["x"]), float(r["y"]), float(r["r"])] for r in rows}
-        (src / "circles.json").write_text(json.dumps(doc))
+        bom = "\ufeff" if kind == "json_bom" else ""
+        (src / "circles.json").write_text(bom + json.dumps(doc), encoding="utf-8")
     _, _, again = calibrate.read_folder(src)
     assert len(again) == len(masks)
     assert all(np.array_equal(a, b) for a, b in zip(again, masks, strict=True))
@@ -220,6 +221,15 @@ def test_circle_labels_in_the_forms_tools_write(folder, tmp_path, kind):
         ("file,x,y,r\npress_0.png,50,40,inf\n", "line 2: r = inf is not a finite number"),
         ("file,x,y,r\npress_0.png,50,40,9\npress_0.png,60,40,9\n", "line 3: a second circle"),
         ("file,x,y,r\npress_0.png,0.4,0.5,0.06\n", "under 2 px"),  # normalised units
+        # no header and a value too many: which four are the circle is a guess
+        ("press_0.png,50,40,9,77\n", "line 1: expected file, x, y, r"),
+        # one frame by its name and by its stem or a path ending in it (was: "labels name
+        # frames that do not exist", of a frame that exists)
+        (
+            "file,x,y,r\npress_0.png,50,40,9\npress_0,50,40,9\n",
+            r"circles.csv: a second circle for press_0.png \(as press_0.png and press_0\)",
+        ),
+        ("file,x,y,r\nCAL/press_0.png,50,40,9\npress_0.png,50,40,9\n", "a second circle for"),
     ],
 )
 def test_bad_circle_labels_name_the_line(folder, tmp_path, text, word):
@@ -293,6 +303,10 @@ def test_circles_json_naming_a_frame_twice_or_beside_a_csv_is_an_error(folder, t
     (src / "circles.json").write_text('{"press_0.png": [50, 40, 9], "press_0.png": [5, 4, 9]}')
     with pytest.raises(calibrate.TacMAEError, match="names press_0.png twice"):
         calibrate.read_folder(src)
+    twice = [{"file": "press_0.png", "x": 50, "y": 40, "r": 9}] * 2
+    (src / "circles.json").write_text(json.dumps(twice))  # said as it is, not wrapped in
+    with pytest.raises(calibrate.TacMAEError, match=r"circles.json: names press_0.png twice$"):
+        calibrate.read_folder(src)  # "needs {file: [x, y, r]} ... (TacMAEError: ...)"
 
 
 @pytest.mark.parametrize(

@@ -137,7 +137,7 @@ def _csv_circles(path: Path) -> dict[str, tuple[float, float, float]]:
     rows = read_csv(path, "circles")
     try:
         float(rows[0][1][1])
-        cols, body = (0, 1, 2, 3), rows  # no header: file, x, y, r
+        cols, body, width = (0, 1, 2, 3), rows, 4  # no header: file, x, y, r
     except (IndexError, ValueError):
         found = header_columns(rows[0][1], _CSV_COLUMNS)
         if None in found.values():
@@ -146,9 +146,12 @@ def _csv_circles(path: Path) -> dict[str, tuple[float, float, float]]:
                 f"{path}: needs columns file, x, y, r (no column for {', '.join(missing)})"
             ) from None
         cols, body = tuple(found[k] for k in ("file", "x", "y", "r")), rows[1:]
+        width = len(rows[0][1])
     out, lines = {}, {}
     for n, row in body:
         try:
+            if len(row) > width:  # a value too many: which four are the circle is a guess
+                raise ValueError
             f, x, y, r = (row[i].strip() for i in cols)
             xyr = (float(x), float(y), float(r))
         except (IndexError, ValueError):
@@ -178,7 +181,7 @@ def _json_circles(path: Path) -> dict[str, tuple[float, float, float]]:
         return dict(items)
 
     try:
-        data = json.loads(path.read_text(), object_pairs_hook=pairs)
+        data = json.loads(path.read_text(encoding="utf-8-sig"), object_pairs_hook=pairs)
         if isinstance(data, list):
             items = [
                 (str(d["file"]), (float(d["x"]), float(d["y"]), float(d.get("r", d.get("radius")))))
@@ -187,6 +190,8 @@ def _json_circles(path: Path) -> dict[str, tuple[float, float, float]]:
             out = pairs(items)
         else:
             out = {k: tuple(float(v) for v in xyr) for k, (*xyr,) in data.items()}
+    except TacMAEError:  # a file named twice: said as it is
+        raise
     except (ValueError, TypeError, AttributeError, KeyError, UnicodeDecodeError) as e:
         raise TacMAEError(
             f"{path}: needs {{file: [x, y, r]}} or [{{file, x, y, r}}] ({type(e).__name__}: {e})"
@@ -213,14 +218,14 @@ def _circles(src: Path) -> dict[str, tuple[float, float, float]] | None:
     return circles
 
 
-def _label_for(name: str, circles: dict) -> str | None:
+def _label_for(name: str, circles: dict, where: Path) -> str | None:
     """The key of `circles` that names frame `name`: the name itself, its stem, or a path
-    whose last part is the name."""
-    if name in circles:
-        return name
+    whose last part is the name; two of them (`press_0.png` and `press_0`) are an error."""
     stem = Path(name).stem
     hits = [k for k in circles if Path(k).name == name or k == stem]
-    return hits[0] if len(hits) == 1 else None
+    if len(hits) > 1:
+        raise TacMAEError(f"{where}: a second circle for {name} (as {hits[0]} and {hits[1]})")
+    return hits[0] if hits else None
 
 
 def _disk_mask(hw: tuple[int, int], xyr: tuple[float, float, float], where: str) -> np.ndarray:
@@ -275,6 +280,7 @@ def read_folder(src: str | Path) -> tuple[list[np.ndarray], np.ndarray, list[np.
         raise TacMAEError(f"{src}: no reference.png (a no-contact frame of the sensor)")
     ref = read_image(ref_path)
     circles = _circles(src)
+    labels = src / ("circles.csv" if (src / "circles.csv").exists() else "circles.json")
     frames, masks = [], []
     used = set()
 
@@ -290,7 +296,7 @@ def read_folder(src: str | Path) -> tuple[list[np.ndarray], np.ndarray, list[np.
 
     for p in _frames(src):
         mask_file = p.with_name(f"{p.stem}_mask.png")
-        key = _label_for(p.name, circles) if circles is not None else None
+        key = _label_for(p.name, circles, labels) if circles is not None else None
         if key is not None:
             img = read_frame(p)
             masks.append(_disk_mask(img.shape[:2], circles[key], f"{src}/{p.name}"))
