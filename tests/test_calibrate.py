@@ -347,6 +347,35 @@ def test_mask_labels_in_the_forms_tools_write(folder, tmp_path, form):
         calibrate.read_folder(src)
 
 
+@pytest.mark.parametrize("case", ["cut", "size", "everywhere"])
+def test_a_bad_mask_label_is_a_one_line_error(tmp_path, capfd, case):
+    """A mask cut short (OpenCV logged its own "[ERROR] ..." line beside the error), one of
+    another size (said with both sizes), or one marking every pixel (taken: a label of the
+    whole frame, as an empty one is refused): exit 2, one line naming the mask, no file."""
+    import cv2
+
+    r = synth.Renderer(SynthConfig(calibration="gelsight", render_hw=(120, 160), render_batch=6))
+    src = indenters.write_calibration_folder(tmp_path / "m", r, n=2, seed=3, masks=True)
+    mask = src / "press_0_mask.png"
+    if case == "cut":
+        mask.write_bytes(mask.read_bytes()[:20])
+        word = "press_0_mask.png: truncated or not a PNG file"
+    elif case == "size":
+        big = np.zeros((240, 320), np.uint8)
+        big[100:140, 100:140] = 255
+        cv2.imwrite(str(mask), big)
+        word = "press_0_mask.png: 320x240, its frame press_0.png 160x120"
+    else:
+        cv2.imwrite(str(mask), np.full((120, 160), 255, np.uint8))
+        word = "press_0_mask.png: marks every pixel as contact"
+    capfd.readouterr()
+    out = tmp_path / "c.json"
+    assert main(["calibrate-contact", "--src", str(src), "--out", str(out), "--folds", "0"]) == 2
+    err = capfd.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and word in err, err
+    assert not out.exists()
+
+
 def test_a_fit_that_finds_no_labelled_contact_writes_nothing(folder, tmp_path, capsys):
     """Labels that mark where no frame shows a contact (here: every circle moved to a corner)
     leave the best IoU near 0: exit 2, no calibration written."""

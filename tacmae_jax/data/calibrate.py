@@ -53,8 +53,10 @@ from tacmae_jax.data.contact import (
     slope_balance,
     smooth_contact,
 )
+from tacmae_jax.data.dataset import png_problem
 from tacmae_jax.data.ingest import (
     IMAGE_EXT,
+    decoded,
     find_reference,
     header_columns,
     is_recording,
@@ -250,11 +252,23 @@ def _disk_mask(hw: tuple[int, int], xyr: tuple[float, float, float], where: str)
 def _read_mask(path: Path, hw: tuple[int, int], frame: str) -> np.ndarray:
     """A label mask: contact where it is above half its largest value, so 0/1, 0/255 and
     0/65535 masks, grey or coloured, mean the same; where the colour is the same everywhere,
-    the painted (opaque) part of an RGBA mask. An empty mask is an error: a calibration
-    press shows a contact."""
-    m = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
-    if m is None or m.shape[:2] != hw:
-        raise TacMAEError(f"{path}: unreadable or not the size of {frame}")
+    the painted (opaque) part of an RGBA mask. An empty mask, or one marking every pixel, is
+    an error: a calibration press shows a contact, and the gel around it. A cut or damaged PNG
+    is refused before OpenCV decodes it (it would log its own error too)."""
+    try:
+        data = path.read_bytes()
+    except OSError as e:
+        raise TacMAEError(f"{path}: cannot be read ({fs.reason(e)})") from e
+    if (problem := png_problem(data)) is not None:
+        raise TacMAEError(f"{path}: {problem}")
+    m = (decoded(data, cv2.IMREAD_UNCHANGED) or [None])[0]
+    if m is None:
+        raise TacMAEError(f"{path}: cannot be decoded as an image")
+    if m.shape[:2] != hw:
+        (h, w), (fh, fw) = m.shape[:2], hw
+        raise TacMAEError(
+            f"{path}: {w}x{h}, its frame {frame} {fw}x{fh}: a mask is its frame's size"
+        )
     if m.ndim == 3:
         colour = m[..., :3].max(axis=2)
         alpha = m[..., 3] if m.shape[2] == 4 else None
@@ -265,6 +279,11 @@ def _read_mask(path: Path, hw: tuple[int, int], frame: str) -> np.ndarray:
         raise TacMAEError(
             f"{path}: marks no contact (every pixel 0): a calibration press's label shows its "
             "contact (leave no-contact frames out)"
+        )
+    if m.min() > top / 2:
+        raise TacMAEError(
+            f"{path}: marks every pixel as contact: a calibration press's label marks its "
+            "contact alone"
         )
     return m > top / 2
 
