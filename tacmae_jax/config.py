@@ -515,6 +515,13 @@ def validate_contact(c: ContactConfig) -> None:
             "data.contact.slope_balance: empty (none) or a 3x3 matrix as 9 finite numbers "
             f"(row-major, as tacmae calibrate-contact writes it); got {len(b)} values"
         )
+    if b:  # a singular matrix erases a direction of the colour change: no slope shades it
+        (a, b1, c1), (d, e, f), (g, h, i) = b[:3], b[3:6], b[6:]
+        if abs(a * (e * i - f * h) - b1 * (d * i - f * g) + c1 * (d * h - e * g)) < 1e-6:
+            raise TacMAEError(
+                "data.contact.slope_balance: a singular matrix (it erases a direction of the "
+                f"colour change); got {b}"
+            )
 
 
 def _validate_data(d: DataConfig) -> None:

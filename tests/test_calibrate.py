@@ -434,6 +434,9 @@ def test_calibration_narrows_the_work_width_for_frames_cropped_to_part_of_the_ge
         ({"contact": {"work_width": -5}}, "data.contact.work_width must be a finite number >="),
         ({"contact": {"floor_quantile": 2}}, "data.contact.floor_quantile must be a finite"),
         ({"contact": {"slope_balance": [1, 2, 3]}}, "data.contact.slope_balance: empty (none)"),
+        # a matrix that erases a colour direction (all zeros: every mask empty) was taken
+        ({"contact": {"slope_balance": [0] * 9}}, "data.contact.slope_balance: a singular"),
+        ({"contact": {"slope_balance": [1, 0, 0, 0, 1, 0, 1, 0, 0]}}, "a singular matrix"),
     ],
 )
 def test_a_missing_or_bad_calibration_file_is_named(folder, tmp_path, capsys, doc, word):
@@ -444,6 +447,19 @@ def test_a_missing_or_bad_calibration_file_is_named(folder, tmp_path, capsys, do
     assert main(args) == 2
     err = capsys.readouterr().err.strip()
     assert len(err.splitlines()) == 1 and f"{path}: " in err and word in err, err
+
+
+def test_a_hand_edited_calibration_file_is_read_as_written(tmp_path):
+    """A file saved by a Windows editor (a BOM first) reads as the file it was: it was "not a
+    calibration file"; a key named twice (an edit added above the old one) is an error naming
+    it: the last one was taken without a word, the edit ignored."""
+    text = (calibrate.PRESETS_DIR / "gelsight.json").read_text()
+    path = tmp_path / "c.json"
+    path.write_text("\ufeff" + text, encoding="utf-8")
+    assert calibrate.load_contact(path) == calibrate.load_contact("gelsight")
+    path.write_text(text.replace('"threshold"', '"threshold": 9.0, "threshold"', 1))
+    with pytest.raises(calibrate.TacMAEError, match=f"{path}: names threshold twice"):
+        calibrate.load_contact(path)
 
 
 def test_one_labelled_press_says_it_cannot_be_cross_validated(folder, tmp_path, capsys):

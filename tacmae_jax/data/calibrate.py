@@ -628,9 +628,18 @@ def load_contact(path: str | Path) -> ContactConfig:
     """The detector settings of a calibration file or of a preset named by its sensor
     (`calibration_file`: `load_contact("gelsight_mini")`), checked as a config's are."""
     path = calibration_file(path)
+
+    def pairs(items: list) -> dict:  # a hand edit naming a key twice: which one holds?
+        twice = sorted(k for k, n in collections.Counter(k for k, _ in items).items() if n > 1)
+        if twice:
+            raise TacMAEError(f"{path}: names {twice[0]} twice in one object")
+        return dict(items)
+
     try:
-        doc = json.loads(path.read_text())
+        doc = json.loads(path.read_text(encoding="utf-8-sig"), object_pairs_hook=pairs)
         values = doc["contact"]
+    except TacMAEError:
+        raise
     except (OSError, ValueError, KeyError, TypeError) as e:
         raise TacMAEError(f"{path}: not a calibration file of tacmae calibrate-contact") from e
     try:
