@@ -449,32 +449,37 @@ def _build(cls: type, values: Any, where: str) -> Any:
 # for no bound. Every value must also be finite: a NaN passes no comparison and an infinite
 # share or radius means nothing, and either would change every mask without a word.
 _NONNEG, _POSITIVE, _SHARE = (0, None, True, True), (0, None, False, True), (0, 1, True, False)
+# A size in pixels at the work width (a radius, a blur), and the work width: past these they
+# mean nothing, and a hand edit's extra digits (erode 50000) asked OpenCV or numpy for
+# terabytes, failing with a traceback (a closing of radius 1024 ran for minutes).
+MAX_CONTACT_PX, MAX_WORK_WIDTH = 256, 4096
+_PIXELS = (0, MAX_CONTACT_PX, True, True)
 _CONTACT_RANGES = {
-    "work_width": (16, None, True, True),
+    "work_width": (16, MAX_WORK_WIDTH, True, True),
     "marker_contrast": _SHARE,
-    "highpass": _NONNEG,
+    "highpass": _PIXELS,
     "smooth_weight": _NONNEG,
     "bend": _NONNEG,
     "smooth_peak": _NONNEG,
     "smooth_floor": _NONNEG,
     "smooth_rel": _NONNEG,
-    "smooth_local": _NONNEG,
+    "smooth_local": _PIXELS,
     "smooth_texture": _NONNEG,
     "smooth_gate": _NONNEG,
-    "smooth_close": _NONNEG,
-    "smooth_erode": _NONNEG,
-    "rim_hole": _NONNEG,
-    "rim_grow": _NONNEG,
-    "blur": (1, None, True, True),
+    "smooth_close": _PIXELS,
+    "smooth_erode": _PIXELS,
+    "rim_hole": _PIXELS,
+    "rim_grow": _PIXELS,
+    "blur": (1, MAX_CONTACT_PX, True, True),
     "floor_quantile": (0, 1, False, False),
     "min_floor": _POSITIVE,
     "threshold": _POSITIVE,
     "tex_rel": _SHARE,
     "seed_factor": _NONNEG,
-    "open_kernel": _NONNEG,
-    "erode": _NONNEG,
-    "ring_fill": _NONNEG,
-    "close_radius": _NONNEG,
+    "open_kernel": _PIXELS,
+    "erode": _PIXELS,
+    "ring_fill": _PIXELS,
+    "close_radius": _PIXELS,
     "min_area_fraction": _SHARE,
     "edge_strong": _NONNEG,
     "edge_rel": (0, 1, False, False),

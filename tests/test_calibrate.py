@@ -431,12 +431,16 @@ def test_calibration_narrows_the_work_width_for_frames_cropped_to_part_of_the_ge
         # values of the right type out of range: named with the file (they were named
         # without it, or, a NaN, taken, changing every mask)
         ({"contact": {"threshold": float("nan")}}, "data.contact.threshold must be a finite"),
-        ({"contact": {"work_width": -5}}, "data.contact.work_width must be a finite number >="),
+        ({"contact": {"work_width": -5}}, "data.contact.work_width must be a finite number in"),
         ({"contact": {"floor_quantile": 2}}, "data.contact.floor_quantile must be a finite"),
         ({"contact": {"slope_balance": [1, 2, 3]}}, "data.contact.slope_balance: empty (none)"),
         # a matrix that erases a colour direction (all zeros: every mask empty) was taken
         ({"contact": {"slope_balance": [0] * 9}}, "data.contact.slope_balance: a singular"),
         ({"contact": {"slope_balance": [1, 0, 0, 0, 1, 0, 1, 0, 0]}}, "a singular matrix"),
+        # a hand edit's extra digits: a traceback of OpenCV's out-of-memory error, or minutes
+        ({"contact": {"erode": 50000}}, "data.contact.erode must be a finite number in [0, 256]"),
+        ({"contact": {"close_radius": 1024}}, "close_radius must be a finite number in [0, 256]"),
+        ({"contact": {"work_width": 10**6}}, "work_width must be a finite number in [16, 4096]"),
     ],
 )
 def test_a_missing_or_bad_calibration_file_is_named(folder, tmp_path, capsys, doc, word):
