@@ -243,7 +243,8 @@ def test_bad_circle_labels_name_the_line(folder, tmp_path, text, word):
 
 
 @pytest.mark.parametrize(
-    "case", ["no_labels", "outside", "radius", "size", "no_reference", "bad_contact_file"]
+    "case",
+    ["no_labels", "outside", "radius", "size", "no_reference", "bad_contact_file", "src_file"],
 )
 def test_bad_calibration_input_is_a_one_line_error(folder, tmp_path, capsys, case):
     import shutil
@@ -274,6 +275,9 @@ def test_bad_calibration_input_is_a_one_line_error(folder, tmp_path, capsys, cas
     elif case == "no_reference":
         (src / "reference.png").unlink()
         word = "reference"
+    elif case == "src_file":  # the labels' file given for the folder: it exists (was: "does not")
+        args[2] = str(src / "circles.csv")
+        word = "circles.csv: is a file, not a calibration folder"
     else:
         (tmp_path / "c.json").write_text("{}")
         args = [

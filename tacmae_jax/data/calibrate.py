@@ -293,7 +293,8 @@ def read_folder(src: str | Path) -> tuple[list[np.ndarray], np.ndarray, list[np.
     folder; a missing reference or labels, or a label off the frame, raises."""
     src = Path(src)
     if not src.is_dir():
-        raise TacMAEError(f"{src}: calibration folder does not exist")
+        what = "is a file, not a calibration folder" if src.exists() else "does not exist"
+        raise TacMAEError(f"{src}: {what} (reference.png, frames and their labels)")
     ref_path = find_reference(src)
     if ref_path is None:
         raise TacMAEError(f"{src}: no reference.png (a no-contact frame of the sensor)")
