@@ -516,9 +516,10 @@ def validate_contact(c: ContactConfig) -> None:
         )
     b = tuple(c.slope_balance)
     if b and (len(b) != 9 or not all(math.isfinite(v) for v in b)):
+        got = f"{len(b)} values" if len(b) != 9 else f"{b}"  # nine, one of them not finite
         raise TacMAEError(
             "data.contact.slope_balance: empty (none) or a 3x3 matrix as 9 finite numbers "
-            f"(row-major, as tacmae calibrate-contact writes it); got {len(b)} values"
+            f"(row-major, as tacmae calibrate-contact writes it); got {got}"
         )
     if b:  # a singular matrix erases a direction of the colour change: no slope shades it
         (a, b1, c1), (d, e, f), (g, h, i) = b[:3], b[3:6], b[6:]

@@ -440,6 +440,8 @@ def test_calibration_narrows_the_work_width_for_frames_cropped_to_part_of_the_ge
         ({"contact": {"slope_balance": [1, 2, 3]}}, "data.contact.slope_balance: empty (none)"),
         # a matrix that erases a colour direction (all zeros: every mask empty) was taken
         ({"contact": {"slope_balance": [0] * 9}}, "data.contact.slope_balance: a singular"),
+        # nine values, one a NaN: said as the values (was: "got 9 values", of nine asked for)
+        ({"contact": {"slope_balance": [1] * 8 + [float("nan")]}}, "got (1.0, 1.0, 1.0, 1.0, "),
         ({"contact": {"slope_balance": [1, 0, 0, 0, 1, 0, 1, 0, 0]}}, "a singular matrix"),
         # a hand edit's extra digits: a traceback of OpenCV's out-of-memory error, or minutes
         ({"contact": {"erode": 50000}}, "data.contact.erode must be a finite number in [0, 256]"),
