@@ -406,13 +406,20 @@ def test_array_file_layout(tmp_path, capsys):
         ("unnamed", "holds arrays ['a', 'b']; name the frames one of"),
         ("shape", "frames of shape (8, 96)"),
         ("reference", "differ in size"),
+        # found by a user trial: frames of no pixels failed in the detector with a message for
+        # its API's callers; two arrays named as frames (or references) read the first in the
+        # list of names, the other left out without a word
+        ("empty", "frames of shape (8, 0, 0, 3)"),
+        ("two_frames", "holds frames under 2 names ['frames', 'images']; keep one"),
+        ("two_refs", "holds a reference under 2 names ['ref', 'bg']; keep one"),
     ],
 )
 def test_bad_array_files_are_one_line_errors(tmp_path, capsys, case, message):
     src = tmp_path / "src"
     ref, frames = _press()
     stack = np.stack(frames)
-    path = src / "cotton" / ("take.npy" if case in ("pickled", "float", "shape") else "take.npz")
+    npy = ("pickled", "float", "shape", "empty")
+    path = src / "cotton" / ("take.npy" if case in npy else "take.npz")
     path.parent.mkdir(parents=True)
     if case == "truncated":
         np.savez_compressed(path, frames=stack, ref=ref)
@@ -427,10 +434,28 @@ def test_bad_array_files_are_one_line_errors(tmp_path, capsys, case, message):
         np.savez(path, a=stack, b=stack)
     elif case == "shape":
         np.save(path, stack[:, :, 0, 0])
+    elif case == "empty":
+        np.save(path, stack[:, :0, :0])
+    elif case == "two_frames":
+        np.savez(path, frames=stack, images=stack[:2])
+    elif case == "two_refs":
+        np.savez(path, frames=stack, ref=ref, bg=np.zeros_like(ref))
     else:
         np.savez(path, frames=stack, ref=ref[:48])
     err = _assert_failed(tmp_path, capsys, _prepare(src, tmp_path / "ds"), "take.np")
     assert message in err, err
+
+
+def test_a_big_endian_array_file_is_read_as_its_values(tmp_path):
+    # Found by a user trial: uint16 saved big-endian (`>u2`, as MATLAB or a camera SDK may
+    # write it) was refused as '>u2 frames; expected uint8 or uint16 pixels'.
+    ref, frames = _press()
+    wide = np.stack(frames).astype(np.uint16) << 4
+    np.savez(tmp_path / "take.npz", frames=wide.astype(">u2"), ref=(ref.astype(">u2") << 4))
+    loaded, own = ingest.read_array(tmp_path / "take.npz")
+    assert loaded[0].dtype == np.uint16 and own.dtype == np.uint16
+    assert np.array_equal(np.stack(loaded), wide)
+    assert np.array_equal(own, ref.astype(np.uint16) << 4)
 
 
 def test_prepared_recordings_run_the_protocol(tmp_path, capsys, configs_dir):

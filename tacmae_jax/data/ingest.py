@@ -251,9 +251,15 @@ def _as_rgb(a: np.ndarray, what: str) -> np.ndarray:
         a = a[..., 0]
     if a.ndim == 2:
         a = np.repeat(a[..., None], 3, axis=-1)
-    if a.ndim != 3 or a.shape[-1] != 3:
+    if a.ndim != 3 or a.shape[-1] != 3 or not a.size:
         raise TacMAEError(f"{what}: shape {a.shape}; expected [H, W], [H, W, 1] or [H, W, 3]")
     return np.ascontiguousarray(a)
+
+
+def _native(a: np.ndarray) -> np.ndarray:
+    """An array in this machine's byte order: big-endian uint16 (`>u2`, as MATLAB or a camera
+    SDK may save it) is uint16 data."""
+    return a if a.dtype.isnative else a.astype(a.dtype.newbyteorder("="))
 
 
 def read_array(path: Path) -> tuple[list[np.ndarray], np.ndarray | None]:
@@ -284,6 +290,9 @@ def read_array(path: Path) -> tuple[list[np.ndarray], np.ndarray | None]:
         raise TacMAEError(f"{path}: cannot be read as a NumPy array file ({reason})") from e
     named = [k for k in ARRAY_FRAMES if k in arrays]
     refs = [k for k in ARRAY_REFERENCES if k in arrays]
+    for kind, names in (("frames", named), ("a reference", refs)):
+        if len(names) > 1:  # which one is meant cannot be told (two reference images: an error)
+            raise TacMAEError(f"{path}: holds {kind} under {len(names)} names {names}; keep one")
     if named:
         frames = arrays[named[0]]
     elif len(arrays) - len(refs) == 1:
@@ -292,12 +301,13 @@ def read_array(path: Path) -> tuple[list[np.ndarray], np.ndarray | None]:
         raise TacMAEError(
             f"{path}: holds arrays {sorted(arrays)}; name the frames one of {ARRAY_FRAMES}"
         )
+    frames = _native(frames)
     if frames.dtype not in (np.uint8, np.uint16):
         raise TacMAEError(
             f"{path}: {frames.dtype} frames; expected uint8 or uint16 pixels (a camera's values, "
             "not floats: scale them to uint8 first)"
         )
-    if frames.ndim not in (3, 4) or len(frames) == 0:
+    if frames.ndim not in (3, 4) or 0 in frames.shape:
         raise TacMAEError(
             f"{path}: frames of shape {frames.shape}; expected [T, H, W] or [T, H, W, C]"
         )
@@ -310,7 +320,7 @@ def read_array(path: Path) -> tuple[list[np.ndarray], np.ndarray | None]:
     images = [_as_rgb(f, f"{path}: frame {i}") for i, f in enumerate(frames)]
     ref = None
     if refs:
-        ref = arrays[refs[0]]
+        ref = _native(arrays[refs[0]])
         if ref.dtype != frames.dtype:
             raise TacMAEError(f"{path}: reference is {ref.dtype}, frames {frames.dtype}")
         ref = _as_rgb(ref, f"{path}: {refs[0]}")
