@@ -364,6 +364,19 @@ def test_a_video_short_of_its_estimated_frame_count_is_whole(tmp_path, monkeypat
                 ingest.read_video(tmp_path / "take.avi")
 
 
+@pytest.mark.parametrize("ext, kind", [(".png", "PNG"), (".jpg", "JPEG")])
+def test_an_image_named_as_a_video_is_a_one_line_error(tmp_path, capsys, ext, kind):
+    # Found by a user trial: a frame saved under a video's name (take.mp4 holding a JPEG) was
+    # read by FFmpeg as a video of one frame and stored as a press without a word.
+    src = _folders(tmp_path / "src", events=2)
+    ref, frames = _press(seed=5)
+    _imwrite(src / "denim" / "reference.png", ref)
+    ok, buf = cv2.imencode(ext, cv2.cvtColor(frames[-1], cv2.COLOR_RGB2BGR))
+    (src / "denim" / "take.mp4").write_bytes(buf.tobytes())
+    err = _assert_failed(tmp_path, capsys, _prepare(src, tmp_path / "ds"), "take.mp4")
+    assert f"is a {kind} image, not a video" in err, err
+
+
 def test_array_file_layout(tmp_path, capsys):
     """Presses stored as NumPy arrays: an .npy of frames beside the class folder's reference,
     an .npz holding its own reference (taxim's data packs: `imgs` and `f0`), a grayscale

@@ -232,9 +232,29 @@ def read_video(path: Path) -> list[np.ndarray]:
         cap.release()
     if not frames:
         raise TacMAEError(f"{path}: contains no readable frames")
+    if len(frames) == 1 and (kind := _image_kind(path)):  # FFmpeg reads an image as a video
+        raise TacMAEError(
+            f"{path}: is a {kind} image, not a video; give it its image extension to read it "
+            "as a frame"
+        )
     if expected > 0 and len(frames) < expected - video_count_slack(expected):
         raise TacMAEError(f"{path}: truncated video ({len(frames)} of {expected} frames read)")
     return frames
+
+
+_IMAGE_MAGIC = {
+    b"\x89PNG": "PNG", b"\xff\xd8\xff": "JPEG", b"BM": "BMP", b"II*\x00": "TIFF", b"MM\x00*": "TIFF"
+}
+
+
+def _image_kind(path: Path) -> str | None:
+    """The image format a file's first bytes name (`_IMAGE_MAGIC`), else None."""
+    try:
+        with open(path, "rb") as f:
+            head = f.read(4)
+    except OSError:
+        return None
+    return next((kind for magic, kind in _IMAGE_MAGIC.items() if head.startswith(magic)), None)
 
 
 def video_count_slack(expected: int) -> int:
