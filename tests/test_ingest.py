@@ -377,6 +377,22 @@ def test_an_image_named_as_a_video_is_a_one_line_error(tmp_path, capsys, ext, ki
     assert f"is a {kind} image, not a video" in err, err
 
 
+@pytest.mark.parametrize("name", ["reference.avi", "bg.npy"])
+def test_a_video_or_array_named_as_a_reference_is_a_one_line_error(tmp_path, capsys, name):
+    # Found by a user trial: a no-contact recording saved as cotton/reference.avi was read as a
+    # press named 'reference' (its frames stored, the class's presses on their first frames),
+    # and a reference.npy of one image was refused with advice that led to another error.
+    src = _folders(tmp_path / "src", events=2)
+    ref, _ = _press(seed=5)
+    path = src / "cotton" / name
+    if name.endswith(".avi"):
+        _video(path, [ref] * 4, "MJPG")
+    else:
+        np.save(path, ref[None])
+    err = _assert_failed(tmp_path, capsys, _prepare(src, tmp_path / "ds"), name)
+    assert "named as a no-contact reference: a reference is an image" in err, err
+
+
 def test_array_file_layout(tmp_path, capsys):
     """Presses stored as NumPy arrays: an .npy of frames beside the class folder's reference,
     an .npz holding its own reference (taxim's data packs: `imgs` and `f0`), a grayscale

@@ -647,6 +647,16 @@ def _events_below(
                     sub,
                     skipped,
                 )
+        stack = entry.suffix.lower() in VIDEO_EXT + ARRAY_EXT
+        if stack and entry.is_file() and is_reference(entry):  # not an image: read as a press
+            _bad(
+                f"{entry}: a video or array file named as a no-contact reference: a reference is "
+                f"an image ({entry.stem}.png); save one frame of it as that, or rename it if it "
+                "is a press",
+                entry,
+                skipped,
+            )
+            continue
         name = entry.relative_to(cdir).as_posix()
         name = name if entry.is_dir() else name.removesuffix(entry.suffix)
         ev = _recording_event(cdir.name, name, entry, shared, level)
