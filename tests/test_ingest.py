@@ -393,6 +393,22 @@ def test_a_video_or_array_named_as_a_reference_is_a_one_line_error(tmp_path, cap
     assert "named as a no-contact reference: a reference is an image" in err, err
 
 
+@pytest.mark.parametrize("name", ["take.avi", "take.npy", "touch.png"])
+def test_a_recording_outside_any_class_folder_is_a_one_line_error(tmp_path, capsys, name):
+    # Found by a user trial: a video or array file (or a frame) directly in SRC, beside the
+    # class folders, was left out without a word.
+    src = _folders(tmp_path / "src", events=2)
+    ref, frames = _press(seed=5)
+    if name.endswith(".avi"):
+        _video(src / name, [ref, *frames], "MJPG")
+    elif name.endswith(".npy"):
+        np.save(src / name, np.stack(frames))
+    else:
+        _imwrite(src / name, frames[-1])
+    err = _assert_failed(tmp_path, capsys, _prepare(src, tmp_path / "ds"), name)
+    assert "directly in the source folder, outside any class folder" in err, err
+
+
 def test_array_file_layout(tmp_path, capsys):
     """Presses stored as NumPy arrays: an .npy of frames beside the class folder's reference,
     an .npz holding its own reference (taxim's data packs: `imgs` and `f0`), a grayscale

@@ -480,6 +480,14 @@ def scan_folders(src: Path, skipped: list | None = None) -> list[RawEvent]:
     if not classes:
         raise TacMAEError(f"{src}: empty source (no class folders and no GelFabric frames)")
     src_ref = find_reference(src)
+    for p in sorted(src.iterdir(), key=lambda p: natural_key(p.name)):
+        if is_recording(p) and p.is_file() and p.suffix.lower() in RECORDING_EXT and p != src_ref:
+            _bad(
+                f"{p}: a recording directly in the source folder, outside any class folder: its "
+                f"class cannot be told; move it into {src}/<class>/ (or name it in --labels)",
+                p,
+                skipped,
+            )
     events = []
     seen = {os.path.realpath(src): src}
     for cdir in classes:
