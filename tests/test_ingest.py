@@ -457,13 +457,15 @@ def test_array_file_layout(tmp_path, capsys):
         ("empty", "frames of shape (8, 0, 0, 3)"),
         ("two_frames", "holds frames under 2 names ['frames', 'images']; keep one"),
         ("two_refs", "holds a reference under 2 names ['ref', 'bg']; keep one"),
+        # ... and signed or boolean frames were told 'not floats'
+        ("int16", "int16 frames; expected uint8 or uint16 pixels (a camera's values, convert"),
     ],
 )
 def test_bad_array_files_are_one_line_errors(tmp_path, capsys, case, message):
     src = tmp_path / "src"
     ref, frames = _press()
     stack = np.stack(frames)
-    npy = ("pickled", "float", "shape", "empty")
+    npy = ("pickled", "float", "shape", "empty", "int16")
     path = src / "cotton" / ("take.npy" if case in npy else "take.npz")
     path.parent.mkdir(parents=True)
     if case == "truncated":
@@ -481,6 +483,8 @@ def test_bad_array_files_are_one_line_errors(tmp_path, capsys, case, message):
         np.save(path, stack[:, :, 0, 0])
     elif case == "empty":
         np.save(path, stack[:, :0, :0])
+    elif case == "int16":
+        np.save(path, stack.astype(np.int16))
     elif case == "two_frames":
         np.savez(path, frames=stack, images=stack[:2])
     elif case == "two_refs":

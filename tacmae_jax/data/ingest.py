@@ -323,9 +323,10 @@ def read_array(path: Path) -> tuple[list[np.ndarray], np.ndarray | None]:
         )
     frames = _native(frames)
     if frames.dtype not in (np.uint8, np.uint16):
+        what = "not floats: scale them" if frames.dtype.kind == "f" else "convert them"
         raise TacMAEError(
             f"{path}: {frames.dtype} frames; expected uint8 or uint16 pixels (a camera's values, "
-            "not floats: scale them to uint8 first)"
+            f"{what} to uint8 first)"
         )
     if frames.ndim not in (3, 4) or 0 in frames.shape:
         raise TacMAEError(
