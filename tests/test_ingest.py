@@ -393,20 +393,33 @@ def test_a_video_or_array_named_as_a_reference_is_a_one_line_error(tmp_path, cap
     assert "named as a no-contact reference: a reference is an image" in err, err
 
 
-@pytest.mark.parametrize("name", ["take.avi", "take.npy", "touch.png"])
+@pytest.mark.parametrize("name", ["take.avi", "take.npy"])
 def test_a_recording_outside_any_class_folder_is_a_one_line_error(tmp_path, capsys, name):
-    # Found by a user trial: a video or array file (or a frame) directly in SRC, beside the
-    # class folders, was left out without a word.
+    # Found by a user trial: a video or array file directly in SRC, beside the class folders,
+    # was left out without a word.
     src = _folders(tmp_path / "src", events=2)
     ref, frames = _press(seed=5)
     if name.endswith(".avi"):
         _video(src / name, [ref, *frames], "MJPG")
-    elif name.endswith(".npy"):
-        np.save(src / name, np.stack(frames))
     else:
-        _imwrite(src / name, frames[-1])
+        np.save(src / name, np.stack(frames))
     err = _assert_failed(tmp_path, capsys, _prepare(src, tmp_path / "ds"), name)
     assert "directly in the source folder, outside any class folder" in err, err
+
+
+def test_an_image_outside_any_class_folder_is_left_out_with_a_note(tmp_path, capsys):
+    # A picture of the set-up, or a --preview written into SRC, beside the class folders: the
+    # data set is the class folders', and a note names what was left out (before: no word).
+    src = _folders(tmp_path / "src", events=2)
+    main(["prepare", "--src", str(src), "--out", str(tmp_path / "plain")])
+    capsys.readouterr()
+    ref, frames = _press(seed=5)
+    _imwrite(src / "setup.png", frames[-1])
+    main(["prepare", "--src", str(src), "--out", str(tmp_path / "ds")])
+    err = capsys.readouterr().err
+    assert "1 image(s) directly in the source folder" in err and "setup.png" in err, err
+    plain = (tmp_path / "plain" / "manifest.csv").read_text()
+    assert (tmp_path / "ds" / "manifest.csv").read_text() == plain
 
 
 def test_array_file_layout(tmp_path, capsys):

@@ -472,6 +472,31 @@ def _video_loader(path: Path, shared: Path | None):
     return load
 
 
+def _outside_classes(src: Path, src_ref: Path | None, skipped: list | None) -> None:
+    """Files directly in SRC, beside its class folders, whose class cannot be told. A video or
+    array file is a recording left out: an error (`skipped`: noted). An image other than the
+    reference may be a picture of the set-up or a `--preview` written there: left out, with
+    a note naming it."""
+    files = sorted(
+        (p for p in src.iterdir() if is_recording(p) and p.is_file() and p != src_ref),
+        key=lambda p: natural_key(p.name),
+    )
+    for p in files:
+        if p.suffix.lower() in VIDEO_EXT + ARRAY_EXT:
+            _bad(
+                f"{p}: a recording directly in the source folder, outside any class folder: its "
+                f"class cannot be told; move it into {src}/<class>/ (or name it in --labels)",
+                p,
+                skipped,
+            )
+    images = [p.name for p in files if p.suffix.lower() in IMAGE_EXT]
+    if images:
+        shown = ", ".join(images[:3]) + (f" and {len(images) - 3} more" if len(images) > 3 else "")
+        print(f"tacmae: note: {src}: {len(images)} image(s) directly in the source folder, outside "
+              f"any class folder, left out ({shown}); a frame belongs in {src}/<class>/",
+              file=sys.stderr)
+
+
 def scan_folders(src: Path, skipped: list | None = None) -> list[RawEvent]:
     """Events of the folder/video layout, class folders in natural order."""
     classes = sorted(
@@ -481,14 +506,7 @@ def scan_folders(src: Path, skipped: list | None = None) -> list[RawEvent]:
     if not classes:
         raise TacMAEError(f"{src}: empty source (no class folders and no GelFabric frames)")
     src_ref = find_reference(src)
-    for p in sorted(src.iterdir(), key=lambda p: natural_key(p.name)):
-        if is_recording(p) and p.is_file() and p.suffix.lower() in RECORDING_EXT and p != src_ref:
-            _bad(
-                f"{p}: a recording directly in the source folder, outside any class folder: its "
-                f"class cannot be told; move it into {src}/<class>/ (or name it in --labels)",
-                p,
-                skipped,
-            )
+    _outside_classes(src, src_ref, skipped)
     events = []
     seen = {os.path.realpath(src): src}
     for cdir in classes:
