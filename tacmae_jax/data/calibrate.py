@@ -53,7 +53,7 @@ from tacmae_jax.data.contact import (
     slope_balance,
     smooth_contact,
 )
-from tacmae_jax.data.dataset import png_problem
+from tacmae_jax.data.dataset import png_bytes
 from tacmae_jax.data.ingest import (
     IMAGE_EXT,
     decoded,
@@ -255,12 +255,7 @@ def _read_mask(path: Path, hw: tuple[int, int], frame: str) -> np.ndarray:
     the painted (opaque) part of an RGBA mask. An empty mask, or one marking every pixel, is
     an error: a calibration press shows a contact, and the gel around it. A cut or damaged PNG
     is refused before OpenCV decodes it (it would log its own error too)."""
-    try:
-        data = path.read_bytes()
-    except OSError as e:
-        raise TacMAEError(f"{path}: cannot be read ({fs.reason(e)})") from e
-    if (problem := png_problem(data)) is not None:
-        raise TacMAEError(f"{path}: {problem}")
+    data = png_bytes(path)
     m = (decoded(data, cv2.IMREAD_UNCHANGED) or [None])[0]
     if m is None:
         raise TacMAEError(f"{path}: cannot be decoded as an image")

@@ -29,6 +29,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from tacmae_jax import fs
 from tacmae_jax.config import AUGMENTATIONS, augmentation_names
 from tacmae_jax.errors import TacMAEError
 
@@ -103,16 +104,23 @@ def png_problem(data: bytes) -> str | None:
     return None
 
 
-def read_png(path: Path, shape: tuple[int, int, int]) -> np.ndarray:
-    """A stored image as uint8 `[H, W, C]` (RGB or gray), checked against `shape`. A cut or
-    foreign file is refused before OpenCV decodes it (it would log its own error too)."""
-    flag = cv2.IMREAD_GRAYSCALE if shape[2] == 1 else cv2.IMREAD_COLOR
+def png_bytes(path: Path) -> bytes:
+    """A PNG file's bytes, or a one-line error naming it: unreadable, cut, foreign or damaged
+    (checked before OpenCV decodes it, which would log its own error too)."""
     try:
         data = path.read_bytes()
     except OSError as e:
-        raise TacMAEError(f"{path}: cannot be read ({e.strerror})") from e
+        raise TacMAEError(f"{path}: cannot be read ({fs.reason(e)})") from e
     if (problem := png_problem(data)) is not None:
         raise TacMAEError(f"{path}: {problem}")
+    return data
+
+
+def read_png(path: Path, shape: tuple[int, int, int]) -> np.ndarray:
+    """A stored image as uint8 `[H, W, C]` (RGB or gray), checked against `shape` (`png_bytes`
+    first)."""
+    flag = cv2.IMREAD_GRAYSCALE if shape[2] == 1 else cv2.IMREAD_COLOR
+    data = png_bytes(path)
     kind, want = png_kind(data), "8-bit gray" if shape[2] == 1 else "8-bit RGB"
     if kind != want:  # OpenCV would convert it without a word
         raise TacMAEError(f"{path}: the PNG is {kind}, the data set's images are {want}")
