@@ -172,16 +172,24 @@ def _check_numbers(xyr: tuple, where: str) -> None:
             raise TacMAEError(f"{where}: {name} = {v} is not a finite number")
 
 
+def _once_each(path: Path, where: str = ""):
+    """A JSON `object_pairs_hook` (and a builder of dicts from pairs) that refuses a key named
+    twice, naming `path`: a file labelled twice, or a hand edit added above the old value
+    (which of them holds?)."""
+
+    def pairs(items: list) -> dict:
+        twice = sorted(k for k, n in collections.Counter(k for k, _ in items).items() if n > 1)
+        if twice:
+            raise TacMAEError(f"{path}: names {twice[0]} twice{where}")
+        return dict(items)
+
+    return pairs
+
+
 def _json_circles(path: Path) -> dict[str, tuple[float, float, float]]:
     """circles.json: `{"press_0.png": [x, y, r], ...}`, or a list of `{"file", "x", "y",
     "r"}` objects (`radius` for `r` too)."""
-
-    def pairs(items: list) -> dict:  # an object naming a file twice
-        twice = sorted(k for k, n in collections.Counter(k for k, _ in items).items() if n > 1)
-        if twice:
-            raise TacMAEError(f"{path}: names {twice[0]} twice")
-        return dict(items)
-
+    pairs = _once_each(path)
     try:
         data = json.loads(path.read_text(encoding="utf-8-sig"), object_pairs_hook=pairs)
         if isinstance(data, list):
@@ -624,15 +632,9 @@ def load_contact(path: str | Path) -> ContactConfig:
     """The detector settings of a calibration file or of a preset named by its sensor
     (`calibration_file`: `load_contact("gelsight_mini")`), checked as a config's are."""
     path = calibration_file(path)
-
-    def pairs(items: list) -> dict:  # a hand edit naming a key twice: which one holds?
-        twice = sorted(k for k, n in collections.Counter(k for k, _ in items).items() if n > 1)
-        if twice:
-            raise TacMAEError(f"{path}: names {twice[0]} twice in one object")
-        return dict(items)
-
+    once = _once_each(path, " in one object")
     try:
-        doc = json.loads(path.read_text(encoding="utf-8-sig"), object_pairs_hook=pairs)
+        doc = json.loads(path.read_text(encoding="utf-8-sig"), object_pairs_hook=once)
         values = doc["contact"]
     except TacMAEError:
         raise
