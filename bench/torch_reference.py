@@ -156,7 +156,9 @@ class TorchMAE(nn.Module):
         cfg = self.cfg
         b, n = images.shape[0], self.num_patches
         ratio = mask_ratio if self.has_decoder else 0.0
-        keep = int(n * (1 - ratio))
+        from tacmae_jax.config import kept_count  # the JAX model's count of kept patches
+
+        keep = kept_count(n, ratio)
         x = self.patchify((images - cfg.pixel_mean) / cfg.pixel_std)
         pos = self.pos_embed.expand(b, n, -1)
         if ratio > 0:  # per-sample random masking: argsort of uniform noise

@@ -640,6 +640,13 @@ def _validate_transfer(t: TransferConfig) -> None:
         raise TacMAEError("transfer: layer_decay in (0, 1], mask_ratio in [0, 1)")
 
 
+def kept_count(num_patches: int, mask_ratio: float) -> int:
+    """Patches a mask ratio keeps visible: floor(N * (1 - ratio)), as the reference MAE, but
+    with the product's float error forgiven (N = 10 at 0.9 keeps 1, not the 0 that
+    int(10 * (1 - 0.9)) = int(0.99999...) gives; N = 100 at 0.8 keeps 20, not 19)."""
+    return math.floor(num_patches * (1.0 - float(mask_ratio)) + 1e-9)
+
+
 def validate(cfg: Config) -> Config:
     """Check cross-field constraints; raise `TacMAEError` naming the option."""
     m, d = cfg.model, cfg.data
@@ -654,7 +661,7 @@ def validate(cfg: Config) -> Config:
             f"data.image_size: {h}x{w} is not divisible by model.patch_size {m.patch_size}"
         )
     n = (h // m.patch_size) * (w // m.patch_size)
-    if int(n * (1 - m.effective_mask_ratio)) < 1:
+    if kept_count(n, m.effective_mask_ratio) < 1:
         raise TacMAEError(f"model.mask_ratio: {m.mask_ratio} keeps no patch of {n}")
     for name, dim, heads in (("enc", m.enc_dim, m.enc_heads), ("dec", m.dec_dim, m.dec_heads)):
         if dim % heads:

@@ -13,6 +13,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from tacmae_jax.config import kept_count
 from tacmae_jax.errors import TacMAEError
 
 
@@ -73,10 +74,11 @@ class Mask(NamedTuple):
 
 
 def num_kept(num_patches: int, mask_ratio: float) -> int:
-    """K = int(N * (1 - ratio)) (the reference floors the kept count); errors if K < 1."""
+    """K = floor(N * (1 - ratio)) (the reference floors the kept count; `config.kept_count`
+    forgives the product's float error); errors if K < 1."""
     if not 0.0 <= float(mask_ratio) < 1.0:
         raise TacMAEError(f"mask ratio {mask_ratio} is outside [0, 1)")
-    keep = int(num_patches * (1.0 - float(mask_ratio)))
+    keep = kept_count(num_patches, mask_ratio)
     if keep < 1:
         raise TacMAEError(f"mask ratio {mask_ratio} keeps no patch out of {num_patches}")
     return keep
