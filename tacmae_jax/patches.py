@@ -73,15 +73,54 @@ class Mask(NamedTuple):
     ids_restore: jax.Array
 
 
+def checked_ratio(mask_ratio: float) -> float:
+    """A mask ratio as a float, or a one-line `TacMAEError`: a Python (or concrete NumPy / JAX)
+    number; not a bool, a string, None or a traced value (it sets a shape: the kept count)."""
+    if isinstance(mask_ratio, jax.core.Tracer):
+        raise TacMAEError(
+            "mask ratio: a Python number (it sets how many patches stay visible, a static "
+            "shape), got a traced array"
+        )
+    try:
+        if isinstance(mask_ratio, (bool, np.bool_, str, bytes)) or np.ndim(mask_ratio) != 0:
+            raise TypeError
+        return float(mask_ratio)
+    except (TypeError, ValueError):
+        shape = f" of shape {np.shape(mask_ratio)}" if np.ndim(mask_ratio) else ""
+        raise TacMAEError(
+            f"mask ratio: a number in [0, 1), got {type(mask_ratio).__name__} {mask_ratio!r}"
+            f"{shape}"[:200]
+        ) from None
+
+
 def num_kept(num_patches: int, mask_ratio: float) -> int:
     """K = floor(N * (1 - ratio)) (the reference floors the kept count; `config.kept_count`
     forgives the product's float error); errors if K < 1."""
-    if not 0.0 <= float(mask_ratio) < 1.0:
+    mask_ratio = checked_ratio(mask_ratio)
+    if not 0.0 <= mask_ratio < 1.0:
         raise TacMAEError(f"mask ratio {mask_ratio} is outside [0, 1)")
+    if num_patches < 1:
+        raise TacMAEError(f"num_patches: at least 1, got {num_patches}")
     keep = kept_count(num_patches, mask_ratio)
     if keep < 1:
         raise TacMAEError(f"mask ratio {mask_ratio} keeps no patch out of {num_patches}")
     return keep
+
+
+def check_key(key, what: str, several: str) -> None:
+    """One jax.random key, typed (`jax.random.key`, shape ()) or raw (`jax.random.PRNGKey`,
+    uint32 [k]), or a one-line `TacMAEError` starting with `what`; `several` says what to do
+    with a batch of keys. Static shapes and dtypes only: it works on traced keys."""
+    if not hasattr(key, "dtype"):
+        raise TacMAEError(f"{what}: a jax.random key (jax.random.key(0)), got {type(key).__name__}")
+    typed = jax.dtypes.issubdtype(key.dtype, jax.dtypes.prng_key)
+    if typed and key.ndim == 0 or not typed and key.dtype == np.uint32 and key.ndim == 1:
+        return
+    if typed and key.ndim == 1 or not typed and key.dtype == np.uint32 and key.ndim == 2:
+        raise TacMAEError(f"{what}: one jax.random key, got {key.shape[0]} of them; {several}")
+    raise TacMAEError(
+        f"{what}: a jax.random key (jax.random.key(0)), got {key.dtype} of shape {tuple(key.shape)}"
+    )
 
 
 def random_masking(key: jax.Array, num_patches: int, mask_ratio: float) -> Mask:
@@ -98,8 +137,7 @@ def random_masking(key: jax.Array, num_patches: int, mask_ratio: float) -> Mask:
         raise TacMAEError(
             f"num_patches: an int, got {type(num_patches).__name__} {np.shape(num_patches)}"
         ) from None
-    if not hasattr(key, "dtype"):
-        raise TacMAEError(f"key: a jax.random key (jax.random.key(0)), got {type(key).__name__}")
+    check_key(key, "key", "batch_masking(keys, ...) takes one per sample")
     keep = num_kept(num_patches, mask_ratio)
     noise = jax.random.bits(key, (num_patches,), jnp.uint32)  # as the reference: argsort(noise)
     ids_shuffle = jnp.argsort(noise)
@@ -110,13 +148,15 @@ def random_masking(key: jax.Array, num_patches: int, mask_ratio: float) -> Mask:
 
 def batch_masking(keys_B: jax.Array, num_patches: int, mask_ratio: float) -> Mask:
     """`random_masking` vmapped over one key per sample: fields gain a leading batch axis."""
-    if isinstance(keys_B, (list, tuple)):  # a list of keys
+    if isinstance(keys_B, (list, tuple)) and len(keys_B):  # a list of keys
         keys_B = jnp.stack(keys_B)
     typed = hasattr(keys_B, "dtype") and jax.dtypes.issubdtype(keys_B.dtype, jax.dtypes.prng_key)
-    if not hasattr(keys_B, "ndim") or keys_B.ndim != (1 if typed else 2):
+    raw = hasattr(keys_B, "dtype") and keys_B.dtype == np.uint32
+    if not (typed and keys_B.ndim == 1 or raw and keys_B.ndim == 2):
+        dtype = f"{keys_B.dtype} " if hasattr(keys_B, "dtype") else ""
         raise TacMAEError(
             "batch_masking takes one key per sample, [B] (jax.random.split(key, B)); got "
-            f"{type(keys_B).__name__} of shape {getattr(keys_B, 'shape', None)}"
+            f"{dtype}{type(keys_B).__name__} of shape {getattr(keys_B, 'shape', None)}"
         )
     return jax.vmap(lambda k: random_masking(k, num_patches, mask_ratio))(keys_B)
 

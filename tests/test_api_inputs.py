@@ -7,6 +7,7 @@ import pytest
 
 import tacmae_jax as tm
 from tacmae_jax.config import kept_count
+from tacmae_jax.errors import TacMAEError
 
 
 @pytest.fixture(scope="module")
@@ -28,3 +29,39 @@ def test_mask_ratio_keeps_the_exact_count(n, ratio, kept):
     m = tm.random_masking(jax.random.key(0), n, ratio)
     assert m.ids_keep.shape == (kept,) and int(m.mask.sum()) == n - kept
     assert kept_count(n, ratio) == kept
+
+
+def test_keys_and_mask_ratios_are_named_in_one_line(tiny):
+    """A batch of keys where one was due, integer key data and a mask ratio of None or a
+    string ended in JAX errors ('split accepts a single key', 'invalid PRNG key data', a
+    float() TypeError); a string ratio was read as its number, False as 0, and a JAX scalar
+    ratio failed reconstruct's jit ('Non-hashable static arguments')."""
+    _, model, params, images = tiny
+    key = jax.random.key(0)
+    keys, raw_keys = jax.random.split(key, 2), jax.random.split(jax.random.PRNGKey(0), 2)
+    cases = [
+        (lambda: tm.random_masking(keys, 16, 0.5), "key: one jax.random key, got 2"),
+        (lambda: tm.random_masking(raw_keys, 16, 0.5), "key: one jax.random key, got 2"),
+        (lambda: tm.random_masking(np.array([0, 1]), 16, 0.5), "key: a jax.random key"),
+        (lambda: tm.random_masking(key, 16, None), "mask ratio: a number in"),
+        (lambda: tm.random_masking(key, 16, "0.5"), "mask ratio: a number in"),
+        (lambda: tm.random_masking(key, 16, False), "mask ratio: a number in"),
+        (lambda: tm.random_masking(key, 0, 0.5), "num_patches: at least 1, got 0"),
+        (lambda: tm.batch_masking(np.zeros((3, 2), int), 16, 0.5), "one key per sample"),
+        (lambda: tm.batch_masking([], 16, 0.5), "one key per sample"),
+        (lambda: tm.reconstruct(model, params, images, keys, 0.5), "reconstruct: key: one"),
+        (lambda: tm.reconstruct(model, params, images, np.array([0, 1]), 0.5), "reconstruct"),
+        (lambda: tm.reconstruct(model, params, images, key, None), "mask ratio: a number"),
+        (lambda: model.init(keys), "init: key: one jax.random key, got 2"),
+        (lambda: model.init(np.array([0, 1])), "init: key: a jax.random key"),
+    ]
+    for call, needle in cases:
+        with pytest.raises(TacMAEError, match=needle):
+            call()
+    # what worked still works: old-style raw keys, NumPy and concrete JAX scalars as ratios
+    assert tm.random_masking(jax.random.PRNGKey(0), 16, np.float32(0.5)).ids_keep.shape == (8,)
+    assert tm.random_masking(key, 16, jax.numpy.float32(0.5)).ids_keep.shape == (8,)
+    _, mask = tm.reconstruct(model, params, images, key, jax.numpy.float32(0.75))
+    assert mask.shape == (2, 16) and int(mask.sum()) == 2 * 12
+    masks = jax.jit(jax.vmap(lambda k: tm.random_masking(k, 16, 0.75)))(jax.random.split(key, 3))
+    assert masks.ids_keep.shape == (3, 4)  # still traceable

@@ -27,7 +27,15 @@ from tacmae_jax.config import ModelConfig, at_defaults
 from tacmae_jax.errors import TacMAEError
 from tacmae_jax.hardware import resolve_compute_dtype
 from tacmae_jax.models.vit import MASK_TOKEN_INIT, Decoder, Encoder, Head, masked_mean
-from tacmae_jax.patches import batch_masking, grid_shape, patchify, unpatchify
+from tacmae_jax.patches import (
+    batch_masking,
+    check_key,
+    checked_ratio,
+    grid_shape,
+    num_kept,
+    patchify,
+    unpatchify,
+)
 
 Params = dict[str, Any]
 
@@ -113,6 +121,7 @@ class TacMAE:
             raise TacMAEError(
                 f"init takes a jax.random key (jax.random.key(0)), got {type(key).__name__}"
             )
+        check_key(key, "init: key", "jax.vmap(model.init) draws one set of params per key")
         return _init(self, key, rows)
 
     # -- apply functions (pure in params; jit them or call under jit) -----------------------
@@ -544,10 +553,9 @@ def reconstruct(
     `losses.unnormalize_pred` to map them back to pixels)."""
     check_parts(params, "reconstruct", ("encoder", "decoder"))
     images = _model_images(images, "reconstruct", batch=True)
-    if not hasattr(key, "dtype"):
-        raise TacMAEError(
-            f"reconstruct: key: a jax.random key (jax.random.key(0)), got {type(key).__name__}"
-        )
+    check_key(key, "reconstruct: key", "it splits one key into one per image itself")
+    mask_ratio = checked_ratio(mask_ratio)  # a float: a static, hashable jit argument
+    num_kept(model.num_patches, mask_ratio)  # a bad ratio in one line, before tracing
     return _reconstruct(model, params, images, key, mask_ratio)
 
 
