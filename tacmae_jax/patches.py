@@ -17,10 +17,32 @@ from tacmae_jax.config import kept_count
 from tacmae_jax.errors import TacMAEError
 
 
+def whole(value, what: str, least: int | None = 1) -> int:
+    """`value` as an int: an int (NumPy's too) or a float of a whole value (H / P), at least
+    `least`; anything else (7.5, "8", None, True, a tuple) is a one-line `TacMAEError`."""
+    try:
+        if isinstance(value, (bool, np.bool_, str, bytes)) or np.ndim(value) != 0:
+            raise TypeError
+        if isinstance(value, (float, np.floating)):
+            if not float(value).is_integer():
+                raise TypeError
+            number = int(value)
+        else:
+            number = operator.index(value)
+    except (TypeError, ValueError, OverflowError):
+        raise TacMAEError(
+            f"{what}: a whole number, got {type(value).__name__} {value!r}"[:200]
+        ) from None
+    if least is not None and number < least:
+        raise TacMAEError(f"{what}: at least {least}, got {number}")
+    return number
+
+
 def grid_shape(image_hw: tuple[int, int], patch_size: int) -> tuple[int, int]:
     """(H // P, W // P), or a `TacMAEError` if H or W is not divisible by P."""
     h, w = image_hw
-    if patch_size < 1 or h % patch_size or w % patch_size:
+    patch_size = whole(patch_size, "patch size")
+    if h % patch_size or w % patch_size:
         raise TacMAEError(f"image size {h}x{w} is not divisible by the patch size {patch_size}")
     return h // patch_size, w // patch_size
 
@@ -33,7 +55,7 @@ def patchify(images_BxHxWxC: jax.Array, patch_size: int) -> jax.Array:
         raise TacMAEError(f"patchify expects [B, H, W, C] images, got shape {images_BxHxWxC.shape}")
     b, h, w, c = images_BxHxWxC.shape
     gh, gw = grid_shape((h, w), patch_size)
-    p = patch_size
+    p = h // gh
     x = images_BxHxWxC.reshape(b, gh, p, gw, p, c)
     x = x.transpose(0, 1, 3, 2, 4, 5)
     return x.reshape(b, gh * gw, p * p * c)
@@ -50,10 +72,10 @@ def unpatchify(
             f"unpatchify takes patches [B, N, P*P*C] (got shape {patches_BxNxD.shape}) and an "
             f"image_shape (H, W, C) (got {np.shape(image_shape)} values)"
         )
-    h, w, c = image_shape
+    h, w, c = (whole(s, "image_shape (H, W, C)") for s in image_shape)
     gh, gw = grid_shape((h, w), patch_size)
     b, n, d = patches_BxNxD.shape
-    p = patch_size
+    p = h // gh
     if n != gh * gw or d != p * p * c:
         raise TacMAEError(
             f"patches of shape {patches_BxNxD.shape} do not tile an image of shape {image_shape} "
@@ -181,6 +203,7 @@ def sincos_pos_embed_2d(dim: int, grid_hw: tuple[int, int]) -> np.ndarray:
     The first half of the channels encodes the column (x), the second half the row (y),
     which reproduces the reference MAE's `get_2d_sincos_pos_embed` on square grids.
     """
+    dim = whole(dim, "dim", least=4)
     if dim % 4:
         raise TacMAEError(f"sin-cos position embeddings need a width divisible by 4, got {dim}")
     if np.ndim(grid_hw) != 1 or len(grid_hw) != 2:
@@ -188,7 +211,7 @@ def sincos_pos_embed_2d(dim: int, grid_hw: tuple[int, int]) -> np.ndarray:
             f"grid_hw: the patch grid (rows, columns), got {type(grid_hw).__name__} of shape "
             f"{np.shape(grid_hw)}"
         )
-    gh, gw = grid_hw
+    gh, gw = (whole(n, "grid_hw (rows, columns)") for n in grid_hw)
     rows, cols = np.meshgrid(np.arange(gh), np.arange(gw), indexing="ij")
     emb = np.concatenate([_sincos_1d(dim // 2, cols), _sincos_1d(dim // 2, rows)], axis=1)
     return emb.astype(np.float32)

@@ -65,3 +65,41 @@ def test_keys_and_mask_ratios_are_named_in_one_line(tiny):
     assert mask.shape == (2, 16) and int(mask.sum()) == 2 * 12
     masks = jax.jit(jax.vmap(lambda k: tm.random_masking(k, 16, 0.75)))(jax.random.split(key, 3))
     assert masks.ids_keep.shape == (3, 4)  # still traceable
+
+
+def test_whole_number_arguments(tiny):
+    """A patch size of 8.0 or True, a string or a tuple, ended in TypeErrors from reshape or
+    a comparison; sincos_pos_embed_2d(32, (2.5, 4)) returned 12 rows, a grid or width of 0 or
+    less an empty table; from_config took num_classes=4.7 as 4, '4' as 4 and True as 1. Now
+    a whole value (8, np.int64(8), 8.0 from H / P) is taken and anything else is one line."""
+    cfg, model, _, images = tiny
+    cases = [
+        (lambda: tm.patchify(images, 7.5), "patch size: a whole number, got float 7.5"),
+        (lambda: tm.patchify(images, "8"), "patch size: a whole number"),
+        (lambda: tm.patchify(images, True), "patch size: a whole number"),
+        (lambda: tm.patchify(images, None), "patch size: a whole number"),
+        (lambda: tm.patchify(images, 0), "patch size: at least 1, got 0"),
+        (lambda: tm.unpatchify(np.zeros((1, 16, 192)), 8, (32.5, 32, 3)), "image_shape"),
+        (lambda: tm.sincos_pos_embed_2d(32, (2.5, 4)), r"grid_hw \(rows, columns\): a whole"),
+        (lambda: tm.sincos_pos_embed_2d(32, (0, 4)), "at least 1, got 0"),
+        (lambda: tm.sincos_pos_embed_2d(32, (-1, 4)), "at least 1, got -1"),
+        (lambda: tm.sincos_pos_embed_2d(0, (4, 4)), "dim: at least 4, got 0"),
+        (lambda: tm.sincos_pos_embed_2d("32", (4, 4)), "dim: a whole number"),
+        (lambda: tm.TacMAE.from_config(cfg.model, (32, 32, 3), 4.7), "num_classes: a whole"),
+        (lambda: tm.TacMAE.from_config(cfg.model, (32, 32, 3), "4"), "num_classes: a whole"),
+        (lambda: tm.TacMAE.from_config(cfg.model, (32, 32, 3), True), "num_classes: a whole"),
+        (lambda: tm.TacMAE.from_config(cfg.model, (32, 32, 3), None), "num_classes: a whole"),
+        (lambda: tm.TacMAE.from_config(cfg.model, 32, 4), r"expected \(H, W, C\)"),
+        (lambda: model.patchify(images[0, ..., 0]), r"patchify: images \[..., H, W, C\]"),
+    ]
+    for call, needle in cases:
+        with pytest.raises(TacMAEError, match=needle):
+            call()
+    p = tm.patchify(images, 8.0)
+    np.testing.assert_array_equal(p, tm.patchify(images, np.int64(8)))
+    np.testing.assert_array_equal(tm.unpatchify(p, 8.0, (32.0, 32.0, 3.0)), images)
+    np.testing.assert_array_equal(model.patchify(list(images)), p)  # a list of images
+    np.testing.assert_array_equal(
+        tm.sincos_pos_embed_2d(32.0, (4.0, 4.0)), tm.sincos_pos_embed_2d(32, (4, 4))
+    )
+    assert tm.TacMAE.from_config(cfg.model, (32.0, 32.0, 3.0), 4.0) == model

@@ -35,6 +35,7 @@ from tacmae_jax.patches import (
     num_kept,
     patchify,
     unpatchify,
+    whole,
 )
 
 Params = dict[str, Any]
@@ -57,13 +58,14 @@ class TacMAE:
             raise TacMAEError(
                 f"TacMAE.from_config takes a ModelConfig{hint}, got {type(cfg).__name__}"
             )
-        shape = tuple(image_shape)
-        if len(shape) != 3 or min(shape) < 1:
-            raise TacMAEError(f"image_shape {shape}: expected (H, W, C), each at least 1")
-        if int(num_classes) < 1:
+        if np.ndim(image_shape) != 1 or len(image_shape) != 3:
+            raise TacMAEError(f"image_shape {image_shape!r}: expected (H, W, C), each at least 1")
+        shape = tuple(whole(s, "image_shape (H, W, C)") for s in image_shape)
+        num_classes = whole(num_classes, "num_classes", least=None)
+        if num_classes < 1:
             raise TacMAEError(f"num_classes must be at least 1, got {num_classes}")
         grid_shape(shape[:2], cfg.patch_size)  # fail early on a bad size
-        return cls(cfg, tuple(int(s) for s in shape), int(num_classes))
+        return cls(cfg, shape, num_classes)
 
     # -- geometry ---------------------------------------------------------------------------
     @property
@@ -127,12 +129,20 @@ class TacMAE:
     # -- apply functions (pure in params; jit them or call under jit) -----------------------
     def patchify(self, images: jax.Array) -> jax.Array:
         """[..., H, W, C] -> [..., N, P*P*C] (works with or without a batch axis)."""
+        if not hasattr(images, "ndim"):  # a list of images
+            images = jnp.asarray(images)
+        if images.ndim < 3:
+            raise TacMAEError(f"patchify: images [..., H, W, C], got shape {tuple(images.shape)}")
         lead = images.shape[:-3]
         flat = images.reshape(-1, *images.shape[-3:])
         p = patchify(flat, self.cfg.patch_size)
         return p.reshape(*lead, *p.shape[1:])
 
     def unpatchify(self, patches: jax.Array) -> jax.Array:
+        if not hasattr(patches, "ndim"):  # a list of patch arrays
+            patches = jnp.asarray(patches)
+        if patches.ndim < 2:
+            raise TacMAEError(f"unpatchify: patches [..., N, P*P*C], got shape {patches.shape}")
         lead = patches.shape[:-2]
         flat = patches.reshape(-1, *patches.shape[-2:])
         img = unpatchify(flat, self.cfg.patch_size, self.image_shape)
