@@ -1,6 +1,8 @@
 """The public Python API given wrong or edge-case inputs, as a notebook user would: each case
 was found by an API user trial (a deep JAX/Flax/NumPy traceback, or a silently wrong result)."""
 
+import dataclasses
+
 import jax
 import numpy as np
 import pytest
@@ -103,3 +105,47 @@ def test_whole_number_arguments(tiny):
         tm.sincos_pos_embed_2d(32.0, (4.0, 4.0)), tm.sincos_pos_embed_2d(32, (4, 4))
     )
     assert tm.TacMAE.from_config(cfg.model, (32.0, 32.0, 3.0), 4.0) == model
+
+
+def test_params_of_another_model_are_named(tiny):
+    """Params of a model of another config ended in Flax's ScopeParamShapeError or
+    ScopeParamNotFoundError, and a deeper encoder's params were taken by a shallower model,
+    its extra blocks left unused without a word; a keep of another batch size ended in a
+    JAX broadcasting error."""
+    cfg, model, params, images = tiny
+    other = {
+        "wider": dataclasses.replace(cfg.model, enc_dim=64, enc_heads=4),
+        "deeper": dataclasses.replace(cfg.model, enc_depth=3),
+    }
+    wider, deeper = (
+        tm.TacMAE.from_config(c, (32, 32, 3), 4).init(jax.random.key(1)) for c in other.values()
+    )
+    grey = tm.TacMAE.from_config(cfg.model, (32, 32, 1), 4).init(jax.random.key(1))
+    classes7 = tm.TacMAE.from_config(cfg.model, (32, 32, 3), 7).init(jax.random.key(1))
+    shallow = tm.TacMAE.from_config(other["deeper"], (32, 32, 3), 4)
+    cases = [
+        (lambda: tm.encode_features(model, deeper["encoder"], images), r"\['block2'\].*not a"),
+        (lambda: tm.encode_features(model, wider["encoder"], images), "has shape"),
+        (lambda: tm.encode_features(model, grey["encoder"], images), r"\['patch_embed'\]"),
+        (lambda: tm.encode_features(model, params["head"], images), "is missing"),
+        (lambda: tm.encode_features(model, None, images), "not a tree of parameters"),
+        (lambda: tm.encode_features(shallow, params["encoder"], images), "is missing"),
+        (lambda: tm.predict_logits(model, classes7, images), r"params\['head'\]\['fc2'\]"),
+        (lambda: tm.reconstruct(model, deeper, images, jax.random.key(0), 0.5), "block2"),
+        (
+            lambda: tm.predict_logits(model, params, images, keep=np.ones((3, 16), bool)),
+            r"one visible set per image, \[2, 16\]",
+        ),
+    ]
+    for call, needle in cases:
+        with pytest.raises(TacMAEError, match=needle):
+            call()
+    # an encoder's params do not depend on the image size: another size's still fit
+    bigger = tm.TacMAE.from_config(cfg.model, (64, 64, 3), 4).init(jax.random.key(1))
+    assert tm.encode_features(model, bigger["encoder"], images).shape == (2, 32)
+    # one visible set for all images still broadcasts, and params work under a jit
+    keep = np.zeros(16, bool)
+    keep[:5] = True
+    assert tm.predict_logits(model, params, images, keep=keep).shape == (2, 4)
+    feats = jax.jit(lambda p, x: tm.encode_features(model, p, x))(params["encoder"], images)
+    assert feats.shape == (2, 32)

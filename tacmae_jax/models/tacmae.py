@@ -446,10 +446,11 @@ def _model_images(images: Any, fn: str, batch: bool = False) -> Any:
     return images
 
 
-def _model_keep(keep: Any, model: TacMAE, fn: str) -> Any:
+def _model_keep(keep: Any, model: TacMAE, fn: str, images: Any) -> Any:
     """A visible set `keep` as given (None stays None), or a one-line error: a bool flag per
     patch on the last axis (other shapes ended in a JAX broadcasting error, soft float
-    weights in features unlike any visible set's)."""
+    weights in features unlike any visible set's), its leading axes those of `images`
+    (or broadcast to them: one set for all)."""
     if keep is None:
         return None
     if not hasattr(keep, "dtype"):
@@ -459,6 +460,14 @@ def _model_keep(keep: Any, model: TacMAE, fn: str) -> Any:
             f"{fn}: keep of shape {tuple(keep.shape)} ({keep.dtype}); expected bool [B, "
             f"{model.num_patches}], one flag per patch (True: visible)"
         )
+    try:
+        np.broadcast_shapes(tuple(keep.shape[:-1]), tuple(images.shape[:-3]))
+    except ValueError:
+        raise TacMAEError(
+            f"{fn}: keep of shape {tuple(keep.shape)} for images of shape "
+            f"{tuple(images.shape)}; expected one visible set per image, "
+            f"[{', '.join(map(str, images.shape[:-3]))}, {model.num_patches}]"
+        ) from None
     return keep
 
 
@@ -473,6 +482,58 @@ def check_parts(params: Any, fn: str, need: tuple[str, ...]) -> None:
         )
 
 
+def _leaf_shapes(tree: Any, path: tuple[str, ...] = ()) -> dict[tuple[str, ...], tuple]:
+    """{path: shape} of the leaves of a params tree of nested mappings."""
+    if not isinstance(tree, Mapping):
+        return {path: tuple(np.shape(tree))}
+    out: dict = {}
+    for name, node in tree.items():
+        out.update(_leaf_shapes(node, (*path, str(name))))
+    return out
+
+
+def params_mismatch(given: Any, expected: dict[tuple[str, ...], tuple], name: str) -> str | None:
+    """What keeps the params tree `given` from being the one whose leaf shapes are `expected`
+    ({path: shape}), in words starting with `name`; None where it is that tree."""
+    have = _leaf_shapes(given)
+    where = lambda path: name + "".join(f"[{p!r}]" for p in path)  # noqa: E731
+    for path in expected:
+        if path not in have:
+            return f"{where(path)} is missing"
+    for path in have:
+        if path not in expected:
+            return f"{where(path)} is not a parameter of this model"
+    for path, shape in expected.items():
+        if have[path] != tuple(shape):
+            return f"{where(path)} has shape {have[path]} where this model's has {tuple(shape)}"
+    return None
+
+
+def check_params(model: TacMAE, params: Any, fn: str, parts: tuple[str, ...]) -> None:
+    """One line where `params` (the whole tree, or with one part named, that part's subtree)
+    is not `model`'s: params of a model of another config (another width, depth, patch size,
+    channel count or class count) ended in a Flax error, or a deeper one's extra blocks were
+    left unused without a word. Static shapes only: it works on traced params."""
+    specs = param_specs(model)
+    for part in parts:
+        expected = {s.path[1:]: s.shape for s in specs if s.path[0] == part}
+        given, name = (
+            (params, "enc_params") if parts == ("encoder",) else (params[part], f"params[{part!r}]")
+        )
+        if not isinstance(given, Mapping):
+            raise TacMAEError(
+                f"{fn}: {name} is a {type(given).__name__}, not a tree of parameters "
+                "(model.init(key) gives them)"
+            )
+        problem = params_mismatch(given, expected, name)
+        if problem:
+            raise TacMAEError(
+                f"{fn}: {problem}; are these the params of a model of another config? (this "
+                f"one: {model.image_shape}, patch {model.cfg.patch_size}, enc_dim "
+                f"{model.cfg.enc_dim}, depth {model.cfg.enc_depth}, {model.num_classes} classes)"
+            )
+
+
 def encode_features(
     model: TacMAE, enc_params: Params, images: Any, keep: jax.Array | None = None
 ) -> jax.Array:
@@ -480,8 +541,11 @@ def encode_features(
     [B, H, W, C] (float, in [0, 1]) -> [B, enc_dim]; takes `params["encoder"]`."""
     if isinstance(enc_params, Mapping) and "encoder" in enc_params:
         raise TacMAEError("encode_features takes the encoder's params, params['encoder']")
+    check_params(model, enc_params, "encode_features", ("encoder",))
     images = _model_images(images, "encode_features")
-    return _encode_features(model, enc_params, images, _model_keep(keep, model, "encode_features"))
+    return _encode_features(
+        model, enc_params, images, _model_keep(keep, model, "encode_features", images)
+    )
 
 
 @functools.partial(jax.jit, static_argnums=0)
@@ -495,8 +559,11 @@ def predict_logits(
     """Jitted head logits on all patches (or the visible set `keep` [B, N]; zero-shot use):
     [B, H, W, C] (float, in [0, 1]) -> [B, classes]; takes the encoder's and head's params."""
     check_parts(params, "predict_logits", ("encoder", "head"))
+    check_params(model, params, "predict_logits", ("encoder", "head"))
     images = _model_images(images, "predict_logits")
-    return _predict_logits(model, params, images, _model_keep(keep, model, "predict_logits"))
+    return _predict_logits(
+        model, params, images, _model_keep(keep, model, "predict_logits", images)
+    )
 
 
 @functools.partial(jax.jit, static_argnums=0)
@@ -562,6 +629,7 @@ def reconstruct(
     (per-patch normalised when `norm_pix_loss` is on; see
     `losses.unnormalize_pred` to map them back to pixels)."""
     check_parts(params, "reconstruct", ("encoder", "decoder"))
+    check_params(model, params, "reconstruct", ("encoder", "decoder"))
     images = _model_images(images, "reconstruct", batch=True)
     check_key(key, "reconstruct: key", "it splits one key into one per image itself")
     mask_ratio = checked_ratio(mask_ratio)  # a float: a static, hashable jit argument
