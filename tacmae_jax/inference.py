@@ -44,6 +44,7 @@ from __future__ import annotations
 import dataclasses
 import functools
 import json
+from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
 
@@ -113,6 +114,16 @@ def _abstract_params(net: _Net) -> Any:
     return jax.eval_shape(net.model.init, jax.random.key(0))
 
 
+def _params_problem(params: Any, net: _Net) -> str | None:
+    """What keeps `params` from being `net`'s (a leaf missing, extra or of another shape),
+    in words; None where they are."""
+    from tacmae_jax.models.tacmae import leaf_shapes, params_mismatch
+
+    if not isinstance(params, Mapping):
+        return f"params is a {type(params).__name__}, not a tree of parameters"
+    return params_mismatch(params, leaf_shapes(_abstract_params(net)), "params")
+
+
 def save_classifier(
     out: str | Path,
     net: _Net,
@@ -143,6 +154,17 @@ def save_classifier(
             "or CNNClassifier"
         )
     n = net.model.num_classes
+    if isinstance(class_names, (str, bytes)) or not isinstance(class_names, (list, tuple)):
+        raise TacMAEError(
+            f"save_classifier: class_names: a list of names, got {type(class_names).__name__} "
+            f"{class_names!r}"[:200]
+        )
+    bad = [c for c in class_names if not isinstance(c, str) or not c]
+    if bad:
+        raise TacMAEError(f"save_classifier: class_names: {bad[0]!r} is not a name (a string)")
+    twice = sorted({c for c in class_names if class_names.count(c) > 1})
+    if twice:
+        raise TacMAEError(f"save_classifier: class_names: '{twice[0]}' is named twice")
     if len(class_names) != n:
         raise TacMAEError(f"save_classifier: {len(class_names)} class names for a head of {n}")
     if normalize not in NORMALIZE or fit not in ("crop", "stretch"):
@@ -158,7 +180,12 @@ def save_classifier(
     if isinstance(net, ViTClassifier):
         check_parts(params, "save_classifier", ("encoder", "head"))
         params = {k: params[k] for k in ("encoder", "head")}  # a model.init tree: no decoder
+    problem = _params_problem(params, net)
+    if problem:  # it would be written, then fail to load or to run
+        raise TacMAEError(f"save_classifier: {problem}; are these the params of another model?")
     out = Path(out).absolute()
+    if out.exists() and not out.is_dir():
+        raise TacMAEError(f"{out}: a file; save_classifier writes a folder there")
     # not a pretraining run's marks: a classifier folder keeps its own metrics.jsonl
     other = fs.other_kind(out, (fs.DATA_SET, fs.EXPERIMENT, fs.TRANSFER))
     if other is not None:
@@ -272,11 +299,20 @@ class Classifier:
     def load(cls, path: str | Path, batch_size: int = 32) -> Classifier:
         from tacmae_jax.train.checkpoint import restore_params
 
+        if not isinstance(path, (str, Path)):
+            raise TacMAEError(f"Classifier.load: a folder's path, got {type(path).__name__}")
         path = Path(path)
+        if path.is_file():
+            raise TacMAEError(f"{path}: a file; give the folder it is in ({path.parent})")
         if (path / CLASSIFIER_FILE).is_file():
             meta = _read_json(path / CLASSIFIER_FILE)
             net = _net_from_meta(meta, path)
             params = restore_params(path / PARAMS_DIR, _abstract_params(net))
+            problem = _params_problem(params, net)
+            if problem:  # a folder saved before save_classifier checked them
+                raise TacMAEError(
+                    f"{path / PARAMS_DIR}: {problem}, not the model {CLASSIFIER_FILE} describes"
+                )
             return cls(net, params, meta, batch_size)
         if (path / "baseline.json").is_file():
             return cls._load_baseline(path, batch_size)

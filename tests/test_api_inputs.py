@@ -2,6 +2,8 @@
 was found by an API user trial (a deep JAX/Flax/NumPy traceback, or a silently wrong result)."""
 
 import dataclasses
+import json
+import shutil
 
 import jax
 import numpy as np
@@ -149,3 +151,54 @@ def test_params_of_another_model_are_named(tiny):
     assert tm.predict_logits(model, params, images, keep=keep).shape == (2, 4)
     feats = jax.jit(lambda p, x: tm.encode_features(model, p, x))(params["encoder"], images)
     assert feats.shape == (2, 32)
+
+
+@pytest.fixture(scope="module")
+def clf_dir(tiny, tmp_path_factory):
+    _, model, params, _ = tiny
+    out = tmp_path_factory.mktemp("clf") / "c"
+    return tm.save_classifier(
+        out, model, params, class_names=list("abcd"), normalize="diff", fit="crop"
+    )
+
+
+def test_save_classifier_checks_what_it_writes(tiny, clf_dir, tmp_path):
+    """save_classifier wrote params of another model (a 7-class head for 4 names, a deeper
+    encoder) that then failed in Flax at the first predict or at load; class names 'abcd'
+    (a string) were saved as four one-letter names, ints and a name given twice as given; a
+    file as the folder was a NotADirectoryError. Classifier.load(None) was a TypeError, and
+    a folder whose params/ are another model's (saved before) loaded and failed in Flax."""
+    cfg, model, params, _ = tiny
+    seven = tm.TacMAE.from_config(cfg.model, (32, 32, 3), 7).init(jax.random.key(1))
+    deeper = dataclasses.replace(cfg.model, enc_depth=3)
+    deep = tm.TacMAE.from_config(deeper, (32, 32, 3), 4).init(jax.random.key(1))
+    (tmp_path / "file").write_text("x")
+
+    def save(out="x", p=params, names=("a", "b", "c", "d")):
+        return tm.save_classifier(
+            tmp_path / out, model, p, class_names=names, normalize="diff", fit="crop"
+        )
+
+    cases = [
+        (lambda: save(p=seven), r"params\['head'\]\['fc2'\]\['bias'\] has shape \(7,\)"),
+        (lambda: save(p=deep), r"params\['encoder'\]\['block2'\].*not a parameter"),
+        (lambda: save(names="abcd"), "class_names: a list of names, got str"),
+        (lambda: save(names=[0, 1, 2, 3]), "class_names: 0 is not a name"),
+        (lambda: save(names=["a", "b", "a", "c"]), "'a' is named twice"),
+        (lambda: save("file"), "a file; save_classifier writes a folder"),
+        (lambda: tm.Classifier.load(None), "Classifier.load: a folder's path, got NoneType"),
+        (lambda: tm.Classifier.load(clf_dir / "classifier.json"), "a file; give the folder"),
+    ]
+    for call, needle in cases:
+        with pytest.raises(TacMAEError, match=needle):
+            call()
+    assert not (tmp_path / "x").exists()  # nothing written by a refused call
+    # a folder written before the check: classifier.json says 7 classes, params/ holds 4
+    old = tmp_path / "old"
+    shutil.copytree(clf_dir, old)
+    meta = json.loads((old / "classifier.json").read_text())
+    meta.update(num_classes=7, class_names=list("abcdefg"))
+    (old / "classifier.json").write_text(json.dumps(meta))
+    with pytest.raises(TacMAEError, match=r"params: params\['head'\].*not the model"):
+        tm.Classifier.load(old)
+    assert tm.Classifier.load(str(clf_dir)).class_names == list("abcd")

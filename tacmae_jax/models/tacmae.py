@@ -482,20 +482,20 @@ def check_parts(params: Any, fn: str, need: tuple[str, ...]) -> None:
         )
 
 
-def _leaf_shapes(tree: Any, path: tuple[str, ...] = ()) -> dict[tuple[str, ...], tuple]:
+def leaf_shapes(tree: Any, path: tuple[str, ...] = ()) -> dict[tuple[str, ...], tuple]:
     """{path: shape} of the leaves of a params tree of nested mappings."""
     if not isinstance(tree, Mapping):
         return {path: tuple(np.shape(tree))}
     out: dict = {}
     for name, node in tree.items():
-        out.update(_leaf_shapes(node, (*path, str(name))))
+        out.update(leaf_shapes(node, (*path, str(name))))
     return out
 
 
 def params_mismatch(given: Any, expected: dict[tuple[str, ...], tuple], name: str) -> str | None:
     """What keeps the params tree `given` from being the one whose leaf shapes are `expected`
     ({path: shape}), in words starting with `name`; None where it is that tree."""
-    have = _leaf_shapes(given)
+    have = leaf_shapes(given)
     where = lambda path: name + "".join(f"[{p!r}]" for p in path)  # noqa: E731
     for path in expected:
         if path not in have:
