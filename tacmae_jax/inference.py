@@ -396,6 +396,11 @@ class Classifier:
     def _checked(self, frames: np.ndarray, references: np.ndarray):
         """uint8 frames `[B, h, w, C]` and one reference per frame, as given."""
         frames, references = np.asarray(frames), np.asarray(references)
+        if frames.ndim != 4 or len(frames) == 0:  # a frame's rows read as frames
+            raise TacMAEError(
+                f"frames of shape {frames.shape}: expected a batch [B, H, W, C] of at least one "
+                "frame (one frame: frame[None]; predict takes either)"
+            )
         for what, a in (("frame", frames), ("reference", references)):
             if a.dtype == np.uint16:
                 raise TacMAEError(
@@ -539,11 +544,35 @@ class Classifier:
                 f"Classifier.logits: images of dtype {images.dtype}; it takes preprocessed float "
                 "images in [0, 1] (`preprocess(frames, references)`; `predict` takes camera frames)"
             )
+        if images.ndim != 4 or tuple(images.shape[1:]) != self.image_shape or not len(images):
+            raise TacMAEError(
+                f"Classifier.logits: images of shape {tuple(images.shape)}; expected a batch of "
+                f"preprocessed images [B, {', '.join(map(str, self.image_shape))}], B >= 1 "
+                "(`preprocess` or `model_inputs` give them)"
+            )
+        if keep is not None:
+            keep = self._checked_keep(keep, len(images))
         fn = functools.partial(predict_logits, self.net, self.params)
         extra = () if keep is None else (keep,)
         if len(images) == 1:
             return np.asarray(fn(images, *extra))
         return extract_batched(fn, images, self.batch_size, *extra)
+
+    def _checked_keep(self, keep: Any, n: int) -> np.ndarray:
+        """A ViT's visible sets bool `[n, N]`, or a one-line error (a CNN takes none)."""
+        if not isinstance(self.net, ViTClassifier):
+            raise TacMAEError(
+                "Classifier.logits: keep, a visible set, is for a ViT-family model; a CNN takes "
+                "none (`model_inputs` gives None for it)"
+            )
+        keep = np.asarray(keep)
+        patches = self.net.model.num_patches
+        if keep.dtype != bool or keep.shape != (n, patches):
+            raise TacMAEError(
+                f"Classifier.logits: keep of shape {keep.shape} ({keep.dtype}); expected bool "
+                f"[{n}, {patches}], one flag per patch of each image (True: visible)"
+            )
+        return keep
 
     def predict(
         self,

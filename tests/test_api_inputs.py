@@ -202,3 +202,37 @@ def test_save_classifier_checks_what_it_writes(tiny, clf_dir, tmp_path):
     with pytest.raises(TacMAEError, match=r"params: params\['head'\].*not the model"):
         tm.Classifier.load(old)
     assert tm.Classifier.load(str(clf_dir)).class_names == list("abcd")
+
+
+def test_classifier_batches_are_checked(clf_dir):
+    """Classifier.preprocess / model_inputs of one frame [H, W, 3] read its rows as frames
+    ('frame of shape (64, 3)'), of an empty batch ended in NumPy's 'need at least one array
+    to stack'; Classifier.logits of one image said 'images of shape (32, 3)', of no image
+    'extract_batched got no images', and took a keep of the wrong width to a JAX
+    broadcasting error and int flags without a word (tm.predict_logits refuses them)."""
+    clf = tm.Classifier.load(clf_dir)
+    rng = np.random.default_rng(0)
+    ref = rng.integers(100, 140, (48, 64, 3)).astype(np.uint8)
+    frame = ref.copy()
+    frame[10:30, 20:40] = 220
+    x = clf.preprocess(np.stack([frame, frame]), ref)
+    cases = [
+        (lambda: clf.preprocess(frame, ref), r"frames of shape \(48, 64, 3\): expected a batch"),
+        (lambda: clf.preprocess(np.zeros((0, 48, 64, 3), np.uint8), ref), "of at least one frame"),
+        (lambda: clf.model_inputs(frame, ref), r"one frame: frame\[None\]"),
+        (lambda: clf.logits(x[0]), r"images of shape \(32, 32, 3\); expected a batch"),
+        (lambda: clf.logits(x[:0]), r"images of shape \(0, 32, 32, 3\)"),
+        (lambda: clf.logits(np.zeros((2, 48, 64, 3), np.float32)), r"\[B, 32, 32, 3\]"),
+        (lambda: clf.logits(x, np.ones((2, 15), bool)), r"keep of shape \(2, 15\)"),
+        (lambda: clf.logits(x, np.ones((2, 16), int)), r"\(int64\); expected bool \[2, 16\]"),
+        (lambda: clf.logits(x, np.ones((3, 16), bool)), r"expected bool \[2, 16\]"),
+    ]
+    for call, needle in cases:
+        with pytest.raises(TacMAEError, match=needle):
+            call()
+    # a single frame through predict, a batch through the rest, as before
+    assert clf.predict(frame, ref).name in "abcd"
+    images, keep = clf.model_inputs(frame[None], ref, input="contact")
+    assert images.shape == (1, 32, 32, 3) and keep.shape == (1, 16)
+    np.testing.assert_allclose(clf.logits(images, keep), clf.logits(images, list(keep)))
+    assert clf.logits(x).shape == (2, 4)
