@@ -236,3 +236,37 @@ def test_classifier_batches_are_checked(clf_dir):
     assert images.shape == (1, 32, 32, 3) and keep.shape == (1, 16)
     np.testing.assert_allclose(clf.logits(images, keep), clf.logits(images, list(keep)))
     assert clf.logits(x).shape == (2, 4)
+
+
+def test_contact_detector_settings_and_floor_are_checked(tiny):
+    """contact_mask (and contact_fraction, event_masks, ...) took a floor of 0, -1 or NaN to a
+    mask without a word (0: divide-by-zero warnings), a string floor to a ufunc TypeError,
+    and a whole Config, a DataConfig or a dict as cfg to an AttributeError ('work_width');
+    Classifier.predict already refused such a floor."""
+    from tacmae_jax.data import contact
+
+    cfg = tiny[0]
+    rng = np.random.default_rng(0)
+    ref = rng.integers(100, 156, (48, 64, 3)).astype(np.uint8)
+    frame = ref.copy()
+    frame[10:30, 20:40] = 250
+    cases = [
+        (lambda: contact.contact_mask(frame, ref, floor=0.0), "floor: a positive noise floor"),
+        (lambda: contact.contact_mask(frame, ref, floor=-1.0), "got -1.0"),
+        (lambda: contact.contact_mask(frame, ref, floor=float("nan")), "got nan"),
+        (lambda: contact.contact_mask(frame, ref, floor="0.01"), "got '0.01'"),
+        (lambda: contact.contact_fraction(frame, ref, floor=True), "got True"),
+        (lambda: contact.event_masks([frame], ref, floor=0.0), "floor: a positive"),
+        (lambda: contact.contact_mask(frame, ref, cfg), r"got Config \(pass cfg.data.contact\)"),
+        (lambda: contact.contact_mask(frame, ref, cfg.data), r"\(pass data.contact\)"),
+        (lambda: contact.contact_mask(frame, ref, {"threshold": 3.0}), "a ContactConfig"),
+        (lambda: contact.event_floor([frame], ref, cfg), "a ContactConfig"),
+    ]
+    for call, needle in cases:
+        with pytest.raises(TacMAEError, match=needle):
+            call()
+    given = contact.event_floor([ref], ref, cfg.data.contact)
+    assert contact.contact_mask(frame, ref, cfg.data.contact, np.float32(given)).any()
+    np.testing.assert_array_equal(
+        contact.contact_mask(frame, ref, None, given), contact.contact_mask(frame, ref, floor=given)
+    )

@@ -81,6 +81,36 @@ def _as_float(img: np.ndarray, what: str = "frame") -> np.ndarray:
     return img
 
 
+def _settings(cfg) -> ContactConfig:
+    """The detector settings `cfg` (None: the defaults), or a one-line `TacMAEError`: a
+    whole config or a dict of settings ended in an AttributeError deep in the detector."""
+    if cfg is None:
+        return ContactConfig()
+    if not isinstance(cfg, ContactConfig):
+        hint = " (pass cfg.data.contact)" if hasattr(cfg, "data") else ""
+        hint = " (pass data.contact)" if hasattr(cfg, "contact") else hint
+        raise TacMAEError(
+            f"cfg: the detector's settings, a ContactConfig (a config's data.contact), got "
+            f"{type(cfg).__name__}{hint}"
+        )
+    return cfg
+
+
+def _floor(floor) -> float | None:
+    """A given noise floor (None stays None), or a one-line `TacMAEError`: a floor of 0, less
+    or NaN gave a mask without a word (and divide-by-zero warnings), a string a ufunc error."""
+    if floor is None:
+        return None
+    ok = not isinstance(floor, (bool, np.bool_, str, bytes)) and np.ndim(floor) == 0
+    try:
+        value = float(floor) if ok else float("nan")
+    except (TypeError, ValueError):
+        value = float("nan")
+    if not (np.isfinite(value) and value > 0):
+        raise TacMAEError(f"floor: a positive noise floor (0-1 scale), got {floor!r}"[:200])
+    return value
+
+
 def _channel_mean(x: np.ndarray) -> np.ndarray:
     """`x.mean(axis=-1)` of a float32 `[..., C]` array, the same values, without NumPy's slow
     reduction over a short inner axis: for a few channels NumPy adds them one after another
@@ -278,7 +308,7 @@ def slope_balance(frames, reference, cfg: ContactConfig | None = None) -> tuple[
     as they are: a slope then shades alike whichever way it faces. From a fabric or an
     elongated indenter the estimate would mix the object's anisotropy in: estimate it on
     calibration presses."""
-    cfg = dataclasses.replace(cfg or ContactConfig(), slope_balance=())
+    cfg = dataclasses.replace(_settings(cfg), slope_balance=())
     reference = prepare_reference(reference)
     strong, quiet, total = [], [], 0
     for frame in frames:
@@ -310,7 +340,7 @@ def evidence_maps(
     """Textured and smooth contact evidence at the working size, each `[h, w]` float32: the
     blurred mean |high-passed residual| and the blurred mean |smooth residual|, where the
     residual is frame - reference minus its fitted drift, markers left out of the averages."""
-    cfg = cfg or ContactConfig()
+    cfg = _settings(cfg)
     d, keep = _residual(frame, reference, cfg, cfg.work_width)
     low = np.zeros_like(d)
     if cfg.highpass > 0:
@@ -587,14 +617,14 @@ def _frame_mask(frame, reference, maps, floor: float, cfg: ContactConfig) -> np.
 def event_floor(frames, reference: np.ndarray, cfg: ContactConfig | None = None) -> float:
     """Noise floor of a press: the lowest of its frames' own floors (a press starts with
     little contact; a frame in full contact has no untouched field to measure it on)."""
-    cfg, reference = cfg or ContactConfig(), prepare_reference(reference)
+    cfg, reference = _settings(cfg), prepare_reference(reference)
     return min(noise_floor(evidence_maps(f, reference, cfg)[0], cfg) for f in frames)
 
 
 def _press_masks(frames, reference, cfg: ContactConfig | None, floor: float | None) -> list:
     """`_frame_mask` of each frame of one press against one floor: the press's `event_floor`
     (its frames' maps are made once for both), or a given one."""
-    cfg, reference = cfg or ContactConfig(), prepare_reference(reference)
+    cfg, reference, floor = _settings(cfg), prepare_reference(reference), _floor(floor)
     maps = [evidence_maps(f, reference, cfg) for f in frames]
     if floor is None and maps:
         floor = min(noise_floor(tex, cfg) for tex, _ in maps)
@@ -659,7 +689,7 @@ def _work_mask(
 ) -> tuple[np.ndarray, list]:
     """Filled contact mask at the working size, or the edge map's where edges are refined
     (uint8 0/1), and its kept contours."""
-    reference = prepare_reference(reference)
+    reference, floor = prepare_reference(reference), _floor(floor)
     tex, smooth = evidence_maps(frame, reference, cfg)
     work, kept = detect(tex, smooth, noise_floor(tex, cfg) if floor is None else floor, cfg)
     fine = _refined(work, frame, reference, cfg)
@@ -753,7 +783,7 @@ def contact_mask(
     floor: float | None = None,
 ) -> np.ndarray:
     """Detected contact region of `frame` (`[H, W, C]` uint8 or float): bool `[H, W]`."""
-    cfg = cfg or ContactConfig()
+    cfg = _settings(cfg)
     filled, _ = _work_mask(frame, reference, cfg, floor)
     h, w = np.asarray(frame).shape[:2]
     return cv2.resize(filled, (w, h), interpolation=cv2.INTER_NEAREST).astype(bool)
@@ -766,7 +796,7 @@ def contact_fraction(
     floor: float | None = None,
 ) -> float:
     """Filled contour area of the contact region over the sensor field, in [0, 1]."""
-    cfg = cfg or ContactConfig()
+    cfg = _settings(cfg)
     filled, _ = _work_mask(frame, reference, cfg, floor)
     return float(filled.mean())
 
@@ -778,7 +808,7 @@ def contact_contours(
     floor: float | None = None,
 ) -> list[np.ndarray]:
     """The kept external contours, as OpenCV point arrays in `frame` pixel coordinates."""
-    cfg = cfg or ContactConfig()
+    cfg = _settings(cfg)
     filled, kept = _work_mask(frame, reference, cfg, floor)
     sy = np.asarray(frame).shape[0] / filled.shape[0]
     sx = np.asarray(frame).shape[1] / filled.shape[1]
@@ -825,7 +855,7 @@ def frame_scores(
     presses, not frames: `intervals.mean_interval`), "index" (the frame's)}`, and with
     `with_masks` "masks", the detected masks of those frames (bool, the truth's size). The
     inputs and the detection are `evaluate`'s."""
-    cfg = cfg or ContactConfig()
+    cfg = _settings(cfg)
     presses: dict[bytes, list[int]] = {}
     for i, r in enumerate(references):
         presses.setdefault(np.asarray(r).tobytes(), []).append(i)
