@@ -266,13 +266,18 @@ def restore(
 
 
 def restore_latest(
-    mngr: ocp.CheckpointManager, abstract: TrainState, workdir: str | Path
+    mngr: ocp.CheckpointManager,
+    abstract: TrainState,
+    workdir: str | Path,
+    again: str = "--fresh starts the run over",
 ) -> tuple[TrainState, dict[str, Any]] | None:
     """Restore the newest checkpoint that restores; None when there is none at all.
 
     Each one that fails (missing or truncated files, bad metadata) is reported on stderr in
     one line, moved to `workdir/damaged/`, and the next older one is tried. When every
-    checkpoint fails, a one-line `TacMAEError` says so."""
+    checkpoint fails, a one-line `TacMAEError` says so, ending with `again`: how the caller's
+    command starts over (`tacmae pretrain --fresh`; the same command, for a group of seeds
+    whose checkpoints hold no record a retraining would overwrite)."""
     steps = sorted(mngr.all_steps(), reverse=True)
     if not steps:
         return None
@@ -296,7 +301,7 @@ def restore_latest(
     raise TacMAEError(
         f"none of the {len(failures)} checkpoints in {mngr.directory} restores (steps "
         f"{', '.join(str(s) for s, _ in failures)}; newest: {why}); they are kept in "
-        f"{Path(workdir) / DAMAGED_DIR}; --fresh starts the run over"
+        f"{Path(workdir) / DAMAGED_DIR}; {again}"
     )
 
 

@@ -113,7 +113,12 @@ def run_replicas(
         abstract = jax.tree_util.tree_map(
             lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype), abstract
         )
-        restored = checkpoint.restore_latest(mngr, abstract, checkpoint_dir)
+        # `tacmae experiment` / `transfer` have no --fresh: the same command trains these
+        # seeds again from step 0 (the damaged checkpoints moved aside, none is left)
+        restored = checkpoint.restore_latest(
+            mngr, abstract, checkpoint_dir,
+            again="the same command trains these seeds again from step 0",
+        )
     if restored is not None:
         state, meta = restored
         start, history, prior = int(meta["step"]), meta["history"], float(meta["seconds"])
