@@ -140,6 +140,19 @@ def _cmd_transfer(args: argparse.Namespace) -> int:
     from tacmae_jax.experiments.transfer import LABELS, run_transfer
 
     fs.check_run_dir(args.workdir, kind=fs.TRANSFER)
+    # the study takes the encoder run's config with --config's transfer group: any other
+    # override, or one without --config, would be dropped without a word
+    for o in args.overrides:
+        if not o.split("=", 1)[0].strip().startswith("transfer."):
+            raise TacMAEError(
+                f"--set {o}: the study takes only the transfer group (transfer.*) of its "
+                "config; the model, data and training settings are the encoder run's"
+            )
+    if args.overrides and not args.config:
+        raise TacMAEError(
+            f"--set {args.overrides[0]} needs --config: without one the study takes the "
+            "encoder run's config whole (e.g. --config transfer --set ...)"
+        )
     cfg = config_lib.load_config(args.config, args.overrides) if args.config else None
     res = run_transfer(args.encoder, args.workdir, cfg, progress=not args.quiet)
     print(f"report: {args.workdir}/report.md (attempts reach "

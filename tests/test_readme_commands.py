@@ -286,3 +286,19 @@ def test_damaged_group_checkpoint_names_what_the_command_takes(tmp_path):
     again, _, _ = replicas.run_replicas(init, step, [0], loaders, 2, progress=False,
                                         checkpoint_dir=group)
     np.testing.assert_array_equal(np.asarray(done["w"]), np.asarray(again["w"]))
+
+
+def test_transfer_set_is_refused_where_it_would_be_dropped(tmp_path, capsys):
+    """README: every command but `probe` takes `--set`. `transfer` reads only its config's
+    `transfer` group, and without `--config` no config at all: `--set transfer.steps=12`
+    alone, or `--set model.mask_ratio=0.5`, trained as if not given. Now each is one line."""
+    encoder = tmp_path / "encoder"
+    for argv, said in [
+        (["--set", "transfer.steps=12"], "needs --config"),
+        (["--config", "tiny", "--set", "model.mask_ratio=0.5"], "only the transfer group"),
+    ]:
+        out = tmp_path / "study"
+        code = cli.main(["transfer", "--encoder", str(encoder), "--workdir", str(out), *argv])
+        err = capsys.readouterr().err.strip()
+        assert code == 2 and said in err and len(err.splitlines()) == 1, err
+        assert not out.exists()
