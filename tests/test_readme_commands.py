@@ -2,7 +2,9 @@
 argparse parsers (subcommand, options, `--set` keys and values, `--only` jobs), every
 `python bench/<x>.py ...` with that script's own parser, every repository path and dated
 result file it names exists, and the "Python API in five lines" snippet runs. Nothing is run
-but the snippet: a parser that accepts a command is where each check stops."""
+but the snippet: a parser that accepts a command is where each check stops. Last, the code
+behind two of README's claims that were found false (the fault table's `--fresh`, `transfer
+--set`)."""
 
 import argparse
 import re
