@@ -200,6 +200,11 @@ FOLDER_KINDS = {
 }
 
 
+def _a(noun: str) -> str:
+    """`noun` with its indefinite article: 'an experiment', 'a data set'."""
+    return ("an " if noun[:1].lower() in "aeiou" else "a ") + noun
+
+
 def folder_kinds(path: str | Path) -> dict[str, str]:
     """Each kind of tacmae folder (`FOLDER_KINDS`) that `path` holds the files of, with the
     first entry that shows it; empty for a missing, empty or foreign folder, or a run that
@@ -244,7 +249,7 @@ def check_run_dir(
     if other is not None:
         found, entry = other
         raise TacMAEError(
-            f"{option} {path}: holds a tacmae {found} ('{entry}'), not a {kind}; use a new "
+            f"{option} {path}: holds a tacmae {found} ('{entry}'), not {_a(kind)}; use a new "
             "folder"
         )
     if any((path / m).is_file() for m in RUN_MARKERS):

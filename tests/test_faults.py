@@ -953,6 +953,7 @@ def test_each_command_refuses_another_commands_folder(configs_dir, tmp_path, cap
             err = capsys.readouterr().err.strip()
             assert len(err.splitlines()) == 1, err
             assert f"{option} {folder}: holds a tacmae {other} (" in err and kind in err, err
+            assert f"), not {'an' if kind == 'experiment' else 'a'} {kind}; " in err, err
     assert {k: sorted(p.name for p in f.iterdir()) for k, f in folders.items()} == before
     assert fs.folder_kinds(tmp_path / "nothing") == {}
     assert fs.folder_kinds(_folder(tmp_path / "fresh", "config.json")) == {}  # not yet trained
