@@ -647,6 +647,32 @@ def kept_count(num_patches: int, mask_ratio: float) -> int:
     return math.floor(num_patches * (1.0 - float(mask_ratio)) + 1e-9)
 
 
+def _validate_loss(m: ModelConfig, num_patches: int) -> None:
+    """A model whose loss is 0 whatever its parameters (no term left: a decoder with no
+    hidden patch to reconstruct or a zero weight, no head or a zero weight) gets a zero
+    gradient: its run trains nothing and reports a loss of 0. Refused, naming the option."""
+    hides = num_patches - kept_count(num_patches, m.effective_mask_ratio) > 0
+    if (m.has_decoder and hides and m.lambda_rec > 0) or (m.has_head and m.lambda_ce > 0):
+        return
+    if not m.has_head:  # mae: the reconstruction of hidden patches is its only loss
+        option = f"model.lambda_rec {m.lambda_rec}" if hides else (
+            f"model.mask_ratio {m.mask_ratio} (hides no patch of {num_patches})"
+        )
+    elif not m.has_decoder or m.lambda_rec == 0:
+        option = f"model.lambda_ce {m.lambda_ce}" + (
+            f" with model.lambda_rec {m.lambda_rec}" if m.has_decoder else ""
+        )
+    else:
+        option = (
+            f"model.lambda_ce {m.lambda_ce} with model.mask_ratio {m.mask_ratio} (hides no "
+            "patch)"
+        )
+    raise TacMAEError(
+        f"{option}: variant {m.variant} has no loss left (it is 0 whatever the weights), so "
+        "training would change nothing"
+    )
+
+
 def validate(cfg: Config) -> Config:
     """Check cross-field constraints; raise `TacMAEError` naming the option."""
     m, d = cfg.model, cfg.data
@@ -663,6 +689,7 @@ def validate(cfg: Config) -> Config:
     n = (h // m.patch_size) * (w // m.patch_size)
     if kept_count(n, m.effective_mask_ratio) < 1:
         raise TacMAEError(f"model.mask_ratio: {m.mask_ratio} keeps no patch of {n}")
+    _validate_loss(m, n)
     for name, dim, heads in (("enc", m.enc_dim, m.enc_heads), ("dec", m.dec_dim, m.dec_heads)):
         if dim % heads:
             raise TacMAEError(f"model.{name}_dim {dim} is not divisible by {name}_heads {heads}")

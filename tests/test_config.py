@@ -30,7 +30,7 @@ def test_overrides_parse_by_field_type(configs_dir):
         configs_dir / "tiny.py",
         [
             "data.image_size=[48,48]",
-            "model.variant=mae",
+            "model.variant=vit",
             "parallel.distributed=true",
             "opt.base_lr=1e-3",
             "model.mask_ratio=0",  # an int widens to the float field
@@ -38,7 +38,7 @@ def test_overrides_parse_by_field_type(configs_dir):
             "data.dir=123",  # a string field keeps the text
         ],
     )
-    assert cfg.data.image_size == (48, 48) and cfg.model.variant == "mae"
+    assert cfg.data.image_size == (48, 48) and cfg.model.variant == "vit"
     assert cfg.parallel.distributed is True and cfg.opt.base_lr == 1e-3
     assert cfg.model.mask_ratio == 0.0 and cfg.experiment.variants == ("tacmae", "mae")
     assert cfg.data.dir == "123"
