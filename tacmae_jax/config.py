@@ -740,9 +740,12 @@ def validate(cfg: Config) -> Config:
     for b in ex.baselines:
         if b not in BASELINES:
             raise TacMAEError(f"experiment.baselines: unknown baseline '{b}' (one of {BASELINES})")
-    for r in (*ex.sweep_ratios, *ex.recon_ratios):
-        if int(n * (1 - r)) < 1 or not 0.0 <= r < 1.0:
-            raise TacMAEError(f"experiment: mask ratio {r} is outside [0, 1) or keeps no patch")
+    for name in ("sweep_ratios", "recon_ratios"):
+        for r in getattr(ex, name):
+            if not 0.0 <= r < 1.0:
+                raise TacMAEError(f"experiment.{name}: mask ratio {r} is outside [0, 1)")
+            if kept_count(n, r) < 1:  # as model.mask_ratio counts it
+                raise TacMAEError(f"experiment.{name}: mask ratio {r} keeps no patch of {n}")
     if ex.seeds < 1 or ex.sweep_seeds < 1:
         raise TacMAEError("experiment.seeds and experiment.sweep_seeds must be at least 1")
     if ex.concurrent_runs < 0:

@@ -42,3 +42,25 @@ def test_a_model_with_no_loss_left_is_refused(overrides, option):
 )
 def test_a_model_with_a_loss_left_is_accepted(overrides):
     tiny(*overrides)
+
+
+@pytest.mark.parametrize("name", ["sweep_ratios", "recon_ratios"])
+def test_an_experiment_ratio_that_keeps_no_patch_names_its_option(name):
+    # before: "experiment: mask ratio 0.9 is outside [0, 1) or keeps no patch", naming
+    # neither list, at patch 16 (4 patches) with the default recon_ratios
+    with pytest.raises(TacMAEError, match=rf"^experiment\.{name}: mask ratio 0.9 keeps no patch"):
+        tiny("model.patch_size=16", f"experiment.{name}=[0.5,0.9]")
+    with pytest.raises(TacMAEError, match=rf"^experiment\.{name}: mask ratio 1.0 is outside"):
+        tiny(f"experiment.{name}=[1.0]")
+
+
+def test_an_experiment_ratio_counts_kept_patches_as_the_model_does():
+    # 40x16 at patch 8: 10 patches, of which 0.9 keeps 1 (model.mask_ratio=0.9 is accepted);
+    # before, int(10 * (1 - 0.9)) = 0 refused the same ratio in the sweep and the figure
+    cfg = tiny(
+        "data.image_size=[40,16]",
+        "model.mask_ratio=0.9",
+        "experiment.sweep_ratios=[0.9]",
+        "experiment.recon_ratios=[0.9]",
+    )
+    assert cfg.experiment.sweep_ratios == (0.9,)
