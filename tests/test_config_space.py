@@ -64,3 +64,14 @@ def test_an_experiment_ratio_counts_kept_patches_as_the_model_does():
         "experiment.recon_ratios=[0.9]",
     )
     assert cfg.experiment.sweep_ratios == (0.9,)
+
+
+def test_no_recon_ratios_draws_no_reconstruction_figure(tmp_path):
+    # before: experiment.recon_ratios=[] wrote reconstructions.png holding the frames column
+    # alone (no masked input, no reconstruction), listed in report.md's figures
+    from tacmae_jax.experiments.report import reconstruction_figure
+
+    cfg = tiny("experiment.recon_ratios=[]")
+    out = tmp_path / "reconstructions.png"
+    assert reconstruction_figure(cfg, {}, None, out) is None
+    assert not out.exists()

@@ -137,8 +137,13 @@ def _recon_model(done: dict, ratio: float):
 
 def reconstruction_figure(cfg: Config, done: dict, ds, out: Path) -> Path | None:
     """Rows: a flat, a fold and a random adequate-contact test frame. Columns: the frame,
-    then for each ratio the masked input and the reconstruction (visible patches pasted)."""
+    then for each ratio the masked input and the reconstruction (visible patches pasted).
+    None (no figure) where `experiment.recon_ratios` is empty: the frames alone are no
+    reconstruction figure."""
     from tacmae_jax.evaluation.reconstruction import reconstruct_images
+
+    if not cfg.experiment.recon_ratios:
+        return None
 
     sub = ds.select(role="adequate", split="test")
     if len(sub) == 0:
