@@ -80,7 +80,7 @@ def _cmd_probe(args: argparse.Namespace) -> int:
     with _start_again(f"no probe.json written to {args.workdir}"):
         r = probe_run(args.workdir, args.data)
     head = r.get("intervals", {}).get(r.get("input"), {})  # the headline input mode's
-    ci = {m: f" [{v['lo']:.1f}, {v['hi']:.1f}]" for m, v in head.items()}
+    ci = {m: _interval_text(v) for m, v in head.items()}
     print(f"zero-shot transfer to partial contact: {100 * r['zero_shot']:.1f}%"
           f"{ci.get('zero_shot', '')} ({r['zero_shot_by']})")
     print(f"linear probe on partial contact: {100 * r['probe']:.1f}%{ci.get('probe', '')} test "
@@ -88,9 +88,23 @@ def _cmd_probe(args: argparse.Namespace) -> int:
     if "adequate" in ci:
         print(f"adequate contact (in distribution): {100 * r['adequate']:.1f}%{ci['adequate']}")
     if ci:
-        print("(95% bootstrap intervals over the test presses, each with all its frames)")
+        counts = {m: v["presses"] for m, v in head.items() if "presses" in v}
+        n = "" if not counts else ": " + ", ".join(
+            f"{counts[m]} {what}" for m, what in (("zero_shot", "partial-contact"),
+                                                  ("adequate", "adequate-contact"))
+            if m in counts
+        )  # fmt: skip
+        print(f"(95% bootstrap intervals over the test presses, each with all its frames{n})")
     print(f"written to {args.workdir}/probe.json")
     return 0
+
+
+def _interval_text(v: dict) -> str:
+    """' [lo, hi]' of a probe.json interval; from one test press a bootstrap redraws that
+    press alone, so its [lo, hi] is the score itself: said so, not printed as an interval."""
+    if v.get("presses", 2) < 2:
+        return " (one test press: no interval)"
+    return f" [{v['lo']:.1f}, {v['hi']:.1f}]"
 
 
 def _add_probe(sub: argparse._SubParsersAction) -> None:

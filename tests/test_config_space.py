@@ -4,6 +4,7 @@ option, or handled. Validation-level and unit tests only (fast)."""
 
 from __future__ import annotations
 
+import numpy as np
 import pytest
 
 from tacmae_jax.config import load_config
@@ -75,3 +76,37 @@ def test_no_recon_ratios_draws_no_reconstruction_figure(tmp_path):
     out = tmp_path / "reconstructions.png"
     assert reconstruction_figure(cfg, {}, None, out) is None
     assert not out.exists()
+
+
+def _probe_result(presses: int) -> dict:
+    ci = {"mean": 0.0, "lo": 0.0, "hi": 0.0, "presses": presses}
+    return {
+        "zero_shot": 0.0, "zero_shot_by": "head", "probe": 0.0, "probe_val": 0.6,
+        "probe_best_epoch": 2, "adequate": 0.0, "input": "all",
+        "intervals": {"all": {"zero_shot": ci, "probe": ci, "adequate": {**ci, "presses": 3}}},
+    }  # fmt: skip
+
+
+def test_probe_says_an_interval_from_one_test_press_is_none(monkeypatch, tmp_path, capsys):
+    # data.synth.events_per_class=3 on tiny: one partial-contact test press. Before, probe
+    # printed "0.0% [0.0, 0.0]", a bootstrap of that press alone, as if it were an interval
+    from tacmae_jax import cli
+    from tacmae_jax.evaluation import protocol
+
+    monkeypatch.setattr(protocol, "probe_run", lambda *a, **k: _probe_result(1))
+    assert cli.main(["probe", "--workdir", str(tmp_path)]) == 0
+    out = capsys.readouterr().out
+    assert "zero-shot transfer to partial contact: 0.0% (one test press: no interval)" in out
+    assert "[0.0, 0.0]" in out.splitlines()[2]  # adequate: three presses, an interval
+    assert "each with all its frames: 1 partial-contact, 3 adequate-contact)" in out
+
+
+def test_probe_intervals_record_how_many_presses_each_drew():
+    from tacmae_jax.evaluation import protocol
+
+    modes = {"all": {"zero_shot_correct": [1, 0, 1], "probe_correct": [1, 0, 1],
+                     "adequate_correct": [1, 1]}}  # fmt: skip
+    presses = {"zero_shot": np.array(["a", "a", "a"]), "probe": np.array(["a", "a", "a"]),
+               "adequate": np.array(["b", "c"])}  # fmt: skip
+    got = protocol.probe_intervals(modes, presses)["all"]
+    assert {m: v["presses"] for m, v in got.items()} == {"zero_shot": 1, "probe": 1, "adequate": 2}

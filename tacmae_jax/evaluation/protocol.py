@@ -343,6 +343,23 @@ def reconstruction_by_contact(model: TacMAE, params: dict, data: EvalData, ecfg)
     return out
 
 
+def probe_intervals(modes: dict, presses: dict) -> dict:
+    """Each input mode's metrics' intervals (%, 95%, the test presses drawn whole; one run:
+    no seed spread), each with the number of presses it drew (`presses`): from one, a
+    bootstrap redraws that press alone and its [lo, hi] is the score itself."""
+    return {
+        mode: {
+            m: {
+                **stats.accuracy_interval(r[f"{m}_correct"], presses[m]),
+                "presses": len(np.unique(presses[m])),
+            }
+            for m in METRIC_SPLITS
+            if r.get(f"{m}_correct")
+        }
+        for mode, r in modes.items()
+    }
+
+
 def probe_run(
     run_dir: str | Path, data_dir: str | None = None, ecfg: EvalConfig | None = None
 ) -> dict:
@@ -377,13 +394,6 @@ def probe_run(
     result = evaluate_export(run_dir, evdata, ecfg, head=head)
     result["data_dir"] = str(path)
     presses = press_ids(ds)
-    result["intervals"] = {  # %, 95%, the test presses drawn whole (one run: no seed spread)
-        mode: {
-            m: stats.accuracy_interval(r[f"{m}_correct"], presses[m])
-            for m in METRIC_SPLITS
-            if r.get(f"{m}_correct")
-        }
-        for mode, r in result["modes"].items()
-    }
+    result["intervals"] = probe_intervals(result["modes"], presses)
     fs.write_json(run_dir / "probe.json", result)
     return result
