@@ -760,6 +760,12 @@ def validate(cfg: Config) -> Config:
     if cfg.baseline.pixel_std <= 0 or m.pixel_std <= 0:
         raise TacMAEError("model.pixel_std and baseline.pixel_std must be positive")
     _validate_transfer(cfg.transfer)
+    blocks = len(cfg.baseline.widths)  # each halves the map (2x2 max pool, floor)
+    if (ex.baselines or cfg.transfer.baselines) and min(h, w) >> blocks < 1:
+        raise TacMAEError(
+            f"baseline.widths: {blocks} blocks, each halving the map, leave nothing of "
+            f"{h}x{w} images (at most {min(h, w).bit_length() - 1} blocks at this size)"
+        )
     s = d.select
     if abs(sum(s.split) - 1.0) > 1e-6 or min(s.split) < 0:
         raise TacMAEError(f"data.select.split: {s.split} must be non-negative and sum to 1")

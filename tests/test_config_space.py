@@ -110,3 +110,12 @@ def test_probe_intervals_record_how_many_presses_each_drew():
                "adequate": np.array(["b", "c"])}  # fmt: skip
     got = protocol.probe_intervals(modes, presses)["all"]
     assert {m: v["presses"] for m, v in got.items()} == {"zero_shot": 1, "probe": 1, "adequate": 2}
+
+
+def test_cnn_blocks_that_pool_the_image_away_are_refused():
+    # before: 7 blocks on 32x32 pooled the map to 0x0 and the experiment's yuan job stopped
+    # with "training stopped: replica 0 has loss nan at step 1"
+    with pytest.raises(TacMAEError, match=r"^baseline\.widths: 6 blocks.*at most 5 blocks"):
+        tiny("baseline.widths=[4,4,4,4,4,4]")
+    tiny("baseline.widths=[4,4,4,4,4]")  # 32 -> 1: one pixel left, as trained
+    tiny("baseline.widths=[4,4,4,4,4,4]", "experiment.baselines=[]", "transfer.baselines=[]")
