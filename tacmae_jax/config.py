@@ -847,12 +847,48 @@ _PARSERS = {
 }
 
 
+def _bare_names(text: str) -> tuple | None:
+    """A list written with unquoted names, as a shell passes `[flip,crop]` or `flip,crop`:
+    its items (each a literal where it reads as one, else the name), or None where the text
+    is a literal itself or no such list. The tuple parser took `[flip,crop]` for the one
+    name '[flip,crop]'."""
+    s = text.strip()
+    bracketed = len(s) >= 2 and s[0] + s[-1] in ("[]", "()")
+    inner = s[1:-1] if bracketed else s
+    if not bracketed and "," not in inner:
+        return None
+    try:
+        ast.literal_eval(s)
+        return None
+    except ValueError:  # names where literals go (a SyntaxError: the tuple parser's message)
+        pass
+    except SyntaxError:
+        return None
+    items = [t.strip() for t in inner.split(",")]
+    if items and not items[-1]:
+        items.pop()  # a trailing comma
+    if not all(items):
+        return None
+
+    def item(t: str) -> Any:
+        try:
+            return ast.literal_eval(t)
+        except (ValueError, SyntaxError):
+            return t
+
+    return tuple(item(t) for t in items)
+
+
 def _parse_value(text: str, field_type: type) -> Any:
     if field_type is str and len(text) >= 2 and text[0] == text[-1] == '"':
         try:  # a JSON string, as a JSON value is written: "mae"
             return json.loads(text)
         except ValueError:
             pass
+    if field_type is tuple:
+        names = _bare_names(text)
+        if names is not None:
+            return names
     parser = _PARSERS.get(field_type)
     if parser is not None:
         return parser.parse(text)

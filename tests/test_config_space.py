@@ -119,3 +119,29 @@ def test_cnn_blocks_that_pool_the_image_away_are_refused():
         tiny("baseline.widths=[4,4,4,4,4,4]")
     tiny("baseline.widths=[4,4,4,4,4]")  # 32 -> 1: one pixel left, as trained
     tiny("baseline.widths=[4,4,4,4,4,4]", "experiment.baselines=[]", "transfer.baselines=[]")
+
+
+@pytest.mark.parametrize(
+    "text", ["[flip,crop]", "flip,crop", "[flip, crop]", '["flip",crop]', "(flip,crop)"]
+)
+def test_a_list_of_unquoted_names_parses_as_the_names(text):
+    # before: --set data.augment=[flip,crop] (what a shell passes for ["flip","crop"]
+    # unquoted) was the one name '[flip,crop]': "'[flip,crop]' is not one of flip, crop"
+    assert tiny(f"data.augment={text}").data.augment == ("flip", "crop")
+
+
+def test_lists_that_were_literals_parse_as_before():
+    cfg = tiny(
+        "experiment.variants=[tacmae,vit]",
+        'experiment.baselines=["yuan"]',
+        "experiment.sweep_ratios=[0.5,0.7]",
+        "experiment.recon_ratios=[]",
+        "data.image_size=[32,32]",
+        "transfer.objects=baseball,spatula",
+        "data.augment=flip",
+    )
+    assert cfg.experiment.variants == ("tacmae", "vit") and cfg.experiment.baselines == ("yuan",)
+    assert cfg.experiment.sweep_ratios == (0.5, 0.7) and cfg.experiment.recon_ratios == ()
+    assert cfg.transfer.objects == ("baseball", "spatula") and cfg.data.augment == ("flip",)
+    with pytest.raises(TacMAEError, match="experiment.variants: unknown variant 'bogus'"):
+        tiny("experiment.variants=[tacmae,bogus]")
