@@ -145,3 +145,46 @@ def test_lists_that_were_literals_parse_as_before():
     assert cfg.transfer.objects == ("baseball", "spatula") and cfg.data.augment == ("flip",)
     with pytest.raises(TacMAEError, match="experiment.variants: unknown variant 'bogus'"):
         tiny("experiment.variants=[tacmae,bogus]")
+
+
+def test_a_sweep_point_at_mask_0_reports_no_reconstruction_loss_not_nan():
+    # before: experiment.sweep_ratios=[0.0, ...] put "| sweep_0.00 | 0.00 | nan | nan | nan |"
+    # in report.md (mask 0 hides no patch to score) and warned "Mean of empty slice"
+    import json
+    import warnings
+
+    from tacmae_jax.experiments import report
+
+    nan = float("nan")
+    rec0 = {"rec": nan, "rec_touched": nan, "rec_untouched": nan, "untouched_share": 0.0,
+            "train_untouched_share": 0.17, "frames": 5, "mask_ratio": 0.0}  # fmt: skip
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        got = report._reconstruction({"seeds": [{"reconstruction": rec0}] * 2})
+    assert np.isnan(got["rec"]) and got["train_untouched_share"] == pytest.approx(0.17)
+    half = {**rec0, "rec": 1.0, "rec_touched": 1.0}  # one seed scored, the other not
+    assert report._reconstruction({"seeds": [{"reconstruction": rec0}, {"reconstruction": half}]})[
+        "rec"
+    ] == pytest.approx(1.0)
+    res = json.loads(json.dumps(_report_results()))
+    res["rows"]["tacmae"]["reconstruction"] = got
+    text = report.markdown(res)
+    assert "| tacmae | 0.00 | - | - | - | 0% | 17% |" in text and "nan" not in text
+
+
+def _report_results() -> dict:
+    cell = {"mean": 40.0, "std": 1.0, "lo": 38.0, "hi": 42.0}
+    row = {"kind": "sweep", "label": "tacmae@0.00", "mask_ratio": 0.0, "zero_shot": [40.0, 1.0],
+           "probe": [40.0, 1.0], "modes": {"all": {"zero_shot": cell, "probe": cell,
+                                                   "adequate": cell}},
+           "n_seeds": 2, "train_seconds": 5.0, "wall_seconds": 10.0, "train_share": 0.5,
+           "images_per_s": 100.0}  # fmt: skip
+    return {
+        "config": "t", "data": "d", "num_classes": 4, "counts": {"partial/test": 40},
+        "rows": {"tacmae": row}, "input": "all", "checks": [], "checks_by_mode": {"all": []},
+        "paper": {"table1": {}, "table2": {}, "ratio": {}}, "seconds": 20.0,
+        "job_seconds": {"tacmae": 10.0}, "train_share": 0.25, "machine": "x86_64",
+        "figures": {}, "settings": {"image_size": [32, 32], "patch_size": 8, "encoder": "2x32",
+                                    "decoder": "1x32", "steps": 30, "batch_size": 16,
+                                    "seeds": 2, "normalize": "diff"},
+    }  # fmt: skip

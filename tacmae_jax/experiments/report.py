@@ -260,7 +260,17 @@ def _reconstruction(result: dict) -> dict | None:
     recs = [e["reconstruction"] for e in result.get("seeds", []) if e.get("reconstruction")]
     if not recs:
         return None
-    return {k: float(np.nanmean([r[k] for r in recs])) for k in REC_KEYS}
+    out = {}
+    for k in REC_KEYS:  # NaN: no such hidden patch (none at all at mask ratio 0)
+        vals = [r[k] for r in recs if r.get(k) is not None and np.isfinite(r[k])]
+        out[k] = float(np.mean(vals)) if vals else float("nan")
+    return out
+
+
+def _rec_cell(v: float) -> str:
+    """A reconstruction loss in the report's table; '-' where no hidden patch of that kind
+    was there to score (a NaN: at mask ratio 0 the model hides none)."""
+    return f"{v:.3f}" if v is not None and np.isfinite(v) else "-"
 
 
 # A head has left chance where its train-batch cross-entropy, averaged over `CURVE_WINDOW`
@@ -807,7 +817,8 @@ def markdown(res: dict) -> str:
             f"{inputs.COVERAGE:.0%} covered by the detected contact) and on the untouched ones, "
             "whose target is what is left of the markers, the gel's faint bend and its noise, "
             "at unit variance (`bench/rec_floor.py`: noise alone costs about 0.27 there and 0.015 "
-            "on touched patches).",
+            "on touched patches); - where no hidden patch of that kind was there to score "
+            "(a mask ratio of 0 hides none).",
             "",
             "| job | mask | all hidden | touched | untouched | untouched share (hidden, test) "
             "| untouched share (adequate-train patches) |",
@@ -817,8 +828,8 @@ def markdown(res: dict) -> str:
             c = r["reconstruction"]
             ratio = "" if r.get("mask_ratio") is None else f"{r['mask_ratio']:.2f}"
             out.append(
-                f"| {name} | {ratio} | {c['rec']:.3f} | {c['rec_touched']:.3f} | "
-                f"{c['rec_untouched']:.3f} | {c['untouched_share']:.0%} | "
+                f"| {name} | {ratio} | {_rec_cell(c['rec'])} | {_rec_cell(c['rec_touched'])} | "
+                f"{_rec_cell(c['rec_untouched'])} | {c['untouched_share']:.0%} | "
                 f"{c['train_untouched_share']:.0%} |"
             )
     tuned = {k: r for k, r in rows.items() if r.get("tuning")}
