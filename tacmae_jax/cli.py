@@ -151,7 +151,7 @@ def _add_experiment(sub: argparse._SubParsersAction) -> None:
 
 def _cmd_transfer(args: argparse.Namespace) -> int:
     from tacmae_jax import config as config_lib
-    from tacmae_jax.experiments.transfer import LABELS, run_transfer
+    from tacmae_jax.experiments.transfer import LABELS, run_transfer, success_spread
 
     fs.check_run_dir(args.workdir, kind=fs.TRANSFER)
     # the study takes the encoder run's config with --config's transfer group: any other
@@ -172,8 +172,9 @@ def _cmd_transfer(args: argparse.Namespace) -> int:
     print(f"report: {args.workdir}/report.md (attempts reach "
           f"{100 * res['contact_detected_mean']:.1f}% of the field on average)")
     for name, m in res["models"].items():
-        print(f"  {LABELS[name]:12s} average success {m['success_rate_mean']:.1f} "
-              f"+- {m['success_rate_std']:.1f}%")
+        spread = success_spread(m, res["seeds"]).replace("±", "+-")
+        print(f"  {LABELS[name]:12s} average success {m['success_rate_mean']:.1f}{spread}%"
+              + ("" if spread else " (one seed: no spread)"))
     return 0
 
 

@@ -188,3 +188,28 @@ def _report_results() -> dict:
                                     "decoder": "1x32", "steps": 30, "batch_size": 16,
                                     "seeds": 2, "normalize": "diff"},
     }  # fmt: skip
+
+
+def _transfer_results(seeds: int) -> dict:
+    from tacmae_jax.config import OBJECTS
+
+    model = {"per_object_mean": [0.0] * 5 + [1.0], "per_object_std": [0.0] * 6,
+             "success_rate_mean": 16.7, "success_rate_std": 0.0 if seeds == 1 else 2.5,
+             "n_seeds": seeds, "full_contact_test": [0.43] * seeds, "by_mode": {}}  # fmt: skip
+    return {
+        "objects": list(OBJECTS), "attempts_per_object": 1, "ordering": None, "seeds": seeds,
+        "contact_detected_mean": 0.14, "contact_true_mean": 0.12, "steps": 20,
+        "layer_decay": 0.75, "input": "all", "models": {"tacmae": model},
+    }  # fmt: skip
+
+
+def test_a_transfer_study_of_one_seed_prints_no_spread():
+    # before: transfer.seeds=1 reported "16.7 ± 0.0%" ("+- 0.0%" on the command line), a std
+    # of one value, "mean ± std over 1 fine-tuning seeds"
+    from tacmae_jax.experiments import transfer
+
+    one = transfer.markdown(_transfer_results(1))
+    assert "**16.7%**" in one and "± 0.0%" not in one and "no ± std: one seed" in one
+    two = transfer.markdown(_transfer_results(2))
+    assert "**16.7 ± 2.5%**" in two and "mean ± std over 2 fine-tuning seeds" in two
+    assert transfer.success_spread({"success_rate_std": 0.0}, 1) == ""  # an older results.json

@@ -477,6 +477,7 @@ def summarize(cfg: Config, done: dict, attempts, src: Sources) -> dict:
             "per_object_seeds": succ.astype(int).tolist(),
             "success_rate_mean": float(rates.mean()),
             "success_rate_std": float(rates.std()),
+            "n_seeds": len(res["seeds"]),  # one: the std is no spread, only 0
             "full_contact_test": [r.get("full_contact_test") for r in res["seeds"]],
             "train_seconds": res["train_seconds"],
         }
@@ -506,6 +507,14 @@ def summarize(cfg: Config, done: dict, attempts, src: Sources) -> dict:
     }
 
 
+def success_spread(model: dict, seeds: int) -> str:
+    """' ± std' of a model's average success rate over its seeds; '' from one seed, whose
+    std is 0 by construction, not a spread measured as 0."""
+    if model.get("n_seeds", seeds) < 2:
+        return ""
+    return f" ± {model['success_rate_std']:.1f}"
+
+
 def _cell(mean: float, std: float, n: int) -> str:
     return f"{mean:.1f} ± {std:.1f} /{n}" if std > 0 else f"{mean:.1f}/{n}"
 
@@ -518,9 +527,15 @@ def markdown(res: dict) -> str:
     lines = [
         "# Object transfer (the paper's YCB table, simulated objects)",
         "",
-        f"Successes out of {n} partial-contact attempts per object, mean ± std over "
-        f"{res['seeds']} fine-tuning seeds ({res['steps']} steps each; TacMAE layer-wise lr "
-        f"decay {res['layer_decay']}). Attempts reach {100 * res['contact_detected_mean']:.1f}% "
+        f"Successes out of {n} partial-contact attempts per object, "
+        + (
+            f"from 1 fine-tuning seed ({res['steps']} steps; no ± std: one seed has no "
+            "spread; TacMAE layer-wise lr "
+            if res["seeds"] == 1
+            else f"mean ± std over {res['seeds']} fine-tuning seeds ({res['steps']} steps "
+            "each; TacMAE layer-wise lr "
+        )
+        + f"decay {res['layer_decay']}). Attempts reach {100 * res['contact_detected_mean']:.1f}% "
         "of the field on average by the contact detector"
         + (
             f" ({100 * res['contact_true_mean']:.1f}% true contact)"
@@ -543,7 +558,7 @@ def markdown(res: dict) -> str:
     avg = []
     for m in names:
         r = res["models"][m]
-        avg.append(f"**{r['success_rate_mean']:.1f} ± {r['success_rate_std']:.1f}%**")
+        avg.append(f"**{r['success_rate_mean']:.1f}{success_spread(r, res['seeds'])}%**")
     lines.append(
         "| average success rate | "
         + " | ".join(avg)
