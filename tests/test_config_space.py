@@ -213,3 +213,20 @@ def test_a_transfer_study_of_one_seed_prints_no_spread():
     two = transfer.markdown(_transfer_results(2))
     assert "**16.7 ± 2.5%**" in two and "mean ± std over 2 fine-tuning seeds" in two
     assert transfer.success_spread({"success_rate_std": 0.0}, 1) == ""  # an older results.json
+
+
+def test_an_experiment_of_one_seed_says_its_intervals_are_over_presses_only():
+    # before: experiment.seeds=1 read "1 seeds" and "the mean over seeds with a 95% bootstrap
+    # interval (2000 resamples of seeds and of test presses ...)"
+    from tacmae_jax.experiments import report
+
+    res = _report_results()
+    res["stats"] = {"resamples": 2000, "rng_seed": 0, "coverage": 0.5, "resampled": "presses",
+                    "test_presses": {"zero_shot": 3, "adequate": 2}}  # fmt: skip
+    res["settings"]["seeds"] = 1
+    text = report.markdown(res)
+    assert "; 1 seed; input" in text and "resamples of seeds" not in text
+    assert "Accuracies are of one seed, with a 95% bootstrap interval `[lo, hi]` over the " in text
+    res["settings"]["seeds"] = 2
+    text = report.markdown(res)
+    assert "; 2 seeds; input" in text and "(2000 resamples of seeds and of test presses" in text

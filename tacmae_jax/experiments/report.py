@@ -681,7 +681,8 @@ def markdown(res: dict) -> str:
         + ".",
         f"Model: {s['image_size'][0]}x{s['image_size'][1]} images, patch {s['patch_size']}, "
         f"encoder {s['encoder']}, decoder {s['decoder']}; {s['steps']} steps of batch "
-        f"{s['batch_size']}; {s['seeds']} seeds; input `{s['normalize']}`.",
+        f"{s['batch_size']}; {s['seeds']} seed{'s' * (s['seeds'] != 1)}; input "
+        f"`{s['normalize']}`.",
         f"Machine: {res['machine']}. Total time: {res['seconds'] / 60:.1f} min "
         f"(wall, over {res.get('invocations', 1)} invocation(s) of `tacmae experiment`).",
         "",
@@ -689,8 +690,14 @@ def markdown(res: dict) -> str:
     if st:
         share = res.get("contact_share_partial_test")
         out += [
-            "Accuracies are the mean over seeds with a 95% bootstrap interval `[lo, hi]` "
-            f"({st['resamples']} resamples of seeds and of test "
+            (
+                "Accuracies are the mean over seeds with a 95% bootstrap interval `[lo, hi]` "
+                f"({st['resamples']} resamples of seeds and of test "
+                if s["seeds"] != 1
+                else "Accuracies are of one seed, with a 95% bootstrap interval `[lo, hi]` "
+                "over the test presses only: one seed says nothing of the spread between "
+                f"seeds ({st['resamples']} resamples of test "
+            )
             + _resampled_unit(st)
             + f", RNG seed {st['rng_seed']}); *adequate test* is the zero-shot classifier on "
             "adequate-contact test frames (in distribution). Input `all`: every patch, as the "
