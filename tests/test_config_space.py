@@ -230,3 +230,16 @@ def test_an_experiment_of_one_seed_says_its_intervals_are_over_presses_only():
     res["settings"]["seeds"] = 2
     text = report.markdown(res)
     assert "; 2 seeds; input" in text and "(2000 resamples of seeds and of test presses" in text
+
+
+def test_a_train_split_smaller_than_the_batch_names_train_batch_size():
+    # before: data.synth.frames_per_event=2 on tiny left 12 adequate-contact train frames,
+    # and pretrain stopped with "the data subset has 12 images, fewer than the batch size 16"
+    # (the experiment's jobs the same)
+    from tacmae_jax.data.dataset import require_batch
+
+    with pytest.raises(TacMAEError, match=r"^runs/d's adequate-contact train split has 12 "
+                       r"frames, fewer than train.batch_size 16 \("):  # fmt: skip
+        require_batch(range(12), 16, "runs/d's adequate-contact train split")
+    require_batch(range(16), 16, "x")
+    require_batch([], 16, "x")  # an empty split: the loader's own error says so

@@ -146,6 +146,16 @@ def normalize_images(frames: np.ndarray, refs: np.ndarray, normalize: str) -> np
     raise TacMAEError(f"normalize: '{normalize}' is not one of {NORMALIZE}")
 
 
+def require_batch(sub: Dataset, batch_size: int, what: str) -> None:
+    """A one-line error naming `train.batch_size` where the split `what` a run trains on
+    (e.g. "data/ adequate-contact train split") holds fewer frames than one batch."""
+    if 0 < len(sub) < batch_size:
+        raise TacMAEError(
+            f"{what} has {len(sub)} frames, fewer than train.batch_size {batch_size} (a "
+            "smaller batch, or more presses: data.synth.events_per_class)"
+        )
+
+
 class _Store:
     """Pixels of a whole data set, decoded once on first use and shared by all views."""
 

@@ -38,7 +38,9 @@ class GroupRun:
 
 def _loaders(cfg: Config, train_sub, seeds, batch_size: int):
     from tacmae_jax import data
+    from tacmae_jax.data.dataset import require_batch
 
+    require_batch(train_sub, batch_size, "the train split the job trains on")
     return [
         data.TrainLoader(
             train_sub,

@@ -335,6 +335,7 @@ def pretrain(
 
 def _pretrain(cfg: Config, workdir: Path, data_dir, resume: bool, progress: bool) -> FitResult:
     from tacmae_jax import data, sim
+    from tacmae_jax.data.dataset import require_batch
 
     main = jax.process_index() == 0
     if main:
@@ -358,6 +359,7 @@ def _pretrain(cfg: Config, workdir: Path, data_dir, resume: bool, progress: bool
             f"{path} holds images of shape {tuple(ds.image_shape)}, but the config asks for "
             f"{(*cfg.data.image_size, cfg.data.channels)} (data.image_size, data.channels)"
         )
+    require_batch(train, cfg.train.batch_size, f"{path}'s adequate-contact train split")
     loader = data.TrainLoader(
         train,
         cfg.train.batch_size,
