@@ -760,6 +760,10 @@ def validate(cfg: Config) -> Config:
     if cfg.baseline.pixel_std <= 0 or m.pixel_std <= 0:
         raise TacMAEError("model.pixel_std and baseline.pixel_std must be positive")
     _validate_transfer(cfg.transfer)
+    if kept_count(n, cfg.transfer.mask_ratio) < 1:  # the fine-tuned ViT's random masking
+        raise TacMAEError(
+            f"transfer.mask_ratio: {cfg.transfer.mask_ratio} keeps no patch of {n}"
+        )
     blocks = len(cfg.baseline.widths)  # each halves the map (2x2 max pool, floor)
     if (ex.baselines or cfg.transfer.baselines) and min(h, w) >> blocks < 1:
         raise TacMAEError(

@@ -243,3 +243,11 @@ def test_a_train_split_smaller_than_the_batch_names_train_batch_size():
         require_batch(range(12), 16, "runs/d's adequate-contact train split")
     require_batch(range(16), 16, "x")
     require_batch([], 16, "x")  # an empty split: the loader's own error says so
+
+
+def test_a_transfer_mask_ratio_that_keeps_no_patch_is_refused_before_any_work():
+    # before: transfer.mask_ratio=0.95 on a tiny encoder (16 patches) simulated the objects,
+    # then stopped in fine-tuning with "mask ratio 0.95 keeps no patch out of 16"
+    with pytest.raises(TacMAEError, match=r"^transfer\.mask_ratio: 0.95 keeps no patch of 16$"):
+        tiny("transfer.mask_ratio=0.95")
+    tiny("transfer.mask_ratio=0.9")  # keeps 1 of 16
