@@ -251,3 +251,18 @@ def test_a_transfer_mask_ratio_that_keeps_no_patch_is_refused_before_any_work():
     with pytest.raises(TacMAEError, match=r"^transfer\.mask_ratio: 0.95 keeps no patch of 16$"):
         tiny("transfer.mask_ratio=0.95")
     tiny("transfer.mask_ratio=0.9")  # keeps 1 of 16
+
+
+def test_an_experiment_with_no_job_is_refused(tmp_path, capsys):
+    # before: every job list empty and no oracle: `tacmae experiment` wrote a report.md of
+    # empty tables and exited 0
+    from tacmae_jax import cli
+
+    argv = ["experiment", "--config", "tiny", "--workdir", str(tmp_path / "ex")]
+    for s in ("experiment.variants=[]", "experiment.baselines=[]", "experiment.oracle=false",
+              "experiment.sweep_ratios=[]"):  # fmt: skip
+        argv += ["--set", s]
+    assert cli.main(argv) == 2
+    assert "error: experiment: no job to run (experiment.variants" in capsys.readouterr().err
+    assert not (tmp_path / "ex").exists()
+    assert cli.main([*argv[:-2], "--set", "experiment.sweep_ratios=[0.5]", "--only", "bogus"]) == 2

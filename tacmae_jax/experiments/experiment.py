@@ -61,8 +61,14 @@ def plan(cfg: Config) -> list[Job]:
 
 def check_only(cfg: Config, only: tuple[str, ...]) -> None:
     """Refuse, in one line, an `--only` that names no job or kind of `plan(cfg)`: it would
-    run nothing and report nothing."""
+    run nothing and report nothing. A config with no job at all is refused the same way
+    (it wrote a report of empty tables and exited 0)."""
     jobs = plan(cfg)
+    if not jobs:
+        raise TacMAEError(
+            "experiment: no job to run (experiment.variants, experiment.baselines and "
+            "experiment.sweep_ratios are empty and experiment.oracle is false)"
+        )
     known = {j.name for j in jobs} | {j.kind for j in jobs}
     for name in only:
         if name not in known:
