@@ -266,3 +266,15 @@ def test_an_experiment_with_no_job_is_refused(tmp_path, capsys):
     assert "error: experiment: no job to run (experiment.variants" in capsys.readouterr().err
     assert not (tmp_path / "ex").exists()
     assert cli.main([*argv[:-2], "--set", "experiment.sweep_ratios=[0.5]", "--only", "bogus"]) == 2
+
+
+def test_a_run_logged_too_sparsely_gets_no_training_curve():
+    # before: train.log_every=1000 on tiny's 30 steps logged steps 1 and 30 only; the report
+    # said the job "never" left chance and "spent more than half of their steps at chance",
+    # from no window of 3 logs at all
+    from tacmae_jax.experiments import report
+
+    logs = [{"step": s, "ce": 0.1, "acc": 1.0} for s in (1, 30)]
+    assert report.training_curve(logs, 4) is None
+    logs.insert(1, {"step": 15, "ce": 0.1, "acc": 1.0})
+    assert report.training_curve(logs, 4)["left_chance"] == 15

@@ -304,9 +304,12 @@ def left_chance(
 def training_curve(metrics: list[dict], num_classes: int) -> dict | None:
     """One run's head from its logged train batches: the step it left chance (`left_chance`),
     its last step, and its cross-entropy and accuracy at the end (mean of the last
-    `CURVE_WINDOW` logs). None for a run without a head's cross-entropy."""
+    `CURVE_WINDOW` logs). None for a run without a head's cross-entropy, and for one that
+    logged fewer batches than the window (`train.log_every` near `train.steps`: the first
+    and the last step): no window is there to leave chance in, and 'never' would be a claim
+    the logs cannot make."""
     logged = [m for m in metrics if m.get("ce") is not None and m.get("acc") is not None]
-    if not any(m["ce"] > 0 for m in logged):
+    if not any(m["ce"] > 0 for m in logged) or len(logged) < CURVE_WINDOW:
         return None
     tail = logged[-CURVE_WINDOW:]
     return {
