@@ -690,6 +690,12 @@ def validate(cfg: Config) -> Config:
     if kept_count(n, m.effective_mask_ratio) < 1:
         raise TacMAEError(f"model.mask_ratio: {m.mask_ratio} keeps no patch of {n}")
     _validate_loss(m, n)
+    if m.has_decoder and m.norm_pix_loss and m.patch_size**2 * d.channels < 2:
+        raise TacMAEError(
+            f"model.norm_pix_loss: a {m.patch_size}x{m.patch_size} patch of {d.channels} "
+            "channel holds one value, whose per-patch variance (ddof=1) is undefined (the "
+            "loss is NaN at step 1); set model.norm_pix_loss=false or a larger model.patch_size"
+        )
     for name, dim, heads in (("enc", m.enc_dim, m.enc_heads), ("dec", m.dec_dim, m.dec_heads)):
         if dim % heads:
             raise TacMAEError(f"model.{name}_dim {dim} is not divisible by {name}_heads {heads}")

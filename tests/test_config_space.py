@@ -278,3 +278,14 @@ def test_a_run_logged_too_sparsely_gets_no_training_curve():
     assert report.training_curve(logs, 4) is None
     logs.insert(1, {"step": 15, "ce": 0.1, "acc": 1.0})
     assert report.training_curve(logs, 4)["left_chance"] == 15
+
+
+def test_norm_pix_loss_on_one_value_patches_is_refused():
+    # before: model.patch_size=1 with data.channels=1 normalised each one-value patch by its
+    # ddof=1 variance (0/0): "the loss became nan at step 1 (... lower opt.base_lr ...)"
+    with pytest.raises(TacMAEError, match=r"^model\.norm_pix_loss: a 1x1 patch of 1 channel"):
+        tiny("model.patch_size=1", "data.channels=1", "experiment.recon_ratios=[0.5]")
+    tiny("model.patch_size=1", "data.channels=1", "experiment.recon_ratios=[0.5]",
+         "model.norm_pix_loss=false")  # fmt: skip
+    tiny("model.patch_size=1", "experiment.recon_ratios=[0.5]")  # three values: a variance
+    tiny("model.patch_size=1", "data.channels=1", "model.variant=vit")  # no reconstruction
