@@ -226,7 +226,8 @@ def test_an_experiment_of_one_seed_says_its_intervals_are_over_presses_only():
     res["settings"]["seeds"] = 1
     text = report.markdown(res)
     assert "; 1 seed; input" in text and "resamples of seeds" not in text
-    assert "Accuracies are of one seed, with a 95% bootstrap interval `[lo, hi]` over the " in text
+    assert "Accuracies are of one seed (`experiment.seeds`; a sweep row: of its seeds " in text
+    assert "with a 95% bootstrap interval `[lo, hi]` over the test presses only" in text
     res["settings"]["seeds"] = 2
     text = report.markdown(res)
     assert "; 2 seeds; input" in text and "(2000 resamples of seeds and of test presses" in text

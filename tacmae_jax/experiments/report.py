@@ -697,9 +697,10 @@ def markdown(res: dict) -> str:
                 "Accuracies are the mean over seeds with a 95% bootstrap interval `[lo, hi]` "
                 f"({st['resamples']} resamples of seeds and of test "
                 if s["seeds"] != 1
-                else "Accuracies are of one seed, with a 95% bootstrap interval `[lo, hi]` "
-                "over the test presses only: one seed says nothing of the spread between "
-                f"seeds ({st['resamples']} resamples of test "
+                else "Accuracies are of one seed (`experiment.seeds`; a sweep row: of its "
+                "seeds column's), with a 95% bootstrap interval `[lo, hi]` over the test "
+                "presses only: one seed says nothing of the spread between seeds "
+                f"({st['resamples']} resamples of test "
             )
             + _resampled_unit(st)
             + f", RNG seed {st['rng_seed']}); *adequate test* is the zero-shot classifier on "
