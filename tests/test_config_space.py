@@ -244,6 +244,12 @@ def test_a_train_split_smaller_than_the_batch_names_train_batch_size():
         require_batch(range(12), 16, "runs/d's adequate-contact train split")
     require_batch(range(16), 16, "x")
     require_batch([], 16, "x")  # an empty split: the loader's own error says so
+    # an experiment's job is named (it said "the train split the job trains on")
+    from tacmae_jax.experiments import groups
+
+    with pytest.raises(TacMAEError, match=r"^job 'TacMAE': the train split it trains on has "
+                       r"12 frames, fewer than train.batch_size 16 \("):  # fmt: skip
+        groups._loaders(None, range(12), [0], 16, "TacMAE")
 
 
 def test_a_transfer_mask_ratio_that_keeps_no_patch_is_refused_before_any_work():

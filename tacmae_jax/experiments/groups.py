@@ -36,11 +36,11 @@ class GroupRun:
     images_per_s: float  # steady state: run_replicas times the steps after the compiling one
 
 
-def _loaders(cfg: Config, train_sub, seeds, batch_size: int):
+def _loaders(cfg: Config, train_sub, seeds, batch_size: int, job: str):
     from tacmae_jax import data
     from tacmae_jax.data.dataset import require_batch
 
-    require_batch(train_sub, batch_size, "the train split the job trains on")
+    require_batch(train_sub, batch_size, f"job {job!r}: the train split it trains on")
     return [
         data.TrainLoader(
             train_sub,
@@ -171,7 +171,7 @@ def _train(
     """Stacked (vmap) or one-by-one training, `concurrent_runs(cfg)` of those at once;
     returns (per-seed params, histories, seconds). Preemption checkpoints go to
     `out/checkpoints/` (see `replicas.run_replicas`)."""
-    loaders = _loaders(cfg, train_sub, seeds, cfg.train.batch_size)
+    loaders = _loaders(cfg, train_sub, seeds, cfg.train.batch_size, desc)
     return replicas.train_groups(
         init,
         step,
