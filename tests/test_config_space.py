@@ -195,7 +195,7 @@ def _transfer_results(seeds: int) -> dict:
 
     model = {"per_object_mean": [0.0] * 5 + [1.0], "per_object_std": [0.0] * 6,
              "success_rate_mean": 16.7, "success_rate_std": 0.0 if seeds == 1 else 2.5,
-             "n_seeds": seeds, "full_contact_test": [0.43] * seeds, "by_mode": {}}  # fmt: skip
+             "full_contact_test": [0.43] * seeds, "by_mode": {}}  # fmt: skip
     return {
         "objects": list(OBJECTS), "attempts_per_object": 1, "ordering": None, "seeds": seeds,
         "contact_detected_mean": 0.14, "contact_true_mean": 0.12, "steps": 20,

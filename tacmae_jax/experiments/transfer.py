@@ -477,7 +477,6 @@ def summarize(cfg: Config, done: dict, attempts, src: Sources) -> dict:
             "per_object_seeds": succ.astype(int).tolist(),
             "success_rate_mean": float(rates.mean()),
             "success_rate_std": float(rates.std()),
-            "n_seeds": len(res["seeds"]),  # one: the std is no spread, only 0
             "full_contact_test": [r.get("full_contact_test") for r in res["seeds"]],
             "train_seconds": res["train_seconds"],
         }
@@ -508,9 +507,9 @@ def summarize(cfg: Config, done: dict, attempts, src: Sources) -> dict:
 
 
 def success_spread(model: dict, seeds: int) -> str:
-    """' ± std' of a model's average success rate over its seeds; '' from one seed, whose
-    std is 0 by construction, not a spread measured as 0."""
-    if model.get("n_seeds", seeds) < 2:
+    """' ± std' of a model's average success rate over the study's `seeds`; '' from one seed,
+    whose std is 0 by construction, not a spread measured as 0."""
+    if seeds < 2:
         return ""
     return f" ± {model['success_rate_std']:.1f}"
 
