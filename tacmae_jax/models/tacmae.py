@@ -509,14 +509,23 @@ def params_mismatch(given: Any, expected: dict[tuple[str, ...], tuple], name: st
     return None
 
 
+@functools.cache
+def _part_shapes(model: TacMAE, part: str) -> dict[tuple[str, ...], tuple]:
+    """{path: shape} of the parameters of one part ("encoder", "decoder", "head") of `model`."""
+    return {s.path[1:]: s.shape for s in param_specs(model) if s.path[0] == part}
+
+
+# (model, part, tree layout, leaf shapes) of params already found to fit: a public apply
+# function called in a loop walks each layout once (the walk cost 150 us a call of 17 ms)
+_FITTING: set = set()
+
+
 def check_params(model: TacMAE, params: Any, fn: str, parts: tuple[str, ...]) -> None:
     """One line where `params` (the whole tree, or with one part named, that part's subtree)
     is not `model`'s: params of a model of another config (another width, depth, patch size,
     channel count or class count) ended in a Flax error, or a deeper one's extra blocks were
     left unused without a word. Static shapes only: it works on traced params."""
-    specs = param_specs(model)
     for part in parts:
-        expected = {s.path[1:]: s.shape for s in specs if s.path[0] == part}
         given, name = (
             (params, "enc_params") if parts == ("encoder",) else (params[part], f"params[{part!r}]")
         )
@@ -525,13 +534,18 @@ def check_params(model: TacMAE, params: Any, fn: str, parts: tuple[str, ...]) ->
                 f"{fn}: {name} is a {type(given).__name__}, not a tree of parameters "
                 "(model.init(key) gives them)"
             )
-        problem = params_mismatch(given, expected, name)
+        leaves, layout = jax.tree_util.tree_flatten(given)
+        seen = (model, part, layout, tuple(np.shape(x) for x in leaves))
+        if seen in _FITTING:
+            continue
+        problem = params_mismatch(given, _part_shapes(model, part), name)
         if problem:
             raise TacMAEError(
                 f"{fn}: {problem}; are these the params of a model of another config? (this "
                 f"one: {model.image_shape}, patch {model.cfg.patch_size}, enc_dim "
                 f"{model.cfg.enc_dim}, depth {model.cfg.enc_depth}, {model.num_classes} classes)"
             )
+        _FITTING.add(seen)
 
 
 def encode_features(
